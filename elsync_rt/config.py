@@ -1,0 +1,536 @@
+"""Scenario configuration: one YAML schema, validated once into frozen dataclasses.
+
+Every error is a :class:`ConfigError` whose text is one line naming the file,
+the key and what was expected. Nothing from a config is ever evaluated as
+code: signals are data (offset + sine terms, see ``signals.py``).
+
+Top-level keys (README "Configuration" has the full reference):
+  name, law, model, dt, duration, alpha, sync, units, integration, desired,
+  gains, subtask, agents, links, disturbances, network, start
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from . import models
+from .signals import TERM_WIDTH, lower_bound, rate_bound
+
+
+class ConfigError(ValueError):
+    """A configuration problem: ``file: key: what was expected``."""
+
+    def __init__(self, file: str, key: str, message: str):
+        self.file, self.key, self.message = file, key, message
+        super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
+
+
+LAWS = ("adaptive", "robust", "robust_task", "redundant")
+TASK_LAWS = ("robust_task", "redundant")
+GAIN_VECTOR_KEYS = ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "gamma_y", "k3", "k4")
+LAW_GAINS = {  # the per-axis gains each law needs (beyond gamma_theta for adaptive)
+    "adaptive": ("k1", "k2", "gamma", "gamma_b", "k3", "k4"),
+    "robust": ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "k3", "k4"),
+    "robust_task": ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "k3", "k4"),
+    "redundant": ("k1", "k2", "kf", "gamma", "gamma_y", "k3", "k4"),
+}
+ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
+LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
+
+
+@dataclass(frozen=True)
+class Signal:
+    """Packed signal (see signals.py): offset (d,), terms (K, 5); SI units."""
+
+    offset: np.ndarray
+    terms: np.ndarray
+
+
+@dataclass(frozen=True)
+class Agent:
+    id: int
+    q0: np.ndarray  # rad
+    params: np.ndarray  # true plant parameters (simulation, simulated device)
+    geometry: np.ndarray
+    theta_hat0: np.ndarray  # adaptive: initial estimate; redundant: constant best guess
+    b_hat0: np.ndarray
+    gains: np.ndarray  # (N_GAIN_ROWS, m), rows per control/gains.py
+    gamma_theta: np.ndarray  # (P,)
+    address: tuple[str, int] | None
+    device: dict
+
+
+@dataclass(frozen=True)
+class Link:
+    sender: int
+    receiver: int
+    delay: Signal  # seconds
+    rate_bound: float  # d_ij >= sup |dT/dt|
+    k3: np.ndarray
+    k4: np.ndarray
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    agent: int
+    axis: int  # 0-based axis of the law's error space (joint, or task axis)
+    start: float
+    stop: float
+    amplitude: float  # N m (joint) or N (task space)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    source: str
+    name: str
+    law: str
+    model: str
+    dt: float
+    duration: float
+    alpha: float
+    sync: bool
+    substeps: int
+    desired: Signal
+    agents: tuple[Agent, ...]
+    links: tuple[Link, ...]
+    disturbances: tuple[Disturbance, ...]
+    subtask: np.ndarray  # (2, n): weights, direction*gain
+    network: dict = field(default_factory=dict)
+    raw: dict = field(default_factory=dict)  # the resolved YAML, for the /config log topic
+
+    @property
+    def task_space(self) -> bool:
+        return self.law in TASK_LAWS
+
+    @property
+    def model_info(self) -> models.ModelInfo:
+        return models.MODELS[self.model]
+
+    @property
+    def error_dim(self) -> int:
+        return self.model_info.n_task if self.task_space else self.model_info.n_dof
+
+    def agent_index(self, agent_id: int) -> int:
+        for i, a in enumerate(self.agents):
+            if a.id == agent_id:
+                return i
+        raise KeyError(agent_id)
+
+    def in_links(self, agent_id: int) -> tuple[int, ...]:
+        """Indices into ``links`` of the links that deliver to ``agent_id``."""
+        return tuple(k for k, l in enumerate(self.links) if l.receiver == agent_id)
+
+    def with_overrides(self, *, sync: bool | None = None, duration: float | None = None) -> "Scenario":
+        from dataclasses import replace
+
+        out = self
+        if sync is not None:
+            out = replace(out, sync=sync)
+        if duration is not None:
+            if not (math.isfinite(duration) and duration > 0):
+                raise ConfigError(self.source, "--duration", f"expected a positive number of seconds, got {duration}")
+            out = replace(out, duration=float(duration))
+        return out
+
+
+# ---------------------------------------------------------------- validation helpers
+class _Ctx:
+    def __init__(self, file: str):
+        self.file = file
+
+    def fail(self, key: str, message: str):
+        raise ConfigError(self.file, key, message)
+
+    def mapping(self, node: Any, key: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
+        if not isinstance(node, dict):
+            self.fail(key or "top level", f"expected a mapping, got {_kind(node)}")
+        for k in node:
+            if not isinstance(k, str) or k not in allowed:
+                self.fail(_join(key, str(k)), f"unknown key (expected one of: {', '.join(allowed)})")
+        for k in required:
+            if k not in node:
+                self.fail(_join(key, k), "missing required key")
+        return node
+
+    def number(self, node: Any, key: str, *, minimum: float | None = None, positive: bool = False,
+               maximum: float | None = None, below: float | None = None) -> float:
+        if isinstance(node, bool) or not isinstance(node, (int, float)):
+            self.fail(key, f"expected a number, got {_kind(node)}")
+        v = float(node)
+        if not math.isfinite(v):
+            self.fail(key, f"expected a finite number, got {node}")
+        if positive and v <= 0:
+            self.fail(key, f"expected a positive number, got {node}")
+        if minimum is not None and v < minimum:
+            self.fail(key, f"expected a number >= {minimum}, got {node}")
+        if maximum is not None and v > maximum:
+            self.fail(key, f"expected a number <= {maximum}, got {node}")
+        if below is not None and v >= below:
+            self.fail(key, f"expected a number < {below}, got {node}")
+        return v
+
+    def integer(self, node: Any, key: str, *, minimum: int | None = None) -> int:
+        if isinstance(node, bool) or not isinstance(node, int):
+            self.fail(key, f"expected an integer, got {_kind(node)}")
+        if minimum is not None and node < minimum:
+            self.fail(key, f"expected an integer >= {minimum}, got {node}")
+        return int(node)
+
+    def vector(self, node: Any, key: str, length: int, why: str, *, minimum: float | None = None,
+               positive: bool = False) -> np.ndarray:
+        if isinstance(node, (int, float)) and not isinstance(node, bool):
+            node = [node] * length  # a scalar gain means the same on every axis
+        if not isinstance(node, list):
+            self.fail(key, f"expected a list of {length} numbers ({why}), got {_kind(node)}")
+        if len(node) != length:
+            self.fail(key, f"expected a list of {length} numbers ({why}), got {len(node)}")
+        return np.array([self.number(v, f"{key}[{i}]", minimum=minimum, positive=positive)
+                         for i, v in enumerate(node)], dtype=float)
+
+    def choice(self, node: Any, key: str, options) -> str:
+        if not isinstance(node, str) or node not in options:
+            self.fail(key, f"expected one of {', '.join(options)}, got {node!r}")
+        return node
+
+
+def _kind(node: Any) -> str:
+    if node is None:
+        return "nothing (null)"
+    return {dict: "a mapping", list: "a list", str: f"the string {node!r}", bool: f"the boolean {node}"}.get(
+        type(node), f"{type(node).__name__} {node!r}")
+
+
+def _join(key: str, sub: str) -> str:
+    return f"{key}.{sub}" if key else sub
+
+
+# ---------------------------------------------------------------- signals
+TERM_KEYS = ("amp", "freq", "phase", "ramp", "wave")
+
+
+def _signal_terms(ctx: _Ctx, node: Any, key: str, component: int, scale: float, allow_ramp: bool) -> list:
+    if not isinstance(node, list):
+        ctx.fail(key, f"expected a list of terms, got {_kind(node)}")
+    rows = []
+    for i, term in enumerate(node):
+        k = f"{key}[{i}]"
+        ctx.mapping(term, k, TERM_KEYS, ("amp",))
+        wave = ctx.choice(term.get("wave", "sin"), _join(k, "wave"), ("sin", "cos"))
+        ramp = ctx.number(term.get("ramp", 0.0), _join(k, "ramp"), minimum=0.0)
+        if ramp and not allow_ramp:
+            ctx.fail(_join(k, "ramp"), "a delay has no ramp (its rate bound d_ij must be exact)")
+        phase = ctx.number(term.get("phase", 0.0), _join(k, "phase"))
+        if wave == "cos":
+            phase += math.pi / 2
+        rows.append([component, ctx.number(term["amp"], _join(k, "amp")) * scale,
+                     ctx.number(term.get("freq", 0.0), _join(k, "freq"), minimum=0.0), phase, ramp])
+    return rows
+
+
+def _vector_signal(ctx: _Ctx, node: Any, key: str, dim: int, scale: float, why: str) -> Signal:
+    """A list of ``dim`` components, each a number or {offset, terms}."""
+    if not isinstance(node, list) or len(node) != dim:
+        ctx.fail(key, f"expected a list of {dim} components ({why}), got "
+                      f"{len(node) if isinstance(node, list) else _kind(node)}")
+    offset = np.zeros(dim)
+    rows: list = []
+    for c, comp in enumerate(node):
+        k = f"{key}[{c}]"
+        if isinstance(comp, (int, float)) and not isinstance(comp, bool):
+            offset[c] = ctx.number(comp, k) * scale
+            continue
+        ctx.mapping(comp, k, ("offset", "terms"))
+        offset[c] = ctx.number(comp.get("offset", 0.0), _join(k, "offset")) * scale
+        rows += _signal_terms(ctx, comp.get("terms", []), _join(k, "terms"), c, scale, allow_ramp=True)
+    return Signal(offset, np.array(rows, dtype=float).reshape(-1, TERM_WIDTH))
+
+
+def _delay_signal(ctx: _Ctx, node: Any, key: str) -> tuple[Signal, float]:
+    """A delay in seconds: a number, ``{mean, amp, freq, phase}`` or ``{offset, terms}``."""
+    if isinstance(node, (int, float)) and not isinstance(node, bool):
+        sig = Signal(np.array([ctx.number(node, key, minimum=0.0)]), np.zeros((0, TERM_WIDTH)))
+    else:
+        ctx.mapping(node, key, ("mean", "amp", "freq", "phase", "offset", "terms"))
+        if "terms" in node or "offset" in node:
+            if any(k in node for k in ("mean", "amp", "freq", "phase")):
+                ctx.fail(key, "give either {mean, amp, freq, phase} or {offset, terms}, not both")
+            rows = _signal_terms(ctx, node.get("terms", []), _join(key, "terms"), 0, 1.0, allow_ramp=False)
+            sig = Signal(np.array([ctx.number(node.get("offset", 0.0), _join(key, "offset"))]),
+                         np.array(rows, dtype=float).reshape(-1, TERM_WIDTH))
+        else:
+            if "mean" not in node:
+                ctx.fail(_join(key, "mean"), "missing required key")
+            mean = ctx.number(node["mean"], _join(key, "mean"), minimum=0.0)
+            amp = ctx.number(node.get("amp", 0.0), _join(key, "amp"))
+            freq = ctx.number(node.get("freq", 0.0), _join(key, "freq"), minimum=0.0)
+            phase = ctx.number(node.get("phase", 0.0), _join(key, "phase"))
+            terms = np.array([[0, amp, freq, phase, 0.0]]) if amp else np.zeros((0, TERM_WIDTH))
+            sig = Signal(np.array([mean]), terms)
+    if lower_bound(sig.offset[0], sig.terms) < 0:
+        ctx.fail(key, "a delay must never be negative (mean >= sum of |amp|)")
+    d = rate_bound(sig.terms)
+    if d >= 1.0:
+        ctx.fail(key, f"expected d_ij = sup|dT/dt| < 1 (Assumption of Theorems 3.1/4.2/5.1), got {d:g}")
+    return sig, d
+
+
+# ---------------------------------------------------------------- loading
+TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", "integration", "desired",
+            "gains", "subtask", "agents", "links", "disturbances", "network", "start", "notes")
+AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
+              "gains", "address", "device", "notes")
+LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
+DIST_KEYS = ("agent", "axis", "start", "stop", "amplitude", "notes")
+GAIN_KEYS = GAIN_VECTOR_KEYS + ("gamma_theta",)
+
+
+def load(path: str | Path) -> Scenario:
+    """Read and validate a scenario file. Raises ConfigError (one line) on any problem."""
+    path = str(path)
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(path, "", f"cannot read file ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "YAML"
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(path, where, f"YAML syntax error: {problem}") from None
+    if data is None:
+        raise ConfigError(path, "", "the file is empty (expected a scenario mapping)")
+    return parse(data, path)
+
+
+def parse(data: Any, source: str = "<config>") -> Scenario:
+    ctx = _Ctx(source)
+    ctx.mapping(data, "", TOP_KEYS, ("law", "model", "desired", "gains", "agents"))
+    law = ctx.choice(data["law"], "law", LAWS)
+    model = ctx.choice(data["model"], "model", tuple(models.MODELS))
+    info = models.MODELS[model]
+    task = law in TASK_LAWS
+    if task and info.n_task == 0:
+        ctx.fail("model", f"law {law} works in task space; model {model} has no kinematics "
+                          f"(use one of {', '.join(m for m, i in models.MODELS.items() if i.n_task)})")
+    if law == "redundant" and info.n_dof <= info.n_task:
+        ctx.fail("model", f"law redundant needs more joints than task axes; {model} has "
+                          f"{info.n_dof} joints and {info.n_task} task axes")
+    if law == "adaptive" and task:
+        ctx.fail("law", "adaptive is a joint-space law")
+    n = info.n_dof
+    m = info.n_task if task else n
+    axes = f"{'task axes' if task else 'joints'} of model {model}"
+
+    dt = ctx.number(data.get("dt", 0.001), "dt", positive=True, maximum=0.1)
+    duration = ctx.number(data.get("duration", 30.0), "duration", positive=True)
+    alpha = ctx.number(data.get("alpha", 0.0), "alpha", minimum=0.0)
+    sync = data.get("sync", True)
+    if not isinstance(sync, bool):
+        ctx.fail("sync", f"expected true or false, got {_kind(sync)}")
+
+    units = ctx.mapping(data.get("units", {}), "units", ("angle", "length"))
+    angle = ANGLE_UNITS[ctx.choice(units.get("angle", "rad"), "units.angle", tuple(ANGLE_UNITS))]
+    length = LENGTH_UNITS[ctx.choice(units.get("length", "m"), "units.length", tuple(LENGTH_UNITS))]
+
+    integ = ctx.mapping(data.get("integration", {}), "integration", ("method", "substeps"))
+    ctx.choice(integ.get("method", "heun"), "integration.method", ("heun",))
+    substeps = ctx.integer(integ.get("substeps", 1), "integration.substeps", minimum=1)
+
+    desired = _vector_signal(ctx, data["desired"], "desired", m, length if task else angle, axes)
+
+    gains_node = ctx.mapping(data["gains"], "gains", GAIN_KEYS)
+    needed = LAW_GAINS[law] + (("gamma_theta",) if law == "adaptive" else ())
+    for k in needed:
+        if k not in gains_node:
+            ctx.fail(f"gains.{k}", f"missing (law {law} needs {', '.join(needed)})")
+
+    subtask = np.zeros((2, n))
+    if "subtask" in data and data["subtask"] is not None:
+        if law != "redundant":
+            ctx.fail("subtask", "only the redundant law has a sub-task")
+        st = ctx.mapping(data["subtask"], "subtask", ("weights", "direction", "gain"), ("weights", "direction"))
+        subtask[0] = ctx.vector(st["weights"], "subtask.weights", n, f"joints of model {model}")
+        subtask[1] = ctx.vector(st["direction"], "subtask.direction", n, f"joints of model {model}") * \
+            ctx.number(st.get("gain", 1.0), "subtask.gain")
+
+    # agents
+    agents_node = data["agents"]
+    if not isinstance(agents_node, list) or not agents_node:
+        ctx.fail("agents", f"expected a non-empty list of agents, got {_kind(agents_node)}")
+    from .control.gains import N_GAIN_ROWS, ROW_OF_KEY
+
+    agents = []
+    seen_ids: set[int] = set()
+    seen_addr: set = set()
+    for i, an in enumerate(agents_node):
+        key = f"agents[{i}]"
+        ctx.mapping(an, key, AGENT_KEYS, ("id", "q0"))
+        aid = ctx.integer(an["id"], _join(key, "id"), minimum=0)
+        if aid in seen_ids:
+            ctx.fail(_join(key, "id"), f"duplicate agent id {aid}")
+        seen_ids.add(aid)
+        key = f"agents[{i}] (id {aid})"
+        q0 = ctx.vector(an["q0"], _join(key, "q0"), n, f"joints of model {model}") * angle
+        params = _param_vector(ctx, an.get("params", list(info.default_params)), _join(key, "params"), info)
+        geometry = (ctx.vector(an["geometry"], _join(key, "geometry"), len(info.geometry_names),
+                               f"{', '.join(info.geometry_names)}", positive=False)
+                    if "geometry" in an else np.array(info.default_geometry, dtype=float))
+        if law == "redundant":
+            if "params_hat" in an and "params_hat_scale" in an:
+                ctx.fail(_join(key, "params_hat"), "give params_hat or params_hat_scale, not both")
+            if "params_hat" in an:
+                theta_hat0 = _param_vector(ctx, an["params_hat"], _join(key, "params_hat"), info)
+            else:
+                scale = ctx.number(an.get("params_hat_scale", 1.0), _join(key, "params_hat_scale"), positive=True)
+                theta_hat0 = params * scale
+        else:
+            for k in ("params_hat", "params_hat_scale"):
+                if k in an:
+                    ctx.fail(_join(key, k), "only the redundant law uses a constant best guess")
+            theta_hat0 = (_param_vector(ctx, an["theta_hat0"], _join(key, "theta_hat0"), info)
+                          if "theta_hat0" in an else np.zeros(info.n_params))
+            if "theta_hat0" in an and law != "adaptive":
+                ctx.fail(_join(key, "theta_hat0"), "only the adaptive law estimates parameters")
+        b_hat0 = ctx.vector(an.get("b_hat0", 0.0), _join(key, "b_hat0"), m, axes)
+        merged = dict(gains_node)
+        if "gains" in an:
+            merged.update(ctx.mapping(an["gains"], _join(key, "gains"), GAIN_KEYS))
+        gains = np.zeros((N_GAIN_ROWS, m))
+        for gk in LAW_GAINS[law]:
+            if gk in ("k3", "k4"):
+                continue
+            gains[ROW_OF_KEY[gk]] = ctx.vector(merged[gk], f"gains.{gk}", m, axes, minimum=0.0)
+        gamma_theta = (ctx.vector(merged["gamma_theta"], "gains.gamma_theta", info.n_params,
+                                  f"parameters of model {model}: {', '.join(info.param_names)}", minimum=0.0)
+                       if law == "adaptive" else np.zeros(info.n_params))
+        address = None
+        if "address" in an:
+            address = _address(ctx, an["address"], _join(key, "address"))
+            if address in seen_addr:
+                ctx.fail(_join(key, "address"), f"address {address[0]}:{address[1]} used by two agents")
+            seen_addr.add(address)
+        device = an.get("device", {"type": "sim"})
+        ctx.mapping(device, _join(key, "device"), ("type", "library", "name", "mode", "limits",
+                                                   "encoder_resolution", "notes"))
+        ctx.choice(device.get("type", "sim"), _join(key, "device.type"), ("sim", "touch"))
+        agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
+                            dict(device)))
+
+    # links
+    links = []
+    pairs: set = set()
+    links_node = data.get("links", [])
+    if not isinstance(links_node, list):
+        ctx.fail("links", f"expected a list of links, got {_kind(links_node)}")
+    for i, ln in enumerate(links_node):
+        key = f"links[{i}]"
+        ctx.mapping(ln, key, LINK_KEYS, ("from", "to", "delay"))
+        s = ctx.integer(ln["from"], _join(key, "from"))
+        r = ctx.integer(ln["to"], _join(key, "to"))
+        for k, v in (("from", s), ("to", r)):
+            if v not in seen_ids:
+                ctx.fail(_join(key, k), f"names agent {v}, which is not in agents "
+                                        f"(ids: {', '.join(map(str, sorted(seen_ids)))})")
+        if s == r:
+            ctx.fail(key, f"a link from agent {s} to itself")
+        if (s, r) in pairs:
+            ctx.fail(key, f"duplicate link {s} -> {r}")
+        pairs.add((s, r))
+        delay, d = _delay_signal(ctx, ln["delay"], _join(key, "delay"))
+        k3 = ctx.vector(ln.get("k3", gains_node.get("k3")), _join(key, "k3") if "k3" in ln else "gains.k3", m,
+                        axes, minimum=0.0)
+        k4 = ctx.vector(ln.get("k4", gains_node.get("k4")), _join(key, "k4") if "k4" in ln else "gains.k4", m,
+                        axes, minimum=0.0)
+        links.append(Link(s, r, delay, d, k3, k4))
+
+    dists = []
+    dn = data.get("disturbances", [])
+    if not isinstance(dn, list):
+        ctx.fail("disturbances", f"expected a list, got {_kind(dn)}")
+    axis_names = {"x": 0, "y": 1, "z": 2}
+    for i, d in enumerate(dn):
+        key = f"disturbances[{i}]"
+        ctx.mapping(d, key, DIST_KEYS, ("agent", "axis", "start", "stop", "amplitude"))
+        ag = ctx.integer(d["agent"], _join(key, "agent"))
+        if ag not in seen_ids:
+            ctx.fail(_join(key, "agent"), f"names agent {ag}, which is not in agents")
+        ax_node = d["axis"]
+        if task and isinstance(ax_node, str) and ax_node in axis_names:
+            ax = axis_names[ax_node]
+        else:
+            ax = ctx.integer(ax_node, _join(key, "axis"), minimum=1) - 1  # 1-based, as the thesis numbers links
+        if ax >= m:
+            ctx.fail(_join(key, "axis"), f"expected 1..{m} ({axes}), got {ax + 1}")
+        t0 = ctx.number(d["start"], _join(key, "start"), minimum=0.0)
+        t1 = ctx.number(d["stop"], _join(key, "stop"))
+        if t1 <= t0:
+            ctx.fail(_join(key, "stop"), f"expected stop > start ({t0}), got {t1}")
+        dists.append(Disturbance(ag, ax, t0, t1, ctx.number(d["amplitude"], _join(key, "amplitude"))))
+
+    network = ctx.mapping(data.get("network", {}), "network",
+                          ("peer_timeout", "key_file", "key_env", "clock_sync", "start_delay", "history",
+                           "watchdog_overruns", "inject"))
+    if "start" in data:
+        ctx.mapping(data["start"], "start", ("delay",))
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        ctx.fail("name", f"expected a string, got {_kind(name)}")
+    scen = Scenario(source, name, law, model, dt, duration, alpha, sync, substeps, desired, tuple(agents),
+                    tuple(links), tuple(dists), subtask, dict(network), data)
+    if task:
+        _check_reach(ctx, scen)
+    return scen
+
+
+def _param_vector(ctx: _Ctx, node: Any, key: str, info) -> np.ndarray:
+    names = info.param_names
+    if isinstance(node, dict):
+        ctx.mapping(node, key, tuple(names), tuple(names))
+        node = [node[k] for k in names]
+    return ctx.vector(node, key, info.n_params, f"parameters of model {info.name}: {', '.join(names)}")
+
+
+def _address(ctx: _Ctx, node: Any, key: str) -> tuple[str, int]:
+    if not isinstance(node, str) or node.count(":") != 1:
+        ctx.fail(key, f'expected "host:port", got {_kind(node)}')
+    host, port_s = node.split(":")
+    if not host or not port_s.isdigit() or not (0 < int(port_s) < 65536):
+        ctx.fail(key, f'expected "host:port" with a port in 1..65535, got {node!r}')
+    return host, int(port_s)
+
+
+def reach(model: str, geometry: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Task-space reach of an arm: (centre, inner radius, outer radius) in metres."""
+    if model == "planar3":
+        lengths = np.abs(geometry[:3])
+        inner = max(0.0, 2 * lengths.max() - lengths.sum())
+        return np.zeros(2), inner, float(lengths.sum())
+    if model == "touch3":
+        l1, l2, y0, z0 = geometry[:4]
+        return np.array([0.0, y0, z0]), abs(l1 - l2), float(l1 + l2)
+    raise KeyError(model)
+
+
+def _check_reach(ctx: _Ctx, scen: Scenario) -> None:
+    from .signals import evaluate
+
+    times = np.arange(0.0, scen.duration + scen.dt / 2, max(scen.dt, scen.duration / 20000))
+    xd = evaluate(scen.desired.offset, scen.desired.terms, times)[:, 0, :]
+    for a in scen.agents:
+        centre, inner, outer = reach(scen.model, a.geometry)
+        dist = np.linalg.norm(xd - centre, axis=1)
+        worst = int(np.argmax(dist))
+        if dist[worst] > outer:
+            ctx.fail("desired", f"the desired task-space trajectory is out of reach of agent {a.id}: "
+                                f"|x_d - base| = {dist[worst]:.3f} m at t = {times[worst]:.2f} s, "
+                                f"reach {outer:.3f} m")
+        worst = int(np.argmin(dist))
+        if dist[worst] < inner:
+            ctx.fail("desired", f"the desired task-space trajectory passes inside the unreachable core of "
+                                f"agent {a.id}: |x_d - base| = {dist[worst]:.3f} m < {inner:.3f} m")

@@ -1,0 +1,106 @@
+"""The velocity-free linear filter of chapters 3-5 and its discretization.
+
+Per axis the filter state is ``x = [p, r_f]``:
+
+    e_f  = p - (k1+1) e                                  (3.2) / (4.2)
+    p'   = -(k1+1+alpha) p + ((k1+1)^2 - (k1+1) + alpha (k1+1) + k2) e - c r_f
+    r_f' = c (-k_f r_f + e_f)                            (4.4), c = 1 for ch.4/5, 0 for ch.3
+
+so chapter 3's filter (no ``r_f``) is the same system with ``c = 0``.
+
+Integration scheme (documented, used identically live and in the simulator):
+exact zero-order-hold discretization at the tick period ``dt``. The measured
+error ``e`` is a sample held over the tick, and the filter is linear, so
+``x[k+1] = Phi x[k] + Gam e[k]`` with ``Phi = expm(A dt)`` and
+``Gam = int_0^dt expm(A s) ds b``, both computed once before the loop. This
+is exact for a held input and stable for any gains (``alpha = 100`` and
+``k_f = 500`` make Heun or Euler at 1 kHz marginal).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a Taylor series (small matrices, setup only)."""
+    norm = np.max(np.sum(np.abs(a), axis=1)) if a.size else 0.0
+    squarings = max(0, int(np.ceil(np.log2(norm))) + 1) if norm > 0.5 else 0
+    x = a / (2.0 ** squarings)
+    result = np.eye(a.shape[0])
+    term = np.eye(a.shape[0])
+    for k in range(1, 30):
+        term = term @ x / k
+        result = result + term
+        if np.max(np.abs(term)) < 1e-18:
+            break
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+def filter_matrices(k1: np.ndarray, k2: np.ndarray, kf: np.ndarray | None, alpha: float, dt: float):
+    """Discrete filter per axis: ``phi`` (n, 2, 2) and ``gam`` (n, 2). ``kf=None``: chapter 3 (no r_f)."""
+    n = len(k1)
+    phi = np.empty((n, 2, 2))
+    gam = np.empty((n, 2))
+    for a in range(n):
+        k = k1[a] + 1.0
+        drive = k * k - k + alpha * k + k2[a]
+        c = 0.0 if kf is None else 1.0
+        kfa = 0.0 if kf is None else kf[a]
+        # augmented [[A, b], [0, 0]] gives Phi and Gam in one exponential
+        aug = np.zeros((3, 3))
+        aug[0, 0] = -(k + alpha)
+        aug[0, 1] = -c
+        aug[0, 2] = drive
+        aug[1, 0] = c
+        aug[1, 1] = -c * kfa
+        aug[1, 2] = -c * k
+        ex = expm(aug * dt)
+        phi[a] = ex[:2, :2]
+        gam[a] = ex[:2, 2]
+    return phi, gam
+
+
+@njit(cache=True)
+def filter_init(e0, k1, xf):
+    """``p(0) = (k1+1) e(0)`` so that ``e_f(0) = 0``; ``r_f(0) = 0``."""
+    for a in range(e0.shape[0]):
+        xf[a, 0] = (k1[a] + 1.0) * e0[a]
+        xf[a, 1] = 0.0
+
+
+@njit(cache=True)
+def filter_output(e, k1, xf, ef, rf):
+    """``e_f = p - (k1+1) e`` and ``r_f`` from the filter state."""
+    for a in range(e.shape[0]):
+        ef[a] = xf[a, 0] - (k1[a] + 1.0) * e[a]
+        rf[a] = xf[a, 1]
+
+
+@njit(cache=True)
+def filter_advance(e, phi, gam, xf):
+    """One tick of the exact ZOH discretization, in place."""
+    for a in range(e.shape[0]):
+        p = xf[a, 0]
+        r = xf[a, 1]
+        xf[a, 0] = phi[a, 0, 0] * p + phi[a, 0, 1] * r + gam[a, 0] * e[a]
+        xf[a, 1] = phi[a, 1, 0] * p + phi[a, 1, 1] * r + gam[a, 1] * e[a]
+
+
+@njit(cache=True)
+def sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, k1, out):
+    """The two synchronization sums of (3.12)/(4.13)/(5.16), into ``out``.
+
+    ``sum_j delta_ij k3_ij (e_i - e_j(t-T)) - (k1+1) sum_j delta_ij k4_ij (e_fi - e_fj(t-T))``;
+    row ``l`` of ``peer_e``/``peer_ef``/``k3``/``k4`` is in-link ``l``.
+    """
+    for a in range(e.shape[0]):
+        s3 = 0.0
+        s4 = 0.0
+        for l in range(peer_e.shape[0]):
+            if delta[l] != 0.0:
+                s3 += delta[l] * k3[l, a] * (e[a] - peer_e[l, a])
+                s4 += delta[l] * k4[l, a] * (ef[a] - peer_ef[l, a])
+        out[a] = s3 - (k1[a] + 1.0) * s4

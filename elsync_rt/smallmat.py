@@ -1,0 +1,98 @@
+"""Small dense matrix helpers for compiled code.
+
+numba lowers ``@`` and ``np.linalg`` to BLAS/LAPACK through scipy, which the
+project does not depend on; for the 2x2..3x9 matrices of these laws plain
+loops are faster anyway.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def matvec(a, x):
+    """``a @ x``."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        s = 0.0
+        for j in range(a.shape[1]):
+            s += a[i, j] * x[j]
+        out[i] = s
+    return out
+
+
+@njit(cache=True)
+def tmatvec(a, x):
+    """``a.T @ x``."""
+    out = np.zeros(a.shape[1])
+    for i in range(a.shape[0]):
+        xi = x[i]
+        for j in range(a.shape[1]):
+            out[j] += a[i, j] * xi
+    return out
+
+
+@njit(cache=True)
+def matmul(a, b):
+    """``a @ b``."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            aik = a[i, k]
+            for j in range(b.shape[1]):
+                out[i, j] += aik * b[k, j]
+    return out
+
+
+@njit(cache=True)
+def inv_small(a):
+    """Inverse of a 1x1, 2x2 or 3x3 matrix by cofactors; Gauss-Jordan beyond."""
+    n = a.shape[0]
+    out = np.empty((n, n))
+    if n == 1:
+        out[0, 0] = 1.0 / a[0, 0]
+    elif n == 2:
+        det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+        out[0, 0] = a[1, 1] / det
+        out[0, 1] = -a[0, 1] / det
+        out[1, 0] = -a[1, 0] / det
+        out[1, 1] = a[0, 0] / det
+    elif n == 3:
+        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+        c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+        c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+        det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+        out[0, 0] = c00 / det
+        out[1, 0] = c01 / det
+        out[2, 0] = c02 / det
+        out[0, 1] = (a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]) / det
+        out[1, 1] = (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) / det
+        out[2, 1] = (a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]) / det
+        out[0, 2] = (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) / det
+        out[1, 2] = (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) / det
+        out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / det
+    else:
+        w = a.copy()
+        for i in range(n):
+            for j in range(n):
+                out[i, j] = 1.0 if i == j else 0.0
+        for c in range(n):
+            p = c
+            for r in range(c + 1, n):
+                if abs(w[r, c]) > abs(w[p, c]):
+                    p = r
+            for j in range(n):
+                w[c, j], w[p, j] = w[p, j], w[c, j]
+                out[c, j], out[p, j] = out[p, j], out[c, j]
+            piv = w[c, c]
+            for j in range(n):
+                w[c, j] /= piv
+                out[c, j] /= piv
+            for r in range(n):
+                if r != c:
+                    f = w[r, c]
+                    for j in range(n):
+                        w[r, j] -= f * w[c, j]
+                        out[r, j] -= f * out[c, j]
+    return out
