@@ -1,0 +1,144 @@
+"""Make numba's on-disk cache (``cache=True``) notice edits to *called* code.
+
+numba invalidates a cached function only when its own source file changes.
+A dispatcher in ``models/__init__.py`` (or a control law in ``control/``)
+that calls ``planar2.regressor`` keeps running the old, inlined
+``regressor`` after ``planar2.py`` is edited -- silently (this was observed
+here: a flipped sign in ``planar2.regressor_dot`` went unnoticed by the
+tests until the cache files were deleted).
+
+``install()`` registers a cache locator for every source file inside the
+``elsync_rt`` package tree whose freshness stamp is the file's own stamp
+*plus* a digest of the numba-using ``*.py`` files it may depend on: those
+of ``elsync_rt/models`` for a function defined in ``models`` (a leaf
+package), those of the whole ``elsync_rt`` tree for any other function.
+Editing compiled code therefore invalidates the caches that may have
+inlined it (a recompile costs seconds), and nothing stale is loaded; edits
+to files without numba (CLI, config, logging) invalidate nothing. Cache
+files still live where numba puts them (``__pycache__``, or
+``NUMBA_CACHE_DIR`` when set). Functions outside the tree are untouched.
+``install()`` must run before the ``@njit(cache=True)`` decorators it
+should cover execute; ``elsync_rt.models`` calls it on import, and code
+that calls the models imports them first.
+
+This uses numba internals (``numba.core.caching``); if they are missing
+(another numba version), ``install()`` does nothing and returns False.
+"""
+
+import hashlib
+import os
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_installed = False
+
+
+_MODELS_DIR = os.path.dirname(os.path.abspath(__file__))
+_files = {}     # path -> (mtime_ns, size, content sha256 or None if no numba)
+_digests = {}   # tuple of per-file entries -> tree digest
+
+
+def _file_entry(path):
+    """(mtime, size, sha256) of a file that mentions numba, else None (memoised)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    known = _files.get(path)
+    if known is not None and known[0] == st.st_mtime_ns and known[1] == st.st_size:
+        return known[2]
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    digest = hashlib.sha256(data).digest() if b"numba" in data else None
+    _files[path] = (st.st_mtime_ns, st.st_size, digest)
+    return digest
+
+
+def _tree_digest(root):
+    """sha256 over (relative path, content) of the *.py files under root that use numba.
+
+    Compiled code can only inline other compiled code, so files without
+    numba (CLI, config, logging) do not invalidate anything.
+    """
+    entries = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not d.startswith("."))
+        for fn in sorted(filenames):
+            if fn.endswith(".py"):
+                path = os.path.join(dirpath, fn)
+                digest = _file_entry(path)
+                if digest is not None:
+                    entries.append((os.path.relpath(path, root), digest))
+    key = tuple(entries)
+    tree = _digests.get(key)
+    if tree is None:
+        h = hashlib.sha256()
+        for rel, digest in entries:
+            h.update(rel.encode())
+            h.update(b"\0")
+            h.update(digest)
+        tree = h.hexdigest()
+        _digests[key] = tree
+    return tree
+
+
+def _scope(path, root):
+    """The tree a function's compiled code can depend on.
+
+    ``models`` is a leaf (it imports nothing else of the package), so its
+    functions depend on ``models`` only and are not invalidated by edits
+    elsewhere; any other function may call into the whole package.
+    """
+    if path.startswith(_MODELS_DIR + os.sep):
+        return _MODELS_DIR
+    return root
+
+
+def install(root=_ROOT):
+    """Register the tree-aware locator (idempotent). Returns True if active."""
+    global _installed
+    if _installed:
+        return True
+    try:
+        from numba.core import caching
+    except ImportError:  # pragma: no cover
+        return False
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    base_cls = getattr(caching, "_CacheLocator", None)
+    if impl is None or base_cls is None or not hasattr(impl, "_locator_classes"):
+        return False  # pragma: no cover
+    base_locators = tuple(impl._locator_classes)
+    root = os.path.abspath(root)
+
+    class PackageTreeLocator(base_cls):
+        """numba's usual locator, with a stamp that covers the whole package tree."""
+
+        def __init__(self, inner, scope):
+            self._inner = inner
+            self._scope = scope
+
+        def get_cache_path(self):
+            return self._inner.get_cache_path()
+
+        def get_source_stamp(self):
+            return (self._inner.get_source_stamp(), _tree_digest(self._scope))
+
+        def get_disambiguator(self):
+            return self._inner.get_disambiguator()
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            path = os.path.abspath(py_file)
+            if not path.startswith(root + os.sep):
+                return None
+            for loc_cls in base_locators:
+                inner = loc_cls.from_function(py_func, py_file)
+                if inner is not None:
+                    return cls(inner, _scope(path, root))
+            return None
+
+    impl._locator_classes.insert(0, PackageTreeLocator)
+    _installed = True
+    return True

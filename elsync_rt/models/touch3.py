@@ -1,0 +1,358 @@
+"""First three joints of a Touch (Phantom Omni): a model we document ourselves.
+
+No identified dynamic parameters of the Touch are public, and the thesis
+gives none; this model and its defaults are the project's assumptions.
+
+Joints (OpenHaptics ``HD_CURRENT_JOINT_ANGLES``, rad)
+----------------------------------------------------
+- q1: base yaw about the vertical axis (waist, about -0.98..0.98);
+- q2: shoulder elevation of link 1 (length l1) above the horizontal
+  (0..1.75);
+- q3: elbow angle of link 2 (length l2) measured *absolutely* as OpenHaptics
+  reports it (not relative to link 1): q3 = 0 is link 2 hanging straight
+  down, q3 > 0 swings it outwards (-0.81..1.25).
+
+In the vertical plane through the yaw axis the wrist point (the gimbal
+centre) is at horizontal reach and height (relative to the shoulder)
+
+    rho = l1 cos q2 + l2 sin q3,   h = l1 sin q2 - l2 cos q3.
+
+Dynamics
+--------
+Links are thin uniform rods of mass m1, m2 (moment of inertia about their
+own axis neglected) and the turret has yaw inertia I0. A point of a rod at
+cylindrical coordinates (r, q1, z) has speed^2 = r'^2 + z'^2 + r^2 q1'^2;
+integrating over both rods gives the kinetic energy ``q'^T M q' / 2`` with
+
+    M11 = a1 + a2 c2^2 + a3 c2 s3 + a4 s3^2
+    M22 = a2,  M33 = a4,  M23 = M32 = (a3 / 2) sin(q3 - q2),  M12 = M13 = 0
+    a1 = I0,  a2 = (m1/3 + m2) l1^2,  a3 = m2 l1 l2,  a4 = m2 l2^2 / 3
+
+(link 2's points are at r = l1 c2 + s s3, z = l1 s2 - s c3, s in [0, l2];
+the cross term of r'^2 + z'^2 is 2 l1 s sin(q3 - q2) q2' q3'). The
+potential energy ``g (m1 l1 s2 / 2 + m2 (l1 s2 - l2 c3 / 2))`` gives
+
+    G = [0, g1 c2, g2 s3],  g1 = (m1/2 + m2) g l1,  g2 = m2 g l2 / 2.
+
+These are the formulas of the design brief; the derivation checks out.
+Viscous friction F_d = diag(fd1, fd2, fd3). C is built from M by Christoffel
+symbols (analytic ``mass_partials``); with ``m2 = dM11/dq2``,
+``m3 = dM11/dq3`` and ``w = (a3/2) cos(q3 - q2)``:
+
+    C = [[(m2 q2' + m3 q3')/2,  m2 q1'/2,  m3 q1'/2],
+         [-m2 q1'/2,            0,         w q3'   ],
+         [-m3 q1'/2,           -w q2',     0       ]].
+
+``th = [a1 a2 a3 a4 g1 g2 fd1 fd2 fd3]`` (kg m^2 x4, N m x2, N m s x3).
+
+Defaults (assumptions, documented here and in ``ASSUMED_PHYSICAL``):
+l1 = l2 = 0.135 m (published link lengths), m1 = m2 = 0.05 kg (within the
+0.035-0.1 kg rough link masses of notes/openhaptics.md), I0 = 1.0e-3 kg m^2
+(turret and motors about the yaw axis), g = 9.81 m/s^2, fd1 = fd2 = fd3 =
+2e-3 N m s. They give a1 = 1.0e-3, a2 = 1.215e-3, a3 = 9.11e-4,
+a4 = 3.04e-4 kg m^2 (inertias of order 1e-3 kg m^2) and g1 = 0.0993,
+g2 = 0.0331 N m (gravity torque of order 0.1 N m), as the notes expect.
+``params_from_physical`` recomputes th for other masses and lengths.
+
+Kinematics (task space, N_TASK = 3)
+-----------------------------------
+The gimbal centre in the OpenHaptics device frame (x right, y up, z toward
+the user), in metres (SI; the device layer converts OpenHaptics' mm):
+
+    x = -sin(q1) rho,   y = h + y0,   z = z0 - cos(q1) rho,
+
+``geo = [l1, l2, y0, z0]``. The offsets put the frame origin at a
+workspace-centre posture: ``DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, 0.14)``,
+so fk(q) = 0 at q = (0, q2c, q3c) with q3c = pi/2 - q2c (the two links mirror
+images about the horizontal, h = 0) and cos q2c = 0.14 / (2 * 0.135), i.e.
+q_c = (0, 1.0257, 0.5451) rad (``CENTER_POSTURE``). The thesis's task-space
+path (4.39), ``x_d = [40 cos(0.1 pi t), -20 - 30 sin(0.2 pi t), -20]`` mm,
+then stays inside the joint ranges with at least 0.54 rad to spare on
+every joint: over the path q1 spans +-0.245, q2 0.59..0.99 and q3
+0.38..0.71 rad (the tightest bound is q3 <= 1.25), the relative elbow
+angle q3 - q2 stays in -0.30..-0.21 (inside -0.81..1.25 too, in case that
+range is meant relative) and cond(J) <= 1.42 (far from singular).
+tests/test_models.py solves the IK along the path and checks this.
+
+Caveat on the frame, to be checked on a real device: the signs
+``x = -s1 rho`` and ``z = z0 - c1 rho`` are the project's design choice
+(the notes' published Touch kinematics with its horizontal axis turned
+into -z); they put the arm's reach *away* from the user at q1 = 0.
+Open-source Phantom kinematics written in the OpenHaptics frame instead
+reach *toward* the user (``z = -L + c1 rho``), which is also how the arm
+is built, so the z axis here may be mirrored with respect to the real
+device. The dynamics and joint-space
+control do not care, and task-space control through joint torques
+(tau = J' F) is self-consistent in either frame; but a Cartesian force
+sent to the device as ``HD_CURRENT_FORCE`` must be in the device's own
+frame. Compare ``fk`` with ``HD_CURRENT_POSITION`` once on hardware before
+sending Cartesian forces.
+
+All functions are ``numba.njit(cache=True)``, pure, take float64 1-D arrays
+and return new float64 arrays.
+"""
+
+import math
+
+import numpy as np
+import numba
+
+N_DOF = 3
+N_PARAMS = 9
+PARAM_NAMES = ("a1", "a2", "a3", "a4", "g1", "g2", "fd1", "fd2", "fd3")
+N_TASK = 3
+GEOMETRY_NAMES = ("l1", "l2", "y0", "z0")
+
+#: The assumed physical values behind DEFAULT_PARAMS (SI units).
+ASSUMED_PHYSICAL = {
+    "l1": 0.135, "l2": 0.135,   # m, published link lengths
+    "m1": 0.05, "m2": 0.05,     # kg, assumed uniform rods
+    "I0": 1.0e-3,               # kg m^2, assumed turret yaw inertia
+    "g": 9.81,                  # m/s^2
+    "fd": 2.0e-3,               # N m s, assumed viscous friction, each joint
+}
+
+
+def params_from_physical(l1, l2, m1, m2, I0, g=9.81, fd=(2.0e-3, 2.0e-3, 2.0e-3)):
+    """th = (a1 a2 a3 a4 g1 g2 fd1 fd2 fd3) of two uniform rods and a turret (SI)."""
+    return (
+        float(I0),
+        float((m1 / 3.0 + m2) * l1 * l1),
+        float(m2 * l1 * l2),
+        float(m2 * l2 * l2 / 3.0),
+        float((m1 / 2.0 + m2) * g * l1),
+        float(m2 * g * l2 / 2.0),
+        float(fd[0]), float(fd[1]), float(fd[2]),
+    )
+
+
+DEFAULT_PARAMS = params_from_physical(
+    ASSUMED_PHYSICAL["l1"], ASSUMED_PHYSICAL["l2"],
+    ASSUMED_PHYSICAL["m1"], ASSUMED_PHYSICAL["m2"],
+    ASSUMED_PHYSICAL["I0"], ASSUMED_PHYSICAL["g"],
+    (ASSUMED_PHYSICAL["fd"],) * 3,
+)
+DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, 0.14)
+
+#: Joint ranges (rad), rough, from notes/openhaptics.md: (low, high) per joint.
+JOINT_RANGES = ((-0.98, 0.98), (0.0, 1.75), (-0.81, 1.25))
+
+#: The posture that DEFAULT_GEOMETRY maps to the origin (rad).
+CENTER_POSTURE = (0.0, math.acos(0.14 / 0.27), math.pi / 2 - math.acos(0.14 / 0.27))
+
+
+@numba.njit(cache=True)
+def mass(q, th):
+    """Inertia matrix M(q), (3, 3)."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    a1, a2, a3, a4 = th[0], th[1], th[2], th[3]
+    M = np.zeros((3, 3))
+    M[0, 0] = a1 + a2 * c2 * c2 + a3 * c2 * s3 + a4 * s3 * s3
+    M[1, 1] = a2
+    M[2, 2] = a4
+    M[1, 2] = 0.5 * a3 * np.sin(q[2] - q[1])
+    M[2, 1] = M[1, 2]
+    return M
+
+
+@numba.njit(cache=True)
+def mass_partials(q, th):
+    """dM/dq_k, (3, 3, 3); ``[0]`` is zero."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    a2, a3, a4 = th[1], th[2], th[3]
+    w = 0.5 * a3 * np.cos(q[2] - q[1])
+    dM = np.zeros((3, 3, 3))
+    dM[1, 0, 0] = -2.0 * a2 * c2 * s2 - a3 * s2 * s3
+    dM[1, 1, 2] = -w
+    dM[1, 2, 1] = -w
+    dM[2, 0, 0] = a3 * c2 * c3 + 2.0 * a4 * s3 * c3
+    dM[2, 1, 2] = w
+    dM[2, 2, 1] = w
+    return dM
+
+
+@numba.njit(cache=True)
+def coriolis(q, qd, th):
+    """Christoffel C(q, q') of M, (3, 3)."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    a2, a3, a4 = th[1], th[2], th[3]
+    m2 = -2.0 * a2 * c2 * s2 - a3 * s2 * s3   # dM11/dq2
+    m3 = a3 * c2 * c3 + 2.0 * a4 * s3 * c3    # dM11/dq3
+    w = 0.5 * a3 * np.cos(q[2] - q[1])        # dM23/dq3 = -dM23/dq2
+    C = np.zeros((3, 3))
+    C[0, 0] = 0.5 * (m2 * qd[1] + m3 * qd[2])
+    C[0, 1] = 0.5 * m2 * qd[0]
+    C[0, 2] = 0.5 * m3 * qd[0]
+    C[1, 0] = -0.5 * m2 * qd[0]
+    C[1, 2] = w * qd[2]
+    C[2, 0] = -0.5 * m3 * qd[0]
+    C[2, 1] = -w * qd[1]
+    return C
+
+
+@numba.njit(cache=True)
+def friction(th):
+    """Diagonal of F_d, (3,)."""
+    f = np.empty(3)
+    f[0] = th[6]
+    f[1] = th[7]
+    f[2] = th[8]
+    return f
+
+
+@numba.njit(cache=True)
+def gravity(q, th):
+    """G(q) = [0, g1 c2, g2 s3], (3,)."""
+    G = np.empty(3)
+    G[0] = 0.0
+    G[1] = th[4] * np.cos(q[1])
+    G[2] = th[5] * np.sin(q[2])
+    return G
+
+
+@numba.njit(cache=True)
+def regressor(q, qd, qdd):
+    """Y(q, q', q''), (3, 9), with ``Y @ th == M qdd + C qd + F_d qd + G``."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    S = np.sin(q[2] - q[1])
+    K = np.cos(q[2] - q[1])
+    v1, v2, v3 = qd[0], qd[1], qd[2]
+    a1, a2, a3 = qdd[0], qdd[1], qdd[2]
+    Y = np.zeros((3, 9))
+    Y[0, 0] = a1
+    Y[0, 1] = c2 * c2 * a1 - 2.0 * c2 * s2 * v1 * v2
+    Y[0, 2] = c2 * s3 * a1 - s2 * s3 * v1 * v2 + c2 * c3 * v1 * v3
+    Y[0, 3] = s3 * s3 * a1 + 2.0 * s3 * c3 * v1 * v3
+    Y[0, 6] = v1
+    Y[1, 1] = a2 + c2 * s2 * v1 * v1
+    Y[1, 2] = 0.5 * (S * a3 + s2 * s3 * v1 * v1 + K * v3 * v3)
+    Y[1, 4] = c2
+    Y[1, 7] = v2
+    Y[2, 2] = 0.5 * (S * a2 - c2 * c3 * v1 * v1 - K * v2 * v2)
+    Y[2, 3] = a3 - s3 * c3 * v1 * v1
+    Y[2, 5] = s3
+    Y[2, 8] = v3
+    return Y
+
+
+@numba.njit(cache=True)
+def regressor_dot(q, qd, qdd, qddd):
+    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (3, 9)."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    S = np.sin(q[2] - q[1])
+    K = np.cos(q[2] - q[1])
+    v1, v2, v3 = qd[0], qd[1], qd[2]
+    a1, a2, a3 = qdd[0], qdd[1], qdd[2]
+    j1, j2, j3 = qddd[0], qddd[1], qddd[2]
+    v32 = v3 - v2
+    # time derivatives of the trigonometric products
+    c2s2 = c2 * s2
+    c2s2_d = (c2 * c2 - s2 * s2) * v2
+    c2c2_d = -2.0 * c2s2 * v2
+    s3c3 = s3 * c3
+    s3c3_d = (c3 * c3 - s3 * s3) * v3
+    s3s3_d = 2.0 * s3c3 * v3
+    c2s3_d = -s2 * s3 * v2 + c2 * c3 * v3
+    s2s3_d = c2 * s3 * v2 + s2 * c3 * v3
+    c2c3_d = -s2 * c3 * v2 - c2 * s3 * v3
+    S_d = K * v32
+    K_d = -S * v32
+    Yd = np.zeros((3, 9))
+    Yd[0, 0] = j1
+    Yd[0, 1] = (c2c2_d * a1 + c2 * c2 * j1
+                - 2.0 * (c2s2_d * v1 * v2 + c2s2 * (a1 * v2 + v1 * a2)))
+    Yd[0, 2] = (c2s3_d * a1 + c2 * s3 * j1
+                - s2s3_d * v1 * v2 - s2 * s3 * (a1 * v2 + v1 * a2)
+                + c2c3_d * v1 * v3 + c2 * c3 * (a1 * v3 + v1 * a3))
+    Yd[0, 3] = (s3s3_d * a1 + s3 * s3 * j1
+                + 2.0 * (s3c3_d * v1 * v3 + s3c3 * (a1 * v3 + v1 * a3)))
+    Yd[0, 6] = a1
+    Yd[1, 1] = j2 + c2s2_d * v1 * v1 + 2.0 * c2s2 * v1 * a1
+    Yd[1, 2] = 0.5 * (S_d * a3 + S * j3
+                      + s2s3_d * v1 * v1 + 2.0 * s2 * s3 * v1 * a1
+                      + K_d * v3 * v3 + 2.0 * K * v3 * a3)
+    Yd[1, 4] = -s2 * v2
+    Yd[1, 7] = a2
+    Yd[2, 2] = 0.5 * (S_d * a2 + S * j2
+                      - c2c3_d * v1 * v1 - 2.0 * c2 * c3 * v1 * a1
+                      - K_d * v2 * v2 - 2.0 * K * v2 * a2)
+    Yd[2, 3] = j3 - s3c3_d * v1 * v1 - 2.0 * s3c3 * v1 * a1
+    Yd[2, 5] = c3 * v3
+    Yd[2, 8] = a3
+    return Yd
+
+
+@numba.njit(cache=True)
+def fk(q, geo):
+    """Gimbal-centre position in the device frame, (3,), m."""
+    l1, l2, y0, z0 = geo[0], geo[1], geo[2], geo[3]
+    rho = l1 * np.cos(q[1]) + l2 * np.sin(q[2])
+    h = l1 * np.sin(q[1]) - l2 * np.cos(q[2])
+    x = np.empty(3)
+    x[0] = -np.sin(q[0]) * rho
+    x[1] = h + y0
+    x[2] = z0 - np.cos(q[0]) * rho
+    return x
+
+
+@numba.njit(cache=True)
+def jacobian(q, geo):
+    """J(q) = df/dq, (3, 3)."""
+    l1, l2 = geo[0], geo[1]
+    s1 = np.sin(q[0])
+    c1 = np.cos(q[0])
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    rho = l1 * c2 + l2 * s3
+    J = np.empty((3, 3))
+    J[0, 0] = -c1 * rho
+    J[0, 1] = s1 * l1 * s2
+    J[0, 2] = -s1 * l2 * c3
+    J[1, 0] = 0.0
+    J[1, 1] = l1 * c2
+    J[1, 2] = l2 * s3
+    J[2, 0] = s1 * rho
+    J[2, 1] = c1 * l1 * s2
+    J[2, 2] = -c1 * l2 * c3
+    return J
+
+
+@numba.njit(cache=True)
+def jacobian_dir(q, v, geo):
+    """sum_k dJ/dq_k v_k, the derivative of J along v (dJ/dt for v = q'), (3, 3)."""
+    l1, l2 = geo[0], geo[1]
+    s1 = np.sin(q[0])
+    c1 = np.cos(q[0])
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    s3 = np.sin(q[2])
+    c3 = np.cos(q[2])
+    rho = l1 * c2 + l2 * s3
+    rv = -l1 * s2 * v[1] + l2 * c3 * v[2]   # d(rho) along v
+    dJ = np.empty((3, 3))
+    dJ[0, 0] = s1 * v[0] * rho - c1 * rv
+    dJ[0, 1] = l1 * (c1 * v[0] * s2 + s1 * c2 * v[1])
+    dJ[0, 2] = l2 * (-c1 * v[0] * c3 + s1 * s3 * v[2])
+    dJ[1, 0] = 0.0
+    dJ[1, 1] = -l1 * s2 * v[1]
+    dJ[1, 2] = l2 * c3 * v[2]
+    dJ[2, 0] = c1 * v[0] * rho + s1 * rv
+    dJ[2, 1] = l1 * (-s1 * v[0] * s2 + c1 * c2 * v[1])
+    dJ[2, 2] = l2 * (s1 * v[0] * c3 + c1 * s3 * v[2])
+    return dJ
