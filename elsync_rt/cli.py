@@ -1,0 +1,131 @@
+"""The ``elsync`` command: one small function per verb, calling library code.
+
+Exit codes: 0 ok, 2 bad usage or configuration (one line on stderr), 1 runtime fault.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad usage discovered after parsing (exit 2)."""
+
+
+def _duration(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return v
+
+
+def _load(path: str, *, sync: bool | None = None, duration: float | None = None):
+    from .config import load
+
+    return load(path).with_overrides(sync=sync, duration=duration)
+
+
+def cmd_sim(args) -> int:
+    from . import metrics, simlog
+    from .simulator import simulate
+
+    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    if args.out and args.no_log:
+        raise UsageError("--out and --no-log contradict each other")
+    out = None if args.no_log else Path(args.out or f"runs/{scen.name}{'-nosync' if not scen.sync else ''}.mcap")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    result = simulate(scen)
+    print(metrics.table(_metrics_of(result), f"{scen.name}: {len(scen.agents)} agents, {scen.duration:g} s, "
+                                             f"sync {'on' if scen.sync else 'off'}"))
+    print(f"simulated {scen.duration:g} s in {result.wall_time:.2f} s "
+          f"({scen.duration / max(result.wall_time, 1e-9):.0f}x real time)")
+    if out is not None:
+        n = simlog.write(result, out)
+        print(f"log: {out} ({n} messages)")
+    return EXIT_OK
+
+
+def _metrics_of(result):
+    from . import metrics
+
+    scen = result.scenario
+    index = {a.id: i for i, a in enumerate(scen.agents)}
+    y = result.x if result.x is not None else result.q
+    links = [(index[l.sender], index[l.receiver]) for l in scen.links]
+    return metrics.compute(result.t, [a.id for a in scen.agents], y, result.e, result.tau, links, scen.task_space)
+
+
+def cmd_check_gains(args) -> int:
+    from .gaincheck import report
+
+    text, _ = report(_load(args.config))
+    print(text)
+    return EXIT_OK
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+
+    return bench.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="elsync", description="Output-feedback synchronization of networked "
+                                "Euler-Lagrange systems under time-varying delay.")
+    sub = p.add_subparsers(dest="verb", metavar="COMMAND")
+    sub.required = True
+
+    s = sub.add_parser("sim", help="simulate a whole network offline", description="Simulate every agent of "
+                       "CONFIG in one process with the live agents' control code; print the summary and write "
+                       "the MCAP log.")
+    s.add_argument("config", help="scenario YAML, e.g. configs/ch3_sim.yaml")
+    s.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
+    s.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    s.add_argument("--out", metavar="FILE.mcap", help="log file (default runs/<name>.mcap)")
+    s.add_argument("--no-log", action="store_true", help="write no log")
+    s.set_defaults(func=cmd_sim)
+
+    g = sub.add_parser("check-gains", help="evaluate the gain conditions of Theorems 3.1, 4.2, 5.1",
+                       description="Report each gain condition checkable from CONFIG as holds / fails / not "
+                       "checkable, with the numbers on both sides.")
+    g.add_argument("config")
+    g.set_defaults(func=cmd_check_gains)
+
+    b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
+                       description="Measure and print benchmark numbers; not a test.")
+    b.add_argument("what", choices=("sim", "tick"), help="sim: ch3_sim speed with and without the log; "
+                   "tick: per-tick cost of one agent's control step")
+    b.add_argument("--config", default=None, help="scenario (default configs/ch3_sim.yaml)")
+    b.add_argument("--repeat", type=int, default=3, help="repetitions (best is reported)")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .config import ConfigError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"elsync: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except UsageError as exc:
+        print(f"elsync {args.verb}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("elsync: interrupted", file=sys.stderr)
+        return EXIT_FAULT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

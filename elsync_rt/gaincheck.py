@@ -1,0 +1,89 @@
+"""Gain conditions of Theorems 3.1, 4.2 and 5.1 that the configuration alone decides.
+
+The conditions are sufficient, not necessary (the thesis's own simulation gains
+violate some of them). Each is reported as holds / fails / not checkable with
+the numbers on both sides. Per link ``j -> i`` with ``d = d_ij``:
+
+- ``d_ij = sup |dT_ij/dt| < 1``;
+- ``lambda_min(k3_ij) > 1 + (1-d)/4 + (1-d)/(4 d^2) + 1/(4(1-d))``;
+- ``k5_ij > 1 + 1/(4(1-d))`` where ``k5_ij`` is what the alpha equality leaves:
+  ``k5 = lambda_min(k4) alpha - lmax(k1j+1)^2 (1-d)/4 - lmax(k2i)^2
+  - lmax(k2j)^2 (1-d)/(4 d^2) - lmax(k4)^2 (1-d)/4``.
+The equalities for gamma, k2, k_f and the k1/k6..k8 inequalities involve the
+model bounds zeta, rho, m1, m2, which a configuration does not give.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import Scenario
+from .control.gains import K1, K2
+
+THEOREM = {"adaptive": "Theorem 3.1", "robust": "Theorem 4.2", "robust_task": "Theorem 4.2",
+           "redundant": "Theorem 5.1"}
+
+
+@dataclass(frozen=True)
+class Condition:
+    name: str
+    status: str  # "holds" | "fails" | "not checkable"
+    lhs: str
+    rhs: str
+    note: str = ""
+
+
+def _k3_bound(d: float) -> float:
+    if d <= 0.0:
+        return float("inf")  # the (1-d)/(4 d^2) term: the proof needs a time-varying delay
+    return 1 + (1 - d) / 4 + (1 - d) / (4 * d * d) + 1 / (4 * (1 - d))
+
+
+def check(scen: Scenario) -> list[Condition]:
+    out: list[Condition] = []
+    by_id = {a.id: a for a in scen.agents}
+    for link in scen.links:
+        tag = f"link {link.sender}->{link.receiver}"
+        d = link.rate_bound
+        out.append(Condition(f"{tag}: d_ij < 1", "holds" if d < 1 else "fails", f"d = {d:.4g}", "1"))
+        k3min = float(link.k3.min())
+        bound = _k3_bound(d)
+        out.append(Condition(f"{tag}: lambda_min(k3) > 1 + (1-d)/4 + (1-d)/(4d^2) + 1/(4(1-d))",
+                             "holds" if k3min > bound else "fails", f"{k3min:.4g}", f"{bound:.4g}"))
+        i, j = by_id[link.receiver], by_id[link.sender]
+        if d > 0:
+            k5 = (float(link.k4.min()) * scen.alpha
+                  - float((j.gains[K1] + 1).max()) ** 2 * (1 - d) / 4
+                  - float(i.gains[K2].max()) ** 2
+                  - float(j.gains[K2].max()) ** 2 * (1 - d) / (4 * d * d)
+                  - float(link.k4.max()) ** 2 * (1 - d) / 4)
+            need = 1 + 1 / (4 * (1 - d))
+            out.append(Condition(f"{tag}: k5 (from the alpha equality) > 1 + 1/(4(1-d))",
+                                 "holds" if k5 > need else "fails", f"k5 = {k5:.4g}", f"{need:.4g}"))
+        else:
+            out.append(Condition(f"{tag}: k5 (from the alpha equality) > 1 + 1/(4(1-d))", "fails",
+                                 "k5 = -inf", "finite", "d = 0 makes the alpha equality's 1/d^2 term infinite"))
+    rest = {
+        "adaptive": ("k1 lower bound", "k2 equality", "gamma equality", "k6, k7 inequalities"),
+        "robust": ("k1 lower bound", "gamma equality", "k2 equality", "k_f equality", "k6, k7, k8 inequalities"),
+        "redundant": ("k1 lower bound", "gamma equality", "k2 equality", "k_f equality",
+                      "k6, k7, k8 inequalities"),
+    }[scen.law if scen.law != "robust_task" else "robust"]
+    for name in rest:
+        out.append(Condition(name, "not checkable", "-", "-",
+                             "needs the model bounds zeta, rho, m1, m2, which the configuration does not give"))
+    return out
+
+
+def report(scen: Scenario) -> tuple[str, int]:
+    """Text report and the number of failing conditions."""
+    conds = check(scen)
+    w = max(len(c.name) for c in conds)
+    lines = [f"{scen.name}: gain conditions of {THEOREM[scen.law]} (sufficient, not necessary)"]
+    for c in conds:
+        cmp = {"holds": ">", "fails": "<=", "not checkable": " "}[c.status]
+        nums = f"{c.lhs} {cmp} {c.rhs}" if c.status != "not checkable" else ""
+        lines.append(f"  {c.status:<13}  {c.name:<{w}}  {nums}" + (f"  ({c.note})" if c.note else ""))
+    fails = sum(c.status == "fails" for c in conds)
+    lines.append(f"  {sum(c.status == 'holds' for c in conds)} hold, {fails} fail, "
+                 f"{sum(c.status == 'not checkable' for c in conds)} not checkable")
+    return "\n".join(lines), fails
