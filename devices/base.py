@@ -1,0 +1,291 @@
+"""Device protocol: a small lifecycle plus ``read`` / ``write`` (DESIGN rule 3).
+
+Modelled on a ros2_control hardware interface:
+
+* ``start()``  -- acquire and arm the device; may raise :class:`DeviceError`.
+* ``read(out)`` -- fill ``out`` (shape ``(n,)``, float64) with positions in SI
+  units (rad in joint mode, m in Cartesian mode); return a status code.
+* ``write(cmd)`` -- command torque (N m, joint mode) or force (N, Cartesian
+  mode), clamped to ``limits`` before it reaches the hardware; return a status.
+* ``stop()`` -- zero the output and release the device; idempotent and safe
+  to call at any time, including after errors or a failed ``start()``.
+
+Inside the loop nothing raises: ``read``/``write`` return ``0`` (``HD_SUCCESS``)
+or a non-zero error code.  Codes below ``0x1000`` are OpenHaptics HD error
+codes (:data:`HD_ERROR_NAMES`); codes from ``0x1000`` up are this package's own
+(:data:`DEV_ERROR_NAMES`).  Any non-zero status is a *latched fault*: the
+device has zeroed its output, keeps returning the same code from every
+``read``/``write`` and ignores commands until ``stop()`` and a new ``start()``.
+``last_error`` then holds ``(code, name, text)``.
+
+The runtime never asks a device for velocity: the controllers are output
+feedback, so the protocol has no velocity getter on purpose.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+__all__ = [
+    "Device",
+    "DeviceError",
+    "HD_ERROR_NAMES",
+    "DEV_ERROR_NAMES",
+    "ERROR_NAMES",
+    "error_name",
+    "HD_SUCCESS",
+    "HD_INVALID_ENUM",
+    "HD_INVALID_VALUE",
+    "HD_INVALID_OPERATION",
+    "HD_INVALID_INPUT_TYPE",
+    "HD_BAD_HANDLE",
+    "HD_WARM_MOTORS",
+    "HD_EXCEEDED_MAX_FORCE",
+    "HD_EXCEEDED_MAX_FORCE_IMPULSE",
+    "HD_EXCEEDED_MAX_VELOCITY",
+    "HD_FORCE_ERROR",
+    "HD_DEVICE_FAULT",
+    "HD_DEVICE_ALREADY_INITIATED",
+    "HD_COMM_ERROR",
+    "HD_COMM_CONFIG_ERROR",
+    "HD_TIMER_ERROR",
+    "HD_ILLEGAL_BEGIN",
+    "HD_ILLEGAL_END",
+    "HD_FRAME_ERROR",
+    "HD_INVALID_PRIORITY",
+    "HD_SCHEDULER_FULL",
+    "HD_INVALID_LICENSE",
+    "DEV_NOT_STARTED",
+    "DEV_LIBRARY_NOT_FOUND",
+    "DEV_LIBRARY_INVALID",
+    "DEV_NONFINITE_STATE",
+    "DEV_PLANT_EXCEPTION",
+    "DEV_CALLBACK_EXCEPTION",
+    "DEV_TIMEOUT",
+]
+
+# --- OpenHaptics HD error codes (hdDefines.h) -------------------------------
+HD_SUCCESS = 0x0000
+# function errors
+HD_INVALID_ENUM = 0x0100
+HD_INVALID_VALUE = 0x0101
+HD_INVALID_OPERATION = 0x0102
+HD_INVALID_INPUT_TYPE = 0x0103
+HD_BAD_HANDLE = 0x0104
+# force errors
+HD_WARM_MOTORS = 0x0200
+HD_EXCEEDED_MAX_FORCE = 0x0201
+HD_EXCEEDED_MAX_FORCE_IMPULSE = 0x0202
+HD_EXCEEDED_MAX_VELOCITY = 0x0203
+HD_FORCE_ERROR = 0x0204
+# device errors
+HD_DEVICE_FAULT = 0x0300
+HD_DEVICE_ALREADY_INITIATED = 0x0301
+HD_COMM_ERROR = 0x0302
+HD_COMM_CONFIG_ERROR = 0x0303
+HD_TIMER_ERROR = 0x0304
+# haptic rendering context
+HD_ILLEGAL_BEGIN = 0x0400
+HD_ILLEGAL_END = 0x0401
+HD_FRAME_ERROR = 0x0402
+# scheduler
+HD_INVALID_PRIORITY = 0x0500
+HD_SCHEDULER_FULL = 0x0501
+# licensing
+HD_INVALID_LICENSE = 0x0600
+
+HD_ERROR_NAMES: dict[int, str] = {
+    HD_SUCCESS: "HD_SUCCESS",
+    HD_INVALID_ENUM: "HD_INVALID_ENUM",
+    HD_INVALID_VALUE: "HD_INVALID_VALUE",
+    HD_INVALID_OPERATION: "HD_INVALID_OPERATION",
+    HD_INVALID_INPUT_TYPE: "HD_INVALID_INPUT_TYPE",
+    HD_BAD_HANDLE: "HD_BAD_HANDLE",
+    HD_WARM_MOTORS: "HD_WARM_MOTORS",
+    HD_EXCEEDED_MAX_FORCE: "HD_EXCEEDED_MAX_FORCE",
+    HD_EXCEEDED_MAX_FORCE_IMPULSE: "HD_EXCEEDED_MAX_FORCE_IMPULSE",
+    HD_EXCEEDED_MAX_VELOCITY: "HD_EXCEEDED_MAX_VELOCITY",
+    HD_FORCE_ERROR: "HD_FORCE_ERROR",
+    HD_DEVICE_FAULT: "HD_DEVICE_FAULT",
+    HD_DEVICE_ALREADY_INITIATED: "HD_DEVICE_ALREADY_INITIATED",
+    HD_COMM_ERROR: "HD_COMM_ERROR",
+    HD_COMM_CONFIG_ERROR: "HD_COMM_CONFIG_ERROR",
+    HD_TIMER_ERROR: "HD_TIMER_ERROR",
+    HD_ILLEGAL_BEGIN: "HD_ILLEGAL_BEGIN",
+    HD_ILLEGAL_END: "HD_ILLEGAL_END",
+    HD_FRAME_ERROR: "HD_FRAME_ERROR",
+    HD_INVALID_PRIORITY: "HD_INVALID_PRIORITY",
+    HD_SCHEDULER_FULL: "HD_SCHEDULER_FULL",
+    HD_INVALID_LICENSE: "HD_INVALID_LICENSE",
+}
+
+# --- this package's own status codes (not HD codes; >= 0x1000) -------------
+DEV_NOT_STARTED = 0x1001          # read/write before start() or after stop()
+DEV_LIBRARY_NOT_FOUND = 0x1002    # the HD shared library could not be loaded
+DEV_LIBRARY_INVALID = 0x1003      # loaded, but a required symbol is missing
+DEV_NONFINITE_STATE = 0x1004      # simulated state or a device sample became NaN/inf
+DEV_PLANT_EXCEPTION = 0x1005      # the simulated plant's dynamics callable raised
+DEV_CALLBACK_EXCEPTION = 0x1006   # Python code in the servo callback (or tick hook) raised
+DEV_TIMEOUT = 0x1007              # the device's servo loop did not tick in time
+
+DEV_ERROR_NAMES: dict[int, str] = {
+    DEV_NOT_STARTED: "DEV_NOT_STARTED",
+    DEV_LIBRARY_NOT_FOUND: "DEV_LIBRARY_NOT_FOUND",
+    DEV_LIBRARY_INVALID: "DEV_LIBRARY_INVALID",
+    DEV_NONFINITE_STATE: "DEV_NONFINITE_STATE",
+    DEV_PLANT_EXCEPTION: "DEV_PLANT_EXCEPTION",
+    DEV_CALLBACK_EXCEPTION: "DEV_CALLBACK_EXCEPTION",
+    DEV_TIMEOUT: "DEV_TIMEOUT",
+}
+
+#: Every status code a device in this package can return, with its name.
+ERROR_NAMES: dict[int, str] = {**HD_ERROR_NAMES, **DEV_ERROR_NAMES}
+
+
+def error_name(code: int) -> str:
+    """Name of a status code, e.g. ``0x302 -> "HD_COMM_ERROR"``; unknown codes
+    give ``"UNKNOWN_ERROR_0x...."``."""
+    name = ERROR_NAMES.get(int(code))
+    return name if name is not None else f"UNKNOWN_ERROR_0x{int(code):04X}"
+
+
+class DeviceError(Exception):
+    """A device failed outside the loop (typically in ``start()``).
+
+    Attributes: ``code`` (int; the HD error code where one applies, else a
+    ``DEV_*`` code), ``name`` (e.g. ``"HD_DEVICE_FAULT"``), ``text`` (the
+    device's own description, e.g. from ``hdGetErrorString``; may be empty),
+    ``internal`` (the vendor's internal error code, or None).
+    """
+
+    def __init__(self, code: int, message: str, *, name: str | None = None,
+                 text: str = "", internal: int | None = None):
+        self.code = int(code)
+        self.name = name if name is not None else error_name(code)
+        self.text = text
+        self.internal = internal
+        self.message = message
+        super().__init__(f"{message} [{self.name} (0x{self.code:04X})"
+                         + (f", internal {internal}" if internal is not None else "")
+                         + (f": {text}" if text else "") + "]")
+
+    @property
+    def as_tuple(self) -> tuple[int, str, str]:
+        """``(code, name, text)``, the same shape as ``Device.last_error``."""
+        return (self.code, self.name, self.text or self.message)
+
+
+class Device(abc.ABC):
+    """Abstract device (see the module docstring for the contract).
+
+    Attributes
+    ----------
+    mode : str
+        ``"joint"`` (positions in rad, commands in N m) or ``"cartesian"``
+        (positions in m, commands in N).
+    n : int
+        Dimension of positions and of commands.
+    limits : numpy.ndarray, shape (n,)
+        Max ``|command|`` per axis (N m or N); ``write`` clamps to it.
+    last_error : tuple[int, str, str] | None
+        ``(code, name, text)`` of the latched fault, or None.
+    clamped : int
+        Number of ``write`` calls in which at least one axis was clamped.
+    """
+
+    mode: str
+    n: int
+    limits: np.ndarray
+    last_error: tuple[int, str, str] | None
+    clamped: int
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Acquire and arm the device; raise :class:`DeviceError` on failure."""
+
+    @abc.abstractmethod
+    def read(self, out: np.ndarray) -> int:
+        """Fill ``out`` (float64, shape ``(n,)``) with positions; return status.
+
+        Real-time safe: no allocation, no exception.  On a non-zero status the
+        content of ``out`` is the last good sample (or untouched) and must not
+        be used for control."""
+
+    @abc.abstractmethod
+    def write(self, cmd: np.ndarray) -> int:
+        """Command ``cmd`` (shape ``(n,)``), clamped to ``limits``; return status.
+
+        Real-time safe.  A non-finite command is a fault (HD_INVALID_VALUE):
+        the output goes to zero and stays there."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Zero the output and release the device.  Idempotent, never raises
+        for device reasons, safe after errors and after a failed start."""
+
+    # ros2_control-style convenience: ``with dev: ...`` = start/stop
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def as_limits(limits, n: int, what: str = "limits") -> np.ndarray:
+    """Validate ``limits`` (scalar or length-``n`` sequence, all > 0 and finite)
+    into a fresh float64 array of shape ``(n,)``.  Raises ValueError."""
+    arr = np.array(limits, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{what}: expected a scalar or {n} values, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{what}: every value must be finite and > 0, got {arr.tolist()}")
+    return arr
+
+
+class Clamp:
+    """Allocation-free clamping to ``[-limits, limits]`` for vectors of size ``n``.
+
+    Reductions such as ``mask.all()`` create a 0-d array per call, so the
+    checks are dot products with preallocated vectors instead (a numpy scalar
+    is the only object made): all finite iff ``dot(isfinite(x), 1) == n``;
+    some axis clamped iff ``|cmd - out|^2 > 0``.  No
+    arithmetic touches inf/nan, so no floating-point warnings either.
+    """
+
+    def __init__(self, n: int):
+        self.n = n
+        self.zeros = np.zeros(n)
+        self.ones = np.ones(n)
+        self._scratch = np.zeros(n)
+        self._fin = np.zeros(n, dtype=bool)
+        self._finf = np.zeros(n)
+
+    def all_finite(self, x: np.ndarray) -> bool:
+        """True iff every entry of ``x`` (shape ``(n,)``) is finite."""
+        np.isfinite(x, out=self._fin)
+        np.copyto(self._finf, self._fin)
+        return np.dot(self._finf, self.ones) == self.n
+
+    def apply(self, cmd: np.ndarray, limits: np.ndarray, out: np.ndarray) -> int:
+        """``out <- clip(cmd, -limits, limits)`` (``out`` must not alias ``cmd``).
+        Returns -1 if ``cmd`` has a non-finite entry (``out`` untouched), 1 if
+        some axis was clamped, else 0."""
+        if not self.all_finite(cmd):
+            return -1
+        sc = self._scratch
+        np.negative(limits, out=sc)
+        np.minimum(cmd, limits, out=out)       # ufuncs, not np.clip: no Python-level temporaries
+        np.maximum(out, sc, out=out)
+        np.subtract(cmd, out, out=sc)
+        clamped = np.dot(sc, sc) > 0.0
+        return 1 if clamped else 0
+
+
+def clamp_into(cmd: np.ndarray, limits: np.ndarray, out: np.ndarray) -> int:
+    """Convenience (allocating) form of :meth:`Clamp.apply`."""
+    return Clamp(len(out)).apply(cmd, limits, out)

@@ -1,0 +1,140 @@
+/*
+ * hd_standin.h -- a stand-in for the OpenHaptics HD API (libHD.so).
+ *
+ * Exports the subset of the HD API that devices/touch.py uses, with the same
+ * names, signatures and constant values as OpenHaptics (hdDefines.h 3.30,
+ * hdScheduler.h), plus a few hdStandin* functions for tests (NOT part of the
+ * HD API).  Inside is a simulated 3-joint Touch; see hd_standin.c for its
+ * model and documented choices.
+ */
+#ifndef HD_STANDIN_H
+#define HD_STANDIN_H
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef unsigned int HHD;
+typedef unsigned int HDenum;
+typedef unsigned int HDerror;
+typedef unsigned int HDCallbackCode;
+typedef unsigned long HDulong;
+typedef unsigned long HDSchedulerHandle;
+typedef unsigned short HDushort;
+typedef unsigned char HDboolean;
+typedef double HDdouble;
+typedef const char *HDstring;
+
+typedef struct {
+    HDerror errorCode;
+    int internalErrorCode;
+    HHD hHD;
+} HDErrorInfo;                                  /* 12 bytes, returned by value */
+
+typedef HDCallbackCode (*HDSchedulerCallback)(void *pUserData);
+
+#define HD_DEFAULT_DEVICE ((const char *)0)
+#define HD_INVALID_HANDLE 0xFFFFFFFFu
+#define HD_CALLBACK_DONE 0u
+#define HD_CALLBACK_CONTINUE 1u
+#define HD_MIN_SCHEDULER_PRIORITY 0
+#define HD_MAX_SCHEDULER_PRIORITY 65535
+#define HD_DEFAULT_SCHEDULER_PRIORITY 32767
+
+/* parameters */
+#define HD_CURRENT_BUTTONS                0x2000
+#define HD_CURRENT_POSITION               0x2050   /* mm   */
+#define HD_CURRENT_VELOCITY               0x2051   /* mm/s */
+#define HD_CURRENT_JOINT_ANGLES           0x2100   /* rad  */
+#define HD_CURRENT_GIMBAL_ANGLES          0x2150   /* rad  */
+#define HD_NOMINAL_MAX_FORCE              0x2603   /* N    */
+#define HD_NOMINAL_MAX_CONTINUOUS_FORCE   0x2604   /* N    */
+#define HD_CURRENT_FORCE                  0x2700   /* N    */
+#define HD_CURRENT_JOINT_TORQUE           0x2703   /* mN m */
+/* capabilities */
+#define HD_FORCE_OUTPUT                   0x4000
+#define HD_MAX_FORCE_CLAMPING             0x4001
+#define HD_FORCE_RAMPING                  0x4002
+#define HD_SOFTWARE_FORCE_LIMIT           0x4003
+#define HD_ONE_FRAME_LIMIT                0x4004
+
+/* errors */
+#define HD_SUCCESS                        0x0000
+#define HD_INVALID_ENUM                   0x0100
+#define HD_INVALID_VALUE                  0x0101
+#define HD_INVALID_OPERATION              0x0102
+#define HD_INVALID_INPUT_TYPE             0x0103
+#define HD_BAD_HANDLE                     0x0104
+#define HD_WARM_MOTORS                    0x0200
+#define HD_EXCEEDED_MAX_FORCE             0x0201
+#define HD_EXCEEDED_MAX_FORCE_IMPULSE     0x0202
+#define HD_EXCEEDED_MAX_VELOCITY          0x0203
+#define HD_FORCE_ERROR                    0x0204
+#define HD_DEVICE_FAULT                   0x0300
+#define HD_DEVICE_ALREADY_INITIATED       0x0301
+#define HD_COMM_ERROR                     0x0302
+#define HD_COMM_CONFIG_ERROR              0x0303
+#define HD_TIMER_ERROR                    0x0304
+#define HD_ILLEGAL_BEGIN                  0x0400
+#define HD_ILLEGAL_END                    0x0401
+#define HD_FRAME_ERROR                    0x0402
+#define HD_INVALID_PRIORITY               0x0500
+#define HD_SCHEDULER_FULL                 0x0501
+#define HD_INVALID_LICENSE                0x0600
+
+/* ---- HD API subset ---- */
+HHD hdInitDevice(const char *name);
+void hdDisableDevice(HHD hHD);
+void hdMakeCurrentDevice(HHD hHD);
+HHD hdGetCurrentDevice(void);
+void hdBeginFrame(HHD hHD);
+void hdEndFrame(HHD hHD);
+HDErrorInfo hdGetError(void);
+const char *hdGetErrorString(HDerror errorCode);
+void hdEnable(HDenum cap);
+void hdDisable(HDenum cap);
+HDboolean hdIsEnabled(HDenum cap);
+void hdGetDoublev(HDenum pname, HDdouble *params);
+void hdSetDoublev(HDenum pname, const HDdouble *params);
+void hdStartScheduler(void);
+void hdStopScheduler(void);
+void hdSetSchedulerRate(HDulong rate_hz);
+void hdScheduleSynchronous(HDSchedulerCallback cb, void *data, HDushort priority);
+HDSchedulerHandle hdScheduleAsynchronous(HDSchedulerCallback cb, void *data, HDushort priority);
+void hdUnschedule(HDSchedulerHandle handle);
+
+/* ---- stand-in test controls (NOT part of the HD API) ---- */
+/* Raise `code` after `after_ticks` scheduler ticks (<= 0: now).  Device-level
+ * codes (HD_DEVICE_FAULT, HD_COMM_ERROR, HD_COMM_CONFIG_ERROR, HD_TIMER_ERROR)
+ * latch: output forced to zero and the code raised again at every hdEndFrame
+ * until hdDisableDevice; HD_COMM_ERROR / HD_COMM_CONFIG_ERROR also freeze the
+ * reported state.  Force errors (0x200-0x204) zero the output once. */
+void hdStandinInjectError(HDerror code, int after_ticks);
+/* Place the device: joint angles (rad), velocity set to zero. */
+void hdStandinSetJoints(const double *q3);
+void hdStandinGetJoints(double *q3);
+/* Total joint torque the simulated motors apply now (N m), after the
+ * force -> J^T F mapping, zero when output is off or faulted. */
+void hdStandinGetOutput(double *tau3_Nm);
+/* Command committed by the last hdEndFrame (what the motors were last told,
+ * zeroed by faults; kept after hdDisableDevice).  Returns the number of
+ * frames committed since the library was loaded. */
+unsigned long long hdStandinGetLastFrame(double *force3_N, double *torque3_mNm);
+/* hdInitDevice(name) fails with `code` (and HD_INVALID_HANDLE) for this name.
+ * Default: "Bad Device", HD_DEVICE_FAULT. */
+void hdStandinSetBadName(const char *name, HDerror code);
+/* Plant parameters: diagonal inertia (kg m^2), viscous damping (N m s/rad),
+ * gravity amplitude on joints 2 and 3 (N m): G = (0, g2 cos q2, g3 sin q3). */
+void hdStandinSetParams(const double *inertia3, const double *damping3, double g2, double g3);
+void hdStandinSetMaxForce(double nominal_N, double continuous_N);
+unsigned long long hdStandinTicks(void);
+int hdStandinSchedulerRunning(void);
+int hdStandinIsInitialized(void);
+/* Back to defaults (params, bad name, pose); drops pending injections and
+ * the error stack.  Only when the device is not initialized (else no-op, 0). */
+int hdStandinReset(void);
+
+#ifdef __cplusplus
+}
+#endif
+#endif /* HD_STANDIN_H */

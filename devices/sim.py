@@ -1,0 +1,363 @@
+"""Simulated device: a plant integrated in real time between reads.
+
+:class:`SimDevice` implements the :class:`~devices.base.Device` protocol on
+top of any plant given as a pure function ``dynamics(q, qd, tau) -> qdd``
+(numpy arrays, SI units), so the device does not depend on how the models are
+implemented.  The runtime passes e.g.::
+
+    SimDevice(lambda q, qd, tau: elsync_rt.models.forward_dynamics(kind, q, qd, tau, th),
+              q0, limits=tau_max)
+
+Time model
+----------
+The plant state ``(q, qd)`` lives at time ``t`` (a reading of ``clock``).  Each
+``read()``/``write()``/``set_disturbance()`` first advances the state from
+``t`` to ``clock()`` with Heun (explicit trapezoidal, RK2) substeps of equal
+length ``h <= max_substep``, with the torque held at the last written command
+(zero-order hold, exactly: ``write`` integrates up to "now" with the *old*
+command before it latches the new one).  A long gap (say a 100 ms VM stall) is
+just more substeps; a gap longer than ``max_gap`` (default 1 s) is integrated
+for ``max_gap`` only and the rest is counted in ``time_dropped`` (the plant is
+frozen for that time), which bounds the cost of one call.
+
+Measurement model
+-----------------
+``read`` returns encoder-quantized joint angles ``round(q / quantum) * quantum``
+(Cartesian mode: ``fk`` of the quantized angles, as a real device computes its
+position from its encoders).  The default quantum models the Touch:
+:data:`TOUCH_JOINT_QUANTUM_RAD`.
+
+Faults
+------
+If the state becomes non-finite, or ``dynamics`` raises, the device latches a
+fault (``DEV_NONFINITE_STATE`` / ``DEV_PLANT_EXCEPTION``), zeroes its output
+and returns that code from every ``read``/``write`` -- never NaN -- until
+``start()`` is called again.  A non-finite command latches ``HD_INVALID_VALUE``.
+
+Cartesian mode
+--------------
+``read`` returns ``fk(q)`` (m) and ``write`` takes a force ``F`` (N) applied
+as ``tau = J(q)^T F``, with ``J = jacobian(q)`` re-evaluated at every Heun
+stage (the force, not the torque, is held).
+
+Velocity is integrated internally but never returned by ``read`` (output
+feedback); :meth:`true_state` exists for tests and ground-truth logging only.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from .base import (
+    DEV_NONFINITE_STATE,
+    DEV_NOT_STARTED,
+    DEV_PLANT_EXCEPTION,
+    HD_INVALID_VALUE,
+    Device,
+    DeviceError,
+    as_limits,
+    Clamp,
+    error_name,
+)
+
+__all__ = ["SimDevice", "TOUCH_JOINT_QUANTUM_RAD", "TOUCH_POSITION_RESOLUTION_M",
+           "TOUCH_LINK_LENGTH_M"]
+
+#: Nominal position resolution of the Touch at the stylus (3D Systems data
+#: sheet: > 450 dpi, i.e. ~0.055 mm).
+TOUCH_POSITION_RESOLUTION_M = 0.055e-3
+#: Touch link length l1 = l2 (m).
+TOUCH_LINK_LENGTH_M = 0.135
+#: Joint encoder quantum used by default: the nominal tip resolution seen
+#: through one link, 0.055 mm / 0.135 m = 4.07e-4 rad (about 15 400 counts
+#: per revolution).  This is a derived figure, not a vendor encoder spec.
+TOUCH_JOINT_QUANTUM_RAD = TOUCH_POSITION_RESOLUTION_M / TOUCH_LINK_LENGTH_M
+
+Dynamics = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class SimDevice(Device):
+    """A simulated plant behind the device protocol.
+
+    Parameters
+    ----------
+    dynamics : callable ``(q, qd, tau) -> qdd``
+        Forward dynamics, arrays of shape ``(n_q,)`` in SI units.  It must not
+        modify or keep its arguments (they are the device's own buffers).
+    q0 : array_like, shape (n_q,)
+        Initial joint angles (rad).  ``start()`` resets the state to
+        ``(q0, qd0)``.
+    limits : float or array_like, shape (n,)
+        Max ``|command|`` per axis: N m (joint mode) or N (Cartesian mode).
+    mode : ``"joint"`` | ``"cartesian"``
+    fk, jacobian : callables ``q -> x`` (shape ``(n,)``, m) and
+        ``q -> J`` (shape ``(n, n_q)``); required in Cartesian mode.
+    qd0 : array_like, optional
+        Initial joint velocity (rad/s), default zero.
+    quantum_rad : float or None
+        Encoder quantum (rad); ``None`` or ``0`` disables quantization.
+    clock : callable ``() -> float``
+        Seconds, monotonic.  Inject a fake clock for deterministic tests.
+    max_substep : float
+        Longest Heun substep (s).
+    max_gap : float
+        Longest time integrated by one call (s); the excess is dropped and
+        counted in ``time_dropped``.
+
+    Attributes (besides the protocol's): ``n_q``, ``t`` (clock time of the
+    state), ``substeps`` (total Heun substeps taken), ``time_dropped`` (s).
+    Zero array allocations in the device's own code on the read/write path
+    (the ``dynamics``/``fk``/``jacobian`` callables may allocate).  All methods
+    are thread-safe (one lock), so a test harness may call
+    :meth:`set_disturbance` from another thread.
+    """
+
+    def __init__(self, dynamics: Dynamics, q0, *, limits, mode: str = "joint",
+                 fk: Callable | None = None, jacobian: Callable | None = None,
+                 qd0=None, quantum_rad: float | None = TOUCH_JOINT_QUANTUM_RAD,
+                 clock: Callable[[], float] = time.monotonic,
+                 max_substep: float = 1e-3, max_gap: float = 1.0):
+        if mode not in ("joint", "cartesian"):
+            raise ValueError(f"mode: expected 'joint' or 'cartesian', got {mode!r}")
+        if not callable(dynamics):
+            raise TypeError("dynamics must be a callable (q, qd, tau) -> qdd")
+        q0 = np.array(q0, dtype=np.float64).reshape(-1)
+        if q0.size == 0 or not np.all(np.isfinite(q0)):
+            raise ValueError(f"q0: expected a non-empty finite vector, got {q0.tolist()}")
+        n_q = q0.size
+        qd0 = np.zeros(n_q) if qd0 is None else np.array(qd0, dtype=np.float64).reshape(-1)
+        if qd0.shape != (n_q,) or not np.all(np.isfinite(qd0)):
+            raise ValueError(f"qd0: expected {n_q} finite values, got {qd0.tolist()}")
+        if not (max_substep > 0 and math.isfinite(max_substep)):
+            raise ValueError(f"max_substep: expected a finite value > 0, got {max_substep}")
+        if not (max_gap > 0 and math.isfinite(max_gap)):
+            raise ValueError(f"max_gap: expected a finite value > 0, got {max_gap}")
+        if quantum_rad is not None and not (quantum_rad >= 0 and math.isfinite(quantum_rad)):
+            raise ValueError(f"quantum_rad: expected None or a finite value >= 0, got {quantum_rad}")
+
+        if mode == "cartesian":
+            if fk is None or jacobian is None:
+                raise ValueError("cartesian mode needs both fk(q) and jacobian(q)")
+            x0 = np.asarray(fk(q0), dtype=np.float64).reshape(-1)
+            n = x0.size
+            J0 = np.asarray(jacobian(q0), dtype=np.float64)
+            if J0.shape != (n, n_q):
+                raise ValueError(f"jacobian(q0): expected shape {(n, n_q)}, got {J0.shape}")
+        else:
+            n = n_q
+
+        self.mode = mode
+        self.n = n
+        self.n_q = n_q
+        self.limits = as_limits(limits, n)
+        self.last_error = None
+        self.clamped = 0
+        self.substeps = 0
+        self.time_dropped = 0.0
+        self.t = float("nan")
+
+        self._dyn = dynamics
+        self._fk = fk
+        self._jac = jacobian
+        self._clock = clock
+        self._h_max = float(max_substep)
+        self._gap_max = float(max_gap)
+        self._quantum = float(quantum_rad) if quantum_rad else 0.0
+        self._q0 = q0
+        self._qd0 = qd0
+        self._lock = threading.Lock()
+        self._started = False
+        self._fault = 0
+
+        # preallocated buffers (never reallocated)
+        z = lambda m: np.zeros(m, dtype=np.float64)  # noqa: E731
+        # state y = [q | qd], predictor yp, stage derivatives K1, K2 = [qd | qdd];
+        # q, qd, ... are views into them, made once
+        self._y, self._yp, self._K1, self._K2 = z(2 * n_q), z(2 * n_q), z(2 * n_q), z(2 * n_q)
+        self._q, self._qd = self._y[:n_q], self._y[n_q:]
+        self._qp, self._qdp = self._yp[:n_q], self._yp[n_q:]
+        self._K1q, self._K1qd = self._K1[:n_q], self._K1[n_q:]
+        self._K2q, self._K2qd = self._K2[:n_q], self._K2[n_q:]
+        self._tau = z(n_q)
+        self._dist = z(n_q)                      # external joint torque (N m)
+        self._qq = z(n_q)                        # quantized angles
+        self._cmd = z(n)                         # held command (N m or N)
+        self._clamp = Clamp(n)
+        self._finy = Clamp(2 * n_q)              # (its all_finite) for the state
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Reset the state to ``(q0, qd0)`` at ``t = clock()``, clear any fault
+        and arm the device.  Raises :class:`DeviceError` if ``dynamics`` fails
+        or returns the wrong shape at the initial state."""
+        with self._lock:
+            np.copyto(self._q, self._q0)
+            np.copyto(self._qd, self._qd0)
+            self._cmd.fill(0.0)
+            self._fault = 0
+            self.last_error = None
+            try:
+                qdd = np.asarray(self._dyn(self._q, self._qd, self._tau), dtype=np.float64)
+            except Exception as exc:  # noqa: BLE001
+                raise DeviceError(DEV_PLANT_EXCEPTION,
+                                  f"SimDevice.start: dynamics raised {exc!r} at q0") from exc
+            if qdd.shape != (self.n_q,):
+                raise DeviceError(DEV_PLANT_EXCEPTION,
+                                  f"SimDevice.start: dynamics returned shape {qdd.shape}, "
+                                  f"expected {(self.n_q,)}")
+            self.t = float(self._clock())
+            self._started = True
+
+    def stop(self) -> None:
+        """Zero the output and disarm.  The state is kept (frozen); the
+        latched fault, if any, stays readable in ``last_error``."""
+        with self._lock:
+            self._cmd.fill(0.0)
+            self._started = False
+
+    # ------------------------------------------------------------- loop API
+    def read(self, out: np.ndarray) -> int:
+        """Advance to ``clock()`` and fill ``out`` with quantized positions
+        (rad, or m in Cartesian mode).  Returns 0 or a latched fault code."""
+        with self._lock:
+            if not self._started:
+                return DEV_NOT_STARTED
+            if self._fault:
+                return self._fault
+            status = self._advance(self._clock())
+            if status:
+                return status
+            q = self._q
+            if self._quantum > 0.0:
+                qq = self._qq
+                np.divide(q, self._quantum, out=qq)
+                np.rint(qq, out=qq)
+                np.multiply(qq, self._quantum, out=qq)
+                q = qq
+            if self.mode == "joint":
+                np.copyto(out, q)
+            else:
+                try:
+                    np.copyto(out, self._fk(q))
+                except Exception as exc:  # noqa: BLE001
+                    return self._latch(DEV_PLANT_EXCEPTION, f"fk raised {exc!r}")
+            return 0
+
+    def write(self, cmd: np.ndarray) -> int:
+        """Advance to ``clock()`` under the previous command, then hold
+        ``cmd`` (N m, or N in Cartesian mode) clamped to ``limits``."""
+        with self._lock:
+            if not self._started:
+                return DEV_NOT_STARTED
+            if self._fault:
+                return self._fault
+            status = self._advance(self._clock())
+            if status:
+                return status
+            r = self._clamp.apply(cmd, self.limits, self._cmd)
+            if r < 0:
+                return self._latch(HD_INVALID_VALUE, "non-finite command")
+            self.clamped += r
+            return 0
+
+    # ------------------------------------------------------------ test hooks
+    def set_disturbance(self, tau_ext=None) -> None:
+        """Add an external joint torque ``tau_ext`` (N m, shape ``(n_q,)``,
+        in both modes) to the plant input from now on; ``None`` clears it.
+        Not clamped: it models the world, not the actuator."""
+        with self._lock:
+            if self._started and not self._fault:
+                self._advance(self._clock())
+            if tau_ext is None:
+                self._dist.fill(0.0)
+            else:
+                np.copyto(self._dist, np.asarray(tau_ext, dtype=np.float64).reshape(self.n_q))
+
+    def set_state(self, q, qd=None) -> None:
+        """Place the plant at ``(q, qd)`` now (``qd`` default zero)."""
+        with self._lock:
+            if self._started and not self._fault:
+                self._advance(self._clock())
+            np.copyto(self._q, np.asarray(q, dtype=np.float64).reshape(self.n_q))
+            if qd is None:
+                self._qd.fill(0.0)
+            else:
+                np.copyto(self._qd, np.asarray(qd, dtype=np.float64).reshape(self.n_q))
+
+    def true_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the unquantized ``(q, qd)`` at time ``t`` -- ground truth
+        for tests and logs; controllers must not use it (output feedback)."""
+        with self._lock:
+            return self._q.copy(), self._qd.copy()
+
+    @property
+    def command(self) -> np.ndarray:
+        """Copy of the held (clamped) command, N m or N."""
+        with self._lock:
+            return self._cmd.copy()
+
+    # -------------------------------------------------------------- private
+    def _latch(self, code: int, text: str) -> int:
+        self._fault = code
+        self.last_error = (code, error_name(code), text)
+        self._cmd.fill(0.0)
+        return code
+
+    def _input_torque(self, q: np.ndarray) -> None:
+        """self._tau <- actuator torque at q (+ disturbance)."""
+        if self.mode == "joint":
+            np.add(self._cmd, self._dist, out=self._tau)
+        else:
+            np.matmul(self._cmd, self._jac(q), out=self._tau)   # (J^T F)^T = F^T J
+            np.add(self._tau, self._dist, out=self._tau)
+
+    def _advance(self, t_now: float) -> int:
+        dt = t_now - self.t
+        if not dt > 0.0:          # same instant, clock went backwards, or NaN
+            return 0
+        self.t = t_now
+        if dt > self._gap_max:
+            self.time_dropped += dt - self._gap_max
+            dt = self._gap_max
+        nsub = int(math.ceil(dt / self._h_max - 1e-9))
+        if nsub < 1:
+            nsub = 1
+        h = dt / nsub
+        hh = 0.5 * h
+        y, yp, K1, K2 = self._y, self._yp, self._K1, self._K2
+        q, qd, qp, qdp = self._q, self._qd, self._qp, self._qdp
+        K1q, K1qd, K2q, K2qd = self._K1q, self._K1qd, self._K2q, self._K2qd
+        finite = self._finy.all_finite
+        dyn, tau = self._dyn, self._tau
+        joint = self.mode == "joint"
+        try:
+            if joint:                          # held torque: the same at every stage
+                np.add(self._cmd, self._dist, out=tau)
+            for _ in range(nsub):
+                # Heun: K1 = f(y); yp = y + h K1; K2 = f(yp); y += h/2 (K1 + K2)
+                if not joint:
+                    self._input_torque(q)
+                np.copyto(K1q, qd)
+                np.copyto(K1qd, dyn(q, qd, tau))
+                np.multiply(K1, h, out=yp)
+                np.add(yp, y, out=yp)
+                if not joint:
+                    self._input_torque(qp)
+                np.copyto(K2q, qdp)
+                np.copyto(K2qd, dyn(qp, qdp, tau))
+                np.add(K1, K2, out=K1)
+                np.multiply(K1, hh, out=K1)
+                np.add(y, K1, out=y)
+                self.substeps += 1
+                if not finite(y):
+                    return self._latch(DEV_NONFINITE_STATE,
+                                       f"simulated state became non-finite at t={t_now:.6f} "
+                                       f"(q={q.tolist()}, qd={qd.tolist()})")
+        except Exception as exc:  # noqa: BLE001 -- never raise in the loop
+            return self._latch(DEV_PLANT_EXCEPTION, f"dynamics raised {exc!r}")
+        return 0

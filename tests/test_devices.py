@@ -1,0 +1,881 @@
+"""Behavioural tests of the device layer (devices/): SimDevice with a fake
+clock, TouchDevice through ctypes against the C stand-in HD library."""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import time
+import tracemalloc
+from ctypes import c_double, c_int, c_uint, c_ulonglong
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from devices import (
+    DEV_CALLBACK_EXCEPTION,
+    DEV_LIBRARY_INVALID,
+    DEV_LIBRARY_NOT_FOUND,
+    DEV_NONFINITE_STATE,
+    DEV_NOT_STARTED,
+    DEV_PLANT_EXCEPTION,
+    HD_COMM_ERROR,
+    HD_DEVICE_FAULT,
+    HD_ERROR_NAMES,
+    HD_EXCEEDED_MAX_FORCE,
+    HD_INVALID_VALUE,
+    JOINT_TORQUE_HD_PER_NM,
+    TOUCH_JOINT_QUANTUM_RAD,
+    DeviceError,
+    SimDevice,
+    TouchDevice,
+    build_standin,
+)
+from devices.base import HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
+from devices.touch import HDErrorInfo, load_hd_library
+
+# ============================================================== fixtures
+
+Vec3 = c_double * 3
+
+
+@pytest.fixture(scope="session")
+def standin_path(tmp_path_factory):
+    """Build the stand-in libHD with gcc once per session (tmp dir)."""
+    return build_standin(tmp_path_factory.mktemp("hd_standin"))
+
+
+@pytest.fixture(scope="session")
+def standin_lib(standin_path):
+    """The stand-in's test controls (same dlopen handle as the driver's)."""
+    lib = ctypes.CDLL(str(standin_path))
+    protos = {
+        "hdStandinInjectError": (None, [c_uint, c_int]),
+        "hdStandinSetJoints": (None, [ctypes.POINTER(c_double)]),
+        "hdStandinGetJoints": (None, [ctypes.POINTER(c_double)]),
+        "hdStandinGetOutput": (None, [ctypes.POINTER(c_double)]),
+        "hdStandinGetLastFrame": (c_ulonglong, [ctypes.POINTER(c_double), ctypes.POINTER(c_double)]),
+        "hdStandinSetBadName": (None, [ctypes.c_char_p, c_uint]),
+        "hdStandinSetParams": (None, [ctypes.POINTER(c_double), ctypes.POINTER(c_double),
+                                      c_double, c_double]),
+        "hdStandinSetMaxForce": (None, [c_double, c_double]),
+        "hdStandinTicks": (c_ulonglong, []),
+        "hdStandinSchedulerRunning": (c_int, []),
+        "hdStandinIsInitialized": (c_int, []),
+        "hdStandinReset": (c_int, []),
+    }
+    for name, (res, args) in protos.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = res, args
+    return lib
+
+
+class Standin:
+    """Convenience wrapper over the stand-in controls."""
+
+    def __init__(self, lib, path):
+        self.lib, self.path = lib, str(path)
+
+    def set_joints(self, q):
+        self.lib.hdStandinSetJoints(Vec3(*q))
+
+    def joints(self):
+        v = Vec3()
+        self.lib.hdStandinGetJoints(v)
+        return np.array(v[:])
+
+    def output(self):
+        v = Vec3()
+        self.lib.hdStandinGetOutput(v)
+        return np.array(v[:])
+
+    def last_frame(self):
+        f, t = Vec3(), Vec3()
+        n = self.lib.hdStandinGetLastFrame(f, t)
+        return np.array(f[:]), np.array(t[:]), int(n)
+
+    def no_gravity(self):
+        self.lib.hdStandinSetParams(None, None, 0.0, 0.0)
+
+    def inject(self, code, after_ticks=5):
+        self.lib.hdStandinInjectError(code, after_ticks)
+
+
+@pytest.fixture
+def standin(standin_lib, standin_path):
+    """Fresh stand-in state for each test; every device made with
+    ``standin.touch(...)`` is stopped afterwards."""
+    assert standin_lib.hdStandinReset() == 1, "a previous test left the device open"
+    s = Standin(standin_lib, standin_path)
+    made = []
+
+    def touch(**kw):
+        d = TouchDevice(library_path=s.path, **kw)
+        made.append(d)
+        return d
+
+    s.touch = touch
+    yield s
+    for d in made:
+        d.stop()
+    assert not standin_lib.hdStandinSchedulerRunning()
+    assert not standin_lib.hdStandinIsInitialized()
+
+
+def wait_until(pred, timeout=1.0, dt=0.002):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(dt)
+    return pred()
+
+
+def touch_fk(q):
+    """The stand-in's documented Touch FK (m)."""
+    l1 = l2 = 0.135
+    l3, l4 = 0.025, 0.17
+    r = l1 * math.cos(q[1]) + l2 * math.sin(q[2])
+    return np.array([-math.sin(q[0]) * r, l4 + math.cos(q[0]) * r,
+                     l3 - l2 * math.cos(q[2]) + l1 * math.sin(q[1])])
+
+
+def touch_jacobian(q):
+    l1 = l2 = 0.135
+    s1, c1, s2, c2, s3, c3 = (math.sin(q[0]), math.cos(q[0]), math.sin(q[1]),
+                              math.cos(q[1]), math.sin(q[2]), math.cos(q[2]))
+    r = l1 * c2 + l2 * s3
+    return np.array([[-c1 * r, s1 * l1 * s2, -s1 * l2 * c3],
+                     [-s1 * r, -c1 * l1 * s2, c1 * l2 * c3],
+                     [0.0, l1 * c2, l2 * s3]])
+
+
+# ======================================================= base / tables
+
+def test_error_table_and_names():
+    assert HD_ERROR_NAMES[0x0302] == "HD_COMM_ERROR"
+    assert HD_ERROR_NAMES[0x0300] == "HD_DEVICE_FAULT"
+    assert HD_ERROR_NAMES[0x0201] == "HD_EXCEEDED_MAX_FORCE"
+    assert HD_ERROR_NAMES[0x0600] == "HD_INVALID_LICENSE"
+    assert len(HD_ERROR_NAMES) == 22
+    assert error_name(DEV_NOT_STARTED) == "DEV_NOT_STARTED"
+    assert error_name(0x7777).startswith("UNKNOWN_ERROR")
+    e = DeviceError(HD_COMM_ERROR, "boom", text="cable")
+    assert (e.code, e.name) == (0x302, "HD_COMM_ERROR")
+    assert "HD_COMM_ERROR" in str(e) and "cable" in str(e) and "boom" in str(e)
+
+
+def test_hderrorinfo_is_12_bytes():
+    assert ctypes.sizeof(HDErrorInfo) == 12
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
+       st.lists(st.floats(1e-3, 10.0), min_size=3, max_size=3))
+def test_clamp_property(cmd, lim):
+    cmd, lim = np.array(cmd), np.array(lim)
+    out = np.zeros(3)
+    r = Clamp(3).apply(cmd, lim, out)
+    assert np.all(np.abs(out) <= lim)
+    inside = np.abs(cmd) <= lim
+    assert np.array_equal(out[inside], cmd[inside])
+    assert np.array_equal(np.sign(out[~inside]), np.sign(cmd[~inside]))
+    assert r == (0 if inside.all() else 1)
+
+
+# ============================================================ SimDevice
+
+I_SIM = np.array([2e-3, 1e-3])
+B_SIM = np.array([1e-2, 5e-3])
+G_SIM = np.array([0.0, 0.05])
+
+
+def sim_dyn(q, qd, tau):
+    """2-DOF damped double integrator plus gravity on joint 2."""
+    return (tau - B_SIM * qd - G_SIM * np.cos(q)) / I_SIM
+
+
+def sim_dyn_scalar(q, qd, tau):
+    return [(tau[i] - B_SIM[i] * qd[i] - G_SIM[i] * math.cos(q[i])) / I_SIM[i] for i in range(2)]
+
+
+def heun_reference(q, qd, tau, dt, nsub, dyn=sim_dyn_scalar):
+    """Independent plain-float Heun (trapezoidal) integrator."""
+    q, qd = list(q), list(qd)
+    h = dt / nsub
+    for _ in range(nsub):
+        k1 = dyn(q, qd, tau)
+        qp = [q[i] + h * qd[i] for i in range(len(q))]
+        qdp = [qd[i] + h * k1[i] for i in range(len(q))]
+        k2 = dyn(qp, qdp, tau)
+        q = [q[i] + 0.5 * h * (qd[i] + qdp[i]) for i in range(len(q))]
+        qd = [qd[i] + 0.5 * h * (k1[i] + k2[i]) for i in range(len(q))]
+    return np.array(q), np.array(qd)
+
+
+def rk4_fine(q, qd, tau, T, n=20000):
+    y = np.concatenate([q, qd]).astype(float)
+    h = T / n
+
+    def f(y):
+        return np.concatenate([y[2:], sim_dyn(y[:2], y[2:], tau)])
+    for _ in range(n):
+        k1 = f(y); k2 = f(y + h / 2 * k1); k3 = f(y + h / 2 * k2); k4 = f(y + h * k3)
+        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return y[:2], y[2:]
+
+
+DT = 2.0 ** -10      # ~0.98 ms, exactly representable: fake-clock steps add up exactly
+
+
+class FakeClock:
+    def __init__(self, t=64.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def make_sim(clock, **kw):
+    kw.setdefault("limits", [0.5, 0.5])
+    kw.setdefault("quantum_rad", None)
+    return SimDevice(sim_dyn, [0.1, 0.4], clock=clock, **kw)
+
+
+def test_sim_not_started_and_lifecycle():
+    clk = FakeClock()
+    d = make_sim(clk)
+    out = np.zeros(2)
+    assert d.read(out) == DEV_NOT_STARTED
+    assert d.write(np.zeros(2)) == DEV_NOT_STARTED
+    d.start()
+    assert d.read(out) == 0
+    np.testing.assert_allclose(out, [0.1, 0.4])
+    assert d.write(np.array([0.1, 0.1])) == 0
+    d.stop()
+    d.stop()                                   # idempotent
+    assert np.all(d.command == 0)
+    assert d.read(out) == DEV_NOT_STARTED
+    assert d.mode == "joint" and d.n == 2 and d.last_error is None
+
+
+def test_sim_matches_reference_integration():
+    clk = FakeClock()
+    d = make_sim(clk, max_substep=1e-3)
+    d.start()
+    tau = np.array([0.02, 0.08])
+    assert d.write(tau) == 0
+    out = np.zeros(2)
+    q_ref, qd_ref = np.array([0.1, 0.4]), np.zeros(2)
+    for _ in range(512):                      # 0.5 s of ~1 ms ticks
+        clk.t += DT
+        assert d.read(out) == 0
+        q_ref, qd_ref = heun_reference(q_ref, qd_ref, tau, DT, 1)
+    np.testing.assert_allclose(out, q_ref, rtol=0, atol=1e-12)
+    q, qd = d.true_state()
+    np.testing.assert_allclose(qd, qd_ref, rtol=0, atol=1e-10)
+    # and the scheme is accurate: close to a fine RK4 solution
+    q_ex, qd_ex = rk4_fine(np.array([0.1, 0.4]), np.zeros(2), tau, 0.5)
+    np.testing.assert_allclose(q, q_ex, rtol=1e-4, atol=0)   # 2nd order, h ~ 1 ms
+
+
+def test_sim_is_real_time_independent_of_read_cadence():
+    """The state at time t does not depend on how often read() was called."""
+    c1, c2 = FakeClock(), FakeClock()
+    a, b = make_sim(c1), make_sim(c2)
+    a.start(); b.start()
+    tau = np.array([0.05, 0.1])
+    a.write(tau); b.write(tau)
+    out_a, out_b = np.zeros(2), np.zeros(2)
+    for _ in range(300):
+        c1.t += 1e-3
+        a.read(out_a)
+    c2.t += 0.3                                # one read after 300 ms
+    assert b.read(out_b) == 0
+    np.testing.assert_allclose(out_a, out_b, atol=1e-12)
+    assert b.substeps == 300                   # split into <= 1 ms substeps
+
+
+def test_sim_zero_order_hold_applies_command_from_write_time():
+    c1, c2 = FakeClock(), FakeClock()
+    a, b = make_sim(c1), make_sim(c2)
+    a.start(); b.start()
+    c1.t += 0.2; c2.t += 0.2
+    a.write(np.array([0.3, 0.3]))              # a gets a torque at t = 0.2
+    b.read(np.zeros(2))
+    qa, _ = a.true_state(); qb, _ = b.true_state()
+    np.testing.assert_array_equal(qa, qb)      # not applied before it was written
+    c1.t += 0.1; c2.t += 0.1
+    oa, ob = np.zeros(2), np.zeros(2)
+    a.read(oa); b.read(ob)
+    q0, qd0 = heun_reference([0.1, 0.4], [0, 0], [0.0, 0.0], 0.2, 200)
+    q1, _ = heun_reference(q0, qd0, [0.3, 0.3], 0.1, 100)
+    np.testing.assert_allclose(oa, q1, atol=1e-12)
+    assert np.all(oa > ob)
+
+
+def test_sim_quantizes_to_encoder_counts():
+    clk = FakeClock()
+    d = SimDevice(sim_dyn, [0.1, 0.4], limits=0.5, clock=clk)   # default quantum
+    assert TOUCH_JOINT_QUANTUM_RAD == pytest.approx(0.055e-3 / 0.135)
+    d.start()
+    d.write(np.array([0.01, 0.07]))
+    out = np.zeros(2)
+    for _ in range(50):
+        clk.t += 1e-3
+        assert d.read(out) == 0
+        counts = out / TOUCH_JOINT_QUANTUM_RAD
+        np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
+        q, _ = d.true_state()
+        assert np.all(np.abs(out - q) <= TOUCH_JOINT_QUANTUM_RAD / 2 + 1e-15)
+
+
+def test_sim_survives_100ms_gap_and_huge_gap():
+    clk = FakeClock()
+    d = make_sim(clk)
+    d.start()
+    tau = np.array([0.1, 0.2])
+    d.write(tau)
+    out = np.zeros(2)
+    clk.t += 0.1                               # a 100 ms VM stall
+    assert d.read(out) == 0
+    q_ref, _ = heun_reference([0.1, 0.4], [0, 0], tau, 0.1, 100)
+    np.testing.assert_allclose(out, q_ref, atol=1e-12)
+    assert np.all(np.isfinite(out))
+    clk.t += 1000.0                            # absurd gap: bounded work, no crash
+    t0 = time.perf_counter()
+    assert d.read(out) == 0
+    assert time.perf_counter() - t0 < 5.0
+    assert d.time_dropped == pytest.approx(999.0)
+    assert np.all(np.isfinite(out))
+
+
+def test_sim_stiff_plant_with_big_gap_stays_stable():
+    """A stiff spring that plain Euler over a 100 ms step would blow up."""
+    k, c = 400.0, 1.0
+
+    def dyn(q, qd, tau):
+        return tau - k * q - c * qd
+    clk = FakeClock()
+    d = SimDevice(dyn, [0.5], limits=1.0, quantum_rad=None, clock=clk, max_substep=1e-3)
+    d.start()
+    out = np.zeros(1)
+    for _ in range(20):
+        clk.t += 0.1
+        assert d.read(out) == 0
+    assert abs(out[0]) < 0.5
+
+
+def test_sim_nonfinite_state_is_a_fault_not_nan():
+    def dyn(q, qd, tau):
+        return np.where(q > 0.2, np.inf, 10.0 + 0 * q)
+    clk = FakeClock()
+    d = SimDevice(dyn, [0.0], limits=1.0, quantum_rad=None, clock=clk)
+    d.start()
+    out = np.zeros(1)
+    assert d.read(out) == 0
+    status = 0
+    for _ in range(1000):
+        clk.t += 1e-3
+        status = d.read(out)
+        if status:
+            break
+    assert status == DEV_NONFINITE_STATE
+    assert np.all(np.isfinite(out))            # last good sample, never NaN
+    assert d.last_error[0] == DEV_NONFINITE_STATE
+    assert d.last_error[1] == "DEV_NONFINITE_STATE"
+    assert d.write(np.array([0.5])) == DEV_NONFINITE_STATE   # latched
+    assert np.all(d.command == 0)
+    clk.t += 1e-3
+    assert d.read(out) == DEV_NONFINITE_STATE
+    d.stop()
+    d.start()                                   # start re-arms from q0
+    assert d.read(out) == 0 and d.last_error is None
+
+
+def test_sim_dynamics_exception_is_a_fault():
+    calls = []
+
+    def dyn(q, qd, tau):
+        calls.append(1)
+        if len(calls) > 3:
+            raise ZeroDivisionError("plant broke")
+        return np.zeros(1)
+    clk = FakeClock()
+    d = SimDevice(dyn, [0.0], limits=1.0, clock=clk)
+    d.start()
+    clk.t += 0.01
+    out = np.zeros(1)
+    assert d.read(out) == DEV_PLANT_EXCEPTION
+    assert "plant broke" in d.last_error[2]
+
+
+def test_sim_clamps_and_rejects_nonfinite_commands():
+    clk = FakeClock()
+    d = make_sim(clk, limits=[0.5, 0.2])
+    d.start()
+    assert d.write(np.array([3.0, -0.1])) == 0
+    np.testing.assert_array_equal(d.command, [0.5, -0.1])
+    assert d.write(np.array([-9.0, -9.0])) == 0
+    np.testing.assert_array_equal(d.command, [-0.5, -0.2])
+    assert d.clamped == 2
+    assert d.write(np.array([0.1, 0.1])) == 0
+    assert d.clamped == 2
+    assert d.write(np.array([np.nan, 0.0])) == HD_INVALID_VALUE
+    assert d.last_error[1] == "HD_INVALID_VALUE"
+    assert np.all(d.command == 0)
+
+
+def test_sim_disturbance_adds_to_torque():
+    c1, c2 = FakeClock(), FakeClock()
+    a, b = make_sim(c1), make_sim(c2)
+    a.start(); b.start()
+    a.write(np.array([0.1, 0.1]))
+    b.set_disturbance([0.1, 0.1])
+    oa, ob = np.zeros(2), np.zeros(2)
+    for _ in range(100):
+        c1.t += 1e-3; c2.t += 1e-3
+        a.read(oa); b.read(ob)
+    np.testing.assert_allclose(oa, ob, atol=1e-14)
+    b.set_disturbance(None)
+    np.testing.assert_array_equal(b._dist, 0)
+
+
+def planar_fk(q):
+    l1, l2 = 0.3, 0.25
+    return np.array([l1 * math.cos(q[0]) + l2 * math.cos(q[0] + q[1]),
+                     l1 * math.sin(q[0]) + l2 * math.sin(q[0] + q[1])])
+
+
+def planar_jac(q):
+    l1, l2 = 0.3, 0.25
+    s1, c1 = math.sin(q[0]), math.cos(q[0])
+    s12, c12 = math.sin(q[0] + q[1]), math.cos(q[0] + q[1])
+    return np.array([[-l1 * s1 - l2 * s12, -l2 * s12], [l1 * c1 + l2 * c12, l2 * c12]])
+
+
+def test_sim_cartesian_mode_reads_fk_and_applies_jt_force():
+    clk = FakeClock()
+    d = SimDevice(sim_dyn, [0.1, 0.4], limits=[2.0, 2.0], mode="cartesian", fk=planar_fk,
+                  jacobian=planar_jac, quantum_rad=None, clock=clk)
+    d.start()
+    out = np.zeros(2)
+    assert d.read(out) == 0
+    np.testing.assert_allclose(out, planar_fk([0.1, 0.4]))
+    F = np.array([1.0, -5.0])                  # y clamped to -2
+    assert d.write(F) == 0
+    np.testing.assert_array_equal(d.command, [1.0, -2.0])
+    Fc = [1.0, -2.0]
+
+    def dyn_cart(q, qd, _tau):
+        J = planar_jac(q)
+        tau = [J[0][0] * Fc[0] + J[1][0] * Fc[1], J[0][1] * Fc[0] + J[1][1] * Fc[1]]
+        return sim_dyn_scalar(q, qd, tau)
+    q_ref, qd_ref = np.array([0.1, 0.4]), np.zeros(2)
+    x0 = out.copy()
+    for _ in range(200):
+        clk.t += 1e-3
+        assert d.read(out) == 0
+        q_ref, qd_ref = heun_reference(q_ref, qd_ref, None, 1e-3, 1, dyn=dyn_cart)
+    np.testing.assert_allclose(out, planar_fk(q_ref), atol=1e-12)
+    assert np.dot(out - x0, Fc) > 0            # moves along the force
+
+
+def test_sim_validates_arguments():
+    with pytest.raises(ValueError):
+        SimDevice(sim_dyn, [0.0, 0.0], limits=[1.0])
+    with pytest.raises(ValueError):
+        SimDevice(sim_dyn, [0.0, 0.0], limits=[1.0, -1.0])
+    with pytest.raises(ValueError):
+        SimDevice(sim_dyn, [0.0, 0.0], limits=1.0, mode="cartesian")
+    with pytest.raises(ValueError):
+        SimDevice(sim_dyn, [np.nan, 0.0], limits=1.0)
+    bad = SimDevice(lambda q, qd, tau: np.zeros(3), [0.0, 0.0], limits=1.0)
+    with pytest.raises(DeviceError) as ei:
+        bad.start()
+    assert ei.value.name == "DEV_PLANT_EXCEPTION"
+
+
+def _allocations(fn, n=3000):
+    """(numpy array bytes still allocated after n calls, transient peak bytes
+    of all Python allocations during them).  Arrays made and freed per call
+    (a temporary, a 0-d reduction result) show up in the peak, ~150 B to
+    ~1 kB each; the constant few hundred bytes are numpy scalars."""
+    for _ in range(20):
+        fn()
+    tracemalloc.start()
+    try:
+        filt = [tracemalloc.DomainFilter(True, np.lib.tracemalloc_domain)]
+        before = tracemalloc.take_snapshot().filter_traces(filt)
+        tracemalloc.reset_peak()
+        base, _ = tracemalloc.get_traced_memory()
+        for _ in range(n):
+            fn()
+        _, peak = tracemalloc.get_traced_memory()
+        after = tracemalloc.take_snapshot().filter_traces(filt)
+    finally:
+        tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename"))
+    return grown, peak - base
+
+
+def test_sim_write_does_not_allocate():
+    clk = FakeClock()
+    d = make_sim(clk)
+    d.start()
+    cmd = np.array([0.1, 0.7])
+    grown, peak = _allocations(lambda: d.write(cmd))   # same instant: no integration
+    assert grown == 0
+    assert peak < 600, peak
+
+
+def test_sim_read_allocates_only_in_the_plant():
+    clk = FakeClock()
+    n_dyn = [0]
+    qdd = np.zeros(2)
+
+    def dyn(q, qd, tau):                       # an allocation-free plant
+        n_dyn[0] += 1
+        return qdd
+    d = SimDevice(dyn, [0.1, 0.2], limits=1.0, clock=clk)
+    d.start()
+    d.write(np.array([0.1, 0.1]))
+    out = np.zeros(2)
+
+    def tick():
+        clk.t += DT
+        d.read(out)
+    grown, peak = _allocations(tick)
+    assert grown == 0
+    assert peak < 600, peak
+
+
+# ========================================================== TouchDevice
+
+def test_missing_library_is_a_device_error(tmp_path):
+    missing = tmp_path / "nope" / "libHD.so"
+    d = TouchDevice(library_path=str(missing))
+    with pytest.raises(DeviceError) as ei:
+        d.start()
+    e = ei.value
+    assert e.code == DEV_LIBRARY_NOT_FOUND and e.name == "DEV_LIBRARY_NOT_FOUND"
+    assert str(missing) in str(e) and "OpenHaptics" in str(e)
+    d.stop()                                   # safe after a failed start
+    out = np.zeros(3)
+    assert d.read(out) == DEV_NOT_STARTED
+
+
+def test_library_without_hd_symbols_is_a_device_error():
+    with pytest.raises(DeviceError) as ei:
+        load_hd_library("libm.so.6")
+    assert ei.value.code == DEV_LIBRARY_INVALID
+
+
+def test_bad_device_name_raises_with_code_and_name(standin):
+    d = standin.touch(device_name="Bad Device")
+    with pytest.raises(DeviceError) as ei:
+        d.start()
+    assert ei.value.code == HD_DEVICE_FAULT and ei.value.name == "HD_DEVICE_FAULT"
+    assert "hdInitDevice" in str(ei.value) and "Bad Device" in str(ei.value)
+    assert not standin.lib.hdStandinIsInitialized()
+    # a configured failure code (comm error) surfaces the same way
+    standin.lib.hdStandinSetBadName(b"Unplugged", HD_COMM_ERROR)
+    d2 = standin.touch(device_name="Unplugged")
+    with pytest.raises(DeviceError) as ei:
+        d2.start()
+    assert (ei.value.code, ei.value.name) == (HD_COMM_ERROR, "HD_COMM_ERROR")
+
+
+def test_second_device_gets_already_initiated(standin):
+    a = standin.touch()
+    a.start()
+    b = standin.touch()
+    with pytest.raises(DeviceError) as ei:
+        b.start()
+    assert ei.value.code == HD_DEVICE_ALREADY_INITIATED
+    out = np.zeros(3)
+    assert a.read(out) == 0                   # the first one is unaffected
+
+
+def test_touch_joint_start_and_read_plausible(standin):
+    standin.set_joints([0.1, 0.9, 0.3])
+    d = standin.touch(mode="joint")
+    d.start()
+    out = np.zeros(3)
+    assert d.read(out) == 0
+    assert np.all(np.isfinite(out))
+    np.testing.assert_allclose(out, [0.1, 0.9, 0.3], atol=0.05)
+    np.testing.assert_allclose(d.limits, 3.3 * 0.135)
+    assert d.max_force_N == pytest.approx(3.3)
+    t0 = d.ticks
+    time.sleep(0.2)
+    assert d.ticks - t0 > 50                  # the HD servo loop is running
+    assert d.read(out) == 0
+    np.testing.assert_allclose(out, standin.joints(), atol=0.02)
+
+
+def test_touch_joint_torque_moves_joints_the_right_way(standin):
+    standin.no_gravity()
+    standin.set_joints([0.0, 0.8, 0.2])
+    d = standin.touch(mode="joint")
+    d.start()
+    q0 = np.zeros(3)
+    assert d.read(q0) == 0
+    tau = np.array([0.03, -0.03, 0.03])
+    assert d.write(tau) == 0
+    # the stand-in receives mN m and applies exactly the commanded N m
+    assert wait_until(lambda: np.allclose(standin.output(), tau, atol=1e-9))
+    _, torque_mNm, _ = standin.last_frame()
+    np.testing.assert_allclose(torque_mNm, tau * JOINT_TORQUE_HD_PER_NM)
+    time.sleep(0.06)
+    q1 = np.zeros(3)
+    assert d.read(q1) == 0
+    dq = q1 - q0
+    assert np.all(np.sign(dq) == np.sign(tau)), dq
+    assert np.all(np.abs(dq) > 0.005)
+
+
+def test_touch_joint_clamps_above_limits(standin):
+    d = standin.touch(mode="joint", limits=[0.2, 0.2, 5.0])
+    d.start()
+    np.testing.assert_allclose(d.limits, [0.2, 0.2, 3.3 * 0.135])   # capped to the device
+    assert d.write(np.array([10.0, -10.0, 0.1])) == 0
+    np.testing.assert_allclose(d.command, [0.2, -0.2, 0.1])
+    assert d.clamped == 1
+    assert d.write(np.array([0.0, 0.0, 100.0])) == 0
+    np.testing.assert_allclose(d.command, [0.0, 0.0, 3.3 * 0.135])
+    time.sleep(0.03)
+    out = np.zeros(3)
+    assert d.read(out) == 0 and d.last_error is None   # never above the device max
+    assert np.all(np.abs(standin.output()) <= 3.3 * 0.135 + 1e-12)
+
+
+def test_touch_stop_zeroes_output_and_releases(standin):
+    standin.no_gravity()
+    d = standin.touch(mode="joint")
+    d.start()
+    d.write(np.array([0.05, 0.05, 0.05]))
+    assert wait_until(lambda: np.all(standin.output() > 0.04))
+    d.stop()
+    _, torque, _ = standin.last_frame()
+    np.testing.assert_array_equal(torque, 0.0)           # a zero frame went out first
+    assert not standin.lib.hdStandinSchedulerRunning()
+    assert not standin.lib.hdStandinIsInitialized()
+    out = np.zeros(3)
+    assert d.read(out) == DEV_NOT_STARTED
+    assert d.write(np.ones(3)) == DEV_NOT_STARTED
+    d.stop()                                              # idempotent
+    d.start()                                             # and restartable
+    assert d.read(out) == 0
+
+
+def test_touch_cartesian_reads_metres_and_force_moves_along_it(standin):
+    standin.no_gravity()
+    standin.set_joints([0.0, 0.7, 0.3])
+    d = standin.touch(mode="cartesian")
+    d.start()
+    x0 = np.zeros(3)
+    assert d.read(x0) == 0
+    np.testing.assert_allclose(x0, touch_fk(standin.joints()), atol=2e-3)
+    assert 0.1 < np.linalg.norm(x0) < 0.5                # metres, not millimetres
+    F = np.array([1.0, 0.0, 0.0])
+    assert d.write(F) == 0
+    assert wait_until(lambda: standin.last_frame()[0][0] == 1.0)
+    np.testing.assert_allclose(standin.output(), touch_jacobian(standin.joints()).T @ F,
+                               atol=1e-9)
+    time.sleep(0.06)
+    x1 = np.zeros(3)
+    assert d.read(x1) == 0
+    dx = x1 - x0
+    assert dx[0] > 1e-3 and np.dot(dx, F) > 0, dx
+
+
+def test_touch_cartesian_clamps_per_axis_and_norm(standin):
+    d = standin.touch(mode="cartesian")
+    d.start()
+    np.testing.assert_allclose(d.limits, 3.3)
+    assert d.write(np.array([100.0, -100.0, 100.0])) == 0
+    cmd = d.command
+    assert np.linalg.norm(cmd) == pytest.approx(3.3)
+    assert np.all(np.abs(cmd) <= 3.3)
+    assert d.clamped == 1
+    time.sleep(0.03)
+    out = np.zeros(3)
+    assert d.read(out) == 0 and d.last_error is None     # stand-in saw no excess
+    f, _, _ = standin.last_frame()
+    assert np.linalg.norm(f) <= 3.3 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("mode", ["joint", "cartesian"])
+@pytest.mark.parametrize("code,name", [(0x300, "HD_DEVICE_FAULT"), (0x302, "HD_COMM_ERROR"),
+                                       (0x201, "HD_EXCEEDED_MAX_FORCE")])
+def test_touch_injected_errors_latch_and_zero_output(standin, mode, code, name):
+    standin.no_gravity()
+    d = standin.touch(mode=mode)
+    d.start()
+    cmd = np.array([0.05, 0.05, 0.05]) if mode == "joint" else np.array([0.5, 0.5, 0.5])
+    assert d.write(cmd) == 0
+    assert wait_until(lambda: np.any(np.abs(standin.output()) > 1e-3))
+    standin.inject(code, after_ticks=5)
+    out = np.zeros(3)
+    assert wait_until(lambda: d.read(out) != 0)
+    assert d.read(out) == code
+    assert d.last_error[0] == code and d.last_error[1] == name
+    assert name in d.last_error[2]                       # hdGetErrorString text
+    assert d.write(cmd) == code                          # commands refused
+    assert np.all(d.command == 0)
+    assert wait_until(lambda: np.all(standin.output() == 0.0))
+    f, t, _ = standin.last_frame()
+    assert np.all(f == 0) and np.all(t == 0)
+    time.sleep(0.02)
+    assert d.read(out) == code                           # stays latched
+    assert np.all(standin.output() == 0.0)
+
+
+def test_touch_stand_in_raises_exceeded_force_by_itself(standin):
+    """The stand-in enforces HD_NOMINAL_MAX_FORCE; the driver reports it."""
+    d = standin.touch(mode="cartesian")
+    d.start()
+    standin.lib.hdStandinSetMaxForce(1.0, 0.5)           # device limit drops below ours
+    assert d.write(np.array([2.0, 0.0, 0.0])) == 0
+    out = np.zeros(3)
+    assert wait_until(lambda: d.read(out) != 0)
+    assert d.read(out) == HD_EXCEEDED_MAX_FORCE
+    assert d.last_error[1] == "HD_EXCEEDED_MAX_FORCE"
+    assert wait_until(lambda: np.all(standin.output() == 0.0))
+
+
+def test_standin_c_api_directly(standin):
+    """The stand-in behaves like the HD API for a plain C-style client."""
+    hd = load_hd_library(standin.path)
+    h = hd.hdInitDevice(b"Default Device")
+    assert h != 0xFFFFFFFF and hd.hdGetError().errorCode == 0
+    try:
+        hd.hdEnable(0x4000)
+        big = Vec3(10.0, 0.0, 0.0)
+        hd.hdSetDoublev(0x2700, big)                     # outside a frame
+        assert hd.hdGetError().errorCode == 0x102        # HD_INVALID_OPERATION
+        hd.hdBeginFrame(h)
+        hd.hdSetDoublev(0x2700, big)
+        hd.hdEndFrame(h)
+        e = hd.hdGetError()
+        assert e.errorCode == HD_EXCEEDED_MAX_FORCE and e.hHD == h
+        assert b"EXCEEDED_MAX_FORCE" in hd.hdGetErrorString(e.errorCode)
+        assert hd.hdGetError().errorCode == 0            # stack now empty
+        hd.hdEndFrame(h)
+        assert hd.hdGetError().errorCode == 0x401        # HD_ILLEGAL_END
+        v = (c_double * 1)()
+        hd.hdGetDoublev(0x2603, v)
+        assert v[0] == pytest.approx(3.3)
+        hd.hdGetDoublev(0x9999, v)
+        assert hd.hdGetError().errorCode == 0x100        # HD_INVALID_ENUM
+        # synchronous callback runs (once) in the scheduler thread, caller waits
+        seen = []
+
+        @ctypes.CFUNCTYPE(c_uint, ctypes.c_void_p)
+        def once(_):
+            seen.append(standin.lib.hdStandinTicks())
+            return 0
+        hd.hdSetSchedulerRate(1000)
+        hd.hdStartScheduler()
+        hd.hdScheduleSynchronous(once, None, 100)
+        assert len(seen) == 1
+        # asynchronous: CONTINUE keeps it scheduled, DONE removes it
+        count = [0]
+
+        @ctypes.CFUNCTYPE(c_uint, ctypes.c_void_p)
+        def three(_):
+            count[0] += 1
+            return 0 if count[0] >= 3 else 1
+        hd.hdScheduleAsynchronous(three, None, 100)
+        assert wait_until(lambda: count[0] >= 3)
+        time.sleep(0.02)
+        assert count[0] == 3
+        hd.hdStopScheduler()
+    finally:
+        hd.hdDisableDevice(h)
+        hd.drain()
+
+
+def test_touch_tick_hook_drives_a_loop(standin):
+    """A PD-free P loop run by the device's own scheduler via the tick hook."""
+    standin.no_gravity()
+    standin.set_joints([0.0, 0.6, 0.2])
+    target = np.array([0.2, 0.8, 0.0])
+    q = np.zeros(3)
+    tau = np.zeros(3)
+    ticks = []
+
+    d = standin.touch(mode="joint")
+
+    def on_tick(tick):
+        ticks.append(tick)
+        if d.read(q) == 0:
+            np.subtract(target, q, out=tau)
+            np.multiply(tau, 0.5, out=tau)        # N m / rad; damping is the plant's
+            d.write(tau)
+    d.on_tick = on_tick
+    d.start()
+    time.sleep(1.0)
+    out = np.zeros(3)
+    assert d.read(out) == 0
+    assert len(ticks) > 300 and ticks == sorted(ticks)
+    np.testing.assert_allclose(out, target, atol=0.03)
+
+
+def test_touch_tick_hook_exception_latches(standin):
+    standin.no_gravity()
+
+    def on_tick(tick):
+        if tick > 20:
+            raise RuntimeError("controller bug")
+    d = standin.touch(mode="joint", on_tick=on_tick)
+    d.start()
+    d.write(np.array([0.02, 0.02, 0.02]))
+    out = np.zeros(3)
+    assert wait_until(lambda: d.read(out) != 0)
+    assert d.read(out) == DEV_CALLBACK_EXCEPTION
+    assert "controller bug" in d.last_error[2]
+    assert wait_until(lambda: np.all(standin.output() == 0.0))
+
+
+def test_touch_gil_switch_interval_is_set_and_restored(standin):
+    import sys
+    before = sys.getswitchinterval()
+    d = standin.touch(gil_switch_interval_s=2e-4)
+    d.start()
+    assert sys.getswitchinterval() == pytest.approx(2e-4)
+    d.stop()
+    assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_touch_nonfinite_command_latches_invalid_value(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    assert d.write(np.array([np.nan, 0.0, 0.0])) == HD_INVALID_VALUE
+    assert d.last_error[1] == "HD_INVALID_VALUE"
+    out = np.zeros(3)
+    assert d.read(out) == HD_INVALID_VALUE
+    assert wait_until(lambda: np.all(standin.output() == 0.0))
+
+
+@pytest.mark.parametrize("mode", ["joint", "cartesian"])
+def test_touch_read_write_do_not_allocate(mode):
+    """read/write are pure Python+numpy on preallocated buffers.  Measured
+    with the servo thread NOT running: tracemalloc races with the per-call
+    thread states of a foreign (C) thread calling into Python in CPython 3.11
+    and can crash, so the device is marked running without starting it."""
+    d = TouchDevice(library_path="unused", mode=mode)
+    d._running = True
+    out = np.zeros(3)
+    cmd = np.array([50.0, 0.2, -0.3])          # clamped, and norm-limited in cartesian
+
+    def step():
+        d.read(out)
+        d.write(cmd)
+    grown, peak = _allocations(step)
+    d._running = False
+    assert grown == 0
+    assert peak < 800, peak
