@@ -1,5 +1,24 @@
-"""MCAP logging: fast JSON writer, off-loop writer process, reader/recovery, schemas."""
+"""MCAP logging for elsync: JSON messages with jsonschema schemas, one file per run.
+
+- :class:`McapLogWriter` (writer.py): fast in-process writer (simulator, writer process).
+- :class:`AsyncLogWriter` (async_writer.py): the live loop's non-blocking handle on a writer process.
+- :func:`read_log`, :func:`recover` (reader.py): read intact or truncated logs.
+- schema.py: topics, their fields and units, jsonschema dicts, README table.
+- :func:`encode` (encode.py): orjson with numpy support; non-finite -> null.
+"""
+from .async_writer import AsyncLogWriter
 from .encode import decode, encode
+from .reader import LogData, TopicData, read_log, recover
 from .writer import McapLogWriter, available_compressions
 
-__all__ = ["McapLogWriter", "available_compressions", "encode", "decode"]
+__all__ = [
+    "AsyncLogWriter",
+    "LogData",
+    "McapLogWriter",
+    "TopicData",
+    "available_compressions",
+    "decode",
+    "encode",
+    "read_log",
+    "recover",
+]

@@ -52,7 +52,6 @@ with the loop's core.
 from __future__ import annotations
 
 import atexit
-import errno
 import multiprocessing as mp
 import os
 import select
@@ -277,7 +276,7 @@ class AsyncLogWriter:
         except struct.error:
             self.rejected += 1
             return False
-        self._buf[off + _FMSG_HDR:end] = data
+        self._view[off + _FMSG_HDR:end] = data
         self._pos = end
         self._count += 1
         return True
@@ -513,14 +512,15 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
                 w.flush()  # idle: put the open chunk on disk
             if not eof:
                 time.sleep(poll_s)
-        if dropped or broken_tail:
+        if dropped or broken_tail or _BAD[0]:
             topic = events_topic or "/log/events"
             cid = w.channels.get(topic)
             if cid is None:
                 name, sch = schema_for_topic("/agent/0/events")
                 cid = w.add_topic(topic, name, sch)
             w.write(cid, last_t, encode(event(last_t * 1e-9, "log_dropped", {
-                "dropped": dropped, "ticks": dropped_batches, "incomplete_bytes_at_eof": broken_tail})))
+                "dropped": dropped, "ticks": dropped_batches, "incomplete_bytes_at_eof": broken_tail,
+                "unknown_channel": _BAD[0]})))
     except BaseException:
         exit_code = 1
         traceback.print_exc()
@@ -532,6 +532,9 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
             traceback.print_exc()
     if exit_code:
         sys.exit(exit_code)
+
+
+_BAD = [0]  # messages with an unregistered channel id (writer process only)
 
 
 def _consume(buf: bytearray, w, last_t: int):
@@ -551,7 +554,13 @@ def _consume(buf: bytearray, w, last_t: int):
                 break
             if kind == K_MSG:
                 _l, _k, cid, t = unpack_msg(buf, p)
-                write(cid, t, mv[p + _FMSG_HDR:end])
+                try:
+                    write(cid, t, mv[p + _FMSG_HDR:end])
+                except (IndexError, AttributeError):  # unregistered channel id: skip it
+                    if cid == 0 or cid >= len(w.channels) + 1:
+                        _BAD[0] += 1
+                    else:  # pragma: no cover - a real bug
+                        raise
                 if t > last_t:
                     last_t = t
             elif kind == K_SCHEMA:

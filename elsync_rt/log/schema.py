@@ -254,3 +254,7 @@ def schema_markdown() -> str:
         "non-finite numbers are written as `null`."
     )
     return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # python -m elsync_rt.log.schema > docs snippet
+    print(schema_markdown(), end="")

@@ -216,7 +216,7 @@ class McapLogWriter:
         self._pid = os.getpid()
 
         # chunk state
-        self._buf = bytearray(self._chunk_size + 64 * 1024)
+        self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))  # slice-assign via a view: ~2x faster
         self._limit = self._chunk_size
         self._pos = 0
         self._t_close = -1  # < 0: no message in the open chunk yet
@@ -306,12 +306,13 @@ class McapLogWriter:
 
     def write_many(self, channel_id: int, log_times_ns: Iterable[int], datas: Sequence[bytes]) -> None:
         """Append many messages of one channel (same as calling :meth:`write` in a loop, less call overhead)."""
+        if isinstance(log_times_ns, np.ndarray):
+            log_times_ns = log_times_ns.astype(np.int64, copy=False).tolist()
         pack_into = _MSG.pack_into
         index = self._index
         ix = index[channel_id]
         buf = self._buf
         for t, data in zip(log_times_ns, datas):
-            t = int(t)
             off = self._pos
             n = len(data)
             end = off + _MSG_HDR + n
@@ -338,7 +339,9 @@ class McapLogWriter:
         if self._t_close >= 0 and (self._pos + need > self._limit or t >= self._t_close):
             self._close_chunk()
         if self._pos + need > len(self._buf):
-            self._buf.extend(bytes(self._pos + need - len(self._buf)))
+            new = memoryview(bytearray(self._pos + need))
+            new[:self._pos] = self._buf[:self._pos]
+            self._buf = new
         if self._pos + need > self._limit:
             self._limit = self._pos + need  # one message larger than chunk_size: own chunk
         if self._t_close < 0:
@@ -352,7 +355,7 @@ class McapLogWriter:
         pos = self._pos
         if pos == 0:
             return
-        raw = memoryview(self._buf)[:pos]
+        raw = self._buf[:pos]
         ucrc = zlib.crc32(raw) if self._crc else 0
         comp = self._compressor
         data = comp.compress(raw)
@@ -423,7 +426,7 @@ class McapLogWriter:
         self._t_close = -1
         self._limit = self._chunk_size
         if len(self._buf) > self._chunk_size + 64 * 1024:  # shrink after an oversized message
-            self._buf = bytearray(self._chunk_size + 64 * 1024)
+            self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))
 
     @property
     def message_count(self) -> int:
