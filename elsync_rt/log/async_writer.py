@@ -6,12 +6,15 @@ Loop side (``AsyncLogWriter``, in the agent process)::
     ch = register_topic(log, state_topic(2))      # before the loop (may block briefly)
     ...
     # every tick, never blocks, no disk I/O:
-    log.put(ch, t_ns, encode(state))              # ~0.5 us: pack into a preallocated batch buffer
+    log.put(ch, t_ns, encode(state))              # ~1-2 us: pack into a preallocated batch buffer
     log.end_tick()                                # one non-blocking os.write of the tick's batch
     ...
     log.close()                                   # flush, finish the file, wait for the process
 
-Writer side (``_writer_main``, in its own process): reads the pipe, feeds a
+Writer side (``_writer_main``, in its own process): polls the pipe every
+``poll_s`` (20 ms; it does not block in read, so the agent's write never has
+to wake it -- that wake-up cost the agent ~25 us p50 / ~0.6 ms p99 per tick
+when measured here, the plain write ~1.5 us / ~9 us), feeds a
 :class:`~elsync_rt.log.writer.McapLogWriter`, closes a chunk at least every
 250 ms of log time (and after ``idle_flush_s`` of wall time without data),
 and finishes the file (summary + footer) on ``close()``, on EOF of the pipe
@@ -21,7 +24,7 @@ group, and the agent's own handler must be able to log its "stop" event
 and then close the log.
 
 Channel: an anonymous pipe, the agent's end non-blocking, enlarged with
-``F_SETPIPE_SZ`` (default 1 MiB, ~1 s of a 1 kHz agent's log; capped by
+``F_SETPIPE_SZ`` (default 1 MiB, ~0.5-1 s of a 1 kHz agent's log; capped by
 /proc/sys/fs/pipe-max-size). Frames are ``u32 length, u8 kind, ...``;
 a message frame is ``u16 channel, u64 log_time_ns, data``. ``end_tick``
 sends the whole batch in one ``os.write``; if the pipe is full the batch is
