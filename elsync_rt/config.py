@@ -63,6 +63,8 @@ class Agent:
     gamma_theta: np.ndarray  # (P,)
     address: tuple[str, int] | None
     device: dict
+    torque_limit: np.ndarray  # (n,) N m per joint; inf = unlimited. Devices clamp to it; so does the simulator.
+    force_limit: np.ndarray  # (m,) N per task axis (robust_task only); inf = unlimited
 
 
 @dataclass(frozen=True)
@@ -281,10 +283,11 @@ def _delay_signal(ctx: _Ctx, node: Any, key: str) -> tuple[Signal, float]:
 
 # ---------------------------------------------------------------- loading
 TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", "integration", "desired",
-            "gains", "subtask", "agents", "links", "disturbances", "network", "start", "notes")
+            "gains", "subtask", "device", "agents", "links", "disturbances", "network", "start", "notes")
 AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
               "gains", "address", "device", "notes")
 LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
+DEVICE_KEYS = ("type", "library", "name", "mode", "torque_limit", "force_limit", "encoder_resolution", "notes")
 DIST_KEYS = ("agent", "axis", "start", "stop", "amplitude", "notes")
 GAIN_KEYS = GAIN_VECTOR_KEYS + ("gamma_theta",)
 
@@ -415,12 +418,27 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
             if address in seen_addr:
                 ctx.fail(_join(key, "address"), f"address {address[0]}:{address[1]} used by two agents")
             seen_addr.add(address)
-        device = an.get("device", {"type": "sim"})
-        ctx.mapping(device, _join(key, "device"), ("type", "library", "name", "mode", "limits",
-                                                   "encoder_resolution", "notes"))
-        ctx.choice(device.get("type", "sim"), _join(key, "device.type"), ("sim", "touch"))
+        device = dict(data.get("device", {}) or {})
+        if "device" in data:
+            ctx.mapping(device, "device", DEVICE_KEYS)
+        if "device" in an:
+            device.update(ctx.mapping(an["device"], _join(key, "device"), DEVICE_KEYS))
+        ctx.choice(device.setdefault("type", "sim"), _join(key, "device.type"), ("sim", "touch"))
+        ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
+        if device["mode"] == "cartesian" and law != "robust_task":
+            ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs the robust_task law, not {law}")
+        torque_limit = np.full(n, np.inf)
+        if "torque_limit" in device:
+            torque_limit = ctx.vector(device["torque_limit"], _join(key, "device.torque_limit"), n,
+                                      f"joints of model {model}, N m", positive=True)
+        force_limit = np.full(m, np.inf)
+        if "force_limit" in device:
+            if law != "robust_task":
+                ctx.fail(_join(key, "device.force_limit"), f"only the robust_task law commands a force")
+            force_limit = ctx.vector(device["force_limit"], _join(key, "device.force_limit"), m, "task axes, N",
+                                     positive=True)
         agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
-                            dict(device)))
+                            device, torque_limit, force_limit))
 
     # links
     links = []

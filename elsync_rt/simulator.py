@@ -60,7 +60,7 @@ def _simulate(law, kind, dt, n_ticks, substeps, velocity_form,
               th_true, geo, q0, des_offset, des_terms,
               link_from, link_to, delay_offset, delay_terms, delta, k3, k4, in_links,
               gains, g_theta, alpha, phi, gam, th0, b0, subtask,
-              dist_agent, dist_axis, dist_t0, dist_t1, dist_amp,
+              dist_agent, dist_axis, dist_t0, dist_t1, dist_amp, tau_limit, force_limit,
               rec_q, rec_x, rec_e, rec_ef, rec_rf, rec_tau, rec_u, rec_th, rec_b,
               rec_peer, rec_delay_req, rec_delay_real, rec_late):
     n_agents = q0.shape[0]
@@ -157,8 +157,10 @@ def _simulate(law, kind, dt, n_ticks, substeps, velocity_form,
                             e0[i], xf[i], acc_s[i], rec_e[i, k], rec_ef[i, k], rec_rf[i, k], rec_b[i, k],
                             rec_u[i, k])
                 if law == 2:
+                    for a in range(m):  # a force-controlled device clamps the force it is sent
+                        force[a] = min(max(rec_u[i, k, a], -force_limit[i, a]), force_limit[i, a])
                     jac = models.jacobian(kind, q[i], geo[i])
-                    tj = tmatvec(jac, rec_u[i, k])
+                    tj = tmatvec(jac, force)
                     for j in range(n):
                         tau[i, j] = tj[j]
                     for a in range(m):
@@ -172,9 +174,14 @@ def _simulate(law, kind, dt, n_ticks, substeps, velocity_form,
             for j in range(n):
                 rec_q[i, k, j] = q[i, j]
                 rec_tau[i, k, j] = tau[i, j]
-        # plants: torque and disturbance held over the tick
+        # plants: torque (clamped to the device limits, as a device does) and disturbance held over the tick
         for i in range(n_agents):
             applied = tau[i].copy()
+            for j in range(n):
+                if applied[j] > tau_limit[i, j]:
+                    applied[j] = tau_limit[i, j]
+                elif applied[j] < -tau_limit[i, j]:
+                    applied[j] = -tau_limit[i, j]
             for d in range(dist_agent.shape[0]):
                 if dist_agent[d] == i and dist_t0[d] <= t < dist_t1[d]:
                     if law == 2 or law == 3:  # a task-space force on the end effector
@@ -255,6 +262,8 @@ def pack(scen: Scenario) -> dict:
         dist_t0=np.array([d.start for d in scen.disturbances]).reshape(-1),
         dist_t1=np.array([d.stop for d in scen.disturbances]).reshape(-1),
         dist_amp=np.array([d.amplitude for d in scen.disturbances]).reshape(-1),
+        tau_limit=np.array([a.torque_limit for a in scen.agents]),
+        force_limit=np.array([a.force_limit for a in scen.agents]),
     )
 
 
@@ -282,7 +291,7 @@ def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
               p["link_from"], p["link_to"], p["delay_offset"], p["delay_terms"], p["delta"], p["k3"], p["k4"],
               p["in_links"], p["gains"], p["g_theta"], p["alpha"], p["phi"], p["gam"], p["th0"], p["b0"],
               p["subtask"], p["dist_agent"], p["dist_axis"], p["dist_t0"], p["dist_t1"], p["dist_amp"],
-              **rec)
+              p["tau_limit"], p["force_limit"], **rec)
     wall = time.perf_counter() - start
     task = scen.task_space
     return SimResult(

@@ -1,0 +1,25 @@
+"""Shared fixtures: the shipped configs and cached simulation runs."""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
+
+
+@functools.lru_cache(maxsize=None)
+def simulated(name: str, sync: bool = True, duration: float | None = None):
+    """A simulated run of a shipped scenario (cached across tests: the runs are deterministic)."""
+    from elsync_rt import config
+    from elsync_rt.simulator import simulate
+
+    return simulate(config.load(CONFIGS / f"{name}.yaml").with_overrides(sync=sync, duration=duration))
+
+
+@pytest.fixture
+def configs_dir() -> Path:
+    return CONFIGS

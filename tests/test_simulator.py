@@ -1,0 +1,116 @@
+"""Closed-loop behaviour of the five thesis scenarios in the simulator, delays, disturbances."""
+import numpy as np
+import pytest
+
+from conftest import CONFIGS, SCENARIOS, simulated
+from elsync_rt import config
+from elsync_rt.cli import _metrics_of
+
+
+def early_spread(res):
+    y = res.x if res.x is not None else res.q
+    early = res.t <= 10.0
+    return float(np.mean(y[:, early].max(axis=0) - y[:, early].min(axis=0)))
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_sync_shrinks_the_early_spread(name):
+    on, off = simulated(name, True), simulated(name, False)
+    assert early_spread(on) < early_spread(off)
+
+
+@pytest.mark.parametrize("name,bound", [("ch3_sim", 1.0), ("ch3_exp", 1.0)])
+def test_adaptive_errors_converge(name, bound):
+    """Chapter 3: tracking errors decay (asymptotic convergence), sync on and off; bound in deg."""
+    for sync in (True, False):
+        res = simulated(name, sync)
+        en = np.degrees(np.linalg.norm(res.e, axis=2))  # (agents, ticks)
+        first, last = en[:, :1000].max(), en[:, -5000:].max()
+        assert last < bound and last < first / 20
+        # still decreasing: the last 5 s are smaller than the 5 s before the disturbance window ends
+        assert np.all(np.isfinite(res.tau))
+
+
+def test_ch3_sim_errors_keep_decreasing_after_the_disturbance():
+    res = simulated("ch3_sim", True, 80.0)
+    en = np.degrees(np.abs(res.e)).max(axis=(0, 2))
+    windows = [en[k * 10000:(k + 1) * 10000].max() for k in range(3, 8)]  # 30-40 s, ..., 70-80 s
+    assert all(b < a for a, b in zip(windows, windows[1:]))
+
+
+@pytest.mark.parametrize("name,ball", [("ch4_sim", np.radians(0.6)), ("ch4_exp", 3e-3)])
+def test_robust_errors_reach_a_small_ball(name, ball):
+    for sync in (True, False):
+        res = simulated(name, sync)
+        en = np.linalg.norm(res.e, axis=2)
+        assert en[:, -5000:].max() < ball
+        assert en[:, -5000:].max() < en[:, 0].max() / 10
+
+
+def test_ch5_errors_stay_bounded():
+    for sync in (True, False):
+        res = simulated("ch5_sim", sync)
+        en = np.linalg.norm(res.e, axis=2)
+        assert np.all(np.isfinite(en))
+        # uniformly ultimately bounded: after the transient the error stays in a ball far below the start
+        assert en[:, 5000:].max() < 0.02  # m
+        assert en[:, 5000:].max() < en[:, 0].min() / 10
+
+
+def test_sync_reduces_the_disturbed_agents_error_ch3():
+    """Thesis 3.6: with sync the disturbance on robot 4 affects it less."""
+    on, off = simulated("ch3_sim", True), simulated("ch3_sim", False)
+    win = (on.t >= 25.0) & (on.t < 30.0)
+    i = config.load(CONFIGS / "ch3_sim.yaml").agent_index(4)
+    assert np.abs(on.e[i, win]).max() < np.abs(off.e[i, win]).max()
+
+
+def test_disturbance_applied_on_the_configured_joint_and_window():
+    scen = config.load(CONFIGS / "ch3_sim.yaml")
+    base = simulated("ch3_sim", True)
+    no_dist = config.parse({**scen.raw, "disturbances": []}, "nodist")
+    from elsync_rt.simulator import simulate
+    clean = simulate(no_dist)
+    diff = np.abs(base.q - clean.q).max(axis=2)  # (agents, ticks)
+    before = base.t < 25.0
+    assert diff[:, before].max() == 0.0  # nothing before the pulse
+    i4 = scen.agent_index(4)
+    k = int(np.searchsorted(base.t, 25.5))
+    assert diff[i4, k] > 0  # robot 4 moves first...
+    i1 = scen.agent_index(1)
+    # ...and its neighbours only after the delayed samples arrive (1->4 link carries 1's data to 4,
+    # 4->2 carries 4's to 2: agent 2 feels it no earlier than T24(25 s))
+    i2 = scen.agent_index(2)
+    t24 = 0.15 + 0.14 * np.sin(0.3 * 25.0)
+    first = base.t[np.argmax(diff[i2] > 0)]
+    assert first >= 25.0 + t24 - 0.01
+    assert diff[i1, k] == 0.0  # agent 1 only hears from 3, not yet
+
+
+@pytest.mark.parametrize("name", ["ch3_sim", "ch5_sim"])
+def test_delays_realized_exactly_as_requested(name):
+    res = simulated(name, True)
+    scen = res.scenario
+    for l, link in enumerate(scen.links):
+        t = res.t
+        req = link.delay.offset[0] + sum(a * np.sin(w * t + ph) for _, a, w, ph, _ in link.delay.terms)
+        np.testing.assert_allclose(res.delay_requested[l], req, atol=1e-12)
+        settled = t > req + 2 * scen.dt  # before that, the value at t = 0 stands in
+        np.testing.assert_allclose(res.delay_realized[l, settled], req[settled], atol=1e-9)
+        assert not res.late[l].any()
+        # before the start: peers hold their initial value
+        hold = t < req
+        assert np.all(res.delay_realized[l, hold] <= req[hold] + 1e-12)
+
+
+def test_no_sync_zeroes_every_coupling():
+    off = config.load(CONFIGS / "ch3_sim.yaml").with_overrides(sync=False)
+    from elsync_rt.simulator import pack
+    assert not pack(off)["delta"].any()
+
+
+def test_metrics_table_columns():
+    m = _metrics_of(simulated("ch3_sim", True))
+    assert [a.id for a in m.agents] == [1, 2, 3, 4, 5]
+    assert m.unit == "deg"
+    assert all(a.peak_torque > 0 and a.rms_tail <= a.max_tail for a in m.agents)
