@@ -30,6 +30,7 @@ class Condition:
     lhs: str
     rhs: str
     note: str = ""
+    less: bool = False  # the condition reads lhs < rhs (else lhs > rhs)
 
 
 def _k3_bound(d: float) -> float:
@@ -44,7 +45,7 @@ def check(scen: Scenario) -> list[Condition]:
     for link in scen.links:
         tag = f"link {link.sender}->{link.receiver}"
         d = link.rate_bound
-        out.append(Condition(f"{tag}: d_ij < 1", "holds" if d < 1 else "fails", f"d = {d:.4g}", "1"))
+        out.append(Condition(f"{tag}: d_ij < 1", "holds" if d < 1 else "fails", f"d = {d:.4g}", "1", less=True))
         k3min = float(link.k3.min())
         bound = _k3_bound(d)
         out.append(Condition(f"{tag}: lambda_min(k3) > 1 + (1-d)/4 + (1-d)/(4d^2) + 1/(4(1-d))",
@@ -80,7 +81,8 @@ def report(scen: Scenario) -> tuple[str, int]:
     w = max(len(c.name) for c in conds)
     lines = [f"{scen.name}: gain conditions of {THEOREM[scen.law]} (sufficient, not necessary)"]
     for c in conds:
-        cmp = {"holds": ">", "fails": "<=", "not checkable": " "}[c.status]
+        holds_op, fails_op = ("<", ">=") if c.less else (">", "<=")
+        cmp = holds_op if c.status == "holds" else fails_op
         nums = f"{c.lhs} {cmp} {c.rhs}" if c.status != "not checkable" else ""
         lines.append(f"  {c.status:<13}  {c.name:<{w}}  {nums}" + (f"  ({c.note})" if c.note else ""))
     fails = sum(c.status == "fails" for c in conds)
