@@ -26,31 +26,57 @@
  *   pending command; hdSetDoublev(HD_CURRENT_FORCE / HD_CURRENT_JOINT_TORQUE)
  *   is only legal inside a frame (else HD_INVALID_OPERATION); hdEndFrame
  *   (outermost) commits the command to the motors.  A frame that sets
- *   nothing commits zero.  Force and joint torque add: tau = J(q)^T F +
- *   tau_joint.  The motors output only if hdEnable(HD_FORCE_OUTPUT) was
- *   called (off after hdInitDevice).
+ *   nothing commits zero.  Force and joint torque add: at the commit the
+ *   motor torque tau = J(q)^T F + tau_joint is computed at the joint angles
+ *   of that moment (those the frame read) and held until the next commit
+ *   (zero-order hold, as the project's simulator holds tau over a tick).
+ *   The motors output only if hdEnable(HD_FORCE_OUTPUT) was called (off
+ *   after hdInitDevice).
  * - Force limit: at commit, |F| > HD_NOMINAL_MAX_FORCE, or any
- *   |tau_joint| > HD_NOMINAL_MAX_FORCE * 0.135 m, raises
+ *   |tau_joint| > HD_NOMINAL_MAX_FORCE * 0.135 m (fixed, whatever the
+ *   geometry), raises
  *   HD_EXCEEDED_MAX_FORCE and that frame outputs zero (relative tolerance
  *   1e-6).
  * - Units: joint angles rad; position mm; velocity mm/s; force N; joint
  *   torque mN m (HD_CURRENT_JOINT_TORQUE, the driver-code convention).
  *
- * The simulated Touch (no identified parameters exist; these are of the
- * right order, see notes/openhaptics.md)
+ * The simulated Touch: the project's model elsync_rt/models/touch3.py
  * ----------------------------------------------------------------------
- *   M qdd + D qd + G(q) = tau + tau_stops
- *   M = diag(1e-3, 1e-3, 1e-3) kg m^2, D = diag(5e-3) N m s/rad,
- *   G = (0, g2 cos q2, g3 sin q3), g2 = 0.1 N m, g3 = 0 by default
- *   (gravity on joint 2 only; settable with hdStandinSetParams),
- *   joint stops as stiff spring-dampers (2 N m/rad, 0.02 N m s/rad) at
- *   waist +-0.98, shoulder 0..1.75, elbow -0.81..1.25 rad.
- *   Semi-implicit Euler, substeps <= 1 ms, at most 100 ms per tick.
- *   Forward kinematics (OpenHaptics' absolute elbow angle), metres:
- *     x = -sin q1 (l1 cos q2 + l2 sin q3)
- *     y = l4 + cos q1 (l1 cos q2 + l2 sin q3)
- *     z = l3 - l2 cos q3 + l1 sin q2,   l1 = l2 = 0.135, l3 = 0.025, l4 = 0.17
- *   HD_CURRENT_POSITION reports 1000 * (x, y, z) mm.
+ * Same formulas, same defaults, so that a simulation with touch3 and a run
+ * against this stand-in agree (no identified Touch parameters exist; these
+ * are touch3's documented assumptions).  Keep the two in sync.
+ *
+ *   M(q) qdd + C(q, qd) qd + F_d qd + G(q) = tau + tau_stops
+ *
+ *   M11 = a1 + a2 c2^2 + a3 c2 s3 + a4 s3^2,  M22 = a2,  M33 = a4,
+ *   M23 = M32 = (a3/2) sin(q3 - q2),  M12 = M13 = 0;
+ *   C = Christoffel matrix of M (touch3.coriolis), with m2 = dM11/dq2 =
+ *   -2 a2 c2 s2 - a3 s2 s3, m3 = dM11/dq3 = a3 c2 c3 + 2 a4 s3 c3 and
+ *   w = (a3/2) cos(q3 - q2):
+ *     C = [[(m2 qd2 + m3 qd3)/2, m2 qd1/2, m3 qd1/2],
+ *          [-m2 qd1/2, 0, w qd3], [-m3 qd1/2, -w qd2, 0]];
+ *   F_d = diag(fd1, fd2, fd3);  G = (0, g1 cos q2, g2 sin q3).
+ *   th = (a1 a2 a3 a4 g1 g2 fd1 fd2 fd3) defaults to touch3.DEFAULT_PARAMS,
+ *   computed here from the same assumed physical values and with the same
+ *   expressions (l1 = l2 = 0.135 m, m1 = m2 = 0.05 kg, I0 = 1e-3 kg m^2,
+ *   g = 9.81 m/s^2, fd = 2e-3 N m s): a1 = 1.0e-3, a2 = 1.215e-3,
+ *   a3 = 9.11e-4, a4 = 3.04e-4 kg m^2, g1 = 0.0993, g2 = 0.0331 N m.
+ *   Settable with hdStandinSetModel.
+ *   Joint stops (not in touch3; the device's mechanical limits) as stiff
+ *   spring-dampers (2 N m/rad, 0.02 N m s/rad) outside waist +-0.98,
+ *   shoulder 0..1.75, elbow -0.81..1.25 rad (touch3.JOINT_RANGES).
+ *   Integration: classical RK4, substeps <= 1 ms, motor torque held, at most
+ *   100 ms of real time per tick (hdStandinAdvance steps it by hand).
+ *
+ * Forward kinematics (touch3.fk; OpenHaptics' absolute elbow angle), in the
+ * OpenHaptics device frame (x right, y up, z toward the user), metres:
+ *   rho = l1 cos q2 + l2 sin q3,  h = l1 sin q2 - l2 cos q3,
+ *   x = -sin q1 rho,  y = h + y0,  z = z0 - cos q1 rho,
+ *   geo = (l1, l2, y0, z0) = touch3.DEFAULT_GEOMETRY = (0.135, 0.135, 0, 0.14)
+ * (fk = 0 at touch3.CENTER_POSTURE), and J = df/dq = touch3.jacobian.
+ * HD_CURRENT_POSITION reports 1000 * (x, y, z) mm, HD_CURRENT_VELOCITY
+ * 1000 * J qd mm/s.  touch3's frame caveat applies: the z sign is the
+ * project's choice and may be mirrored with respect to a real Touch.
  */
 #define _GNU_SOURCE
 #include "hd_standin.h"
@@ -63,10 +89,7 @@
 #include <string.h>
 #include <time.h>
 
-#define L1 0.135
-#define L2 0.135
-#define L3 0.025
-#define L4 0.17
+#define TORQUE_ARM 0.135      /* m: joint torque limit = max force * this */
 #define DEV_HANDLE 1u
 #define MAX_CB 32
 #define ERR_STACK 64
@@ -134,7 +157,8 @@ const char *hdGetErrorString(HDerror code)
 /* ------------------------------------------------------------------ device */
 typedef struct {
     /* configuration */
-    double inertia[3], damping[3], g2, g3;
+    double th[9];          /* touch3 parameters (a1 a2 a3 a4 g1 g2 fd1 fd2 fd3) */
+    double geo[4];         /* touch3 geometry (l1 l2 y0 z0), m */
     double max_force, max_cont_force;
     char bad_name[128];
     HDerror bad_code;
@@ -148,6 +172,8 @@ typedef struct {
     double pend_force[3], pend_torque_mNm[3];
     int pend_force_set, pend_torque_set;
     double force[3], torque_mNm[3];   /* committed command */
+    double motor_tau[3];              /* N m, computed at the commit, held */
+    double out_q[3];                  /* joint angles motor_tau was computed at */
     double last_force[3], last_torque_mNm[3];  /* last committed frame (kept after disable) */
     unsigned long long frames;        /* frames committed since load */
     HDerror fault;                    /* latched device-level fault, 0 = none */
@@ -162,20 +188,33 @@ static const double Q_LO[3] = {-0.98, 0.0, -0.81};
 static const double Q_HI[3] = {0.98, 1.75, 1.25};
 static const double K_STOP = 2.0, C_STOP = 0.02;
 
+/* touch3.params_from_physical, same expressions (bitwise-equal defaults) */
+static void params_from_physical(double l1, double l2, double m1, double m2, double I0,
+                                 double g, double fd, double *th)
+{
+    th[0] = I0;
+    th[1] = (m1 / 3.0 + m2) * l1 * l1;
+    th[2] = m2 * l1 * l2;
+    th[3] = m2 * l2 * l2 / 3.0;
+    th[4] = (m1 / 2.0 + m2) * g * l1;
+    th[5] = m2 * g * l2 / 2.0;
+    th[6] = th[7] = th[8] = fd;
+}
+
 static void set_defaults_locked(void)
 {
-    for (int j = 0; j < 3; j++) {
-        dev.inertia[j] = 1.0e-3;
-        dev.damping[j] = 5.0e-3;
-    }
-    dev.g2 = 0.1;
-    dev.g3 = 0.0;
+    /* touch3.ASSUMED_PHYSICAL -> DEFAULT_PARAMS; touch3.DEFAULT_GEOMETRY */
+    params_from_physical(0.135, 0.135, 0.05, 0.05, 1.0e-3, 9.81, 2.0e-3, dev.th);
+    dev.geo[0] = 0.135; dev.geo[1] = 0.135; dev.geo[2] = 0.0; dev.geo[3] = 0.14;
     dev.max_force = 3.3;
     dev.max_cont_force = 0.88;
     strcpy(dev.bad_name, "Bad Device");
     dev.bad_code = HD_DEVICE_FAULT;
     dev.q[0] = 0.0; dev.q[1] = 0.6; dev.q[2] = 0.2;
     dev.qd[0] = dev.qd[1] = dev.qd[2] = 0.0;
+    memcpy(dev.out_q, dev.q, sizeof dev.q);
+    for (int j = 0; j < 3; j++)
+        dev.force[j] = dev.torque_mNm[j] = dev.motor_tau[j] = 0.0;
     dev.t_phys = -1.0;
     memset(dev.inject, 0, sizeof dev.inject);
     dev_defaults_done = 1;
@@ -194,24 +233,28 @@ static double now_s(void)
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+/* touch3.fk, m */
 static void fk(const double *q, double *x)
 {
-    double r = L1 * cos(q[1]) + L2 * sin(q[2]);
-    x[0] = -sin(q[0]) * r;
-    x[1] = L4 + cos(q[0]) * r;
-    x[2] = L3 - L2 * cos(q[2]) + L1 * sin(q[1]);
+    const double l1 = dev.geo[0], l2 = dev.geo[1], y0 = dev.geo[2], z0 = dev.geo[3];
+    double rho = l1 * cos(q[1]) + l2 * sin(q[2]);
+    double h = l1 * sin(q[1]) - l2 * cos(q[2]);
+    x[0] = -sin(q[0]) * rho;
+    x[1] = h + y0;
+    x[2] = z0 - cos(q[0]) * rho;
 }
 
-/* J[i][j] = dx_i / dq_j */
+/* touch3.jacobian: J[i][j] = dx_i / dq_j */
 static void jacobian(const double *q, double J[3][3])
 {
+    const double l1 = dev.geo[0], l2 = dev.geo[1];
     double s1 = sin(q[0]), c1 = cos(q[0]);
     double s2 = sin(q[1]), c2 = cos(q[1]);
     double s3 = sin(q[2]), c3 = cos(q[2]);
-    double r = L1 * c2 + L2 * s3;
-    J[0][0] = -c1 * r; J[0][1] = s1 * L1 * s2;  J[0][2] = -s1 * L2 * c3;
-    J[1][0] = -s1 * r; J[1][1] = -c1 * L1 * s2; J[1][2] = c1 * L2 * c3;
-    J[2][0] = 0.0;     J[2][1] = L1 * c2;       J[2][2] = L2 * s3;
+    double rho = l1 * c2 + l2 * s3;
+    J[0][0] = -c1 * rho; J[0][1] = s1 * l1 * s2; J[0][2] = -s1 * l2 * c3;
+    J[1][0] = 0.0;       J[1][1] = l1 * c2;      J[1][2] = l2 * s3;
+    J[2][0] = s1 * rho;  J[2][1] = c1 * l1 * s2; J[2][2] = -c1 * l2 * c3;
 }
 
 static int output_on_locked(void)
@@ -219,19 +262,105 @@ static int output_on_locked(void)
     return dev.initialized && dev.force_enabled && !dev.fault;
 }
 
-/* joint torque the motors apply at q (N m) */
-static void motor_torque_locked(const double *q, double *tau)
+/* joint torque the motors apply now (N m): the one computed at the last
+ * commit, held; zero when output is off or faulted */
+static void motor_torque_locked(double *tau)
 {
-    tau[0] = tau[1] = tau[2] = 0.0;
-    if (!output_on_locked())
+    if (!output_on_locked()) {
+        tau[0] = tau[1] = tau[2] = 0.0;
         return;
+    }
+    memcpy(tau, dev.motor_tau, sizeof dev.motor_tau);
+}
+
+/* at a commit: tau = J(q)^T F + tau_joint at the current joint angles */
+static void commit_motor_torque_locked(void)
+{
     double J[3][3];
-    jacobian(q, J);
+    jacobian(dev.q, J);
     for (int j = 0; j < 3; j++) {
         double s = 0.0;
         for (int i = 0; i < 3; i++)
             s += J[i][j] * dev.force[i];
-        tau[j] = s + 1e-3 * dev.torque_mNm[j];
+        dev.motor_tau[j] = s + 1e-3 * dev.torque_mNm[j];
+    }
+    memcpy(dev.out_q, dev.q, sizeof dev.q);
+}
+
+/* touch3 forward dynamics plus the joint stops:
+ * qdd = M^-1 (tau + tau_stops - C qd - F_d qd - G) */
+static void forward_dynamics_locked(const double *q, const double *qd, const double *tau,
+                                    double *qdd)
+{
+    const double *th = dev.th;
+    double s2 = sin(q[1]), c2 = cos(q[1]);
+    double s3 = sin(q[2]), c3 = cos(q[2]);
+    double a1 = th[0], a2 = th[1], a3 = th[2], a4 = th[3];
+    double M11 = a1 + a2 * c2 * c2 + a3 * c2 * s3 + a4 * s3 * s3;
+    double M23 = 0.5 * a3 * sin(q[2] - q[1]);
+    double m2 = -2.0 * a2 * c2 * s2 - a3 * s2 * s3;   /* dM11/dq2 */
+    double m3 = a3 * c2 * c3 + 2.0 * a4 * s3 * c3;    /* dM11/dq3 */
+    double w = 0.5 * a3 * cos(q[2] - q[1]);
+    double Cqd[3];
+    Cqd[0] = 0.5 * (m2 * qd[1] + m3 * qd[2]) * qd[0] + 0.5 * m2 * qd[0] * qd[1]
+             + 0.5 * m3 * qd[0] * qd[2];
+    Cqd[1] = -0.5 * m2 * qd[0] * qd[0] + w * qd[2] * qd[2];
+    Cqd[2] = -0.5 * m3 * qd[0] * qd[0] - w * qd[1] * qd[1];
+    double G[3] = {0.0, th[4] * c2, th[5] * s3};
+    double r[3];
+    for (int j = 0; j < 3; j++) {
+        double ts = 0.0;
+        if (q[j] < Q_LO[j])
+            ts = K_STOP * (Q_LO[j] - q[j]) - C_STOP * qd[j];
+        else if (q[j] > Q_HI[j])
+            ts = K_STOP * (Q_HI[j] - q[j]) - C_STOP * qd[j];
+        r[j] = tau[j] + ts - Cqd[j] - th[6 + j] * qd[j] - G[j];
+    }
+    qdd[0] = r[0] / M11;
+    double det = a2 * a4 - M23 * M23;                 /* > 0 (set_model checks) */
+    qdd[1] = (a4 * r[1] - M23 * r[2]) / det;
+    qdd[2] = (a2 * r[2] - M23 * r[1]) / det;
+}
+
+/* advance the plant by dt (s): RK4, substeps <= 1 ms, motor torque held */
+static void advance_locked(double dt)
+{
+    if (!(dt > 0.0))
+        return;
+    int n = (int)ceil(dt / 1e-3 - 1e-9);
+    if (n < 1)
+        n = 1;
+    double h = dt / n;
+    double tau[3];
+    motor_torque_locked(tau);
+    for (int k = 0; k < n; k++) {
+        double *q = dev.q, *v = dev.qd;
+        double k1q[3], k1v[3], k2q[3], k2v[3], k3q[3], k3v[3], k4q[3], k4v[3];
+        double qt[3], vt[3];
+        memcpy(k1q, v, sizeof k1q);
+        forward_dynamics_locked(q, v, tau, k1v);
+        for (int j = 0; j < 3; j++) {
+            qt[j] = q[j] + 0.5 * h * k1q[j];
+            vt[j] = v[j] + 0.5 * h * k1v[j];
+        }
+        memcpy(k2q, vt, sizeof k2q);
+        forward_dynamics_locked(qt, vt, tau, k2v);
+        for (int j = 0; j < 3; j++) {
+            qt[j] = q[j] + 0.5 * h * k2q[j];
+            vt[j] = v[j] + 0.5 * h * k2v[j];
+        }
+        memcpy(k3q, vt, sizeof k3q);
+        forward_dynamics_locked(qt, vt, tau, k3v);
+        for (int j = 0; j < 3; j++) {
+            qt[j] = q[j] + h * k3q[j];
+            vt[j] = v[j] + h * k3v[j];
+        }
+        memcpy(k4q, vt, sizeof k4q);
+        forward_dynamics_locked(qt, vt, tau, k4v);
+        for (int j = 0; j < 3; j++) {
+            q[j] += h / 6.0 * (k1q[j] + 2.0 * k2q[j] + 2.0 * k3q[j] + k4q[j]);
+            v[j] += h / 6.0 * (k1v[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j]);
+        }
     }
 }
 
@@ -247,25 +376,7 @@ static void integrate_locked(double t_now)
         return;
     if (dt > 0.1)
         dt = 0.1;
-    int n = (int)ceil(dt / 1e-3 - 1e-9);
-    if (n < 1)
-        n = 1;
-    double h = dt / n;
-    for (int k = 0; k < n; k++) {
-        double tau[3];
-        motor_torque_locked(dev.q, tau);
-        double G[3] = {0.0, dev.g2 * cos(dev.q[1]), dev.g3 * sin(dev.q[2])};
-        for (int j = 0; j < 3; j++) {
-            double ts = 0.0;
-            if (dev.q[j] < Q_LO[j])
-                ts = K_STOP * (Q_LO[j] - dev.q[j]) - C_STOP * dev.qd[j];
-            else if (dev.q[j] > Q_HI[j])
-                ts = K_STOP * (Q_HI[j] - dev.q[j]) - C_STOP * dev.qd[j];
-            double qdd = (tau[j] + ts - dev.damping[j] * dev.qd[j] - G[j]) / dev.inertia[j];
-            dev.qd[j] += h * qdd;
-            dev.q[j] += h * dev.qd[j];
-        }
-    }
+    advance_locked(dt);
 }
 
 static int is_latching(HDerror c)
@@ -282,7 +393,7 @@ static int is_force_error(HDerror c)
 static void zero_command_locked(void)
 {
     for (int j = 0; j < 3; j++)
-        dev.force[j] = dev.torque_mNm[j] = 0.0;
+        dev.force[j] = dev.torque_mNm[j] = dev.motor_tau[j] = 0.0;
 }
 
 static void raise_injected_locked(HDerror code)
@@ -338,6 +449,7 @@ HHD hdInitDevice(const char *name)
     dev.fault = 0;
     dev.frame_depth = 0;
     zero_command_locked();
+    memcpy(dev.out_q, dev.q, sizeof dev.q);
     memcpy(dev.frame_q, dev.q, sizeof dev.q);
     memcpy(dev.frame_qd, dev.qd, sizeof dev.qd);
     pthread_mutex_unlock(&dev_mu);
@@ -405,7 +517,7 @@ void hdEndFrame(HHD h)
                 double fn = sqrt(dev.pend_force[0] * dev.pend_force[0] +
                                  dev.pend_force[1] * dev.pend_force[1] +
                                  dev.pend_force[2] * dev.pend_force[2]);
-                double tmax_mNm = 1e3 * dev.max_force * L1;
+                double tmax_mNm = 1e3 * dev.max_force * TORQUE_ARM;
                 int over = fn > dev.max_force * (1.0 + FORCE_TOL);
                 for (int j = 0; j < 3; j++)
                     over |= fabs(dev.pend_torque_mNm[j]) > tmax_mNm * (1.0 + FORCE_TOL);
@@ -417,6 +529,7 @@ void hdEndFrame(HHD h)
                     memcpy(dev.torque_mNm, dev.pend_torque_mNm, sizeof dev.torque_mNm);
                 }
             }
+            commit_motor_torque_locked();
             memcpy(dev.last_force, dev.force, sizeof dev.force);
             memcpy(dev.last_torque_mNm, dev.torque_mNm, sizeof dev.torque_mNm);
             dev.frames++;
@@ -825,7 +938,7 @@ void hdStandinGetOutput(double *tau3)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
-    motor_torque_locked(dev.q, tau3);
+    motor_torque_locked(tau3);
     pthread_mutex_unlock(&dev_mu);
 }
 
@@ -855,19 +968,91 @@ void hdStandinSetBadName(const char *name, HDerror code)
     pthread_mutex_unlock(&dev_mu);
 }
 
+static int valid_model(const double *th, const double *geo)
+{
+    for (int i = 0; i < 9; i++)
+        if (!isfinite(th[i]))
+            return 0;
+    for (int i = 0; i < 4; i++)
+        if (!isfinite(geo[i]))
+            return 0;
+    /* M positive definite: a1, a2, a4 > 0 and a3^2 < 4 a2 a4 (M11's quadratic
+     * form in (c2, s3) and the 2x2 block); no negative friction */
+    if (!(th[0] > 0.0 && th[1] > 0.0 && th[3] > 0.0 && th[2] * th[2] < 4.0 * th[1] * th[3]))
+        return 0;
+    if (!(th[6] >= 0.0 && th[7] >= 0.0 && th[8] >= 0.0))
+        return 0;
+    return geo[0] > 0.0 && geo[1] > 0.0;
+}
+
+int hdStandinSetModel(const double *th9, const double *geo4)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    double th[9], geo[4];
+    memcpy(th, th9 ? th9 : dev.th, sizeof th);
+    memcpy(geo, geo4 ? geo4 : dev.geo, sizeof geo);
+    int ok = valid_model(th, geo);
+    if (ok) {
+        memcpy(dev.th, th, sizeof th);
+        memcpy(dev.geo, geo, sizeof geo);
+    }
+    pthread_mutex_unlock(&dev_mu);
+    return ok;
+}
+
+void hdStandinGetModel(double *th9, double *geo4)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (th9)
+        memcpy(th9, dev.th, sizeof dev.th);
+    if (geo4)
+        memcpy(geo4, dev.geo, sizeof dev.geo);
+    pthread_mutex_unlock(&dev_mu);
+}
+
 void hdStandinSetParams(const double *inertia3, const double *damping3, double g2, double g3)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
-    for (int j = 0; j < 3; j++) {
-        if (inertia3 && inertia3[j] > 0.0)
-            dev.inertia[j] = inertia3[j];
-        if (damping3 && damping3[j] >= 0.0)
-            dev.damping[j] = damping3[j];
+    if (inertia3 || !isfinite(g2) || !isfinite(g3)) {
+        /* the inertia is touch3's M(q): set a1..a4 with hdStandinSetModel */
+        pthread_mutex_unlock(&dev_mu);
+        push_error(HD_INVALID_VALUE, 0, HD_INVALID_HANDLE);
+        return;
     }
-    dev.g2 = g2;
-    dev.g3 = g3;
+    for (int j = 0; j < 3; j++)
+        if (damping3 && damping3[j] >= 0.0)
+            dev.th[6 + j] = damping3[j];
+    dev.th[4] = g2;
+    dev.th[5] = g3;
     pthread_mutex_unlock(&dev_mu);
+}
+
+void hdStandinGetOutputState(double *q3, double *tau3)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (q3)
+        memcpy(q3, dev.out_q, sizeof dev.out_q);
+    if (tau3)
+        motor_torque_locked(tau3);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+int hdStandinAdvance(double dt_s)
+{
+    pthread_mutex_lock(&sch_mu);
+    int running = sch_running;
+    pthread_mutex_unlock(&sch_mu);
+    if (running || !(dt_s > 0.0) || !(dt_s <= 10.0))
+        return 0;
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    advance_locked(dt_s);
+    pthread_mutex_unlock(&dev_mu);
+    return 1;
 }
 
 void hdStandinSetMaxForce(double nominal, double continuous)

@@ -4,8 +4,9 @@
  * Exports the subset of the HD API that devices/touch.py uses, with the same
  * names, signatures and constant values as OpenHaptics (hdDefines.h 3.30,
  * hdScheduler.h), plus a few hdStandin* functions for tests (NOT part of the
- * HD API).  Inside is a simulated 3-joint Touch; see hd_standin.c for its
- * model and documented choices.
+ * HD API).  Inside is a simulated 3-joint Touch whose dynamics and
+ * kinematics are the project's model elsync_rt/models/touch3.py (same
+ * formulas, same defaults; positions in mm); see hd_standin.c.
  */
 #ifndef HD_STANDIN_H
 #define HD_STANDIN_H
@@ -110,12 +111,18 @@ void hdUnschedule(HDSchedulerHandle handle);
  * until hdDisableDevice; HD_COMM_ERROR / HD_COMM_CONFIG_ERROR also freeze the
  * reported state.  Force errors (0x200-0x204) zero the output once. */
 void hdStandinInjectError(HDerror code, int after_ticks);
-/* Place the device: joint angles (rad), velocity set to zero. */
+/* Place the device: joint angles (rad), velocity set to zero.  The held motor
+ * torque keeps its value until the next hdEndFrame recomputes it here. */
 void hdStandinSetJoints(const double *q3);
 void hdStandinGetJoints(double *q3);
-/* Total joint torque the simulated motors apply now (N m), after the
- * force -> J^T F mapping, zero when output is off or faulted. */
+/* Total joint torque the simulated motors apply now (N m): tau = J(q)^T F +
+ * tau_joint computed at the last hdEndFrame at that moment's joint angles and
+ * held until the next; zero when output is off or faulted. */
 void hdStandinGetOutput(double *tau3_Nm);
+/* Atomically: the joint angles (rad) the held motor torque was computed at
+ * (those of the last commit) and that torque (N m, as hdStandinGetOutput).
+ * Either pointer may be NULL. */
+void hdStandinGetOutputState(double *q3, double *tau3_Nm);
 /* Command committed by the last hdEndFrame (what the motors were last told,
  * zeroed by faults; kept after hdDisableDevice).  Returns the number of
  * frames committed since the library was loaded. */
@@ -123,14 +130,29 @@ unsigned long long hdStandinGetLastFrame(double *force3_N, double *torque3_mNm);
 /* hdInitDevice(name) fails with `code` (and HD_INVALID_HANDLE) for this name.
  * Default: "Bad Device", HD_DEVICE_FAULT. */
 void hdStandinSetBadName(const char *name, HDerror code);
-/* Plant parameters: diagonal inertia (kg m^2), viscous damping (N m s/rad),
- * gravity amplitude on joints 2 and 3 (N m): G = (0, g2 cos q2, g3 sin q3). */
+/* The plant: touch3's parameters th = (a1 a2 a3 a4 g1 g2 fd1 fd2 fd3)
+ * (kg m^2 x4, N m x2, N m s x3) and geometry geo = (l1 l2 y0 z0) (m); NULL
+ * keeps the current one.  Defaults: touch3.DEFAULT_PARAMS and
+ * touch3.DEFAULT_GEOMETRY.  Returns 1, or 0 (nothing changed) unless all
+ * finite, M positive definite (a1, a2, a4 > 0, a3^2 < 4 a2 a4), fd >= 0 and
+ * l1, l2 > 0. */
+int hdStandinSetModel(const double *th9, const double *geo4);
+void hdStandinGetModel(double *th9, double *geo4);
+/* Shorthand: viscous friction fd1..fd3 (N m s/rad; NULL or negative entries
+ * keep it) and the gravity amplitudes on joints 2 and 3 (touch3's g1, g2, N m):
+ * G = (0, g2 cos q2, g3 sin q3).  inertia3 must be NULL (the inertia is
+ * touch3's M(q); use hdStandinSetModel): non-NULL, or non-finite g2/g3,
+ * raises HD_INVALID_VALUE and changes nothing. */
 void hdStandinSetParams(const double *inertia3, const double *damping3, double g2, double g3);
+/* Integrate the plant by dt_s seconds (RK4, substeps <= 1 ms, motor torque
+ * held), as the scheduler does every tick, for deterministic tests.  Only
+ * while the scheduler is stopped and for 0 < dt_s <= 10; returns 1, else 0. */
+int hdStandinAdvance(double dt_s);
 void hdStandinSetMaxForce(double nominal_N, double continuous_N);
 unsigned long long hdStandinTicks(void);
 int hdStandinSchedulerRunning(void);
 int hdStandinIsInitialized(void);
-/* Back to defaults (params, bad name, pose); drops pending injections and
+/* Back to defaults (model, bad name, pose); drops pending injections and
  * the error stack.  Only when the device is not initialized (else no-op, 0). */
 int hdStandinReset(void);
 

@@ -65,8 +65,9 @@ Joint mode: ``q`` = the first three of ``HD_CURRENT_JOINT_ANGLES`` (waist,
 shoulder, elbow; OpenHaptics measures the elbow angle absolutely, not relative
 to the shoulder -- the models' Touch kinematics must use the same convention).
 Cartesian mode: position in m in the device's own frame (for a real Touch:
-OpenHaptics' frame; for the stand-in: the published FK frame in
-``hd_standin.c``).
+OpenHaptics' frame; for the stand-in: ``elsync_rt.models.touch3.fk`` with
+its default geometry, and forces mapped to joint torques with touch3's
+Jacobian transpose -- see ``hd_standin.c``).
 
 Limits
 ------

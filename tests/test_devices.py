@@ -35,6 +35,7 @@ from devices import (
 )
 from devices.base import HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
 from devices.touch import HDErrorInfo, load_hd_library
+from elsync_rt.models import touch3
 
 # ============================================================== fixtures
 
@@ -60,6 +61,10 @@ def standin_lib(standin_path):
         "hdStandinSetBadName": (None, [ctypes.c_char_p, c_uint]),
         "hdStandinSetParams": (None, [ctypes.POINTER(c_double), ctypes.POINTER(c_double),
                                       c_double, c_double]),
+        "hdStandinSetModel": (c_int, [ctypes.POINTER(c_double), ctypes.POINTER(c_double)]),
+        "hdStandinGetModel": (None, [ctypes.POINTER(c_double), ctypes.POINTER(c_double)]),
+        "hdStandinGetOutputState": (None, [ctypes.POINTER(c_double), ctypes.POINTER(c_double)]),
+        "hdStandinAdvance": (c_int, [c_double]),
         "hdStandinSetMaxForce": (None, [c_double, c_double]),
         "hdStandinTicks": (c_ulonglong, []),
         "hdStandinSchedulerRunning": (c_int, []),
@@ -96,8 +101,25 @@ class Standin:
         n = self.lib.hdStandinGetLastFrame(f, t)
         return np.array(f[:]), np.array(t[:]), int(n)
 
-    def no_gravity(self):
-        self.lib.hdStandinSetParams(None, None, 0.0, 0.0)
+    def output_state(self):
+        """(joint angles the held motor torque was computed at, that torque),
+        read atomically."""
+        q, t = Vec3(), Vec3()
+        self.lib.hdStandinGetOutputState(q, t)
+        return np.array(q[:]), np.array(t[:])
+
+    def model(self):
+        th, geo = (c_double * 9)(), (c_double * 4)()
+        self.lib.hdStandinGetModel(th, geo)
+        return np.array(th[:]), np.array(geo[:])
+
+    def set_model(self, th=None, geo=None):
+        return self.lib.hdStandinSetModel(None if th is None else (c_double * 9)(*th),
+                                          None if geo is None else (c_double * 4)(*geo))
+
+    def no_gravity(self, friction=None):
+        self.lib.hdStandinSetParams(None, None if friction is None else Vec3(*friction),
+                                    0.0, 0.0)
 
     def inject(self, code, after_ticks=5):
         self.lib.hdStandinInjectError(code, after_ticks)
@@ -133,23 +155,17 @@ def wait_until(pred, timeout=1.0, dt=0.002):
     return pred()
 
 
+GEO = np.array(touch3.DEFAULT_GEOMETRY)
+TH = np.array(touch3.DEFAULT_PARAMS)
+
+
 def touch_fk(q):
-    """The stand-in's documented Touch FK (m)."""
-    l1 = l2 = 0.135
-    l3, l4 = 0.025, 0.17
-    r = l1 * math.cos(q[1]) + l2 * math.sin(q[2])
-    return np.array([-math.sin(q[0]) * r, l4 + math.cos(q[0]) * r,
-                     l3 - l2 * math.cos(q[2]) + l1 * math.sin(q[1])])
+    """The stand-in's FK: touch3's, default geometry (m)."""
+    return touch3.fk(np.asarray(q, dtype=float), GEO)
 
 
 def touch_jacobian(q):
-    l1 = l2 = 0.135
-    s1, c1, s2, c2, s3, c3 = (math.sin(q[0]), math.cos(q[0]), math.sin(q[1]),
-                              math.cos(q[1]), math.sin(q[2]), math.cos(q[2]))
-    r = l1 * c2 + l2 * s3
-    return np.array([[-c1 * r, s1 * l1 * s2, -s1 * l2 * c3],
-                     [-s1 * r, -c1 * l1 * s2, c1 * l2 * c3],
-                     [0.0, l1 * c2, l2 * s3]])
+    return touch3.jacobian(np.asarray(q, dtype=float), GEO)
 
 
 # ======================================================= base / tables
@@ -678,18 +694,167 @@ def test_touch_cartesian_reads_metres_and_force_moves_along_it(standin):
     d.start()
     x0 = np.zeros(3)
     assert d.read(x0) == 0
-    np.testing.assert_allclose(x0, touch_fk(standin.joints()), atol=2e-3)
-    assert 0.1 < np.linalg.norm(x0) < 0.5                # metres, not millimetres
+    np.testing.assert_allclose(x0, touch_fk(standin.joints()), atol=1e-12)
+    assert 0.02 < np.linalg.norm(x0) < 0.5               # metres, not millimetres
     F = np.array([1.0, 0.0, 0.0])
     assert d.write(F) == 0
     assert wait_until(lambda: standin.last_frame()[0][0] == 1.0)
-    np.testing.assert_allclose(standin.output(), touch_jacobian(standin.joints()).T @ F,
-                               atol=1e-9)
+    q_out, tau = standin.output_state()
+    np.testing.assert_allclose(tau, touch_jacobian(q_out).T @ F, atol=1e-12)
     time.sleep(0.06)
     x1 = np.zeros(3)
     assert d.read(x1) == 0
     dx = x1 - x0
     assert dx[0] > 1e-3 and np.dot(dx, F) > 0, dx
+
+
+JOINT_LO = np.array([r[0] for r in touch3.JOINT_RANGES])
+JOINT_HI = np.array([r[1] for r in touch3.JOINT_RANGES])
+HD_CURRENT_POSITION, HD_CURRENT_VELOCITY, HD_CURRENT_FORCE = 0x2050, 0x2051, 0x2700
+
+
+def test_touch_cartesian_is_touch3_fk_and_jt_force(standin):
+    """For random joint angles, TouchDevice in Cartesian mode reads
+    touch3.fk(q) (the stand-in reports 1000 fk mm) to 1e-9 m, and a commanded
+    force F becomes the joint torque J(q)^T F with touch3's Jacobian."""
+    standin.no_gravity()                     # at rest with zero command: nothing moves
+    rng = np.random.default_rng(20240611)
+    d = standin.touch(mode="cartesian")
+    d.start()
+    assert standin.lib.hdStandinAdvance(1e-3) == 0       # the scheduler owns the plant
+    x = np.zeros(3)
+    for _ in range(20):
+        q = rng.uniform(JOINT_LO + 0.02, JOINT_HI - 0.02)
+        assert d.write(np.zeros(3)) == 0
+        assert wait_until(lambda: np.all(standin.output() == 0.0))
+        standin.set_joints(q)
+        t0 = d.ticks
+        assert wait_until(lambda: d.ticks >= t0 + 3)
+        assert d.read(x) == 0
+        np.testing.assert_array_equal(standin.joints(), q)
+        np.testing.assert_allclose(x, touch3.fk(q, GEO), rtol=0, atol=1e-9)
+        F = rng.uniform(-1.5, 1.5, 3)
+        assert d.write(F) == 0
+        assert wait_until(lambda: np.array_equal(standin.last_frame()[0], F))
+        q_out, tau = standin.output_state()          # atomic: torque and where it was computed
+        np.testing.assert_allclose(tau, touch3.jacobian(q_out, GEO).T @ F, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(q_out, q, atol=0.05)      # the arm has barely moved
+        assert d.last_error is None
+
+
+def test_standin_model_is_touch3(standin):
+    """Defaults are touch3's, bit for bit; fk(centre posture) = 0; bad models
+    are refused; the SetParams shorthand maps onto touch3's th."""
+    th, geo = standin.model()
+    np.testing.assert_array_equal(th, TH)
+    np.testing.assert_array_equal(geo, GEO)
+    hd = load_hd_library(standin.path)
+    h = hd.hdInitDevice(None)
+    try:
+        assert hd.hdGetError().errorCode == 0
+        raw = Vec3()
+        standin.set_joints(touch3.CENTER_POSTURE)
+        hd.hdGetDoublev(HD_CURRENT_POSITION, raw)
+        np.testing.assert_allclose(raw[:], 0.0, atol=1e-12)          # mm
+        q = np.array([0.3, 0.9, 0.4])
+        standin.set_joints(q)
+        hd.hdGetDoublev(HD_CURRENT_POSITION, raw)
+        np.testing.assert_allclose(np.array(raw[:]), 1e3 * touch3.fk(q, GEO), rtol=0, atol=1e-12)
+        # another geometry is used by fk and J alike
+        geo2 = np.array([0.15, 0.12, 0.01, 0.1])
+        assert standin.set_model(geo=geo2) == 1
+        hd.hdGetDoublev(HD_CURRENT_POSITION, raw)
+        np.testing.assert_allclose(np.array(raw[:]), 1e3 * touch3.fk(q, geo2), rtol=0, atol=1e-12)
+        hd.hdEnable(0x4000)
+        F = np.array([0.4, -0.7, 1.1])
+        hd.hdBeginFrame(h)
+        hd.hdSetDoublev(HD_CURRENT_FORCE, Vec3(*F))
+        hd.hdEndFrame(h)
+        assert hd.hdGetError().errorCode == 0
+        np.testing.assert_allclose(standin.output(), touch3.jacobian(q, geo2).T @ F,
+                                   rtol=0, atol=1e-15)
+    finally:
+        hd.hdDisableDevice(h)
+        hd.drain()
+    assert standin.set_model(TH, GEO) == 1
+    bad_th = []
+    for i, v in [(0, 0.0), (1, -1e-3), (3, 0.0), (6, -1e-4), (4, math.nan),
+                 (2, 2.0 * math.sqrt(TH[1] * TH[3]) * 1.001)]:      # M not positive definite
+        b = TH.copy()
+        b[i] = v
+        bad_th.append(b)
+    for b in bad_th:
+        assert standin.set_model(th=b) == 0
+    assert standin.set_model(geo=[0.0, 0.135, 0.0, 0.14]) == 0
+    assert standin.set_model(geo=[0.135, math.inf, 0.0, 0.14]) == 0
+    th2, geo2 = standin.model()
+    np.testing.assert_array_equal(th2, TH)
+    np.testing.assert_array_equal(geo2, GEO)
+    standin.no_gravity(friction=[0.01, 0.02, 0.03])
+    th3, _ = standin.model()
+    np.testing.assert_array_equal(th3[:4], TH[:4])
+    np.testing.assert_array_equal(th3[4:], [0.0, 0.0, 0.01, 0.02, 0.03])
+    standin.lib.hdStandinSetParams(Vec3(1e-3, 1e-3, 1e-3), None, 0.1, 0.1)   # no diagonal inertia
+    assert hd.hdGetError().errorCode == HD_INVALID_VALUE
+    np.testing.assert_array_equal(standin.model()[0], th3)
+
+
+def test_standin_dynamics_match_a_touch3_simulation(standin):
+    """Stepped by hand (hdStandinAdvance, 1 ms ticks) under a task-space PD
+    sent as HD_CURRENT_FORCE, with gravity, the stand-in follows the project's
+    simulator plant step (touch3, Heun, torque held over the tick) with the
+    same law computed from touch3.fk/jacobian."""
+    from elsync_rt.simulator import _plant_step
+
+    hd = load_hd_library(standin.path)
+    q0 = np.array(touch3.CENTER_POSTURE) + np.array([0.15, -0.2, 0.15])
+    standin.set_joints(q0)
+    kp, kd, dt = 100.0, 1.5, 1e-3              # N/m, N s/m, s
+
+    def law(x, v):                             # PD, magnitude held below 3.3 N
+        F = kp * (x_d - x) - kd * v
+        n = np.linalg.norm(F)
+        return F if n <= 3.0 else F * (3.0 / n)
+    x_d = np.array([0.02, -0.02, -0.02])       # m
+    q, qd = q0.copy(), np.zeros(3)
+    q_s = q0.copy()
+    raw = Vec3()
+    err_q, err_tau, q_min, q_max = 0.0, 0.0, q0.copy(), q0.copy()
+    h = hd.hdInitDevice(None)
+    try:
+        hd.hdEnable(0x4000)
+        assert hd.hdGetError().errorCode == 0
+        for _ in range(600):
+            # the stand-in: one servo frame, then one tick of the plant
+            hd.hdBeginFrame(h)
+            hd.hdGetDoublev(HD_CURRENT_POSITION, raw)
+            x_s = 1e-3 * np.array(raw[:])
+            hd.hdGetDoublev(HD_CURRENT_VELOCITY, raw)
+            v_s = 1e-3 * np.array(raw[:])
+            F_s = law(x_s, v_s)
+            hd.hdSetDoublev(HD_CURRENT_FORCE, Vec3(*F_s))
+            hd.hdEndFrame(h)
+            assert hd.hdGetError().errorCode == 0
+            q_s = standin.joints()
+            err_tau = max(err_tau, np.abs(standin.output() - touch3.jacobian(q_s, GEO).T @ F_s).max())
+            assert standin.lib.hdStandinAdvance(dt) == 1
+            # the simulation
+            J = touch3.jacobian(q, GEO)
+            F = law(touch3.fk(q, GEO), J @ qd)
+            _plant_step(3, q, qd, J.T @ F, TH, dt, 50)
+            q_s = standin.joints()
+            err_q = max(err_q, np.abs(q_s - q).max())
+            q_min, q_max = np.minimum(q_min, q_s), np.maximum(q_max, q_s)
+    finally:
+        hd.hdDisableDevice(h)
+        hd.drain()
+    assert np.all(q_min > JOINT_LO) and np.all(q_max < JOINT_HI)   # no stop touched
+    assert np.linalg.norm(touch3.fk(q0, GEO) - x_d) > 0.05           # it really moved
+    assert np.linalg.norm(touch3.fk(q_s, GEO) - x_d) < 0.01          # near x_d (gravity sag)
+    assert err_tau < 1e-12, err_tau
+    assert err_q < 1e-7, err_q               # RK4 at 1 ms vs Heun at 20 us: ~3e-9 rad
+    assert standin.lib.hdStandinAdvance(0.0) == 0
+    assert standin.lib.hdStandinAdvance(math.nan) == 0
 
 
 def test_touch_cartesian_clamps_per_axis_and_norm(standin):
@@ -800,8 +965,10 @@ def test_standin_c_api_directly(standin):
 
 
 def test_touch_tick_hook_drives_a_loop(standin):
-    """A PD-free P loop run by the device's own scheduler via the tick hook."""
-    standin.no_gravity()
+    """A PD-free P loop run by the device's own scheduler via the tick hook
+    (touch3's 2e-3 N m s friction is too light for a P loop to settle in 1 s,
+    so the plant gets 2e-2)."""
+    standin.no_gravity(friction=[0.02, 0.02, 0.02])
     standin.set_joints([0.0, 0.6, 0.2])
     target = np.array([0.2, 0.8, 0.0])
     q = np.zeros(3)
