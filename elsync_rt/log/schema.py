@@ -125,6 +125,8 @@ PEER = TopicSpec(
         Field("delay_requested", "number", "s", "the link's configured delay T_ij(t)"),
         Field("delay_realized", "number", "s", "t minus the sender time of the value used"),
         Field("late", "boolean", "-", "true if the network delay exceeded T_ij(t) and the newest sample was used"),
+        Field("in_sync", "boolean", "-", "true if the peer's terms entered the sync sums this tick (delta_ij = 1 "
+              "and the peer alive); absent in simulations, where it equals the scenario's sync flag", False),
     ),
 )
 
