@@ -108,6 +108,12 @@ class SimDevice(Device):
     max_gap : float
         Longest time integrated by one call (s); the excess is dropped and
         counted in ``time_dropped``.
+    stepper : callable ``(q, qd, tau, h, nsub) -> None``, optional
+        A faster integrator of the same plant: ``nsub`` Heun substeps of
+        length ``h`` in place on ``q``/``qd`` with ``tau`` held (e.g. a
+        compiled one). With it, the actuator torque of a Cartesian command,
+        ``J(q)' F``, is evaluated once per call and held, as a device that
+        updates its motors once per servo frame does.
 
     Attributes (besides the protocol's): ``n_q``, ``t`` (clock time of the
     state), ``substeps`` (total Heun substeps taken), ``time_dropped`` (s).
@@ -121,7 +127,7 @@ class SimDevice(Device):
                  fk: Callable | None = None, jacobian: Callable | None = None,
                  qd0=None, quantum_rad: float | None = TOUCH_JOINT_QUANTUM_RAD,
                  clock: Callable[[], float] = time.monotonic,
-                 max_substep: float = 1e-3, max_gap: float = 1.0):
+                 max_substep: float = 1e-3, max_gap: float = 1.0, stepper: Callable | None = None):
         if mode not in ("joint", "cartesian"):
             raise ValueError(f"mode: expected 'joint' or 'cartesian', got {mode!r}")
         if not callable(dynamics):
@@ -162,6 +168,7 @@ class SimDevice(Device):
         self.t = float("nan")
 
         self._dyn = dynamics
+        self._stepper = stepper
         self._fk = fk
         self._jac = jacobian
         self._clock = clock
@@ -335,6 +342,18 @@ class SimDevice(Device):
         finite = self._finy.all_finite
         dyn, tau = self._dyn, self._tau
         joint = self.mode == "joint"
+        if self._stepper is not None:
+            try:
+                self._input_torque(q)
+                self._stepper(q, qd, tau, h, nsub)
+            except Exception as exc:  # noqa: BLE001 -- never raise in the loop
+                return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
+            self.substeps += nsub
+            if not finite(y):
+                return self._latch(DEV_NONFINITE_STATE,
+                                   f"simulated state became non-finite at t={t_now:.6f} "
+                                   f"(q={q.tolist()}, qd={qd.tolist()})")
+            return 0
         try:
             if joint:                          # held torque: the same at every stage
                 np.add(self._cmd, self._dist, out=tau)

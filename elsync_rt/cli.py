@@ -71,6 +71,69 @@ def cmd_check_gains(args) -> int:
     return EXIT_OK
 
 
+def cmd_agent(args) -> int:
+    from .agent import AgentFault, run_agent
+
+    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    try:
+        scen.agent_index(args.id)
+    except KeyError:
+        raise UsageError(f"--id {args.id}: no such agent in {args.config} "
+                         f"(ids: {', '.join(str(a.id) for a in scen.agents)})") from None
+    out = Path(args.out or f"runs/{scen.name}-agent{args.id}.mcap")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from .net.auth import AuthSetupError
+
+    try:
+        return run_agent(scen, args.id, str(out), realtime=not args.no_realtime)
+    except AuthSetupError as exc:
+        raise UsageError(f"{args.config}: {exc}") from None
+    except AgentFault as exc:
+        print(f"elsync agent {args.id}: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+
+
+def _launch_and_report(config_path: str, scen, out_dir: Path, title: str) -> int:
+    from . import livesummary
+    from .launch import LaunchError, launch
+
+    try:
+        paths, codes = launch(config_path, scen, out_dir)
+    except LaunchError as exc:
+        raise UsageError(str(exc)) from None
+    present = [p for p in paths if p.exists()]
+    if present:
+        print(livesummary.summary([str(p) for p in present], title=title))
+    bad = {a.id: c for a, c in zip(scen.agents, codes) if c != 0}
+    if bad:
+        print(f"agents that did not end cleanly (exit codes): {bad}", file=sys.stderr)
+    return EXIT_FAULT if bad or len(present) < len(paths) else EXIT_OK
+
+
+def cmd_launch(args) -> int:
+    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    out_dir = Path(args.out or f"runs/{scen.name}-live")
+    return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
+                              f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}")
+
+
+def cmd_demo(args) -> int:
+    from .paths import default_config
+
+    path = str(default_config("ch3_exp.yaml"))
+    scen = _load(path, duration=args.duration)
+    out_dir = Path(args.out)
+    print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
+          f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
+    code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run")
+    logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
+    print(f"\nlogs: {', '.join(str(p) for p in logs)}")
+    print(f"summary again:  elsync replay {out_dir}/{scen.name}-agent*.mcap")
+    print(f"figures:        elsync plot {out_dir}/{scen.name}-agent*.mcap --out {out_dir}/figures")
+    print("open in Foxglove: any of the .mcap files (JSON messages with jsonschema)")
+    return code
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -98,6 +161,33 @@ def build_parser() -> argparse.ArgumentParser:
                        "checkable, with the numbers on both sides.")
     g.add_argument("config")
     g.set_defaults(func=cmd_check_gains)
+
+    a = sub.add_parser("agent", help="run one live agent (one per machine)",
+                       description="Run agent ID of CONFIG: agree a common start with its peers, then drive its "
+                       "device at 1 kHz, exchanging delayed filter outputs over UDP; log to MCAP.")
+    a.add_argument("--config", required=True)
+    a.add_argument("--id", required=True, type=int, help="this agent's id in the config")
+    a.add_argument("--out", metavar="FILE", help="log file (default runs/<name>-agent<id>.mcap)")
+    a.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
+    a.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    a.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO / memory locking")
+    a.set_defaults(func=cmd_agent)
+
+    la = sub.add_parser("launch", help="run every agent as a process on this machine (loopback)",
+                        description="Start one agent process per configured agent on loopback with simulated "
+                        "devices, wait for them, print the summary plus timing and network figures.")
+    la.add_argument("config")
+    la.add_argument("--no-sync", action="store_true")
+    la.add_argument("--duration", type=_duration, metavar="S")
+    la.add_argument("--out", metavar="DIR", help="log directory (default runs/<name>-live)")
+    la.set_defaults(func=cmd_launch)
+
+    d = sub.add_parser("demo", help="the thesis's Touch experiment (ch. 3) as three processes, ~20 s",
+                       description="Run configs/ch3_exp.yaml with simulated Touch devices as three agent "
+                       "processes for about 20 s, then say where the logs are.")
+    d.add_argument("--duration", type=_duration, default=20.0, metavar="S")
+    d.add_argument("--out", metavar="DIR", default="runs/demo")
+    d.set_defaults(func=cmd_demo)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")

@@ -40,8 +40,13 @@ def build_device(scen: Scenario, agent: Agent):
     def jacobian(q):
         return models.jacobian(kind, q, geo)
 
+    from .simulator import plant_heun
+
+    def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
+        plant_heun(kind, q, qd, tau, th, h, nsub)
+
     quantum = dev_cfg.get("encoder_resolution", "touch")
     kwargs = {} if quantum == "touch" else {"quantum_rad": float(quantum)}
     return devices.SimDevice(dynamics, agent.q0, limits=limits, mode=mode,
                              fk=fk if mode == "cartesian" else None,
-                             jacobian=jacobian if mode == "cartesian" else None, **kwargs)
+                             jacobian=jacobian if mode == "cartesian" else None, stepper=stepper, **kwargs)

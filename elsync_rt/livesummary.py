@@ -38,6 +38,8 @@ def load_agent_log(path: str) -> AgentLog:
     topic = state_topics[0]
     aid = int(topic.split("/")[2])
     st = log.topics[topic]
+    if not len(st.log_time_ns):
+        raise ValueError(f"{path}: the log holds no tick of agent {aid} (it never started)")
     dt = float(log.config.get("dt", 0.001))
     tick = np.rint(np.asarray(st.log_time_ns, dtype=np.int64) / (dt * 1e9)).astype(np.int64)
     _, q = st.field("q")
@@ -134,13 +136,22 @@ def network_table(logs: list[AgentLog]) -> str:
 
 
 def summary(paths: list[str], *, title: str = "") -> str:
-    logs = sorted((load_agent_log(p) for p in paths), key=lambda lg: lg.id)
+    logs, skipped = [], []
+    for p in paths:
+        try:
+            logs.append(load_agent_log(p))
+        except ValueError as exc:
+            skipped.append(str(exc))
+    if not logs:
+        return "\n".join([title] + skipped if title else skipped)
+    logs.sort(key=lambda lg: lg.id)
     cfg = logs[0].config
     task = cfg.get("law") in ("robust_task", "redundant")
     links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     parts = [title] if title else []
     parts += [tracking_table(logs, task, links), "", "timing (tick lateness = wake-up minus deadline)",
               timing_table(logs), "", "network", network_table(logs)]
+    parts += skipped
     bad = [lg.id for lg in logs if lg.truncated]
     if bad:
         parts.append(f"note: the logs of agents {bad} were cut short (writer killed); complete chunks were read")

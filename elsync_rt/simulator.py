@@ -33,7 +33,16 @@ LAW_ID = {"adaptive": 0, "robust": 1, "robust_task": 2, "redundant": 3}
 @njit(cache=True)
 def _plant_step(kind, q, qd, tau, th, dt, substeps):
     """Heun (RK2) from t to t + dt with ``tau`` held, in place."""
-    h = dt / substeps
+    plant_heun(kind, q, qd, tau, th, dt / substeps, substeps)
+
+
+@njit(cache=True)
+def plant_heun(kind, q, qd, tau, th, h, substeps):
+    """``substeps`` Heun (RK2) steps of length ``h`` with ``tau`` held, in place on ``q``, ``qd``.
+
+    Also the simulated device's integrator (devicefactory), so a live agent's
+    simulated plant integrates exactly as the simulator's.
+    """
     for _ in range(substeps):
         a0 = models.forward_dynamics(kind, q, qd, tau, th)
         q1 = q + h * qd

@@ -1,0 +1,553 @@
+"""One live agent: a device, the control law and its peers, at 1 kHz, logged to MCAP.
+
+Life of an agent (``run_agent``):
+
+1. setup (may block): config -> controller, device (started, held at zero
+   output), UDP endpoint, codec, one inbox per in-link, log writer process.
+2. start barrier: every agent says HELLO to every other agent; the others
+   estimate their clock offset to the reference (the lowest id) with
+   PING/PONG (NTP-style, minimum RTT); when the reference has heard every
+   agent ready, it picks ``t = 0`` a little ahead on its clock and sends
+   START, again and again until then (and to anyone who says HELLO later,
+   which is how a restarted agent rejoins a running experiment). Meanwhile
+   each agent sends its initial sample (``e(0)``, ``e_f(0) = 0``) so that
+   peers hold a value for ``t - T < 0``.
+3. the loop, every tick ``k`` at ``t = k dt`` on the common grid: read the
+   device; drain every pending datagram; per in-link read the peer at
+   ``t - T_ij(t)`` (``net.delay``, the simulator's function) and decide
+   whether it is alive; run the law; clamp and write; send ``(e, e_f[, r_f])``
+   to every out-neighbour; hand the tick's log messages to the writer
+   process; watchdog.
+4. stop (end of run, SIGINT/SIGTERM, fault): zero the output, say BYE,
+   log the counters in a ``stop`` event, finish the log.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import models
+from .config import Scenario
+from .controller import AgentController
+from .devicefactory import build_device
+from .log import encode
+from .log.async_writer import AsyncLogWriter
+from .log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
+from .net import auth, wire
+from .net.clock import ClockSync
+from .net.peers import PeerInbox
+from .net.transport import UdpEndpoint, resolve
+from .rt import Ticker, enter_realtime, leave_realtime
+from .signals import eval_scalar, eval_signal
+
+NS = 1_000_000_000
+HELLO_PERIOD_NS = 50_000_000
+PING_PERIOD_NS = 20_000_000
+PING_PERIOD_RUNNING_NS = 100_000_000
+STATUS_PERIOD_NS = 500_000_000
+REJECT_EVENT_PERIOD_NS = 1_000_000_000
+
+
+class AgentFault(RuntimeError):
+    """A runtime fault that stops the agent (exit code 1)."""
+
+
+@dataclass
+class Counters:
+    sent: int = 0
+    send_failed: int = 0
+    received: int = 0
+    rejected: int = 0
+    late: int = 0
+    overruns: int = 0
+    skipped_ticks: int = 0
+    ticks: int = 0
+    reject_reasons: dict = field(default_factory=dict)
+
+
+class _Stop:
+    def __init__(self):
+        self.reason = None
+
+    def __call__(self, signum, frame):
+        self.reason = signal.Signals(signum).name
+
+
+def _key_for(scen: Scenario) -> bytes:
+    """The deployment key named by the config (a relative key_file is relative to the config's folder)."""
+    net = scen.network
+    key_file = net.get("key_file")
+    if key_file is not None and not os.path.isabs(str(key_file)):
+        key_file = os.path.join(os.path.dirname(scen.source) or ".", str(key_file))
+    return auth.load_key(key_file, net.get("key_env"))
+
+
+class Agent:
+    """The live agent of ``agent_id`` in ``scen`` (see the module docstring)."""
+
+    def __init__(self, scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
+                 status_stream=None, start_timeout_s: float = 60.0):
+        self.scen = scen
+        self.id = agent_id
+        self.me = scen.agents[scen.agent_index(agent_id)]
+        if self.me.address is None:
+            raise AgentFault(f"agent {agent_id} has no address in {scen.source}")
+        self.realtime = realtime
+        self.status_stream = status_stream
+        self.start_timeout_ns = int(start_timeout_s * NS)
+        self.dt_ns = int(round(scen.dt * NS))
+        self.m = scen.error_dim
+        self.has_rf = scen.law != "adaptive"
+        self.ref_id = min(a.id for a in scen.agents)
+        self.addresses = {a.id: (resolve(a.address[0]), a.address[1]) for a in scen.agents if a.address is not None}
+        missing = [a.id for a in scen.agents if a.address is None]
+        if missing:
+            raise AgentFault(f"agents {missing} have no address in {scen.source}")
+        net = scen.network
+        self.peer_timeout_ns = int(float(net.get("peer_timeout", 0.25)) * NS)
+        self.watchdog_overruns = int(net.get("watchdog_overruns", 50))
+        self.start_delay_ns = int(float(net.get("start_delay", 0.5)) * NS)
+        key = _key_for(scen)
+        auth.require_key_for(list(self.addresses.values()), key)
+        self.in_links = scen.in_links(agent_id)
+        self.out_links = [l for l in scen.links if l.sender == agent_id]
+        self.senders = sorted({scen.links[l].sender for l in self.in_links})
+        # every agent may talk control with every other (barrier, clock); samples come from in-neighbours
+        self.codec = wire.Codec(key, self.m, self.has_rf,
+                                {a: self.addresses[a] for a in self.addresses if a != agent_id},
+                                self_id=agent_id, dt_ns=self.dt_ns)
+        max_delay = max([scen.links[l].delay.offset[0] + float(np.abs(scen.links[l].delay.terms[:, 1]).sum())
+                         for l in self.in_links] + [0.0])
+        self.inbox = {j: PeerInbox.for_delay(j, self.m, self.has_rf, self.dt_ns, max_delay, margin_s=0.5)
+                      for j in self.senders}
+        self.ctl = AgentController(scen, agent_id)
+        self.device = build_device(scen, self.me)
+        self.cartesian = self.me.device.get("mode", "joint") == "cartesian"
+        self.out_path = out_path
+        self.clock = ClockSync()
+        self.counters = Counters()
+        self.stop = _Stop()
+        self.epoch = None
+        self.start_local_ns = None  # t = 0 on our monotonic clock
+        self.faulted = None
+        self.pings: dict[int, int] = {}  # t1 of our outstanding pings -> peer
+        self.ready_peers: dict[int, bool] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def now_exp_ns(self, now_local: int | None = None) -> int:
+        """Experiment time (ns since the common start) on our clock, offset-corrected."""
+        now_local = time.monotonic_ns() if now_local is None else now_local
+        return now_local - self.start_local_ns
+
+    def _ref_clock(self, t_local: int) -> int:
+        return t_local if self.id == self.ref_id else self.clock.to_peer(t_local)
+
+    def _send(self, data: bytes, peer: int) -> None:
+        if self.ep.send(data, self.addresses[peer]):
+            self.counters.sent += 1
+        else:
+            self.counters.send_failed += 1
+
+    def _log_event(self, t: float, kind: str, detail) -> None:
+        self.log.put(self.ch_events, max(0, int(t * NS)), encode(event(t, kind, detail)))
+
+    # ------------------------------------------------------------------ control traffic
+    def _handle_control(self, msg, recv_ns: int, running: bool) -> None:
+        kind = msg.kind
+        if msg.sender in self.inbox:
+            self.inbox[msg.sender].seen(msg, recv_ns)
+        if kind == wire.PING:
+            self._send(self.codec.encode_pong(msg.sender, msg.t1, recv_ns, time.monotonic_ns()), msg.sender)
+        elif kind == wire.PONG:
+            # only answers to our own pings count (t1 is ours, sent to that peer): a fresh answer proves the
+            # peer's session; the reference's answers also feed the clock offset estimate
+            if self.pings.pop(msg.t1, None) == msg.sender:
+                self.codec.confirm(msg.sender, msg.session)
+                if msg.sender == self.ref_id:
+                    self.clock.add(msg.t1, msg.t2, msg.t3, recv_ns)
+        elif kind == wire.HELLO:
+            if self.codec.is_current(msg):
+                self.ready_peers[msg.sender] = bool(msg.ready)
+            if self.id == self.ref_id and self.epoch is not None:
+                self._send(self.codec.encode_start(msg.sender, self.epoch, self.start_ref_ns), msg.sender)
+        elif kind == wire.START:
+            if msg.sender == self.ref_id and self.epoch is None and self.clock.ready and self.codec.is_current(msg):
+                self.epoch = msg.epoch
+                self.start_ref_ns = msg.start_ns
+                self.start_local_ns = self.clock.to_local(msg.start_ns)
+                self.codec.set_epoch(msg.epoch)
+        elif kind == wire.BYE:
+            inbox = self.inbox.get(msg.sender)
+            if inbox is not None and self.codec.is_current(msg):
+                inbox.forget(msg.session)
+
+    def _ping(self, peer: int) -> None:
+        now = time.monotonic_ns()
+        while now in self.pings:  # t1 identifies the ping: keep it unique
+            now += 1
+        self.pings[now] = peer
+        if len(self.pings) > 256:  # unanswered ones: forget the oldest
+            self.pings.pop(next(iter(self.pings)))
+        self._send(self.codec.encode_ping(peer, now), peer)
+
+    def _drain(self, running: bool, now_exp_ns: int | None) -> None:
+        for data, addr, recv_ns in self.ep.drain():
+            msg, reason = self.codec.decode(data, addr, now_exp_ns)
+            if msg is None:
+                self.counters.rejected += 1
+                continue
+            if msg.kind == wire.SAMPLE:
+                inbox = self.inbox.get(msg.sender)
+                if inbox is None:
+                    self.counters.rejected += 1
+                    self.codec.rejected["not_an_in_neighbour"] += 1
+                    continue
+                inbox.put(msg, recv_ns)
+                self.counters.received += 1
+            else:
+                self._handle_control(msg, recv_ns, running)
+
+    # ------------------------------------------------------------------ start barrier
+    def _initial_sample(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        des = np.empty((4, self.m))
+        eval_signal(0.0, self.scen.desired.offset, self.scen.desired.terms, des)
+        return des[0] - y, np.zeros(self.m), np.zeros(self.m)
+
+    def _barrier(self) -> int:
+        """Wait for START (or compute our late-join tick); returns the first tick to run."""
+        others = [a for a in self.addresses if a != self.id]
+        t_begin = time.monotonic_ns()
+        next_hello = next_ping = next_sample = 0
+        y = np.zeros(self.m)
+        while True:
+            if self.stop.reason:
+                raise KeyboardInterrupt
+            now = time.monotonic_ns()
+            if now - t_begin > self.start_timeout_ns:
+                heard = sorted(self.ready_peers)
+                raise AgentFault(f"no common start within {self.start_timeout_ns / NS:.0f} s "
+                                 f"(heard from agents {heard} of {others}; clock samples {self.clock.n})")
+            clock_ok = self.id == self.ref_id or self.clock.ready
+            if now >= next_hello:
+                next_hello = now + HELLO_PERIOD_NS
+                for p in others:
+                    self._send(self.codec.encode_hello(p, clock_ok), p)
+            if now >= next_ping:  # every peer: proves sessions both ways; the reference's: the clock
+                next_ping = now + PING_PERIOD_NS
+                for p in others:
+                    self._ping(p)
+            if now >= next_sample and self.epoch is not None:  # receivers accept samples of this run only
+                next_sample = now + 20_000_000
+                if self._read(y) == 0:
+                    e0, ef0, rf0 = self._initial_sample(y)
+                    for l in self.out_links:
+                        self._send(self.codec.encode_sample(l.receiver, 0, e0, ef0, rf0 if self.has_rf else None),
+                                   l.receiver)
+            if self.id == self.ref_id and self.epoch is None and clock_ok and \
+                    all(self.ready_peers.get(p) for p in others):
+                self.epoch = wire.new_session()
+                self.start_ref_ns = now + self.start_delay_ns
+                self.start_local_ns = self.start_ref_ns
+                self.codec.set_epoch(self.epoch)
+                for p in others:
+                    self._send(self.codec.encode_start(p, self.epoch, self.start_ref_ns), p)
+            if self.start_local_ns is not None:
+                first = max(0, -(-(now - self.start_local_ns) // self.dt_ns))  # ceil
+                if now - self.start_local_ns > -2 * PING_PERIOD_NS or first > 0:
+                    return int(first)
+            self.ep.wait(0.005)
+            self._drain(False, None)
+
+    def _warm_up(self) -> None:
+        """Call every compiled function of the tick once before the start, so the first ticks do not
+        load or compile kernels (hundreds of ms) and skip ahead."""
+        y = np.zeros(self.m)
+        self._read(y)
+        yy = y if self.scen.law != "redundant" else self.q_buf
+        self.ctl.init(0.0, yy)
+        n_in = len(self.in_links)
+        self.ctl.step(0.0, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
+        if self._joint_map():
+            self.ctl.joint_torque(self.q_buf, self.ctl.command)
+        buf = np.zeros((3 if self.has_rf else 2) * self.m)
+        for ib in self.inbox.values():
+            ib.sample(0, 0.1, buf)
+        self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
+        encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
+        for link in self.scen.links:
+            eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
+        if hasattr(self.device, "true_state"):
+            models.jacobian(self.scen.model_info.kind, self.device.true_state()[0], self.me.geometry)
+
+    # ------------------------------------------------------------------ device
+    def _read(self, y: np.ndarray) -> int:
+        """Measurement of the law (q, or x for task space) into ``y``; device status."""
+        if self.scen.law == "robust_task" and not self.cartesian:
+            status = self.device.read(self.q_buf)
+            if status == 0:
+                y[:] = models.fk(self.scen.model_info.kind, self.q_buf, self.me.geometry)
+            return status
+        status = self.device.read(y)
+        if status == 0 and self.q_buf.shape == y.shape:
+            self.q_buf[:] = y
+        return status
+
+    # ------------------------------------------------------------------ run
+    def run(self, duration: float | None = None) -> int:
+        scen = self.scen
+        duration = scen.duration if duration is None else duration
+        n = scen.model_info.n_dof
+        self.q_buf = np.zeros(n if not self.cartesian else self.m)
+        old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id))
+        self.ep = None
+        try:
+            self.ch_config = register_topic(self.log, CONFIG_TOPIC)
+            self.ch_state = register_topic(self.log, state_topic(self.id))
+            self.ch_timing = register_topic(self.log, timing_topic(self.id))
+            self.ch_events = register_topic(self.log, events_topic(self.id))
+            self.ch_peer = {l: register_topic(self.log, peer_topic(self.id, scen.links[l].sender))
+                            for l in self.in_links}
+            cfg = dict(scen.raw)
+            cfg.update(sync=scen.sync, duration=duration, _source={"kind": "live", "file": scen.source,
+                                                                    "agent": self.id})
+            self.log.put(self.ch_config, 0, encode(cfg))
+            self.log.end_tick()
+            self.ep = UdpEndpoint(self.addresses[self.id])
+            self.device.start()
+            self._warm_up()
+            first_tick = self._barrier()
+            return self._loop(first_tick, duration)
+        except KeyboardInterrupt:
+            self.faulted = None
+            return 0
+        finally:
+            self._shutdown()
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def _shutdown(self) -> None:
+        leave_realtime()
+        try:
+            self.device.write(np.zeros(self.ctl.command.shape[0] if not self._joint_map() else
+                                       self.scen.model_info.n_dof))
+        except Exception:  # noqa: BLE001 - stopping must go on
+            pass
+        try:
+            self.device.stop()
+        except Exception:  # noqa: BLE001
+            pass
+        if self.ep is not None:
+            for p in self.addresses:
+                if p != self.id:
+                    self._send(self.codec.encode_bye(p), p)
+            self.ep.close()
+        c = self.counters
+        lost = sum(ib.lost for ib in self.inbox.values())
+        stats = {"reason": self.stop.reason or self.faulted or "end of run", "sent": c.sent,
+                 "send_failed": c.send_failed, "received": c.received, "rejected": c.rejected,
+                 "reject_reasons": dict(self.codec.rejected), "lost": lost, "late": c.late,
+                 "ticks": c.ticks, "overruns": c.overruns, "skipped_ticks": c.skipped_ticks,
+                 "log_dropped": self.log.dropped, "clock_offset_ns": self.clock.offset_ns if self.clock.ready
+                 else 0, "clock_uncertainty_ns": self.clock.uncertainty_ns}
+        t_end = self.counters.ticks * self.scen.dt
+        try:
+            self._log_event(self.last_t if hasattr(self, "last_t") else t_end, "stop", stats)
+            self.log.end_tick()
+        finally:
+            self.log.close()
+        self.final_stats = stats
+
+    def _joint_map(self) -> bool:
+        """Whether a task-space force command must be mapped through J' for a joint-torque device."""
+        return self.scen.law == "robust_task" and not self.cartesian
+
+    def _loop(self, first_tick: int, duration: float) -> int:
+        scen, ctl, dev, c = self.scen, self.ctl, self.device, self.counters
+        m, dt, dt_ns = self.m, scen.dt, self.dt_ns
+        n_in = len(self.in_links)
+        links = [scen.links[l] for l in self.in_links]
+        inboxes = [self.inbox[l.sender] for l in links]
+        peer_buf = np.zeros((3 if self.has_rf else 2) * m)
+        peer_e = np.zeros((n_in, m))
+        peer_ef = np.zeros((n_in, m))
+        delta = np.zeros(n_in)
+        alive = [False] * n_in
+        y = np.zeros(m)
+        sync = 1.0 if scen.sync else 0.0
+        last_tick = int(round(duration / dt))
+        joint_map = self._joint_map()
+        n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
+        zeros_cmd = np.zeros(n_cmd)
+        dists = [d for d in scen.disturbances if d.agent == self.id]
+        sim_dev = hasattr(dev, "set_disturbance")
+        disturbing = False
+        encode_ = encode
+        put, end_tick = self.log.put, self.log.end_tick
+        ch_state, ch_timing = self.ch_state, self.ch_timing
+        ch_peer = [self.ch_peer[l] for l in self.in_links]
+        outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
+        codec, ep = self.codec, self.ep
+        task = scen.task_space
+        status_next = 0
+        overrun_window = []
+        next_ping = 0
+        next_reject_report = 0
+        # first measurement and controller init, at the first tick we run
+        rt_info = enter_realtime(fifo=self.realtime) if self.realtime else {}
+        ticker = Ticker(dt_ns, self.start_local_ns, first_tick=first_tick)
+        self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
+                                                   "clock_offset_ns": self.clock.offset_ns if self.clock.ready else 0,
+                                                   "clock_uncertainty_ns": self.clock.uncertainty_ns,
+                                                   "realtime": rt_info})
+        prev_wake = None
+        initialized = False
+        for _ in iter(int, 1):
+            k, lateness, skipped = ticker.wait()
+            if k > last_tick or self.stop.reason:
+                break
+            t0 = time.perf_counter_ns()
+            t = k * dt
+            t_ns = k * dt_ns
+            self.last_t = t
+            c.ticks += 1
+            if skipped:
+                c.skipped_ticks += skipped
+            status = self._read(y)
+            if status:
+                name = getattr(dev, "last_error", None)
+                self.faulted = f"device error {name}"
+                self._log_event(t, "fault", {"source": "device", "code": status, "error": name})
+                break
+            if not initialized:
+                ctl.init(t, y if scen.law != "redundant" else self.q_buf)
+                initialized = True
+            now_local = time.monotonic_ns()
+            self._drain(True, now_local - self.start_local_ns)
+            for s in range(n_in):
+                ib = inboxes[s]
+                ok = ib.alive(now_local, self.peer_timeout_ns)
+                if ok != alive[s]:
+                    alive[s] = ok
+                    self._log_event(t, "peer_up" if ok else "peer_down", {"peer": links[s].sender})
+                req = eval_scalar(t, links[s].delay.offset[0], links[s].delay.terms)
+                realized, late = ib.sample(t_ns, req, peer_buf)
+                if late:
+                    c.late += 1
+                peer_e[s] = peer_buf[:m]
+                peer_ef[s] = peer_buf[m:2 * m]
+                # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
+                used = ok and not math.isnan(realized) and realized >= req - dt
+                delta[s] = sync if used else 0.0
+                put(ch_peer[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
+                                               "delay_requested": req, "delay_realized": realized,
+                                               "late": bool(late), "in_sync": bool(delta[s])}))
+            cmd = ctl.step(t, y if scen.law != "redundant" else self.q_buf, peer_e, peer_ef, delta)
+            out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
+            if not np.all(np.isfinite(out)):
+                dev.write(zeros_cmd)
+                self.faulted = "non-finite command"
+                self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
+                break
+            # scenario disturbance: the world's torque on a simulated device, added to a real one's command
+            d = None
+            for dist in dists:
+                if dist.start <= t < dist.stop:
+                    d = np.zeros(m) if d is None else d
+                    d[dist.axis] += dist.amplitude
+            if sim_dev:
+                if d is not None or disturbing:
+                    if d is None:
+                        dev.set_disturbance(None)
+                    else:
+                        q_true = dev.true_state()[0]
+                        dev.set_disturbance(models.jacobian(scen.model_info.kind, q_true, self.me.geometry).T @ d
+                                            if task else d)
+                    disturbing = d is not None
+            elif d is not None:
+                out = out + (models.jacobian(scen.model_info.kind, self.q_buf, self.me.geometry).T @ d
+                             if joint_map else d)
+            status = dev.write(out)
+            if status:
+                self.faulted = f"device error {getattr(dev, 'last_error', None)}"
+                self._log_event(t, "fault", {"source": "device", "code": status,
+                                             "error": getattr(dev, "last_error", None)})
+                break
+            e, ef = ctl.e, ctl.ef
+            rf = ctl.rf if self.has_rf else None
+            for dest, addr in outs:
+                if ep.send(codec.encode_sample(dest, k, e, ef, rf), addr):
+                    c.sent += 1
+                else:
+                    c.send_failed += 1
+            if self.id != self.ref_id and now_local >= next_ping:
+                next_ping = now_local + PING_PERIOD_RUNNING_NS
+                self._ping(self.ref_id)
+            if now_local >= next_reject_report:
+                next_reject_report = now_local + REJECT_EVENT_PERIOD_NS
+                rejects = codec.take_rejects()
+                if rejects:
+                    self._log_event(t, "rejected", {"counts": rejects})
+            # a Cartesian device gives no joint angles: q and tau then hold the position and the force sent
+            state = {"t": t, "q": self.q_buf, "e": e, "ef": ef, "tau": out}
+            if self.has_rf:
+                state["rf"] = ctl.rf
+            if task:
+                state["x"] = y if scen.law == "robust_task" else ctl.x
+                state["force"] = cmd if scen.law == "robust_task" else ctl.force
+            if scen.law in ("adaptive", "redundant"):
+                state["theta_hat"] = ctl.theta_hat
+            if scen.law in ("adaptive", "robust", "robust_task"):
+                state["b_hat"] = ctl.b_hat
+            put(ch_state, t_ns, encode_(state))
+            wake = ticker.last_wake_ns
+            period = (wake - prev_wake) / NS if prev_wake is not None else dt
+            prev_wake = wake
+            compute = (time.perf_counter_ns() - t0) / NS
+            overrun = lateness >= dt_ns or skipped > 0
+            if overrun:
+                c.overruns += 1
+                overrun_window.append(k)
+                while overrun_window and overrun_window[0] < k - 1000:
+                    overrun_window.pop(0)
+                if len(overrun_window) > self.watchdog_overruns:
+                    dev.write(zeros_cmd)
+                    self.faulted = "watchdog: repeated overruns"
+                    self._log_event(t, "watchdog", {"overruns_last_second": len(overrun_window)})
+                    break
+            put(ch_timing, t_ns, encode_({"t": t, "period": period, "lateness": lateness / NS, "compute": compute,
+                                          "overrun": overrun}))
+            end_tick()
+            if self.status_stream is not None and now_local >= status_next:
+                status_next = now_local + STATUS_PERIOD_NS
+                self._status(t, alive, peer_e, delta)
+        if self.status_stream is not None:
+            self.status_stream.write("\n")
+        return 1 if self.faulted else 0
+
+    def _status(self, t: float, alive, peer_e, delta) -> None:
+        lost = sum(ib.lost for ib in self.inbox.values())
+        unit, scale = ("mm", 1e3) if self.scen.task_space else ("deg", 180 / math.pi)
+        used = [s for s in range(len(alive)) if delta[s]]
+        sync_err = max((float(np.abs(self.ctl.e - peer_e[s]).max()) * scale for s in used), default=0.0)
+        self.status_stream.write(
+            f"\ragent {self.id}  t {t:7.2f} s  max|e| {float(np.abs(self.ctl.e).max()) * scale:7.3f} {unit}  "
+            f"sync err {sync_err:7.3f} {unit}  peers {sum(alive)}/{len(alive)}  late {self.counters.late}  "
+            f"lost {lost}  rejected {self.counters.rejected}  overruns {self.counters.overruns}  ")
+        self.status_stream.flush()
+
+
+def run_agent(scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
+              duration: float | None = None) -> int:
+    status = sys.stderr if sys.stderr.isatty() else None
+    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status)
+    code = agent.run(duration)
+    if agent.faulted:
+        print(f"elsync agent {agent_id}: stopped: {agent.faulted}", file=sys.stderr)
+    return code

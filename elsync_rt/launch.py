@@ -1,0 +1,71 @@
+"""Run every agent of a scenario as its own process on this machine (loopback, simulated devices)."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .config import Scenario
+from .net.auth import is_loopback
+
+STARTUP_MARGIN_S = 120.0  # imports, compiled-kernel cache, log writer spawn, start barrier
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+def agent_log_path(out_dir: Path, scen: Scenario, agent_id: int, sync: bool) -> Path:
+    return out_dir / f"{scen.name}{'' if sync else '-nosync'}-agent{agent_id}.mcap"
+
+
+def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = True, quiet: bool = False,
+           extra_env: dict | None = None) -> tuple[list[Path], list[int]]:
+    """Start one ``elsync agent`` per configured agent, wait for all; returns (log paths, exit codes)."""
+    for a in scen.agents:
+        if a.address is None or not is_loopback(a.address[0]):
+            raise LaunchError(f"{scen.source}: agents[{scen.agent_index(a.id)}].address: launch runs every agent "
+                              f"on this machine and needs a loopback address, got {a.address}")
+        if a.device.get("type", "sim") != "sim":
+            raise LaunchError(f"{scen.source}: agent {a.id}: launch uses simulated devices, "
+                              f"got device type {a.device.get('type')}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths, procs = [], []
+    import os
+
+    env = dict(os.environ, **(extra_env or {}))
+    for a in scen.agents:
+        path = agent_log_path(out_dir, scen, a.id, scen.sync)
+        cmd = [sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(config_path), "--id", str(a.id),
+               "--out", str(path), "--duration", repr(scen.duration)]
+        if not scen.sync:
+            cmd.append("--no-sync")
+        if not realtime:
+            cmd.append("--no-realtime")
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
+        paths.append(path)
+    deadline = time.monotonic() + scen.duration + STARTUP_MARGIN_S
+    codes: list[int] = []
+    try:
+        for p in procs:
+            remaining = max(1.0, deadline - time.monotonic())
+            try:
+                p.wait(timeout=remaining)
+            except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGTERM)
+                p.wait(timeout=10)
+    except KeyboardInterrupt:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            p.wait(timeout=10)
+    for a, p in zip(scen.agents, procs):
+        err = p.stderr.read() if p.stderr else ""
+        codes.append(p.returncode)
+        if err.strip() and not quiet:
+            for line in err.strip().splitlines()[-5:]:
+                print(f"agent {a.id}: {line}", file=sys.stderr)
+    return paths, codes
