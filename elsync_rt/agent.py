@@ -242,7 +242,9 @@ class Agent:
                 next_ping = now + PING_PERIOD_NS
                 for p in others:
                     self._ping(p)
-            if now >= next_sample and self.epoch is not None:  # receivers accept samples of this run only
+            if now >= next_sample and self.epoch is not None and (self.start_local_ns is None or
+                                                                   now < self.start_local_ns):
+                # the initial sample, for peers' t - T < 0; receivers accept samples of this run only
                 next_sample = now + 20_000_000
                 if self._read(y) == 0:
                     e0, ef0, rf0 = self._initial_sample(y)
@@ -287,16 +289,25 @@ class Agent:
 
     # ------------------------------------------------------------------ device
     def _read(self, y: np.ndarray) -> int:
-        """Measurement of the law (q, or x for task space) into ``y``; device status."""
-        if self.scen.law == "robust_task" and not self.cartesian:
-            status = self.device.read(self.q_buf)
-            if status == 0:
-                y[:] = models.fk(self.scen.model_info.kind, self.q_buf, self.me.geometry)
+        """Measurement of the law (q, or x for task space) into ``y``; device status.
+
+        A device may have more joints than the model (a 3-joint Touch running the 2-joint touch2
+        law): the model's joints are the first ones, the others get zero torque (thesis 3.7).
+        """
+        status = self.device.read(self.dev_in)
+        if status:
             return status
-        status = self.device.read(y)
-        if status == 0 and self.q_buf.shape == y.shape:
-            self.q_buf[:] = y
-        return status
+        n = self.q_buf.shape[0]
+        self.q_buf[:] = self.dev_in[:n]
+        if self._joint_map():
+            y[:] = models.fk(self.scen.model_info.kind, self.q_buf, self.me.geometry)
+        elif y is not self.q_buf:
+            y[:] = self.dev_in[:y.shape[0]]
+        return 0
+
+    def _write(self, out: np.ndarray) -> int:
+        self.dev_out[:out.shape[0]] = out
+        return self.device.write(self.dev_out)
 
     # ------------------------------------------------------------------ run
     def run(self, duration: float | None = None) -> int:
@@ -304,6 +315,8 @@ class Agent:
         duration = scen.duration if duration is None else duration
         n = scen.model_info.n_dof
         self.q_buf = np.zeros(n if not self.cartesian else self.m)
+        self.dev_in = np.zeros(self.device.n)
+        self.dev_out = np.zeros(self.device.n)
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id))
         self.ep = None
@@ -335,8 +348,7 @@ class Agent:
     def _shutdown(self) -> None:
         leave_realtime()
         try:
-            self.device.write(np.zeros(self.ctl.command.shape[0] if not self._joint_map() else
-                                       self.scen.model_info.n_dof))
+            self.device.write(np.zeros(self.device.n))
         except Exception:  # noqa: BLE001 - stopping must go on
             pass
         try:
@@ -419,6 +431,10 @@ class Agent:
             c.ticks += 1
             if skipped:
                 c.skipped_ticks += skipped
+            if not initialized and hasattr(dev, "set_state"):
+                # a simulated plant has been falling under gravity with zero torque since start():
+                # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
+                dev.set_state(self.me.q0)
             status = self._read(y)
             if status:
                 name = getattr(dev, "last_error", None)
@@ -443,7 +459,8 @@ class Agent:
                 peer_e[s] = peer_buf[:m]
                 peer_ef[s] = peer_buf[m:2 * m]
                 # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
-                used = ok and not math.isnan(realized) and realized >= req - dt
+                # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
+                used = ok and not math.isnan(realized) and realized >= min(req, t) - dt
                 delta[s] = sync if used else 0.0
                 put(ch_peer[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
                                                "delay_requested": req, "delay_realized": realized,
@@ -451,7 +468,7 @@ class Agent:
             cmd = ctl.step(t, y if scen.law != "redundant" else self.q_buf, peer_e, peer_ef, delta)
             out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
             if not np.all(np.isfinite(out)):
-                dev.write(zeros_cmd)
+                self._write(zeros_cmd)
                 self.faulted = "non-finite command"
                 self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
                 break
@@ -473,7 +490,7 @@ class Agent:
             elif d is not None:
                 out = out + (models.jacobian(scen.model_info.kind, self.q_buf, self.me.geometry).T @ d
                              if joint_map else d)
-            status = dev.write(out)
+            status = self._write(out)
             if status:
                 self.faulted = f"device error {getattr(dev, 'last_error', None)}"
                 self._log_event(t, "fault", {"source": "device", "code": status,
@@ -517,7 +534,7 @@ class Agent:
                 while overrun_window and overrun_window[0] < k - 1000:
                     overrun_window.pop(0)
                 if len(overrun_window) > self.watchdog_overruns:
-                    dev.write(zeros_cmd)
+                    self._write(zeros_cmd)
                     self.faulted = "watchdog: repeated overruns"
                     self._log_event(t, "watchdog", {"overruns_last_second": len(overrun_window)})
                     break

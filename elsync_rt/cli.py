@@ -93,12 +93,12 @@ def cmd_agent(args) -> int:
         return EXIT_FAULT
 
 
-def _launch_and_report(config_path: str, scen, out_dir: Path, title: str) -> int:
+def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realtime: bool = True) -> int:
     from . import livesummary
     from .launch import LaunchError, launch
 
     try:
-        paths, codes = launch(config_path, scen, out_dir)
+        paths, codes = launch(config_path, scen, out_dir, realtime=realtime)
     except LaunchError as exc:
         raise UsageError(str(exc)) from None
     present = [p for p in paths if p.exists()]
@@ -114,7 +114,8 @@ def cmd_launch(args) -> int:
     scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
-                              f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}")
+                              f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
+                              realtime=not args.no_realtime)
 
 
 def cmd_demo(args) -> int:
@@ -180,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--no-sync", action="store_true")
     la.add_argument("--duration", type=_duration, metavar="S")
     la.add_argument("--out", metavar="DIR", help="log directory (default runs/<name>-live)")
+    la.add_argument("--no-realtime", action="store_true", help="agents without SCHED_FIFO / memory locking")
     la.set_defaults(func=cmd_launch)
 
     d = sub.add_parser("demo", help="the thesis's Touch experiment (ch. 3) as three processes, ~20 s",

@@ -1,0 +1,52 @@
+"""Helpers for tests that run real agent processes on loopback."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+from conftest import CONFIGS
+
+
+def free_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def scenario_file(tmp_path: Path, name: str = "ch3_exp", **over) -> Path:
+    """A copy of a shipped scenario on free loopback ports, with top-level overrides."""
+    data = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    for a, port in zip(data["agents"], free_ports(len(data["agents"]))):
+        a["address"] = f"127.0.0.1:{port}"
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(data.get(k), dict):
+            data[k] = {**data[k], **v}
+        else:
+            data[k] = v
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def agent_cmd(config: Path, agent_id: int, out: Path, duration: float, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(config), "--id", str(agent_id),
+            "--out", str(out), "--duration", str(duration), "--no-realtime", *extra]
+
+
+def start_agent(config: Path, agent_id: int, out: Path, duration: float, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(agent_cmd(config, agent_id, out, duration, *extra), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def events(log, agent_id: int) -> list[dict]:
+    return list(log.topics[f"/agent/{agent_id}/events"].messages)

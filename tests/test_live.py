@@ -1,0 +1,123 @@
+"""Live agents as real processes with real UDP sockets on loopback."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import simulated
+from elsync_rt import config, livesummary
+from elsync_rt.log.reader import read_log
+from elsync_rt.simulator import simulate
+from livehelpers import events, scenario_file, start_agent
+
+DURATION = 12.0
+
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory):
+    """ch3_exp launched as three processes, sync on and off (each 12 s)."""
+    tmp = tmp_path_factory.mktemp("launch")
+    cfg = scenario_file(tmp)
+    runs = {}
+    for sync in (True, False):
+        out = tmp / ("on" if sync else "off")
+        cmd = [sys.executable, "-m", "elsync_rt.cli", "launch", str(cfg), "--duration", str(DURATION),
+               "--out", str(out), "--no-realtime"] + ([] if sync else ["--no-sync"])
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+        runs[sync] = (r, sorted(out.glob("*.mcap")), cfg)
+    return runs
+
+
+def test_launch_prints_summary_and_exits_0(launched):
+    r, logs, _ = launched[True]
+    assert r.returncode == 0, r.stderr
+    assert len(logs) == 3
+    for words in ("rms |e| last 5s", "late p50", "compute p50", "received", "|real-req| p99"):
+        assert words in r.stdout
+
+
+def test_three_agents_converge_and_follow_the_simulator(launched):
+    _, logs, cfg = launched[True]
+    scen = config.load(cfg).with_overrides(duration=DURATION)
+    sim = simulate(scen)
+    for path in logs:
+        lg = livesummary.load_agent_log(str(path))
+        i = scen.agent_index(lg.id)
+        err = np.degrees(np.linalg.norm(lg.e, axis=1))
+        assert err[-2000:].max() < 2.0  # deg: converged (the simulator gives ~1 deg at 12 s)
+        assert err[-2000:].max() < err[:200].max() / 5
+        # the same control code and plant as the simulator: the joint trajectories agree closely
+        ticks = lg.tick[(lg.tick >= 0) & (lg.tick < len(sim.t))]
+        rows = np.searchsorted(lg.tick, ticks)
+        diff = np.degrees(np.abs(lg.q[rows] - sim.q[i, ticks]))
+        assert diff.max() < 2.0, f"agent {lg.id}: live vs simulated q differ by {diff.max():.3f} deg"
+
+
+def test_sync_shrinks_the_early_spread_live(launched):
+    def spread(logs):
+        ls = [livesummary.load_agent_log(str(p)) for p in logs]
+        common = ls[0].tick
+        for lg in ls[1:]:
+            common = np.intersect1d(common, lg.tick)
+        common = common[common <= 10000]
+        q = np.array([lg.q[np.searchsorted(lg.tick, common)] for lg in ls])
+        return float(np.mean(q.max(axis=0) - q.min(axis=0)))
+
+    assert spread(launched[True][1]) < spread(launched[False][1])
+
+
+def test_realized_delays_match_the_requested(launched):
+    _, logs, _ = launched[True]
+    for path in logs:
+        lg = livesummary.load_agent_log(str(path))
+        for j, p in lg.peers.items():
+            settled = (p["t"] > p["delay_requested"] + 0.01) & p["in_sync"]
+            dev = np.abs(p["delay_realized"] - p["delay_requested"])[settled & ~p["late"]]
+            assert len(dev) > 0.8 * settled.sum()
+            # interpolated at exactly t - T on the sender's tick grid
+            assert np.percentile(dev, 99) < 1e-6
+            assert p["late"][settled].mean() < 0.01  # requested 60-150 ms >> loopback latency
+
+
+def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
+    cfg = scenario_file(tmp_path)
+    dur = 14.0
+    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", dur) for i in (1, 2, 3)}
+    time.sleep(6.0)
+    procs[3].send_signal(signal.SIGKILL)
+    procs[3].wait(timeout=10)
+    time.sleep(1.5)
+    again = start_agent(cfg, 3, tmp_path / "a3-again.mcap", dur)
+    for i in (1, 2):
+        out, err = procs[i].communicate(timeout=120)
+        assert procs[i].returncode == 0, err
+    out, err = again.communicate(timeout=120)
+    assert again.returncode == 0, err
+    # agent 2 listens to 3 (ring 3 -> 2): it dropped 3 from the sums and took it back
+    log2 = read_log(tmp_path / "a2.mcap")
+    kinds = [(e["kind"], e["detail"].get("peer")) for e in events(log2, 2)]
+    down = kinds.index(("peer_down", 3))
+    assert ("peer_up", 3) in kinds[down:]
+    t_down = events(log2, 2)[down]["t"]
+    peer = log2.topics["/agent/2/peer/3"]
+    t = np.array([m["t"] for m in peer.messages])
+    in_sync = np.array([m["in_sync"] for m in peer.messages])
+    assert in_sync[t < t_down - 0.5].all()  # before the kill: in the sums
+    gap = (t > t_down) & (t < t_down + 1.0)
+    assert gap.any() and not in_sync[gap].any()  # dropped while silent
+    assert in_sync[t > t.max() - 2.0].all()  # back in at the end
+    # the survivors never stopped ticking
+    state = log2.topics["/agent/2/state"]
+    assert len(state.log_time_ns) > 0.95 * dur * 1000
+    # the restarted agent joined the running experiment at a later tick
+    log3 = read_log(tmp_path / "a3-again.mcap")
+    start = next(e for e in events(log3, 3) if e["kind"] == "start")
+    assert start["detail"]["first_tick"] > 5000
+    # the SIGKILLed agent's log is readable (its writer process finished or left complete chunks)
+    dead = read_log(tmp_path / "a3.mcap")
+    assert len(dead.topics["/agent/3/state"].log_time_ns) > 1000
