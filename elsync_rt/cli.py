@@ -82,13 +82,18 @@ def cmd_agent(args) -> int:
                          f"(ids: {', '.join(str(a.id) for a in scen.agents)})") from None
     out = Path(args.out or f"runs/{scen.name}-agent{args.id}.mcap")
     out.parent.mkdir(parents=True, exist_ok=True)
+    import devices
+
     from .net.auth import AuthSetupError
 
     try:
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime)
     except AuthSetupError as exc:
         raise UsageError(f"{args.config}: {exc}") from None
-    except AgentFault as exc:
+    except devices.DeviceError as exc:
+        print(f"elsync agent {args.id}: device: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    except (AgentFault, OSError) as exc:
         print(f"elsync agent {args.id}: {exc}", file=sys.stderr)
         return EXIT_FAULT
 

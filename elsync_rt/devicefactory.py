@@ -27,6 +27,8 @@ def build_device(scen: Scenario, agent: Agent):
         limits = agent.torque_limit
     limits = np.where(np.isfinite(limits), limits, 1e6)  # "unlimited" still needs a number
     if dev_cfg.get("type", "sim") == "touch":
+        if len(limits) < 3:  # the Touch has 3 actuated joints; the model may use the first ones only
+            limits = np.concatenate([limits, np.full(3 - len(limits), limits.max())])
         return devices.TouchDevice(library_path=str(dev_cfg.get("library", "libHD.so")),
                                    device_name=dev_cfg.get("name", "Default Device"), mode=mode, limits=limits)
     th = agent.params.copy()

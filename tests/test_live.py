@@ -121,3 +121,21 @@ def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
     # the SIGKILLed agent's log is readable (its writer process finished or left complete chunks)
     dead = read_log(tmp_path / "a3.mcap")
     assert len(dead.topics["/agent/3/state"].log_time_ns) > 1000
+
+
+def test_sigterm_zeroes_output_and_closes_the_log(tmp_path):
+    cfg = scenario_file(tmp_path)
+    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 30.0) for i in (1, 2, 3)}
+    time.sleep(6.0)
+    for p in procs.values():
+        p.send_signal(signal.SIGTERM)
+    for i, p in procs.items():
+        p.communicate(timeout=60)
+        assert p.returncode == 0
+        log = read_log(tmp_path / f"a{i}.mcap")
+        assert not log.truncated  # finished properly: summary and footer written
+        stop = [e for e in events(log, i) if e["kind"] == "stop"]
+        assert len(stop) == 1 and stop[0]["detail"]["reason"] == "SIGTERM"
+        assert stop[0]["detail"]["log_dropped"] == 0
+        assert stop[0]["detail"]["lost"] == 0  # nothing lost on loopback
+        assert 500 < len(log.topics[f"/agent/{i}/state"].log_time_ns) < 10000
