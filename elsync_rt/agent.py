@@ -136,7 +136,8 @@ class Agent:
         self.epoch = None
         self.start_local_ns = None  # t = 0 on our monotonic clock
         self.faulted = None
-        self.pings: dict[int, int] = {}  # t1 of our outstanding pings -> peer
+        self.pings: dict[int, int] = {}
+        self.rt_info: dict = {}  # t1 of our outstanding pings -> peer
         self.ready_peers: dict[int, bool] = {}
 
     # ------------------------------------------------------------------ helpers
@@ -335,6 +336,8 @@ class Agent:
             self.ep = UdpEndpoint(self.addresses[self.id])
             self.device.start()
             self._warm_up()
+            # before the barrier: mlockall and gc.collect take ~0.1 s, which must not delay tick 0
+            self.rt_info = enter_realtime(fifo=True) if self.realtime else {}
             first_tick = self._barrier()
             return self._loop(first_tick, duration)
         except KeyboardInterrupt:
@@ -412,8 +415,11 @@ class Agent:
         next_ping = 0
         next_reject_report = 0
         # first measurement and controller init, at the first tick we run
-        rt_info = enter_realtime(fifo=self.realtime) if self.realtime else {}
-        ticker = Ticker(dt_ns, self.start_local_ns, first_tick=first_tick)
+        rt_info = self.rt_info
+        # under SCHED_FIFO with 1 ns timer slack the wake-up itself is accurate to ~10 us: spin little,
+        # so three agents on two cores do not keep each other off the CPU; otherwise spin 200 us
+        spin = 30_000 if rt_info.get("sched_fifo") else 200_000
+        ticker = Ticker(dt_ns, self.start_local_ns, first_tick=first_tick, spin_ns=spin)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
                                                    "clock_offset_ns": self.clock.offset_ns if self.clock.ready else 0,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,

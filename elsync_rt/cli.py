@@ -140,6 +140,35 @@ def cmd_demo(args) -> int:
     return code
 
 
+def cmd_replay(args) -> int:
+    from . import replay
+
+    missing = [p for p in args.logs if not Path(p).is_file()]
+    if missing:
+        raise UsageError(f"no such log file: {', '.join(missing)}")
+    if args.recover:
+        if len(args.logs) != 1:
+            raise UsageError("--recover takes exactly one LOG")
+        print(f"{args.logs[0]} -> {args.recover}: {replay.recover_copy(args.logs[0], args.recover)}")
+    try:
+        print(replay.describe(args.logs))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if args.csv:
+        files = replay.export_csv(args.logs, Path(args.csv))
+        print(f"csv: {len(files)} files in {args.csv}")
+    if args.rerun:
+        from .rerun import report, rerun_file
+
+        ok_all = True
+        for p in args.logs:
+            text, ok = report(rerun_file(p))
+            print(f"re-run of {p}:\n{text}")
+            ok_all &= ok
+        return EXIT_OK if ok_all else EXIT_FAULT
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -195,6 +224,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=_duration, default=20.0, metavar="S")
     d.add_argument("--out", metavar="DIR", default="runs/demo")
     d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("replay", help="summarize logs; export CSV; recover a cut log; re-run the law bit for bit",
+                       description="Print what LOG... (one per agent of a live run, or a simulation) say: agents, "
+                       "ticks, overruns, per-link requested vs realized delay, datagrams, late samples, tracking "
+                       "and sync errors. Reads logs whose writer was killed (every complete chunk).")
+    r.add_argument("logs", nargs="+", metavar="LOG")
+    r.add_argument("--csv", metavar="DIR", help="export every topic as CSV into DIR")
+    r.add_argument("--recover", metavar="OUT", help="write a valid, indexed copy of a cut LOG to OUT")
+    r.add_argument("--rerun", action="store_true", help="re-run the control law from the log and check that the "
+                   "commands equal the logged ones bit for bit (exit 1 on a mismatch)")
+    r.set_defaults(func=cmd_replay)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")

@@ -30,14 +30,25 @@ class AgentLog:
     truncated: bool
 
 
-def load_agent_log(path: str) -> AgentLog:
+def load_agent_logs(path: str) -> list[AgentLog]:
+    """Every agent of one log file (a live agent's file holds one, a simulation's all)."""
     log = read_log(path)
-    state_topics = [t for t in log.topics if t.startswith("/agent/") and t.endswith("/state")]
-    if len(state_topics) != 1:
-        raise ValueError(f"{path}: expected one agent's log, found state topics {state_topics}")
-    topic = state_topics[0]
-    aid = int(topic.split("/")[2])
-    st = log.topics[topic]
+    ids = sorted(int(t.split("/")[2]) for t in log.topics if t.startswith("/agent/") and t.endswith("/state"))
+    if not ids:
+        raise ValueError(f"{path}: not an elsync log (no /agent/<id>/state topic)")
+    return [_agent_log(log, path, aid) for aid in ids]
+
+
+def load_agent_log(path: str) -> AgentLog:
+    """The one agent of a live agent's log file."""
+    logs = load_agent_logs(path)
+    if len(logs) != 1:
+        raise ValueError(f"{path}: expected one agent's log, found agents {[lg.id for lg in logs]}")
+    return logs[0]
+
+
+def _agent_log(log, path: str, aid: int) -> AgentLog:
+    st = log.topics[f"/agent/{aid}/state"]
     if not len(st.log_time_ns):
         raise ValueError(f"{path}: the log holds no tick of agent {aid} (it never started)")
     dt = float(log.config.get("dt", 0.001))
@@ -54,6 +65,7 @@ def load_agent_log(path: str) -> AgentLog:
         timing["overrun"] = np.array([m["overrun"] for m in tt.messages], dtype=bool)
     peers = {}
     prefix = f"/agent/{aid}/peer/"
+    sync = bool(log.config.get("sync", True))
     for name, data in log.topics.items():
         if name.startswith(prefix) and len(data.log_time_ns):
             j = int(name[len(prefix):])
@@ -62,7 +74,7 @@ def load_agent_log(path: str) -> AgentLog:
                 "delay_requested": data.field("delay_requested")[1],
                 "delay_realized": data.field("delay_realized")[1],
                 "late": np.array([m["late"] for m in data.messages], dtype=bool),
-                "in_sync": np.array([m.get("in_sync", True) for m in data.messages], dtype=bool),
+                "in_sync": np.array([m.get("in_sync", sync) for m in data.messages], dtype=bool),
             }
     ev = log.topics.get(f"/agent/{aid}/events")
     events = list(ev.messages) if ev is not None else []
@@ -139,7 +151,7 @@ def summary(paths: list[str], *, title: str = "") -> str:
     logs, skipped = [], []
     for p in paths:
         try:
-            logs.append(load_agent_log(p))
+            logs.extend(load_agent_logs(p))
         except ValueError as exc:
             skipped.append(str(exc))
     if not logs:
