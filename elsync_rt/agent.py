@@ -41,6 +41,7 @@ from .log.async_writer import AsyncLogWriter
 from .log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
 from .net import auth, wire
 from .net.clock import ClockSync
+from .net.inject import FaultInjector
 from .net.peers import PeerInbox
 from .net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
@@ -135,9 +136,12 @@ class Agent:
         self.stop = _Stop()
         self.epoch = None
         self.start_local_ns = None  # t = 0 on our monotonic clock
+        inject = scen.network.get("inject")
+        self.injector = FaultInjector(**inject) if inject else None
         self.faulted = None
         self.pings: dict[int, int] = {}
-        self.rt_info: dict = {}  # t1 of our outstanding pings -> peer
+        self.rt_info: dict = {}
+        self.link_counts: dict = {}  # t1 of our outstanding pings -> peer
         self.ready_peers: dict[int, bool] = {}
 
     # ------------------------------------------------------------------ helpers
@@ -369,6 +373,10 @@ class Agent:
                  "send_failed": c.send_failed, "received": c.received, "rejected": c.rejected,
                  "reject_reasons": dict(self.codec.rejected), "lost": lost, "late": c.late,
                  "ticks": c.ticks, "overruns": c.overruns, "skipped_ticks": c.skipped_ticks,
+                 "peers": {str(j): {"received": ib.received, "lost": ib.lost, "duplicates": ib.duplicates,
+                                    "out_of_order": ib.out_of_order, "late": ib.late, "restarts": ib.restarts}
+                           for j, ib in self.inbox.items()},
+                 "injected": self.injector.counts() if self.injector else None,
                  "log_dropped": self.log.dropped, "clock_offset_ns": self.clock.offset_ns if self.clock.ready
                  else 0, "clock_uncertainty_ns": self.clock.uncertainty_ns}
         t_end = self.counters.ticks * self.scen.dt
@@ -408,7 +416,7 @@ class Agent:
         ch_state, ch_timing = self.ch_state, self.ch_timing
         ch_peer = [self.ch_peer[l] for l in self.in_links]
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
-        codec, ep = self.codec, self.ep
+        codec, ep, injector = self.codec, self.ep, self.injector
         task = scen.task_space
         status_next = 0
         overrun_window = []
@@ -504,11 +512,15 @@ class Agent:
                 break
             e, ef = ctl.e, ctl.ef
             rf = ctl.rf if self.has_rf else None
-            for dest, addr in outs:
-                if ep.send(codec.encode_sample(dest, k, e, ef, rf), addr):
-                    c.sent += 1
-                else:
-                    c.send_failed += 1
+            if injector is None:
+                for dest, addr in outs:
+                    if ep.send(codec.encode_sample(dest, k, e, ef, rf), addr):
+                        c.sent += 1
+                    else:
+                        c.send_failed += 1
+            else:
+                for dest, addr in outs:
+                    c.sent += injector.send(ep.send, codec.encode_sample(dest, k, e, ef, rf), addr)
             if self.id != self.ref_id and now_local >= next_ping:
                 next_ping = now_local + PING_PERIOD_RUNNING_NS
                 self._ping(self.ref_id)
@@ -517,6 +529,7 @@ class Agent:
                 rejects = codec.take_rejects()
                 if rejects:
                     self._log_event(t, "rejected", {"counts": rejects})
+                self._link_report(t)
             # a Cartesian device gives no joint angles: q and tau then hold the position and the force sent
             state = {"t": t, "q": self.q_buf, "e": e, "ef": ef, "tau": out}
             if self.has_rf:
@@ -553,6 +566,18 @@ class Agent:
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
+
+    def _link_report(self, t: float) -> None:
+        """Once a second: what the network did to each in-link since the last report (lost ticks are
+        bridged by the delay buffer, duplicates ignored, out-of-order samples put in their slot)."""
+        for j, ib in self.inbox.items():
+            now = (ib.lost, ib.duplicates, ib.out_of_order, ib.too_old, ib.restarts)
+            before = self.link_counts.get(j, (0, 0, 0, 0, 0))
+            if now != before:
+                d = [a - b for a, b in zip(now, before)]
+                self._log_event(t, "link", {"peer": j, "lost": d[0], "duplicates": d[1], "out_of_order": d[2],
+                                            "too_old": d[3], "restarts": d[4], "received": ib.received})
+                self.link_counts[j] = now
 
     def _status(self, t: float, alive, peer_e, delta) -> None:
         lost = sum(ib.lost for ib in self.inbox.values())

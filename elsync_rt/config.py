@@ -283,7 +283,7 @@ def _delay_signal(ctx: _Ctx, node: Any, key: str) -> tuple[Signal, float]:
 
 # ---------------------------------------------------------------- loading
 TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", "integration", "desired",
-            "gains", "subtask", "device", "agents", "links", "disturbances", "network", "start", "notes")
+            "gains", "subtask", "device", "agents", "links", "disturbances", "network", "notes")
 AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
               "gains", "address", "device", "notes")
 LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
@@ -424,6 +424,11 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         if "device" in an:
             device.update(ctx.mapping(an["device"], _join(key, "device"), DEVICE_KEYS))
         ctx.choice(device.setdefault("type", "sim"), _join(key, "device.type"), ("sim", "touch"))
+        for k in ("library", "name"):
+            if k in device and (not isinstance(device[k], str) or not device[k]):
+                ctx.fail(_join(key, f"device.{k}"), f"expected a non-empty string, got {_kind(device[k])}")
+        if "encoder_resolution" in device and device["encoder_resolution"] != "touch":
+            ctx.number(device["encoder_resolution"], _join(key, "device.encoder_resolution"), minimum=0.0)
         ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
         if device["mode"] == "cartesian" and law != "robust_task":
             ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs the robust_task law, not {law}")
@@ -491,11 +496,7 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
             ctx.fail(_join(key, "stop"), f"expected stop > start ({t0}), got {t1}")
         dists.append(Disturbance(ag, ax, t0, t1, ctx.number(d["amplitude"], _join(key, "amplitude"))))
 
-    network = ctx.mapping(data.get("network", {}), "network",
-                          ("peer_timeout", "key_file", "key_env", "clock_sync", "start_delay", "history",
-                           "watchdog_overruns", "inject"))
-    if "start" in data:
-        ctx.mapping(data["start"], "start", ("delay",))
+    network = _network(ctx, data.get("network", {}))
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
         ctx.fail("name", f"expected a string, got {_kind(name)}")
@@ -504,6 +505,30 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
     if task:
         _check_reach(ctx, scen)
     return scen
+
+
+def _network(ctx: _Ctx, node: Any) -> dict:
+    """``network``: live-agent settings, validated here so that an agent never starts on a bad one."""
+    ctx.mapping(node, "network", ("peer_timeout", "key_file", "key_env", "start_delay", "watchdog_overruns",
+                                  "inject"))
+    out = dict(node)
+    if "peer_timeout" in node:
+        out["peer_timeout"] = ctx.number(node["peer_timeout"], "network.peer_timeout", positive=True)
+    if "start_delay" in node:
+        out["start_delay"] = ctx.number(node["start_delay"], "network.start_delay", positive=True, maximum=60)
+    if "watchdog_overruns" in node:
+        out["watchdog_overruns"] = ctx.integer(node["watchdog_overruns"], "network.watchdog_overruns", minimum=1)
+    for k in ("key_file", "key_env"):
+        if k in node and (not isinstance(node[k], str) or not node[k]):
+            ctx.fail(f"network.{k}", f"expected a non-empty string, got {_kind(node[k])}")
+    if "key_file" in node and "key_env" in node:
+        ctx.fail("network", "give key_file or key_env, not both")
+    if "inject" in node:
+        inj = ctx.mapping(node["inject"], "network.inject", ("loss", "duplicate", "reorder", "seed"))
+        out["inject"] = {k: ctx.number(inj.get(k, 0.0), f"network.inject.{k}", minimum=0.0, below=1.0)
+                         for k in ("loss", "duplicate", "reorder")}
+        out["inject"]["seed"] = ctx.integer(inj.get("seed", 0), "network.inject.seed")
+    return out
 
 
 def _param_vector(ctx: _Ctx, node: Any, key: str, info) -> np.ndarray:

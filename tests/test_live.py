@@ -139,3 +139,32 @@ def test_sigterm_zeroes_output_and_closes_the_log(tmp_path):
         assert stop[0]["detail"]["log_dropped"] == 0
         assert stop[0]["detail"]["lost"] == 0  # nothing lost on loopback
         assert 500 < len(log.topics[f"/agent/{i}/state"].log_time_ns) < 10000
+
+
+def test_injected_loss_duplication_reordering(tmp_path):
+    """Faults on the wire: the law keeps the last valid samples around the gaps and the log says so."""
+    cfg = scenario_file(tmp_path, network={"inject": {"loss": 0.05, "duplicate": 0.05, "reorder": 0.05, "seed": 3}})
+    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 8.0) for i in (1, 2, 3)}
+    for i, p in procs.items():
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    for i in (1, 2, 3):
+        log = read_log(tmp_path / f"a{i}.mcap")
+        evs = events(log, i)
+        stop = evs[-1]["detail"]
+        inj = stop["injected"]
+        assert inj["dropped"] > 100 and inj["duplicated"] > 100 and inj["reordered"] > 100
+        (peer, counts), = stop["peers"].items()
+        assert counts["lost"] > 0 and counts["duplicates"] > 0 and counts["out_of_order"] > 0
+        assert any(e["kind"] == "link" and e["detail"]["lost"] > 0 for e in evs)
+        # every tick still had a usable, bridged sample: the peer stayed in the sums after the start
+        pt = log.topics[f"/agent/{i}/peer/{peer}"]
+        t = np.array([m["t"] for m in pt.messages])
+        in_sync = np.array([m["in_sync"] for m in pt.messages])
+        assert in_sync[t > 0.5].mean() > 0.99
+        lg = livesummary.load_agent_log(str(tmp_path / f"a{i}.mcap"))
+        assert np.degrees(np.linalg.norm(lg.e[-1000:], axis=1)).max() < 3.0
+    # and the re-run still reproduces every command from what the log holds
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", *map(str, sorted(tmp_path.glob("a*.mcap"))),
+                        "--rerun"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.count("bit for bit") == 3, r.stdout + r.stderr

@@ -144,7 +144,7 @@ TIMING = TopicSpec(
 
 EVENT_KINDS = (
     "start", "stop", "peer_up", "peer_down", "rejected", "fault", "overrun",
-    "watchdog", "log_dropped", "info",
+    "watchdog", "log_dropped", "link", "info",
 )
 
 EVENTS = TopicSpec(
