@@ -54,6 +54,10 @@ class UdpEndpoint:
         self.sndbuf = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
         self._buf = bytearray(MAX_UDP)
         self._view = memoryview(self._buf)
+        # an empty drain is the common case at 1 kHz: asking poll(0) is cheaper than the exception a
+        # non-blocking recv raises on an empty socket (measured ~10 us in the loop, cold caches)
+        self._poll = select.poll()
+        self._poll.register(self.sock.fileno(), select.POLLIN)
         self.sent = 0
         self.send_failed = 0
         self.send_errors: collections.Counter[str] = collections.Counter()
@@ -82,6 +86,8 @@ class UdpEndpoint:
     def drain(self, max_n: int = 1024) -> list[tuple[bytes, tuple[str, int], int]]:
         """Every pending datagram, at most ``max_n``: ``[(data, (ip, port), recv_monotonic_ns), ...]``."""
         out = []
+        if not self._poll.poll(0):
+            return out
         recv = self.sock.recvfrom_into
         buf, view, now = self._buf, self._view, time.monotonic_ns
         for _ in range(max_n):
