@@ -175,6 +175,12 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def _run_options(p: argparse.ArgumentParser) -> None:
+    """The overrides every verb that runs a scenario takes."""
+    p.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
+    p.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="elsync", description="Output-feedback synchronization of networked "
                                 "Euler-Lagrange systems under time-varying delay.")
@@ -185,8 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "CONFIG in one process with the live agents' control code; print the summary and write "
                        "the MCAP log.")
     s.add_argument("config", help="scenario YAML, e.g. configs/ch3_sim.yaml")
-    s.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
-    s.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    _run_options(s)
     s.add_argument("--out", metavar="FILE.mcap", help="log file (default runs/<name>.mcap)")
     s.add_argument("--no-log", action="store_true", help="write no log")
     s.set_defaults(func=cmd_sim)
@@ -203,8 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--config", required=True)
     a.add_argument("--id", required=True, type=int, help="this agent's id in the config")
     a.add_argument("--out", metavar="FILE", help="log file (default runs/<name>-agent<id>.mcap)")
-    a.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
-    a.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    _run_options(a)
     a.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO / memory locking")
     a.set_defaults(func=cmd_agent)
 
@@ -212,8 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Start one agent process per configured agent on loopback with simulated "
                         "devices, wait for them, print the summary plus timing and network figures.")
     la.add_argument("config")
-    la.add_argument("--no-sync", action="store_true")
-    la.add_argument("--duration", type=_duration, metavar="S")
+    _run_options(la)
     la.add_argument("--out", metavar="DIR", help="log directory (default runs/<name>-live)")
     la.add_argument("--no-realtime", action="store_true", help="agents without SCHED_FIFO / memory locking")
     la.set_defaults(func=cmd_launch)
