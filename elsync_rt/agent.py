@@ -93,13 +93,14 @@ class Agent:
     """The live agent of ``agent_id`` in ``scen`` (see the module docstring)."""
 
     def __init__(self, scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
-                 status_stream=None, start_timeout_s: float = 60.0):
+                 status_stream=None, start_timeout_s: float = 60.0, cpu: int | None = None):
         self.scen = scen
         self.id = agent_id
         self.me = scen.agents[scen.agent_index(agent_id)]
         if self.me.address is None:
             raise AgentFault(f"agent {agent_id} has no address in {scen.source}")
         self.realtime = realtime
+        self.cpu = cpu
         self.status_stream = status_stream
         self.start_timeout_ns = int(start_timeout_s * NS)
         self.dt_ns = int(round(scen.dt * NS))
@@ -341,7 +342,7 @@ class Agent:
             self.device.start()
             self._warm_up()
             # before the barrier: mlockall and gc.collect take ~0.1 s, which must not delay tick 0
-            self.rt_info = enter_realtime(fifo=True) if self.realtime else {}
+            self.rt_info = enter_realtime(fifo=True, cpu=self.cpu) if self.realtime else {}
             first_tick = self._barrier()
             return self._loop(first_tick, duration)
         except KeyboardInterrupt:
@@ -592,9 +593,9 @@ class Agent:
 
 
 def run_agent(scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
-              duration: float | None = None) -> int:
+              duration: float | None = None, cpu: int | None = None) -> int:
     status = sys.stderr if sys.stderr.isatty() else None
-    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status)
+    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status, cpu=cpu)
     code = agent.run(duration)
     if agent.faulted:
         print(f"elsync agent {agent_id}: stopped: {agent.faulted}", file=sys.stderr)

@@ -87,7 +87,7 @@ def cmd_agent(args) -> int:
     from .net.auth import AuthSetupError
 
     try:
-        return run_agent(scen, args.id, str(out), realtime=not args.no_realtime)
+        return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu)
     except AuthSetupError as exc:
         raise UsageError(f"{args.config}: {exc}") from None
     except devices.DeviceError as exc:
@@ -210,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", metavar="FILE", help="log file (default runs/<name>-agent<id>.mcap)")
     _run_options(a)
     a.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO / memory locking")
+    a.add_argument("--cpu", type=int, metavar="N", help="pin the loop to CPU N (with real-time settings)")
     a.set_defaults(func=cmd_agent)
 
     la = sub.add_parser("launch", help="run every agent as a process on this machine (loopback)",

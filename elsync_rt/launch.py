@@ -44,6 +44,7 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
             cmd.append("--no-sync")
         if not realtime:
             cmd.append("--no-realtime")
+
         procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
         paths.append(path)
     deadline = time.monotonic() + scen.duration + STARTUP_MARGIN_S

@@ -163,9 +163,12 @@ def _scenario_of(cfg: dict | None, path: str):
 
 def _log_units(path: str) -> tuple[object, str, list[AgentSeries]]:
     """(scenario, source kind, agents) of one log file."""
-    from .log.reader import read_log
+    from .log.reader import LogReadError, read_log
 
-    log = read_log(path)
+    try:
+        log = read_log(path)
+    except (OSError, LogReadError) as exc:
+        raise ValueError(f"{path}: cannot read the log: {exc}") from None
     scen = _scenario_of(log.config, path)
     kind = str((log.config.get("_source") or {}).get("kind", "?"))
     dt = scen.dt
