@@ -113,7 +113,7 @@ class Agent:
             raise AgentFault(f"agents {missing} have no address in {scen.source}")
         net = scen.network
         self.peer_timeout_ns = int(float(net.get("peer_timeout", 0.25)) * NS)
-        self.watchdog_overruns = int(net.get("watchdog_overruns", 50))
+        self.watchdog_overruns = int(net.get("watchdog_overruns", 100))  # per 1000 ticks
         self.start_delay_ns = int(float(net.get("start_delay", 0.5)) * NS)
         key = _key_for(scen)
         auth.require_key_for(list(self.addresses.values()), key)

@@ -189,7 +189,7 @@ def _log_units(path: str) -> tuple[object, str, list[AgentSeries]]:
                 if required:
                     raise ValueError(f"{path}: {topic} has no field {name!r}")
                 return None
-            t_s, v = st.field(name)
+            v = st.field(name)[1]
             if len(v) != len(tick):
                 raise ValueError(f"{path}: {topic}: field {name!r} is missing from some messages")
             return v
@@ -447,7 +447,7 @@ def _sync_pairs(run: RunData):
         if ai.tick is aj.tick or (len(ai.tick) == len(aj.tick) and np.array_equal(ai.tick, aj.tick)):
             res.append((r, s, ai.t, ai.y - aj.y))
             continue
-        common, ii, jj = np.intersect1d(ai.tick, aj.tick, assume_unique=False, return_indices=True)
+        _, ii, jj = np.intersect1d(ai.tick, aj.tick, return_indices=True)
         res.append((r, s, ai.t[ii], ai.y[ii] - aj.y[jj]))
     return res
 
@@ -473,7 +473,7 @@ def _fig_theta(runs, out: Path, caption: str) -> Path:
 
     def lines(run, r):
         res = []
-        for k, a in enumerate(run.agents):
+        for a in run.agents:
             if a.theta_hat is not None:
                 res.append(_Line(a.t, a.theta_hat[:, r], f"robot {a.id}", _agent_color(run, a.id)))
         return res

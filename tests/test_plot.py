@@ -173,6 +173,19 @@ def test_task_space_figures_from_arrays(tmp_path):
                       "control.png", "force.png"})
 
 
+def test_unreadable_logs_are_value_errors(tmp_path):
+    pytest.importorskip("matplotlib")
+    from elsync_rt.plot import plot_logs
+
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_text("hello")
+    for bad in (tmp_path / "missing.mcap", not_mcap):
+        with pytest.raises(ValueError, match="cannot read the log"):
+            plot_logs([bad], tmp_path / "figs")
+    with pytest.raises(ValueError, match="no log"):
+        plot_logs([], tmp_path / "figs")
+
+
 def test_plot_unavailable_without_matplotlib(monkeypatch, tmp_path):
     from elsync_rt import plot, reproduce
 
@@ -196,7 +209,8 @@ def test_reproduce_writes_table_and_figures(tmp_path):
     rows = [ln for ln in text.splitlines() if ln.startswith("| `")]
     assert len(rows) == 10
     for (stem, section, _, _), pair in zip(SCENARIOS, zip(rows[::2], rows[1::2])):
-        assert pair[0].startswith(f"| `{stem}` | {section} | on") and pair[1].startswith(f"| `{stem}` | {section} | off")
+        assert pair[0].startswith(f"| `{stem}` | {section} | on")
+        assert pair[1].startswith(f"| `{stem}` | {section} | off")
         for row in pair:
             cells = [c.strip() for c in row.strip("|").split(" | ")]
             assert cells[3] == ("mm" if stem in ("ch4_exp", "ch5_sim") else "deg")
