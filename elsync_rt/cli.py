@@ -169,6 +169,34 @@ def cmd_replay(args) -> int:
     return EXIT_OK
 
 
+def cmd_plot(args) -> int:
+    from .plot import PlotUnavailable, plot_logs
+
+    try:
+        paths = plot_logs(args.logs, args.out, labels=args.label)
+    except PlotUnavailable as exc:
+        print(f"elsync plot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for p in paths:
+        print(p)
+    return EXIT_OK
+
+
+def cmd_reproduce(args) -> int:
+    from .plot import PlotUnavailable
+    from .reproduce import reproduce
+
+    try:
+        md = reproduce(args.out, duration=args.duration, logs=args.logs, progress=print)
+    except PlotUnavailable as exc:
+        print(f"elsync reproduce: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"results: {md}")
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -239,6 +267,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rerun", action="store_true", help="re-run the control law from the log and check that the "
                    "commands equal the logged ones bit for bit (exit 1 on a mismatch)")
     r.set_defaults(func=cmd_replay)
+
+    pl = sub.add_parser("plot", help="thesis-style figures of one or more logs (sync on/off side by side)",
+                        description="Write PNG figures of LOG...: positions with the desired trajectory, tracking "
+                        "and sync errors, estimates, control inputs. Per-agent logs of one run are merged; a "
+                        "sync-on and a sync-off run are drawn side by side. Needs matplotlib (extra 'plot').")
+    pl.add_argument("logs", nargs="+", metavar="LOG")
+    pl.add_argument("--out", required=True, metavar="DIR")
+    pl.add_argument("--label", action="append", metavar="TEXT", help="a label per run, in order")
+    pl.set_defaults(func=cmd_plot)
+
+    rp = sub.add_parser("reproduce", help="run the five thesis scenarios sync on/off: figures and a table",
+                        description="Simulate the five thesis scenarios with sync on and off, write figures per "
+                        "scenario and RESULTS.md with the metrics. Needs matplotlib (extra 'plot').")
+    rp.add_argument("--out", default="reproduce", metavar="DIR")
+    rp.add_argument("--duration", type=_duration, metavar="S", help="override every run's length (s)")
+    rp.add_argument("--logs", action="store_true", help="also write the MCAP logs (about 300 MB)")
+    rp.set_defaults(func=cmd_reproduce)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")
