@@ -28,6 +28,10 @@ def scenario_file(tmp_path: Path, name: str = "ch3_exp", **over) -> Path:
     data = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
     for a, port in zip(data["agents"], free_ports(len(data["agents"]))):
         a["address"] = f"127.0.0.1:{port}"
+    # the tests run agents without real-time priority on shared 2-core machines: a busy neighbour
+    # can make many ticks late; keep the watchdog for truly stuck loops (50 % of ticks) so a loaded
+    # machine does not stop a test run (the default, 10 %, is for real experiments)
+    data.setdefault("network", {})["watchdog_overruns"] = 500
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(data.get(k), dict):
             data[k] = {**data[k], **v}
