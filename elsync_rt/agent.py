@@ -53,6 +53,7 @@ PING_PERIOD_NS = 20_000_000
 PING_PERIOD_RUNNING_NS = 100_000_000
 STATUS_PERIOD_NS = 500_000_000
 REJECT_EVENT_PERIOD_NS = 1_000_000_000
+MIN_CLOCK_SAMPLES = 8  # clock exchanges with the reference before an agent says it is ready
 
 
 class AgentFault(RuntimeError):
@@ -132,7 +133,8 @@ class Agent:
         self.device = build_device(scen, self.me)
         self.cartesian = self.me.device.get("mode", "joint") == "cartesian"
         self.out_path = out_path
-        self.clock = ClockSync()
+        # a slow path to the reference must still yield samples; the minimum-RTT choice prefers fast ones
+        self.clock = ClockSync(max_rtt_ns=int(float(net.get("max_rtt", 1.0)) * NS))
         self.counters = Counters()
         self.stop = _Stop()
         self.epoch = None
@@ -142,6 +144,7 @@ class Agent:
         self.faulted = None
         self.pings: dict[int, int] = {}
         self.rt_info: dict = {}
+        self.offset_used_ns = 0
         self.link_counts: dict = {}  # t1 of our outstanding pings -> peer
         self.ready_peers: dict[int, bool] = {}
 
@@ -183,7 +186,8 @@ class Agent:
             if self.id == self.ref_id and self.epoch is not None:
                 self._send(self.codec.encode_start(msg.sender, self.epoch, self.start_ref_ns), msg.sender)
         elif kind == wire.START:
-            if msg.sender == self.ref_id and self.epoch is None and self.clock.ready and self.codec.is_current(msg):
+            if msg.sender == self.ref_id and self.epoch is None and self.clock.n >= MIN_CLOCK_SAMPLES and \
+                    self.codec.is_current(msg):
                 self.epoch = msg.epoch
                 self.start_ref_ns = msg.start_ns
                 self.start_local_ns = self.clock.to_local(msg.start_ns)
@@ -239,7 +243,7 @@ class Agent:
                 heard = sorted(self.ready_peers)
                 raise AgentFault(f"no common start within {self.start_timeout_ns / NS:.0f} s "
                                  f"(heard from agents {heard} of {others}; clock samples {self.clock.n})")
-            clock_ok = self.id == self.ref_id or self.clock.ready
+            clock_ok = self.id == self.ref_id or self.clock.n >= MIN_CLOCK_SAMPLES
             if now >= next_hello:
                 next_hello = now + HELLO_PERIOD_NS
                 for p in others:
@@ -266,6 +270,9 @@ class Agent:
                 for p in others:
                     self._send(self.codec.encode_start(p, self.epoch, self.start_ref_ns), p)
             if self.start_local_ns is not None:
+                if self.id != self.ref_id and now < self.start_local_ns - 2 * PING_PERIOD_NS:
+                    # keep t = 0 on the best offset estimate until just before it (the minimum RTT improves)
+                    self.start_local_ns = self.clock.to_local(self.start_ref_ns)
                 first = max(0, -(-(now - self.start_local_ns) // self.dt_ns))  # ceil
                 if now - self.start_local_ns > -2 * PING_PERIOD_NS or first > 0:
                     return int(first)
@@ -344,8 +351,13 @@ class Agent:
             # before the barrier: mlockall and gc.collect take ~0.1 s, which must not delay tick 0
             self.rt_info = enter_realtime(fifo=True, cpu=self.cpu) if self.realtime else {}
             first_tick = self._barrier()
+            # the offset t = 0 was placed with (the estimate keeps moving during the run, for the log)
+            self.offset_used_ns = 0 if self.id == self.ref_id else self.start_ref_ns - self.start_local_ns
             return self._loop(first_tick, duration)
         except KeyboardInterrupt:
+            if self.counters.ticks == 0:  # stopped before it ran: not a successful run
+                self.faulted = f"stopped by {self.stop.reason} before the start"
+                return 1
             self.faulted = None
             return 0
         finally:
@@ -430,7 +442,7 @@ class Agent:
         spin = 30_000 if rt_info.get("sched_fifo") else 200_000
         ticker = Ticker(dt_ns, self.start_local_ns, first_tick=first_tick, spin_ns=spin)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
-                                                   "clock_offset_ns": self.clock.offset_ns if self.clock.ready else 0,
+                                                   "clock_offset_ns": self.offset_used_ns,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,
                                                    "realtime": rt_info})
         prev_wake = None

@@ -510,10 +510,12 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
 def _network(ctx: _Ctx, node: Any) -> dict:
     """``network``: live-agent settings, validated here so that an agent never starts on a bad one."""
     ctx.mapping(node, "network", ("peer_timeout", "key_file", "key_env", "start_delay", "watchdog_overruns",
-                                  "inject"))
+                                  "max_rtt", "inject"))
     out = dict(node)
     if "peer_timeout" in node:
         out["peer_timeout"] = ctx.number(node["peer_timeout"], "network.peer_timeout", positive=True)
+    if "max_rtt" in node:
+        out["max_rtt"] = ctx.number(node["max_rtt"], "network.max_rtt", positive=True)
     if "start_delay" in node:
         out["start_delay"] = ctx.number(node["start_delay"], "network.start_delay", positive=True, maximum=60)
     if "watchdog_overruns" in node:

@@ -152,11 +152,6 @@ def test_datagrams_are_lost_at_the_wire_rate_and_the_run_survives(run):
         assert stop["rejected"] <= 50
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known: an agent fixes its t = 0 from the clock estimate it holds when START arrives (a few exchanges old: "
-    "clock.ready needs a single one) and keeps pinging until t = 0 without using the "
-    "better estimates, while the start event logs the later estimate; so the logged offset is not the "
-    "one the grid runs on (seen: grid 2.7 ms off the reference while the start event said 0.6 ms)"))
 def test_each_grid_runs_on_the_offset_its_start_event_logs(run):
     res, an = run
     ref = min(res.agents)
