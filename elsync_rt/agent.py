@@ -582,15 +582,18 @@ class Agent:
 
     def _link_report(self, t: float) -> None:
         """Once a second: what the network did to each in-link since the last report (lost ticks are
-        bridged by the delay buffer, duplicates ignored, out-of-order samples put in their slot)."""
+        bridged by the delay buffer, duplicates ignored, out-of-order samples put in their slot).
+        ``lost_total`` is the current number of missing sequence numbers: a datagram that arrives
+        late fills its gap, so it can go down."""
         for j, ib in self.inbox.items():
-            now = (ib.lost, ib.duplicates, ib.out_of_order, ib.too_old, ib.restarts)
-            before = self.link_counts.get(j, (0, 0, 0, 0, 0))
-            if now != before:
+            now = (ib.duplicates, ib.out_of_order, ib.too_old, ib.restarts)
+            before, lost_before = self.link_counts.get(j, ((0, 0, 0, 0), 0))
+            if now != before or ib.lost != lost_before:
                 d = [a - b for a, b in zip(now, before)]
-                self._log_event(t, "link", {"peer": j, "lost": d[0], "duplicates": d[1], "out_of_order": d[2],
-                                            "too_old": d[3], "restarts": d[4], "received": ib.received})
-                self.link_counts[j] = now
+                self._log_event(t, "link", {"peer": j, "lost_total": ib.lost, "duplicates": d[0],
+                                            "out_of_order": d[1], "too_old": d[2], "restarts": d[3],
+                                            "received": ib.received})
+                self.link_counts[j] = (now, ib.lost)
 
     def _status(self, t: float, alive, peer_e, delta) -> None:
         lost = sum(ib.lost for ib in self.inbox.values())

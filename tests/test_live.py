@@ -156,7 +156,7 @@ def test_injected_loss_duplication_reordering(tmp_path):
         assert inj["dropped"] > 100 and inj["duplicated"] > 100 and inj["reordered"] > 100
         (peer, counts), = stop["peers"].items()
         assert counts["lost"] > 0 and counts["duplicates"] > 0 and counts["out_of_order"] > 0
-        assert any(e["kind"] == "link" and e["detail"]["lost"] > 0 for e in evs)
+        assert any(e["kind"] == "link" and e["detail"]["lost_total"] > 0 for e in evs)
         # every tick still had a usable, bridged sample: the peer stayed in the sums after the start
         pt = log.topics[f"/agent/{i}/peer/{peer}"]
         t = np.array([m["t"] for m in pt.messages])
