@@ -28,7 +28,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -70,7 +70,6 @@ class Counters:
     overruns: int = 0
     skipped_ticks: int = 0
     ticks: int = 0
-    reject_reasons: dict = field(default_factory=dict)
 
 
 class _Stop:
@@ -142,21 +141,13 @@ class Agent:
         inject = scen.network.get("inject")
         self.injector = FaultInjector(**inject) if inject else None
         self.faulted = None
-        self.pings: dict[int, int] = {}
+        self.pings: dict[int, int] = {}  # t1 of our outstanding pings -> peer
         self.rt_info: dict = {}
         self.offset_used_ns = 0
-        self.link_counts: dict = {}  # t1 of our outstanding pings -> peer
+        self.link_counts: dict = {}
         self.ready_peers: dict[int, bool] = {}
 
     # ------------------------------------------------------------------ helpers
-    def now_exp_ns(self, now_local: int | None = None) -> int:
-        """Experiment time (ns since the common start) on our clock, offset-corrected."""
-        now_local = time.monotonic_ns() if now_local is None else now_local
-        return now_local - self.start_local_ns
-
-    def _ref_clock(self, t_local: int) -> int:
-        return t_local if self.id == self.ref_id else self.clock.to_peer(t_local)
-
     def _send(self, data: bytes, peer: int) -> None:
         if self.ep.send(data, self.addresses[peer]):
             self.counters.sent += 1
@@ -167,7 +158,7 @@ class Agent:
         self.log.put(self.ch_events, max(0, int(t * NS)), encode(event(t, kind, detail)))
 
     # ------------------------------------------------------------------ control traffic
-    def _handle_control(self, msg, recv_ns: int, running: bool) -> None:
+    def _handle_control(self, msg, recv_ns: int) -> None:
         kind = msg.kind
         if msg.sender in self.inbox:
             self.inbox[msg.sender].seen(msg, recv_ns)
@@ -206,7 +197,7 @@ class Agent:
             self.pings.pop(next(iter(self.pings)))
         self._send(self.codec.encode_ping(peer, now), peer)
 
-    def _drain(self, running: bool, now_exp_ns: int | None) -> None:
+    def _drain(self, now_exp_ns: int | None) -> None:
         for data, addr, recv_ns in self.ep.drain():
             msg, reason = self.codec.decode(data, addr, now_exp_ns)
             if msg is None:
@@ -221,7 +212,7 @@ class Agent:
                 inbox.put(msg, recv_ns)
                 self.counters.received += 1
             else:
-                self._handle_control(msg, recv_ns, running)
+                self._handle_control(msg, recv_ns)
 
     # ------------------------------------------------------------------ start barrier
     def _initial_sample(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -277,7 +268,7 @@ class Agent:
                 if now - self.start_local_ns > -2 * PING_PERIOD_NS or first > 0:
                     return int(first)
             self.ep.wait(0.005)
-            self._drain(False, None)
+            self._drain(None)
 
     def _warm_up(self) -> None:
         """Call every compiled function of the tick once before the start, so the first ticks do not
@@ -472,7 +463,7 @@ class Agent:
                 ctl.init(t, y if scen.law != "redundant" else self.q_buf)
                 initialized = True
             now_local = time.monotonic_ns()
-            self._drain(True, now_local - self.start_local_ns)
+            self._drain(now_local - self.start_local_ns)
             for s in range(n_in):
                 ib = inboxes[s]
                 ok = ib.alive(now_local, self.peer_timeout_ns)

@@ -439,7 +439,7 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         force_limit = np.full(m, np.inf)
         if "force_limit" in device:
             if law != "robust_task":
-                ctx.fail(_join(key, "device.force_limit"), f"only the robust_task law commands a force")
+                ctx.fail(_join(key, "device.force_limit"), "only the robust_task law commands a force")
             force_limit = ctx.vector(device["force_limit"], _join(key, "device.force_limit"), m, "task axes, N",
                                      positive=True)
         agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,

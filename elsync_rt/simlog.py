@@ -23,7 +23,6 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
     """Write ``result`` to ``path``; returns the number of messages written."""
     scen = result.scenario
     ids = [a.id for a in scen.agents]
-    index = {aid: i for i, aid in enumerate(ids)}
     m = scen.error_dim
     w = McapLogWriter(str(path), compression_level=1)  # zstd level 1: ~2x faster than 3, ~15 % larger
     count = 0

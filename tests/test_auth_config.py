@@ -6,7 +6,7 @@ import sys
 import yaml
 
 from conftest import CONFIGS
-from livehelpers import scenario_file, start_agent
+from livehelpers import scenario_file
 from elsync_rt.log.reader import read_log
 
 

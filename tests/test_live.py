@@ -9,7 +9,6 @@ import time
 import numpy as np
 import pytest
 
-from conftest import simulated
 from elsync_rt import config, livesummary
 from elsync_rt.log.reader import read_log
 from elsync_rt.simulator import simulate

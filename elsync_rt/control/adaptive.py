@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from .. import models
-from ..smallmat import inv_small, matmul, matvec, tmatvec
+from ..smallmat import matvec, tmatvec
 from ..signals import eval_signal
 from .filters import filter_advance, filter_init, filter_output, sync_terms
 from .gains import GAMMA, GAMMA_B, K1, K2
