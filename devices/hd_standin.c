@@ -39,6 +39,11 @@
  *   1e-6).
  * - Units: joint angles rad; position mm; velocity mm/s; force N; joint
  *   torque mN m (HD_CURRENT_JOINT_TORQUE, the driver-code convention).
+ * - Fault injection (tests): hdStandinInjectError / hdStandinInjectNonFinite
+ *   count down in scheduler ticks; HD_STANDIN_INJECT (parsed at hdInitDevice)
+ *   schedules the same from the environment, and HD_STANDIN_REPORT makes
+ *   hdDisableDevice write what the application commanded, split at the first
+ *   injection, as JSON (see hd_standin.h).
  *
  * The simulated Touch: the project's model elsync_rt/models/touch3.py
  * ----------------------------------------------------------------------
@@ -81,13 +86,18 @@
 #define _GNU_SOURCE
 #include "hd_standin.h"
 
+#include <ctype.h>
 #include <errno.h>
+#include <limits.h>
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <strings.h>
 #include <time.h>
+#include <unistd.h>
 
 #define TORQUE_ARM 0.135      /* m: joint torque limit = max force * this */
 #define DEV_HANDLE 1u
@@ -154,7 +164,53 @@ const char *hdGetErrorString(HDerror code)
     }
 }
 
+/* the names of the codes above (HD_STANDIN_INJECT accepts them; the report uses them) */
+static const struct { HDerror code; const char *name; } ERROR_NAMES[] = {
+    {HD_INVALID_ENUM, "HD_INVALID_ENUM"}, {HD_INVALID_VALUE, "HD_INVALID_VALUE"},
+    {HD_INVALID_OPERATION, "HD_INVALID_OPERATION"}, {HD_INVALID_INPUT_TYPE, "HD_INVALID_INPUT_TYPE"},
+    {HD_BAD_HANDLE, "HD_BAD_HANDLE"}, {HD_WARM_MOTORS, "HD_WARM_MOTORS"},
+    {HD_EXCEEDED_MAX_FORCE, "HD_EXCEEDED_MAX_FORCE"},
+    {HD_EXCEEDED_MAX_FORCE_IMPULSE, "HD_EXCEEDED_MAX_FORCE_IMPULSE"},
+    {HD_EXCEEDED_MAX_VELOCITY, "HD_EXCEEDED_MAX_VELOCITY"}, {HD_FORCE_ERROR, "HD_FORCE_ERROR"},
+    {HD_DEVICE_FAULT, "HD_DEVICE_FAULT"}, {HD_DEVICE_ALREADY_INITIATED, "HD_DEVICE_ALREADY_INITIATED"},
+    {HD_COMM_ERROR, "HD_COMM_ERROR"}, {HD_COMM_CONFIG_ERROR, "HD_COMM_CONFIG_ERROR"},
+    {HD_TIMER_ERROR, "HD_TIMER_ERROR"}, {HD_ILLEGAL_BEGIN, "HD_ILLEGAL_BEGIN"},
+    {HD_ILLEGAL_END, "HD_ILLEGAL_END"}, {HD_FRAME_ERROR, "HD_FRAME_ERROR"},
+    {HD_INVALID_PRIORITY, "HD_INVALID_PRIORITY"}, {HD_SCHEDULER_FULL, "HD_SCHEDULER_FULL"},
+    {HD_INVALID_LICENSE, "HD_INVALID_LICENSE"},
+};
+#define N_ERROR_NAMES ((int)(sizeof ERROR_NAMES / sizeof ERROR_NAMES[0]))
+
+static const char *error_name(HDerror code)
+{
+    for (int i = 0; i < N_ERROR_NAMES; i++)
+        if (ERROR_NAMES[i].code == code)
+            return ERROR_NAMES[i].name;
+    return code == HD_SUCCESS ? "HD_SUCCESS" : NULL;
+}
+
 /* ------------------------------------------------------------------ device */
+enum { INJ_ERROR = 1, INJ_NONFINITE = 2 };
+#define MAX_EVENTS 16
+
+/* Command windows of a session relative to the first injection that fired: frames committed up to
+ * it ("before"), the first frame committed after it ("event": begun after the injection, but the
+ * application only learns of an error at that frame's end), and every later frame ("after"). */
+typedef struct { unsigned long long frames; double torque_mNm, force_N; } Window;
+
+typedef struct {
+    unsigned long long ticks;         /* scheduler ticks */
+    unsigned long long frames;        /* frames committed */
+    Window before, event, after;      /* max |requested| per window (see above) */
+    long long event_frame;            /* frames committed when the first injection fired; -1: none */
+    unsigned long long event_tick;
+    unsigned long long trailing_zero; /* frames at the end that requested exactly zero */
+    unsigned long long nonfinite_rejected;  /* hdSetDoublev calls refused for non-finite values */
+    double last_req_force[3], last_req_torque_mNm[3];  /* what the last frame requested */
+    int n_events;
+    struct { char what[24]; unsigned long long tick, frame; } events[MAX_EVENTS];
+} Stats;
+
 typedef struct {
     /* configuration */
     double th[9];          /* touch3 parameters (a1 a2 a3 a4 g1 g2 fd1 fd2 fd3) */
@@ -177,7 +233,15 @@ typedef struct {
     double last_force[3], last_torque_mNm[3];  /* last committed frame (kept after disable) */
     unsigned long long frames;        /* frames committed since load */
     HDerror fault;                    /* latched device-level fault, 0 = none */
-    struct { HDerror code; long countdown; int used; } inject[MAX_INJECT];
+    /* pending injections: an HD error (kind INJ_ERROR) or a non-finite joint reading
+     * (INJ_NONFINITE: `value` on the joints of `mask`, bit j = joint j) */
+    struct { int used, kind; HDerror code; int mask; double value; long countdown; } inject[MAX_INJECT];
+    /* active non-finite reading (latched until hdInitDevice / hdStandinReset) */
+    int nf_mask;
+    double nf_value[3];
+    /* per session (since hdInitDevice): what the application asked for, for hdStandinWriteReport */
+    Stats st;
+    char report_path[4096];           /* $HD_STANDIN_REPORT at hdInitDevice ("" = none) */
 } Device;
 
 static pthread_mutex_t dev_mu = PTHREAD_MUTEX_INITIALIZER;
@@ -217,6 +281,10 @@ static void set_defaults_locked(void)
         dev.force[j] = dev.torque_mNm[j] = dev.motor_tau[j] = 0.0;
     dev.t_phys = -1.0;
     memset(dev.inject, 0, sizeof dev.inject);
+    dev.nf_mask = 0;
+    memset(&dev.st, 0, sizeof dev.st);
+    dev.st.event_frame = -1;
+    dev.report_path[0] = '\0';
     dev_defaults_done = 1;
 }
 
@@ -396,8 +464,58 @@ static void zero_command_locked(void)
         dev.force[j] = dev.torque_mNm[j] = dev.motor_tau[j] = 0.0;
 }
 
+/* an injection fired: remember it for the report (the first one splits the command windows) */
+static void note_event_locked(const char *what)
+{
+    Stats *st = &dev.st;
+    if (st->event_frame < 0) {
+        st->event_frame = (long long)st->frames;
+        st->event_tick = st->ticks;
+    }
+    if (st->n_events < MAX_EVENTS) {
+        snprintf(st->events[st->n_events].what, sizeof st->events[0].what, "%s", what);
+        st->events[st->n_events].tick = st->ticks;
+        st->events[st->n_events].frame = st->frames;
+        st->n_events++;
+    }
+}
+
+static void error_what(HDerror code, char *buf, size_t n)
+{
+    const char *nm = error_name(code);
+    if (nm)
+        snprintf(buf, n, "%s", nm);
+    else
+        snprintf(buf, n, "0x%04x", code);
+}
+
+static void nonfinite_what(int mask, double value, char *buf, size_t n)
+{
+    const char *v = isnan(value) ? "nan" : (value > 0 ? "inf" : "-inf");
+    if (mask == 7)
+        snprintf(buf, n, "%s", v);
+    else
+        snprintf(buf, n, "%s%d", v, mask == 1 ? 1 : mask == 2 ? 2 : 3);
+}
+
+/* from now on the joints of `mask` read `value` (HD_CURRENT_JOINT_ANGLES, and through them
+ * HD_CURRENT_POSITION / HD_CURRENT_VELOCITY); the plant itself is unaffected */
+static void activate_nonfinite_locked(int mask, double value)
+{
+    char what[24];
+    for (int j = 0; j < 3; j++)
+        if (mask & (1 << j))
+            dev.nf_value[j] = value;
+    dev.nf_mask |= mask;
+    nonfinite_what(mask, value, what, sizeof what);
+    note_event_locked(what);
+}
+
 static void raise_injected_locked(HDerror code)
 {
+    char what[24];
+    error_what(code, what, sizeof what);
+    note_event_locked(what);
     push_error(code, -(int)code, dev.initialized ? DEV_HANDLE : HD_INVALID_HANDLE);
     if (is_latching(code) && dev.initialized) {
         dev.fault = code;
@@ -409,14 +527,266 @@ static void raise_injected_locked(HDerror code)
 
 static void apply_injections_locked(void)
 {
+    dev.st.ticks++;
     for (int i = 0; i < MAX_INJECT; i++) {
         if (!dev.inject[i].used)
             continue;
         if (--dev.inject[i].countdown <= 0) {
             dev.inject[i].used = 0;
-            raise_injected_locked(dev.inject[i].code);
+            if (dev.inject[i].kind == INJ_NONFINITE)
+                activate_nonfinite_locked(dev.inject[i].mask, dev.inject[i].value);
+            else
+                raise_injected_locked(dev.inject[i].code);
         }
     }
+}
+
+/* queue (or, for after_ticks <= 0, fire) one injection; 0 if the queue is full */
+static int schedule_locked(int kind, HDerror code, int mask, double value, long after_ticks)
+{
+    if (after_ticks <= 0) {
+        if (kind == INJ_NONFINITE)
+            activate_nonfinite_locked(mask, value);
+        else
+            raise_injected_locked(code);
+        return 1;
+    }
+    for (int i = 0; i < MAX_INJECT; i++) {
+        if (!dev.inject[i].used) {
+            dev.inject[i].used = 1;
+            dev.inject[i].kind = kind;
+            dev.inject[i].code = code;
+            dev.inject[i].mask = mask;
+            dev.inject[i].value = value;
+            dev.inject[i].countdown = after_ticks;
+            return 1;
+        }
+    }
+    return 0;
+}
+
+static int free_inject_slots_locked(void)
+{
+    int n = 0;
+    for (int i = 0; i < MAX_INJECT; i++)
+        n += !dev.inject[i].used;
+    return n;
+}
+
+/* ------------------------------------------------- injection specs (HD_STANDIN_INJECT) */
+typedef struct { int kind; HDerror code; int mask; double value; long ticks; } InjectItem;
+
+static char spec_error[256];
+
+static int ieq(const char *a, const char *b)
+{
+    for (; *a && *b; a++, b++)
+        if (tolower((unsigned char)*a) != tolower((unsigned char)*b))
+            return 0;
+    return *a == *b;
+}
+
+/* WHAT of one item: a non-finite reading or an error code/name; 1 if understood */
+static int parse_what(const char *w, InjectItem *it)
+{
+    const char *p = w;
+    double v = 0.0;
+    int sign = 1;
+    if (*p == '+' || *p == '-') {
+        sign = *p == '-' ? -1 : 1;
+        p++;
+    }
+    if (strncasecmp(p, "nan", 3) == 0 && sign == 1 && w[0] != '+')
+        v = NAN;
+    else if (strncasecmp(p, "inf", 3) == 0)
+        v = sign * INFINITY;
+    if (v != 0.0 || isnan(v)) {
+        p += 3;
+        it->kind = INJ_NONFINITE;
+        it->value = v;
+        if (*p == '\0')
+            it->mask = 7;
+        else if (p[0] >= '1' && p[0] <= '3' && p[1] == '\0')
+            it->mask = 1 << (p[0] - '1');
+        else
+            return 0;
+        return 1;
+    }
+    unsigned long code;
+    char *end = NULL;
+    if (w[0] == '0' && (w[1] == 'x' || w[1] == 'X')) {
+        errno = 0;
+        code = strtoul(w + 2, &end, 16);
+        if (errno || end == w + 2 || *end)
+            return 0;
+    } else if (isdigit((unsigned char)w[0])) {
+        errno = 0;
+        code = strtoul(w, &end, 10);
+        if (errno || *end)
+            return 0;
+    } else {
+        code = 0;
+        for (int i = 0; i < N_ERROR_NAMES && !code; i++)
+            if (ieq(w, ERROR_NAMES[i].name) || ieq(w, ERROR_NAMES[i].name + 3))
+                code = ERROR_NAMES[i].code;
+        if (!code)
+            return 0;
+    }
+    if (code > 0xFFFFu || !error_name((HDerror)code) || code == HD_SUCCESS)
+        return 0;
+    it->kind = INJ_ERROR;
+    it->code = (HDerror)code;
+    return 1;
+}
+
+/* The whole spec or nothing: the number of items, or -1 with spec_error set. */
+static int parse_spec(const char *spec, InjectItem *items, int max)
+{
+    int n = 0;
+    const char *p = spec;
+    spec_error[0] = '\0';
+    for (;;) {
+        while (*p == ',' || *p == ';' || isspace((unsigned char)*p))
+            p++;
+        if (!*p)
+            break;
+        const char *q = p;
+        while (*q && *q != ',' && *q != ';' && !isspace((unsigned char)*q))
+            q++;
+        char tok[64];
+        size_t len = (size_t)(q - p);
+        if (len >= sizeof tok) {
+            snprintf(spec_error, sizeof spec_error, "item too long: '%.*s...'", 40, p);
+            return -1;
+        }
+        memcpy(tok, p, len);
+        tok[len] = '\0';
+        p = q;
+        char *at = strchr(tok, '@');
+        if (!at) {
+            snprintf(spec_error, sizeof spec_error, "'%s': expected WHAT@TICKS (e.g. 0x0302@2000, "
+                     "HD_DEVICE_FAULT@500, nan@2000, inf2@100)", tok);
+            return -1;
+        }
+        *at = '\0';
+        InjectItem it = {0, 0, 0, 0.0, 0};
+        if (!parse_what(tok, &it)) {
+            snprintf(spec_error, sizeof spec_error, "'%s': expected an HD error code (0x0302, 770, "
+                     "HD_COMM_ERROR) or nan/inf/-inf with an optional joint 1-3 (nan2)", tok);
+            return -1;
+        }
+        char *end = NULL;
+        errno = 0;
+        long ticks = strtol(at + 1, &end, 10);
+        if (errno || end == at + 1 || *end || ticks < 0 || ticks > INT_MAX) {
+            snprintf(spec_error, sizeof spec_error, "'%s@%s': expected a number of servo ticks >= 0",
+                     tok, at + 1);
+            return -1;
+        }
+        it.ticks = ticks;
+        if (n == max) {
+            snprintf(spec_error, sizeof spec_error, "more than %d pending injections", max);
+            return -1;
+        }
+        items[n++] = it;
+    }
+    return n;
+}
+
+static void schedule_items_locked(const InjectItem *items, int n)
+{
+    for (int i = 0; i < n; i++)
+        schedule_locked(items[i].kind, items[i].code, items[i].mask, items[i].value, items[i].ticks);
+}
+
+/* ------------------------------------------------------------ session report */
+static void json_vec(FILE *f, const char *key, const double *v, int n)
+{
+    fprintf(f, "  \"%s\": [", key);
+    for (int i = 0; i < n; i++) {
+        if (isfinite(v[i]))
+            fprintf(f, "%s%.17g", i ? ", " : "", v[i]);
+        else
+            fprintf(f, "%snull", i ? ", " : "");
+    }
+    fprintf(f, "],\n");
+}
+
+static void json_window(FILE *f, const char *key, const Window *w)
+{
+    fprintf(f, "  \"%s\": {\"frames\": %llu, \"max_abs_torque_mNm\": %.17g, \"max_abs_force_N\": %.17g},\n",
+            key, w->frames, w->torque_mNm, w->force_N);
+}
+
+static int write_report_locked(const char *path, const char *when)
+{
+    if (!path || !*path)
+        return 0;
+    char tmp[4200];
+    snprintf(tmp, sizeof tmp, "%s.tmp%ld", path, (long)getpid());
+    FILE *f = fopen(tmp, "w");
+    if (!f)
+        return 0;
+    const Stats *st = &dev.st;
+    fprintf(f, "{\n  \"source\": \"hd_standin\",\n  \"written_at\": \"%s\",\n", when);
+    fprintf(f, "  \"ticks\": %llu,\n  \"frames\": %llu,\n", st->ticks, st->frames);
+    fprintf(f, "  \"event_frame\": %lld,\n  \"event_tick\": %llu,\n", st->event_frame,
+            st->event_frame >= 0 ? st->event_tick : 0ULL);
+    fprintf(f, "  \"events\": [");
+    for (int i = 0; i < st->n_events; i++)
+        fprintf(f, "%s{\"what\": \"%s\", \"tick\": %llu, \"frame\": %llu}", i ? ", " : "",
+                st->events[i].what, st->events[i].tick, st->events[i].frame);
+    fprintf(f, "],\n");
+    json_window(f, "before", &st->before);
+    json_window(f, "event", &st->event);
+    json_window(f, "after", &st->after);
+    fprintf(f, "  \"trailing_zero_frames\": %llu,\n  \"nonfinite_rejected\": %llu,\n",
+            st->trailing_zero, st->nonfinite_rejected);
+    json_vec(f, "last_requested_torque_mNm", st->last_req_torque_mNm, 3);
+    json_vec(f, "last_requested_force_N", st->last_req_force, 3);
+    json_vec(f, "last_committed_torque_mNm", dev.last_torque_mNm, 3);
+    json_vec(f, "last_committed_force_N", dev.last_force, 3);
+    json_vec(f, "held_motor_torque_Nm", dev.motor_tau, 3);
+    const char *fn = dev.fault ? error_name(dev.fault) : NULL;
+    fprintf(f, "  \"force_output_enabled\": %s,\n  \"nonfinite_reading\": %s,\n",
+            dev.force_enabled ? "true" : "false", dev.nf_mask ? "true" : "false");
+    if (fn)
+        fprintf(f, "  \"fault\": \"%s\"\n}\n", fn);
+    else if (dev.fault)
+        fprintf(f, "  \"fault\": \"0x%04x\"\n}\n", dev.fault);
+    else
+        fprintf(f, "  \"fault\": null\n}\n");
+    int ok = fflush(f) == 0;
+    ok &= fclose(f) == 0;
+    if (!ok || rename(tmp, path) != 0) {
+        unlink(tmp);
+        return 0;
+    }
+    return 1;
+}
+
+/* at a commit: account the frame's request (the application's, before any zeroing here) */
+static void account_frame_locked(void)
+{
+    Stats *st = &dev.st;
+    double mt = 0.0, mf = 0.0;
+    for (int j = 0; j < 3; j++) {
+        if (fabs(dev.pend_torque_mNm[j]) > mt)
+            mt = fabs(dev.pend_torque_mNm[j]);
+        if (fabs(dev.pend_force[j]) > mf)
+            mf = fabs(dev.pend_force[j]);
+    }
+    st->frames++;
+    Window *w = (st->event_frame < 0 || (long long)st->frames <= st->event_frame) ? &st->before
+              : (long long)st->frames == st->event_frame + 1 ? &st->event : &st->after;
+    w->frames++;
+    if (mt > w->torque_mNm)
+        w->torque_mNm = mt;
+    if (mf > w->force_N)
+        w->force_N = mf;
+    st->trailing_zero = (mt == 0.0 && mf == 0.0) ? st->trailing_zero + 1 : 0;
+    memcpy(st->last_req_torque_mNm, dev.pend_torque_mNm, sizeof st->last_req_torque_mNm);
+    memcpy(st->last_req_force, dev.pend_force, sizeof st->last_req_force);
 }
 
 static int check_handle_locked(HHD h)
@@ -443,6 +813,23 @@ HHD hdInitDevice(const char *name)
         pthread_mutex_unlock(&dev_mu);
         return HD_INVALID_HANDLE;
     }
+    InjectItem items[MAX_INJECT];
+    int n_items = 0;
+    const char *spec = getenv("HD_STANDIN_INJECT");
+    if (spec && *spec) {
+        n_items = parse_spec(spec, items, free_inject_slots_locked());
+        if (n_items < 0) {
+            fprintf(stderr, "hd_standin: HD_STANDIN_INJECT=%s: %s\n", spec, spec_error);
+            push_error(HD_INVALID_VALUE, -2, HD_INVALID_HANDLE);
+            pthread_mutex_unlock(&dev_mu);
+            return HD_INVALID_HANDLE;
+        }
+    }
+    const char *rp = getenv("HD_STANDIN_REPORT");
+    snprintf(dev.report_path, sizeof dev.report_path, "%s", rp ? rp : "");
+    memset(&dev.st, 0, sizeof dev.st);
+    dev.st.event_frame = -1;
+    dev.nf_mask = 0;
     dev.initialized = 1;
     dev.current = 1;
     dev.force_enabled = 0;
@@ -452,6 +839,7 @@ HHD hdInitDevice(const char *name)
     memcpy(dev.out_q, dev.q, sizeof dev.q);
     memcpy(dev.frame_q, dev.q, sizeof dev.q);
     memcpy(dev.frame_qd, dev.qd, sizeof dev.qd);
+    schedule_items_locked(items, n_items);
     pthread_mutex_unlock(&dev_mu);
     return DEV_HANDLE;
 }
@@ -460,6 +848,8 @@ void hdDisableDevice(HHD h)
 {
     pthread_mutex_lock(&dev_mu);
     if (check_handle_locked(h)) {
+        if (dev.report_path[0] && !write_report_locked(dev.report_path, "hdDisableDevice"))
+            fprintf(stderr, "hd_standin: cannot write HD_STANDIN_REPORT=%s\n", dev.report_path);
         dev.initialized = 0;
         dev.current = 0;
         dev.force_enabled = 0;
@@ -510,6 +900,7 @@ void hdEndFrame(HHD h)
         if (dev.frame_depth <= 0) {
             push_error(HD_ILLEGAL_END, 0, h);
         } else if (--dev.frame_depth == 0) {
+            account_frame_locked();
             if (dev.fault) {
                 zero_command_locked();
                 push_error(dev.fault, -(int)dev.fault, h);
@@ -587,6 +978,16 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
     /* inside a frame: the frame's snapshot; outside: the live state */
     const double *q = dev.frame_depth > 0 ? dev.frame_q : dev.q;
     const double *qd = dev.frame_depth > 0 ? dev.frame_qd : dev.qd;
+    double q_nf[3], qd_nf[3];
+    if (dev.nf_mask) {                       /* an injected non-finite reading */
+        for (int j = 0; j < 3; j++) {
+            int bad = (dev.nf_mask >> j) & 1;
+            q_nf[j] = bad ? dev.nf_value[j] : q[j];
+            qd_nf[j] = bad ? dev.nf_value[j] : qd[j];
+        }
+        q = q_nf;
+        qd = qd_nf;
+    }
     switch (pname) {
     case HD_CURRENT_JOINT_ANGLES:
         p[0] = q[0]; p[1] = q[1]; p[2] = q[2];
@@ -635,6 +1036,7 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
     } else if (dev.frame_depth <= 0) {
         push_error(HD_INVALID_OPERATION, 0, DEV_HANDLE);
     } else if (!(isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]))) {
+        dev.st.nonfinite_rejected++;
         push_error(HD_INVALID_VALUE, 0, DEV_HANDLE);
     } else if (pname == HD_CURRENT_FORCE) {
         memcpy(dev.pend_force, p, 3 * sizeof(double));
@@ -895,22 +1297,53 @@ void hdStandinInjectError(HDerror code, int after_ticks)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
-    if (after_ticks <= 0) {
-        raise_injected_locked(code);
-    } else {
-        int placed = 0;
-        for (int i = 0; i < MAX_INJECT && !placed; i++) {
-            if (!dev.inject[i].used) {
-                dev.inject[i].used = 1;
-                dev.inject[i].code = code;
-                dev.inject[i].countdown = after_ticks;
-                placed = 1;
-            }
-        }
-        if (!placed)
-            raise_injected_locked(code);
-    }
+    if (!schedule_locked(INJ_ERROR, code, 0, 0.0, after_ticks))
+        raise_injected_locked(code);         /* queue full: now */
     pthread_mutex_unlock(&dev_mu);
+}
+
+void hdStandinInjectNonFinite(int joint, double value, int after_ticks)
+{
+    if (isfinite(value) || joint < 0 || joint > 3) {
+        push_error(HD_INVALID_VALUE, 0, HD_INVALID_HANDLE);
+        return;
+    }
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    int mask = joint == 0 ? 7 : 1 << (joint - 1);
+    if (!schedule_locked(INJ_NONFINITE, 0, mask, value, after_ticks))
+        activate_nonfinite_locked(mask, value);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+int hdStandinInjectSpec(const char *spec)
+{
+    if (!spec) {
+        snprintf(spec_error, sizeof spec_error, "no spec (NULL)");
+        return -1;
+    }
+    InjectItem items[MAX_INJECT];
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    int n = parse_spec(spec, items, free_inject_slots_locked());
+    if (n > 0)
+        schedule_items_locked(items, n);
+    pthread_mutex_unlock(&dev_mu);
+    return n;
+}
+
+const char *hdStandinSpecError(void)
+{
+    return spec_error;
+}
+
+int hdStandinWriteReport(const char *path)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    int ok = write_report_locked(path, "hdStandinWriteReport");
+    pthread_mutex_unlock(&dev_mu);
+    return ok;
 }
 
 void hdStandinSetJoints(const double *q3)

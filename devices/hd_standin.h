@@ -109,8 +109,76 @@ void hdUnschedule(HDSchedulerHandle handle);
  * codes (HD_DEVICE_FAULT, HD_COMM_ERROR, HD_COMM_CONFIG_ERROR, HD_TIMER_ERROR)
  * latch: output forced to zero and the code raised again at every hdEndFrame
  * until hdDisableDevice; HD_COMM_ERROR / HD_COMM_CONFIG_ERROR also freeze the
- * reported state.  Force errors (0x200-0x204) zero the output once. */
+ * reported state.  Force errors (0x200-0x204) zero the output once.
+ * An injected error is pushed at the start of its tick, before the scheduled
+ * callbacks run, so the application sees it on hdGetError after that tick's
+ * hdEndFrame. */
 void hdStandinInjectError(HDerror code, int after_ticks);
+/* From `after_ticks` scheduler ticks on (<= 0: now), joint `joint` (1..3;
+ * 0 = all three) reads `value`, which must be NaN or +-inf (else
+ * HD_INVALID_VALUE and nothing changes): HD_CURRENT_JOINT_ANGLES, and through
+ * them HD_CURRENT_POSITION / HD_CURRENT_VELOCITY, are non-finite; a broken
+ * encoder: the plant itself (hdStandinGetJoints) is unaffected.  Latched
+ * until the next hdInitDevice or hdStandinReset; no HD error is raised. */
+void hdStandinInjectNonFinite(int joint, double value, int after_ticks);
+
+/* Fault injection from the environment, so that a test can make a device in
+ * another process (e.g. a live agent) fail mid-run without touching its code.
+ *
+ *   HD_STANDIN_INJECT="ITEM[,ITEM...]"       read at every hdInitDevice
+ *   ITEM = WHAT@TICKS                         items separated by , ; or blanks
+ *   WHAT = an HD error code: hex 0x0302, decimal 770, or its name
+ *          HD_COMM_ERROR (the HD_ prefix and case optional)  -> as
+ *          hdStandinInjectError(code, TICKS)
+ *        | nan, inf, -inf, optionally with a joint 1..3 (nan2: the shoulder
+ *          only)                                             -> as
+ *          hdStandinInjectNonFinite(joint or 0, value, TICKS)
+ *   TICKS = scheduler ticks counted from hdInitDevice (the scheduler ticks
+ *          only once hdStartScheduler has run; 1 tick = 1 ms at 1 kHz);
+ *          0 = at hdInitDevice (an error then makes the caller's start fail)
+ *
+ * e.g. HD_STANDIN_INJECT="0x0302@2000" (communication error 2 s into the
+ * servo loop), "nan@2000", "HD_EXCEEDED_MAX_FORCE@1500", "inf3@500".  Only
+ * codes named in this header are accepted.  A malformed value is refused
+ * whole: hdInitDevice prints the reason on stderr, pushes HD_INVALID_VALUE
+ * (internal -2) and returns HD_INVALID_HANDLE, so a typo never silently runs
+ * a test without its fault.  At most 16 injections pending at once.
+ *
+ *   HD_STANDIN_REPORT=PATH                    read at every hdInitDevice
+ *
+ * makes hdDisableDevice write the session's report (hdStandinWriteReport)
+ * to PATH (atomically: a temporary file renamed), i.e. what the stand-in
+ * received from the application between hdInitDevice and hdDisableDevice. */
+
+/* Parse `spec` as HD_STANDIN_INJECT and schedule it (all items or none).
+ * Returns the number of items scheduled, or -1 (reason: hdStandinSpecError). */
+int hdStandinInjectSpec(const char *spec);
+const char *hdStandinSpecError(void);
+/* Write the report of the current session (since hdInitDevice) to `path` as
+ * one JSON object; returns 1, or 0 if the file could not be written.  The
+ * "requested" command of a frame is what the application set in it with
+ * hdSetDoublev (zero if nothing), before the stand-in zeroes it for a fault
+ * or an exceeded force; frames are counted at their (outermost) hdEndFrame.
+ *   ticks, frames                 scheduler ticks and frames of the session
+ *   event_frame, event_tick       frames committed / tick when the first
+ *                                 injection fired (-1, 0: none fired)
+ *   events                        [{what, tick, frame}] every injection fired
+ *                                 (what: "HD_COMM_ERROR", "nan", "inf2", ...)
+ *   before, event, after          {frames, max_abs_torque_mNm,
+ *                                 max_abs_force_N} of the requests in frames
+ *                                 1..event_frame, in frame event_frame + 1
+ *                                 (begun after the injection; an error is
+ *                                 only seen by the application at its end),
+ *                                 and in every later frame ("before" holds
+ *                                 every frame when nothing fired)
+ *   trailing_zero_frames          frames at the end that requested exactly 0
+ *   nonfinite_rejected            hdSetDoublev calls refused as non-finite
+ *   last_requested_torque_mNm / _force_N, last_committed_torque_mNm /
+ *   _force_N                      the last frame's request, and what it
+ *                                 committed to the motors
+ *   held_motor_torque_Nm          the motor torque computed at the last commit
+ *   force_output_enabled, nonfinite_reading, fault (name or null)  now */
+int hdStandinWriteReport(const char *path);
 /* Place the device: joint angles (rad), velocity set to zero.  The held motor
  * torque keeps its value until the next hdEndFrame recomputes it here. */
 void hdStandinSetJoints(const double *q3);
@@ -152,8 +220,9 @@ void hdStandinSetMaxForce(double nominal_N, double continuous_N);
 unsigned long long hdStandinTicks(void);
 int hdStandinSchedulerRunning(void);
 int hdStandinIsInitialized(void);
-/* Back to defaults (model, bad name, pose); drops pending injections and
- * the error stack.  Only when the device is not initialized (else no-op, 0). */
+/* Back to defaults (model, bad name, pose); drops pending injections, an
+ * active non-finite reading, the session report and the error stack.  Only
+ * when the device is not initialized (else no-op, 0). */
 int hdStandinReset(void);
 
 #ifdef __cplusplus
