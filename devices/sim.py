@@ -196,6 +196,7 @@ class SimDevice(Device):
         self._cmd = z(n)                         # held command (N m or N)
         self._clamp = Clamp(n)
         self._finy = Clamp(2 * n_q)              # (its all_finite) for the state
+        self._finq = Clamp(n_q)                  # and for the encoder reading
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -245,6 +246,8 @@ class SimDevice(Device):
                 np.divide(q, self._quantum, out=qq)
                 np.rint(qq, out=qq)
                 np.multiply(qq, self._quantum, out=qq)
+                if not self._finq.all_finite(qq):  # q/quantum overflows for |q| near 1e305
+                    return self._latch(DEV_NONFINITE_STATE, f"encoder reading overflowed at q={q.tolist()}")
                 q = qq
             if self.mode == "joint":
                 np.copyto(out, q)

@@ -406,11 +406,16 @@ class TouchDevice(Device):
                 begin(h)
                 try:
                     getd(pos_enum, raw_in)
-                    with lock:
-                        np.multiply(raw_in_np, in_scale, out=sample)
-                        self.ticks += 1
-                        tick = self.ticks
-                    if not finite(sample):
+                    # check before publishing: a reader must never get a non-finite sample with status 0
+                    if finite(raw_in_np):
+                        with lock:
+                            np.multiply(raw_in_np, in_scale, out=sample)
+                            self.ticks += 1
+                            tick = self.ticks
+                    else:
+                        with lock:
+                            self.ticks += 1
+                            tick = self.ticks
                         self._latch(DEV_NONFINITE_STATE, "device returned a non-finite position")
                     if self._servo_ident is None:
                         self._servo_ident = threading.get_ident()
@@ -573,11 +578,11 @@ class TouchDevice(Device):
         ``DEV_NOT_STARTED`` or the latched fault code."""
         if not self._running:
             return DEV_NOT_STARTED
-        if self._fault:
-            return self._fault
         with self._lock:
+            if self._fault:
+                return self._fault
             np.copyto(out, self._sample)
-        return self._fault
+        return 0
 
     def write(self, cmd: np.ndarray) -> int:
         """Store ``cmd`` (N m, or N) clamped to ``limits`` (and, Cartesian, to

@@ -30,6 +30,7 @@ import sys
 import time
 from dataclasses import dataclass
 
+import devices
 import numpy as np
 
 from . import models
@@ -268,7 +269,9 @@ class Agent:
                 if now - self.start_local_ns > -2 * PING_PERIOD_NS or first > 0:
                     return int(first)
             self.ep.wait(0.005)
-            self._drain(None)
+            # once t = 0 is known, sender times are checked against it here too: a far-future sample
+            # with a valid tag must not become a peer's newest tick before the start
+            self._drain(None if self.start_local_ns is None else time.monotonic_ns() - self.start_local_ns)
 
     def _warm_up(self) -> None:
         """Call every compiled function of the tick once before the start, so the first ticks do not
@@ -384,6 +387,10 @@ class Agent:
                  "log_dropped": self.log.dropped, "clock_offset_ns": self.clock.offset_ns if self.clock.ready
                  else 0, "clock_uncertainty_ns": self.clock.uncertainty_ns}
         t_end = self.counters.ticks * self.scen.dt
+        t_last = self.last_t if hasattr(self, "last_t") else t_end
+        rejects = self.codec.take_rejects()  # the drops of the last second before the stop
+        if rejects:
+            self._log_event(t_last, "rejected", {"counts": rejects})
         try:
             self._log_event(self.last_t if hasattr(self, "last_t") else t_end, "stop", stats)
             self.log.end_tick()
@@ -454,8 +461,11 @@ class Agent:
                 # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
                 dev.set_state(self.me.q0)
             status = self._read(y)
+            if status == 0 and not math.isfinite(float(y.sum())):  # a device that let a NaN through
+                status = devices.DEV_NONFINITE_STATE
+                self._write(zeros_cmd)
             if status:
-                name = getattr(dev, "last_error", None)
+                name = getattr(dev, "last_error", None) or devices.error_name(status)
                 self.faulted = f"device error {name}"
                 self._log_event(t, "fault", {"source": "device", "code": status, "error": name})
                 break
