@@ -94,7 +94,8 @@ class Agent:
     """The live agent of ``agent_id`` in ``scen`` (see the module docstring)."""
 
     def __init__(self, scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
-                 status_stream=None, start_timeout_s: float = 60.0, cpu: int | None = None):
+                 status_stream=None, start_timeout_s: float = 60.0, cpu: int | None = None,
+                 phase_ns: int = 0):
         self.scen = scen
         self.id = agent_id
         self.me = scen.agents[scen.agent_index(agent_id)]
@@ -102,6 +103,7 @@ class Agent:
             raise AgentFault(f"agent {agent_id} has no address in {scen.source}")
         self.realtime = realtime
         self.cpu = cpu
+        self.phase_ns = int(phase_ns)
         self.status_stream = status_stream
         self.start_timeout_ns = int(start_timeout_s * NS)
         self.dt_ns = int(round(scen.dt * NS))
@@ -438,7 +440,9 @@ class Agent:
         # under SCHED_FIFO with 1 ns timer slack the wake-up itself is accurate to ~10 us: spin little,
         # so three agents on two cores do not keep each other off the CPU; otherwise spin 200 us
         spin = 30_000 if rt_info.get("sched_fifo") else 200_000
-        ticker = Ticker(dt_ns, self.start_local_ns, first_tick=first_tick, spin_ns=spin)
+        # phase: agents sharing a machine wake at staggered instants instead of all at once (tick k is
+        # still t = k dt for the law and the delays; only the wall-clock instant of the read moves)
+        ticker = Ticker(dt_ns, self.start_local_ns + self.phase_ns, first_tick=first_tick, spin_ns=spin)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
                                                    "clock_offset_ns": self.offset_used_ns,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,
@@ -609,9 +613,9 @@ class Agent:
 
 
 def run_agent(scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
-              duration: float | None = None, cpu: int | None = None) -> int:
+              duration: float | None = None, cpu: int | None = None, phase_ns: int = 0) -> int:
     status = sys.stderr if sys.stderr.isatty() else None
-    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status, cpu=cpu)
+    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status, cpu=cpu, phase_ns=phase_ns)
     code = agent.run(duration)
     if agent.faulted:
         print(f"elsync agent {agent_id}: stopped: {agent.faulted}", file=sys.stderr)

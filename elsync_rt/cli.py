@@ -87,7 +87,11 @@ def cmd_agent(args) -> int:
     from .net.auth import AuthSetupError
 
     try:
-        return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu)
+        if not 0.0 <= args.phase_us < scen.dt * 1e6:
+            raise UsageError(f"--phase-us {args.phase_us}: expected 0 <= phase < the tick period "
+                             f"({scen.dt * 1e6:g} us)")
+        return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,
+                         phase_ns=int(args.phase_us * 1000))
     except AuthSetupError as exc:
         raise UsageError(f"{args.config}: {exc}") from None
     except devices.DeviceError as exc:
@@ -239,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     _run_options(a)
     a.add_argument("--no-realtime", action="store_true", help="no SCHED_FIFO / memory locking")
     a.add_argument("--cpu", type=int, metavar="N", help="pin the loop to CPU N (with real-time settings)")
+    a.add_argument("--phase-us", type=float, default=0.0, metavar="US",
+                   help="wake this many microseconds after each tick's instant (agents sharing a machine)")
     a.set_defaults(func=cmd_agent)
 
     la = sub.add_parser("launch", help="run every agent as a process on this machine (loopback)",

@@ -36,7 +36,7 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
     import os
 
     env = dict(os.environ, **(extra_env or {}))
-    for a in scen.agents:
+    for n, a in enumerate(scen.agents):
         path = agent_log_path(out_dir, scen, a.id, scen.sync)
         cmd = [sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(config_path), "--id", str(a.id),
                "--out", str(path), "--duration", repr(scen.duration)]
@@ -44,6 +44,9 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
             cmd.append("--no-sync")
         if not realtime:
             cmd.append("--no-realtime")
+        # the agents share this machine's CPUs: stagger their wake-ups over the tick instead of all
+        # waking at once and queueing for two cores
+        cmd += ["--phase-us", f"{n * scen.dt * 1e6 / len(scen.agents):.1f}"]
 
         procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))
         paths.append(path)
