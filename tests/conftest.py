@@ -23,3 +23,14 @@ def simulated(name: str, sync: bool = True, duration: float | None = None):
 @pytest.fixture
 def configs_dir() -> Path:
     return CONFIGS
+
+
+@pytest.fixture(scope="session")
+def standin(tmp_path_factory):
+    """The C stand-in for the OpenHaptics HD library, built once per test session."""
+    import devices
+
+    try:
+        return devices.build_standin(tmp_path_factory.mktemp("hd"))
+    except devices.BuildError as exc:  # pragma: no cover - gcc is part of the test environment
+        pytest.fail(f"cannot build the HD stand-in: {exc}")

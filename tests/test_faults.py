@@ -34,12 +34,6 @@ PEER_TIMEOUT = 0.25  # network.peer_timeout (the default)
 OBSERVER = {1: 3, 2: 1, 3: 2}  # who listens to whom in the ring: the victim's out-neighbour sees it go
 
 
-@pytest.fixture(scope="module")
-def standin(tmp_path_factory):
-    try:
-        return devices.build_standin(tmp_path_factory.mktemp("hd"))
-    except devices.BuildError as exc:  # pragma: no cover - gcc is part of the test environment
-        pytest.fail(f"cannot build the HD stand-in: {exc}")
 
 
 TOUCH = {"type": "touch", "name": "Default Device", "mode": "joint", "torque_limit": [0.45, 0.45]}

@@ -9,14 +9,6 @@ from elsync_rt.log.reader import read_log
 from livehelpers import events, scenario_file, start_agent
 
 
-@pytest.fixture(scope="module")
-def standin(tmp_path_factory):
-    import devices
-
-    try:
-        return devices.build_standin(tmp_path_factory.mktemp("hd"))
-    except devices.BuildError as exc:  # pragma: no cover - gcc is part of the test environment
-        pytest.fail(f"cannot build the HD stand-in: {exc}")
 
 
 @pytest.mark.parametrize("name,mode", [("ch3_exp", "joint"), ("ch4_exp", "cartesian")])
