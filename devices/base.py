@@ -27,6 +27,7 @@ from __future__ import annotations
 import abc
 
 import numpy as np
+from numba import njit
 
 __all__ = [
     "Device",
@@ -247,43 +248,67 @@ def as_limits(limits, n: int, what: str = "limits") -> np.ndarray:
     return arr
 
 
+@njit(cache=True)
+def _all_finite(x):
+    for v in x:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _clamp(cmd, limits, out):
+    for v in cmd:
+        if not np.isfinite(v):
+            return -1
+    clamped = 0
+    for i in range(cmd.shape[0]):
+        v = cmd[i]
+        if v > limits[i]:
+            v = limits[i]
+            clamped = 1
+        elif v < -limits[i]:
+            v = -limits[i]
+            clamped = 1
+        out[i] = v
+    return clamped
+
+
+@njit(cache=True)
+def quantize(q, quantum, out):
+    """``out <- round(q / quantum) * quantum``; False if the result is not finite."""
+    ok = True
+    for i in range(q.shape[0]):
+        v = np.rint(q[i] / quantum) * quantum
+        out[i] = v
+        if not np.isfinite(v):
+            ok = False
+    return ok
+
+
 class Clamp:
     """Allocation-free clamping to ``[-limits, limits]`` for vectors of size ``n``.
 
-    Reductions such as ``mask.all()`` create a 0-d array per call, so the
-    checks are dot products with preallocated vectors instead (a numpy scalar
-    is the only object made): all finite iff ``dot(isfinite(x), 1) == n``;
-    some axis clamped iff ``|cmd - out|^2 > 0``.  No
-    arithmetic touches inf/nan, so no floating-point warnings either.
+    The checks are small compiled loops: at these sizes (2-6 values) one
+    call costs less than the 3-8 numpy ufunc calls of the vectorised form,
+    and nothing is allocated. No arithmetic touches inf/nan, so no
+    floating-point warnings either.
     """
 
     def __init__(self, n: int):
         self.n = n
         self.zeros = np.zeros(n)
         self.ones = np.ones(n)
-        self._scratch = np.zeros(n)
-        self._fin = np.zeros(n, dtype=bool)
-        self._finf = np.zeros(n)
 
     def all_finite(self, x: np.ndarray) -> bool:
         """True iff every entry of ``x`` (shape ``(n,)``) is finite."""
-        np.isfinite(x, out=self._fin)
-        np.copyto(self._finf, self._fin)
-        return np.dot(self._finf, self.ones) == self.n
+        return _all_finite(x)
 
     def apply(self, cmd: np.ndarray, limits: np.ndarray, out: np.ndarray) -> int:
         """``out <- clip(cmd, -limits, limits)`` (``out`` must not alias ``cmd``).
         Returns -1 if ``cmd`` has a non-finite entry (``out`` untouched), 1 if
         some axis was clamped, else 0."""
-        if not self.all_finite(cmd):
-            return -1
-        sc = self._scratch
-        np.negative(limits, out=sc)
-        np.minimum(cmd, limits, out=out)       # ufuncs, not np.clip: no Python-level temporaries
-        np.maximum(out, sc, out=out)
-        np.subtract(cmd, out, out=sc)
-        clamped = np.dot(sc, sc) > 0.0
-        return 1 if clamped else 0
+        return _clamp(cmd, limits, out)
 
 
 def clamp_into(cmd: np.ndarray, limits: np.ndarray, out: np.ndarray) -> int:

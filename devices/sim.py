@@ -62,6 +62,7 @@ from .base import (
     DeviceError,
     as_limits,
     Clamp,
+    quantize,
     error_name,
 )
 
@@ -196,7 +197,6 @@ class SimDevice(Device):
         self._cmd = z(n)                         # held command (N m or N)
         self._clamp = Clamp(n)
         self._finy = Clamp(2 * n_q)              # (its all_finite) for the state
-        self._finq = Clamp(n_q)                  # and for the encoder reading
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -243,10 +243,7 @@ class SimDevice(Device):
             q = self._q
             if self._quantum > 0.0:
                 qq = self._qq
-                np.divide(q, self._quantum, out=qq)
-                np.rint(qq, out=qq)
-                np.multiply(qq, self._quantum, out=qq)
-                if not self._finq.all_finite(qq):  # q/quantum overflows for |q| near 1e305
+                if not quantize(q, self._quantum, qq):  # q/quantum overflows for |q| near 1e305
                     return self._latch(DEV_NONFINITE_STATE, f"encoder reading overflowed at q={q.tolist()}")
                 q = qq
             if self.mode == "joint":

@@ -250,6 +250,8 @@ class Agent:
                                                                    now < self.start_local_ns):
                 # the initial sample, for peers' t - T < 0; receivers accept samples of this run only
                 next_sample = now + 20_000_000
+                if hasattr(self.device, "set_state"):  # a simulated plant holds still before t = 0
+                    self.device.set_state(self.me.q0)
                 if self._read(y) == 0:
                     e0, ef0, rf0 = self._initial_sample(y)
                     for l in self.out_links:
