@@ -47,6 +47,7 @@ from .net.peers import PeerInbox
 from .net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .signals import eval_scalar, eval_signal
+from .smallmat import all_finite, copy_head, split_row
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000
@@ -282,6 +283,7 @@ class Agent:
         load or compile kernels (hundreds of ms) and skip ahead."""
         y = np.zeros(self.m)
         self._read(y)
+        all_finite(y)
         yy = y if self.scen.law != "redundant" else self.q_buf
         self.ctl.init(0.0, yy)
         n_in = len(self.in_links)
@@ -291,6 +293,8 @@ class Agent:
         buf = np.zeros((3 if self.has_rf else 2) * self.m)
         for ib in self.inbox.values():
             ib.sample(0, 0.1, buf)
+        split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
+        copy_head(self.ctl.command, np.zeros(self.device.n))
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
@@ -308,16 +312,15 @@ class Agent:
         status = self.device.read(self.dev_in)
         if status:
             return status
-        n = self.q_buf.shape[0]
-        self.q_buf[:] = self.dev_in[:n]
+        copy_head(self.dev_in, self.q_buf)
         if self._joint_map():
-            y[:] = models.fk(self.scen.model_info.kind, self.q_buf, self.me.geometry)
+            copy_head(models.fk(self.scen.model_info.kind, self.q_buf, self.me.geometry), y)
         elif y is not self.q_buf:
-            y[:] = self.dev_in[:y.shape[0]]
+            copy_head(self.dev_in, y)
         return 0
 
     def _write(self, out: np.ndarray) -> int:
-        self.dev_out[:out.shape[0]] = out
+        copy_head(out, self.dev_out)
         return self.device.write(self.dev_out)
 
     # ------------------------------------------------------------------ run
@@ -467,7 +470,7 @@ class Agent:
                 # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
                 dev.set_state(self.me.q0)
             status = self._read(y)
-            if status == 0 and not math.isfinite(float(y.sum())):  # a device that let a NaN through
+            if status == 0 and not all_finite(y):  # a device that let a NaN through
                 status = devices.DEV_NONFINITE_STATE
                 self._write(zeros_cmd)
             if status:
@@ -490,8 +493,7 @@ class Agent:
                 realized, late = ib.sample(t_ns, req, peer_buf)
                 if late:
                     c.late += 1
-                peer_e[s] = peer_buf[:m]
-                peer_ef[s] = peer_buf[m:2 * m]
+                split_row(peer_buf, m, peer_e, peer_ef, s)
                 # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
                 # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
                 used = ok and not math.isnan(realized) and realized >= min(req, t) - dt
@@ -501,7 +503,7 @@ class Agent:
                                                "late": bool(late), "in_sync": bool(delta[s])}))
             cmd = ctl.step(t, y if scen.law != "redundant" else self.q_buf, peer_e, peer_ef, delta)
             out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
-            if not np.all(np.isfinite(out)):
+            if not all_finite(out):
                 self._write(zeros_cmd)
                 self.faulted = "non-finite command"
                 self._log_event(t, "fault", {"source": "law", "command": out.tolist()})

@@ -96,3 +96,27 @@ def inv_small(a):
                         w[r, j] -= f * w[c, j]
                         out[r, j] -= f * out[c, j]
     return out
+
+
+@njit(cache=True)
+def all_finite(x):
+    """Every entry finite (one compiled call: cheaper than ``np.isfinite(x).all()`` on a few values)."""
+    for v in x:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def copy_head(src, dst):
+    """``dst[:] = src[:len(dst)]`` (or ``dst[:len(src)] = src`` when ``src`` is the shorter), no slicing."""
+    for i in range(min(src.shape[0], dst.shape[0])):
+        dst[i] = src[i]
+
+
+@njit(cache=True)
+def split_row(buf, m, first, second, row):
+    """``first[row] = buf[:m]``, ``second[row] = buf[m:2m]`` (a peer sample into the law's arrays)."""
+    for a in range(m):
+        first[row, a] = buf[a]
+        second[row, a] = buf[m + a]
