@@ -294,7 +294,7 @@ class Agent:
         for ib in self.inbox.values():
             ib.sample(0, 0.1, buf)
         split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
-        copy_head(self.ctl.command, np.zeros(self.device.n))
+        self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
