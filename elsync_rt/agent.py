@@ -436,6 +436,12 @@ class Agent:
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
         codec, ep, injector = self.codec, self.ep, self.injector
         task = scen.task_space
+        law_in = self.q_buf if scen.law == "redundant" else y  # what the law measures: q or y (q or x)
+        log_rf = self.has_rf
+        log_theta = scen.law in ("adaptive", "redundant")
+        log_b = scen.law in ("adaptive", "robust", "robust_task")
+        x_out = y if scen.law == "robust_task" else ctl.x
+        force_is_cmd = scen.law == "robust_task"  # else (redundant) the bracket applied through J'
         status_next = 0
         overrun_window = []
         next_ping = 0
@@ -474,12 +480,10 @@ class Agent:
                 status = devices.DEV_NONFINITE_STATE
                 self._write(zeros_cmd)
             if status:
-                name = getattr(dev, "last_error", None) or devices.error_name(status)
-                self.faulted = f"device error {name}"
-                self._log_event(t, "fault", {"source": "device", "code": status, "error": name})
+                self._device_fault(t, status)
                 break
             if not initialized:
-                ctl.init(t, y if scen.law != "redundant" else self.q_buf)
+                ctl.init(t, law_in)
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)
@@ -501,7 +505,7 @@ class Agent:
                 put(ch_peer[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
                                                "delay_requested": req, "delay_realized": realized,
                                                "late": bool(late), "in_sync": bool(delta[s])}))
-            cmd = ctl.step(t, y if scen.law != "redundant" else self.q_buf, peer_e, peer_ef, delta)
+            cmd = ctl.step(t, law_in, peer_e, peer_ef, delta)
             out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
             if not all_finite(out):
                 self._write(zeros_cmd)
@@ -528,9 +532,7 @@ class Agent:
                              if joint_map else d)
             status = self._write(out)
             if status:
-                self.faulted = f"device error {getattr(dev, 'last_error', None)}"
-                self._log_event(t, "fault", {"source": "device", "code": status,
-                                             "error": getattr(dev, "last_error", None)})
+                self._device_fault(t, status)
                 break
             e, ef = ctl.e, ctl.ef
             rf = ctl.rf if self.has_rf else None
@@ -554,14 +556,14 @@ class Agent:
                 self._link_report(t)
             # a Cartesian device gives no joint angles: q and tau then hold the position and the force sent
             state = {"t": t, "q": self.q_buf, "e": e, "ef": ef, "tau": out}
-            if self.has_rf:
-                state["rf"] = ctl.rf
+            if log_rf:
+                state["rf"] = rf
             if task:
-                state["x"] = y if scen.law == "robust_task" else ctl.x
-                state["force"] = cmd if scen.law == "robust_task" else ctl.force
-            if scen.law in ("adaptive", "redundant"):
+                state["x"] = x_out
+                state["force"] = cmd if force_is_cmd else ctl.force
+            if log_theta:
                 state["theta_hat"] = ctl.theta_hat
-            if scen.law in ("adaptive", "robust", "robust_task"):
+            if log_b:
                 state["b_hat"] = ctl.b_hat
             put(ch_state, t_ns, encode_(state))
             wake = ticker.last_wake_ns
@@ -588,6 +590,11 @@ class Agent:
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
+
+    def _device_fault(self, t: float, status: int) -> None:
+        name = getattr(self.device, "last_error", None) or devices.error_name(status)
+        self.faulted = f"device error {name}"
+        self._log_event(t, "fault", {"source": "device", "code": status, "error": name})
 
     def _link_report(self, t: float) -> None:
         """Once a second: what the network did to each in-link since the last report (lost ticks are
