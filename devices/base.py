@@ -65,6 +65,9 @@ __all__ = [
     "DEV_PLANT_EXCEPTION",
     "DEV_CALLBACK_EXCEPTION",
     "DEV_TIMEOUT",
+    "DEV_STALLED",
+    "DEV_NOT_CALIBRATED",
+    "DEV_SERVO_UNAVAILABLE",
 ]
 
 # --- OpenHaptics HD error codes (hdDefines.h) -------------------------------
@@ -130,6 +133,9 @@ DEV_NONFINITE_STATE = 0x1004      # simulated state or a device sample became Na
 DEV_PLANT_EXCEPTION = 0x1005      # the simulated plant's dynamics callable raised
 DEV_CALLBACK_EXCEPTION = 0x1006   # Python code in the servo callback (or tick hook) raised
 DEV_TIMEOUT = 0x1007              # the device's servo loop did not tick in time
+DEV_STALLED = 0x1008              # the servo loop stopped ticking while running (frame count frozen)
+DEV_NOT_CALIBRATED = 0x1009       # the device needs manual calibration (stylus in the inkwell)
+DEV_SERVO_UNAVAILABLE = 0x100A    # the native servo callback could not be built or loaded
 
 DEV_ERROR_NAMES: dict[int, str] = {
     DEV_NOT_STARTED: "DEV_NOT_STARTED",
@@ -139,6 +145,9 @@ DEV_ERROR_NAMES: dict[int, str] = {
     DEV_PLANT_EXCEPTION: "DEV_PLANT_EXCEPTION",
     DEV_CALLBACK_EXCEPTION: "DEV_CALLBACK_EXCEPTION",
     DEV_TIMEOUT: "DEV_TIMEOUT",
+    DEV_STALLED: "DEV_STALLED",
+    DEV_NOT_CALIBRATED: "DEV_NOT_CALIBRATED",
+    DEV_SERVO_UNAVAILABLE: "DEV_SERVO_UNAVAILABLE",
 }
 
 #: Every status code a device in this package can return, with its name.

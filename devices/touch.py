@@ -1,82 +1,68 @@
-"""3D Systems Touch (Phantom Omni) through the OpenHaptics HD API, via ctypes.
+"""3D Systems Touch (Phantom Omni) through the OpenHaptics HD API, with a native servo callback.
 
 :class:`TouchDevice` implements the :class:`~devices.base.Device` protocol.
 It loads ``libHD.so`` (or any library exporting the same functions, e.g. the
 stand-in built by :func:`devices.hdbuild.build_standin`) with ``ctypes.CDLL``
 and declares ``argtypes``/``restype`` for every function it calls.
 
-Lifecycle (order per notes/openhaptics.md)
------------------------------------------
-``start()``: ``hdInitDevice(name)`` -> ``hdGetError`` -> ``hdMakeCurrentDevice``
--> ``hdGetDoublev(HD_NOMINAL_MAX_FORCE)`` -> ``hdEnable(HD_FORCE_OUTPUT)`` ->
-``hdSetSchedulerRate(1000)`` -> ``hdStartScheduler`` -> one synchronous
-callback that takes the first sample (so ``read`` never returns a made-up zero)
--> ``hdScheduleAsynchronous(servo)`` at the highest priority -> wait for the
-first servo ticks.  Every step is checked with ``hdGetError``; a failure
-tears down what was set up and raises :class:`~devices.base.DeviceError` with
-the HD code and name (e.g. ``hdInitDevice`` on a bad name -> ``HD_DEVICE_FAULT``).
-A library that cannot be loaded raises ``DEV_LIBRARY_NOT_FOUND``.
+The servo path never waits for Python
+-------------------------------------
+The callback registered with ``hdScheduleAsynchronous`` is C
+(``hd_servo.c``, built with the system compiler on first use and cached, see
+:func:`devices.hdbuild.build_servo`); it takes no GIL and no lock.  It trades
+data with the Python loop through a lock-free shared block: each frame's
+sample (joint angles, gimbal angles, position, frame count, the frame's
+CLOCK_MONOTONIC time and the previous frame's hdGetSchedulerTimeStamp) under
+a seqlock, and the loop's latest command, stamped with the loop tick that
+wrote it and the time of the write.  :meth:`TouchDevice.wait_frame` sleeps in
+C (GIL released) until the callback publishes the next frame, so a loop can be
+driven by the device's own scheduler.
 
-``stop()``: command zero and wait for one servo frame that outputs it ->
+Device-side watchdog and errors by class (see ``hd_servo.c`` for the vendor
+sources): the callback outputs zero whenever the command is older than
+``command_timeout_s`` (default 3 ms) and resumes by itself on a fresh one;
+HD_WARM_MOTORS turns forces off until the device stops reporting it; force
+and velocity errors zero the next frame and latch only after
+``force_error_limit`` of them within ``force_error_window_s``; a device fault
+(the hardware watchdog cutting forces) zeroes the output until it clears and
+latches if it does not clear within ``device_fault_clear_s``; scheduler-class
+errors (comm, comm config, timer, priority, scheduler full), any other HD
+error and a non-finite reading latch.  Every HD code seen is counted
+(:meth:`counters`), and what happened is reported as events
+(:meth:`poll_events`).  Servo liveness: a frame count that stops advancing for
+more than ``stall_timeout_s`` (confirmed once more a period later, so a pause
+of the whole machine is not taken for a stalled servo) latches
+``DEV_STALLED``.
+
+Lifecycle (vendor order: Calibration.c, ErrorHandling.c in the OpenHaptics examples)
+-----------------------------------------------------------------------------------
+``start()``: ``hdInitDevice(name)`` -> ``hdMakeCurrentDevice`` -> nominal max
+and continuous force -> ``hdGetIntegerv(HD_CALIBRATION_STYLE)`` ->
+``hdEnable(HD_FORCE_OUTPUT)`` -> ``hdSetSchedulerRate`` -> ``hdStartScheduler``
+-> calibration (``hdCheckCalibration`` in a synchronous callback;
+NEEDS_UPDATE: ``hdUpdateCalibration`` with the preferred supported style, as
+Calibration.c prefers auto over inkwell over encoder reset; NEEDS_MANUAL_INPUT:
+refuse with ``DEV_NOT_CALIBRATED`` -- put the stylus in the inkwell) -> the
+first sample (synchronous) -> schedule the native servo callback -> wait for
+its first frames.  Every step is checked with ``hdGetError``; a failure tears
+down what was set up and raises :class:`~devices.base.DeviceError` with the HD
+code and name.
+
+``stop()``: zero the output and wait for a frame that sends it ->
 ``hdUnschedule`` -> ``hdStopScheduler`` -> ``hdDisable(HD_FORCE_OUTPUT)`` ->
 ``hdDisableDevice``.  Idempotent; safe after errors and after a failed start.
-Devices still running at interpreter exit are stopped by an ``atexit`` hook.
 
-Servo callback (HD scheduler thread, 1 kHz)
--------------------------------------------
-``hdBeginFrame`` -> get positions (joint mode: ``HD_CURRENT_JOINT_ANGLES``,
-rad; Cartesian: ``HD_CURRENT_POSITION``, mm -> m) and publish them under a lock
--> call the optional tick hook -> set the latest command (joint:
-``HD_CURRENT_JOINT_TORQUE`` = N m x :data:`JOINT_TORQUE_HD_PER_NM`; Cartesian:
-``HD_CURRENT_FORCE``, N) -> ``hdEndFrame`` -> drain ``hdGetError``.  An HD
-error latches a fault: the command is zeroed from the next frame on, and the
-code is returned by every later ``read``/``write`` with ``last_error =
-(code, name, hdGetErrorString(code))``.  The HD error stack is LIFO, so after
-draining it the *oldest* error of the tick is reported (the root cause).
-
-Tick hook (device-driven loop)
-------------------------------
-``on_tick`` (constructor argument or attribute) is called as ``on_tick(tick)``
-from the servo callback, every servo tick once ``start()`` has returned and
-until a fault or ``stop()``, *inside the HD frame*: after the
-new sample is published and before the command is sent.  A hook that calls
-``read()`` then ``write()`` therefore sees this tick's sample and its command
-goes out in the same frame (zero added latency), so a 1 kHz loop can be driven
-by the device's own scheduler instead of a Python timer.  The hook runs in a
-foreign (non-Python) thread holding the GIL and must be short (well below
-1 ms); it must not call ``stop()`` (that only requests a stop from there), or
-block.  An exception in the hook latches ``DEV_CALLBACK_EXCEPTION``.
-
-The GIL
--------
-The servo callback is Python, so every tick it must take the GIL.  If another
-Python thread busy-spins (e.g. a loop's spin-wait before its deadline), the
-callback waits up to ``sys.getswitchinterval()`` (5 ms by default): measured
-with the stand-in, servo gaps p99 5.8 ms / max 16 ms at 5 ms, versus p99
-1.25 ms at 0.2 ms.  Either drive the loop from ``on_tick`` (and let the main
-thread sleep), or lower the switch interval -- ``gil_switch_interval_s=2e-4``
-makes ``start()`` set it and ``stop()`` restore it.  Do not start/stop
-``tracemalloc`` while a TouchDevice runs: CPython 3.11 can crash when
-tracemalloc is stopped while a foreign thread is calling into Python.
-
-Units and conventions
----------------------
-Joint mode: ``q`` = the first three of ``HD_CURRENT_JOINT_ANGLES`` (waist,
-shoulder, elbow; OpenHaptics measures the elbow angle absolutely, not relative
-to the shoulder -- the models' Touch kinematics must use the same convention).
-Cartesian mode: position in m in the device's own frame (for a real Touch:
-OpenHaptics' frame; for the stand-in: ``elsync_rt.models.touch3.fk`` with
-its default geometry, and forces mapped to joint torques with touch3's
-Jacobian transpose -- see ``hd_standin.c``).
-
-Limits
-------
-Cartesian: per axis ``HD_NOMINAL_MAX_FORCE`` (3.3 N for the Touch if the
-library does not report it), and the Euclidean norm of the force is also
-limited to it (the device's limit is on the magnitude).  Joint: per joint
-``HD_NOMINAL_MAX_FORCE * 0.135 m`` (0.4455 N m with 3.3 N) -- the torque that
-puts the peak force at the end of one link; a derived bound, not a vendor
-figure.  User ``limits`` are capped to these at ``start()``.
+Units, frame, limits
+--------------------
+Joint mode: ``q`` = HD_CURRENT_JOINT_ANGLES (rad; waist, shoulder, elbow, the
+elbow measured absolutely); commands in N m, sent as HD_CURRENT_JOINT_TORQUE
+in mN m.  Cartesian mode: HD_CURRENT_POSITION in m (from mm) in OpenHaptics'
+device frame (x right, y up, z toward the user); commands in N
+(HD_CURRENT_FORCE).  Limits (:mod:`devices.touchspec`): joint torques at most
+the vendor's base torque clamp (0.200, 0.350, 0.200) N m; Cartesian force per
+axis and in norm at most HD_NOMINAL_MAX_FORCE, and the sustained force (the
+1 s exponential RMS of ``|F|``) at most HD_NOMINAL_MAX_CONTINUOUS_FORCE.
+User ``limits`` may be lower, never higher (they are capped).
 """
 
 from __future__ import annotations
@@ -84,32 +70,33 @@ from __future__ import annotations
 import atexit
 import ctypes
 import math
-import sys
-import threading
 import time
 import weakref
-from ctypes import CFUNCTYPE, POINTER, c_char_p, c_double, c_int, c_uint, c_ulong, c_ushort, c_void_p
-from typing import Callable
+from ctypes import (CFUNCTYPE, POINTER, Structure, byref, c_char_p, c_double, c_int, c_int32, c_int64,
+                    c_uint, c_uint32, c_uint64, c_ulong, c_ushort, c_void_p)
 
 import numpy as np
+from numba import njit
 
 from .base import (
-    DEV_CALLBACK_EXCEPTION,
     DEV_LIBRARY_INVALID,
     DEV_LIBRARY_NOT_FOUND,
-    DEV_NONFINITE_STATE,
+    DEV_NOT_CALIBRATED,
     DEV_NOT_STARTED,
+    DEV_SERVO_UNAVAILABLE,
+    DEV_STALLED,
     DEV_TIMEOUT,
     HD_DEVICE_FAULT,
     HD_INVALID_VALUE,
     HD_SUCCESS,
+    Clamp,
     Device,
     DeviceError,
     as_limits,
-    Clamp,
     error_name,
 )
-from .sim import TOUCH_LINK_LENGTH_M
+from .touchspec import (JOINT_TORQUE_HD_PER_NM, POSITION_M_PER_HD, TOUCH_BASE_TORQUE_LIMIT_NM,
+                        TOUCH_CONTINUOUS_FORCE_N, TOUCH_PEAK_FORCE_N)
 
 __all__ = [
     "TouchDevice",
@@ -119,48 +106,57 @@ __all__ = [
     "JOINT_TORQUE_HD_PER_NM",
     "POSITION_M_PER_HD",
     "TOUCH_PEAK_FORCE_N",
-    "HD_CURRENT_POSITION",
-    "HD_CURRENT_JOINT_ANGLES",
-    "HD_NOMINAL_MAX_FORCE",
-    "HD_NOMINAL_MAX_CONTINUOUS_FORCE",
-    "HD_CURRENT_FORCE",
-    "HD_CURRENT_JOINT_TORQUE",
-    "HD_FORCE_OUTPUT",
-    "HD_INVALID_HANDLE",
-    "HD_CALLBACK_DONE",
-    "HD_CALLBACK_CONTINUE",
-    "HD_MAX_SCHEDULER_PRIORITY",
-    "HD_DEFAULT_SCHEDULER_PRIORITY",
+    "EVENT_NAMES",
+    "CALIBRATION_STATE_NAMES",
+    "calibration_style_names",
 ]
 
-# --- HD constants (hdDefines.h) ---------------------------------------------
+# --- HD constants (hdDefines.h, hdScheduler.h) --------------------------------
 HD_CURRENT_BUTTONS = 0x2000
+HD_CURRENT_INKWELL_SWITCH = 0x2002
 HD_CURRENT_POSITION = 0x2050            # mm
-HD_CURRENT_VELOCITY = 0x2051            # mm/s (never used: output feedback)
 HD_CURRENT_JOINT_ANGLES = 0x2100        # rad
 HD_CURRENT_GIMBAL_ANGLES = 0x2150       # rad
+HD_DEVICE_MODEL_TYPE = 0x2501
+HD_DEVICE_SERIAL_NUMBER = 0x2504
+HD_CALIBRATION_STYLE = 0x2555
+HD_UPDATE_RATE = 0x2600
+HD_INSTANTANEOUS_UPDATE_RATE = 0x2601
 HD_NOMINAL_MAX_FORCE = 0x2603           # N
 HD_NOMINAL_MAX_CONTINUOUS_FORCE = 0x2604  # N
 HD_CURRENT_FORCE = 0x2700               # N
-HD_CURRENT_JOINT_TORQUE = 0x2703        # mN m (per driver code; unconfirmed)
+HD_CURRENT_JOINT_TORQUE = 0x2703        # mN m
 HD_FORCE_OUTPUT = 0x4000
+HD_CALIBRATION_OK = 0x5000
+HD_CALIBRATION_NEEDS_UPDATE = 0x5001
+HD_CALIBRATION_NEEDS_MANUAL_INPUT = 0x5002
+HD_CALIBRATION_ENCODER_RESET = 1 << 0
+HD_CALIBRATION_AUTO = 1 << 1
+HD_CALIBRATION_INKWELL = 1 << 2
 HD_INVALID_HANDLE = 0xFFFFFFFF
 HD_CALLBACK_DONE = 0
 HD_CALLBACK_CONTINUE = 1
 HD_MAX_SCHEDULER_PRIORITY = 65535
 HD_DEFAULT_SCHEDULER_PRIORITY = 32767
+HD_WAIT_CHECK_STATUS = 0
 
-#: HD_CURRENT_JOINT_TORQUE units per N m.  Open-source Touch drivers send
-#: joint torques in mN m; this is NOT confirmed by a vendor document -- check
-#: it on the hardware (e.g. hang a known weight) and change it here if needed.
-JOINT_TORQUE_HD_PER_NM = 1000.0
-#: metres per HD_CURRENT_POSITION unit (mm).
-POSITION_M_PER_HD = 1e-3
-#: Touch peak force (N), used when the library does not report HD_NOMINAL_MAX_FORCE.
-TOUCH_PEAK_FORCE_N = 3.3
+CALIBRATION_STATE_NAMES = {HD_CALIBRATION_OK: "OK", HD_CALIBRATION_NEEDS_UPDATE: "NEEDS_UPDATE",
+                           HD_CALIBRATION_NEEDS_MANUAL_INPUT: "NEEDS_MANUAL_INPUT"}
+_STYLE_NAMES = ((HD_CALIBRATION_AUTO, "AUTO"), (HD_CALIBRATION_INKWELL, "INKWELL"),
+                (HD_CALIBRATION_ENCODER_RESET, "ENCODER_RESET"))
 
 
-class HDErrorInfo(ctypes.Structure):
+def calibration_style_names(styles: int) -> list[str]:
+    """Names of the styles in the HD_CALIBRATION_STYLE bit mask, preferred first."""
+    return [name for bit, name in _STYLE_NAMES if styles & bit]
+
+
+#: events of the native callback (hd_servo.c)
+EVENT_NAMES = {1: "command_stale_begin", 2: "command_stale", 3: "warm_motors_begin", 4: "warm_motors_end",
+               5: "force_error", 6: "device_fault_begin", 7: "device_fault_end", 8: "fault", 9: "hd_error"}
+
+
+class HDErrorInfo(Structure):
     """``typedef struct { HDerror errorCode; int internalErrorCode; HHD hHD; }``
     (12 bytes), returned BY VALUE by ``hdGetError``."""
     _fields_ = [("errorCode", c_uint), ("internalErrorCode", c_int), ("hHD", c_uint)]
@@ -188,6 +184,15 @@ _PROTOTYPES: dict[str, tuple[object, list]] = {
     "hdScheduleSynchronous": (None, [HDCallback, c_void_p, c_ushort]),
     "hdUnschedule": (None, [c_ulong]),
 }
+#: present in OpenHaptics; used when the library has them
+_OPTIONAL = {
+    "hdGetIntegerv": (None, [c_uint, POINTER(c_int)]),
+    "hdGetString": (c_char_p, [c_uint]),
+    "hdCheckCalibration": (c_uint, []),
+    "hdUpdateCalibration": (None, [c_uint]),
+    "hdGetSchedulerTimeStamp": (c_double, []),
+    "hdWaitForCompletion": (ctypes.c_ubyte, [c_ulong, c_uint]),
+}
 
 
 class _HD:
@@ -201,6 +206,16 @@ class _HD:
             fn.restype = restype
             fn.argtypes = argtypes
             setattr(self, name, fn)
+        for name, (restype, argtypes) in _OPTIONAL.items():
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.restype = restype
+                fn.argtypes = argtypes
+            setattr(self, name, fn)
+
+    def address(self, name: str) -> int | None:
+        fn = getattr(self.lib, name, None)
+        return None if fn is None else ctypes.cast(fn, c_void_p).value
 
     def error_string(self, code: int) -> str:
         try:
@@ -241,6 +256,102 @@ def load_hd_library(library_path: str = "libHD.so") -> _HD:
                           f"{str(library_path)!r} is not an HD library: {exc}") from exc
 
 
+# --- the native servo library (hd_servo.c) ------------------------------------
+class Sample(Structure):
+    _fields_ = [("frame", c_uint64), ("t_ns", c_int64), ("sched_ts", c_double), ("q", c_double * 3),
+                ("gimbal", c_double * 3), ("pos", c_double * 3), ("fault_code", c_uint32),
+                ("fault_internal", c_int32)]
+
+
+class Event(Structure):
+    _fields_ = [("kind", c_uint32), ("code", c_uint32), ("frame", c_uint64), ("t_ns", c_int64),
+                ("value", c_int64), ("value_ns", c_int64)]
+
+
+class _Api(Structure):
+    _fields_ = [(n, c_void_p) for n in ("begin_frame", "end_frame", "get_doublev", "set_doublev", "get_error",
+                                        "scheduler_time_stamp", "check_calibration", "update_calibration")]
+
+
+class Calib(Structure):
+    _fields_ = [("api", _Api), ("handle", c_uint), ("do_update", c_int), ("style", c_uint), ("before", c_uint),
+                ("after", c_uint), ("error_code", c_uint32)]
+
+
+class First(Structure):
+    _fields_ = [("api", _Api), ("handle", c_uint), ("read_gimbal", c_int), ("q", c_double * 3),
+                ("gimbal", c_double * 3), ("pos", c_double * 3), ("error_code", c_uint32),
+                ("gimbal_error", c_uint32)]
+
+
+_SERVO_LIB: dict[str, ctypes.CDLL] = {}
+
+
+def load_servo_library(path: str | None = None) -> ctypes.CDLL:
+    """The native servo callback library (built on first use); raises DeviceError."""
+    if path is None:
+        from .hdbuild import BuildError, build_servo
+        try:
+            path = str(build_servo())
+        except (BuildError, OSError) as exc:
+            raise DeviceError(DEV_SERVO_UNAVAILABLE, f"the Touch's native servo callback could not be built: "
+                              f"{exc}") from exc
+    lib = _SERVO_LIB.get(path)
+    if lib is not None:
+        return lib
+    try:
+        lib = ctypes.CDLL(path)
+    except OSError as exc:
+        raise DeviceError(DEV_SERVO_UNAVAILABLE, f"cannot load the native servo library {path!r}: {exc}") from exc
+    sizes = (c_int * 4)()
+    lib.elsync_servo_sizes(sizes)
+    expect = (ctypes.sizeof(Sample), ctypes.sizeof(Event), ctypes.sizeof(Calib), ctypes.sizeof(First))
+    if tuple(sizes) != expect:
+        raise DeviceError(DEV_SERVO_UNAVAILABLE, f"{path!r}: structure sizes {tuple(sizes)} differ from {expect}")
+    lib.elsync_servo_create.restype = c_void_p
+    lib.elsync_servo_destroy.argtypes = [c_void_p]
+    lib.elsync_servo_configure.restype = c_int
+    lib.elsync_servo_configure.argtypes = [c_void_p, POINTER(c_void_p), c_uint, c_uint, c_int, c_double, c_double,
+                                           c_double, c_double, c_int, c_double]
+    lib.elsync_servo_read.restype = c_int
+    lib.elsync_servo_read.argtypes = [c_void_p, POINTER(Sample)]
+    lib.elsync_servo_write.argtypes = [c_void_p, POINTER(c_double), c_int64]
+    lib.elsync_servo_clear.argtypes = [c_void_p]
+    lib.elsync_servo_request_stop.argtypes = [c_void_p]
+    lib.elsync_servo_latch.argtypes = [c_void_p, c_uint]
+    lib.elsync_servo_wait.restype = c_uint64
+    lib.elsync_servo_wait.argtypes = [c_void_p, c_uint64, c_int64]
+    lib.elsync_servo_pop_event.restype = c_int
+    lib.elsync_servo_pop_event.argtypes = [c_void_p, POINTER(Event)]
+    lib.elsync_servo_counters.argtypes = [c_void_p, POINTER(c_uint64)]
+    lib.elsync_servo_periods.restype = c_int
+    lib.elsync_servo_periods.argtypes = [c_void_p, POINTER(c_uint64), c_int, POINTER(c_int64), c_int]
+    lib.elsync_servo_codes.restype = c_int
+    lib.elsync_servo_codes.argtypes = [c_void_p, POINTER(c_uint32), POINTER(c_uint64), c_int]
+    _SERVO_LIB[path] = lib
+    return lib
+
+
+@njit(cache=True)
+def limit_sustained(cmd, ms, alpha, cont2):
+    """Scale ``cmd`` in place so the exponential mean of ``|cmd|^2`` (state ``ms[0]``, weight ``alpha``
+    per call) stays at most ``cont2``; updates ``ms``; 1 if it scaled.  Peaks above the continuous
+    limit pass while the mean is low, a sustained force settles at ``sqrt(cont2)``."""
+    f2 = 0.0
+    for v in cmd:
+        f2 += v * v
+    room = (cont2 - (1.0 - alpha) * ms[0]) / alpha
+    scaled = 0
+    if f2 > room:
+        s = math.sqrt(room / f2) if room > 0.0 else 0.0
+        for i in range(cmd.shape[0]):
+            cmd[i] *= s
+        f2 = f2 * s * s
+        scaled = 1
+    ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
+    return scaled
+
+
 _LIVE: "weakref.WeakSet[TouchDevice]" = weakref.WeakSet()
 
 
@@ -254,7 +365,7 @@ def _stop_live_devices() -> None:   # pragma: no cover - exercised at exit
 
 
 class TouchDevice(Device):
-    """A Touch driven by the HD scheduler (see the module docstring).
+    """A Touch servoed by a native HD callback (see the module docstring).
 
     Parameters
     ----------
@@ -265,96 +376,114 @@ class TouchDevice(Device):
         ``HD_DEFAULT_DEVICE`` (NULL), which fails on some Linux setups.
     mode : ``"joint"`` | ``"cartesian"``
     limits : float | array_like of 3 | None
-        Max ``|command|`` per axis (N m or N); None = the device maxima.
-    on_tick : callable ``(tick: int) -> None`` | None
-        Hook called from the servo callback every tick (see module docstring).
+        Max ``|command|`` per axis (N m or N); None = the device's limits;
+        values above them are capped.
     scheduler_rate_hz : int
         ``hdSetSchedulerRate`` value (1000).
     priority : int
         Priority of the servo callback (``HD_MAX_SCHEDULER_PRIORITY``).
     start_timeout : float
-        Seconds ``start()`` waits for the first servo ticks.
-    ignore_errors : iterable of int
-        HD codes that are counted (``ignored_errors``) but do not latch a
-        fault, e.g. ``{HD_WARM_MOTORS}``; empty by default (everything latches).
-    gil_switch_interval_s : float | None
-        If set, ``start()`` calls ``sys.setswitchinterval`` with it (process
-        wide) and ``stop()`` restores the previous value.  See "The GIL".
+        Seconds ``start()`` waits for the first servo frames.
+    command_timeout_s : float
+        The native callback outputs zero when the loop's command is older.
+    stall_timeout_s : float
+        A frame count frozen for longer latches ``DEV_STALLED``.
+    force_error_limit, force_error_window_s : int, float
+        Force/velocity errors latch after this many within this window.
+    warm_clear_s : float
+        Forces stay off until HD_WARM_MOTORS has not been reported for this long.
+    device_fault_hold_s, device_fault_clear_s : float
+        After a device fault the output stays zero for ``hold``; faults that
+        keep coming for longer than ``clear`` latch.
+    calibrate : bool
+        Check (and where possible update) the calibration at start.
+    servo_library : str | None
+        Path of a built ``hd_servo.c``; None builds it (cached).
 
-    Attributes (besides the protocol's): ``ticks`` (servo callbacks run),
-    ``max_force_N`` (nominal max force used), ``max_force_norm`` (Cartesian
-    force-magnitude limit, N), ``ignored_errors``.
+    Attributes (besides the protocol's): ``frame`` / ``frame_t_ns`` /
+    ``sched_ts`` of the last :meth:`read`, ``max_force_N``,
+    ``continuous_force_N``, ``calibration`` (dict), ``model`` (string or None).
     """
 
     n = 3
 
     def __init__(self, library_path: str = "libHD.so", device_name: str | None = "Default Device",
-                 mode: str = "joint", limits=None, *, on_tick: Callable[[int], None] | None = None,
-                 scheduler_rate_hz: int = 1000, priority: int = HD_MAX_SCHEDULER_PRIORITY,
-                 start_timeout: float = 1.0, ignore_errors=(),
-                 gil_switch_interval_s: float | None = None):
+                 mode: str = "joint", limits=None, *, scheduler_rate_hz: int = 1000,
+                 priority: int = HD_MAX_SCHEDULER_PRIORITY, start_timeout: float = 1.0,
+                 command_timeout_s: float = 0.003, stall_timeout_s: float = 0.005, force_error_limit: int = 10,
+                 force_error_window_s: float = 1.0, warm_clear_s: float = 0.1, device_fault_hold_s: float = 0.1,
+                 device_fault_clear_s: float = 0.5, calibrate: bool = True, servo_library: str | None = None):
         if mode not in ("joint", "cartesian"):
             raise ValueError(f"mode: expected 'joint' or 'cartesian', got {mode!r}")
         if not (0 <= int(priority) <= HD_MAX_SCHEDULER_PRIORITY):
             raise ValueError(f"priority: expected 0..65535, got {priority}")
+        for name, v in (("command_timeout_s", command_timeout_s), ("stall_timeout_s", stall_timeout_s),
+                        ("force_error_window_s", force_error_window_s), ("warm_clear_s", warm_clear_s),
+                        ("device_fault_hold_s", device_fault_hold_s), ("device_fault_clear_s", device_fault_clear_s)):
+            if not (0 < float(v) < 3600):
+                raise ValueError(f"{name}: expected 0 < s < 3600, got {v}")
+        if not (1 <= int(force_error_limit) <= 64):
+            raise ValueError(f"force_error_limit: expected 1..64, got {force_error_limit}")
         self.library_path = str(library_path)
         self.device_name = device_name
         self.mode = mode
-        self.n = 3
         self._user_limits = None if limits is None else as_limits(limits, 3)
         self.max_force_N = TOUCH_PEAK_FORCE_N
-        self.limits = self._device_limits(self.max_force_N)
-        if self._user_limits is not None:
-            self.limits = np.minimum(self._user_limits, self.limits)
+        self.continuous_force_N = TOUCH_CONTINUOUS_FORCE_N
+        self.limits = self._device_limits()
         self.max_force_norm = self.max_force_N
-        self.on_tick = on_tick
         self.scheduler_rate_hz = int(scheduler_rate_hz)
         self.priority = int(priority)
         self.start_timeout = float(start_timeout)
-        self.ignore_errors = frozenset(int(c) for c in ignore_errors)
-        if gil_switch_interval_s is not None and not (0 < gil_switch_interval_s < 1):
-            raise ValueError(f"gil_switch_interval_s: expected 0 < s < 1, got {gil_switch_interval_s}")
-        self.gil_switch_interval_s = gil_switch_interval_s
-        self._saved_switch_interval: float | None = None
+        self.command_timeout_s = float(command_timeout_s)
+        self.stall_timeout_ns = int(float(stall_timeout_s) * 1e9)
+        self.force_error_limit = int(force_error_limit)
+        self.force_error_window_s = float(force_error_window_s)
+        self.warm_clear_s = float(warm_clear_s)
+        self.device_fault_hold_s = float(device_fault_hold_s)
+        self.device_fault_clear_s = float(device_fault_clear_s)
+        self.calibrate = bool(calibrate)
+        self.servo_library = servo_library
         self.last_error = None
         self.clamped = 0
-        self.ticks = 0
-        self.ignored_errors = 0
+        self.sustained_limited = 0
+        self.calibration: dict = {}
+        self.model = None
+        self.frame = 0
+        self.frame_t_ns = 0
+        self.sched_ts = -1.0
 
         self._hd: _HD | None = None
+        self._sv = None                # servo library
+        self._servo = None             # Servo* (int)
         self._handle = HD_INVALID_HANDLE
         self._sched_handle = 0
         self._scheduler_started = False
         self._force_enabled = False
         self._running = False
         self._fault = 0
-        self._stop_req = False
-        self._servo_ident = None
-        self._lock = threading.Lock()
+        self._stall_suspect_ns = 0
+        self._keep = []                # ctypes objects the C side points into
 
         # preallocated buffers
-        self._sample = np.zeros(3)                 # SI positions, published by the servo
+        self._sample = Sample()
+        self._q_view = np.ctypeslib.as_array(self._sample.q)
+        self._pos_view = np.ctypeslib.as_array(self._sample.pos)
         self._cmd = np.zeros(3)                    # clamped command, SI
-        self._clamp = Clamp(3)
-        self._raw_in = (c_double * 3)()
         self._raw_out = (c_double * 3)()
-        self._raw_one = (c_double * 1)()
-        self._raw_in_np = np.ctypeslib.as_array(self._raw_in)
         self._raw_out_np = np.ctypeslib.as_array(self._raw_out)
-        if mode == "joint":
-            self._pos_enum, self._cmd_enum = HD_CURRENT_JOINT_ANGLES, HD_CURRENT_JOINT_TORQUE
-            self._in_scale, self._out_scale = 1.0, JOINT_TORQUE_HD_PER_NM
-        else:
-            self._pos_enum, self._cmd_enum = HD_CURRENT_POSITION, HD_CURRENT_FORCE
-            self._in_scale, self._out_scale = POSITION_M_PER_HD, 1.0
+        self._raw_one = (c_double * 1)()
+        self._clamp = Clamp(3)
+        self._ms = np.zeros(1)                     # mean |F|^2 (Cartesian sustained limit)
+        self._event = Event()
+        self._out_scale = JOINT_TORQUE_HD_PER_NM if mode == "joint" else 1.0
+        self._cmd_enum = HD_CURRENT_JOINT_TORQUE if mode == "joint" else HD_CURRENT_FORCE
         self._servo_cb = None
-        self._first_cb = None
 
     # ------------------------------------------------------------- helpers
-    def _device_limits(self, max_force_N: float) -> np.ndarray:
-        if self.mode == "cartesian":
-            return np.full(3, max_force_N)
-        return np.full(3, max_force_N * TOUCH_LINK_LENGTH_M)
+    def _device_limits(self) -> np.ndarray:
+        lim = np.full(3, self.max_force_N) if self.mode == "cartesian" else np.array(TOUCH_BASE_TORQUE_LIMIT_NM)
+        return lim if self._user_limits is None else np.minimum(self._user_limits, lim)
 
     def _check(self, what: str) -> None:
         """Raise DeviceError if the HD error stack holds an error."""
@@ -365,112 +494,76 @@ class TouchDevice(Device):
             raise DeviceError(code, f"{what} failed" + (f" (then: {more})" if more else ""),
                               text=self._hd.error_string(code), internal=internal)
 
-    def _latch(self, code: int, text: str) -> None:
-        if self._fault:
-            return
-        self._cmd.fill(0.0)
-        self.last_error = (int(code), error_name(code), text)
-        self._fault = int(code)
-
-    def _on_hd_errors(self, first: HDErrorInfo) -> None:
-        """Servo thread: drain the error stack after `first` and latch."""
-        errs = [(int(first.errorCode), int(first.internalErrorCode))] + self._hd.drain()
-        fatal = [(c, i) for c, i in errs if c not in self.ignore_errors]
-        self.ignored_errors += len(errs) - len(fatal)
-        if not fatal:
-            return
-        code, internal = fatal[-1]                  # LIFO stack: last popped = oldest
-        text = self._hd.error_string(code)
-        if internal:
-            text += f" (internal {internal})"
-        others = sorted({c for c, _ in fatal[:-1]} - {code})
-        if others:
-            text += " (also: " + ", ".join(error_name(c) for c in others) + ")"
-        self._latch(code, text)
-
-    def _make_callbacks(self):
+    def _api(self) -> _Api:
         hd = self._hd
-        h = self._handle
-        begin, end = hd.hdBeginFrame, hd.hdEndFrame
-        getd, setd, geterr = hd.hdGetDoublev, hd.hdSetDoublev, hd.hdGetError
-        pos_enum, cmd_enum = self._pos_enum, self._cmd_enum
-        raw_in, raw_out = self._raw_in, self._raw_out
-        raw_in_np, raw_out_np = self._raw_in_np, self._raw_out_np
-        in_scale, out_scale = self._in_scale, self._out_scale
-        sample, cmd, lock = self._sample, self._cmd, self._lock
-        finite = Clamp(3).all_finite
-        CONT = HD_CALLBACK_CONTINUE
+        return _Api(hd.address("hdBeginFrame"), hd.address("hdEndFrame"), hd.address("hdGetDoublev"),
+                    hd.address("hdSetDoublev"), hd.address("hdGetError"), hd.address("hdGetSchedulerTimeStamp"),
+                    hd.address("hdCheckCalibration"), hd.address("hdUpdateCalibration"))
 
-        def servo(_data):
-            try:
-                begin(h)
-                try:
-                    getd(pos_enum, raw_in)
-                    # check before publishing: a reader must never get a non-finite sample with status 0
-                    if finite(raw_in_np):
-                        with lock:
-                            np.multiply(raw_in_np, in_scale, out=sample)
-                            self.ticks += 1
-                            tick = self.ticks
-                    else:
-                        with lock:
-                            self.ticks += 1
-                            tick = self.ticks
-                        self._latch(DEV_NONFINITE_STATE, "device returned a non-finite position")
-                    if self._servo_ident is None:
-                        self._servo_ident = threading.get_ident()
-                    hook = self.on_tick
-                    if hook is not None and self._running and not self._fault and not self._stop_req:
-                        hook(tick)
-                    with lock:
-                        if self._fault or self._stop_req:
-                            raw_out_np.fill(0.0)
-                        else:
-                            np.multiply(cmd, out_scale, out=raw_out_np)
-                except BaseException as exc:  # noqa: BLE001 -- never let it escape into C
-                    raw_out_np.fill(0.0)
-                    self._latch(DEV_CALLBACK_EXCEPTION, f"servo callback / tick hook raised {exc!r}")
-                setd(cmd_enum, raw_out)
-                end(h)
-                e = geterr()
-                if e.errorCode != HD_SUCCESS:
-                    self._on_hd_errors(e)
-            except BaseException as exc:  # noqa: BLE001
-                self._latch(DEV_CALLBACK_EXCEPTION, f"servo callback raised {exc!r}")
-            return CONT
+    def _get_double(self, enum: int) -> float | None:
+        self._hd.hdGetDoublev(enum, self._raw_one)
+        v = float(self._raw_one[0])
+        return v if not self._hd.drain() and math.isfinite(v) else None
 
-        def first_sample(_data):
-            try:
-                begin(h)
-                getd(pos_enum, raw_in)
-                end(h)
-                with lock:
-                    np.multiply(raw_in_np, in_scale, out=sample)
-            except BaseException as exc:  # noqa: BLE001
-                self._latch(DEV_CALLBACK_EXCEPTION, f"first-sample callback raised {exc!r}")
-            return HD_CALLBACK_DONE
+    def _get_int(self, enum: int) -> int | None:
+        if self._hd.hdGetIntegerv is None:
+            return None
+        v = c_int(0)
+        self._hd.hdGetIntegerv(enum, byref(v))
+        return None if self._hd.drain() else int(v.value)
 
-        return HDCallback(servo), HDCallback(first_sample)
+    def _sync(self, cb_name: str, data) -> None:
+        cb = HDCallback(ctypes.cast(getattr(self._sv, cb_name), c_void_p).value)
+        self._keep.append(cb)
+        self._hd.hdScheduleSynchronous(cb, ctypes.cast(byref(data), c_void_p), HD_DEFAULT_SCHEDULER_PRIORITY)
+
+    def _calibrate(self) -> None:
+        """hdCheckCalibration (and hdUpdateCalibration where the device can do it by itself)."""
+        hd = self._hd
+        styles = self._get_int(HD_CALIBRATION_STYLE)
+        info = {"styles": calibration_style_names(styles) if styles is not None else None}
+        self.calibration = info
+        if hd.hdCheckCalibration is None:
+            info["state"] = "unknown (the library has no hdCheckCalibration)"
+            return
+        style = next((bit for bit, _ in _STYLE_NAMES if styles and styles & bit), 0)
+        c = Calib(self._api(), self._handle, 1 if style in (HD_CALIBRATION_AUTO, HD_CALIBRATION_INKWELL) else 0,
+                  style, 0, 0, 0)
+        self._sync("elsync_calibration_callback", c)
+        self._check("hdCheckCalibration")
+        if c.error_code:
+            raise DeviceError(c.error_code, "hdCheckCalibration / hdUpdateCalibration failed",
+                              text=hd.error_string(c.error_code))
+        info.update(style=dict(_STYLE_NAMES).get(style), before=CALIBRATION_STATE_NAMES.get(c.before, hex(c.before)),
+                    state=CALIBRATION_STATE_NAMES.get(c.after, hex(c.after)), updated=c.after != c.before)
+        if c.after == HD_CALIBRATION_NEEDS_MANUAL_INPUT or (c.after == HD_CALIBRATION_NEEDS_UPDATE
+                                                            and style == HD_CALIBRATION_ENCODER_RESET):
+            what = ("put the stylus in the inkwell" if styles is None or styles & HD_CALIBRATION_INKWELL
+                    else "place the device at its reset position (all links orthogonal)")
+            raise DeviceError(DEV_NOT_CALIBRATED, f"the device is not calibrated: {what}, then start again",
+                              text=f"hdCheckCalibration: {info['state']}")
+        if c.after != HD_CALIBRATION_OK:
+            raise DeviceError(DEV_NOT_CALIBRATED, "the device's calibration did not become OK",
+                              text=f"hdCheckCalibration: {info['state']} after hdUpdateCalibration")
 
     # ----------------------------------------------------------- lifecycle
     def start(self) -> None:
-        """Open, arm and start servoing the device (see module docstring).
-        No-op if already running.  Raises DeviceError."""
+        """Open, calibrate, arm and start servoing the device.  No-op if running.  Raises DeviceError."""
         if self._running:
             return
         if self._hd is not None or self._handle != HD_INVALID_HANDLE:
             self.stop()                              # leftovers of a failed run
+        self._sv = load_servo_library(self.servo_library)
         hd = load_hd_library(self.library_path)
         self._hd = hd
         self._fault = 0
         self.last_error = None
-        self._stop_req = False
-        self._servo_ident = None
-        self.ticks = 0
-        self.clamped = 0
+        self.clamped = self.sustained_limited = 0
         self._cmd.fill(0.0)
-        stale = hd.drain()                           # errors left by someone else
-        del stale
+        self._ms[0] = 0.0
+        self._stall_suspect_ns = 0
+        self.frame = 0
+        hd.drain()                                   # errors left by someone else
         try:
             name = None if self.device_name is None else self.device_name.encode()
             handle = int(hd.hdInitDevice(name))
@@ -484,14 +577,13 @@ class TouchDevice(Device):
             self._handle = handle
             hd.hdMakeCurrentDevice(handle)
             self._check("hdMakeCurrentDevice")
-
-            hd.hdGetDoublev(HD_NOMINAL_MAX_FORCE, self._raw_one)
-            if not hd.drain() and math.isfinite(self._raw_one[0]) and self._raw_one[0] > 0:
-                self.max_force_N = float(self._raw_one[0])
-            else:
-                self.max_force_N = TOUCH_PEAK_FORCE_N
-            lim = self._device_limits(self.max_force_N)
-            self.limits = lim if self._user_limits is None else np.minimum(self._user_limits, lim)
+            if hd.hdGetString is not None:
+                s = hd.hdGetString(HD_DEVICE_MODEL_TYPE)
+                self.model = s.decode(errors="replace") if s and not hd.drain() else None
+            self.max_force_N = self._get_double(HD_NOMINAL_MAX_FORCE) or TOUCH_PEAK_FORCE_N
+            self.continuous_force_N = min(self._get_double(HD_NOMINAL_MAX_CONTINUOUS_FORCE)
+                                          or TOUCH_CONTINUOUS_FORCE_N, self.max_force_N)
+            self.limits = self._device_limits()
             self.max_force_norm = self.max_force_N
 
             hd.hdEnable(HD_FORCE_OUTPUT)
@@ -502,55 +594,66 @@ class TouchDevice(Device):
             hd.hdStartScheduler()
             self._scheduler_started = True
             self._check("hdStartScheduler")
+            if self.calibrate:
+                self._calibrate()
 
-            if self.gil_switch_interval_s is not None and self._saved_switch_interval is None:
-                self._saved_switch_interval = sys.getswitchinterval()
-                sys.setswitchinterval(self.gil_switch_interval_s)
-            self._servo_cb, self._first_cb = self._make_callbacks()
-            hd.hdScheduleSynchronous(self._first_cb, None, self.priority)
+            first = First(self._api(), self._handle, 1)
+            self._sync("elsync_first_sample_callback", first)
             self._check("first sample (hdScheduleSynchronous)")
-            if self._fault:
-                raise DeviceError(self._fault, "first sample failed", text=self.last_error[2])
+            if first.error_code:
+                raise DeviceError(first.error_code, "reading the first sample failed",
+                                  text=hd.error_string(first.error_code))
+            read_gimbal = 0 if first.gimbal_error else 1
 
-            self._sched_handle = int(hd.hdScheduleAsynchronous(self._servo_cb, None, self.priority))
+            sv = self._sv
+            self._servo = sv.elsync_servo_create()
+            if not self._servo:
+                raise DeviceError(DEV_SERVO_UNAVAILABLE, "elsync_servo_create: out of memory")
+            api = self._api()
+            self._keep.append(api)
+            ok = sv.elsync_servo_configure(self._servo, ctypes.cast(byref(api), POINTER(c_void_p)), self._handle,
+                                           self._cmd_enum, read_gimbal, self.command_timeout_s, self.warm_clear_s,
+                                           self.device_fault_hold_s, self.device_fault_clear_s,
+                                           self.force_error_limit, self.force_error_window_s)
+            if not ok:
+                raise DeviceError(DEV_SERVO_UNAVAILABLE, "elsync_servo_configure refused the configuration")
+            self._servo_cb = HDCallback(ctypes.cast(sv.elsync_servo_callback, c_void_p).value)
+            self._sched_handle = int(hd.hdScheduleAsynchronous(self._servo_cb, self._servo, self.priority))
             self._check("hdScheduleAsynchronous(servo)")
             if self._sched_handle == 0:
                 raise DeviceError(HD_INVALID_VALUE, "hdScheduleAsynchronous returned handle 0")
-
             deadline = time.monotonic() + self.start_timeout
-            while self.ticks < 2 and not self._fault:
+            while True:
+                frame = sv.elsync_servo_wait(self._servo, 1, 20_000_000)
+                sv.elsync_servo_read(self._servo, byref(self._sample))
+                if self._sample.fault_code:
+                    code = int(self._sample.fault_code)
+                    raise DeviceError(code, "the servo loop reported an error at start", text=hd.error_string(code))
+                if frame >= 2:
+                    break
                 if time.monotonic() > deadline:
                     raise DeviceError(DEV_TIMEOUT, f"the HD servo loop did not tick within "
                                       f"{self.start_timeout} s after hdStartScheduler")
-                time.sleep(0.001)
-            if self._fault:
-                code, name, text = self.last_error
-                raise DeviceError(code, "the servo loop reported an error at start", text=text)
         except BaseException:
             self.stop()
             raise
+        self.frame = int(self._sample.frame)
+        self.frame_t_ns = int(self._sample.t_ns)
         self._running = True
         _LIVE.add(self)
 
     def stop(self) -> None:
-        """Zero the output, then unschedule, stop the scheduler, disable the
-        device.  Idempotent.  From the tick hook (servo thread) it only zeroes
-        the output and requests the stop; call it again from another thread."""
-        with self._lock:
-            self._cmd.fill(0.0)
-        self._stop_req = True
+        """Zero the output, then unschedule, stop the scheduler, disable the device.  Idempotent."""
         self._running = False
-        if self._servo_ident is not None and threading.get_ident() == self._servo_ident:
-            return
-        hd = self._hd
-        if hd is None:
-            return
+        hd, sv, servo = self._hd, self._sv, self._servo
         try:
+            if servo:
+                sv.elsync_servo_request_stop(servo)
+            if hd is None:
+                return
             if self._sched_handle:
-                t0 = self.ticks
-                deadline = time.monotonic() + 0.1
-                while self.ticks < t0 + 2 and time.monotonic() < deadline:
-                    time.sleep(0.001)                # let zero go out in a frame
+                f0 = sv.elsync_servo_wait(servo, 0, 0)
+                sv.elsync_servo_wait(servo, f0 + 1, 100_000_000)   # a frame that outputs zero
                 hd.hdUnschedule(self._sched_handle)
                 self._sched_handle = 0
             if self._scheduler_started:
@@ -566,49 +669,161 @@ class TouchDevice(Device):
         except Exception:  # noqa: BLE001 -- stop must not raise
             pass
         finally:
-            if self._saved_switch_interval is not None:
-                sys.setswitchinterval(self._saved_switch_interval)
-                self._saved_switch_interval = None
+            if servo and not self._sched_handle:
+                self._final_counters = self.counters()
+                sv.elsync_servo_destroy(servo)
+                self._servo = None
             self._hd = None
+            self._keep.clear()
             _LIVE.discard(self)
 
     # ------------------------------------------------------------- loop API
-    def read(self, out: np.ndarray) -> int:
-        """Copy the latest servo sample (rad, or m) into ``out``; return 0,
-        ``DEV_NOT_STARTED`` or the latched fault code."""
-        if not self._running:
-            return DEV_NOT_STARTED
-        with self._lock:
-            if self._fault:
-                return self._fault
-            np.copyto(out, self._sample)
-        return 0
+    def _latch(self, code: int, text: str) -> int:
+        if not self._fault:
+            self._fault = int(code)
+            self.last_error = (int(code), error_name(code), text)
+            if self._servo:
+                self._sv.elsync_servo_latch(self._servo, int(code))
+        return self._fault
 
-    def write(self, cmd: np.ndarray) -> int:
-        """Store ``cmd`` (N m, or N) clamped to ``limits`` (and, Cartesian, to
-        ``|F| <= max_force_norm``) for the next servo frame; return status."""
+    def _servo_fault(self, code: int) -> int:
+        hd = self._hd
+        text = hd.error_string(code) if hd is not None and code < 0x1000 else ""
+        internal = int(self._sample.fault_internal)
+        return self._latch(code, text + (f" (internal {internal})" if internal else "")
+                           or "non-finite reading from the device")
+
+    def read(self, out: np.ndarray) -> int:
+        """Copy the latest servo sample (rad, or m) into ``out``; return 0, ``DEV_NOT_STARTED`` or the
+        latched fault code.  Also updates ``frame``, ``frame_t_ns`` and ``sched_ts``."""
         if not self._running:
             return DEV_NOT_STARTED
         if self._fault:
             return self._fault
-        with self._lock:
-            r = self._clamp.apply(cmd, self.limits, self._cmd)
-            if r < 0:
-                self._latch(HD_INVALID_VALUE, "non-finite command")
-                return self._fault
-            if self.mode == "cartesian":
-                nrm = math.sqrt(float(np.dot(self._cmd, self._cmd)))
-                if nrm > self.max_force_norm:
-                    np.multiply(self._cmd, self.max_force_norm / nrm, out=self._cmd)
-                    r = 1
+        s = self._sample
+        self._sv.elsync_servo_read(self._servo, byref(s))
+        if s.fault_code:
+            return self._servo_fault(int(s.fault_code))
+        if s.frame == self.frame:                 # no new frame since the last read: is the servo alive?
+            now = time.monotonic_ns()
+            if now - s.t_ns > self.stall_timeout_ns:
+                if self._stall_suspect_ns == 0:
+                    self._stall_suspect_ns = now
+                elif now - self._stall_suspect_ns > 1_000_000:   # confirmed a period later
+                    return self._latch(DEV_STALLED, f"the servo frame count stopped at {s.frame} for "
+                                       f"{(now - s.t_ns) / 1e6:.1f} ms")
+        else:
+            self._stall_suspect_ns = 0
+        self.frame = int(s.frame)
+        self.frame_t_ns = int(s.t_ns)
+        self.sched_ts = float(s.sched_ts)
+        np.copyto(out, self._q_view if self.mode == "joint" else self._pos_view)
+        return 0
+
+    def wait_frame(self) -> int:
+        """Sleep (GIL released) until the servo publishes a frame newer than the last :meth:`read`; return
+        0, or ``DEV_STALLED`` if none comes within ``stall_timeout_s`` (and once more within a period), or
+        the latched fault.  Then :meth:`read` returns that frame."""
+        if not self._running:
+            return DEV_NOT_STARTED
+        if self._fault:
+            return self._fault
+        sv, servo, last = self._sv, self._servo, self.frame
+        if sv.elsync_servo_wait(servo, last, self.stall_timeout_ns) > last:
+            return 0
+        # a pause of the whole machine freezes both threads: give the servo one more period
+        if sv.elsync_servo_wait(servo, last, 2_000_000) > last:
+            return 0
+        sv.elsync_servo_read(servo, byref(self._sample))
+        if self._sample.fault_code:
+            return self._servo_fault(int(self._sample.fault_code))
+        return self._latch(DEV_STALLED, f"no servo frame for {(time.monotonic_ns() - self._sample.t_ns) / 1e6:.1f} ms "
+                           f"(frame count stopped at {self._sample.frame})")
+
+    def write(self, cmd: np.ndarray, tick: int = 0) -> int:
+        """Store ``cmd`` (N m, or N) clamped to ``limits`` (Cartesian: also ``|F| <= max_force_norm`` and the
+        sustained limit) for the next servo frame, stamped with ``tick``; return status."""
+        if not self._running:
+            return DEV_NOT_STARTED
+        if self._fault:
+            return self._fault
+        r = self._clamp.apply(cmd, self.limits, self._cmd)
+        if r < 0:
+            self._sv.elsync_servo_clear(self._servo)
+            return self._latch(HD_INVALID_VALUE, "non-finite command")
+        if self.mode == "cartesian":
+            c = self._cmd
+            nrm = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+            if nrm > self.max_force_norm:
+                np.multiply(c, self.max_force_norm / nrm, out=c)
+                r = 1
+            # 1 s exponential mean at the nominal servo rate
+            self.sustained_limited += limit_sustained(c, self._ms, 1.0 / self.scheduler_rate_hz,
+                                                      self.continuous_force_N ** 2)
+        np.multiply(self._cmd, self._out_scale, out=self._raw_out_np)
+        self._sv.elsync_servo_write(self._servo, self._raw_out, tick)
         self.clamped += r
-        return self._fault
+        return 0
+
+    def poll_events(self) -> list[dict]:
+        """What the servo callback reported since the last call: ``{"kind", "code", "error", "frame", "t_ns"}``
+        plus ``frames`` and ``duration`` (s) for the end of a stale / warm / device-fault episode."""
+        out = []
+        if not self._servo:
+            return out
+        ev = self._event
+        while self._sv.elsync_servo_pop_event(self._servo, byref(ev)):
+            d = {"kind": EVENT_NAMES.get(ev.kind, f"event_{ev.kind}"), "frame": int(ev.frame), "t_ns": int(ev.t_ns)}
+            if ev.code:
+                d["code"] = int(ev.code)
+                d["error"] = error_name(ev.code)
+            if ev.kind in (2, 4, 7):
+                d["frames"] = int(ev.value)
+                d["duration"] = ev.value_ns / 1e9
+            out.append(d)
+        return out
+
+    def counters(self) -> dict:
+        """Frames, frames output as zero by cause, and every HD code seen with its count."""
+        if not self._servo:
+            return dict(getattr(self, "_final_counters", {}))
+        c = (c_uint64 * 7)()
+        self._sv.elsync_servo_counters(self._servo, c)
+        codes, counts = (c_uint32 * 32)(), (c_uint64 * 32)()
+        n = self._sv.elsync_servo_codes(self._servo, codes, counts, 32)
+        return {"frames": int(c[0]), "stale_frames": int(c[1]), "warm_frames": int(c[2]),
+                "force_error_frames": int(c[3]), "device_fault_frames": int(c[4]), "fault_frames": int(c[5]),
+                "events_dropped": int(c[6]), "clamped": self.clamped, "sustained_limited": self.sustained_limited,
+                "codes": {error_name(codes[i]): int(counts[i]) for i in range(n)}}
+
+    def servo_periods(self, reset: bool = False) -> dict | None:
+        """The servo's frame periods since start (or the last reset), from the native callback's own
+        histogram (10 us bins): ``{"frames", "p50", "p99", "max"}`` in s; None before any."""
+        if not self._servo:
+            return None
+        hist, mx = (c_uint64 * 2001)(), c_int64(0)
+        n = self._sv.elsync_servo_periods(self._servo, hist, 2001, byref(mx), 1 if reset else 0)
+        h = np.array(hist[:n], dtype=np.float64)
+        total = h.sum()
+        if total == 0:
+            return None
+        cum = np.cumsum(h) / total
+        edges = (np.arange(n) + 0.5) * 1e-5          # bin centres, s
+        return {"frames": int(total), "p50": float(edges[np.searchsorted(cum, 0.5)]),
+                "p99": float(edges[np.searchsorted(cum, 0.99)]), "max": mx.value / 1e9}
+
+    def servo_scheduled(self) -> bool | None:
+        """hdWaitForCompletion(handle, HD_WAIT_CHECK_STATUS): whether the servo callback is still scheduled
+        (None if the library lacks the call)."""
+        hd = self._hd
+        if hd is None or hd.hdWaitForCompletion is None or not self._sched_handle:
+            return None
+        return bool(hd.hdWaitForCompletion(self._sched_handle, HD_WAIT_CHECK_STATUS))
 
     @property
     def command(self) -> np.ndarray:
         """Copy of the stored (clamped) command, SI."""
-        with self._lock:
-            return self._cmd.copy()
+        return self._cmd.copy()
 
     @property
     def running(self) -> bool:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N
 
 from . import models
 from .signals import TERM_WIDTH, lower_bound, rate_bound
@@ -287,7 +288,17 @@ TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", 
 AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
               "gains", "address", "device", "notes")
 LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
-DEVICE_KEYS = ("type", "library", "name", "mode", "torque_limit", "force_limit", "encoder_resolution", "notes")
+DEVICE_KEYS = ("type", "library", "name", "mode", "torque_limit", "force_limit", "encoder_resolution", "clock",
+               "command_timeout", "stall_timeout", "force_error_limit", "force_error_window", "warm_clear",
+               "device_fault_hold", "device_fault_clear", "calibrate", "notes")
+#: Touch device settings (devices.TouchDevice keyword, and the bounds a config may set), seconds
+TOUCH_TIMING_KEYS = {"command_timeout": ("command_timeout_s", 0.0005, 1.0),
+                     "stall_timeout": ("stall_timeout_s", 0.002, 10.0),
+                     "force_error_window": ("force_error_window_s", 0.001, 600.0),
+                     "warm_clear": ("warm_clear_s", 0.001, 600.0),
+                     "device_fault_hold": ("device_fault_hold_s", 0.001, 60.0),
+                     "device_fault_clear": ("device_fault_clear_s", 0.001, 600.0)}
+TOUCH_MODELS = ("touch2", "touch3")
 DIST_KEYS = ("agent", "axis", "start", "stop", "amplitude", "notes")
 GAIN_KEYS = GAIN_VECTOR_KEYS + ("gamma_theta",)
 
@@ -432,16 +443,42 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
         if device["mode"] == "cartesian" and law != "robust_task":
             ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs the robust_task law, not {law}")
+        touch = device["type"] == "touch"
+        ctx.choice(device.setdefault("clock", "device" if touch else "timer"), _join(key, "device.clock"),
+                   ("device", "timer") if touch else ("timer",))
+        for k, (_, lo, hi) in TOUCH_TIMING_KEYS.items():
+            if k in device:
+                if not touch:
+                    ctx.fail(_join(key, f"device.{k}"), "only a Touch (device.type: touch) has this setting")
+                ctx.number(device[k], _join(key, f"device.{k}"), minimum=lo, maximum=hi)
+        if "force_error_limit" in device:
+            ctx.integer(device["force_error_limit"], _join(key, "device.force_error_limit"), minimum=1)
+            ctx.number(device["force_error_limit"], _join(key, "device.force_error_limit"), maximum=64)
+        if "calibrate" in device and not isinstance(device["calibrate"], bool):
+            ctx.fail(_join(key, "device.calibrate"), f"expected true or false, got {_kind(device['calibrate'])}")
+        # a Touch (real or simulated) never gets more than the vendor's limits
+        touch_like = touch or model in TOUCH_MODELS
         torque_limit = np.full(n, np.inf)
         if "torque_limit" in device:
             torque_limit = ctx.vector(device["torque_limit"], _join(key, "device.torque_limit"), n,
                                       f"joints of model {model}, N m", positive=True)
+            if touch_like:
+                for j, (v, vmax) in enumerate(zip(torque_limit, TOUCH_BASE_TORQUE_LIMIT_NM)):
+                    if v > vmax:
+                        ctx.fail(_join(key, f"device.torque_limit[{j}]"),
+                                 f"{v:g} N m is above the Touch's base joint torque limit {vmax:g} N m "
+                                 f"(vendor: {', '.join(f'{x:g}' for x in TOUCH_BASE_TORQUE_LIMIT_NM)} N m)")
         force_limit = np.full(m, np.inf)
         if "force_limit" in device:
             if law != "robust_task":
                 ctx.fail(_join(key, "device.force_limit"), "only the robust_task law commands a force")
             force_limit = ctx.vector(device["force_limit"], _join(key, "device.force_limit"), m, "task axes, N",
                                      positive=True)
+            if touch_like:
+                for j, v in enumerate(force_limit):
+                    if v > TOUCH_PEAK_FORCE_N:
+                        ctx.fail(_join(key, f"device.force_limit[{j}]"),
+                                 f"{v:g} N is above the Touch's nominal maximum force {TOUCH_PEAK_FORCE_N:g} N")
         agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
                             device, torque_limit, force_limit))
 

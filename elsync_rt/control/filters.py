@@ -104,3 +104,53 @@ def sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, k1, out):
                 s3 += delta[l] * k3[l, a] * (e[a] - peer_e[l, a])
                 s4 += delta[l] * k4[l, a] * (ef[a] - peer_ef[l, a])
         out[a] = s3 - (k1[a] + 1.0) * s4
+
+
+@njit(cache=True)
+def _expm3(a, out):
+    """``out <- expm(a)`` for a 3x3 matrix: scaling and squaring with a Taylor series (per-tick use)."""
+    norm = 0.0
+    for i in range(3):
+        r = abs(a[i, 0]) + abs(a[i, 1]) + abs(a[i, 2])
+        if r > norm:
+            norm = r
+    squarings = 0
+    while norm > 0.5:
+        norm *= 0.5
+        squarings += 1
+    scale = 1.0 / (2.0 ** squarings)
+    x = a * scale
+    term = np.eye(3)
+    res = np.eye(3)
+    for k in range(1, 20):
+        term = term @ x / k
+        res += term
+    for _ in range(squarings):
+        res = res @ res
+    out[:, :] = res
+
+
+@njit(cache=True)
+def filter_matrices_into(k1, k2, kf, c, alpha, dt, phi, gam):
+    """:func:`filter_matrices` for one period ``dt``, in place and compiled, for a loop whose period varies
+    (a device-driven loop: each tick's hold lasts until the next device frame). ``kf`` is ignored when
+    ``c`` is 0 (chapter 3)."""
+    aug = np.zeros((3, 3))
+    ex = np.empty((3, 3))
+    for a in range(k1.shape[0]):
+        k = k1[a] + 1.0
+        drive = k * k - k + alpha * k + k2[a]
+        kfa = kf[a] if c != 0.0 else 0.0
+        aug[0, 0] = -(k + alpha) * dt
+        aug[0, 1] = -c * dt
+        aug[0, 2] = drive * dt
+        aug[1, 0] = c * dt
+        aug[1, 1] = -c * kfa * dt
+        aug[1, 2] = -c * k * dt
+        _expm3(aug, ex)
+        phi[a, 0, 0] = ex[0, 0]
+        phi[a, 0, 1] = ex[0, 1]
+        phi[a, 1, 0] = ex[1, 0]
+        phi[a, 1, 1] = ex[1, 1]
+        gam[a, 0] = ex[0, 2]
+        gam[a, 1] = ex[1, 2]
