@@ -765,6 +765,13 @@ class TouchDevice(Device):
         self.clamped += r
         return 0
 
+    def clear_command(self) -> None:
+        """Forget the stored command: zero output from the next frame, and nothing counts as stale until the
+        next :meth:`write` (e.g. between a warm-up write and the start of the loop)."""
+        self._cmd.fill(0.0)
+        if self._servo:
+            self._sv.elsync_servo_clear(self._servo)
+
     def poll_events(self) -> list[dict]:
         """What the servo callback reported since the last call: ``{"kind", "code", "error", "frame", "t_ns"}``
         plus ``frames`` and ``duration`` (s) for the end of a stale / warm / device-fault episode."""

@@ -12,8 +12,11 @@ Life of an agent (``run_agent``):
    which is how a restarted agent rejoins a running experiment). Meanwhile
    each agent sends its initial sample (``e(0)``, ``e_f(0) = 0``) so that
    peers hold a value for ``t - T < 0``.
-3. the loop, every tick ``k`` at ``t = k dt`` on the common grid: read the
-   device; drain every pending datagram; per in-link read the peer at
+3. the loop, every tick ``k`` at ``t = k dt`` on the common grid (timer clock), or
+   once per servo frame of a device that drives the loop (``device.clock:
+   device``, the default for a Touch: ``t`` is the frame's own time stamp and
+   the law steps over the measured period; samples for peers are still sent
+   for every grid tick, interpolated between frames): read the device; drain every pending datagram; per in-link read the peer at
    ``t - T_ij(t)`` (``net.delay``, the simulator's function) and decide
    whether it is alive; run the law; clamp and write; send ``(e, e_f[, r_f])``
    to every out-neighbour; hand the tick's log messages to the writer
@@ -47,7 +50,7 @@ from .net.peers import PeerInbox
 from .net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .signals import eval_scalar, eval_signal
-from .smallmat import all_finite, copy_head, split_row
+from .smallmat import all_finite, copy_head, lerp_into, split_row
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000
@@ -56,6 +59,25 @@ PING_PERIOD_RUNNING_NS = 100_000_000
 STATUS_PERIOD_NS = 500_000_000
 REJECT_EVENT_PERIOD_NS = 1_000_000_000
 MIN_CLOCK_SAMPLES = 8  # clock exchanges with the reference before an agent says it is ready
+MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between device frames (receivers bridge the rest)
+#: device events of the native servo callback that go to the log, by the kind they are logged as
+DEVICE_EVENT_KINDS = {"command_stale": "command_stale", "warm_motors_begin": "warm_motors",
+                      "warm_motors_end": "warm_motors", "force_error": "force_error",
+                      "device_fault_begin": "device_fault", "device_fault_end": "device_fault",
+                      "hd_error": "device_error"}
+
+
+def _test_stall() -> tuple[float, float] | None:
+    """Test hook: ``ELSYNC_TEST_STALL="T:S"`` stalls the loop once for S seconds at the first tick with t >= T
+    (after the command is written), to exercise the device-side watchdog."""
+    spec = os.environ.get("ELSYNC_TEST_STALL")
+    if not spec:
+        return None
+    try:
+        at, dur = (float(v) for v in spec.split(":"))
+    except ValueError:
+        raise AgentFault(f"ELSYNC_TEST_STALL={spec!r}: expected T:S (seconds), e.g. 2.0:0.05") from None
+    return at, dur
 
 
 class AgentFault(RuntimeError):
@@ -135,6 +157,8 @@ class Agent:
         self.ctl = AgentController(scen, agent_id)
         self.device = build_device(scen, self.me)
         self.cartesian = self.me.device.get("mode", "joint") == "cartesian"
+        self.device_clock = self.me.device.get("clock") == "device" and hasattr(self.device, "wait_frame")
+        self.test_stall = _test_stall()
         self.out_path = out_path
         # a slow path to the reference must still yield samples; the minimum-RTT choice prefers fast ones
         self.clock = ClockSync(max_rtt_ns=int(float(net.get("max_rtt", 1.0)) * NS))
@@ -288,6 +312,9 @@ class Agent:
         self.ctl.init(0.0, yy)
         n_in = len(self.in_links)
         self.ctl.step(0.0, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
+        # and over an off-nominal period (a device-driven loop's path); the loop's first tick re-initializes
+        self.ctl.step(1.3 * self.scen.dt, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
+        lerp_into(np.zeros(2), np.zeros(2), 0.5, np.zeros(2))
         if self._joint_map():
             self.ctl.joint_torque(self.q_buf, self.ctl.command)
         buf = np.zeros((3 if self.has_rf else 2) * self.m)
@@ -295,6 +322,8 @@ class Agent:
             ib.sample(0, 0.1, buf)
         split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
         self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
+        if hasattr(self.device, "clear_command"):  # no command until the loop runs (nothing stale before)
+            self.device.clear_command()
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
@@ -319,9 +348,9 @@ class Agent:
             copy_head(self.dev_in, y)
         return 0
 
-    def _write(self, out: np.ndarray) -> int:
+    def _write(self, out: np.ndarray, tick: int = 0) -> int:
         copy_head(out, self.dev_out)
-        return self.device.write(self.dev_out)
+        return self.device.write(self.dev_out, tick) if self.device_clock else self.device.write(self.dev_out)
 
     # ------------------------------------------------------------------ run
     def run(self, duration: float | None = None) -> int:
@@ -368,6 +397,16 @@ class Agent:
 
     def _shutdown(self) -> None:
         leave_realtime()
+        self.device_stats = None
+        if hasattr(self.device, "counters"):
+            try:
+                self._device_events(getattr(self, "last_t", 0.0))
+                self.device_stats = self.device.counters()
+                periods = self.device.servo_periods()
+                if periods:
+                    self.device_stats["servo_period"] = periods
+            except Exception:  # noqa: BLE001 - stopping must go on
+                pass
         try:
             self.device.write(np.zeros(self.device.n))
         except Exception:  # noqa: BLE001 - stopping must go on
@@ -393,6 +432,8 @@ class Agent:
                  "injected": self.injector.counts() if self.injector else None,
                  "log_dropped": self.log.dropped, "clock_offset_ns": self.clock.offset_ns if self.clock.ready
                  else 0, "clock_uncertainty_ns": self.clock.uncertainty_ns}
+        if self.device_stats is not None:
+            stats["device"] = self.device_stats
         t_end = self.counters.ticks * self.scen.dt
         t_last = self.last_t if hasattr(self, "last_t") else t_end
         rejects = self.codec.take_rejects()  # the drops of the last second before the stop
@@ -460,13 +501,48 @@ class Agent:
                                                    "realtime": rt_info})
         prev_wake = None
         initialized = False
+        device_clock = self.device_clock
+        end_ns = int(round(duration * NS))
+        first_ns = first_tick * dt_ns
+        prev_frame, prev_frame_ns, prev_t = None, None, None
+        poll_device = hasattr(dev, "poll_events")
+        next_grid = first_tick  # the next grid tick whose sample goes to the peers (device clock)
+        w = 3 if self.has_rf else 2
+        sent_prev, sent_now, sent_val = np.zeros(w * m), np.zeros(w * m), np.zeros(w * m)
+        stall = self.test_stall
+        device_period = None
         for _ in iter(int, 1):
-            k, lateness, skipped = ticker.wait()
-            if k > last_tick or self.stop.reason:
-                break
+            if device_clock:  # the device's servo frame is the tick
+                status = dev.wait_frame()
+                wake = time.monotonic_ns()
+                if status == 0:
+                    status = self._read(y)
+                if status == 0:
+                    t_ns = dev.frame_t_ns - self.start_local_ns
+                    if t_ns < first_ns:  # a frame before our start
+                        continue
+                    if t_ns > end_ns or self.stop.reason:
+                        break
+                    lateness = wake - dev.frame_t_ns
+                    skipped = dev.frame - prev_frame - 1 if prev_frame is not None else 0
+                    device_period = (dev.frame_t_ns - prev_frame_ns) / NS if prev_frame is not None else dt
+                    prev_frame, prev_frame_ns = dev.frame, dev.frame_t_ns
+                    t = t_ns / NS
+                    k = t_ns // dt_ns
+                elif self.stop.reason:
+                    break
+                else:
+                    t = self.last_t if hasattr(self, "last_t") else first_tick * dt
+                    self._device_fault(t, status)
+                    break
+            else:
+                k, lateness, skipped = ticker.wait()
+                wake = ticker.last_wake_ns
+                if k > last_tick or self.stop.reason:
+                    break
+                t = k * dt
+                t_ns = k * dt_ns
             t0 = time.perf_counter_ns()
-            t = k * dt
-            t_ns = k * dt_ns
             self.last_t = t
             c.ticks += 1
             if skipped:
@@ -475,7 +551,8 @@ class Agent:
                 # a simulated plant has been falling under gravity with zero torque since start():
                 # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
                 dev.set_state(self.me.q0)
-            status = self._read(y)
+            if not device_clock:
+                status = self._read(y)
             if status == 0 and not all_finite(y):  # a device that let a NaN through
                 status = devices.DEV_NONFINITE_STATE
                 self._write(zeros_cmd)
@@ -530,13 +607,20 @@ class Agent:
             elif d is not None:
                 out = out + (models.jacobian(scen.model_info.kind, self.q_buf, self.me.geometry).T @ d
                              if joint_map else d)
-            status = self._write(out)
+            status = self._write(out, k)
             if status:
                 self._device_fault(t, status)
                 break
+            if stall is not None and t >= stall[0]:
+                time.sleep(stall[1])  # the test hook: the loop stalls, the device's watchdog must zero the output
+                stall = None
             e, ef = ctl.e, ctl.ef
             rf = ctl.rf if self.has_rf else None
-            if injector is None:
+            if device_clock:
+                self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
+                next_grid = int(k) + 1
+                prev_t = t
+            elif injector is None:
                 for dest, addr in outs:
                     if ep.send(codec.encode_sample(dest, k, e, ef, rf), addr):
                         c.sent += 1
@@ -545,6 +629,8 @@ class Agent:
             else:
                 for dest, addr in outs:
                     c.sent += injector.send(ep.send, codec.encode_sample(dest, k, e, ef, rf), addr)
+            if poll_device:
+                self._device_events(t)
             if self.id != self.ref_id and now_local >= next_ping:
                 next_ping = now_local + PING_PERIOD_RUNNING_NS
                 self._ping(self.ref_id)
@@ -566,7 +652,6 @@ class Agent:
             if log_b:
                 state["b_hat"] = ctl.b_hat
             put(ch_state, t_ns, encode_(state))
-            wake = ticker.last_wake_ns
             period = (wake - prev_wake) / NS if prev_wake is not None else dt
             prev_wake = wake
             compute = (time.perf_counter_ns() - t0) / NS
@@ -581,8 +666,10 @@ class Agent:
                     self.faulted = "watchdog: repeated overruns"
                     self._log_event(t, "watchdog", {"overruns_last_second": len(overrun_window)})
                     break
-            put(ch_timing, t_ns, encode_({"t": t, "period": period, "lateness": lateness / NS, "compute": compute,
-                                          "overrun": overrun}))
+            timing = {"t": t, "period": period, "lateness": lateness / NS, "compute": compute, "overrun": overrun}
+            if device_period is not None:
+                timing["device_period"] = device_period
+            put(ch_timing, t_ns, encode_(timing))
             end_tick()
             if self.status_stream is not None and now_local >= status_next:
                 status_next = now_local + STATUS_PERIOD_NS
@@ -590,6 +677,51 @@ class Agent:
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
+
+    def _send_grid(self, t, prev_t, first, last, e, ef, rf, prev, now, val, outs) -> None:
+        """Device clock: send a sample for every grid tick in ``first..last`` (those passed since the previous
+        frame), each the value at ``tick * dt`` interpolated between the previous frame (``prev``, at
+        ``prev_t``) and this one (``now``, at ``t``), so peers read the grid they expect."""
+        m = self.m
+        now[:m] = e
+        now[m:2 * m] = ef
+        if rf is not None:
+            now[2 * m:] = rf
+        if prev_t is None:  # the first frame: hold its value back to the first grid tick
+            prev[:] = now
+            prev_t = t
+        c, ep, codec, injector, dt = self.counters, self.ep, self.codec, self.injector, self.scen.dt
+        first = max(first, last - MAX_CATCHUP_TICKS + 1)
+        span = t - prev_t
+        for g in range(first, last + 1):
+            frac = (g * dt - prev_t) / span if span > 0 else 1.0
+            lerp_into(prev, now, min(max(frac, 0.0), 1.0), val)
+            ge, gef = val[:m], val[m:2 * m]
+            grf = val[2 * m:] if rf is not None else None
+            for dest, addr in outs:
+                data = codec.encode_sample(dest, g, ge, gef, grf)
+                if injector is not None:
+                    c.sent += injector.send(ep.send, data, addr)
+                elif ep.send(data, addr):
+                    c.sent += 1
+                else:
+                    c.send_failed += 1
+        prev[:] = now
+
+    def _device_events(self, t: float) -> None:
+        """Log what the device's servo callback reported (stale commands, warm motors, errors)."""
+        for ev in self.device.poll_events():
+            name = ev.pop("kind")
+            kind = DEVICE_EVENT_KINDS.get(name)
+            if kind is None:  # the start of a stale episode is logged at its end, with its duration
+                continue
+            t_ns = ev.pop("t_ns")
+            t_ev = (t_ns - self.start_local_ns) / NS if self.start_local_ns is not None else t
+            if name.endswith("_begin"):
+                ev["state"] = "begin"
+            elif name.endswith("_end"):
+                ev["state"] = "end"
+            self._log_event(max(t_ev, 0.0), kind, ev)
 
     def _device_fault(self, t: float, status: int) -> None:
         name = getattr(self.device, "last_error", None) or devices.error_name(status)

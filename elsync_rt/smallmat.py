@@ -120,3 +120,10 @@ def split_row(buf, m, first, second, row):
     for a in range(m):
         first[row, a] = buf[a]
         second[row, a] = buf[m + a]
+
+
+@njit(cache=True)
+def lerp_into(a, b, frac, out):
+    """``out <- a + frac (b - a)`` (small vectors, no allocation)."""
+    for i in range(out.shape[0]):
+        out[i] = a[i] + frac * (b[i] - a[i])

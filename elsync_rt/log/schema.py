@@ -136,15 +136,20 @@ TIMING = TopicSpec(
     (
         _T,
         Field("period", "number", "s", "measured time since the previous tick"),
-        Field("lateness", "number", "s", "wake-up time minus the tick's deadline"),
+        Field("lateness", "number", "s", "wake-up time minus the tick's deadline (a device-driven loop: minus "
+              "the time stamp of the servo frame that woke it)"),
         Field("compute", "number", "s", "time spent in read + step + write"),
-        Field("overrun", "boolean", "-", "true if the tick missed its deadline"),
+        Field("overrun", "boolean", "-", "true if the tick missed its deadline (device-driven: woke a period or "
+              "more after its frame, or servo frames were skipped)"),
+        Field("device_period", "number", "s", "a loop driven by the device's servo frames: the time between this "
+              "frame's time stamp and the previous one's, the real period the law stepped over", False),
     ),
 )
 
 EVENT_KINDS = (
     "start", "stop", "peer_up", "peer_down", "rejected", "fault", "overrun",
-    "watchdog", "log_dropped", "link", "info",
+    "watchdog", "log_dropped", "link", "info", "command_stale", "warm_motors", "force_error", "device_fault",
+    "device_error",
 )
 
 EVENTS = TopicSpec(
