@@ -40,7 +40,8 @@
  * A fault latches on a scheduler-class error (hduIsSchedulerError: "a communication, timing or
  * general scheduler error that would prevent proper operation of the servo loop"; ErrorHandling.c
  * quits on it), on device faults reported for longer than device_fault_clear, on
- * force_error_limit force/velocity errors within force_error_window, on any other HD error
+ * force_error_limit force/velocity errors within force_error_window while the loop commands (before
+ * its first command the output is zero anyway: a fast hand is no reason to stop), on any other HD error
  * (a function or frame error: our calls are wrong), and on a non-finite reading.  Latched, the
  * callback keeps running and commands zero every frame until the loop unschedules it.
  */
@@ -243,6 +244,8 @@ static void on_error(Servo *s, HDErrorInfo e, int64_t now)
     } else if (is_force_error(c)) {
         s->zero_next = 1;
         push_event(s, EV_FORCE_ERROR, c, now, 0, 0);
+        if (__atomic_load_n(&s->c_ns, __ATOMIC_RELAXED) < 0)
+            return;   /* no command yet (the loop has not started): the user moved it, nothing to stop */
         s->force_err_ns[s->force_err_head] = now;
         s->force_err_head = (s->force_err_head + 1) % s->force_error_limit;
         /* the oldest of the last K errors (the slot about to be overwritten) */

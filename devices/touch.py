@@ -680,6 +680,7 @@ class TouchDevice(Device):
     # ------------------------------------------------------------- loop API
     def _latch(self, code: int, text: str) -> int:
         if not self._fault:
+            self._cmd.fill(0.0)
             self._fault = int(code)
             self.last_error = (int(code), error_name(code), text)
             if self._servo:

@@ -33,7 +33,8 @@ from devices import (
     TouchDevice,
     build_standin,
 )
-from devices.base import HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
+from devices.base import DEV_STALLED, HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
+from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM
 from devices.touch import HDErrorInfo, load_hd_library
 from elsync_rt.models import touch3
 
@@ -616,6 +617,7 @@ def test_second_device_gets_already_initiated(standin):
 
 
 def test_touch_joint_start_and_read_plausible(standin):
+    standin.no_gravity()                     # falling freely it would trip the device's velocity limit
     standin.set_joints([0.1, 0.9, 0.3])
     d = standin.touch(mode="joint")
     d.start()
@@ -623,12 +625,12 @@ def test_touch_joint_start_and_read_plausible(standin):
     assert d.read(out) == 0
     assert np.all(np.isfinite(out))
     np.testing.assert_allclose(out, [0.1, 0.9, 0.3], atol=0.05)
-    np.testing.assert_allclose(d.limits, 3.3 * 0.135)
+    np.testing.assert_allclose(d.limits, TOUCH_BASE_TORQUE_LIMIT_NM)   # the vendor's base torque clamp
     assert d.max_force_N == pytest.approx(3.3)
-    t0 = d.ticks
+    t0 = d.frame
     time.sleep(0.2)
-    assert d.ticks - t0 > 50                  # the HD servo loop is running
     assert d.read(out) == 0
+    assert d.frame - t0 > 50                  # the HD servo loop is running
     np.testing.assert_allclose(out, standin.joints(), atol=0.02)
 
 
@@ -645,7 +647,10 @@ def test_touch_joint_torque_moves_joints_the_right_way(standin):
     assert wait_until(lambda: np.allclose(standin.output(), tau, atol=1e-9))
     _, torque_mNm, _ = standin.last_frame()
     np.testing.assert_allclose(torque_mNm, tau * JOINT_TORQUE_HD_PER_NM)
-    time.sleep(0.06)
+    t_end = time.monotonic() + 0.06
+    while time.monotonic() < t_end:        # a command must stay fresh (the device zeroes a stale one)
+        assert d.write(tau) == 0
+        time.sleep(0.001)
     q1 = np.zeros(3)
     assert d.read(q1) == 0
     dq = q1 - q0
@@ -654,18 +659,18 @@ def test_touch_joint_torque_moves_joints_the_right_way(standin):
 
 
 def test_touch_joint_clamps_above_limits(standin):
-    d = standin.touch(mode="joint", limits=[0.2, 0.2, 5.0])
+    d = standin.touch(mode="joint", limits=[0.1, 0.1, 5.0])
     d.start()
-    np.testing.assert_allclose(d.limits, [0.2, 0.2, 3.3 * 0.135])   # capped to the device
-    assert d.write(np.array([10.0, -10.0, 0.1])) == 0
-    np.testing.assert_allclose(d.command, [0.2, -0.2, 0.1])
+    np.testing.assert_allclose(d.limits, [0.1, 0.1, 0.2])   # capped to the vendor's base torque clamp
+    assert d.write(np.array([10.0, -10.0, 0.05])) == 0
+    np.testing.assert_allclose(d.command, [0.1, -0.1, 0.05])
     assert d.clamped == 1
     assert d.write(np.array([0.0, 0.0, 100.0])) == 0
-    np.testing.assert_allclose(d.command, [0.0, 0.0, 3.3 * 0.135])
+    np.testing.assert_allclose(d.command, [0.0, 0.0, 0.2])
     time.sleep(0.03)
     out = np.zeros(3)
     assert d.read(out) == 0 and d.last_error is None   # never above the device max
-    assert np.all(np.abs(standin.output()) <= 3.3 * 0.135 + 1e-12)
+    assert np.all(np.abs(standin.output()) <= np.array(TOUCH_BASE_TORQUE_LIMIT_NM) + 1e-12)
 
 
 def test_touch_stop_zeroes_output_and_releases(standin):
@@ -701,7 +706,10 @@ def test_touch_cartesian_reads_metres_and_force_moves_along_it(standin):
     assert wait_until(lambda: standin.last_frame()[0][0] == 1.0)
     q_out, tau = standin.output_state()
     np.testing.assert_allclose(tau, touch_jacobian(q_out).T @ F, atol=1e-12)
-    time.sleep(0.06)
+    t_end = time.monotonic() + 0.06
+    while time.monotonic() < t_end:
+        assert d.write(F) == 0
+        time.sleep(0.001)
     x1 = np.zeros(3)
     assert d.read(x1) == 0
     dx = x1 - x0
@@ -874,9 +882,10 @@ def test_touch_cartesian_clamps_per_axis_and_norm(standin):
 
 
 @pytest.mark.parametrize("mode", ["joint", "cartesian"])
-@pytest.mark.parametrize("code,name", [(0x300, "HD_DEVICE_FAULT"), (0x302, "HD_COMM_ERROR"),
-                                       (0x201, "HD_EXCEEDED_MAX_FORCE")])
+@pytest.mark.parametrize("code,name", [(0x300, "HD_DEVICE_FAULT"), (0x302, "HD_COMM_ERROR")])
 def test_touch_injected_errors_latch_and_zero_output(standin, mode, code, name):
+    """A scheduler-class error latches at once; a device fault that does not clear (the stand-in repeats an
+    injected one every frame) latches after device_fault_clear_s."""
     standin.no_gravity()
     d = standin.touch(mode=mode)
     d.start()
@@ -885,7 +894,7 @@ def test_touch_injected_errors_latch_and_zero_output(standin, mode, code, name):
     assert wait_until(lambda: np.any(np.abs(standin.output()) > 1e-3))
     standin.inject(code, after_ticks=5)
     out = np.zeros(3)
-    assert wait_until(lambda: d.read(out) != 0)
+    assert wait_until(lambda: d.read(out) != 0, timeout=5.0)
     assert d.read(out) == code
     assert d.last_error[0] == code and d.last_error[1] == name
     assert name in d.last_error[2]                       # hdGetErrorString text
@@ -904,11 +913,14 @@ def test_touch_stand_in_raises_exceeded_force_by_itself(standin):
     d = standin.touch(mode="cartesian")
     d.start()
     standin.lib.hdStandinSetMaxForce(1.0, 0.5)           # device limit drops below ours
-    assert d.write(np.array([2.0, 0.0, 0.0])) == 0
     out = np.zeros(3)
-    assert wait_until(lambda: d.read(out) != 0)
-    assert d.read(out) == HD_EXCEEDED_MAX_FORCE
+    stop = time.monotonic() + 5.0
+    while d.read(out) == 0 and time.monotonic() < stop:  # the device refuses it every frame: errors pile up
+        assert d.write(np.array([2.0, 0.0, 0.0])) in (0, HD_EXCEEDED_MAX_FORCE)
+        time.sleep(0.001)
+    assert d.read(out) == HD_EXCEEDED_MAX_FORCE          # latched after force_error_limit in the window
     assert d.last_error[1] == "HD_EXCEEDED_MAX_FORCE"
+    assert d.counters()["codes"]["HD_EXCEEDED_MAX_FORCE"] >= d.force_error_limit
     assert wait_until(lambda: np.all(standin.output() == 0.0))
 
 
@@ -964,58 +976,97 @@ def test_standin_c_api_directly(standin):
         hd.drain()
 
 
-def test_touch_tick_hook_drives_a_loop(standin):
-    """A PD-free P loop run by the device's own scheduler via the tick hook
-    (touch3's 2e-3 N m s friction is too light for a P loop to settle in 1 s,
-    so the plant gets 2e-2)."""
-    standin.no_gravity(friction=[0.02, 0.02, 0.02])
-    standin.set_joints([0.0, 0.6, 0.2])
-    target = np.array([0.2, 0.8, 0.0])
-    q = np.zeros(3)
-    tau = np.zeros(3)
-    ticks = []
-
+def test_touch_servo_runs_while_python_holds_the_gil(standin):
+    """The servo callback is native: frames keep coming while a Python thread holds the GIL (a Python
+    callback would get none for the whole switch interval, set to 1 s here)."""
+    import sys
     d = standin.touch(mode="joint")
-
-    def on_tick(tick):
-        ticks.append(tick)
-        if d.read(q) == 0:
-            np.subtract(target, q, out=tau)
-            np.multiply(tau, 0.5, out=tau)        # N m / rad; damping is the plant's
-            d.write(tau)
-    d.on_tick = on_tick
     d.start()
-    time.sleep(1.0)
     out = np.zeros(3)
     assert d.read(out) == 0
-    assert len(ticks) > 300 and ticks == sorted(ticks)
-    np.testing.assert_allclose(out, target, atol=0.03)
+    f0 = d.frame
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1.0)
+    try:
+        t_end = time.perf_counter() + 0.3
+        x = 0
+        while time.perf_counter() < t_end:               # pure Python: never releases the GIL
+            x += 1
+    finally:
+        sys.setswitchinterval(old)
+    assert d.read(out) == 0
+    assert d.frame - f0 > 100                            # ~300 at 1 kHz; a GIL-bound callback: 0-1
 
 
-def test_touch_tick_hook_exception_latches(standin):
+def test_touch_stale_command_is_zeroed_by_the_device_and_resumes(standin):
+    """The device-side watchdog: no fresh command for longer than command_timeout -> zero output, counted
+    and reported with its duration; a fresh command brings the output back."""
     standin.no_gravity()
-
-    def on_tick(tick):
-        if tick > 20:
-            raise RuntimeError("controller bug")
-    d = standin.touch(mode="joint", on_tick=on_tick)
+    d = standin.touch(mode="joint")
     d.start()
-    d.write(np.array([0.02, 0.02, 0.02]))
-    out = np.zeros(3)
-    assert wait_until(lambda: d.read(out) != 0)
-    assert d.read(out) == DEV_CALLBACK_EXCEPTION
-    assert "controller bug" in d.last_error[2]
-    assert wait_until(lambda: np.all(standin.output() == 0.0))
-
-
-def test_touch_gil_switch_interval_is_set_and_restored(standin):
-    import sys
-    before = sys.getswitchinterval()
-    d = standin.touch(gil_switch_interval_s=2e-4)
-    d.start()
-    assert sys.getswitchinterval() == pytest.approx(2e-4)
+    tau = np.array([0.03, 0.03, 0.03])
+    assert d.write(tau, 1) == 0
+    assert wait_until(lambda: np.allclose(standin.output(), tau))
+    time.sleep(0.05)                                      # the loop "stalls" for 50 ms
+    assert np.all(standin.output() == 0.0)                # zeroed by the callback itself
+    assert d.write(tau, 2) == 0
+    assert wait_until(lambda: np.allclose(standin.output(), tau))
+    ev = [e for e in d.poll_events() if e["kind"] == "command_stale"]
+    assert len(ev) == 1 and 0.03 < ev[0]["duration"] < 1.0 and ev[0]["frames"] > 20
+    assert d.counters()["stale_frames"] >= 20
     d.stop()
-    assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_touch_recoverable_force_errors_are_counted_not_latched(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    out = np.zeros(3)
+    for _ in range(3):
+        standin.inject(0x202, after_ticks=2)              # HD_EXCEEDED_MAX_FORCE_IMPULSE
+        time.sleep(0.01)
+        assert d.write(np.array([0.01, 0.01, 0.01])) == 0
+    time.sleep(0.02)
+    assert d.read(out) == 0 and d.last_error is None
+    c = d.counters()
+    assert c["codes"].get("HD_EXCEEDED_MAX_FORCE_IMPULSE") == 3 and c["force_error_frames"] >= 1
+    kinds = [e["kind"] for e in d.poll_events()]
+    assert kinds.count("force_error") == 3
+
+
+def test_touch_warm_motors_pause_forces_until_cool(standin):
+    standin.no_gravity()
+    d = standin.touch(mode="joint", warm_clear_s=0.05)
+    d.start()
+    tau = np.array([0.02, 0.02, 0.02])
+    standin.inject(0x200, after_ticks=3)                  # HD_WARM_MOTORS once: the device then stops reporting it
+    out = np.zeros(3)
+    stop = time.monotonic() + 2.0
+    seen = []
+    while time.monotonic() < stop:
+        assert d.read(out) == 0
+        d.write(tau)
+        seen += d.poll_events()
+        if any(e["kind"] == "warm_motors_end" for e in seen):
+            break
+        time.sleep(0.001)
+    kinds = [e["kind"] for e in seen]
+    assert "warm_motors_begin" in kinds and "warm_motors_end" in kinds
+    end = next(e for e in seen if e["kind"] == "warm_motors_end")
+    assert end["duration"] >= 0.05
+    assert d.counters()["warm_frames"] > 10
+    assert wait_until(lambda: (d.write(tau), np.allclose(standin.output(), tau))[1])  # forces back on
+    assert d.last_error is None
+
+
+def test_touch_stalled_servo_latches_dev_stalled(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    out = np.zeros(3)
+    assert d.wait_frame() == 0 and d.read(out) == 0
+    d._hd.hdStopScheduler()                              # the servo loop stops ticking
+    assert d.wait_frame() == DEV_STALLED
+    assert d.last_error[1] == "DEV_STALLED"
+    assert d.read(out) == DEV_STALLED
 
 
 def test_touch_nonfinite_command_latches_invalid_value(standin):
@@ -1034,7 +1085,10 @@ def test_touch_read_write_do_not_allocate(mode):
     with the servo thread NOT running: tracemalloc races with the per-call
     thread states of a foreign (C) thread calling into Python in CPython 3.11
     and can crash, so the device is marked running without starting it."""
+    from devices.touch import load_servo_library
     d = TouchDevice(library_path="unused", mode=mode)
+    d._sv = load_servo_library()
+    d._servo = d._sv.elsync_servo_create()
     d._running = True
     out = np.zeros(3)
     cmd = np.array([50.0, 0.2, -0.3])          # clamped, and norm-limited in cartesian
@@ -1044,5 +1098,7 @@ def test_touch_read_write_do_not_allocate(mode):
         d.write(cmd)
     grown, peak = _allocations(step)
     d._running = False
+    d._sv.elsync_servo_destroy(d._servo)
+    d._servo = None
     assert grown == 0
     assert peak < 800, peak
