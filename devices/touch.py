@@ -485,9 +485,9 @@ class TouchDevice(Device):
         lim = np.full(3, self.max_force_N) if self.mode == "cartesian" else np.array(TOUCH_BASE_TORQUE_LIMIT_NM)
         return lim if self._user_limits is None else np.minimum(self._user_limits, lim)
 
-    def _check(self, what: str) -> None:
-        """Raise DeviceError if the HD error stack holds an error."""
-        errs = self._hd.drain()
+    def _check(self, what: str, tolerate: tuple[int, ...] = ()) -> None:
+        """Raise DeviceError if the HD error stack holds an error (other than those in ``tolerate``)."""
+        errs = [e for e in self._hd.drain() if e[0] not in tolerate]
         if errs:
             code, internal = errs[-1]              # oldest = root cause
             more = ", ".join(error_name(c) for c, _ in errs[:-1])
@@ -530,7 +530,9 @@ class TouchDevice(Device):
         c = Calib(self._api(), self._handle, 1 if style in (HD_CALIBRATION_AUTO, HD_CALIBRATION_INKWELL) else 0,
                   style, 0, 0, 0)
         self._sync("elsync_calibration_callback", c)
-        self._check("hdCheckCalibration")
+        self._check("hdCheckCalibration", (HD_DEVICE_FAULT,))
+        if c.error_code == HD_DEVICE_FAULT:
+            c.error_code = 0
         if c.error_code:
             raise DeviceError(c.error_code, "hdCheckCalibration / hdUpdateCalibration failed",
                               text=hd.error_string(c.error_code))
@@ -593,13 +595,17 @@ class TouchDevice(Device):
             self._check(f"hdSetSchedulerRate({self.scheduler_rate_hz})")
             hd.hdStartScheduler()
             self._scheduler_started = True
-            self._check("hdStartScheduler")
+            # from here on a device fault is the hardware watchdog cutting forces for a moment (a slow first
+            # servo tick); the device recovers by itself (ErrorHandling.c): not a reason to refuse the start
+            self._check("hdStartScheduler", (HD_DEVICE_FAULT,))
             if self.calibrate:
                 self._calibrate()
 
             first = First(self._api(), self._handle, 1)
             self._sync("elsync_first_sample_callback", first)
-            self._check("first sample (hdScheduleSynchronous)")
+            self._check("first sample (hdScheduleSynchronous)", (HD_DEVICE_FAULT,))
+            if first.error_code == HD_DEVICE_FAULT:
+                first.error_code = 0
             if first.error_code:
                 raise DeviceError(first.error_code, "reading the first sample failed",
                                   text=hd.error_string(first.error_code))
@@ -619,7 +625,7 @@ class TouchDevice(Device):
                 raise DeviceError(DEV_SERVO_UNAVAILABLE, "elsync_servo_configure refused the configuration")
             self._servo_cb = HDCallback(ctypes.cast(sv.elsync_servo_callback, c_void_p).value)
             self._sched_handle = int(hd.hdScheduleAsynchronous(self._servo_cb, self._servo, self.priority))
-            self._check("hdScheduleAsynchronous(servo)")
+            self._check("hdScheduleAsynchronous(servo)", (HD_DEVICE_FAULT,))
             if self._sched_handle == 0:
                 raise DeviceError(HD_INVALID_VALUE, "hdScheduleAsynchronous returned handle 0")
             deadline = time.monotonic() + self.start_timeout

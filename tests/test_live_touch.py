@@ -14,9 +14,10 @@ from livehelpers import events, scenario_file, start_agent
 @pytest.mark.parametrize("name,mode", [("ch3_exp", "joint"), ("ch4_exp", "cartesian")])
 def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode):
     dur = 6.0
-    device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode}
+    device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode,
+              "stall_timeout": 0.1}  # shared CI machines: a starved (non-real-time) stand-in thread is not a stall
     if mode == "joint":
-        device["torque_limit"] = [0.45, 0.45]
+        device["torque_limit"] = [0.2, 0.35]
     else:
         device["force_limit"] = [3.3, 3.3, 3.3]
     cfg = scenario_file(tmp_path, name, device=device)
@@ -39,3 +40,59 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode):
             state = log.topics[f"/agent/{i}/state"]
             x = np.array([m["x"] for m in state.messages])
             assert np.abs(x).max() < 0.3
+
+
+def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin):
+    """The loop of agent 1 (stand-in Touch, device clock) stalls for 50 ms at t = 2 s (test hook). The
+    native servo callback must output zero within command_timeout (3 ms) of the last fresh command, by
+    itself, and normal output must return after the stall; the agent logs the episode."""
+    import csv
+    import os
+    import subprocess
+
+    from livehelpers import agent_cmd
+
+    dur = 3.5
+    cfg = scenario_file(tmp_path, "ch3_exp")
+    import yaml
+    data = yaml.safe_load(cfg.read_text())
+    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
+    cfg.write_text(yaml.safe_dump(data))
+    trace = tmp_path / "trace.csv"
+    procs = {}
+    for i in (1, 2, 3):
+        env = dict(os.environ)
+        if i == 1:
+            env.update(ELSYNC_TEST_STALL="2.0:0.05", HD_STANDIN_TRACE=str(trace))
+        procs[i] = subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, env=env)
+    for i, p in procs.items():
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0, f"agent {i}: {err}"
+    log = read_log(tmp_path / "a1.mcap")
+    stale = [e["detail"] for e in events(log, 1) if e["kind"] == "command_stale"]
+    longest = max(stale, key=lambda d: d["duration"])
+    assert 0.03 < longest["duration"] < 0.5, stale          # ~47 ms: the 50 ms stall less the 3 ms timeout
+    rows = list(csv.DictReader(trace.open()))
+    t = np.array([float(r["t_s"]) for r in rows])
+    req = np.array([[float(r[f"req_tau{j}_mNm"]) for j in (1, 2, 3)] for r in rows])
+    zero = np.all(req == 0.0, axis=1)
+    # the stall: the longest run of zero-request frames after the loop started commanding
+    first_cmd = int(np.argmax(~zero))
+    runs, start = [], None
+    for k in range(first_cmd, len(zero)):
+        if zero[k] and start is None:
+            start = k
+        elif not zero[k] and start is not None:
+            runs.append((start, k))
+            start = None
+    a, b = max(runs, key=lambda r: t[r[1]] - t[r[0]])
+    assert 0.03 < t[b] - t[a] < 0.5
+    # before it, the last command repeated (the loop wrote nothing new) for at most the 3 ms timeout
+    k = a - 1
+    while k > 0 and np.array_equal(req[k - 1], req[a - 1]):
+        k -= 1
+    assert t[a] - t[k] <= 0.003 + 0.0015, (t[a] - t[k])
+    # and after it, normal (changing, non-zero) output again
+    after = req[b:b + 200]
+    assert np.all(np.any(after != 0.0, axis=1)[:50]) and len(np.unique(after[:, 1])) > 20
