@@ -95,6 +95,12 @@ def cmd_agent(args) -> int:
     except AuthSetupError as exc:
         raise UsageError(f"{args.config}: {exc}") from None
     except devices.DeviceError as exc:
+        from devices.base import DEV_NOT_CALIBRATED
+
+        if exc.code == DEV_NOT_CALIBRATED:  # the user has something to do: not a fault of the run
+            print(f"elsync agent {args.id}: {exc.message} (elsync device check shows the calibration)",
+                  file=sys.stderr)
+            return EXIT_USAGE
         print(f"elsync agent {args.id}: device: {exc}", file=sys.stderr)
         return EXIT_FAULT
     except (AgentFault, OSError) as exc:
@@ -201,6 +207,33 @@ def cmd_reproduce(args) -> int:
     return EXIT_OK
 
 
+def cmd_device_check(args) -> int:
+    from . import devicecheck
+
+    try:
+        if args.config is not None:
+            if args.id is None:
+                raise UsageError("--config needs --id (the agent whose device: section to check)")
+            target = devicecheck.target_from_config(args.config, args.id, name=args.name)
+        else:
+            if args.id is not None:
+                raise UsageError("--id needs --config")
+            target = devicecheck.Target(args.library or "libHD.so", args.name or "Default Device")
+        return devicecheck.run(target, seconds=args.seconds, readout=args.readout, torque_test=args.torque_test)
+    except devicecheck.CheckUsageError as exc:
+        raise UsageError(str(exc)) from None
+    except (UsageError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - never a traceback: one line, exit 1
+        from .config import ConfigError
+
+        if isinstance(exc, ConfigError):
+            raise
+        print(f"elsync device check: unexpected error: {type(exc).__name__}: {' '.join(str(exc).split())}",
+              file=sys.stderr)
+        return EXIT_FAULT
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -290,6 +323,39 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--duration", type=_duration, metavar="S", help="override every run's length (s)")
     rp.add_argument("--logs", action="store_true", help="also write the MCAP logs (about 300 MB)")
     rp.set_defaults(func=cmd_reproduce)
+
+    dv = sub.add_parser("device", help="check a 3D Systems Touch before the first run (elsync device check)",
+                        description="Device tools.")
+    dsub = dv.add_subparsers(dest="device_verb", metavar="VERB")
+    dsub.required = True
+    dc = dsub.add_parser(
+        "check", help="check a Touch: library, init, calibration, servo rate, live readout, torque signs",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Check a 3D Systems Touch through the OpenHaptics HD library: one row per check (ok, WARN\n"
+        "or FAILED with what to do), stopping at the first failure that makes the rest impossible:\n"
+        "  1. the library loads             4. servo rate (period p50 / p99 / max over --seconds)\n"
+        "  2. the device initializes        5. live readout: joint angles, then position\n"
+        "  3. calibration style and state   6. with --torque-test: a small pulse per joint, sign of the motion",
+        epilog="exit codes: 0 all ok (warnings allowed), 1 a check failed (a device problem),\n"
+        "            2 bad usage or a library that cannot be loaded\n\n"
+        "examples:\n"
+        "  elsync device check --library /usr/lib/libHD.so --name \"Default Device\"\n"
+        "  elsync device check --config lab.yaml --id 2 --torque-test")
+    src = dc.add_mutually_exclusive_group()
+    src.add_argument("--library", metavar="L", help="the HD library (default libHD.so, found by the loader: "
+                     "LD_LIBRARY_PATH, /usr/lib)")
+    src.add_argument("--config", metavar="C", help="take library and name from agent --id's device: section "
+                     "(type touch) of this scenario")
+    dc.add_argument("--id", type=int, metavar="I", help="the agent of --config")
+    dc.add_argument("--name", metavar="N", help="device name configured with Touch_Setup (default \"Default "
+                    "Device\", or the config's)")
+    dc.add_argument("--seconds", type=_duration, default=5.0, metavar="S",
+                    help="servo-rate measurement (default 5 s)")
+    dc.add_argument("--readout", type=_duration, default=3.0, metavar="S",
+                    help="live readout per phase, joint angles then position (default 3 s)")
+    dc.add_argument("--torque-test", action="store_true", help="pulse each joint with at most 0.05 N m for up "
+                    "to 0.3 s and report the sign of the motion (the arm moves: keep it clear)")
+    dc.set_defaults(func=cmd_device_check)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")
