@@ -122,3 +122,51 @@ def test_adaptive_estimates_start_at_configured_values():
     np.testing.assert_allclose(res.theta_hat[:, 0], 0.0, atol=1e-12)
     np.testing.assert_allclose(res.b_hat[:, 0], 0.0, atol=1e-12)
     np.testing.assert_array_equal(res.ef[:, 0], 0.0)
+
+
+@pytest.mark.parametrize("kf", [None, np.array([500.0, 50.0])])
+@pytest.mark.parametrize("dt", [1e-4, 7e-4, 1.0e-3, 1.43e-3, 2.5e-3, 0.05])
+def test_compiled_per_period_filter_matrices_equal_the_setup_ones(kf, dt):
+    from elsync_rt.control.filters import filter_matrices_into
+    k1, k2, alpha = np.array([4.0, 12.0]), np.array([7.0, 5.0]), 100.0
+    phi, gam = filter_matrices(k1, k2, kf, alpha, dt)
+    p2, g2 = np.empty_like(phi), np.empty_like(gam)
+    filter_matrices_into(k1, k2, kf if kf is not None else np.zeros(2), 0.0 if kf is None else 1.0, alpha, dt,
+                         p2, g2)
+    np.testing.assert_allclose(p2, phi, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(g2, gam, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["ch3_exp", "ch4_sim"])
+def test_controller_over_a_varying_period_is_the_exact_hold(name):
+    """A device-driven loop steps at the frames' own (jittered) times. With the error held constant (constant
+    q_d and q) the filter's state after any sequence of periods must equal one exact hold over their sum: the
+    controller re-advances each hold over the measured interval. On the nominal grid it is the plain kernel."""
+    import yaml
+    data = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    data["desired"] = [{"offset": float(d["offset"]) if isinstance(d, dict) else float(d)} for d in data["desired"]]
+    data["disturbances"] = []
+    path = CONFIGS.parent / "tests" / "_build"
+    path.mkdir(exist_ok=True)
+    cfg = path / f"const_{name}.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    scen = config.load(cfg)
+    aid = scen.agents[0].id
+    q = scen.agents[0].q0 + 0.05
+    n_in = len(scen.in_links(aid))
+    m = scen.error_dim
+    zeros = (np.zeros((n_in, m)), np.zeros((n_in, m)), np.zeros(n_in))
+    rng = np.random.default_rng(1)
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.7e-3, 1.4e-3, 400))])
+    ctl = AgentController(scen, aid)
+    ctl.init(0.0, q)
+    for t in times:
+        ctl.step(t, q, *zeros)
+    jittered = ctl.ef.copy()
+    # the same span in one hold: a controller whose only two ticks are 0 and times[-1]
+    one = AgentController(scen, aid)
+    one.init(0.0, q)
+    one.step(0.0, q, *zeros)
+    one.step(times[-1], q, *zeros)
+    np.testing.assert_allclose(jittered, one.ef, rtol=1e-9, atol=1e-12)
+    assert np.abs(jittered).max() > 1e-6  # the filter did move

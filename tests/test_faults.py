@@ -36,7 +36,10 @@ OBSERVER = {1: 3, 2: 1, 3: 2}  # who listens to whom in the ring: the victim's o
 
 
 
-TOUCH = {"type": "touch", "name": "Default Device", "mode": "joint", "torque_limit": [0.45, 0.45]}
+# the vendor's base torque limits; a stall timeout for shared CI machines, where the stand-in's servo thread
+# runs without real-time priority (a starved thread is not a stalled servo)
+TOUCH = {"type": "touch", "name": "Default Device", "mode": "joint", "torque_limit": [0.2, 0.35], "stall_timeout": 0.1}
+DEVICE_FAULT_CLEAR_TICKS = 500  # device.device_fault_clear (0.5 s): a device fault that does not clear latches
 
 
 def run_group(tmp_path, standin, victim: int, inject: str | None, victim_over: dict | None = None,
@@ -117,7 +120,7 @@ def check_peers_go_on(victim, out, logs, t_fault):
     assert not [e for e in ev if e["kind"] == "peer_up" and e["t"] > t_down]
 
 
-def check_zero_output(rep, *, event: bool, nan_reading: bool = False):
+def check_zero_output(rep, *, event: bool, nan_reading: bool = False, latch_after: int = 0):
     """What the stand-in says it was asked for (see hd_standin.h, hdStandinWriteReport)."""
     assert rep is not None, "no stand-in report: hdDisableDevice was not called (device not stopped)"
     assert rep["before"]["max_abs_torque_mNm"] > 1.0  # the law did command torque before the fault
@@ -128,8 +131,8 @@ def check_zero_output(rep, *, event: bool, nan_reading: bool = False):
         assert rep["after"]["max_abs_force_N"] == 0.0
         if nan_reading:  # a non-finite reading is seen in the frame that reads it: zero in that frame already
             assert rep["event"]["max_abs_torque_mNm"] == 0.0, rep
-        # the agent stopped the device promptly (within 50 servo ticks of the fault)
-        assert rep["after"]["frames"] < 50, rep
+        # the agent stopped the device promptly (within 50 servo ticks of the latch)
+        assert rep["after"]["frames"] < 50 + latch_after, rep
     assert rep["trailing_zero_frames"] >= 2
     assert rep["last_requested_torque_mNm"] == [0.0, 0.0, 0.0]
     assert rep["last_committed_torque_mNm"] == [0.0, 0.0, 0.0]
@@ -143,8 +146,9 @@ DEVICE_CASES = [
     pytest.param(1, f"HD_DEVICE_FAULT@{INJECT_TICK}", "HD_DEVICE_FAULT", HD_DEVICE_FAULT, "HD_DEVICE_FAULT",
                  id="device-fault-0x300"),
     pytest.param(2, f"0x0302@{INJECT_TICK}", "HD_COMM_ERROR", HD_COMM_ERROR, "HD_COMM_ERROR", id="comm-error-0x302"),
-    pytest.param(3, f"513@{INJECT_TICK}", "HD_EXCEEDED_MAX_FORCE", HD_EXCEEDED_MAX_FORCE, "HD_EXCEEDED_MAX_FORCE",
-                 id="max-force-0x201"),
+    # force errors latch only after force_error_limit (10) of them within force_error_window (1 s)
+    pytest.param(3, ",".join(f"513@{INJECT_TICK + k}" for k in range(10)), "HD_EXCEEDED_MAX_FORCE",
+                 HD_EXCEEDED_MAX_FORCE, "HD_EXCEEDED_MAX_FORCE", id="max-force-0x201-x10"),
     pytest.param(2, f"nan2@{INJECT_TICK}", "nan2", DEV_NONFINITE_STATE, "DEV_NONFINITE_STATE",
                  id="nan-joint-reading"),
 ]
@@ -158,8 +162,10 @@ def test_device_fault_zeroes_output_stops_and_peers_drop_it(tmp_path, standin, v
     assert fault["detail"]["error"][:2] == [code, name]
     assert name in stop["detail"]["reason"] and name in err
     assert fault["t"] > 0.2, f"the fault came at t = {fault['t']} s, not mid-run (start barrier too slow?)"
-    check_zero_output(rep, event=True, nan_reading=name == "DEV_NONFINITE_STATE")
-    assert [e["what"] for e in rep["events"]] == [what]
+    check_zero_output(rep, event=True, nan_reading=name == "DEV_NONFINITE_STATE",
+                      latch_after=DEVICE_FAULT_CLEAR_TICKS if code == HD_DEVICE_FAULT else 10)
+    assert set(e["what"] for e in rep["events"] if e["what"] != "watchdog") == {what}
+    assert stop["detail"]["device"]["codes"].get(name, 0) >= (1 if code < 0x1000 else 0)
     check_peers_go_on(victim, out, logs, fault["t"])
 
 
@@ -192,7 +198,7 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     assert t_state.max() < t_pred - 1e-9  # every tick before k_pred gave a finite command
     assert fault["detail"]["command"][0] is None  # -inf, written as null
     check_zero_output(rep, event=False)
-    assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(445.5, rel=1e-9)  # clamped to the Touch limit
+    assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(200.0, rel=1e-9)  # clamped to the Touch limit
     check_peers_go_on(victim, out, logs, fault["t"])
 
 
@@ -266,3 +272,19 @@ def test_env_nan_reading_in_process_and_report(standin, hdlib, monkeypatch, tmp_
     q3 = (ctypes.c_double * 3)()
     hdlib.hdStandinGetJoints(q3)
     assert all(math.isfinite(v) for v in q3)
+
+
+def test_one_force_error_is_recovered_not_fatal(tmp_path, standin):
+    """A single HD_EXCEEDED_MAX_FORCE (a kick) zeroes a frame and is counted; the run goes on (the vendor:
+    device errors "are typically recovered automatically by HDAPI")."""
+    victim = 3
+    _, out, logs, rep = run_group(tmp_path, standin, victim, f"513@{INJECT_TICK}")
+    code, err = out[victim]
+    assert code == 0, err
+    ev = events(logs[victim], victim)
+    kinds = [e["kind"] for e in ev]
+    assert "fault" not in kinds and kinds[-1] == "stop"
+    fe = [e for e in ev if e["kind"] == "force_error"]
+    assert len(fe) == 1 and fe[0]["detail"]["error"] == "HD_EXCEEDED_MAX_FORCE"
+    assert ev[-1]["detail"]["device"]["codes"]["HD_EXCEEDED_MAX_FORCE"] == 1
+    assert rep["after"]["max_abs_torque_mNm"] > 1.0   # the law kept commanding after it

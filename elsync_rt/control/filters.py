@@ -107,8 +107,16 @@ def sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, k1, out):
 
 
 @njit(cache=True)
-def _expm3(a, out):
-    """``out <- expm(a)`` for a 3x3 matrix: scaling and squaring with a Taylor series (per-tick use)."""
+def _mm3(a, b, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@njit(cache=True)
+def _expm3(a, out, x, term, tmp):
+    """``out <- expm(a)`` for a 3x3 matrix: scaling and squaring with a Taylor series, on scratch arrays
+    ``x, term, tmp`` (3x3), no allocation (per-tick use)."""
     norm = 0.0
     for i in range(3):
         r = abs(a[i, 0]) + abs(a[i, 1]) + abs(a[i, 2])
@@ -119,15 +127,22 @@ def _expm3(a, out):
         norm *= 0.5
         squarings += 1
     scale = 1.0 / (2.0 ** squarings)
-    x = a * scale
-    term = np.eye(3)
-    res = np.eye(3)
+    for i in range(3):
+        for j in range(3):
+            x[i, j] = a[i, j] * scale
+            term[i, j] = 1.0 if i == j else 0.0
+            out[i, j] = term[i, j]
     for k in range(1, 20):
-        term = term @ x / k
-        res += term
+        _mm3(term, x, tmp)
+        for i in range(3):
+            for j in range(3):
+                term[i, j] = tmp[i, j] / k
+                out[i, j] += term[i, j]
     for _ in range(squarings):
-        res = res @ res
-    out[:, :] = res
+        _mm3(out, out, tmp)
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = tmp[i, j]
 
 
 @njit(cache=True)
@@ -137,6 +152,9 @@ def filter_matrices_into(k1, k2, kf, c, alpha, dt, phi, gam):
     ``c`` is 0 (chapter 3)."""
     aug = np.zeros((3, 3))
     ex = np.empty((3, 3))
+    x = np.empty((3, 3))
+    term = np.empty((3, 3))
+    tmp = np.empty((3, 3))
     for a in range(k1.shape[0]):
         k = k1[a] + 1.0
         drive = k * k - k + alpha * k + k2[a]
@@ -147,7 +165,7 @@ def filter_matrices_into(k1, k2, kf, c, alpha, dt, phi, gam):
         aug[1, 0] = c * dt
         aug[1, 1] = -c * kfa * dt
         aug[1, 2] = -c * k * dt
-        _expm3(aug, ex)
+        _expm3(aug, ex, x, term, tmp)
         phi[a, 0, 0] = ex[0, 0]
         phi[a, 0, 1] = ex[0, 1]
         phi[a, 1, 0] = ex[1, 0]
