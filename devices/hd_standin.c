@@ -36,7 +36,10 @@
  *   |tau_joint| > HD_NOMINAL_MAX_FORCE * 0.135 m (fixed, whatever the
  *   geometry), raises
  *   HD_EXCEEDED_MAX_FORCE and that frame outputs zero (relative tolerance
- *   1e-6).
+ *   1e-6).  Then, in this order, the force-impulse and the velocity limits
+ *   (HD_EXCEEDED_MAX_FORCE_IMPULSE / _VELOCITY, that frame outputs zero; one
+ *   error per frame), and HD_WARM_MOTORS every frame while the motors are
+ *   warm; see "Device safety" below.
  * - Units: joint angles rad; position mm; velocity mm/s; force N; joint
  *   torque mN m (HD_CURRENT_JOINT_TORQUE, the driver-code convention).
  * - Fault injection (tests): hdStandinInjectError / hdStandinInjectNonFinite
@@ -82,6 +85,122 @@
  * HD_CURRENT_POSITION reports 1000 * (x, y, z) mm, HD_CURRENT_VELOCITY
  * 1000 * J qd mm/s.  touch3's frame caveat applies: the z sign is the
  * project's choice and may be mirrored with respect to a real Touch.
+ *
+ * How the real device behaves, and where each behaviour comes from
+ * ------------------------------------------------------------------
+ * "OH:" = the OpenHaptics 3.x SDK files in the public repository
+ * github.com/danepowell/openhaptics (headers usr/include/HD/, examples
+ * usr/share/3DTouch/examples/HD/console/, manuals usr/share/3DTouch/doc/
+ * OpenHaptics_Ref.pdf and OpenHaptics_ProgGuide.pdf).  Every figure that
+ * no public source gives is marked ASSUMPTION and is settable.
+ *
+ * Servo watchdog.  OH ErrorHandling/ErrorHandling.c, SimulateTimeoutCallback:
+ *   "Performs a sleep in the servo loop thread, which will cause the hardware
+ *   to be disable itself, since it needs frequent updates to stay alive";
+ *   SimulateTimeout: "the hardware typically has support for a watchdog that
+ *   ensures that the device is being updated at regular intervals" and
+ *   "Forces should stop momentarily then reappear"; its help text: "T:
+ *   Simulate a timeout, which will cause a device fault."  Device errors "are
+ *   typically recovered automatically by HDAPI" (same file, header), so the
+ *   fault is not latched here.  Model: the device is updated by every
+ *   outermost hdEndFrame and by the end of every scheduler tick (the servo
+ *   loop thread talks to the device each tick; a callback that blocks it
+ *   stops the updates).  While the device is initialized, HD_FORCE_OUTPUT is
+ *   on and the scheduler runs, a gap longer than the budget -- measured at
+ *   each tick start, tick end and commit, and by hdStandinGetOutput -- trips
+ *   it: the motors output zero from budget seconds after the last update (the
+ *   plant is integrated that way), HD_DEVICE_FAULT (internal
+ *   HD_STANDIN_WATCHDOG_INTERNAL) is pushed once per trip, and output returns
+ *   after updates have come regularly (gaps <= budget) for the recovery time.
+ *   Budget 10 ms and recovery 100 ms are ASSUMPTIONS (hdStandinSetWatchdog,
+ *   HD_STANDIN_WATCHDOG).  Note OH usr/share/3DTouch/libsrc/HDU/hduError.cpp:
+ *   hduIsSchedulerError() is true for HD_COMM_ERROR, HD_COMM_CONFIG_ERROR,
+ *   HD_TIMER_ERROR, HD_INVALID_PRIORITY, HD_SCHEDULER_FULL -- not for
+ *   HD_DEVICE_FAULT, so the vendor examples keep servoing through it.
+ *
+ * Calibration.  OH include/HD/hdDefines.h (codes and styles) and hdDevice.h
+ *   (hdCheckCalibration, hdUpdateCalibration); OH Calibration/Calibration.c
+ *   reads HD_CALIBRATION_STYLE with hdGetIntegerv and says "For other devices
+ *   that require inkwell reset, such as the PHANToM Omni, calibration is
+ *   successfully performed whenever the device is put into the inkwell";
+ *   OH_Ref.pdf ch. 2: "The PHANTOM Omni haptic device supports inkwell
+ *   calibration", hdUpdateCalibration errors: "HD_DEVICE_FAULT if the
+ *   calibration type could not be performed on the device"; OH_Ref
+ *   hlUpdateCalibration: "Calibration of the haptic device is a two-stage
+ *   process ... For the PHANTOM Omni, new calibration data is found when the
+ *   stylus is inserted into the inkwell ... Once valid calibration has been
+ *   found, next hlUpdateCalibration() is called to flush that data";
+ *   OH_ProgGuide 5-9: "The scheduler typically needs to be running for this
+ *   form of calibration to succeed.  This calibration persists from session
+ *   to session."  The public driver bharatm11/Geomagic_Touch_ROS_Drivers
+ *   omni_common/src/omni_state.cpp (HHD_Auto_Calibration) loops: manual input
+ *   -> prompt for the inkwell; NEEDS_UPDATE -> hdUpdateCalibration.  Model:
+ *   styles = HD_CALIBRATION_INKWELL; NEEDS_MANUAL_INPUT becomes NEEDS_UPDATE
+ *   at a scheduler tick while HD_CURRENT_INKWELL_SWITCH reads 1;
+ *   hdUpdateCalibration(HD_CALIBRATION_INKWELL) then makes it OK (no effect,
+ *   no error, in the other states); another style raises HD_DEVICE_FAULT.
+ *   Until OK, joint angles (and so position, velocity and the Jacobian used
+ *   for HD_CURRENT_FORCE) are off by HD_STANDIN_CAL_OFFSET_RAD (ASSUMPTION:
+ *   "if the device is not calibrated, then the software may believe the
+ *   device position is in the corner of the workspace", OH_Ref ch. 2).  The
+ *   inkwell switch polarity of a real Touch is not documented; 1 = stylus in.
+ *
+ * Motor temperature.  OH PreventWarmMotors/PreventWarmMotors.c reads
+ *   hdGetDoublev(HD_MOTOR_TEMPERATURE) for HD_OUTPUT_DOF motors: "All
+ *   temperature values are normalized between room temperature and the
+ *   overheat temperature", and HD_NOMINAL_MAX_CONTINUOUS_FORCE is the force
+ *   the "device can operate continuously at ... without overheating";
+ *   OH_Ref Table A-5: "0(coldest) to 1(warmest)"; Table A-15 HD_WARM_MOTORS:
+ *   "One or more of the device motors are warm.  Wait until the motors cool
+ *   before commanding forces again"; OH ErrorHandling.c's main loop turns
+ *   forces off "while HDAPI is reporting the warm motors case" and back on
+ *   when hdGetError reports nothing, so the error is raised every frame while
+ *   warm, whether or not force output is on.  Model (per motor, r = |applied
+ *   torque| / (continuous force x 0.135 m)): heating only above the
+ *   continuous rating, dT/dt = max(r^2-1,0)/(((peak/cont)^2-1) t_peak) -
+ *   T/tau_cool; warm at T >= 1 (motors output zero), clear when all T <
+ *   clear.  t_peak 20 s, tau_cool 60 s, clear 0.5 are ASSUMPTIONS
+ *   (hdStandinSetThermal, HD_STANDIN_THERMAL).  Heating only above the
+ *   continuous rating agrees with one public measurement on a real Touch:
+ *   HD_MOTOR_TEMPERATURE "flat at ~1e-10 through 12 s of sustained 0.5 N"
+ *   (below the 0.88 N continuous force; a findings note in a public
+ *   HIL-teleoperation repository found by the code index, its name not
+ *   shown).
+ *
+ * Device safety -- force impulse and velocity.  OH_Ref Table A-9 (set) / A-5 (get):
+ *   HD_SOFTWARE_VELOCITY_LIMIT in mm/s; HD_SOFTWARE_FORCE_IMPULSE_LIMIT in
+ *   N/ms, "the maximum change in magnitude and direction calculated by taking
+ *   the difference between the current and last commanded force"; Table A-10:
+ *   both are also hdEnable/hdDisable capabilities; Table A-15:
+ *   HD_EXCEEDED_MAX_FORCE_IMPULSE / HD_EXCEEDED_MAX_VELOCITY are "Device
+ *   warning"s.  OH ErrorHandling.c SimulateKick: "The HDAPI should detect the
+ *   kick using either its velocity or force impulse detection."  Defaults
+ *   1200 mm/s and 4 N: the comments "// Default 1200 mm/s" and "// Default
+ *   4 N" beside hdGetFloatv(HD_SOFTWARE_VELOCITY_LIMIT / _FORCE_IMPULSE_LIMIT)
+ *   in a public OpenHaptics application (Haptics.cpp of "GlutGLSL", M. Jones
+ *   2009, found by the code index; its repository name is not shown; the
+ *   device model is not stated).  Model, at each outermost hdEndFrame: the
+ *   impulse is max(|F - F_prev|, |tau - tau_prev| / 0.135 m) over the nominal
+ *   servo period in ms (prev = the previous frame's request); the velocity is
+ *   |HD_CURRENT_VELOCITY| now, checked only while force output is on.  An
+ *   exceeded limit zeroes that frame's output and raises the error.  The
+ *   amplifiers' ramp back after an error (OH_ProgGuide 10-11) is not modelled.
+ *
+ * Servo rate.  OH_Ref Table A-6: HD_UPDATE_RATE "the average update rate of
+ *   the device, i.e. the number of updates that the scheduler performs per
+ *   second", HD_INSTANTANEOUS_UPDATE_RATE "I/T where T is the time in seconds
+ *   since the last update" (both HDint there; the OH ServoLoopRate example and
+ *   OH_ProgGuide read the latter with hdGetDoublev, so both getters answer);
+ *   the public driver Carrot404/Touch_ROS_Drivers_Applications
+ *   touch_driver/src/touch_driver/GeomagicProxy.cpp: "hdrate varies with time
+ *   700-900" (next to hdGetDoublev(HD_UPDATE_RATE)).  Both are measured here
+ *   (HD_UPDATE_RATE over 1 s windows), the nominal rate before the first tick.
+ *   hdStandinSetRateJitter / HD_STANDIN_RATE draw each tick's period.
+ *   hdGetSchedulerTimeStamp: "Get the time in seconds since the start of the
+ *   frame" (OH hdScheduler.h), "since the start of the servo loop tick" (OH_Ref
+ *   3-1).  hdWaitForCompletion(HD_WAIT_CHECK_STATUS) "returns whether the
+ *   scheduler operation for the given handle is still scheduled" (OH
+ *   hdScheduler.h); the examples poll it to see that the servo callback ended.
  */
 #define _GNU_SOURCE
 #include "hd_standin.h"
@@ -105,6 +224,23 @@
 #define ERR_STACK 64
 #define MAX_INJECT 16
 #define FORCE_TOL 1e-6
+
+/* defaults of the modelled device behaviours (see the header comment; ASSUMPTION = no public figure) */
+#define WD_BUDGET_S 0.010          /* ASSUMPTION */
+#define WD_RECOVER_S 0.100         /* ASSUMPTION */
+#define TH_PEAK_S 20.0             /* ASSUMPTION: time to overheat at peak force, no cooling */
+#define TH_COOL_S 60.0             /* ASSUMPTION: cooling time constant */
+#define TH_CLEAR 0.5               /* ASSUMPTION: warm clears when every motor is below this */
+#define VEL_LIMIT_MM_S 1200.0      /* "Default 1200 mm/s" (public application comment) */
+#define IMPULSE_LIMIT_N_MS 4.0     /* "Default 4 N" (same comment; per ms at 1 kHz) */
+#define TRACE_CAP_ROWS 1200000u    /* 20 minutes at 1 kHz */
+static const double CAL_OFFSET[3] = HD_STANDIN_CAL_OFFSET_RAD;
+#define CAL_STYLES HD_CALIBRATION_INKWELL
+static const char MODEL_TYPE[] = "Touch";
+static const char SERIAL_NUMBER[] = "STANDIN-00000000";
+static const char VENDOR[] = "3D Systems (hd_standin simulation)";
+static const char HD_VERSION_STR[] = "3.00.66";
+static const char DRIVER_VERSION[] = "hd_standin";
 
 /* ------------------------------------------------------------------ errors */
 static pthread_mutex_t err_mu = PTHREAD_MUTEX_INITIALIZER;
@@ -207,6 +343,7 @@ typedef struct {
     unsigned long long trailing_zero; /* frames at the end that requested exactly zero */
     unsigned long long nonfinite_rejected;  /* hdSetDoublev calls refused for non-finite values */
     double last_req_force[3], last_req_torque_mNm[3];  /* what the last frame requested */
+    unsigned long long watchdog_trips, warm_episodes, warm_frames, impulse_errors, velocity_errors;
     int n_events;
     struct { char what[24]; unsigned long long tick, frame; } events[MAX_EVENTS];
 } Stats;
@@ -242,7 +379,40 @@ typedef struct {
     /* per session (since hdInitDevice): what the application asked for, for hdStandinWriteReport */
     Stats st;
     char report_path[4096];           /* $HD_STANDIN_REPORT at hdInitDevice ("" = none) */
+    /* calibration (persists across sessions) */
+    HDenum cal_state;
+    int inkwell;
+    double gimbal[3];
+    /* servo watchdog */
+    double wd_budget, wd_recover;     /* s; budget 0 = off */
+    double wd_last_feed;              /* CLOCK_MONOTONIC s of the last device update; <0 unset */
+    double wd_ok_since;               /* while tripped: start of regular updates; <0 none */
+    double wd_cut_t;                  /* while tripped: when the motors were cut */
+    int wd_tripped;
+    int sched_running;                /* the scheduler runs (mirror, under dev_mu) */
+    /* motor temperature (persists across sessions) */
+    double temp[3];
+    double th_peak, th_cool, th_clear;
+    int warm;
+    /* software safety limits (per session) */
+    double vel_limit, impulse_limit;  /* mm/s, N/ms */
+    int vel_check, impulse_check;
+    double prev_req_force[3], prev_req_torque_mNm[3];
+    /* measured servo rate */
+    double tick_t_last, inst_rate, avg_rate, win_t0;
+    unsigned long long win_ticks;
+    /* per-frame trace ($HD_STANDIN_TRACE) */
+    struct TraceRow *trace;
+    size_t trace_cap, trace_n;
+    unsigned long long trace_dropped;
+    char trace_path[4096];
 } Device;
+
+typedef struct TraceRow {
+    double t;
+    unsigned long long frame;
+    double req_tau[3], req_f[3], applied[3];
+} TraceRow;
 
 static pthread_mutex_t dev_mu = PTHREAD_MUTEX_INITIALIZER;
 static Device dev;
@@ -285,6 +455,28 @@ static void set_defaults_locked(void)
     memset(&dev.st, 0, sizeof dev.st);
     dev.st.event_frame = -1;
     dev.report_path[0] = '\0';
+    dev.cal_state = HD_CALIBRATION_OK;
+    dev.inkwell = 0;
+    dev.gimbal[0] = dev.gimbal[1] = dev.gimbal[2] = 0.0;
+    dev.wd_budget = WD_BUDGET_S;
+    dev.wd_recover = WD_RECOVER_S;
+    dev.wd_last_feed = dev.wd_ok_since = dev.wd_cut_t = -1.0;
+    dev.wd_tripped = 0;
+    dev.temp[0] = dev.temp[1] = dev.temp[2] = 0.0;
+    dev.th_peak = TH_PEAK_S;
+    dev.th_cool = TH_COOL_S;
+    dev.th_clear = TH_CLEAR;
+    dev.warm = 0;
+    dev.vel_limit = VEL_LIMIT_MM_S;
+    dev.impulse_limit = IMPULSE_LIMIT_N_MS;
+    dev.vel_check = dev.impulse_check = 1;
+    dev.tick_t_last = dev.inst_rate = dev.avg_rate = dev.win_t0 = -1.0;
+    dev.win_ticks = 0;
+    free(dev.trace);
+    dev.trace = NULL;
+    dev.trace_cap = dev.trace_n = 0;
+    dev.trace_dropped = 0;
+    dev.trace_path[0] = '\0';
     dev_defaults_done = 1;
 }
 
@@ -300,6 +492,19 @@ static double now_s(void)
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
+
+static int64_t now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000LL + (int64_t)ts.tv_nsec;
+}
+
+/* start of the current scheduler tick (or, scheduler stopped, of the current outermost frame),
+ * CLOCK_MONOTONIC ns; 0 = none yet.  Atomic: read by hdGetSchedulerTimeStamp without a lock. */
+static int64_t ts_ref_ns = 0;
+/* the nominal servo rate (hdSetSchedulerRate), Hz; written under sch_mu, read atomically */
+static unsigned long rate_hz = 1000;
 
 /* touch3.fk, m */
 static void fk(const double *q, double *x)
@@ -325,14 +530,25 @@ static void jacobian(const double *q, double J[3][3])
     J[2][0] = s1 * rho;  J[2][1] = c1 * l1 * s2; J[2][2] = -c1 * l2 * c3;
 }
 
-static int output_on_locked(void)
+/* the motors would output the held torque, but for the watchdog */
+static int output_raw_on_locked(void)
 {
-    return dev.initialized && dev.force_enabled && !dev.fault;
+    return dev.initialized && dev.force_enabled && !dev.fault && !dev.warm;
 }
 
-/* joint torque the motors apply now (N m): the one computed at the last
- * commit, held; zero when output is off or faulted */
-static void motor_torque_locked(double *tau)
+static int output_on_locked(void)
+{
+    return output_raw_on_locked() && !dev.wd_tripped;
+}
+
+static int watchdog_armed_locked(void)
+{
+    return dev.initialized && dev.force_enabled && dev.sched_running && !dev.fault &&
+           dev.wd_budget > 0.0;
+}
+
+/* the held torque as the motors output it, the watchdog's trip flag included */
+static void held_torque_locked(double *tau)
 {
     if (!output_on_locked()) {
         tau[0] = tau[1] = tau[2] = 0.0;
@@ -341,18 +557,39 @@ static void motor_torque_locked(double *tau)
     memcpy(tau, dev.motor_tau, sizeof dev.motor_tau);
 }
 
-/* at a commit: tau = J(q)^T F + tau_joint at the current joint angles */
+/* joint torque the motors apply now (N m): the one computed at the last
+ * commit, held; zero when output is off, faulted, warm, or the watchdog has
+ * cut it (also a gap not yet noticed by the scheduler: a blocked servo thread) */
+static void motor_torque_locked(double *tau)
+{
+    held_torque_locked(tau);
+    if (watchdog_armed_locked() && dev.wd_last_feed >= 0.0 &&
+        now_s() - dev.wd_last_feed > dev.wd_budget)
+        tau[0] = tau[1] = tau[2] = 0.0;
+}
+
+/* the joint angles the device believes (encoders + calibration error), rad */
+static void believed_q_locked(const double *q, double *qb)
+{
+    int off = dev.cal_state != HD_CALIBRATION_OK;
+    for (int j = 0; j < 3; j++)
+        qb[j] = q[j] + (off ? CAL_OFFSET[j] : 0.0);
+}
+
+/* at a commit: tau = J(q)^T F + tau_joint at the joint angles the device believes now (the
+ * device maps a Cartesian force with its own kinematics and encoder readings) */
 static void commit_motor_torque_locked(void)
 {
-    double J[3][3];
-    jacobian(dev.q, J);
+    double J[3][3], qb[3];
+    believed_q_locked(dev.q, qb);
+    jacobian(qb, J);
     for (int j = 0; j < 3; j++) {
         double s = 0.0;
         for (int i = 0; i < 3; i++)
             s += J[i][j] * dev.force[i];
         dev.motor_tau[j] = s + 1e-3 * dev.torque_mNm[j];
     }
-    memcpy(dev.out_q, dev.q, sizeof dev.q);
+    memcpy(dev.out_q, qb, sizeof qb);
 }
 
 /* touch3 forward dynamics plus the joint stops:
@@ -390,8 +627,46 @@ static void forward_dynamics_locked(const double *q, const double *qd, const dou
     qdd[2] = (a2 * r[2] - M23 * r[1]) / det;
 }
 
-/* advance the plant by dt (s): RK4, substeps <= 1 ms, motor torque held */
-static void advance_locked(double dt)
+static void note_event_locked(const char *what, int injection);
+
+/* warm-motor state from the temperatures (hysteresis: warm at T >= 1, clear when all < clear) */
+static void warm_update_locked(void)
+{
+    double tmax = fmax(dev.temp[0], fmax(dev.temp[1], dev.temp[2]));
+    if (!dev.warm && tmax >= 1.0) {
+        dev.warm = 1;
+        if (dev.initialized) {
+            dev.st.warm_episodes++;
+            note_event_locked("HD_WARM_MOTORS", 0);
+        }
+    } else if (dev.warm && tmax < dev.th_clear) {
+        dev.warm = 0;
+    }
+}
+
+/* motor temperatures over h seconds at motor torque tau (N m), exact for constant tau:
+ * dT/dt = max(r^2 - 1, 0) / (kp * t_peak) - T / tau_cool, r = |tau| / tau_cont,
+ * kp = (peak / cont)^2 - 1 (so that T reaches 1 after t_peak at peak torque, without cooling) */
+static void thermal_step_locked(double h, const double *tau)
+{
+    double tc = dev.max_cont_force * TORQUE_ARM;
+    double kp = dev.max_cont_force > 0.0 ? (dev.max_force / dev.max_cont_force) *
+                (dev.max_force / dev.max_cont_force) - 1.0 : 0.0;
+    if (!(kp > 0.0))
+        kp = 1.0;
+    double decay = exp(-h / dev.th_cool);
+    for (int j = 0; j < 3; j++) {
+        double r = tc > 0.0 ? fabs(tau[j]) / tc : 0.0;
+        double x = r * r - 1.0;
+        double tss = x > 0.0 ? x / (kp * dev.th_peak) * dev.th_cool : 0.0;
+        dev.temp[j] = tss + (dev.temp[j] - tss) * decay;
+    }
+    warm_update_locked();
+}
+
+/* advance the plant by dt (s): RK4, substeps <= 1 ms, motor torque tau_in held (zero once the
+ * motors become warm); the motor temperatures follow */
+static void advance_tau_locked(double dt, const double *tau_in)
 {
     if (!(dt > 0.0))
         return;
@@ -399,9 +674,10 @@ static void advance_locked(double dt)
     if (n < 1)
         n = 1;
     double h = dt / n;
-    double tau[3];
-    motor_torque_locked(tau);
     for (int k = 0; k < n; k++) {
+        double tau[3] = {0.0, 0.0, 0.0};
+        if (!dev.warm)
+            memcpy(tau, tau_in, sizeof tau);
         double *q = dev.q, *v = dev.qd;
         double k1q[3], k1v[3], k2q[3], k2v[3], k3q[3], k3v[3], k4q[3], k4v[3];
         double qt[3], vt[3];
@@ -429,22 +705,83 @@ static void advance_locked(double dt)
             q[j] += h / 6.0 * (k1q[j] + 2.0 * k2q[j] + 2.0 * k3q[j] + k4q[j]);
             v[j] += h / 6.0 * (k1v[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j]);
         }
+        thermal_step_locked(h, tau);
     }
 }
 
+/* advance the plant by dt (s) with the motors' held torque (no watchdog: the servo loop is not
+ * involved, e.g. hdStandinAdvance) */
+static void advance_locked(double dt)
+{
+    double tau[3];
+    held_torque_locked(tau);
+    advance_tau_locked(dt, tau);
+}
+
+/* scheduler tick: integrate from the last tick to t_now (at most 100 ms); the motors output the
+ * held torque until the watchdog cuts them (budget after the last device update) */
 static void integrate_locked(double t_now)
 {
     if (dev.t_phys < 0.0) {
         dev.t_phys = t_now;
         return;
     }
-    double dt = t_now - dev.t_phys;
+    double t0 = dev.t_phys;
+    double dt = t_now - t0;
     dev.t_phys = t_now;
     if (!(dt > 0.0))
         return;
     if (dt > 0.1)
         dt = 0.1;
-    advance_locked(dt);
+    double tau[3] = {0.0, 0.0, 0.0}, zero[3] = {0.0, 0.0, 0.0};
+    if (output_raw_on_locked())
+        memcpy(tau, dev.motor_tau, sizeof tau);
+    double cut = INFINITY;                   /* absolute time the motors are (were) cut */
+    if (dev.wd_tripped)
+        cut = dev.wd_cut_t;
+    else if (watchdog_armed_locked() && dev.wd_last_feed >= 0.0)
+        cut = dev.wd_last_feed + dev.wd_budget;
+    double tcut = cut - t0;
+    if (tcut >= dt) {
+        advance_tau_locked(dt, tau);
+    } else {
+        if (tcut > 0.0)
+            advance_tau_locked(tcut, tau);
+        advance_tau_locked(dt - fmax(tcut, 0.0), zero);
+    }
+}
+
+/* Servo watchdog check at time `now` (tick start/end, commit); `feed`: this is a device update.
+ * A gap > budget while armed trips it (one HD_DEVICE_FAULT per trip, not latched); regular
+ * updates for the recovery time restore the output. */
+static void wd_check_locked(double now, int feed)
+{
+    if (!watchdog_armed_locked()) {
+        dev.wd_tripped = 0;
+        dev.wd_ok_since = -1.0;
+        dev.wd_last_feed = now;
+        return;
+    }
+    double gap = dev.wd_last_feed < 0.0 ? 0.0 : now - dev.wd_last_feed;
+    if (gap > dev.wd_budget) {
+        if (!dev.wd_tripped) {
+            dev.wd_tripped = 1;
+            dev.wd_cut_t = dev.wd_last_feed + dev.wd_budget;
+            dev.st.watchdog_trips++;
+            push_error(HD_DEVICE_FAULT, HD_STANDIN_WATCHDOG_INTERNAL, DEV_HANDLE);
+            note_event_locked("watchdog", 0);
+        }
+        dev.wd_ok_since = -1.0;
+    } else if (dev.wd_tripped) {
+        if (dev.wd_ok_since < 0.0)
+            dev.wd_ok_since = now;
+        else if (now - dev.wd_ok_since >= dev.wd_recover) {
+            dev.wd_tripped = 0;
+            dev.wd_ok_since = -1.0;
+        }
+    }
+    if (feed)
+        dev.wd_last_feed = now;
 }
 
 static int is_latching(HDerror c)
@@ -464,11 +801,12 @@ static void zero_command_locked(void)
         dev.force[j] = dev.torque_mNm[j] = dev.motor_tau[j] = 0.0;
 }
 
-/* an injection fired: remember it for the report (the first one splits the command windows) */
-static void note_event_locked(const char *what)
+/* an event: remember it for the report; the first injection splits the command windows
+ * (the device's own events -- watchdog, warm motors -- do not) */
+static void note_event_locked(const char *what, int injection)
 {
     Stats *st = &dev.st;
-    if (st->event_frame < 0) {
+    if (injection && st->event_frame < 0) {
         st->event_frame = (long long)st->frames;
         st->event_tick = st->ticks;
     }
@@ -508,14 +846,14 @@ static void activate_nonfinite_locked(int mask, double value)
             dev.nf_value[j] = value;
     dev.nf_mask |= mask;
     nonfinite_what(mask, value, what, sizeof what);
-    note_event_locked(what);
+    note_event_locked(what, 1);
 }
 
 static void raise_injected_locked(HDerror code)
 {
     char what[24];
     error_what(code, what, sizeof what);
-    note_event_locked(what);
+    note_event_locked(what, 1);
     push_error(code, -(int)code, dev.initialized ? DEV_HANDLE : HD_INVALID_HANDLE);
     if (is_latching(code) && dev.initialized) {
         dev.fault = code;
@@ -699,6 +1037,252 @@ static void schedule_items_locked(const InjectItem *items, int n)
         schedule_locked(items[i].kind, items[i].code, items[i].mask, items[i].value, items[i].ticks);
 }
 
+/* ------------------------------------------------------------ servo rate jitter */
+/* a leaf lock: taken last, never while waiting for another */
+static pthread_mutex_t jit_mu = PTHREAD_MUTEX_INITIALIZER;
+static double jit_min_hz = 0.0, jit_max_hz = 0.0;      /* 0: off */
+static uint64_t jit_state = 0x9E3779B97F4A7C15ull;
+#define JIT_DEFAULT_SEED 0x2545F4914F6CDD1Dull
+
+static void rate_jitter_get(double *mn, double *mx)
+{
+    pthread_mutex_lock(&jit_mu);
+    *mn = jit_min_hz;
+    *mx = jit_max_hz;
+    pthread_mutex_unlock(&jit_mu);
+}
+
+static int rate_jitter_valid(double mn, double mx)
+{
+    return (mn == 0.0 && mx == 0.0) ||
+           (isfinite(mn) && isfinite(mx) && mn >= 1.0 && mn <= mx && mx <= 10000.0);
+}
+
+static void rate_jitter_set(double mn, double mx, unsigned long long seed)
+{
+    pthread_mutex_lock(&jit_mu);
+    jit_min_hz = mn;
+    jit_max_hz = mx;
+    jit_state = seed ? (uint64_t)seed : JIT_DEFAULT_SEED;
+    pthread_mutex_unlock(&jit_mu);
+}
+
+/* the next tick's period (ns): uniform in [1/max, 1/min] with jitter, else 1/rate */
+static long next_period_ns(unsigned long rate)
+{
+    long ns = (long)(1000000000UL / (rate ? rate : 1000));
+    pthread_mutex_lock(&jit_mu);
+    if (jit_min_hz > 0.0) {
+        uint64_t x = jit_state;              /* xorshift64* */
+        x ^= x >> 12;
+        x ^= x << 25;
+        x ^= x >> 27;
+        jit_state = x;
+        double u = (double)((x * 0x2545F4914F6CDD1Dull) >> 11) * (1.0 / 9007199254740992.0);
+        double lo = 1.0 / jit_max_hz, hi = 1.0 / jit_min_hz;
+        ns = (long)(1e9 * (lo + u * (hi - lo)));
+    }
+    pthread_mutex_unlock(&jit_mu);
+    return ns > 0 ? ns : 1;
+}
+
+static const char *calibration_name(HDenum c)
+{
+    switch (c) {
+    case HD_CALIBRATION_OK: return "ok";
+    case HD_CALIBRATION_NEEDS_UPDATE: return "needs_update";
+    case HD_CALIBRATION_NEEDS_MANUAL_INPUT: return "needs_manual_input";
+    default: return "unknown";
+    }
+}
+
+/* ------------------------------------------------- the other environment variables */
+typedef struct {
+    int wd_set; double wd_budget, wd_recover;
+    int cal_set; HDenum cal;
+    int th_set; double th_peak, th_cool, th_clear;
+    int rate_set; double rate_min, rate_max; unsigned long long rate_seed;
+    int init_err_set; HDerror init_err; int init_internal;
+} EnvConfig;
+
+/* a list of up to `max` comma-separated finite numbers filling the whole string; the count or -1 */
+static int parse_numbers(const char *s, char sep, double *out, int max)
+{
+    int n = 0;
+    const char *p = s;
+    for (;;) {
+        char *end = NULL;
+        errno = 0;
+        double v = strtod(p, &end);
+        if (end == p || errno || !isfinite(v) || n == max)
+            return -1;
+        out[n++] = v;
+        while (isspace((unsigned char)*end))
+            end++;
+        if (*end == '\0')
+            return n;
+        if (*end != sep)
+            return -1;
+        p = end + 1;
+    }
+}
+
+/* parse the environment; 1, or 0 with spec_error set to the reason */
+static int parse_env_config(EnvConfig *c)
+{
+    memset(c, 0, sizeof *c);
+    const char *v = getenv("HD_STANDIN_WATCHDOG");
+    if (v && *v) {
+        double x[2];
+        if (ieq(v, "off")) {
+            c->wd_set = 1;
+            c->wd_budget = 0.0;
+            c->wd_recover = WD_RECOVER_S;
+        } else if (parse_numbers(v, ',', x, 2) == 2 && x[0] >= 0.0 && x[0] <= 10000.0 &&
+                   x[1] >= 0.0 && x[1] <= 60000.0) {
+            c->wd_set = 1;
+            c->wd_budget = 1e-3 * x[0];
+            c->wd_recover = 1e-3 * x[1];
+        } else {
+            snprintf(spec_error, sizeof spec_error, "HD_STANDIN_WATCHDOG=%.60s: expected "
+                     "BUDGET_MS,RECOVER_MS (e.g. 10,100; 0 <= budget <= 10000, 0 <= recover <= "
+                     "60000) or off", v);
+            return 0;
+        }
+    }
+    v = getenv("HD_STANDIN_CALIBRATION");
+    if (v && *v) {
+        c->cal_set = 1;
+        if (ieq(v, "ok"))
+            c->cal = HD_CALIBRATION_OK;
+        else if (ieq(v, "needs_update"))
+            c->cal = HD_CALIBRATION_NEEDS_UPDATE;
+        else if (ieq(v, "needs_manual_input"))
+            c->cal = HD_CALIBRATION_NEEDS_MANUAL_INPUT;
+        else {
+            snprintf(spec_error, sizeof spec_error, "HD_STANDIN_CALIBRATION=%.60s: expected ok, "
+                     "needs_update or needs_manual_input", v);
+            return 0;
+        }
+    }
+    v = getenv("HD_STANDIN_THERMAL");
+    if (v && *v) {
+        double x[3] = {0.0, 0.0, TH_CLEAR};
+        int n = parse_numbers(v, ',', x, 3);
+        if ((n == 2 || n == 3) && x[0] > 0.0 && x[1] > 0.0 && x[2] > 0.0 && x[2] < 1.0) {
+            c->th_set = 1;
+            c->th_peak = x[0];
+            c->th_cool = x[1];
+            c->th_clear = x[2];
+        } else {
+            snprintf(spec_error, sizeof spec_error, "HD_STANDIN_THERMAL=%.60s: expected "
+                     "T_PEAK_S,TAU_COOL_S[,CLEAR] (> 0, > 0, 0 < CLEAR < 1)", v);
+            return 0;
+        }
+    }
+    v = getenv("HD_STANDIN_RATE");
+    if (v && *v) {
+        if (ieq(v, "off")) {
+            c->rate_set = 1;
+        } else {
+            char buf[64];
+            snprintf(buf, sizeof buf, "%s", v);
+            char *colon = strchr(buf, ':');
+            unsigned long long seed = 0;
+            int ok = strlen(v) < sizeof buf;
+            if (ok && colon) {
+                char *end = NULL;
+                *colon = '\0';
+                errno = 0;
+                seed = strtoull(colon + 1, &end, 10);
+                ok = !errno && end != colon + 1 && *end == '\0';
+            }
+            double x[2];
+            ok = ok && parse_numbers(buf, '-', x, 2) == 2 && rate_jitter_valid(x[0], x[1]) &&
+                 x[0] > 0.0;
+            if (!ok) {
+                snprintf(spec_error, sizeof spec_error, "HD_STANDIN_RATE=%.60s: expected "
+                         "MIN_HZ-MAX_HZ[:SEED] (1 <= MIN <= MAX <= 10000, e.g. 700-1000) or off", v);
+                return 0;
+            }
+            c->rate_set = 1;
+            c->rate_min = x[0];
+            c->rate_max = x[1];
+            c->rate_seed = seed;
+        }
+    }
+    v = getenv("HD_STANDIN_INIT_ERROR");
+    if (v && *v) {
+        char buf[64];
+        int ok = strlen(v) < sizeof buf;
+        snprintf(buf, sizeof buf, "%s", v);
+        char *colon = strchr(buf, ':');
+        long internal = -1;
+        if (ok && colon) {
+            char *end = NULL;
+            *colon = '\0';
+            errno = 0;
+            internal = strtol(colon + 1, &end, 10);
+            ok = !errno && end != colon + 1 && *end == '\0' && internal >= INT_MIN &&
+                 internal <= INT_MAX;
+        }
+        InjectItem it = {0, 0, 0, 0.0, 0};
+        ok = ok && parse_what(buf, &it) && it.kind == INJ_ERROR;
+        if (!ok) {
+            snprintf(spec_error, sizeof spec_error, "HD_STANDIN_INIT_ERROR=%.60s: expected "
+                     "CODE[:INTERNAL] (CODE: 0x0302, 770 or HD_COMM_ERROR; INTERNAL: an integer)", v);
+            return 0;
+        }
+        c->init_err_set = 1;
+        c->init_err = it.code;
+        c->init_internal = (int)internal;
+    }
+    return 1;
+}
+
+/* ------------------------------------------------------------ per-frame trace */
+static void trace_record_locked(double t)
+{
+    if (!dev.trace)
+        return;
+    if (dev.trace_n >= dev.trace_cap) {
+        dev.trace_dropped++;
+        return;
+    }
+    TraceRow *r = &dev.trace[dev.trace_n++];
+    r->t = t;
+    r->frame = dev.st.frames;
+    memcpy(r->req_tau, dev.pend_torque_mNm, sizeof r->req_tau);
+    memcpy(r->req_f, dev.pend_force, sizeof r->req_f);
+    held_torque_locked(r->applied);
+}
+
+/* write rows to path as CSV (temporary file renamed); 1 or 0.  No lock needed: the rows were
+ * detached from the device. */
+static int write_trace(const char *path, const TraceRow *rows, size_t n)
+{
+    char tmp[4200];
+    snprintf(tmp, sizeof tmp, "%s.tmp%ld", path, (long)getpid());
+    FILE *f = fopen(tmp, "w");
+    if (!f)
+        return 0;
+    fprintf(f, "t_s,frame,req_tau1_mNm,req_tau2_mNm,req_tau3_mNm,req_f1_N,req_f2_N,req_f3_N,"
+            "applied_tau1_Nm,applied_tau2_Nm,applied_tau3_Nm\n");
+    for (size_t i = 0; i < n; i++) {
+        const TraceRow *r = &rows[i];
+        fprintf(f, "%.9f,%llu,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g\n", r->t,
+                r->frame, r->req_tau[0], r->req_tau[1], r->req_tau[2], r->req_f[0], r->req_f[1],
+                r->req_f[2], r->applied[0], r->applied[1], r->applied[2]);
+    }
+    int ok = fflush(f) == 0;
+    ok &= fclose(f) == 0;
+    if (!ok || rename(tmp, path) != 0) {
+        unlink(tmp);
+        return 0;
+    }
+    return 1;
+}
+
 /* ------------------------------------------------------------ session report */
 static void json_vec(FILE *f, const char *key, const double *v, int n)
 {
@@ -747,6 +1331,22 @@ static int write_report_locked(const char *path, const char *when)
     json_vec(f, "last_committed_torque_mNm", dev.last_torque_mNm, 3);
     json_vec(f, "last_committed_force_N", dev.last_force, 3);
     json_vec(f, "held_motor_torque_Nm", dev.motor_tau, 3);
+    fprintf(f, "  \"watchdog_trips\": %llu,\n  \"watchdog_budget_s\": %.17g,\n"
+            "  \"watchdog_recover_s\": %.17g,\n  \"watchdog_tripped\": %s,\n",
+            st->watchdog_trips, dev.wd_budget, dev.wd_recover, dev.wd_tripped ? "true" : "false");
+    fprintf(f, "  \"warm_episodes\": %llu,\n  \"warm_frames\": %llu,\n"
+            "  \"impulse_errors\": %llu,\n  \"velocity_errors\": %llu,\n",
+            st->warm_episodes, st->warm_frames, st->impulse_errors, st->velocity_errors);
+    json_vec(f, "motor_temperature", dev.temp, 3);
+    fprintf(f, "  \"calibration\": \"%s\",\n", calibration_name(dev.cal_state));
+    double jmin, jmax;
+    rate_jitter_get(&jmin, &jmax);
+    if (jmin > 0.0)
+        fprintf(f, "  \"rate_jitter_hz\": [%.17g, %.17g],\n", jmin, jmax);
+    else
+        fprintf(f, "  \"rate_jitter_hz\": null,\n");
+    fprintf(f, "  \"trace_rows\": %llu,\n  \"trace_dropped\": %llu,\n",
+            (unsigned long long)dev.trace_n, dev.trace_dropped);
     const char *fn = dev.fault ? error_name(dev.fault) : NULL;
     fprintf(f, "  \"force_output_enabled\": %s,\n  \"nonfinite_reading\": %s,\n",
             dev.force_enabled ? "true" : "false", dev.nf_mask ? "true" : "false");
@@ -825,8 +1425,47 @@ HHD hdInitDevice(const char *name)
             return HD_INVALID_HANDLE;
         }
     }
+    EnvConfig env;
+    if (!parse_env_config(&env)) {
+        fprintf(stderr, "hd_standin: %s\n", spec_error);
+        push_error(HD_INVALID_VALUE, -2, HD_INVALID_HANDLE);
+        pthread_mutex_unlock(&dev_mu);
+        return HD_INVALID_HANDLE;
+    }
+    if (env.init_err_set) {                  /* HD_STANDIN_INIT_ERROR: a failing bring-up */
+        push_error(env.init_err, env.init_internal, HD_INVALID_HANDLE);
+        pthread_mutex_unlock(&dev_mu);
+        return HD_INVALID_HANDLE;
+    }
+    if (env.wd_set) {
+        dev.wd_budget = env.wd_budget;
+        dev.wd_recover = env.wd_recover;
+    }
+    if (env.cal_set)
+        dev.cal_state = env.cal;
+    if (env.th_set) {
+        dev.th_peak = env.th_peak;
+        dev.th_cool = env.th_cool;
+        dev.th_clear = env.th_clear;
+    }
+    if (env.rate_set)
+        rate_jitter_set(env.rate_min, env.rate_max, env.rate_seed);
     const char *rp = getenv("HD_STANDIN_REPORT");
     snprintf(dev.report_path, sizeof dev.report_path, "%s", rp ? rp : "");
+    const char *tp = getenv("HD_STANDIN_TRACE");
+    snprintf(dev.trace_path, sizeof dev.trace_path, "%s", tp ? tp : "");
+    free(dev.trace);
+    dev.trace = NULL;
+    dev.trace_cap = dev.trace_n = 0;
+    dev.trace_dropped = 0;
+    if (dev.trace_path[0]) {
+        dev.trace = malloc(sizeof(TraceRow) * TRACE_CAP_ROWS);   /* pages committed as used */
+        if (dev.trace)
+            dev.trace_cap = TRACE_CAP_ROWS;
+        else
+            fprintf(stderr, "hd_standin: HD_STANDIN_TRACE=%s: out of memory, no trace\n",
+                    dev.trace_path);
+    }
     memset(&dev.st, 0, sizeof dev.st);
     dev.st.event_frame = -1;
     dev.nf_mask = 0;
@@ -835,6 +1474,14 @@ HHD hdInitDevice(const char *name)
     dev.force_enabled = 0;
     dev.fault = 0;
     dev.frame_depth = 0;
+    dev.wd_tripped = 0;
+    dev.wd_ok_since = -1.0;
+    dev.wd_last_feed = now_s();
+    dev.vel_limit = VEL_LIMIT_MM_S;
+    dev.impulse_limit = IMPULSE_LIMIT_N_MS;
+    dev.vel_check = dev.impulse_check = 1;
+    for (int j = 0; j < 3; j++)
+        dev.prev_req_force[j] = dev.prev_req_torque_mNm[j] = 0.0;
     zero_command_locked();
     memcpy(dev.out_q, dev.q, sizeof dev.q);
     memcpy(dev.frame_q, dev.q, sizeof dev.q);
@@ -846,18 +1493,34 @@ HHD hdInitDevice(const char *name)
 
 void hdDisableDevice(HHD h)
 {
+    TraceRow *rows = NULL;
+    size_t n_rows = 0;
+    char trace_path[4096] = "";
     pthread_mutex_lock(&dev_mu);
     if (check_handle_locked(h)) {
         if (dev.report_path[0] && !write_report_locked(dev.report_path, "hdDisableDevice"))
             fprintf(stderr, "hd_standin: cannot write HD_STANDIN_REPORT=%s\n", dev.report_path);
+        if (dev.trace) {                     /* detach: written below without the lock */
+            rows = dev.trace;
+            n_rows = dev.trace_n;
+            snprintf(trace_path, sizeof trace_path, "%s", dev.trace_path);
+            dev.trace = NULL;
+            dev.trace_cap = 0;
+        }
         dev.initialized = 0;
         dev.current = 0;
         dev.force_enabled = 0;
         dev.fault = 0;
         dev.frame_depth = 0;
+        dev.wd_tripped = 0;
         zero_command_locked();
     }
     pthread_mutex_unlock(&dev_mu);
+    if (rows) {
+        if (!write_trace(trace_path, rows, n_rows))
+            fprintf(stderr, "hd_standin: cannot write HD_STANDIN_TRACE=%s\n", trace_path);
+        free(rows);
+    }
 }
 
 void hdMakeCurrentDevice(HHD h)
@@ -881,6 +1544,8 @@ void hdBeginFrame(HHD h)
     pthread_mutex_lock(&dev_mu);
     if (check_handle_locked(h)) {
         if (dev.frame_depth++ == 0) {
+            if (!dev.sched_running)
+                __atomic_store_n(&ts_ref_ns, now_ns(), __ATOMIC_RELEASE);
             if (!(dev.fault == HD_COMM_ERROR || dev.fault == HD_COMM_CONFIG_ERROR)) {
                 memcpy(dev.frame_q, dev.q, sizeof dev.q);
                 memcpy(dev.frame_qd, dev.qd, sizeof dev.qd);
@@ -893,6 +1558,38 @@ void hdBeginFrame(HHD h)
     pthread_mutex_unlock(&dev_mu);
 }
 
+/* |v| of 3 */
+static double norm3(const double *v)
+{
+    return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+}
+
+/* the frame's request changes from the previous frame's by more than the impulse limit:
+ * max(|dF|, |dtau| / 0.135 m) per nominal servo period, N/ms */
+static int impulse_exceeded_locked(void)
+{
+    double df[3], dt[3];
+    for (int j = 0; j < 3; j++) {
+        df[j] = dev.pend_force[j] - dev.prev_req_force[j];
+        dt[j] = 1e-3 * (dev.pend_torque_mNm[j] - dev.prev_req_torque_mNm[j]) / TORQUE_ARM;
+    }
+    unsigned long hz = __atomic_load_n(&rate_hz, __ATOMIC_RELAXED);
+    double period_ms = 1000.0 / (double)(hz ? hz : 1000);
+    double imp = fmax(norm3(df), norm3(dt)) / period_ms;
+    return imp > dev.impulse_limit * (1.0 + FORCE_TOL);
+}
+
+/* the device's tip moves faster than the velocity limit now (|HD_CURRENT_VELOCITY|, mm/s) */
+static int velocity_exceeded_locked(void)
+{
+    double J[3][3], qb[3], v[3];
+    believed_q_locked(dev.q, qb);
+    jacobian(qb, J);
+    for (int i = 0; i < 3; i++)
+        v[i] = 1e3 * (J[i][0] * dev.qd[0] + J[i][1] * dev.qd[1] + J[i][2] * dev.qd[2]);
+    return norm3(v) > dev.vel_limit * (1.0 + FORCE_TOL);
+}
+
 void hdEndFrame(HHD h)
 {
     pthread_mutex_lock(&dev_mu);
@@ -900,14 +1597,14 @@ void hdEndFrame(HHD h)
         if (dev.frame_depth <= 0) {
             push_error(HD_ILLEGAL_END, 0, h);
         } else if (--dev.frame_depth == 0) {
+            double t_commit = now_s();
+            wd_check_locked(t_commit, 1);    /* a commit updates the device */
             account_frame_locked();
             if (dev.fault) {
                 zero_command_locked();
                 push_error(dev.fault, -(int)dev.fault, h);
             } else {
-                double fn = sqrt(dev.pend_force[0] * dev.pend_force[0] +
-                                 dev.pend_force[1] * dev.pend_force[1] +
-                                 dev.pend_force[2] * dev.pend_force[2]);
+                double fn = norm3(dev.pend_force);
                 double tmax_mNm = 1e3 * dev.max_force * TORQUE_ARM;
                 int over = fn > dev.max_force * (1.0 + FORCE_TOL);
                 for (int j = 0; j < 3; j++)
@@ -915,15 +1612,30 @@ void hdEndFrame(HHD h)
                 if (over) {
                     zero_command_locked();
                     push_error(HD_EXCEEDED_MAX_FORCE, 0, h);
+                } else if (dev.impulse_check && impulse_exceeded_locked()) {
+                    zero_command_locked();
+                    dev.st.impulse_errors++;
+                    push_error(HD_EXCEEDED_MAX_FORCE_IMPULSE, 0, h);
+                } else if (dev.vel_check && dev.force_enabled && velocity_exceeded_locked()) {
+                    zero_command_locked();
+                    dev.st.velocity_errors++;
+                    push_error(HD_EXCEEDED_MAX_VELOCITY, 0, h);
                 } else {
                     memcpy(dev.force, dev.pend_force, sizeof dev.force);
                     memcpy(dev.torque_mNm, dev.pend_torque_mNm, sizeof dev.torque_mNm);
                 }
+                if (dev.warm) {              /* every frame while warm, output on or off */
+                    dev.st.warm_frames++;
+                    push_error(HD_WARM_MOTORS, 0, h);
+                }
             }
+            memcpy(dev.prev_req_force, dev.pend_force, sizeof dev.prev_req_force);
+            memcpy(dev.prev_req_torque_mNm, dev.pend_torque_mNm, sizeof dev.prev_req_torque_mNm);
             commit_motor_torque_locked();
             memcpy(dev.last_force, dev.force, sizeof dev.force);
             memcpy(dev.last_torque_mNm, dev.torque_mNm, sizeof dev.torque_mNm);
             dev.frames++;
+            trace_record_locked(t_commit);
         }
     }
     pthread_mutex_unlock(&dev_mu);
@@ -931,7 +1643,21 @@ void hdEndFrame(HHD h)
 
 static int known_cap(HDenum cap)
 {
-    return cap >= HD_FORCE_OUTPUT && cap <= HD_ONE_FRAME_LIMIT;
+    return (cap >= HD_FORCE_OUTPUT && cap <= HD_ONE_FRAME_LIMIT) ||
+           cap == HD_SOFTWARE_VELOCITY_LIMIT || cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT;
+}
+
+static void set_cap_locked(HDenum cap, int on)
+{
+    if (cap == HD_FORCE_OUTPUT) {
+        if (on && !dev.force_enabled)
+            dev.wd_last_feed = now_s();      /* the watchdog counts from the arming */
+        dev.force_enabled = on;
+    } else if (cap == HD_SOFTWARE_VELOCITY_LIMIT) {
+        dev.vel_check = on;
+    } else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT) {
+        dev.impulse_check = on;
+    }
 }
 
 void hdEnable(HDenum cap)
@@ -941,8 +1667,8 @@ void hdEnable(HDenum cap)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     else if (!known_cap(cap))
         push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
-    else if (cap == HD_FORCE_OUTPUT)
-        dev.force_enabled = 1;
+    else
+        set_cap_locked(cap, 1);
     pthread_mutex_unlock(&dev_mu);
 }
 
@@ -953,17 +1679,61 @@ void hdDisable(HDenum cap)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     else if (!known_cap(cap))
         push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
-    else if (cap == HD_FORCE_OUTPUT)
-        dev.force_enabled = 0;
+    else
+        set_cap_locked(cap, 0);
     pthread_mutex_unlock(&dev_mu);
 }
 
 HDboolean hdIsEnabled(HDenum cap)
 {
     pthread_mutex_lock(&dev_mu);
-    HDboolean r = (HDboolean)(cap == HD_FORCE_OUTPUT && dev.initialized && dev.force_enabled);
+    int on = 0;
+    if (dev.initialized) {
+        if (cap == HD_FORCE_OUTPUT)
+            on = dev.force_enabled;
+        else if (cap == HD_SOFTWARE_VELOCITY_LIMIT)
+            on = dev.vel_check;
+        else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT)
+            on = dev.impulse_check;
+    }
     pthread_mutex_unlock(&dev_mu);
-    return r;
+    return (HDboolean)on;
+}
+
+/* servo rate now, Hz: measured (instantaneous: 1/T of the last tick; average: over the last
+ * complete 1 s window, or since the start until one is complete), nominal before any tick */
+static double rate_locked(int instantaneous)
+{
+    double nominal = (double)__atomic_load_n(&rate_hz, __ATOMIC_RELAXED);
+    if (instantaneous)
+        return dev.inst_rate > 0.0 ? dev.inst_rate : nominal;
+    if (dev.avg_rate > 0.0)
+        return dev.avg_rate;
+    if (dev.win_ticks >= 10 && dev.tick_t_last > dev.win_t0)
+        return (double)dev.win_ticks / (dev.tick_t_last - dev.win_t0);
+    return nominal;
+}
+
+/* parameters with an integer (or boolean) value, not readable with hdGetDoublev */
+static int integer_param(HDenum p)
+{
+    return p == HD_CURRENT_BUTTONS || p == HD_CURRENT_INKWELL_SWITCH || p == HD_INPUT_DOF ||
+           p == HD_OUTPUT_DOF || p == HD_CALIBRATION_STYLE;
+}
+
+/* parameters hdGetDoublev answers */
+static int double_param(HDenum p)
+{
+    switch (p) {
+    case HD_CURRENT_JOINT_ANGLES: case HD_CURRENT_GIMBAL_ANGLES: case HD_CURRENT_POSITION:
+    case HD_CURRENT_VELOCITY: case HD_NOMINAL_MAX_FORCE: case HD_NOMINAL_MAX_CONTINUOUS_FORCE:
+    case HD_CURRENT_FORCE: case HD_CURRENT_JOINT_TORQUE: case HD_MOTOR_TEMPERATURE:
+    case HD_SOFTWARE_VELOCITY_LIMIT: case HD_SOFTWARE_FORCE_IMPULSE_LIMIT: case HD_UPDATE_RATE:
+    case HD_INSTANTANEOUS_UPDATE_RATE:
+        return 1;
+    default:
+        return 0;
+    }
 }
 
 void hdGetDoublev(HDenum pname, HDdouble *p)
@@ -975,25 +1745,25 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
         pthread_mutex_unlock(&dev_mu);
         return;
     }
-    /* inside a frame: the frame's snapshot; outside: the live state */
-    const double *q = dev.frame_depth > 0 ? dev.frame_q : dev.q;
-    const double *qd = dev.frame_depth > 0 ? dev.frame_qd : dev.qd;
-    double q_nf[3], qd_nf[3];
-    if (dev.nf_mask) {                       /* an injected non-finite reading */
+    /* inside a frame: the frame's snapshot; outside: the live state; as the device believes
+     * it (calibration error), then an injected non-finite reading */
+    double q[3], qd[3];
+    believed_q_locked(dev.frame_depth > 0 ? dev.frame_q : dev.q, q);
+    memcpy(qd, dev.frame_depth > 0 ? dev.frame_qd : dev.qd, sizeof qd);
+    if (dev.nf_mask) {
         for (int j = 0; j < 3; j++) {
-            int bad = (dev.nf_mask >> j) & 1;
-            q_nf[j] = bad ? dev.nf_value[j] : q[j];
-            qd_nf[j] = bad ? dev.nf_value[j] : qd[j];
+            if ((dev.nf_mask >> j) & 1) {
+                q[j] = dev.nf_value[j];
+                qd[j] = dev.nf_value[j];
+            }
         }
-        q = q_nf;
-        qd = qd_nf;
     }
     switch (pname) {
     case HD_CURRENT_JOINT_ANGLES:
         p[0] = q[0]; p[1] = q[1]; p[2] = q[2];
         break;
     case HD_CURRENT_GIMBAL_ANGLES:
-        p[0] = p[1] = p[2] = 0.0;
+        memcpy(p, dev.gimbal, 3 * sizeof(double));
         break;
     case HD_CURRENT_POSITION: {
         double x[3];
@@ -1020,10 +1790,99 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
     case HD_CURRENT_JOINT_TORQUE:
         memcpy(p, dev.frame_depth > 0 ? dev.pend_torque_mNm : dev.torque_mNm, 3 * sizeof(double));
         break;
+    case HD_MOTOR_TEMPERATURE:
+        for (int j = 0; j < 3; j++)
+            p[j] = fmin(fmax(dev.temp[j], 0.0), 1.0);
+        break;
+    case HD_SOFTWARE_VELOCITY_LIMIT:
+        p[0] = dev.vel_limit;
+        break;
+    case HD_SOFTWARE_FORCE_IMPULSE_LIMIT:
+        p[0] = dev.impulse_limit;
+        break;
+    case HD_UPDATE_RATE:
+        p[0] = rate_locked(0);
+        break;
+    case HD_INSTANTANEOUS_UPDATE_RATE:
+        p[0] = rate_locked(1);
+        break;
     default:
-        push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
+        push_error(integer_param(pname) ? HD_INVALID_INPUT_TYPE : HD_INVALID_ENUM, 0, DEV_HANDLE);
     }
     pthread_mutex_unlock(&dev_mu);
+}
+
+void hdGetIntegerv(HDenum pname, HDint *p)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (!dev.initialized) {
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+        pthread_mutex_unlock(&dev_mu);
+        return;
+    }
+    switch (pname) {
+    case HD_CURRENT_BUTTONS:
+        p[0] = 0;                            /* no buttons are modelled */
+        break;
+    case HD_CURRENT_INKWELL_SWITCH:
+        p[0] = dev.inkwell ? 1 : 0;
+        break;
+    case HD_INPUT_DOF:
+        p[0] = 6;                            /* position + gimbal sensed */
+        break;
+    case HD_OUTPUT_DOF:
+        p[0] = 3;                            /* three motors */
+        break;
+    case HD_CALIBRATION_STYLE:
+        p[0] = CAL_STYLES;
+        break;
+    case HD_UPDATE_RATE:
+        p[0] = (HDint)lround(rate_locked(0));
+        break;
+    case HD_INSTANTANEOUS_UPDATE_RATE:
+        p[0] = (HDint)lround(rate_locked(1));
+        break;
+    default:
+        push_error(double_param(pname) ? HD_INVALID_INPUT_TYPE : HD_INVALID_ENUM, 0, DEV_HANDLE);
+    }
+    pthread_mutex_unlock(&dev_mu);
+}
+
+void hdGetBooleanv(HDenum pname, HDboolean *p)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (!dev.initialized)
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+    else if (pname == HD_CURRENT_INKWELL_SWITCH)
+        p[0] = (HDboolean)(dev.inkwell ? 1 : 0);
+    else
+        push_error(double_param(pname) || integer_param(pname) ? HD_INVALID_INPUT_TYPE
+                                                               : HD_INVALID_ENUM, 0, DEV_HANDLE);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+HDstring hdGetString(HDenum pname)
+{
+    pthread_mutex_lock(&dev_mu);
+    const char *r = "";
+    if (!dev.initialized) {
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+    } else {
+        switch (pname) {
+        case HD_DEVICE_MODEL_TYPE: r = MODEL_TYPE; break;
+        case HD_DEVICE_SERIAL_NUMBER: r = SERIAL_NUMBER; break;
+        case HD_DEVICE_VENDOR: r = VENDOR; break;
+        case HD_VERSION: r = HD_VERSION_STR; break;
+        case HD_DEVICE_DRIVER_VERSION: r = DRIVER_VERSION; break;
+        default:
+            push_error(double_param(pname) || integer_param(pname) ? HD_INVALID_INPUT_TYPE
+                                                                   : HD_INVALID_ENUM, 0, DEV_HANDLE);
+        }
+    }
+    pthread_mutex_unlock(&dev_mu);
+    return r;
 }
 
 void hdSetDoublev(HDenum pname, const HDdouble *p)
@@ -1031,6 +1890,13 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
     pthread_mutex_lock(&dev_mu);
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+    } else if (pname == HD_SOFTWARE_VELOCITY_LIMIT || pname == HD_SOFTWARE_FORCE_IMPULSE_LIMIT) {
+        if (!(isfinite(p[0]) && p[0] > 0.0))
+            push_error(HD_INVALID_VALUE, 0, DEV_HANDLE);
+        else if (pname == HD_SOFTWARE_VELOCITY_LIMIT)
+            dev.vel_limit = p[0];
+        else
+            dev.impulse_limit = p[0];
     } else if (pname != HD_CURRENT_FORCE && pname != HD_CURRENT_JOINT_TORQUE) {
         push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
     } else if (dev.frame_depth <= 0) {
@@ -1048,6 +1914,31 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
     pthread_mutex_unlock(&dev_mu);
 }
 
+/* ------------------------------------------------------------ calibration */
+HDenum hdCheckCalibration(void)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (!dev.initialized)
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+    HDenum c = dev.cal_state;
+    pthread_mutex_unlock(&dev_mu);
+    return c;
+}
+
+void hdUpdateCalibration(HDenum style)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (!dev.initialized)
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
+    else if (style == 0 || (style & ~(HDenum)CAL_STYLES))
+        push_error(HD_DEVICE_FAULT, -(int)style, DEV_HANDLE);   /* "could not be performed" */
+    else if (dev.cal_state == HD_CALIBRATION_NEEDS_UPDATE)
+        dev.cal_state = HD_CALIBRATION_OK;   /* the data found in the inkwell is flushed */
+    pthread_mutex_unlock(&dev_mu);
+}
+
 /* --------------------------------------------------------------- scheduler */
 typedef struct {
     HDSchedulerHandle handle;
@@ -1062,7 +1953,6 @@ static pthread_cond_t sch_cv = PTHREAD_COND_INITIALIZER;
 static Entry entries[MAX_CB];
 static HDSchedulerHandle next_handle = 1;
 static HDSchedulerHandle running_handle = 0;
-static unsigned long rate_hz = 1000;
 static int sch_running = 0, sch_stop = 0;
 static pthread_t sch_thread;
 static unsigned long long ticks = 0;
@@ -1082,10 +1972,32 @@ static int cmp_prio(const void *a, const void *b)
 
 static void run_tick(void)
 {
+    int64_t t_ns = now_ns();
+    __atomic_store_n(&ts_ref_ns, t_ns, __ATOMIC_RELEASE);
+    double t = 1e-9 * (double)t_ns;
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    /* measured rate: 1/T since the last tick, and ticks per second over 1 s windows */
+    if (dev.tick_t_last > 0.0 && t > dev.tick_t_last)
+        dev.inst_rate = 1.0 / (t - dev.tick_t_last);
+    dev.tick_t_last = t;
+    if (dev.win_t0 < 0.0) {
+        dev.win_t0 = t;
+        dev.win_ticks = 0;
+    } else {
+        dev.win_ticks++;
+        if (t - dev.win_t0 >= 1.0) {
+            dev.avg_rate = (double)dev.win_ticks / (t - dev.win_t0);
+            dev.win_t0 = t;
+            dev.win_ticks = 0;
+        }
+    }
     apply_injections_locked();
-    integrate_locked(now_s());
+    integrate_locked(t);
+    wd_check_locked(t, 0);                   /* a stall between ticks */
+    /* inkwell calibration: the servo loop finds calibration data while the stylus is in it */
+    if (dev.initialized && dev.inkwell && dev.cal_state == HD_CALIBRATION_NEEDS_MANUAL_INPUT)
+        dev.cal_state = HD_CALIBRATION_NEEDS_UPDATE;
     pthread_mutex_unlock(&dev_mu);
 
     Entry local[MAX_CB];
@@ -1124,6 +2036,11 @@ static void run_tick(void)
         pthread_cond_broadcast(&sch_cv);
         pthread_mutex_unlock(&sch_mu);
     }
+
+    /* the end of the tick updates the device (a callback that blocked the thread is caught here) */
+    pthread_mutex_lock(&dev_mu);
+    wd_check_locked(now_s(), 1);
+    pthread_mutex_unlock(&dev_mu);
 }
 
 static void ts_add_ns(struct timespec *t, long ns)
@@ -1144,9 +2061,7 @@ static void *scheduler_main(void *arg)
         if (__atomic_load_n(&sch_stop, __ATOMIC_ACQUIRE))
             break;
         run_tick();
-        pthread_mutex_lock(&sch_mu);
-        long period_ns = (long)(1000000000UL / (rate_hz ? rate_hz : 1000));
-        pthread_mutex_unlock(&sch_mu);
+        long period_ns = next_period_ns(__atomic_load_n(&rate_hz, __ATOMIC_RELAXED));
         ts_add_ns(&next, period_ns);
         struct timespec now;
         clock_gettime(CLOCK_MONOTONIC, &now);
@@ -1166,7 +2081,7 @@ void hdSetSchedulerRate(HDulong hz)
         return;
     }
     pthread_mutex_lock(&sch_mu);
-    rate_hz = hz;
+    __atomic_store_n(&rate_hz, (unsigned long)hz, __ATOMIC_RELAXED);
     pthread_mutex_unlock(&sch_mu);
 }
 
@@ -1179,11 +2094,22 @@ void hdStartScheduler(void)
     }
     __atomic_store_n(&sch_stop, 0, __ATOMIC_RELEASE);
     pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
     dev.t_phys = -1.0;                       /* the plant starts now */
+    dev.sched_running = 1;
+    dev.wd_last_feed = now_s();              /* the watchdog counts from now */
+    dev.wd_tripped = 0;
+    dev.wd_ok_since = -1.0;
+    dev.tick_t_last = dev.inst_rate = dev.avg_rate = dev.win_t0 = -1.0;
+    dev.win_ticks = 0;
     pthread_mutex_unlock(&dev_mu);
-    if (pthread_create(&sch_thread, NULL, scheduler_main, NULL) != 0) {
+    int rc = pthread_create(&sch_thread, NULL, scheduler_main, NULL);
+    if (rc != 0) {
+        pthread_mutex_lock(&dev_mu);
+        dev.sched_running = 0;
+        pthread_mutex_unlock(&dev_mu);
         pthread_mutex_unlock(&sch_mu);
-        push_error(HD_TIMER_ERROR, errno, HD_INVALID_HANDLE);
+        push_error(HD_TIMER_ERROR, rc, HD_INVALID_HANDLE);
         return;
     }
     sch_running = 1;
@@ -1208,6 +2134,11 @@ void hdStopScheduler(void)
     pthread_join(th, NULL);
     pthread_mutex_lock(&sch_mu);
     sch_running = 0;
+    pthread_mutex_lock(&dev_mu);
+    dev.sched_running = 0;                   /* no servo loop: the watchdog is not armed */
+    dev.wd_tripped = 0;
+    dev.wd_ok_since = -1.0;
+    pthread_mutex_unlock(&dev_mu);
     for (int i = 0; i < MAX_CB; i++) {
         if (entries[i].active && entries[i].sync)
             entries[i].done = 1;             /* release waiting callers */
@@ -1290,6 +2221,42 @@ void hdUnschedule(HDSchedulerHandle h)
         while (running_handle == h && h != 0)
             pthread_cond_wait(&sch_cv, &sch_mu);
     pthread_mutex_unlock(&sch_mu);
+}
+
+HDboolean hdWaitForCompletion(HDSchedulerHandle h, HDWaitCode param)
+{
+    if (param != HD_WAIT_CHECK_STATUS && param != HD_WAIT_INFINITE) {
+        push_error(HD_INVALID_VALUE, 0, HD_INVALID_HANDLE);
+        return 0;
+    }
+    pthread_mutex_lock(&sch_mu);
+    int scheduled = 0;
+    for (int i = 0; i < MAX_CB; i++)
+        scheduled |= entries[i].active && !entries[i].done && entries[i].handle == h && h != 0;
+    if (param == HD_WAIT_CHECK_STATUS) {
+        pthread_mutex_unlock(&sch_mu);
+        return (HDboolean)scheduled;
+    }
+    while (scheduled) {
+        if (!sch_running || in_scheduler_thread()) {  /* it could never complete: no wait */
+            pthread_mutex_unlock(&sch_mu);
+            return 0;
+        }
+        pthread_cond_wait(&sch_cv, &sch_mu);
+        scheduled = 0;
+        for (int i = 0; i < MAX_CB; i++)
+            scheduled |= entries[i].active && !entries[i].done && entries[i].handle == h;
+    }
+    pthread_mutex_unlock(&sch_mu);
+    return 1;
+}
+
+HDdouble hdGetSchedulerTimeStamp(void)
+{
+    int64_t ref = __atomic_load_n(&ts_ref_ns, __ATOMIC_ACQUIRE);
+    if (ref == 0)
+        return 0.0;
+    return 1e-9 * (double)(now_ns() - ref);
 }
 
 /* ------------------------------------------------------- stand-in controls */
@@ -1530,8 +2497,120 @@ int hdStandinReset(void)
     }
     set_defaults_locked();
     pthread_mutex_unlock(&dev_mu);
+    rate_jitter_set(0.0, 0.0, 0);
     pthread_mutex_lock(&err_mu);
     err_top = 0;
     pthread_mutex_unlock(&err_mu);
+    return 1;
+}
+
+/* ------------------------------------------ controls of the modelled device behaviours */
+int hdStandinSetWatchdog(double budget_s, double recover_s)
+{
+    if (!(budget_s >= 0.0 && budget_s <= 10.0 && recover_s >= 0.0 && recover_s <= 60.0))
+        return 0;
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    dev.wd_budget = budget_s;
+    dev.wd_recover = recover_s;
+    pthread_mutex_unlock(&dev_mu);
+    return 1;
+}
+
+void hdStandinGetWatchdog(double *budget_s, double *recover_s)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (budget_s)
+        *budget_s = dev.wd_budget;
+    if (recover_s)
+        *recover_s = dev.wd_recover;
+    pthread_mutex_unlock(&dev_mu);
+}
+
+void hdStandinGetWatchdogState(unsigned long long *trips, int *tripped)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    if (trips)
+        *trips = dev.st.watchdog_trips;
+    if (tripped)
+        *tripped = dev.wd_tripped;
+    pthread_mutex_unlock(&dev_mu);
+}
+
+int hdStandinSetCalibration(HDenum state)
+{
+    if (state != HD_CALIBRATION_OK && state != HD_CALIBRATION_NEEDS_UPDATE &&
+        state != HD_CALIBRATION_NEEDS_MANUAL_INPUT)
+        return 0;
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    dev.cal_state = state;
+    pthread_mutex_unlock(&dev_mu);
+    return 1;
+}
+
+void hdStandinGetCalibrationOffset(double *off3)
+{
+    memcpy(off3, CAL_OFFSET, sizeof CAL_OFFSET);
+}
+
+void hdStandinSetInkwell(int in_inkwell)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    dev.inkwell = in_inkwell ? 1 : 0;
+    pthread_mutex_unlock(&dev_mu);
+}
+
+void hdStandinSetGimbal(const double *angles3)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    for (int j = 0; j < 3; j++)
+        dev.gimbal[j] = angles3 ? angles3[j] : 0.0;
+    pthread_mutex_unlock(&dev_mu);
+}
+
+void hdStandinSetJointVelocity(const double *qd3)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    memcpy(dev.qd, qd3, sizeof dev.qd);
+    memcpy(dev.frame_qd, dev.qd, sizeof dev.qd);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+int hdStandinSetThermal(double t_peak_s, double tau_cool_s, double clear)
+{
+    if (!(t_peak_s > 0.0 && isfinite(t_peak_s) && tau_cool_s > 0.0 && isfinite(tau_cool_s) &&
+          clear > 0.0 && clear < 1.0))
+        return 0;
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    dev.th_peak = t_peak_s;
+    dev.th_cool = tau_cool_s;
+    dev.th_clear = clear;
+    warm_update_locked();
+    pthread_mutex_unlock(&dev_mu);
+    return 1;
+}
+
+void hdStandinSetMotorTemperature(const double *temp3)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    for (int j = 0; j < 3; j++)
+        dev.temp[j] = isfinite(temp3[j]) && temp3[j] > 0.0 ? temp3[j] : 0.0;
+    warm_update_locked();
+    pthread_mutex_unlock(&dev_mu);
+}
+
+int hdStandinSetRateJitter(double min_hz, double max_hz, unsigned long long seed)
+{
+    if (!rate_jitter_valid(min_hz, max_hz))
+        return 0;
+    rate_jitter_set(min_hz, max_hz, seed);
     return 1;
 }
