@@ -17,27 +17,49 @@ desired:
 
 # The thesis's gains are k1=[3 3] k2=[12 10] k3=[3 5] k4=[0.1 0.1] gamma=[0.5 0.8] alpha=100
 # Gamma_1=[70 1 1 1] Gamma_2=[0.5 3]. On the documented touch2 model (inertias ~1e-3 kg m^2,
-# gravity 0.1 N m, almost no friction) they do NOT converge under either unit convention
-# (tools/tune_exp_gains.py): read as N m, sync on diverges (peak command 5.6 N m even with
-# the 0.45 N m clamp; sync off converges but commands 4.3 N m, ten times the Touch's limit);
-# read as mN m (what HD_CURRENT_JOINT_TORQUE takes), both diverge (gravity is not held).
+# gravity 0.1 N m, almost no friction) they do NOT work within the Touch's limits under either
+# unit convention (`python tools/tune_exp_gains.py configs/ch3_exp.yaml --thesis`): read as N m,
+# they command 3.9 / 6.1 N m (waist / shoulder) with sync on and 2.1 / 4.3 N m with sync off,
+# 10-20x the vendor's limits below; with sync on the clamped shoulder still chatters at the
+# limit in 12 % of the last 5 s (0.62 N m asked) and the error stalls at 1.2 deg. Read as mN m
+# (what HD_CURRENT_JOINT_TORQUE takes) both diverge (gravity is not held).
 # Their local loop has a damping ratio of ~0.06 once scaled to the Touch's torque range, and
 # the 0.1 s delayed coupling destabilizes it. The gains below keep the thesis's alpha and
 # structure, raise k1 for filter damping (derivative gain ~ gamma (k1+1)^2 / (k1+1+alpha)),
-# and scale the torque gains to the device: peak command 0.30 N m < 0.45 N m.
+# and scale the torque gains to the device.
+#
+# Limits: the vendor's base joint torques, 0.200 (waist) and 0.350 (shoulder) N m
+# (devices/touchspec.py TOUCH_BASE_TORQUE_LIMIT_NM, from OpenHaptics' CommandJointTorque
+# example). The largest command of a run is the sync term at t = 0, k3 times the agents'
+# initial error differences (35 deg on the waist, 40 deg on the shoulder between neighbours),
+# so k3 is set per joint from it: k3 = [0.2, 0.4] (was 0.4 on both, which asked 0.288 N m of
+# the waist). k4 stays 0.03: the delayed e_f coupling destabilizes the shoulder from ~0.12 on.
+# Evidence (tools/tune_exp_gains.py configs/ch3_exp.yaml; 30 s, simulator, commands before
+# any clamp, so no clamp ever acts):
+#   sync on : max |e| last 5 s 0.725 deg (1st s 31.1 deg), peak |tau| 0.167 / 0.299 N m
+#             = 83 % / 85 % of the limits (33 / 51 mN m to spare), both at t <= 2 ms;
+#   sync off: max |e| last 5 s 0.438 deg, peak |tau| 0.046 / 0.112 N m (23 % / 32 %);
+#   early spread (mean range over the first 10 s) 3.33 deg on vs 3.61 deg off: 8 % smaller.
+# A random search over k1, k2, gamma, Gamma_2 (--search 250 --seed 3 --per-joint --factor 2.5
+# --use 0.9, with k3 = [0.22, 0.42], k4 = [0.03, 0.1]) found at best 10 % (at 86 % of the
+# limits) by changing all four per joint; the t = 0 sync term binds, so the simpler set here.
+# `elsync check-gains`: Theorem 3.1's sufficient conditions are not met (lambda_min(k3) 0.2 vs
+# 2477-4413 per link; the k5 condition fails), as for the thesis's own gains and
+# the previous set: convergence rests on the simulated evidence above.
 gains:
   k1: [10, 10]
   k2: [3, 3]
-  k3: [0.4, 0.4]
+  k3: [0.2, 0.4]
   k4: [0.03, 0.03]
   gamma: [0.04, 0.04]
   gamma_theta: [0.07, 0.001, 0.001, 0.001]   # Gamma_1: the thesis's [70 1 1 1] x 1e-3
   gamma_b: [0.2, 0.2]                        # Gamma_2
 
 # Simulated Touch devices (devices/sim.py) integrating the touch2 model with its documented
-# default parameters (elsync_rt/models/touch2.py). Joint torque limit: the Touch's nominal peak
-# force 3.3 N at the l1 = 0.135 m link, 0.45 N m; device and simulator clamp to it.
-device: {type: sim, mode: joint, torque_limit: [0.45, 0.45]}
+# default parameters (elsync_rt/models/touch2.py). Joint torque limits: the vendor's base joint
+# torques for waist and shoulder (0.200, 0.350 N m; devices/touchspec.py); device and simulator
+# clamp to them (the gains above never reach them).
+device: {type: sim, mode: joint, torque_limit: [0.200, 0.350]}
 
 agents:
   - {id: 1, q0: [20, 30], address: "127.0.0.1:47001"}

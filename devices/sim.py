@@ -40,6 +40,19 @@ Cartesian mode
 as ``tau = J(q)^T F``, with ``J = jacobian(q)`` re-evaluated at every Heun
 stage (the force, not the torque, is held).
 
+Limits of a simulated Touch
+---------------------------
+``limits`` is the only clamp: per joint (N m) in joint mode, per axis (N) in
+Cartesian mode.  The Touch's vendor limits live in :mod:`devices.touchspec`
+(base joint torques 0.200 / 0.350 / 0.200 N m, peak force 3.3 N, continuous
+force 0.88 N); the configuration refuses limits above them for the Touch
+models, and the shipped Touch scenarios pass them (``ch3_exp``: 0.200 / 0.350
+N m; ``ch4_exp``: 3.3 N per axis).  Unlike :class:`devices.TouchDevice`, a
+simulated device in Cartesian mode clamps neither the joint torques ``J' F``
+nor the sustained (1 s RMS) force; the offline simulator clamps ``J' F`` to
+the config's ``torque_limit``.  The shipped gains keep every command inside
+all of these, so none of the clamps acts (the configs give the margins).
+
 Velocity is integrated internally but never returned by ``read`` (output
 feedback); :meth:`true_state` exists for tests and ground-truth logging only.
 """

@@ -404,13 +404,13 @@ def test_touch2_ocr_mass_with_cos_breaks_skew_symmetry():
 # touch3: derivation and reachability
 
 def _rod_points(q, s_nodes, l1, l2):
-    """3-D positions (r, z cylindrical -> device axes) of points on both rods."""
+    """3-D positions (r, z cylindrical -> device axes, as touch3.fk) of points on both rods."""
     s1, c1 = math.sin(q[0]), math.cos(q[0])
     r1, z1 = s_nodes * l1 * math.cos(q[1]), s_nodes * l1 * math.sin(q[1])
     r2 = l1 * math.cos(q[1]) + s_nodes * l2 * math.sin(q[2])
     z2 = l1 * math.sin(q[1]) - s_nodes * l2 * math.cos(q[2])
-    p1 = np.stack([-s1 * r1, z1, -c1 * r1], 1)
-    p2 = np.stack([-s1 * r2, z2, -c1 * r2], 1)
+    p1 = np.stack([-s1 * r1, z1, c1 * r1], 1)
+    p2 = np.stack([-s1 * r2, z2, c1 * r2], 1)
     return p1, p2
 
 
@@ -442,8 +442,12 @@ def test_touch3_center_posture_maps_to_origin():
     geo = np.array(touch3.DEFAULT_GEOMETRY)
     qc = np.array(touch3.CENTER_POSTURE)
     assert_close(touch3.fk(qc, geo), np.zeros(3), 0.0, atol=1e-15)
+    # the ranges bound (q1, q2, q3 - q2); the elbow's relative angle there is -0.481
+    c = touch3.limit_coords(qc)
+    assert_close(c, np.array([qc[0], qc[1], qc[2] - qc[1]]), 0.0)
     for k, (lo, hi) in enumerate(touch3.JOINT_RANGES):
-        assert lo + 0.3 < qc[k] < hi - 0.3
+        assert lo + 0.3 < c[k] < hi - 0.3
+    assert touch3.in_range(qc, 0.3) and not touch3.in_range(qc, 0.33)
 
 
 def _ik(x, q0, geo, tol=1e-12):
@@ -457,7 +461,8 @@ def _ik(x, q0, geo, tol=1e-12):
 
 
 def test_touch3_reaches_thesis_task_path_4_39():
-    """x_d (4.39) [40 cos(0.1 pi t), -20 - 30 sin(0.2 pi t), -20] mm is reachable."""
+    """x_d (4.39) [40 cos(0.1 pi t), -20 - 30 sin(0.2 pi t), -20] mm (device frame) is reachable
+    inside the joint ranges (elbow on q3 - q2), with the margins touch3's docstring quotes."""
     geo = np.array(touch3.DEFAULT_GEOMETRY)
     t = np.linspace(0.0, 20.0, 201)  # one full period of both components
     xd = np.stack([40 * np.cos(0.1 * np.pi * t), -20 - 30 * np.sin(0.2 * np.pi * t),
@@ -469,14 +474,16 @@ def test_touch3_reaches_thesis_task_path_4_39():
         assert_close(touch3.fk(q, geo), x, 0.0, atol=1e-11)
         qs.append(q)
     qs = np.array(qs)
-    lo = np.array([r[0] for r in touch3.JOINT_RANGES])
-    hi = np.array([r[1] for r in touch3.JOINT_RANGES])
-    margin = min((qs - lo).min(), (hi - qs).min())
-    assert margin > 0.5, margin
-    rel = qs[:, 2] - qs[:, 1]          # in case the elbow range is relative
-    assert rel.min() > -0.81 + 0.3 and rel.max() < 1.25 - 0.3
+    margins = np.array([touch3.range_margin(qq) for qq in qs]).min(axis=0)
+    assert margins[0] > 0.6 and margins[1] > 0.55, margins      # waist, shoulder
+    assert 0.15 < margins[2] < 0.2, margins                     # elbow q3 - q2: the tightest
+    rel = qs[:, 2] - qs[:, 1]
+    assert -0.66 < rel.min() and rel.max() < -0.53
+    assert all(touch3.in_range(qq, 0.15) for qq in qs)
+    # the path is in front of the shoulder, on the user's side (z0 = -0.14 m)
+    assert np.all(np.cos(qs[:, 0]) * (geo[0] * np.cos(qs[:, 1]) + geo[1] * np.sin(qs[:, 2])) > 0.1)
     # well away from the singularities (J well conditioned along the path)
-    assert max(np.linalg.cond(touch3.jacobian(qq, geo)) for qq in qs) < 2.0
+    assert max(np.linalg.cond(touch3.jacobian(qq, geo)) for qq in qs) < 2.1
 
 
 # --------------------------------------------------------------------------

@@ -1,33 +1,65 @@
-"""Search gains for the Touch scenarios (ch3_exp, ch4_exp) that converge within the device limits.
+"""Evidence and gain search for the Touch scenarios (ch3_exp, ch4_exp) within the device limits.
 
 The thesis's Touch gains do not converge on our documented touch2/touch3 models under
 either unit convention (N m, or mN m as HD_CURRENT_JOINT_TORQUE takes); this tool
-shows that and searches a small grid around them. Usage:
+shows that, prints the evidence the configs quote, and searches for gains.
 
-    python tools/tune_exp_gains.py configs/ch3_exp.yaml [--scales 0.02 0.05 ...]
+    python tools/tune_exp_gains.py configs/ch3_exp.yaml              # evidence, sync on and off
+    python tools/tune_exp_gains.py configs/ch4_exp.yaml --thesis     # the thesis's gains (N, m / N, mm)
+    python tools/tune_exp_gains.py configs/ch3_exp.yaml --scales 1 0.5 --k1 8 10   # a grid
+    python tools/tune_exp_gains.py configs/ch4_exp.yaml --search 200 --seed 1      # random search
 
-It prints, per candidate, sync on/off: max |e| over the last 5 s, early spread,
-peak command, and whether the command hit the device limit.
+Limits (devices/touchspec.py, vendor material): base joint torques
+TOUCH_BASE_TORQUE_LIMIT_NM = (0.200, 0.350, 0.200) N m (CommandJointTorque's clamp),
+peak force TOUCH_PEAK_FORCE_N = 3.3 N, continuous force TOUCH_CONTINUOUS_FORCE_N =
+0.88 N. "Sustained" force = the largest 1 s moving RMS of |F|
+(touchspec.sustained_force_n). Commands are taken before any clamp (the simulator's
+``tau`` is the command J'F or the joint-law output), so "within the limits" means no
+clamp ever acts.
+
+Per run it prints: max |e| over the last 5 s (the convergence ball), max |e| over the
+first second (the start), early spread (mean over the first 10 s of the range across
+agents), peak |tau| per joint and its use of the limit, and in task space peak |F|,
+sustained |F|, and the smallest joint-range margin (touch3.range_margin, elbow on
+q3 - q2) over the run.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import yaml
 
-from elsync_rt import config
-from elsync_rt.cli import _metrics_of
-from elsync_rt.simulator import simulate
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from devices.touchspec import (TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_CONTINUOUS_FORCE_N,  # noqa: E402
+                               TOUCH_PEAK_FORCE_N, sustained_force_n)
+from elsync_rt import config  # noqa: E402
+from elsync_rt.cli import _metrics_of  # noqa: E402
+from elsync_rt.models import touch3  # noqa: E402
+from elsync_rt.simulator import simulate  # noqa: E402
 
 TORQUE_GAINS = ("gamma", "k3", "k4", "gamma_theta", "gamma_b", "beta")
+THESIS_GAINS = {
+    "ch3-exp": dict(alpha=100, gains=dict(k1=[3, 3], k2=[12, 10], k3=[3, 5], k4=[0.1, 0.1], gamma=[0.5, 0.8],
+                                          gamma_theta=[70, 1, 1, 1], gamma_b=[0.5, 3])),
+    "ch4-exp": dict(alpha=100, gains=dict(k1=[4, 4, 4], k2=[7, 6, 6], kf=[500] * 3, k3=[190] * 3,
+                                          k4=[0.5, 0.5, 0.1], gamma=[20] * 3, beta=[100] * 3,
+                                          gamma_b=[100] * 3)),
+}
 
 
-def run(raw: dict, overrides: dict, sync: bool):
+def apply(raw: dict, overrides: dict) -> dict:
+    """A copy of the raw config with gain overrides: ``scale`` multiplies every torque gain,
+    ``k34`` the sync gains, ``alpha``/``k1``/``k2``/``kf`` set a value, ``gains`` sets whole lists."""
     r = copy.deepcopy(raw)
     g = r["gains"]
+    for k, v in overrides.get("gains", {}).items():
+        g[k] = list(v)
     scale = overrides.get("scale", 1.0)
     for k in TORQUE_GAINS:
         if k in g:
@@ -40,35 +72,180 @@ def run(raw: dict, overrides: dict, sync: bool):
         elif k == "k34":  # extra scale on the sync gains
             g["k3"] = [x * v for x in g["k3"]]
             g["k4"] = [x * v for x in g["k4"]]
-    scen = config.parse(r, "tune").with_overrides(sync=sync)
+    return r
+
+
+def run(raw: dict, overrides: dict, sync: bool, duration: float | None = None):
+    r = apply(raw, overrides)
+    scen = config.parse(r, "tune").with_overrides(sync=sync, duration=duration)
     res = simulate(scen)
+    return evidence(res), res
+
+
+def evidence(res) -> dict:
+    """The numbers the configs quote, from one simulated run."""
+    scen = res.scenario
     m = _metrics_of(res)
-    cmd = res.force if res.force is not None else res.tau
-    return m, float(np.nanmax(np.abs(cmd))), res
+    task = res.force is not None
+    scale = 1e3 if task else np.degrees(1.0)
+    en = np.linalg.norm(res.e, axis=2) * scale                       # (agents, ticks), mm or deg
+    dt = scen.dt
+    n_first = int(round(1.0 / dt))
+    tau = res.tau                                                     # command before any clamp
+    n = tau.shape[2]
+    lim = np.array(TOUCH_BASE_TORQUE_LIMIT_NM[:n])
+    out = dict(
+        unit=m.unit,
+        tail_max=max(a.max_tail for a in m.agents),
+        tail_rms=max(a.rms_tail for a in m.agents),
+        first_max=float(en[:, :n_first].max()),
+        spread=m.early_spread,
+        peak_tau=np.abs(tau).max(axis=(0, 1)),
+        tau_use=float((np.abs(tau).max(axis=(0, 1)) / lim).max()),
+        finite=bool(np.all(np.isfinite(tau))),
+    )
+    if task:
+        F = res.force
+        Fn = np.linalg.norm(F, axis=2)
+        out["peak_F"] = float(Fn.max())
+        out["peak_F_axis"] = float(np.abs(F).max())
+        out["sustained_F"] = max(sustained_force_n(F[i], dt) for i in range(F.shape[0]))
+        if scen.model == "touch3":
+            out["range_margin"] = float(min(touch3.range_margin(q).min()
+                                            for i in range(res.q.shape[0]) for q in res.q[i, ::10]))
+    return out
+
+
+def within_limits(ev: dict, use: float = 1.0) -> bool:
+    """Every command at most ``use`` times its limit (1.0: no clamp ever acts)."""
+    ok = ev["finite"] and ev["tau_use"] <= use
+    if "peak_F" in ev:
+        ok = ok and ev["peak_F"] <= use * TOUCH_PEAK_FORCE_N and ev["sustained_F"] <= use * TOUCH_CONTINUOUS_FORCE_N
+    return ok
+
+
+def line(ev: dict) -> str:
+    u = ev["unit"]
+    s = (f"max|e| last 5 s {ev['tail_max']:8.3f} {u} (first 1 s {ev['first_max']:7.2f}), "
+         f"spread {ev['spread']:6.3f} {u}, peak|tau| [{', '.join(f'{v:.3f}' for v in ev['peak_tau'])}] N m "
+         f"({100 * ev['tau_use']:.0f} % of limit)")
+    if "peak_F" in ev:
+        s += (f", peak|F| {ev['peak_F']:.3f} N, sustained|F| {ev['sustained_F']:.3f} N"
+              f" ({100 * ev['sustained_F'] / TOUCH_CONTINUOUS_FORCE_N:.0f} % of {TOUCH_CONTINUOUS_FORCE_N} N)")
+        if "range_margin" in ev:
+            s += f", joint-range margin {ev['range_margin']:.3f} rad"
+    return s
+
+
+def report(raw: dict, ov: dict, label: str = "") -> tuple[dict, dict]:
+    on, _ = run(raw, ov, True)
+    off, _ = run(raw, ov, False)
+    print(f"{label}sync on : {line(on)}")
+    print(f"{label}sync off: {line(off)}")
+    print(f"{label}early spread on/off {on['spread']:.3f}/{off['spread']:.3f} {on['unit']} "
+          f"({100 * (1 - on['spread'] / off['spread']):.0f} % smaller with sync); "
+          f"within limits: {within_limits(on) and within_limits(off)}", flush=True)
+    return on, off
+
+
+def thesis(raw: dict) -> None:
+    """The thesis's gains under both unit readings. Joint space (ch3): N m, or mN m (every torque
+    gain x 1e-3, the command read as HD_CURRENT_JOINT_TORQUE's mN m). Task space (ch4): N and m,
+    or N and mm (errors 1000x larger: the gains that multiply e, e_f -- gamma, k3, k4, Gamma --
+    x 1e3; beta tanh(.) is left on m, which understates the mm reading, where tanh saturates)."""
+    name = raw["name"]
+    th = THESIS_GAINS[name]
+    if raw.get("law") == "robust_task":
+        milli = {k: [v * 1e3 for v in th["gains"][k]] for k in ("gamma", "k3", "k4", "gamma_b")}
+        variants = (("thesis gains as N, m: ", dict(alpha=th["alpha"], gains=th["gains"])),
+                    ("thesis gains as N, mm (linear gains x 1e3): ",
+                     dict(alpha=th["alpha"], gains={**th["gains"], **milli})))
+    else:
+        variants = (("thesis gains as N m: ", dict(alpha=th["alpha"], gains=th["gains"])),
+                    ("thesis gains as mN m (torque gains x 1e-3): ",
+                     dict(alpha=th["alpha"], gains=th["gains"], scale=1e-3)))
+    for label, ov in variants:
+        try:
+            report(raw, ov, label)
+        except Exception as exc:  # noqa: BLE001 -- a diverging run may fail a check
+            print(f"{label}failed: {exc}")
+
+
+def search(raw: dict, count: int, seed: int, ch4: bool, use: float, per_joint: bool, factor: float,
+           keys: list[str] | None, best: int) -> None:
+    """Random search around the configured gains: every gain in ``keys`` times a log-uniform
+    factor in [1/factor, factor] (one per gain, or one per gain and joint with ``per_joint``).
+    Admissible: sync on and off converge (max |e| over the last 5 s under 3 mm / 1 deg and
+    under a twentieth of the first second's), every command within ``use`` of its limit, and
+    sync shrinks the early spread. Prints the ``best`` admissible candidates by how much sync
+    shrinks the spread."""
+    rng = np.random.default_rng(seed)
+    base = raw["gains"]
+    keys = keys or [k for k in ("k1", "k2", "k3", "k4", "gamma", "beta", "gamma_b") if k in base]
+    bound = 3.0 if ch4 else 1.0
+    found = []
+    for it in range(count):
+        g = {}
+        for k in keys:
+            v = np.asarray(base[k], dtype=float)
+            size = v.size if per_joint else 1
+            f = np.exp(rng.uniform(-np.log(factor), np.log(factor), size))
+            g[k] = [float(x) for x in np.round(v * f, 4)]
+        ov = dict(gains=g)
+        try:
+            on, _ = run(raw, ov, True)
+            if not within_limits(on, use) or on["tail_max"] > min(bound, on["first_max"] / 20):
+                continue
+            off, _ = run(raw, ov, False)
+        except Exception:  # noqa: BLE001 -- a candidate may fail a check
+            continue
+        if not within_limits(off, use) or off["tail_max"] > min(bound, off["first_max"] / 20):
+            continue
+        gain = 1.0 - on["spread"] / off["spread"]
+        if gain <= 0:
+            continue
+        found.append((gain, it, g, on, off))
+        print(f"[{it}] spread {100 * gain:.1f} % smaller: {g}", flush=True)
+    found.sort(key=lambda x: -x[0])
+    for gain, it, g, on, off in found[:best]:
+        print(f"\n[{it}] {g}\n   on : {line(on)}\n   off: {line(off)}\n   spread {100 * gain:.1f} % smaller",
+              flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
-    ap.add_argument("--scales", type=float, nargs="+", default=[1.0, 1e-3])
+    ap.add_argument("--thesis", action="store_true", help="run the thesis's gains under both unit conventions")
+    ap.add_argument("--scales", type=float, nargs="+", default=None)
     ap.add_argument("--alphas", type=float, nargs="+", default=[None])
     ap.add_argument("--k1", type=float, nargs="+", default=[None])
     ap.add_argument("--k34", type=float, nargs="+", default=[1.0])
+    ap.add_argument("--search", type=int, default=0, metavar="N", help="random search with N candidates")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--use", type=float, default=1.0, help="search: max fraction of every limit a command may use")
+    ap.add_argument("--per-joint", action="store_true", help="search: a factor per gain and joint")
+    ap.add_argument("--factor", type=float, default=2.0, help="search: factors in [1/F, F]")
+    ap.add_argument("--keys", nargs="+", default=None, help="search: the gains to vary")
+    ap.add_argument("--best", type=int, default=5, help="search: how many to print at the end")
     a = ap.parse_args()
     raw = yaml.safe_load(open(a.config))
-    for scale, alpha, k1, k34 in itertools.product(a.scales, a.alphas, a.k1, a.k34):
+    if a.thesis:
+        thesis(raw)
+        return
+    if a.search:
+        search(raw, a.search, a.seed, raw.get("law") == "robust_task", a.use, a.per_joint, a.factor, a.keys,
+               a.best)
+        return
+    if a.scales is None and a.alphas == [None] and a.k1 == [None] and a.k34 == [1.0]:
+        report(raw, {})
+        return
+    for scale, alpha, k1, k34 in itertools.product(a.scales or [1.0], a.alphas, a.k1, a.k34):
         ov = {"scale": scale, "k34": k34}
         if alpha is not None:
             ov["alpha"] = alpha
         if k1 is not None:
             ov["k1"] = k1
-        line = [f"{ov}"]
-        for sync in (True, False):
-            m, peak, _ = run(raw, ov, sync)
-            worst = max(x.max_tail for x in m.agents)
-            line.append(f"sync {'on ' if sync else 'off'}: max|e| tail {worst:8.3f} {m.unit}, "
-                        f"spread {m.early_spread:7.3f}, peak cmd {peak:7.3f}")
-        print(" | ".join(line), flush=True)
+        report(raw, ov, f"{ov}: ")
 
 
 if __name__ == "__main__":

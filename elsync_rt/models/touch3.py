@@ -5,17 +5,55 @@ gives none; this model and its defaults are the project's assumptions.
 
 Joints (OpenHaptics ``HD_CURRENT_JOINT_ANGLES``, rad)
 ----------------------------------------------------
-- q1: base yaw about the vertical axis (waist, about -0.98..0.98);
-- q2: shoulder elevation of link 1 (length l1) above the horizontal
-  (0..1.75);
-- q3: elbow angle of link 2 (length l2) measured *absolutely* as OpenHaptics
-  reports it (not relative to link 1): q3 = 0 is link 2 hanging straight
-  down, q3 > 0 swings it outwards (-0.81..1.25).
+Signs are the vendor's: the OpenHaptics API reference, table A-1
+(``usr/share/3DTouch/doc/OpenHaptics_Ref.pdf`` in danepowell/openhaptics),
+describes HD_CURRENT_JOINT_ANGLES as "For PHANTOM devices: Turet Left +,
+Thigh Up +, Shin Up +", left and right as seen by the user facing the
+device (the same table: HD_CURRENT_POSITION "facing the device base. Right
+is +x, up is +y, toward user is +z").
+
+- q1: waist (turret) yaw about the vertical axis, positive turning the arm
+  to the user's *left*; so turning it to the user's right is q1 < 0;
+- q2: shoulder ("thigh"): elevation of link 1 (length l1) above the
+  horizontal, positive up;
+- q3: elbow ("shin") angle of link 2 (length l2) measured *absolutely* as
+  OpenHaptics reports it (not relative to link 1): q3 = 0 is link 2 hanging
+  straight down, q3 > 0 swings its end forwards and up ("Shin Up +").
+
+Both ROS drivers convert these to their URDF joints as waist = -q1,
+shoulder = q2, elbow = q3 - q2 (bharatm11/Geomagic_Touch_ROS_Drivers,
+omni_common/src/omni_state.cpp: ``t = {0, joints[0], joints[1],
+joints[2] - joints[1], ...}`` and ``waist = -thetas[1]``;
+Carrot404/Touch_ROS_Drivers_Applications,
+touch_driver/src/touch_driver/GeomagicProxy.cpp: ``jointPosition[0] =
+-PosAngles[0]``, ``jointPosition[2] = PosAngles[2] - PosAngles[1]``).
+
+Joint ranges (``JOINT_RANGES``, rad) are the URDFs' (omni_description/
+urdf/omni.urdf and touch_description/urdf/touch.urdf): waist -0.98..0.98,
+shoulder 0..1.75, and elbow -0.81..1.25 *on the URDF's elbow joint, which
+is the relative angle q3 - q2*, not on OpenHaptics' absolute q3 (Carrot404's
+touch.urdf lowers the upper value to 1.2, and its touch_driver/README.md
+notes that the elbow "is physically correlated to" the shoulder). So the third range bounds
+``q3 - q2``: ``limit_coords(q) = (q1, q2, q3 - q2)`` are the coordinates the
+ranges bound (``LIMIT_MAP``), ``range_margin(q)`` the signed distance to the
+nearest stop of each and ``in_range(q)`` whether a posture is inside all
+three. q3 - q2 is the elbow's opening beyond a right angle: link 1's
+direction (cos q2, sin q2) and link 2's (sin q3, -cos q3) have dot product
+sin(q3 - q2), so the range is an interior elbow angle of 43.6..161.6 deg
+and a shoulder-to-gimbal distance of 0.100..0.267 m.
 
 In the vertical plane through the yaw axis the wrist point (the gimbal
 centre) is at horizontal reach and height (relative to the shoulder)
 
-    rho = l1 cos q2 + l2 sin q3,   h = l1 sin q2 - l2 cos q3.
+    rho = l1 cos q2 + l2 sin q3,   h = l1 sin q2 - l2 cos q3,
+
+the planar part of the published Phantom Omni kinematics (Silva, Lopes
+et al., "Phantom Omni haptic device: kinematic and manipulability", 2009,
+in its own axes: ``x = -sin q1 (l1 cos q2 + l2 sin q3)``,
+``y = l4 + cos q1 (l1 cos q2 + l2 sin q3)``, ``z = l3 - l2 cos q3 + l1 sin q2``)
+and of both URDFs (link 1 along the torso's +Y at q2 = 0, link 2 hanging
+down at relative elbow 0 through the joint's ``rpy="-1.5 0 0"``, i.e.
+-pi/2 to within 0.07 rad).
 
 Dynamics
 --------
@@ -56,40 +94,74 @@ g2 = 0.0331 N m (gravity torque of order 0.1 N m), as the notes expect.
 
 Kinematics (task space, N_TASK = 3)
 -----------------------------------
-The gimbal centre in the OpenHaptics device frame (x right, y up, z toward
-the user), in metres (SI; the device layer converts OpenHaptics' mm):
+The gimbal centre in the OpenHaptics device frame (x to the user's right,
+y up, z toward the user; OpenHaptics_Ref.pdf table A-1 and the Programmer's
+Guide, "PHANTOM Cartesian Space"), in metres (SI; the device layer converts
+OpenHaptics' mm):
 
-    x = -sin(q1) rho,   y = h + y0,   z = z0 - cos(q1) rho,
+    x = -sin(q1) rho,   y = y0 + h,   z = z0 + cos(q1) rho,
 
-``geo = [l1, l2, y0, z0]``. The offsets put the frame origin at a
-workspace-centre posture: ``DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, 0.14)``,
-so fk(q) = 0 at q = (0, q2c, q3c) with q3c = pi/2 - q2c (the two links mirror
-images about the horizontal, h = 0) and cos q2c = 0.14 / (2 * 0.135), i.e.
-q_c = (0, 1.0257, 0.5451) rad (``CENTER_POSTURE``). The thesis's task-space
-path (4.39), ``x_d = [40 cos(0.1 pi t), -20 - 30 sin(0.2 pi t), -20]`` mm,
-then stays inside the joint ranges with at least 0.54 rad to spare on
-every joint: over the path q1 spans +-0.245, q2 0.59..0.99 and q3
-0.38..0.71 rad (the tightest bound is q3 <= 1.25), the relative elbow
-angle q3 - q2 stays in -0.30..-0.21 (inside -0.81..1.25 too, in case that
-range is meant relative) and cond(J) <= 1.42 (far from singular).
-tests/test_models.py solves the IK along the path and checks this.
+``geo = [l1, l2, y0, z0]``, (0, y0, z0) the shoulder (where the waist and
+shoulder axes meet) in the device frame. The arm reaches from the base
+*toward the user*: at q1 = 0 more reach (rho) is more z, and turning the
+turret left (q1 > 0, the vendor's sign) moves the gimbal to -x. Sources:
 
-Caveat on the frame, to be checked on a real device: the signs
-``x = -s1 rho`` and ``z = z0 - c1 rho`` are the project's design choice
-(the notes' published Touch kinematics with its horizontal axis turned
-into -z); they put the arm's reach *away* from the user at q1 = 0.
-Open-source Phantom kinematics written in the OpenHaptics frame instead
-reach *toward* the user (``z = -L + c1 rho``), which is also how the arm
-is built, so the z axis here may be mirrored with respect to the real
-device. The dynamics and joint-space
-control do not care, and task-space control through joint torques
-(tau = J' F) is self-consistent in either frame; but a Cartesian force
-sent to the device as ``HD_CURRENT_FORCE`` must be in the device's own
-frame. Compare ``fk`` with ``HD_CURRENT_POSITION`` once on hardware before
-sending Cartesian forces.
+- Carrot404/Touch_ROS_Drivers_Applications converts HD_CURRENT_TRANSFORM's
+  position p (device frame) to its URDF base as (-p_x, p_z, p_y)
+  (touch_driver/src/touch_driver/GeomagicProxy.cpp, ``cartPose``), and
+  touch_description/urdf/touch.urdf places the device frame ``base_ref`` at
+  ``rpy="1.5708 0 3.1416"`` in ``base`` (the same map): the URDF's arm
+  reaches along the base's +Y, which is +z of the device. With the URDF
+  chain (waist = -q1 about +Z, link 1 along +Y) this gives exactly
+  x = -sin q1 rho, z = const + cos q1 rho, y = const + h.
+- The vendor's joint signs (above) and frame agree: "Turet Left +" with
+  the arm toward the user is x = -sin q1 rho.
+- bharatm11/Geomagic_Touch_ROS_Drivers publishes the position as
+  (p_x, -p_z, p_y) (omni_state.cpp, "inverting the Z-position value and
+  changing Y <---> Z") next to the same URDF: that pose is the device
+  frame turned 180 deg about the vertical relative to its own URDF (both x
+  and z flipped), so its pose and its URDF disagree; its joint-angle map
+  and joint limits are the ones used here, its Cartesian pose is not.
+- Silva et al.'s formula has the same rho and h and the same structure
+  (x = -sin q1 rho, horizontal reach cos q1 rho); its axes are its own
+  (y the horizontal reach, z the height, handedness not stated), so its
+  signs are no evidence about the device frame and are not used as such.
+
+Before this correction the module had z = z0 - cos(q1) rho (z0 = 0.14):
+its arm reached *away* from the user (more reach, less z), the mirror
+image (z -> -z) of the device. x and y were right. A Cartesian force
+computed in that frame and sent as HD_CURRENT_FORCE would have pushed the
+wrong way along z, and the elbow range was applied to the absolute q3.
+
+The offsets put the frame origin at a workspace-centre posture:
+``DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, -0.14)`` (the shoulder 140 mm
+behind the origin, at its height; z0 was +0.14 with the old sign, the same
+posture), so fk(q) = 0 at q = (0, q2c, q3c) with q3c = pi/2 - q2c (the two
+links mirror images about the horizontal, h = 0) and
+cos q2c = 0.14 / (2 * 0.135), i.e. q_c = (0, 1.0257, 0.5451) rad
+(``CENTER_POSTURE``, unchanged; q3c - q2c = -0.481, inside -0.81..1.25).
+This origin is the project's choice, not the device's: OpenHaptics does not
+document where its origin is, and Carrot404's ``base_ref`` (their
+approximation) would put the shoulder at y0 = +0.035, z0 = -0.157 m.
+Per-agent ``geometry`` in a config sets other offsets; compare ``fk`` with
+HD_CURRENT_POSITION once on hardware.
+
+The thesis's task-space path (4.39), ``x_d = [40 cos(0.1 pi t),
+-20 - 30 sin(0.2 pi t), -20] mm``, is in the device frame, so its numbers
+keep their meaning unchanged in the corrected frame: a figure eight in the
+frontal (x, y) plane, 20 mm behind the origin (away from the user). Over
+the path q1 spans +-0.32, q2 0.67..1.18 and q3 0.13..0.56 rad, the
+relative elbow q3 - q2 stays in -0.65..-0.54 (0.16 rad above its -0.81 stop,
+the tightest margin; the waist and shoulder keep 0.57 rad or more) and
+cond(J) <= 2.0. (In the old, mirrored frame the same numbers put the path
+40 mm further out, at reach 0.16 m; on a real Touch, with Carrot404's
+approximate origin, the thesis's path would be at reach about 0.137 m:
+the corrected frame with the literal numbers, reach 0.12 m, is the closer
+of the two.) tests/test_models.py solves the IK along the path and checks
+this.
 
 All functions are ``numba.njit(cache=True)``, pure, take float64 1-D arrays
-and return new float64 arrays.
+and return new float64 arrays (``in_range`` a bool).
 """
 
 import math
@@ -132,13 +204,49 @@ DEFAULT_PARAMS = params_from_physical(
     ASSUMED_PHYSICAL["I0"], ASSUMED_PHYSICAL["g"],
     (ASSUMED_PHYSICAL["fd"],) * 3,
 )
-DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, 0.14)
+DEFAULT_GEOMETRY = (0.135, 0.135, 0.0, -0.14)
 
-#: Joint ranges (rad), rough, from notes/openhaptics.md: (low, high) per joint.
+#: Joint ranges (rad), (low, high), from the URDFs (bharatm11/Geomagic_Touch_ROS_Drivers
+#: omni_description/urdf/omni.urdf; Carrot404/Touch_ROS_Drivers_Applications
+#: touch_description/urdf/touch.urdf): waist, shoulder, and the elbow *relative* angle
+#: q3 - q2 (the URDF's elbow joint). They bound ``limit_coords(q)``, not q itself.
 JOINT_RANGES = ((-0.98, 0.98), (0.0, 1.75), (-0.81, 1.25))
+#: What each range bounds.
+JOINT_RANGE_NAMES = ("waist q1", "shoulder q2", "elbow q3 - q2")
+#: ``limit_coords(q) = LIMIT_MAP @ q``: the coordinates JOINT_RANGES bound (rows).
+LIMIT_MAP = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 1.0))
+
+_RANGE_LO = np.array([r[0] for r in JOINT_RANGES])
+_RANGE_HI = np.array([r[1] for r in JOINT_RANGES])
 
 #: The posture that DEFAULT_GEOMETRY maps to the origin (rad).
 CENTER_POSTURE = (0.0, math.acos(0.14 / 0.27), math.pi / 2 - math.acos(0.14 / 0.27))
+
+
+@numba.njit(cache=True)
+def limit_coords(q):
+    """(q1, q2, q3 - q2): the coordinates JOINT_RANGES bound, (3,)."""
+    c = np.empty(3)
+    c[0] = q[0]
+    c[1] = q[1]
+    c[2] = q[2] - q[1]
+    return c
+
+
+@numba.njit(cache=True)
+def range_margin(q):
+    """Signed distance (rad) of each of ``limit_coords(q)`` to its nearer stop, (3,); < 0 outside."""
+    c = limit_coords(q)
+    m = np.empty(3)
+    for k in range(3):
+        m[k] = min(c[k] - _RANGE_LO[k], _RANGE_HI[k] - c[k])
+    return m
+
+
+@numba.njit(cache=True)
+def in_range(q, margin=0.0):
+    """True if the posture is inside every joint range with ``margin`` (rad) to spare."""
+    return range_margin(q).min() >= margin
 
 
 @numba.njit(cache=True)
@@ -298,14 +406,14 @@ def regressor_dot(q, qd, qdd, qddd):
 
 @numba.njit(cache=True)
 def fk(q, geo):
-    """Gimbal-centre position in the device frame, (3,), m."""
+    """Gimbal-centre position in the OpenHaptics device frame (x right, y up, z toward the user), (3,), m."""
     l1, l2, y0, z0 = geo[0], geo[1], geo[2], geo[3]
     rho = l1 * np.cos(q[1]) + l2 * np.sin(q[2])
     h = l1 * np.sin(q[1]) - l2 * np.cos(q[2])
     x = np.empty(3)
     x[0] = -np.sin(q[0]) * rho
-    x[1] = h + y0
-    x[2] = z0 - np.cos(q[0]) * rho
+    x[1] = y0 + h
+    x[2] = z0 + np.cos(q[0]) * rho
     return x
 
 
@@ -327,9 +435,9 @@ def jacobian(q, geo):
     J[1, 0] = 0.0
     J[1, 1] = l1 * c2
     J[1, 2] = l2 * s3
-    J[2, 0] = s1 * rho
-    J[2, 1] = c1 * l1 * s2
-    J[2, 2] = -c1 * l2 * c3
+    J[2, 0] = -s1 * rho
+    J[2, 1] = -c1 * l1 * s2
+    J[2, 2] = c1 * l2 * c3
     return J
 
 
@@ -352,7 +460,7 @@ def jacobian_dir(q, v, geo):
     dJ[1, 0] = 0.0
     dJ[1, 1] = -l1 * s2 * v[1]
     dJ[1, 2] = l2 * c3 * v[2]
-    dJ[2, 0] = c1 * v[0] * rho + s1 * rv
-    dJ[2, 1] = l1 * (-s1 * v[0] * s2 + c1 * c2 * v[1])
-    dJ[2, 2] = l2 * (s1 * v[0] * c3 + c1 * s3 * v[2])
+    dJ[2, 0] = -c1 * v[0] * rho - s1 * rv
+    dJ[2, 1] = l1 * (s1 * v[0] * s2 - c1 * c2 * v[1])
+    dJ[2, 2] = -l2 * (s1 * v[0] * c3 + c1 * s3 * v[2])
     return dJ
