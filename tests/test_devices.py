@@ -732,12 +732,14 @@ def test_touch_cartesian_is_touch3_fk_and_jt_force(standin):
     assert standin.lib.hdStandinAdvance(1e-3) == 0       # the scheduler owns the plant
     x = np.zeros(3)
     for _ in range(20):
-        q = rng.uniform(JOINT_LO + 0.02, JOINT_HI - 0.02)
+        c = rng.uniform(JOINT_LO + 0.02, JOINT_HI - 0.02)   # in touch3.limit_coords: the elbow relative
+        q = np.array([c[0], c[1], c[2] + c[1]])
         assert d.write(np.zeros(3)) == 0
         assert wait_until(lambda: np.all(standin.output() == 0.0))
         standin.set_joints(q)
-        t0 = d.ticks
-        assert wait_until(lambda: d.ticks >= t0 + 3)
+        assert d.read(x) == 0
+        t0 = d.frame
+        assert wait_until(lambda: d.read(x) == 0 and d.frame >= t0 + 3)
         assert d.read(x) == 0
         np.testing.assert_array_equal(standin.joints(), q)
         np.testing.assert_allclose(x, touch3.fk(q, GEO), rtol=0, atol=1e-9)
@@ -827,7 +829,7 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
     q, qd = q0.copy(), np.zeros(3)
     q_s = q0.copy()
     raw = Vec3()
-    err_q, err_tau, q_min, q_max = 0.0, 0.0, q0.copy(), q0.copy()
+    err_q, err_tau, margin = 0.0, 0.0, touch3.range_margin(q0).min()
     h = hd.hdInitDevice(None)
     try:
         hd.hdEnable(0x4000)
@@ -852,11 +854,11 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
             _plant_step(3, q, qd, J.T @ F, TH, dt, 50)
             q_s = standin.joints()
             err_q = max(err_q, np.abs(q_s - q).max())
-            q_min, q_max = np.minimum(q_min, q_s), np.maximum(q_max, q_s)
+            margin = min(margin, touch3.range_margin(q_s).min())
     finally:
         hd.hdDisableDevice(h)
         hd.drain()
-    assert np.all(q_min > JOINT_LO) and np.all(q_max < JOINT_HI)   # no stop touched
+    assert margin > 0                        # no stop touched (the elbow's range is on q3 - q2)
     assert np.linalg.norm(touch3.fk(q0, GEO) - x_d) > 0.05           # it really moved
     assert np.linalg.norm(touch3.fk(q_s, GEO) - x_d) < 0.01          # near x_d (gravity sag)
     assert err_tau < 1e-12, err_tau
