@@ -72,19 +72,22 @@
  *   Settable with hdStandinSetModel.
  *   Joint stops (not in touch3; the device's mechanical limits) as stiff
  *   spring-dampers (2 N m/rad, 0.02 N m s/rad) outside waist +-0.98,
- *   shoulder 0..1.75, elbow -0.81..1.25 rad (touch3.JOINT_RANGES).
+ *   shoulder 0..1.75, elbow q3 - q2 in -0.81..1.25 rad (touch3.JOINT_RANGES on
+ *   touch3.limit_coords: the elbow's range is on its angle relative to link 1).
  *   Integration: classical RK4, substeps <= 1 ms, motor torque held, at most
  *   100 ms of real time per tick (hdStandinAdvance steps it by hand).
  *
  * Forward kinematics (touch3.fk; OpenHaptics' absolute elbow angle), in the
  * OpenHaptics device frame (x right, y up, z toward the user), metres:
  *   rho = l1 cos q2 + l2 sin q3,  h = l1 sin q2 - l2 cos q3,
- *   x = -sin q1 rho,  y = h + y0,  z = z0 - cos q1 rho,
- *   geo = (l1, l2, y0, z0) = touch3.DEFAULT_GEOMETRY = (0.135, 0.135, 0, 0.14)
- * (fk = 0 at touch3.CENTER_POSTURE), and J = df/dq = touch3.jacobian.
- * HD_CURRENT_POSITION reports 1000 * (x, y, z) mm, HD_CURRENT_VELOCITY
- * 1000 * J qd mm/s.  touch3's frame caveat applies: the z sign is the
- * project's choice and may be mirrored with respect to a real Touch.
+ *   x = -sin q1 rho,  y = y0 + h,  z = z0 + cos q1 rho,
+ *   geo = (l1, l2, y0, z0) = touch3.DEFAULT_GEOMETRY = (0.135, 0.135, 0, -0.14)
+ * ((0, y0, z0) is the shoulder; fk = 0 at touch3.CENTER_POSTURE), and J = df/dq =
+ * touch3.jacobian.  The axes are OpenHaptics_Ref table A-1's ("Right is +x, up is +y,
+ * toward user is +z"), the joint signs its "Turet Left +, Thigh Up +, Shin Up +"; the chain
+ * matches Carrot404/Touch_ROS_Drivers_Applications touch_description/urdf/touch.urdf (see
+ * elsync_rt/models/touch3.py).  HD_CURRENT_POSITION reports 1000 * (x, y, z) mm,
+ * HD_CURRENT_VELOCITY 1000 * J qd mm/s.
  *
  * How the real device behaves, and where each behaviour comes from
  * ------------------------------------------------------------------
@@ -418,6 +421,10 @@ static pthread_mutex_t dev_mu = PTHREAD_MUTEX_INITIALIZER;
 static Device dev;
 static int dev_defaults_done = 0;
 
+/* touch3.JOINT_RANGES: bounds on touch3.limit_coords(q) = (q1, q2, q3 - q2), i.e. waist,
+ * shoulder and the elbow's angle *relative* to link 1 (the elbow joint of the public URDFs:
+ * bharatm11/Geomagic_Touch_ROS_Drivers omni_description/urdf/omni.urdf limits, its
+ * omni_state.cpp joint map elbow = q3 - q2), not on the absolute q3 */
 static const double Q_LO[3] = {-0.98, 0.0, -0.81};
 static const double Q_HI[3] = {0.98, 1.75, 1.25};
 static const double K_STOP = 2.0, C_STOP = 0.02;
@@ -439,7 +446,7 @@ static void set_defaults_locked(void)
 {
     /* touch3.ASSUMED_PHYSICAL -> DEFAULT_PARAMS; touch3.DEFAULT_GEOMETRY */
     params_from_physical(0.135, 0.135, 0.05, 0.05, 1.0e-3, 9.81, 2.0e-3, dev.th);
-    dev.geo[0] = 0.135; dev.geo[1] = 0.135; dev.geo[2] = 0.0; dev.geo[3] = 0.14;
+    dev.geo[0] = 0.135; dev.geo[1] = 0.135; dev.geo[2] = 0.0; dev.geo[3] = -0.14;
     dev.max_force = 3.3;
     dev.max_cont_force = 0.88;
     strcpy(dev.bad_name, "Bad Device");
@@ -506,15 +513,16 @@ static int64_t ts_ref_ns = 0;
 /* the nominal servo rate (hdSetSchedulerRate), Hz; written under sch_mu, read atomically */
 static unsigned long rate_hz = 1000;
 
-/* touch3.fk, m */
+/* touch3.fk, m: OpenHaptics device frame (x right, y up, z toward the user: OpenHaptics_Ref
+ * table A-1, HD_CURRENT_POSITION); (0, y0, z0) is the shoulder, the arm reaches toward the user */
 static void fk(const double *q, double *x)
 {
     const double l1 = dev.geo[0], l2 = dev.geo[1], y0 = dev.geo[2], z0 = dev.geo[3];
     double rho = l1 * cos(q[1]) + l2 * sin(q[2]);
     double h = l1 * sin(q[1]) - l2 * cos(q[2]);
     x[0] = -sin(q[0]) * rho;
-    x[1] = h + y0;
-    x[2] = z0 - cos(q[0]) * rho;
+    x[1] = y0 + h;
+    x[2] = z0 + cos(q[0]) * rho;
 }
 
 /* touch3.jacobian: J[i][j] = dx_i / dq_j */
@@ -527,7 +535,7 @@ static void jacobian(const double *q, double J[3][3])
     double rho = l1 * c2 + l2 * s3;
     J[0][0] = -c1 * rho; J[0][1] = s1 * l1 * s2; J[0][2] = -s1 * l2 * c3;
     J[1][0] = 0.0;       J[1][1] = l1 * c2;      J[1][2] = l2 * s3;
-    J[2][0] = s1 * rho;  J[2][1] = c1 * l1 * s2; J[2][2] = -c1 * l2 * c3;
+    J[2][0] = -s1 * rho; J[2][1] = -c1 * l1 * s2; J[2][2] = c1 * l2 * c3;
 }
 
 /* the motors would output the held torque, but for the watchdog */
@@ -612,15 +620,23 @@ static void forward_dynamics_locked(const double *q, const double *qd, const dou
     Cqd[1] = -0.5 * m2 * qd[0] * qd[0] + w * qd[2] * qd[2];
     Cqd[2] = -0.5 * m3 * qd[0] * qd[0] - w * qd[1] * qd[1];
     double G[3] = {0.0, th[4] * c2, th[5] * s3};
-    double r[3];
-    for (int j = 0; j < 3; j++) {
-        double ts = 0.0;
-        if (q[j] < Q_LO[j])
-            ts = K_STOP * (Q_LO[j] - q[j]) - C_STOP * qd[j];
-        else if (q[j] > Q_HI[j])
-            ts = K_STOP * (Q_HI[j] - q[j]) - C_STOP * qd[j];
-        r[j] = tau[j] + ts - Cqd[j] - th[6 + j] * qd[j] - G[j];
+    /* joint stops on c = touch3.limit_coords(q) = (q1, q2, q3 - q2): a spring-damper force
+     * s_k on c_k outside [Q_LO_k, Q_HI_k] acts on the joints as (dc/dq)' s, so the elbow stop
+     * pushes q3 by +s_2 and q2 by -s_2 */
+    const double c[3] = {q[0], q[1], q[2] - q[1]};
+    const double cd[3] = {qd[0], qd[1], qd[2] - qd[1]};
+    double s[3];
+    for (int k = 0; k < 3; k++) {
+        s[k] = 0.0;
+        if (c[k] < Q_LO[k])
+            s[k] = K_STOP * (Q_LO[k] - c[k]) - C_STOP * cd[k];
+        else if (c[k] > Q_HI[k])
+            s[k] = K_STOP * (Q_HI[k] - c[k]) - C_STOP * cd[k];
     }
+    const double ts[3] = {s[0], s[1] - s[2], s[2]};
+    double r[3];
+    for (int j = 0; j < 3; j++)
+        r[j] = tau[j] + ts[j] - Cqd[j] - th[6 + j] * qd[j] - G[j];
     qdd[0] = r[0] / M11;
     double det = a2 * a4 - M23 * M23;                 /* > 0 (set_model checks) */
     qdd[1] = (a4 * r[1] - M23 * r[2]) / det;

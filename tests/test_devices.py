@@ -833,6 +833,7 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
     h = hd.hdInitDevice(None)
     try:
         hd.hdEnable(0x4000)
+        hd.hdDisable(0x2606)                 # HD_SOFTWARE_VELOCITY_LIMIT: the free arm's PD peaks at 1.29 m/s
         assert hd.hdGetError().errorCode == 0
         for _ in range(600):
             # the stand-in: one servo frame, then one tick of the plant
