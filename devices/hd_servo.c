@@ -506,8 +506,8 @@ void elsync_servo_latch(Servo *s, unsigned int code)
     latch(s, code, 0, mono_ns());
 }
 
-/* Sleep (without the GIL: ctypes releases it) until a frame after `after_frame` is published or
- * `timeout_ns` passes.  Returns the newest frame count. */
+/* Sleep (without the GIL: ctypes releases it) until a frame after `after_frame` is published, a fault
+ * is latched, or `timeout_ns` passes.  Returns the newest frame count. */
 uint64_t elsync_servo_wait(Servo *s, uint64_t after_frame, int64_t timeout_ns)
 {
     int64_t deadline = mono_ns() + timeout_ns;
@@ -515,8 +515,8 @@ uint64_t elsync_servo_wait(Servo *s, uint64_t after_frame, int64_t timeout_ns)
     for (;;) {
         uint32_t w = __atomic_load_n(&s->frame32, __ATOMIC_ACQUIRE);
         uint64_t f = __atomic_load_n(&s->s_frame, __ATOMIC_ACQUIRE);
-        if (f > after_frame)
-            break;
+        if (f > after_frame || __atomic_load_n(&s->fault_code, __ATOMIC_ACQUIRE))
+            break;   /* a new frame, or a fault (a non-finite reading publishes no sample) */
         int64_t left = deadline - mono_ns();
         if (left <= 0)
             break;

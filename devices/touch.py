@@ -658,8 +658,13 @@ class TouchDevice(Device):
             if hd is None:
                 return
             if self._sched_handle:
-                f0 = sv.elsync_servo_wait(servo, 0, 0)
-                sv.elsync_servo_wait(servo, f0 + 1, 100_000_000)   # a frame that outputs zero
+                # two servo frames after the stop request, so a frame that outputs zero went out
+                c = (c_uint64 * 7)()
+                sv.elsync_servo_counters(servo, c)
+                f0, deadline = c[0], time.monotonic() + 0.1
+                while c[0] < f0 + 2 and time.monotonic() < deadline:
+                    time.sleep(0.0005)
+                    sv.elsync_servo_counters(servo, c)
                 hd.hdUnschedule(self._sched_handle)
                 self._sched_handle = 0
             if self._scheduler_started:
@@ -736,14 +741,13 @@ class TouchDevice(Device):
         if self._fault:
             return self._fault
         sv, servo, last = self._sv, self._servo, self.frame
-        if sv.elsync_servo_wait(servo, last, self.stall_timeout_ns) > last:
-            return 0
-        # a pause of the whole machine freezes both threads: give the servo one more period
-        if sv.elsync_servo_wait(servo, last, 2_000_000) > last:
-            return 0
-        sv.elsync_servo_read(servo, byref(self._sample))
-        if self._sample.fault_code:
-            return self._servo_fault(int(self._sample.fault_code))
+        # the second wait: a pause of the whole machine freezes both threads, give the servo one more period
+        for timeout_ns in (self.stall_timeout_ns, 2_000_000):
+            if sv.elsync_servo_wait(servo, last, timeout_ns) > last:
+                return 0
+            sv.elsync_servo_read(servo, byref(self._sample))
+            if self._sample.fault_code:
+                return self._servo_fault(int(self._sample.fault_code))
         return self._latch(DEV_STALLED, f"no servo frame for {(time.monotonic_ns() - self._sample.t_ns) / 1e6:.1f} ms "
                            f"(frame count stopped at {self._sample.frame})")
 

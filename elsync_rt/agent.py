@@ -400,7 +400,8 @@ class Agent:
         self.device_stats = None
         if hasattr(self.device, "counters"):
             try:
-                self._device_events(getattr(self, "last_t", 0.0))
+                if not self.faulted:  # after a fault the counters say the rest; the fault stays the last event
+                    self._device_events(getattr(self, "last_t", 0.0))
                 self.device_stats = self.device.counters()
                 periods = self.device.servo_periods()
                 if periods:
@@ -716,7 +717,8 @@ class Agent:
             if kind is None:  # the start of a stale episode is logged at its end, with its duration
                 continue
             t_ns = ev.pop("t_ns")
-            t_ev = (t_ns - self.start_local_ns) / NS if self.start_local_ns is not None else t
+            # at the latest at the tick that reports it (the servo may be a frame ahead of the loop)
+            t_ev = min((t_ns - self.start_local_ns) / NS, t) if self.start_local_ns is not None else t
             if name.endswith("_begin"):
                 ev["state"] = "begin"
             elif name.endswith("_end"):
@@ -724,6 +726,8 @@ class Agent:
             self._log_event(max(t_ev, 0.0), kind, ev)
 
     def _device_fault(self, t: float, status: int) -> None:
+        if hasattr(self.device, "poll_events"):  # what led to it comes first in the log
+            self._device_events(t)
         name = getattr(self.device, "last_error", None) or devices.error_name(status)
         self.faulted = f"device error {name}"
         self._log_event(t, "fault", {"source": "device", "code": status, "error": name})

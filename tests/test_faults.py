@@ -43,13 +43,13 @@ DEVICE_FAULT_CLEAR_TICKS = 500  # device.device_fault_clear (0.5 s): a device fa
 
 
 def run_group(tmp_path, standin, victim: int, inject: str | None, victim_over: dict | None = None,
-              duration: float = DURATION):
+              duration: float = DURATION, device_over: dict | None = None):
     """Three agents; the victim on the stand-in Touch with ``HD_STANDIN_INJECT=inject``."""
     cfg = scenario_file(tmp_path, "ch3_exp", network={"peer_timeout": PEER_TIMEOUT})
     data = yaml.safe_load(cfg.read_text())
     for a in data["agents"]:
         if a["id"] == victim:
-            a["device"] = {**TOUCH, "library": str(standin)}
+            a["device"] = {**TOUCH, "library": str(standin), **(device_over or {})}
             a.update(victim_over or {})
     cfg.write_text(yaml.safe_dump(data))
     report = tmp_path / f"standin-{victim}.json"
@@ -178,7 +178,10 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     victim = 3
     over = {"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
             "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}}
-    cfg, out, logs, rep = run_group(tmp_path, standin, victim, None, over)
+    # the clamped torque swings the light simulated arm past the device's velocity limit before the law
+    # overflows: here those recoverable errors must not latch (64 within 1 ms never happen)
+    cfg, out, logs, rep = run_group(tmp_path, standin, victim, None, over,
+                                    device_over={"force_error_limit": 64, "force_error_window": 0.001})
     # the tick where it must happen, from the trajectory alone (the other terms are far below one ulp)
     scen = cfgmod.load(cfg)
     des = np.empty((4, 2))
@@ -191,11 +194,16 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     assert k_pred is not None and k_pred * scen.dt > 0.5
     fault, stop, err = check_victim_stopped(victim, out, logs, "law")
     assert "non-finite command" in stop["detail"]["reason"] and "non-finite command" in err
-    # at the first tick run from k_pred on (the ticker skips ticks it is too late for on a loaded machine)
+    # the victim's loop runs on its Touch's servo frames, at their own times (off the 1 ms grid): the fault
+    # is at the first frame past the overflow, which lies between grid ticks k_pred - 1 and k_pred
+    def overflows(t):
+        eval_signal(t, scen.desired.offset, scen.desired.terms, des)
+        return not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308)
     t_pred = k_pred * scen.dt
     t_state = logs[victim].topics[f"/agent/{victim}/state"].field("t")[1]
-    assert t_pred - 1e-9 <= fault["t"] < t_pred + 0.1, (fault["t"], t_pred)
-    assert t_state.max() < t_pred - 1e-9  # every tick before k_pred gave a finite command
+    assert t_pred - scen.dt - 1e-9 <= fault["t"] < t_pred + 0.1, (fault["t"], t_pred)
+    assert overflows(fault["t"]) and not overflows(t_state.max())  # every tick before gave a finite command
+    assert t_state.max() < fault["t"]
     assert fault["detail"]["command"][0] is None  # -inf, written as null
     check_zero_output(rep, event=False)
     assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(200.0, rel=1e-9)  # clamped to the Touch limit
@@ -244,6 +252,8 @@ def test_malformed_env_spec_fails_the_start_loudly(standin, hdlib, monkeypatch, 
 
 def test_env_nan_reading_in_process_and_report(standin, hdlib, monkeypatch, tmp_path):
     report = tmp_path / "r.json"
+    hdlib.hdStandinSetParams(None, None, ctypes.c_double(0.0), ctypes.c_double(0.0))  # no gravity: the arm
+    # would fall faster than the device's velocity limit (HD_EXCEEDED_MAX_VELOCITY, ten of them latch)
     monkeypatch.setenv("HD_STANDIN_INJECT", "inf1@150")
     monkeypatch.setenv("HD_STANDIN_REPORT", str(report))
     d = devices.TouchDevice(library_path=str(standin))
@@ -284,7 +294,8 @@ def test_one_force_error_is_recovered_not_fatal(tmp_path, standin):
     ev = events(logs[victim], victim)
     kinds = [e["kind"] for e in ev]
     assert "fault" not in kinds and kinds[-1] == "stop"
-    fe = [e for e in ev if e["kind"] == "force_error"]
-    assert len(fe) == 1 and fe[0]["detail"]["error"] == "HD_EXCEEDED_MAX_FORCE"
+    # (the stand-in arm may also trip the velocity limit as it drops before the start: not counted here)
+    fe = [e for e in ev if e["kind"] == "force_error" and e["detail"]["error"] == "HD_EXCEEDED_MAX_FORCE"]
+    assert len(fe) == 1
     assert ev[-1]["detail"]["device"]["codes"]["HD_EXCEEDED_MAX_FORCE"] == 1
     assert rep["after"]["max_abs_torque_mNm"] > 1.0   # the law kept commanding after it
