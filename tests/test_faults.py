@@ -206,7 +206,7 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     assert t_state.max() < fault["t"]
     assert fault["detail"]["command"][0] is None  # -inf, written as null
     check_zero_output(rep, event=False)
-    assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(200.0, rel=1e-9)  # clamped to the Touch limit
+    assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(350.0, rel=1e-9)  # clamped: the shoulder limit
     check_peers_go_on(victim, out, logs, fault["t"])
 
 
