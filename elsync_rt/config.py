@@ -154,7 +154,8 @@ class _Ctx:
             self.fail(key or "top level", f"expected a mapping, got {_kind(node)}")
         for k in node:
             if not isinstance(k, str) or k not in allowed:
-                self.fail(_join(key, str(k)), f"unknown key (expected one of: {', '.join(allowed)})")
+                shown = k if isinstance(k, str) and k.isprintable() and k.strip() == k and k else repr(k)
+                self.fail(_join(key, shown), f"unknown key (expected one of: {', '.join(allowed)})")
         for k in required:
             if k not in node:
                 self.fail(_join(key, k), "missing required key")

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings, strategies as st, HealthCheck
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 from conftest import CONFIGS, SCENARIOS
 from elsync_rt import config
@@ -148,6 +148,10 @@ _nodes = st.recursive(_scalars, lambda kids: st.one_of(st.lists(kids, max_size=4
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path_index=st.integers(0, 10_000), value=_nodes)
+@example(
+    path_index=0,
+    value={'\n': None},
+)  # a key with a newline: the one-line error must show it quoted
 def test_property_any_mutation_is_accepted_or_a_config_error(path_index, value):
     """Replacing any node of a valid config by arbitrary data never escapes as another exception."""
     paths = []
