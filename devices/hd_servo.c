@@ -112,6 +112,7 @@ typedef struct {
 #define MAX_FORCE_ERRORS 64
 #define N_PERIOD_BINS 2001
 #define PERIOD_BIN_NS 10000
+#define N_DUTY_BINS 1001
 
 typedef struct {
     /* configuration (set before the callback is scheduled) */
@@ -160,6 +161,10 @@ typedef struct {
     int64_t prev_frame_ns;
     uint64_t period_hist[N_PERIOD_BINS];
     int64_t period_max_ns;
+    /* the callback's duty: hdGetSchedulerTimeStamp at the end of its work (s since the start of the
+     * tick), in 1 us bins (the last: >= 1 ms); shows that the callback itself never waits */
+    uint64_t duty_hist[N_DUTY_BINS];
+    double duty_max_s;
 
     /* events ring */
     uint32_t ev_head, ev_tail;     /* head: servo writes; tail: loop reads */
@@ -383,8 +388,14 @@ unsigned int elsync_servo_callback(void *data)
     for (int j = 0; j < 3; j++)
         s->out[j] = zero ? 0.0 : cmd[j];
     hd->set_doublev(s->cmd_enum, s->out);
-    if (hd->scheduler_time_stamp)
-        s->last_sched_ts = hd->scheduler_time_stamp();
+    if (hd->scheduler_time_stamp) {
+        double d = hd->scheduler_time_stamp();
+        s->last_sched_ts = d;
+        int64_t b = (int64_t)(d * 1e6);
+        s->duty_hist[b < 0 ? 0 : b >= N_DUTY_BINS ? N_DUTY_BINS - 1 : b]++;
+        if (d > s->duty_max_s)
+            s->duty_max_s = d;
+    }
     hd->end_frame(s->handle);
 
     for (int i = 0; i < 16; i++) {
@@ -561,7 +572,19 @@ int elsync_servo_periods(Servo *s, uint64_t *hist, int max, int64_t *max_ns, int
     if (reset) {
         memset(s->period_hist, 0, sizeof s->period_hist);
         s->period_max_ns = 0;
+        memset(s->duty_hist, 0, sizeof s->duty_hist);
+        s->duty_max_s = 0.0;
     }
+    return n;
+}
+
+/* the duty histogram (1 us bins), its maximum in *max_s */
+int elsync_servo_duty(Servo *s, uint64_t *hist, int max, double *max_s)
+{
+    int n = max < N_DUTY_BINS ? max : N_DUTY_BINS;
+    for (int i = 0; i < n; i++)
+        hist[i] = s->duty_hist[i];
+    *max_s = s->duty_max_s;
     return n;
 }
 

@@ -213,6 +213,7 @@
 #include <limits.h>
 #include <math.h>
 #include <pthread.h>
+#include <sched.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -2068,9 +2069,44 @@ static void ts_add_ns(struct timespec *t, long ns)
     }
 }
 
+/* The servo thread's priority.  OpenHaptics_ProgGuide.pdf (danepowell/openhaptics
+ * usr/share/3DTouch/doc), "The Scheduler": "The scheduler manages a high frequency, high priority
+ * thread for sending forces and retrieving state information from the device"; "the haptics
+ * rendering loop must maintain a 1000 Hz refresh rate and thus should never wait on another lower
+ * priority thread".  So the stand-in's scheduler thread asks for SCHED_FIFO at priority
+ * HD_STANDIN_SCHED_PRIORITY (default 80, an ASSUMPTION: the vendor's number is not public; above
+ * typical application real-time threads), read at hdStartScheduler; "0" or a refusal by the OS
+ * (no privilege) leaves it at normal priority, quietly, as the real library must run either way. */
+static int sched_fifo_priority = 0;   /* what the servo thread got: 0 = normal priority */
+
+static void servo_thread_priority(void)
+{
+    const char *v = getenv("HD_STANDIN_SCHED_PRIORITY");
+    int want = 80;
+    if (v && *v) {
+        char *end = NULL;
+        long x = strtol(v, &end, 10);
+        want = (end && *end == '\0' && x >= 0 && x <= 99) ? (int)x : 80;
+    }
+    sched_fifo_priority = 0;
+    if (want <= 0)
+        return;
+    int lo = sched_get_priority_min(SCHED_FIFO), hi = sched_get_priority_max(SCHED_FIFO);
+    struct sched_param sp;
+    sp.sched_priority = want < lo ? lo : want > hi ? hi : want;
+    if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0)
+        sched_fifo_priority = sp.sched_priority;
+}
+
+int hdStandinSchedulerPriority(void)
+{
+    return __atomic_load_n(&sched_fifo_priority, __ATOMIC_RELAXED);
+}
+
 static void *scheduler_main(void *arg)
 {
     (void)arg;
+    servo_thread_priority();
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
     for (;;) {

@@ -329,6 +329,11 @@ int hdStandinAdvance(double dt_s);
 void hdStandinSetMaxForce(double nominal_N, double continuous_N);
 unsigned long long hdStandinTicks(void);
 int hdStandinSchedulerRunning(void);
+/* The SCHED_FIFO priority the scheduler (servo) thread got (0: normal priority).  The real HDAPI
+ * runs "a high frequency, high priority thread" (OpenHaptics_ProgGuide, The Scheduler); the
+ * stand-in asks for SCHED_FIFO at $HD_STANDIN_SCHED_PRIORITY (default 80; 0 = do not ask) when
+ * hdStartScheduler starts it, and runs at normal priority where the OS refuses. */
+int hdStandinSchedulerPriority(void);
 int hdStandinIsInitialized(void);
 /* ---- stand-in controls for the modelled device behaviours (NOT part of the HD API) ----
  * Environment variables (all read at every hdInitDevice; a malformed value makes hdInitDevice

@@ -326,6 +326,8 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
     lib.elsync_servo_counters.argtypes = [c_void_p, POINTER(c_uint64)]
     lib.elsync_servo_periods.restype = c_int
     lib.elsync_servo_periods.argtypes = [c_void_p, POINTER(c_uint64), c_int, POINTER(c_int64), c_int]
+    lib.elsync_servo_duty.restype = c_int
+    lib.elsync_servo_duty.argtypes = [c_void_p, POINTER(c_uint64), c_int, POINTER(c_double)]
     lib.elsync_servo_codes.restype = c_int
     lib.elsync_servo_codes.argtypes = [c_void_p, POINTER(c_uint32), POINTER(c_uint64), c_int]
     _SERVO_LIB[path] = lib
@@ -816,19 +818,29 @@ class TouchDevice(Device):
 
     def servo_periods(self, reset: bool = False) -> dict | None:
         """The servo's frame periods since start (or the last reset), from the native callback's own
-        histogram (10 us bins): ``{"frames", "p50", "p99", "max"}`` in s; None before any."""
+        histogram (10 us bins): ``{"frames", "p50", "p99", "max"}`` in s, and where the library has
+        hdGetSchedulerTimeStamp the callback's duty (time from the start of the tick to the end of its work)
+        ``duty_p50 / duty_p99 / duty_max``; None before any frame."""
         if not self._servo:
             return None
         hist, mx = (c_uint64 * 2001)(), c_int64(0)
+        duty, dmx = (c_uint64 * 1001)(), c_double(0.0)
+        nd = self._sv.elsync_servo_duty(self._servo, duty, 1001, byref(dmx))
         n = self._sv.elsync_servo_periods(self._servo, hist, 2001, byref(mx), 1 if reset else 0)
-        h = np.array(hist[:n], dtype=np.float64)
-        total = h.sum()
-        if total == 0:
+
+        def quantiles(h, width):
+            h = np.array(h, dtype=np.float64)
+            cum = np.cumsum(h) / h.sum()
+            centre = (np.arange(len(h)) + 0.5) * width
+            return float(centre[np.searchsorted(cum, 0.5)]), float(centre[np.searchsorted(cum, 0.99)])
+        if sum(hist[:n]) == 0:
             return None
-        cum = np.cumsum(h) / total
-        edges = (np.arange(n) + 0.5) * 1e-5          # bin centres, s
-        return {"frames": int(total), "p50": float(edges[np.searchsorted(cum, 0.5)]),
-                "p99": float(edges[np.searchsorted(cum, 0.99)]), "max": mx.value / 1e9}
+        p50, p99 = quantiles(hist[:n], 1e-5)
+        out = {"frames": int(sum(hist[:n])), "p50": p50, "p99": p99, "max": mx.value / 1e9}
+        if sum(duty[:nd]):           # the library has hdGetSchedulerTimeStamp
+            d50, d99 = quantiles(duty[:nd], 1e-6)
+            out.update(duty_p50=d50, duty_p99=d99, duty_max=float(dmx.value))
+        return out
 
     def servo_scheduled(self) -> bool | None:
         """hdWaitForCompletion(handle, HD_WAIT_CHECK_STATUS): whether the servo callback is still scheduled

@@ -562,6 +562,8 @@ class Agent:
                 break
             if not initialized:
                 ctl.init(t, law_in)
+                if hasattr(dev, "servo_periods"):  # the stop event's servo periods: those of the run itself
+                    dev.servo_periods(reset=True)
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)

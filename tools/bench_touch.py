@@ -71,13 +71,18 @@ def main() -> int:
     sp = dev.get("servo_period", {})
     stale = [e["detail"] for e in lg.events if e["kind"] == "command_stale"]
     dur = np.array([s["duration"] for s in stale]) * 1e3 if stale else np.zeros(0)
-    dp = lg.timing.get("device_period")
-    late = lg.timing["lateness"] * 1e3
+    from elsync_rt.log.reader import read_log
+    timing = read_log(str(out / f"agent{aid}.mcap")).topics[f"/agent/{aid}/timing"].messages
+    dp = np.array([m.get("device_period", np.nan) for m in timing])
+    late = np.array([m["lateness"] for m in timing]) * 1e3
     print(f"{data.get('name', cfg.stem)}: agent {aid} on the stand-in Touch (native servo callback, device clock), "
           f"{a.duration:g} s, realtime {'off' if a.no_realtime else 'on'}" + (f", rate {a.rate} Hz" if a.rate else ""))
     if sp:
-        print(f"servo period p50 {sp['p50'] * 1e3:.3f} ms, p99 {sp['p99'] * 1e3:.3f} ms, max {sp['max'] * 1e3:.3f} ms "
+        print(f"servo period (t >= 0) p50 {sp['p50'] * 1e3:.3f} ms, p99 {sp['p99'] * 1e3:.3f} ms, max {sp['max'] * 1e3:.3f} ms "
               f"over {sp['frames']} frames (target p99 <= 1.05 ms, max <= 2 ms)")
+        if "duty_max" in sp:
+            print(f"servo callback duty (hdGetSchedulerTimeStamp at its end) p50 {sp['duty_p50'] * 1e6:.1f} us, "
+                  f"p99 {sp['duty_p99'] * 1e6:.1f} us, max {sp['duty_max'] * 1e6:.1f} us")
     print(f"frames {dev.get('frames')}, output zero for a stale command {dev.get('stale_frames')} "
           f"({100 * dev.get('stale_frames', 0) / max(dev.get('frames', 1), 1):.2f} %), in {len(stale)} episodes"
           + (f" (longest {dur.max():.2f} ms, p50 {np.median(dur):.2f} ms)" if len(dur) else ""))
