@@ -96,3 +96,50 @@ def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin)
     # and after it, normal (changing, non-zero) output again
     after = req[b:b + 200]
     assert np.all(np.any(after != 0.0, axis=1)[:50]) and len(np.unique(after[:, 1])) > 20
+
+
+def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_path, standin):
+    """The real scheduler's rate varies (700-1000 Hz here): agent 1's law runs once per servo frame at the
+    frame's own time (device_period follows the device), it still tracks, and its out-neighbour still reads
+    it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames)."""
+    import os
+    import subprocess
+
+    import yaml
+
+    from livehelpers import agent_cmd
+
+    dur = 5.0
+    cfg = scenario_file(tmp_path, "ch3_exp")
+    data = yaml.safe_load(cfg.read_text())
+    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
+    cfg.write_text(yaml.safe_dump(data))
+    procs = {}
+    for i in (1, 2, 3):
+        env = dict(os.environ)
+        if i == 1:
+            env["HD_STANDIN_RATE"] = "700-1000:7"
+        procs[i] = subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, env=env)
+    for i, p in procs.items():
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, f"agent {i}: {err}"
+    log1 = read_log(tmp_path / "a1.mcap")
+    period = np.array([m["device_period"] for m in log1.topics["/agent/1/timing"].messages])
+    assert 1.05e-3 < np.median(period) < 1.43e-3            # the device's rate, not an assumed 1 ms
+    lg = livesummary.load_agent_log(str(tmp_path / "a1.mcap"))
+    err = np.linalg.norm(lg.e, axis=1)
+    assert np.all(np.isfinite(err)) and err[-300:].mean() < 0.5 * err[:30].mean()
+    peer = read_log(tmp_path / "a3.mcap").topics["/agent/3/peer/1"].messages
+    t = np.array([m["t"] for m in peer])
+    req = np.array([m["delay_requested"] for m in peer])
+    real = np.array([m["delay_realized"] for m in peer])
+    late = np.array([m["late"] for m in peer])
+    settled = (t > req + 0.01) & ~late
+    assert settled.sum() > 0.8 * dur * 1000 * 0.9
+    assert np.abs(real - req)[settled].max() < 1e-6         # exactly the requested delay, on agent 3's grid
+    # and the law is re-run from the log bit for bit, over the measured periods
+    import sys
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(tmp_path / "a1.mcap"), "--rerun"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout + r.stderr
