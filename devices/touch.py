@@ -514,10 +514,15 @@ class TouchDevice(Device):
         self._hd.hdGetIntegerv(enum, byref(v))
         return None if self._hd.drain() else int(v.value)
 
-    def _sync(self, cb_name: str, data) -> None:
+    def _sync(self, cb_name: str, data, what: str) -> None:
+        """Run one of hd_servo.c's one-shot callbacks synchronously in the servo thread; raise on an HD error
+        (a device fault there is the hardware watchdog's, recovered by the device: not a failure)."""
         cb = HDCallback(ctypes.cast(getattr(self._sv, cb_name), c_void_p).value)
         self._keep.append(cb)
         self._hd.hdScheduleSynchronous(cb, ctypes.cast(byref(data), c_void_p), HD_DEFAULT_SCHEDULER_PRIORITY)
+        self._check(what, (HD_DEVICE_FAULT,))
+        if data.error_code not in (0, HD_DEVICE_FAULT):
+            raise DeviceError(data.error_code, f"{what} failed", text=self._hd.error_string(data.error_code))
 
     def _calibrate(self) -> None:
         """hdCheckCalibration (and hdUpdateCalibration where the device can do it by itself)."""
@@ -531,13 +536,7 @@ class TouchDevice(Device):
         style = next((bit for bit, _ in _STYLE_NAMES if styles and styles & bit), 0)
         c = Calib(self._api(), self._handle, 1 if style in (HD_CALIBRATION_AUTO, HD_CALIBRATION_INKWELL) else 0,
                   style, 0, 0, 0)
-        self._sync("elsync_calibration_callback", c)
-        self._check("hdCheckCalibration", (HD_DEVICE_FAULT,))
-        if c.error_code == HD_DEVICE_FAULT:
-            c.error_code = 0
-        if c.error_code:
-            raise DeviceError(c.error_code, "hdCheckCalibration / hdUpdateCalibration failed",
-                              text=hd.error_string(c.error_code))
+        self._sync("elsync_calibration_callback", c, "hdCheckCalibration / hdUpdateCalibration")
         info.update(style=dict(_STYLE_NAMES).get(style), before=CALIBRATION_STATE_NAMES.get(c.before, hex(c.before)),
                     state=CALIBRATION_STATE_NAMES.get(c.after, hex(c.after)), updated=c.after != c.before)
         if c.after == HD_CALIBRATION_NEEDS_MANUAL_INPUT or (c.after == HD_CALIBRATION_NEEDS_UPDATE
@@ -604,13 +603,7 @@ class TouchDevice(Device):
                 self._calibrate()
 
             first = First(self._api(), self._handle, 1)
-            self._sync("elsync_first_sample_callback", first)
-            self._check("first sample (hdScheduleSynchronous)", (HD_DEVICE_FAULT,))
-            if first.error_code == HD_DEVICE_FAULT:
-                first.error_code = 0
-            if first.error_code:
-                raise DeviceError(first.error_code, "reading the first sample failed",
-                                  text=hd.error_string(first.error_code))
+            self._sync("elsync_first_sample_callback", first, "reading the first sample")
             read_gimbal = 0 if first.gimbal_error else 1
 
             sv = self._sv

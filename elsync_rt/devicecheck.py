@@ -552,7 +552,7 @@ CODE_NOTES = {
 
 def fault_remedies(code: int) -> list[str]:
     """What to do about a fault the running device latched."""
-    from devices.base import DEV_STALLED, HD_COMM_ERROR, HD_DEVICE_FAULT, error_name
+    from devices.base import DEV_STALLED, HD_COMM_ERROR, error_name
 
     if code == DEV_STALLED:
         return ["the servo loop paused for longer than the stall timeout: " + SERVO_REMEDY + _load_note()]

@@ -15,7 +15,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from devices import (
-    DEV_CALLBACK_EXCEPTION,
     DEV_LIBRARY_INVALID,
     DEV_LIBRARY_NOT_FOUND,
     DEV_NONFINITE_STATE,

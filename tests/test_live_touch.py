@@ -42,33 +42,37 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode):
             assert np.abs(x).max() < 0.3
 
 
+def run_with_touch_agent1(tmp_path, standin, duration, **env1):
+    """ch3_exp on loopback: agent 1 on the stand-in Touch (device clock) with ``env1`` in its environment,
+    agents 2-3 simulated; every agent must exit 0."""
+    import os
+    import subprocess
+
+    import yaml
+
+    from livehelpers import agent_cmd
+
+    cfg = scenario_file(tmp_path, "ch3_exp")
+    data = yaml.safe_load(cfg.read_text())
+    # a stall timeout for shared CI machines: a starved stand-in thread is not a stalled servo
+    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
+    cfg.write_text(yaml.safe_dump(data))
+    procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", duration), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env={**os.environ, **(env1 if i == 1 else {})})
+             for i in (1, 2, 3)}
+    for i, p in procs.items():
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, f"agent {i}: {err}"
+
+
 def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin):
     """The loop of agent 1 (stand-in Touch, device clock) stalls for 50 ms at t = 2 s (test hook). The
     native servo callback must output zero within command_timeout (3 ms) of the last fresh command, by
     itself, and normal output must return after the stall; the agent logs the episode."""
     import csv
-    import os
-    import subprocess
 
-    from livehelpers import agent_cmd
-
-    dur = 3.5
-    cfg = scenario_file(tmp_path, "ch3_exp")
-    import yaml
-    data = yaml.safe_load(cfg.read_text())
-    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
-    cfg.write_text(yaml.safe_dump(data))
     trace = tmp_path / "trace.csv"
-    procs = {}
-    for i in (1, 2, 3):
-        env = dict(os.environ)
-        if i == 1:
-            env.update(ELSYNC_TEST_STALL="2.0:0.05", HD_STANDIN_TRACE=str(trace))
-        procs[i] = subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True, env=env)
-    for i, p in procs.items():
-        out, err = p.communicate(timeout=120)
-        assert p.returncode == 0, f"agent {i}: {err}"
+    run_with_touch_agent1(tmp_path, standin, 3.5, ELSYNC_TEST_STALL="2.0:0.05", HD_STANDIN_TRACE=str(trace))
     log = read_log(tmp_path / "a1.mcap")
     stale = [e["detail"] for e in events(log, 1) if e["kind"] == "command_stale"]
     longest = max(stale, key=lambda d: d["duration"])
@@ -102,28 +106,11 @@ def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_pa
     """The real scheduler's rate varies (700-1000 Hz here): agent 1's law runs once per servo frame at the
     frame's own time (device_period follows the device), it still tracks, and its out-neighbour still reads
     it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames)."""
-    import os
     import subprocess
-
-    import yaml
-
-    from livehelpers import agent_cmd
+    import sys
 
     dur = 5.0
-    cfg = scenario_file(tmp_path, "ch3_exp")
-    data = yaml.safe_load(cfg.read_text())
-    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
-    cfg.write_text(yaml.safe_dump(data))
-    procs = {}
-    for i in (1, 2, 3):
-        env = dict(os.environ)
-        if i == 1:
-            env["HD_STANDIN_RATE"] = "700-1000:7"
-        procs[i] = subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True, env=env)
-    for i, p in procs.items():
-        _, err = p.communicate(timeout=120)
-        assert p.returncode == 0, f"agent {i}: {err}"
+    run_with_touch_agent1(tmp_path, standin, dur, HD_STANDIN_RATE="700-1000:7")
     log1 = read_log(tmp_path / "a1.mcap")
     period = np.array([m["device_period"] for m in log1.topics["/agent/1/timing"].messages])
     assert 1.05e-3 < np.median(period) < 1.43e-3            # the device's rate, not an assumed 1 ms
@@ -139,7 +126,6 @@ def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_pa
     assert settled.sum() > 0.8 * dur * 1000 * 0.9
     assert np.abs(real - req)[settled].max() < 1e-6         # exactly the requested delay, on agent 3's grid
     # and the law is re-run from the log bit for bit, over the measured periods
-    import sys
     r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(tmp_path / "a1.mcap"), "--rerun"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout + r.stderr

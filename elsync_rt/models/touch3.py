@@ -252,7 +252,6 @@ def in_range(q, margin=0.0):
 @numba.njit(cache=True)
 def mass(q, th):
     """Inertia matrix M(q), (3, 3)."""
-    s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
     a1, a2, a3, a4 = th[0], th[1], th[2], th[3]
