@@ -743,6 +743,9 @@ class TouchDevice(Device):
             sv.elsync_servo_read(servo, byref(self._sample))
             if self._sample.fault_code:
                 return self._servo_fault(int(self._sample.fault_code))
+        if self.servo_scheduled() is False:   # the vendor examples' liveness check (hdWaitForCompletion)
+            return self._latch(DEV_STALLED, "the servo callback is no longer scheduled "
+                               "(hdWaitForCompletion(HD_WAIT_CHECK_STATUS) is false)")
         return self._latch(DEV_STALLED, f"no servo frame for {(time.monotonic_ns() - self._sample.t_ns) / 1e6:.1f} ms "
                            f"(frame count stopped at {self._sample.frame})")
 

@@ -1071,6 +1071,15 @@ def test_touch_stalled_servo_latches_dev_stalled(standin):
     assert d.read(out) == DEV_STALLED
 
 
+def test_touch_unscheduled_servo_is_reported_as_such(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    assert d.servo_scheduled() is True
+    d._hd.hdUnschedule(d._sched_handle)                  # the callback is gone, the scheduler still runs
+    assert d.wait_frame() == DEV_STALLED
+    assert "no longer scheduled" in d.last_error[2]
+
+
 def test_touch_nonfinite_command_latches_invalid_value(standin):
     d = standin.touch(mode="joint")
     d.start()
