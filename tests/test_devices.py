@@ -1040,6 +1040,7 @@ def test_touch_warm_motors_pause_forces_until_cool(standin):
     d = standin.touch(mode="joint", warm_clear_s=0.05)
     d.start()
     tau = np.array([0.02, 0.02, 0.02])
+    assert wait_until(lambda: (d.write(tau), np.allclose(standin.output(), tau))[1])   # commanding
     standin.inject(0x200, after_ticks=3)                  # HD_WARM_MOTORS once: the device then stops reporting it
     out = np.zeros(3)
     stop = time.monotonic() + 2.0
@@ -1113,3 +1114,39 @@ def test_touch_read_write_do_not_allocate(mode):
     d._servo = None
     assert grown == 0
     assert peak < 800, peak
+
+
+def test_touch_hot_motors_pause_forces_until_the_device_reports_cool(standin):
+    """The stand-in's thermal model: motors at T = 1 report HD_WARM_MOTORS every frame and output nothing
+    until every motor has cooled below the clear level; the driver keeps forces off meanwhile and turns
+    them back on once the device has stopped reporting it for warm_clear_s."""
+    L = standin.lib
+    L.hdStandinSetThermal.argtypes = [c_double, c_double, c_double]
+    L.hdStandinSetThermal.restype = c_int
+    L.hdStandinSetMotorTemperature.argtypes = [ctypes.POINTER(c_double)]
+    assert L.hdStandinSetThermal(20.0, 0.3, 0.5) == 1            # cools from 1 to 0.5 in ~0.2 s
+    standin.no_gravity()
+    d = standin.touch(mode="joint", warm_clear_s=0.05)
+    d.start()
+    tau = np.array([0.02, 0.02, 0.02])
+    out = np.zeros(3)
+    assert wait_until(lambda: (d.write(tau), np.allclose(standin.output(), tau))[1])   # commanding
+    L.hdStandinSetMotorTemperature((c_double * 3)(1.0, 1.0, 1.0))
+    seen, zero_seen = [], False
+    stop = time.monotonic() + 5.0
+    while time.monotonic() < stop:
+        assert d.read(out) == 0
+        d.write(tau)
+        seen += d.poll_events()
+        zero_seen |= bool(np.all(standin.output() == 0.0))
+        if any(e["kind"] == "warm_motors_end" for e in seen):
+            break
+        time.sleep(0.001)
+    kinds = [e["kind"] for e in seen]
+    assert "warm_motors_begin" in kinds and "warm_motors_end" in kinds and zero_seen
+    end = next(e for e in seen if e["kind"] == "warm_motors_end")
+    assert 0.1 < end["duration"] < 3.0
+    assert d.counters()["codes"]["HD_WARM_MOTORS"] > 50              # reported every frame while hot
+    assert wait_until(lambda: (d.write(tau), np.allclose(standin.output(), tau))[1])
+    assert d.last_error is None
+    L.hdStandinSetThermal(20.0, 60.0, 0.5)

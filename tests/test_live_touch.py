@@ -11,10 +11,11 @@ from livehelpers import events, scenario_file, start_agent
 
 
 
-@pytest.mark.parametrize("name,mode", [("ch3_exp", "joint"), ("ch4_exp", "cartesian")])
-def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode):
+@pytest.mark.parametrize("name,mode,clock", [("ch3_exp", "joint", "device"), ("ch4_exp", "cartesian", "device"),
+                                             ("ch3_exp", "joint", "timer")])
+def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
     dur = 6.0
-    device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode,
+    device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode, "clock": clock,
               "stall_timeout": 0.1}  # shared CI machines: a starved (non-real-time) stand-in thread is not a stall
     if mode == "joint":
         device["torque_limit"] = [0.2, 0.35]
