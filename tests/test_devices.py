@@ -1150,3 +1150,21 @@ def test_touch_hot_motors_pause_forces_until_the_device_reports_cool(standin):
     assert wait_until(lambda: (d.write(tau), np.allclose(standin.output(), tau))[1])
     assert d.last_error is None
     L.hdStandinSetThermal(20.0, 60.0, 0.5)
+
+
+def test_sustained_force_is_limited_to_the_continuous_force():
+    """A Cartesian command's 1 s exponential mean of |F|^2 never exceeds HD_NOMINAL_MAX_CONTINUOUS_FORCE^2:
+    a short peak passes whole, a sustained 2 N settles at the continuous 0.88 N."""
+    from devices.touch import limit_sustained
+    ms = np.zeros(1)
+    alpha, cont = 1e-3, 0.88
+    mags = []
+    for _ in range(6000):
+        f = np.array([2.0, 0.0, 0.0])
+        limit_sustained(f, ms, alpha, cont * cont)
+        mags.append(np.linalg.norm(f))
+        assert ms[0] <= cont * cont * (1 + 1e-12)
+    assert mags[0] == 2.0 and mags[100] == 2.0                      # the first ~0.2 s pass unscaled
+    assert abs(mags[-1] - cont) < 1e-3                              # sustained: the continuous force
+    f = np.array([0.5, 0.0, 0.0])                                   # below it: untouched
+    assert limit_sustained(f, ms, alpha, cont * cont) == 0 and f[0] == 0.5
