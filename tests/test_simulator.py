@@ -27,8 +27,14 @@ def test_adaptive_errors_converge(name, bound):
         en = np.degrees(np.linalg.norm(res.e, axis=2))  # (agents, ticks)
         first, last = en[:, :1000].max(), en[:, -5000:].max()
         assert last < bound and last < first / 20
-        # still decreasing: the last 5 s are smaller than the 5 s before the disturbance window ends
+        # still decreasing: the last 5 s are smaller than the 5 s before them and than the 5 s up to the end
+        # of the disturbance window
         assert np.all(np.isfinite(res.tau))
+        t_end = res.t[-1]
+        stop = max(d["stop"] for d in res.scenario.raw["disturbances"])
+        before = en[:, (res.t > t_end - 10.0) & (res.t <= t_end - 5.0)].max()
+        at_disturbance = en[:, (res.t > stop - 5.0) & (res.t <= stop)].max()
+        assert last < before and last < at_disturbance, (last, before, at_disturbance)
 
 
 def test_ch3_sim_errors_keep_decreasing_after_the_disturbance():
@@ -103,14 +109,35 @@ def test_delays_realized_exactly_as_requested(name):
         assert np.all(res.delay_realized[l, hold] <= req[hold] + 1e-12)
 
 
-def test_no_sync_zeroes_every_coupling():
-    off = config.load(CONFIGS / "ch3_sim.yaml").with_overrides(sync=False)
-    from elsync_rt.simulator import pack
-    assert not pack(off)["delta"].any()
+@pytest.mark.parametrize("sync", [False, True])
+def test_no_sync_decouples_the_agents(sync):
+    """Without sync no agent hears another: the disturbance on robot 4 changes robot 4's trajectory only, the
+    others' are bit for bit those of the run without it. With sync (the control) it reaches the others."""
+    scen = config.load(CONFIGS / "ch3_sim.yaml")
+    from elsync_rt.simulator import simulate
+    base = simulated("ch3_sim", sync)
+    clean = simulate(config.parse({**scen.raw, "disturbances": []}, "nodist").with_overrides(sync=sync))
+    diff = np.abs(base.q - clean.q).max(axis=(1, 2))  # per agent, over the whole run
+    i4 = scen.agent_index(4)
+    assert diff[i4] > 1e-3
+    others = np.delete(diff, i4)
+    if sync:
+        assert np.all(others > 0.0), diff
+    else:
+        assert np.all(others == 0.0), diff
 
 
 def test_metrics_table_columns():
     m = _metrics_of(simulated("ch3_sim", True))
     assert [a.id for a in m.agents] == [1, 2, 3, 4, 5]
     assert m.unit == "deg"
-    assert all(a.peak_torque > 0 and a.rms_tail <= a.max_tail for a in m.agents)
+    # the columns are what the table says, recomputed here from the simulator's arrays: |e| over the last 5 s
+    # in deg, and the peak |tau| over the run
+    res = simulated("ch3_sim", True)
+    tail = res.t >= res.t[-1] - 5.0
+    for i, a in enumerate(m.agents):
+        en = np.degrees(np.linalg.norm(res.e[i, tail], axis=1))
+        assert a.max_tail == pytest.approx(en.max(), rel=1e-12)
+        assert a.rms_tail == pytest.approx(np.sqrt(np.mean(en ** 2)), rel=1e-12)
+        assert a.peak_torque == pytest.approx(np.abs(res.tau[i]).max(), rel=1e-12)
+        assert 0.0 < a.max_tail < 1.0  # converged (test_adaptive_errors_converge's bound)
