@@ -33,7 +33,7 @@ class AgentLog:
 def load_agent_logs(path: str) -> list[AgentLog]:
     """Every agent of one log file (a live agent's file holds one, a simulation's all)."""
     log = read_log(path)
-    ids = sorted(int(t.split("/")[2]) for t in log.topics if t.startswith("/agent/") and t.endswith("/state"))
+    ids = log.state_agent_ids()
     if not ids:
         raise ValueError(f"{path}: not an elsync log (no /agent/<id>/state topic)")
     return [_agent_log(log, path, aid) for aid in ids]

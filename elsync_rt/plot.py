@@ -173,14 +173,11 @@ def _log_units(path: str) -> tuple[object, str, list[AgentSeries]]:
     kind = str((log.config.get("_source") or {}).get("kind", "?"))
     dt = scen.dt
     agents = []
-    for topic in sorted(log.topics):
-        parts = topic.split("/")
-        if len(parts) != 4 or parts[1] != "agent" or parts[3] != "state" or not parts[2].lstrip("-").isdigit():
-            continue
+    for aid in log.state_agent_ids():
+        topic = f"/agent/{aid}/state"
         st = log.topics[topic]
         if not len(st):
             continue
-        aid = int(parts[2])
         tick = np.rint(np.asarray(st.log_time_ns, dtype=np.int64) / (dt * 1e9)).astype(np.int64)
         first = st.messages[0]
 

@@ -15,7 +15,7 @@ def files_table(paths: list[str]) -> str:
     for p in paths:
         log = read_log(p)
         src = log.config.get("_source", {}) if isinstance(log.config.get("_source"), dict) else {}
-        ids = sorted(int(t.split("/")[2]) for t in log.topics if t.startswith("/agent/") and t.endswith("/state"))
+        ids = log.state_agent_ids()
         ticks = sum(len(log.topics[f"/agent/{a}/state"].log_time_ns) for a in ids)
         dt = float(log.config.get("dt", 0.001))
         last = max((log.topics[f"/agent/{a}/state"].log_time_ns[-1] for a in ids

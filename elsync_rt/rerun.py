@@ -42,7 +42,7 @@ def scenario_of(log, source: str) -> config.Scenario:
 def rerun_file(path: str) -> list[RerunResult]:
     log = read_log(path)
     scen = scenario_of(log, str(path))
-    ids = sorted(int(t.split("/")[2]) for t in log.topics if t.startswith("/agent/") and t.endswith("/state"))
+    ids = log.state_agent_ids()
     return [rerun_agent(log, scen, aid) for aid in ids]
 
 

@@ -175,6 +175,15 @@ class LogData:
                 ids.add(p[2])
         return sorted(ids, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s))
 
+    def state_agent_ids(self) -> List[int]:
+        """The ids of the agents whose ``/agent/<id>/state`` topic is in the log (integer ids), sorted."""
+        ids = []
+        for t in self.topics:
+            p = t.split("/")
+            if len(p) == 4 and p[1] == "agent" and p[3] == "state" and p[2].lstrip("-").isdigit():
+                ids.append(int(p[2]))
+        return sorted(ids)
+
     def recovery_report(self) -> str:
         if not self.truncated:
             return f"{self.path}: intact, {self.message_count} messages"
