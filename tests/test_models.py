@@ -6,7 +6,9 @@ enough to catch a wrong sign or factor in any term, loose enough for the
 ~1e-10 round-off of the differences.
 """
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,7 +93,7 @@ def test_registry_matches_module(name):
     assert len(mod.DEFAULT_GEOMETRY) == len(mod.GEOMETRY_NAMES)
     assert info.default_params == tuple(mod.DEFAULT_PARAMS)
     assert all(isinstance(v, float) for v in mod.DEFAULT_PARAMS + mod.DEFAULT_GEOMETRY)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         info.n_dof = 7  # frozen
 
 
@@ -374,17 +376,38 @@ def test_planar3_check_is_sensitive_to_a_single_sign():
 
 
 def test_planar3_mass_positive_definite_for_table_5_1():
-    """M(q) is SPD for Table 5.1 over the whole (q2, q3) torus; min at q2 = q3 = 0."""
+    """M(q) is SPD for Table 5.1 over the whole (q2, q3) torus; min at q2 = q3 = 0.
+
+    The reference minimum is derived from the parameters, not from ``planar3.mass``: at q2 = q3 = 0
+    (c2 = c3 = c23 = 1) the printed 5.6 entries are
+        m11 = b1 + 2 p1 + 2 p2 + 2 p3,  m12 = b2 + p1 + p2 + 2 p3,  m13 = b3 + p2 + p3,
+        m22 = b2 + 2 p3,               m23 = b3 + p3,              m33 = b3,
+    and the eigenvalues are the roots of lam^3 - I1 lam^2 + I2 lam - I3 with I1 = trace,
+    I2 = the sum of the principal 2x2 minors, I3 = det. The smallest root is about 2.49e-3, 1.61e-3,
+    2.96e-3 kg m^2 for Robots 1..3.
+    """
     grid = np.linspace(-math.pi, math.pi, 73)
-    expected_min = (2.49e-3, 1.61e-3, 2.96e-3)
-    for (th, _), lam_ref in zip(planar3.TABLE_5_1, expected_min):
+
+    def smallest_root_at_zero(th):
+        p1, p2, p3, b1, b2, b3 = th[:6]
+        m11, m12, m13 = b1 + 2 * p1 + 2 * p2 + 2 * p3, b2 + p1 + p2 + 2 * p3, b3 + p2 + p3
+        m22, m23, m33 = b2 + 2 * p3, b3 + p3, b3
+        i1 = m11 + m22 + m33
+        i2 = (m11 * m22 - m12 ** 2) + (m11 * m33 - m13 ** 2) + (m22 * m33 - m23 ** 2)
+        i3 = (m11 * (m22 * m33 - m23 ** 2) - m12 * (m12 * m33 - m23 * m13) + m13 * (m12 * m23 - m22 * m13))
+        roots = np.roots([1.0, -i1, i2, -i3])
+        assert np.all(np.abs(roots.imag) < 1e-12)  # symmetric: real roots
+        return float(roots.real.min())
+
+    for th, _ in planar3.TABLE_5_1:
+        lam_ref = smallest_root_at_zero(th)
         th = np.array(th)
         lam = min(np.linalg.eigvalsh(planar3.mass(np.array([0.0, a, b]), th))[0]
                   for a in grid for b in grid)
         lam0 = np.linalg.eigvalsh(planar3.mass(np.zeros(3), th))[0]
         assert lam > 0.0
         assert lam == pytest.approx(lam0)
-        assert lam0 == pytest.approx(lam_ref, rel=5e-3)
+        assert lam0 == pytest.approx(lam_ref, rel=1e-9)
 
 
 # --------------------------------------------------------------------------
@@ -489,27 +512,59 @@ def test_touch3_reaches_thesis_task_path_4_39():
 # --------------------------------------------------------------------------
 # compilation
 
-@pytest.mark.parametrize("fn", ["mass", "mass_partials", "coriolis", "friction", "gravity",
-                                "regressor", "regressor_dot", "fk", "jacobian",
-                                "jacobian_dir", "forward_dynamics", "inverse_dynamics",
-                                "christoffel_coriolis"])
-def test_dispatchers_are_cached_njit(fn):
-    disp = getattr(models, fn)
-    assert disp._cache.__class__.__name__ == "FunctionCache"  # cache=True
-    for mod in MODULES.values():
-        if hasattr(mod, fn):
-            assert getattr(mod, fn)._cache.__class__.__name__ == "FunctionCache"
+_CACHE_PROBE = """
+import sys
+import numpy as np
+import elsync_copy.models as models
+assert models.__file__.startswith(sys.argv[1]), models.__file__   # the copy, not the installed package
+q, qd, qdd = np.array([0.3, -0.7]), np.array([0.5, 1.1]), np.array([-0.2, 0.4])
+print(repr(models.regressor(0, q, qd, qdd).tolist()))
+"""
 
 
-def test_cache_tracks_called_modules():
-    """The dispatchers' cache stamp covers the model modules they inline."""
-    from elsync_rt.models import _numba_cache
-    assert _numba_cache.install()
-    for disp in (models.forward_dynamics, models.regressor, planar2.regressor):
-        locator = disp._cache._impl._locator
-        assert type(locator).__name__ == "PackageTreeLocator"
-        stamp = locator.get_source_stamp()
-        assert stamp[1] == _numba_cache._tree_digest(_numba_cache._MODELS_DIR)
+def _cache_files(cache_dir):
+    return {p.relative_to(cache_dir): p.stat().st_mtime_ns for p in cache_dir.rglob("*") if p.is_file()}
+
+
+def test_dispatcher_cache_is_reused_and_notices_edits_to_inlined_models(tmp_path):
+    """What ``cache=True`` plus ``_numba_cache`` promise, by behaviour, on a copy of the models package:
+    a first process compiles the dispatcher ``models.regressor`` and writes it to the on-disk cache; a second
+    process reuses it (writes nothing: no recompile) and gets the same result; after an edit to
+    ``planar2.regressor`` (inlined into the dispatcher, in another file) a third process gets the edited
+    result, not the stale cached one."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    pkg = tmp_path / "pkg" / "elsync_copy"  # another name: the editable install would shadow elsync_rt
+    shutil.copytree(Path(models.__file__).parent, pkg / "models", ignore=shutil.ignore_patterns("__pycache__"))
+    (pkg / "__init__.py").write_text("")
+    cache = tmp_path / "cache"
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "pkg"), "NUMBA_CACHE_DIR": str(cache)}
+
+    def run():
+        r = subprocess.run([sys.executable, "-c", _CACHE_PROBE, str(pkg)], capture_output=True, text=True,
+                           env=env, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return np.array(eval(r.stdout))
+
+    q, qd, qdd = np.array([0.3, -0.7]), np.array([0.5, 1.1]), np.array([-0.2, 0.4])
+    want = planar2.regressor(q, qd, qdd)
+    first = run()
+    np.testing.assert_array_equal(first, want)
+    written = _cache_files(cache)
+    assert any("regressor" in str(p) and p.suffix == ".nbi" for p in written), sorted(map(str, written))
+    second = run()
+    np.testing.assert_array_equal(second, first)
+    assert _cache_files(cache) == written  # loaded from the cache: nothing recompiled or rewritten
+    src = pkg / "models" / "planar2.py"
+    text = src.read_text()
+    assert text.count("    Y[0, 0] = a1\n") == 1
+    src.write_text(text.replace("    Y[0, 0] = a1\n", "    Y[0, 0] = 2.0 * a1\n"))
+    edited = run()
+    assert edited[0, 0] == 2.0 * want[0, 0] != want[0, 0]
+    np.testing.assert_array_equal(np.delete(edited.ravel(), 0), np.delete(want.ravel(), 0))
 
 
 def test_unknown_kind_raises():
