@@ -10,7 +10,7 @@ import pytest
 
 from conftest import CONFIGS
 from elsync_rt.cli import main
-from elsync_rt.log.reader import read_log
+from elsync_rt.log.reader import LogReadError, read_log
 from livehelpers import scenario_file, start_agent
 
 
@@ -76,7 +76,16 @@ def test_killed_writer_is_recovered(tmp_path, capsys):
     """SIGKILL a live agent *and* its writer process: every complete chunk is read, at most ~1 s is lost."""
     cfg = scenario_file(tmp_path)
     procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 12.0) for i in (1, 2, 3)}
-    time.sleep(7.0)
+    # kill once the victim's log holds 3 s of run (a fixed sleep is too short when a busy machine starts slowly)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        try:
+            got = read_log(tmp_path / "a1.mcap").topics.get("/agent/1/state")
+        except (LogReadError, OSError):  # not written far enough to read yet
+            continue
+        if got is not None and len(got.log_time_ns) >= 3000:
+            break
     victim = procs[1]
     # the writer is a child of the agent: kill both at once, so nothing gets to finish the file
     kids = subprocess.run(["pgrep", "-P", str(victim.pid)], capture_output=True, text=True).stdout.split()
