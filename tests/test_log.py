@@ -17,6 +17,7 @@ import orjson
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk, DataEnd, Footer, Message, SummaryOffset
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -496,7 +497,9 @@ def test_sigkill_writer_mid_run(tmp_path):
     time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    with pytest.raises(Exception):
+    # no footer at the end: the mcap library refuses the summary (RecordLengthLimitExceeded for the chunk
+    # bytes read as a record, or "expected footer" -- all McapError)
+    with pytest.raises(McapError):
         with open(path, "rb") as f:
             make_reader(f).get_summary()
     d = read_log(path)
@@ -559,16 +562,26 @@ def test_async_writer_drops_and_counts_when_pipe_full(tmp_path):
     try:
         d = encode({"t": 0.0, "q": [0.0, 1.0], "e": [0, 0], "ef": [0, 0], "tau": [0, 0]})
         results = []
-        t0 = time.perf_counter()
-        for i in range(500):
-            ok = w.put(cs, i * 1_000_000, d) and w.put(cs, i * 1_000_000, d)
-            results.append(w.end_tick() and ok)
-        elapsed = time.perf_counter() - t0
+
+        def loop():
+            for i in range(500):
+                ok = w.put(cs, i * 1_000_000, d) and w.put(cs, i * 1_000_000, d)
+                results.append(w.end_tick() and ok)
+
+        import threading
+        th = threading.Thread(target=loop, daemon=True)
+        th.start()
+        th.join(60.0)  # a hang guard only (a blocking write would never return while the reader is stopped)
+        finished = not th.is_alive()
     finally:
         os.kill(w.process.pid, signal.SIGCONT)
-    assert elapsed < 2.0  # never blocked on the full pipe (500 ticks)
+    # never blocked on the full pipe: with the reader stopped, all 500 ticks ended; what fit in the pipe went
+    # through, every other tick's batch was dropped and counted, tick by tick
+    assert finished and len(results) == 500
     assert w.dropped > 0 and w.dropped_batches > 0
     assert w.sent + w.dropped == 1000
+    assert results.count(False) == w.dropped_batches and w.dropped == 2 * w.dropped_batches
+    assert w.sent * len(d) <= w.pipe_size  # only what fits in the 4 KiB pipe (frames are longer than d)
     # too big for one batch: dropped at put()
     assert not w.put(cs, 10**9, b"x" * 5000)
     assert w.close() == 0
