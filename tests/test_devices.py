@@ -361,9 +361,10 @@ def test_sim_survives_100ms_gap_and_huge_gap():
     np.testing.assert_allclose(out, q_ref, atol=1e-12)
     assert np.all(np.isfinite(out))
     clk.t += 1000.0                            # absurd gap: bounded work, no crash
-    t0 = time.perf_counter()
+    before = d.substeps
     assert d.read(out) == 0
-    assert time.perf_counter() - t0 < 5.0
+    # bounded work, counted in substeps (not timed): max_gap (1 s) at max_substep (1 ms), not 1e6 substeps
+    assert d.substeps - before == 1000
     assert d.time_dropped == pytest.approx(999.0)
     assert np.all(np.isfinite(out))
 
