@@ -323,6 +323,15 @@ def load(path: str | Path) -> Scenario:
     return parse(data, path)
 
 
+def parse_logged(cfg: Any, path: str) -> Scenario:
+    """The scenario a log's ``/config`` message describes (keys starting with ``_`` are the log's own, e.g.
+    ``_source``). Raises :class:`ConfigError` naming ``path`` if there is none or it does not parse."""
+    if not isinstance(cfg, dict):
+        raise ConfigError(path, "", "the log has no /config message, so the scenario (desired trajectory, "
+                          "links) is unknown")
+    return parse({k: v for k, v in cfg.items() if not k.startswith("_")}, source=f"{path}:/config")
+
+
 def parse(data: Any, source: str = "<config>") -> Scenario:
     ctx = _Ctx(source)
     ctx.mapping(data, "", TOP_KEYS, ("law", "model", "desired", "gains", "agents"))

@@ -149,16 +149,12 @@ def from_result(result, *, label: str | None = None) -> RunData:
 
 
 def _scenario_of(cfg: dict | None, path: str):
-    from .config import ConfigError, parse
+    from .config import ConfigError, parse_logged
 
-    if not isinstance(cfg, dict):
-        raise ValueError(f"{path}: the log has no /config message, so the scenario (desired trajectory, links) "
-                         f"is unknown")
-    data = {k: v for k, v in cfg.items() if not k.startswith("_")}
     try:
-        return parse(data, source=f"{path}:/config")
+        return parse_logged(cfg, path)
     except ConfigError as exc:
-        raise ValueError(f"{path}: its /config does not parse: {exc}") from None
+        raise ValueError(str(exc)) from None
 
 
 def _log_units(path: str) -> tuple[object, str, list[AgentSeries]]:

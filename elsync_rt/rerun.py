@@ -34,14 +34,9 @@ class RerunResult:
         return self.mismatch_tick is None
 
 
-def scenario_of(log, source: str) -> config.Scenario:
-    cfg = {k: v for k, v in log.config.items() if not k.startswith("_")}
-    return config.parse(cfg, source)
-
-
 def rerun_file(path: str) -> list[RerunResult]:
     log = read_log(path)
-    scen = scenario_of(log, str(path))
+    scen = config.parse_logged(log.config, str(path))
     ids = log.state_agent_ids()
     return [rerun_agent(log, scen, aid) for aid in ids]
 
