@@ -1,12 +1,16 @@
 """The real Touch driver path (ctypes over the HD API) in live agents, against the C stand-in library."""
 from __future__ import annotations
 
+import csv
+import os
+import subprocess
+
 import numpy as np
 import pytest
 
 from elsync_rt import livesummary
 from elsync_rt.log.reader import read_log
-from livehelpers import events, scenario_file, start_agent
+from livehelpers import agent_cmd, events, scenario_file
 
 
 
@@ -20,9 +24,14 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
     if mode == "joint":
         device["torque_limit"] = [0.2, 0.35]
     else:
-        device["force_limit"] = [3.3, 3.3, 3.3]
+        # y below the law's start-up peak (~1.4 N; ~0.9 N after 1 s) so the limit binds; x, z the nominal 3.3 N
+        device["force_limit"] = [3.3, 1.2, 3.3]
     cfg = scenario_file(tmp_path, name, device=device)
-    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", dur) for i in (1, 2, 3)}
+    # each stand-in writes what it was commanded, frame by frame (HD_STANDIN_TRACE), to check the limits
+    procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True,
+                                 env={**os.environ, "HD_STANDIN_TRACE": str(tmp_path / f"trace{i}.csv")})
+             for i in (1, 2, 3)}
     for i, p in procs.items():
         out, err = p.communicate(timeout=120)
         assert p.returncode == 0, f"agent {i}: {err}"
@@ -36,11 +45,27 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
         assert np.all(np.isfinite(err))
         # the law drives the simulated Touch toward the trajectory
         assert err[-500:].mean() < 0.5 * err[:50].mean() or err[-500:].max() < (0.02 if mode == "cartesian" else 0.05)
+        # what reached the device (the stand-in's per-frame trace) stays within the configured limits, and the
+        # law did command something (not a vacuous bound)
+        rows = list(csv.DictReader((tmp_path / f"trace{i}.csv").open()))
         if mode == "cartesian":
-            # positions come from HD_CURRENT_POSITION (mm) converted to m; forces are within the device's limit
+            # positions come from HD_CURRENT_POSITION (mm) converted to m (mm would be ~100x larger)
             state = log.topics[f"/agent/{i}/state"]
             x = np.array([m["x"] for m in state.messages])
             assert np.abs(x).max() < 0.3
+            f = np.array([[float(r[f"req_f{j}_N"]) for j in (1, 2, 3)] for r in rows])
+            lim = np.array(device["force_limit"])
+            assert np.all(np.abs(f).max(axis=0) <= lim * (1 + 1e-12)), np.abs(f).max(axis=0)
+            # the law asked for more than 1.2 N on y (its command is logged before the clamp) and the device
+            # got exactly the limit there: the clamp acted, the bound is not vacuous
+            cmd = np.array([m["force"] for m in state.messages])
+            assert np.abs(cmd[:, 1]).max() > lim[1]
+            assert np.abs(f[:, 1]).max() == pytest.approx(lim[1], rel=1e-9)
+        else:
+            tau = np.array([[float(r[f"req_tau{j}_mNm"]) for j in (1, 2, 3)] for r in rows]) * 1e-3  # N m
+            assert np.all(np.abs(tau).max(axis=0) <= np.array([0.2, 0.35, 0.35]) * (1 + 1e-12)), \
+                np.abs(tau).max(axis=0)
+            assert np.abs(tau).max() > 1e-3
 
 
 def run_with_touch_agent1(tmp_path, standin, duration, **env1):
