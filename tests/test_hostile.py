@@ -13,7 +13,8 @@ source port from a raw socket where a check needs it, and counts them per kind. 
   ``elsync replay --rerun`` recomputes every logged command bit for bit from the logged inputs;
 - the victim did not crash: exit 0, the whole run ticked, its log closed, its in-neighbour stayed in the sums.
 
-Needs CAP_NET_RAW (packet and raw IP sockets) for the capture and the spoofed source ports; skipped without.
+Needs CAP_NET_RAW (packet and raw IP sockets) for the capture and the spoofed source ports; the attack tests are
+skipped without, the pure-logic negative control of the accounting runs anyway.
 """
 from __future__ import annotations
 
@@ -53,11 +54,15 @@ def _raw_sockets_allowed() -> str | None:
     return None
 
 
-pytestmark = pytest.mark.skipif(_raw_sockets_allowed() is not None, reason=str(_raw_sockets_allowed()))
+_NO_RAW = _raw_sockets_allowed()
 
 
 @pytest.fixture(scope="module", params=[True, False], ids=["key", "no-key"])
 def attacked(request, tmp_path_factory):
+    # only the tests that run the attack are skipped without raw sockets; the pure-logic negative control
+    # (test_accounting_would_see_a_datagram_that_got_through) runs everywhere
+    if _NO_RAW is not None:
+        pytest.skip(_NO_RAW)
     key = request.param
     out = tmp_path_factory.mktemp("hostile-key" if key else "hostile-nokey")
     res = hostile.run_experiment(out, config=ROOT / "configs" / "ch3_exp.yaml", victim=VICTIM,
