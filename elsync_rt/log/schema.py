@@ -15,7 +15,9 @@ single string ``type`` per field ("number", "integer", "boolean", "string",
 ``properties`` on every object. The schemas below stay inside that subset. A
 consequence: a number that was not finite is written as JSON ``null``
 (see :mod:`elsync_rt.log.encode`) although the schema says "number"; readers
-treat ``null`` as NaN.
+treat ``null`` as NaN. A strict jsonschema validator rejects such a message
+(``"type": ["number", "null"]`` would allow it but is outside that subset);
+tests/test_log_schema.py keeps both facts as tests.
 
 Conventions: field names lower-case; SI units (rad, m, N, N m, s); times
 ``t`` are experiment time in seconds since the common start (the MCAP
