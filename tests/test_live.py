@@ -54,7 +54,17 @@ def test_three_agents_converge_and_follow_the_simulator(launched):
         ticks = lg.tick[(lg.tick >= 0) & (lg.tick < len(sim.t))]
         rows = np.searchsorted(lg.tick, ticks)
         diff = np.degrees(np.abs(lg.q[rows] - sim.q[i, ticks]))
-        assert diff.max() < 2.0, f"agent {lg.id}: live vs simulated q differ by {diff.max():.3f} deg"
+        # Measured here (2 cores, ch3_exp 12 s, --no-realtime, 15 launches, max / p99 / median of |q_live - q_sim|
+        # per agent, deg; 2026-12-15): idle 0.12-0.70 / 0.03-0.21 / 0.007-0.013; with one `python -c 'while 1:
+        # pass'` 0.67-3.11 / 0.22-1.15 / 0.037-0.054 (the 3.11 with a numba-compiling test run beside it);
+        # with two 0.60-2.77 / 0.20-0.97 / 0.026-0.047. A starved agent skips ticks and its plant integrates
+        # over the gap at the held torque, so the worst tick grows with the load (the former 2 deg bound on
+        # the max failed in 3 of the 10 busy runs); the bulk of the run does not. Bounds, with their margin
+        # over the worst busy run: median 0.25 deg (4.6x; 20x over idle), p99 2.0 deg (1.7x), max 5.0 deg
+        # (1.6x). A different plant or law gives degrees over the whole run, which the median catches.
+        med, p99 = np.median(diff), np.percentile(diff, 99)
+        msg = f"agent {lg.id}: live vs simulated q: median {med:.3f}, p99 {p99:.3f}, max {diff.max():.3f} deg"
+        assert med < 0.25 and p99 < 2.0 and diff.max() < 5.0, msg
 
 
 def test_sync_shrinks_the_early_spread_live(launched):
