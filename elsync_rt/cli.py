@@ -43,24 +43,14 @@ def cmd_sim(args) -> int:
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
     result = simulate(scen)
-    print(metrics.table(_metrics_of(result), f"{scen.name}: {len(scen.agents)} agents, {scen.duration:g} s, "
-                                             f"sync {'on' if scen.sync else 'off'}"))
+    print(metrics.table(metrics.of_result(result), f"{scen.name}: {len(scen.agents)} agents, "
+                                                   f"{scen.duration:g} s, sync {'on' if scen.sync else 'off'}"))
     print(f"simulated {scen.duration:g} s in {result.wall_time:.2f} s "
           f"({scen.duration / max(result.wall_time, 1e-9):.0f}x real time)")
     if out is not None:
         n = simlog.write(result, out)
         print(f"log: {out} ({n} messages)")
     return EXIT_OK
-
-
-def _metrics_of(result):
-    from . import metrics
-
-    scen = result.scenario
-    index = {a.id: i for i, a in enumerate(scen.agents)}
-    y = result.x if result.x is not None else result.q
-    links = [(index[l.sender], index[l.receiver]) for l in scen.links]
-    return metrics.compute(result.t, [a.id for a in scen.agents], y, result.e, result.tau, links, scen.task_space)
 
 
 def cmd_check_gains(args) -> int:

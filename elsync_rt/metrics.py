@@ -55,6 +55,15 @@ def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, l
     return RunMetrics(unit, tuple(out), spread, float(t[-1]))
 
 
+def of_result(result) -> RunMetrics:
+    """The run metrics of a simulator result (``simulator.SimResult``), as ``elsync sim`` prints them."""
+    scen = result.scenario
+    index = {a.id: i for i, a in enumerate(scen.agents)}
+    y = result.x if result.x is not None else result.q
+    links = [(index[l.sender], index[l.receiver]) for l in scen.links]
+    return compute(result.t, [a.id for a in scen.agents], y, result.e, result.tau, links, scen.task_space)
+
+
 def table(m: RunMetrics, title: str = "") -> str:
     u = m.unit
     head = (f"{'agent':>5}  {'rms |e| last 5s':>16}  {'max |e| last 5s':>16}  {'mean sync err':>14}  "

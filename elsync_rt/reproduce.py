@@ -56,17 +56,8 @@ class Row:
     peak_torque: float  # N m, max over agents
 
 
-def metrics_of(result) -> metrics.RunMetrics:
-    """The run metrics of a simulator result (as ``elsync sim`` prints them)."""
-    scen = result.scenario
-    index = {a.id: i for i, a in enumerate(scen.agents)}
-    y = result.x if result.x is not None else result.q
-    links = [(index[l.sender], index[l.receiver]) for l in scen.links]
-    return metrics.compute(result.t, [a.id for a in scen.agents], y, result.e, result.tau, links, scen.task_space)
-
-
 def row_of(stem: str, section: str, result) -> Row:
-    m = metrics_of(result)
+    m = metrics.of_result(result)
     scen = result.scenario
     syncs = [a.sync_mean for a in m.agents if np.isfinite(a.sync_mean)]
     return Row(stem, scen.name, section, bool(scen.sync), m.unit, float(scen.duration),

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import CONFIGS, SCENARIOS, simulated
 from elsync_rt import config
-from elsync_rt.cli import _metrics_of
+from elsync_rt.metrics import of_result as run_metrics
 
 
 def early_spread(res):
@@ -128,7 +128,7 @@ def test_no_sync_decouples_the_agents(sync):
 
 
 def test_metrics_table_columns():
-    m = _metrics_of(simulated("ch3_sim", True))
+    m = run_metrics(simulated("ch3_sim", True))
     assert [a.id for a in m.agents] == [1, 2, 3, 4, 5]
     assert m.unit == "deg"
     # the columns are what the table says, recomputed here from the simulator's arrays: |e| over the last 5 s

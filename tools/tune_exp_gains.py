@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from devices.touchspec import (TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_CONTINUOUS_FORCE_N,  # noqa: E402
                                TOUCH_PEAK_FORCE_N, sustained_force_n)
 from elsync_rt import config  # noqa: E402
-from elsync_rt.cli import _metrics_of  # noqa: E402
+from elsync_rt.metrics import of_result as run_metrics  # noqa: E402
 from elsync_rt.models import touch3  # noqa: E402
 from elsync_rt.simulator import simulate  # noqa: E402
 
@@ -85,7 +85,7 @@ def run(raw: dict, overrides: dict, sync: bool, duration: float | None = None):
 def evidence(res) -> dict:
     """The numbers the configs quote, from one simulated run."""
     scen = res.scenario
-    m = _metrics_of(res)
+    m = run_metrics(res)
     task = res.force is not None
     scale = 1e3 if task else np.degrees(1.0)
     en = np.linalg.norm(res.e, axis=2) * scale                       # (agents, ticks), mm or deg
