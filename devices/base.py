@@ -68,6 +68,7 @@ __all__ = [
     "DEV_STALLED",
     "DEV_NOT_CALIBRATED",
     "DEV_SERVO_UNAVAILABLE",
+    "all_finite",
 ]
 
 # --- OpenHaptics HD error codes (hdDefines.h) -------------------------------
@@ -258,7 +259,8 @@ def as_limits(limits, n: int, what: str = "limits") -> np.ndarray:
 
 
 @njit(cache=True)
-def _all_finite(x):
+def all_finite(x):
+    """Every entry finite (one compiled call: cheaper than ``np.isfinite(x).all()`` on a few values)."""
     for v in x:
         if not np.isfinite(v):
             return False
@@ -311,7 +313,7 @@ class Clamp:
 
     def all_finite(self, x: np.ndarray) -> bool:
         """True iff every entry of ``x`` (shape ``(n,)``) is finite."""
-        return _all_finite(x)
+        return all_finite(x)
 
     def apply(self, cmd: np.ndarray, limits: np.ndarray, out: np.ndarray) -> int:
         """``out <- clip(cmd, -limits, limits)`` (``out`` must not alias ``cmd``).

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import devices
 import numpy as np
+from devices.base import all_finite
 
 from . import models
 from .config import Scenario
@@ -50,7 +51,7 @@ from .net.peers import PeerInbox
 from .net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .signals import eval_scalar, eval_signal
-from .smallmat import all_finite, copy_head, lerp_into, split_row
+from .smallmat import copy_head, lerp_into, split_row
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000

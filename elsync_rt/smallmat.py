@@ -99,15 +99,6 @@ def inv_small(a):
 
 
 @njit(cache=True)
-def all_finite(x):
-    """Every entry finite (one compiled call: cheaper than ``np.isfinite(x).all()`` on a few values)."""
-    for v in x:
-        if not np.isfinite(v):
-            return False
-    return True
-
-
-@njit(cache=True)
 def copy_head(src, dst):
     """``dst[:] = src[:len(dst)]`` (or ``dst[:len(src)] = src`` when ``src`` is the shorter), no slicing."""
     for i in range(min(src.shape[0], dst.shape[0])):
