@@ -482,29 +482,30 @@ int elsync_servo_read(Servo *s, Sample *out)
     return out->frame > 0;
 }
 
-/* The loop's command (device units, already clamped), stamped now and with its tick. */
-void elsync_servo_write(Servo *s, const double *cmd, int64_t tick)
+/* the command block under its seqlock (the loop is its only writer) */
+static void store_command(Servo *s, double c0, double c1, double c2, int64_t tick, int64_t c_ns)
 {
     uint32_t a = s->cseq;
     __atomic_store_n(&s->cseq, a + 1, __ATOMIC_RELAXED);
     __atomic_thread_fence(__ATOMIC_RELEASE);
-    s->c_cmd[0] = cmd[0];
-    s->c_cmd[1] = cmd[1];
-    s->c_cmd[2] = cmd[2];
+    s->c_cmd[0] = c0;
+    s->c_cmd[1] = c1;
+    s->c_cmd[2] = c2;
     s->c_tick = tick;
-    s->c_ns = mono_ns();
+    s->c_ns = c_ns;
     __atomic_store_n(&s->cseq, a + 2, __ATOMIC_RELEASE);
+}
+
+/* The loop's command (device units, already clamped), stamped now and with its tick. */
+void elsync_servo_write(Servo *s, const double *cmd, int64_t tick)
+{
+    store_command(s, cmd[0], cmd[1], cmd[2], tick, mono_ns());
 }
 
 /* Forget the command: zero from the next frame, nothing counted as stale. */
 void elsync_servo_clear(Servo *s)
 {
-    uint32_t a = s->cseq;
-    __atomic_store_n(&s->cseq, a + 1, __ATOMIC_RELAXED);
-    __atomic_thread_fence(__ATOMIC_RELEASE);
-    s->c_cmd[0] = s->c_cmd[1] = s->c_cmd[2] = 0.0;
-    s->c_ns = -1;
-    __atomic_store_n(&s->cseq, a + 2, __ATOMIC_RELEASE);
+    store_command(s, 0.0, 0.0, 0.0, s->c_tick, -1);
 }
 
 void elsync_servo_request_stop(Servo *s)

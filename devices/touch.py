@@ -154,6 +154,7 @@ def calibration_style_names(styles: int) -> list[str]:
 #: events of the native callback (hd_servo.c)
 EVENT_NAMES = {1: "command_stale_begin", 2: "command_stale", 3: "warm_motors_begin", 4: "warm_motors_end",
                5: "force_error", 6: "device_fault_begin", 7: "device_fault_end", 8: "fault", 9: "hd_error"}
+_EPISODE_ENDS = (2, 4, 7)  # events that close a stale / warm / device-fault episode: they carry its length
 
 
 class HDErrorInfo(Structure):
@@ -481,6 +482,7 @@ class TouchDevice(Device):
         self._out_scale = JOINT_TORQUE_HD_PER_NM if mode == "joint" else 1.0
         self._cmd_enum = HD_CURRENT_JOINT_TORQUE if mode == "joint" else HD_CURRENT_FORCE
         self._servo_cb = None
+        self._final_counters: dict = {}   # counters() of the last run, kept after stop()
 
     # ------------------------------------------------------------- helpers
     def _device_limits(self) -> np.ndarray:
@@ -793,7 +795,7 @@ class TouchDevice(Device):
             if ev.code:
                 d["code"] = int(ev.code)
                 d["error"] = error_name(ev.code)
-            if ev.kind in (2, 4, 7):
+            if ev.kind in _EPISODE_ENDS:
                 d["frames"] = int(ev.value)
                 d["duration"] = ev.value_ns / 1e9
             out.append(d)
@@ -802,7 +804,7 @@ class TouchDevice(Device):
     def counters(self) -> dict:
         """Frames, frames output as zero by cause, and every HD code seen with its count."""
         if not self._servo:
-            return dict(getattr(self, "_final_counters", {}))
+            return dict(self._final_counters)
         c = (c_uint64 * 7)()
         self._sv.elsync_servo_counters(self._servo, c)
         codes, counts = (c_uint32 * 32)(), (c_uint64 * 32)()
@@ -829,10 +831,11 @@ class TouchDevice(Device):
             cum = np.cumsum(h) / h.sum()
             centre = (np.arange(len(h)) + 0.5) * width
             return float(centre[np.searchsorted(cum, 0.5)]), float(centre[np.searchsorted(cum, 0.99)])
-        if sum(hist[:n]) == 0:
+        frames = sum(hist[:n])
+        if frames == 0:
             return None
         p50, p99 = quantiles(hist[:n], 1e-5)
-        out = {"frames": int(sum(hist[:n])), "p50": p50, "p99": p99, "max": mx.value / 1e9}
+        out = {"frames": int(frames), "p50": p50, "p99": p99, "max": mx.value / 1e9}
         if sum(duty[:nd]):           # the library has hdGetSchedulerTimeStamp
             d50, d99 = quantiles(duty[:nd], 1e-6)
             out.update(duty_p50=d50, duty_p99=d99, duty_max=float(dmx.value))

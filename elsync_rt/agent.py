@@ -183,6 +183,16 @@ class Agent:
         else:
             self.counters.send_failed += 1
 
+    def _send_sample(self, data: bytes, addr) -> None:
+        """A sample datagram to an out-neighbour, through the fault injector when the config has one."""
+        c = self.counters
+        if self.injector is not None:
+            c.sent += self.injector.send(self.ep.send, data, addr)
+        elif self.ep.send(data, addr):
+            c.sent += 1
+        else:
+            c.send_failed += 1
+
     def _log_event(self, t: float, kind: str, detail) -> None:
         self.log.put(self.ch_events, max(0, int(t * NS)), encode(event(t, kind, detail)))
 
@@ -477,7 +487,7 @@ class Agent:
         ch_state, ch_timing = self.ch_state, self.ch_timing
         ch_peer = [self.ch_peer[l] for l in self.in_links]
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
-        codec, ep, injector = self.codec, self.ep, self.injector
+        codec, send_sample = self.codec, self._send_sample
         task = scen.task_space
         law_in = self.q_buf if scen.law == "redundant" else y  # what the law measures: q or y (q or x)
         log_rf = self.has_rf
@@ -624,15 +634,9 @@ class Agent:
                 self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
                 next_grid = int(k) + 1
                 prev_t = t
-            elif injector is None:
-                for dest, addr in outs:
-                    if ep.send(codec.encode_sample(dest, k, e, ef, rf), addr):
-                        c.sent += 1
-                    else:
-                        c.send_failed += 1
             else:
                 for dest, addr in outs:
-                    c.sent += injector.send(ep.send, codec.encode_sample(dest, k, e, ef, rf), addr)
+                    send_sample(codec.encode_sample(dest, k, e, ef, rf), addr)
             if poll_device:
                 self._device_events(t)
             if self.id != self.ref_id and now_local >= next_ping:
@@ -694,7 +698,7 @@ class Agent:
         if prev_t is None:  # the first frame: hold its value back to the first grid tick
             prev[:] = now
             prev_t = t
-        c, ep, codec, injector, dt = self.counters, self.ep, self.codec, self.injector, self.scen.dt
+        codec, dt = self.codec, self.scen.dt
         first = max(first, last - MAX_CATCHUP_TICKS + 1)
         span = t - prev_t
         for g in range(first, last + 1):
@@ -703,13 +707,7 @@ class Agent:
             ge, gef = val[:m], val[m:2 * m]
             grf = val[2 * m:] if rf is not None else None
             for dest, addr in outs:
-                data = codec.encode_sample(dest, g, ge, gef, grf)
-                if injector is not None:
-                    c.sent += injector.send(ep.send, data, addr)
-                elif ep.send(data, addr):
-                    c.sent += 1
-                else:
-                    c.send_failed += 1
+                self._send_sample(codec.encode_sample(dest, g, ge, gef, grf), addr)
         prev[:] = now
 
     def _device_events(self, t: float) -> None:

@@ -178,11 +178,13 @@ class _Ctx:
             self.fail(key, f"expected a number < {below}, got {node}")
         return v
 
-    def integer(self, node: Any, key: str, *, minimum: int | None = None) -> int:
+    def integer(self, node: Any, key: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
         if isinstance(node, bool) or not isinstance(node, int):
             self.fail(key, f"expected an integer, got {_kind(node)}")
         if minimum is not None and node < minimum:
             self.fail(key, f"expected an integer >= {minimum}, got {node}")
+        if maximum is not None and node > maximum:
+            self.fail(key, f"expected an integer <= {maximum}, got {node}")
         return int(node)
 
     def vector(self, node: Any, key: str, length: int, why: str, *, minimum: float | None = None,
@@ -462,8 +464,7 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
                     ctx.fail(_join(key, f"device.{k}"), "only a Touch (device.type: touch) has this setting")
                 ctx.number(device[k], _join(key, f"device.{k}"), minimum=lo, maximum=hi)
         if "force_error_limit" in device:
-            ctx.integer(device["force_error_limit"], _join(key, "device.force_error_limit"), minimum=1)
-            ctx.number(device["force_error_limit"], _join(key, "device.force_error_limit"), maximum=64)
+            ctx.integer(device["force_error_limit"], _join(key, "device.force_error_limit"), minimum=1, maximum=64)
         if "calibrate" in device and not isinstance(device["calibrate"], bool):
             ctx.fail(_join(key, "device.calibrate"), f"expected true or false, got {_kind(device['calibrate'])}")
         # a Touch (real or simulated) never gets more than the vendor's limits

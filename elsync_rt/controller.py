@@ -73,7 +73,6 @@ class AgentController:
         self._xf_prev = np.zeros((m, 2))
         self._e_prev = np.zeros(m)
         self._t_prev = None
-        self.last_period = self.dt
         # outputs
         self.e = np.zeros(m)
         self.ef = np.zeros(m)
@@ -112,7 +111,6 @@ class AgentController:
                                      self._phi_h, self._gam_h)
                 np.copyto(self.xf, self._xf_prev)
                 filter_advance(self._e_prev, self._phi_h, self._gam_h, self.xf)
-        self.last_period = dt
         np.copyto(self._xf_prev, self.xf)
         self._t_prev = t
         self._kernel(t, y, peer_e, peer_ef, delta, dt)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import time
 from pathlib import Path
 
 import pytest
@@ -34,3 +35,13 @@ def standin(tmp_path_factory):
         return devices.build_standin(tmp_path_factory.mktemp("hd"))
     except devices.BuildError as exc:  # pragma: no cover - gcc is part of the test environment
         pytest.fail(f"cannot build the HD stand-in: {exc}")
+
+
+def wait_until(pred, timeout=1.0, step=0.002):
+    """Poll ``pred`` every ``step`` s until it is true or ``timeout`` s pass; its last value."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()

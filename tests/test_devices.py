@@ -33,6 +33,7 @@ from devices import (
     build_standin,
 )
 from devices.base import DEV_STALLED, HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
+from conftest import wait_until
 from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM
 from devices.touch import HDErrorInfo, load_hd_library
 from elsync_rt.models import touch3
@@ -144,15 +145,6 @@ def standin(standin_lib, standin_path):
         d.stop()
     assert not standin_lib.hdStandinSchedulerRunning()
     assert not standin_lib.hdStandinIsInitialized()
-
-
-def wait_until(pred, timeout=1.0, dt=0.002):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(dt)
-    return pred()
 
 
 GEO = np.array(touch3.DEFAULT_GEOMETRY)

@@ -19,6 +19,8 @@ from ctypes import (CFUNCTYPE, POINTER, c_char_p, c_double, c_int, c_uint, c_ulo
 
 import pytest
 
+import conftest
+
 Vec3 = c_double * 3
 
 HD_INVALID_HANDLE = 0xFFFFFFFF
@@ -176,13 +178,8 @@ def output(lib):
     return list(v)
 
 
-def wait_until(pred, timeout=5.0, step=0.002):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
+def wait_until(pred, timeout=5.0):
+    return conftest.wait_until(pred, timeout)
 
 
 def wd_state(lib):
