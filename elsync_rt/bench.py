@@ -29,9 +29,9 @@ def _pin_one_core() -> str:
 
 
 def bench_sim(config: str, repeat: int) -> None:
-    from . import simlog
+    from .sim import simlog
     from .config import load
-    from .simulator import simulate
+    from .sim.engine import simulate
 
     scen = load(config)
     pinned = _pin_one_core()
@@ -56,7 +56,7 @@ def bench_sim(config: str, repeat: int) -> None:
 
 def bench_tick(config: str, repeat: int) -> None:
     from .config import load
-    from .controller import AgentController
+    from .runtime.controller import AgentController
     from .net.delay import sample_delayed
 
     scen = load(config)
@@ -64,7 +64,7 @@ def bench_tick(config: str, repeat: int) -> None:
     agent = scen.agents[0]
     ctl = AgentController(scen, agent.id)
     m = scen.error_dim
-    y = agent.q0.copy() if scen.law != "robust_task" else np.zeros(m)
+    y = np.zeros(m) if ctl.spec.measures == "x" else agent.q0.copy()
     ring = 1024
     hist = [np.zeros((ring, 2 * m)) for _ in range(ctl.n_in)]
     ticks = [np.arange(ring, dtype=np.int64) for _ in range(ctl.n_in)]

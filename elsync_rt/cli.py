@@ -33,8 +33,9 @@ def _load(path: str, *, sync: bool | None = None, duration: float | None = None)
 
 
 def cmd_sim(args) -> int:
-    from . import metrics, simlog
-    from .simulator import simulate
+    from .analysis import metrics
+    from .sim import simlog
+    from .sim.engine import simulate
 
     scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
     if args.out and args.no_log:
@@ -54,7 +55,7 @@ def cmd_sim(args) -> int:
 
 
 def cmd_check_gains(args) -> int:
-    from .gaincheck import report
+    from .control.gaincheck import report
 
     text, _ = report(_load(args.config))
     print(text)
@@ -62,7 +63,7 @@ def cmd_check_gains(args) -> int:
 
 
 def cmd_agent(args) -> int:
-    from .agent import AgentFault, run_agent
+    from .runtime.agent import AgentFault, run_agent
 
     scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
     try:
@@ -99,8 +100,8 @@ def cmd_agent(args) -> int:
 
 
 def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realtime: bool = True) -> int:
-    from . import livesummary
-    from .launch import LaunchError, launch
+    from .analysis import livesummary
+    from .runtime.launch import LaunchError, launch
 
     try:
         paths, codes = launch(config_path, scen, out_dir, realtime=realtime)
@@ -141,7 +142,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from . import replay
+    from .analysis import replay
 
     missing = [p for p in args.logs if not Path(p).is_file()]
     if missing:
@@ -158,7 +159,7 @@ def cmd_replay(args) -> int:
         files = replay.export_csv(args.logs, Path(args.csv))
         print(f"csv: {len(files)} files in {args.csv}")
     if args.rerun:
-        from .rerun import report, rerun_file
+        from .analysis.rerun import report, rerun_file
 
         ok_all = True
         for p in args.logs:
@@ -170,7 +171,7 @@ def cmd_replay(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plot import PlotUnavailable, plot_logs
+    from .analysis.plot import PlotUnavailable, plot_logs
 
     try:
         paths = plot_logs(args.logs, args.out, labels=args.label)
@@ -185,8 +186,8 @@ def cmd_plot(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .plot import PlotUnavailable
-    from .reproduce import reproduce
+    from .analysis.plot import PlotUnavailable
+    from .analysis.reproduce import reproduce
 
     try:
         md = reproduce(args.out, duration=args.duration, logs=args.logs, progress=print)
@@ -198,7 +199,7 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_device_check(args) -> int:
-    from . import devicecheck
+    from .runtime import devicecheck
 
     try:
         if args.config is not None:

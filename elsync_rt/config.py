@@ -20,7 +20,9 @@ import yaml
 from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N
 
 from . import models
-from .signals import TERM_WIDTH, lower_bound, rate_bound
+from .control import registry
+from .control.law import LawSpec
+from .models.signals import TERM_WIDTH, lower_bound, rate_bound
 
 
 class ConfigError(ValueError):
@@ -31,15 +33,7 @@ class ConfigError(ValueError):
         super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
 
 
-LAWS = ("adaptive", "robust", "robust_task", "redundant")
-TASK_LAWS = ("robust_task", "redundant")
 GAIN_VECTOR_KEYS = ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "gamma_y", "k3", "k4")
-LAW_GAINS = {  # the per-axis gains each law needs (beyond gamma_theta for adaptive)
-    "adaptive": ("k1", "k2", "gamma", "gamma_b", "k3", "k4"),
-    "robust": ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "k3", "k4"),
-    "robust_task": ("k1", "k2", "kf", "gamma", "beta", "gamma_b", "k3", "k4"),
-    "redundant": ("k1", "k2", "kf", "gamma", "gamma_y", "k3", "k4"),
-}
 ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -58,14 +52,14 @@ class Agent:
     q0: np.ndarray  # rad
     params: np.ndarray  # true plant parameters (simulation, simulated device)
     geometry: np.ndarray
-    theta_hat0: np.ndarray  # adaptive: initial estimate; redundant: constant best guess
+    theta_hat0: np.ndarray  # initial estimate or constant best guess (LawSpec.theta_hat_source)
     b_hat0: np.ndarray
     gains: np.ndarray  # (N_GAIN_ROWS, m), rows per control/gains.py
     gamma_theta: np.ndarray  # (P,)
     address: tuple[str, int] | None
     device: dict
     torque_limit: np.ndarray  # (n,) N m per joint; inf = unlimited. Devices clamp to it; so does the simulator.
-    force_limit: np.ndarray  # (m,) N per task axis (robust_task only); inf = unlimited
+    force_limit: np.ndarray  # (m,) N per task axis (force-commanding laws only); inf = unlimited
 
 
 @dataclass(frozen=True)
@@ -107,8 +101,13 @@ class Scenario:
     raw: dict = field(default_factory=dict)  # the resolved YAML, for the /config log topic
 
     @property
+    def spec(self) -> LawSpec:
+        """The law's registry entry (``control.registry``)."""
+        return registry.get(self.law)
+
+    @property
     def task_space(self) -> bool:
-        return self.law in TASK_LAWS
+        return self.spec.task_space
 
     @property
     def model_info(self) -> models.ModelInfo:
@@ -337,18 +336,17 @@ def parse_logged(cfg: Any, path: str) -> Scenario:
 def parse(data: Any, source: str = "<config>") -> Scenario:
     ctx = _Ctx(source)
     ctx.mapping(data, "", TOP_KEYS, ("law", "model", "desired", "gains", "agents"))
-    law = ctx.choice(data["law"], "law", LAWS)
+    law = ctx.choice(data["law"], "law", registry.names())
+    spec = registry.get(law)
     model = ctx.choice(data["model"], "model", tuple(models.MODELS))
     info = models.MODELS[model]
-    task = law in TASK_LAWS
+    task = spec.task_space
     if task and info.n_task == 0:
         ctx.fail("model", f"law {law} works in task space; model {model} has no kinematics "
                           f"(use one of {', '.join(m for m, i in models.MODELS.items() if i.n_task)})")
-    if law == "redundant" and info.n_dof <= info.n_task:
-        ctx.fail("model", f"law redundant needs more joints than task axes; {model} has "
+    if spec.needs_redundancy and info.n_dof <= info.n_task:
+        ctx.fail("model", f"law {law} needs more joints than task axes; {model} has "
                           f"{info.n_dof} joints and {info.n_task} task axes")
-    if law == "adaptive" and task:
-        ctx.fail("law", "adaptive is a joint-space law")
     n = info.n_dof
     m = info.n_task if task else n
     axes = f"{'task axes' if task else 'joints'} of model {model}"
@@ -371,15 +369,15 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
     desired = _vector_signal(ctx, data["desired"], "desired", m, length if task else angle, axes)
 
     gains_node = ctx.mapping(data["gains"], "gains", GAIN_KEYS)
-    needed = LAW_GAINS[law] + (("gamma_theta",) if law == "adaptive" else ())
+    needed = spec.gains + spec.param_gains
     for k in needed:
         if k not in gains_node:
             ctx.fail(f"gains.{k}", f"missing (law {law} needs {', '.join(needed)})")
 
     subtask = np.zeros((2, n))
     if "subtask" in data and data["subtask"] is not None:
-        if law != "redundant":
-            ctx.fail("subtask", "only the redundant law has a sub-task")
+        if not spec.subtask:
+            ctx.fail("subtask", f"law {law} has no sub-task ({_laws_with(lambda s: s.subtask)} have)")
         st = ctx.mapping(data["subtask"], "subtask", ("weights", "direction", "gain"), ("weights", "direction"))
         subtask[0] = ctx.vector(st["weights"], "subtask.weights", n, f"joints of model {model}")
         subtask[1] = ctx.vector(st["direction"], "subtask.direction", n, f"joints of model {model}") * \
@@ -407,7 +405,7 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         geometry = (ctx.vector(an["geometry"], _join(key, "geometry"), len(info.geometry_names),
                                f"{', '.join(info.geometry_names)}", positive=False)
                     if "geometry" in an else np.array(info.default_geometry, dtype=float))
-        if law == "redundant":
+        if spec.theta_hat_source == "best_guess":
             if "params_hat" in an and "params_hat_scale" in an:
                 ctx.fail(_join(key, "params_hat"), "give params_hat or params_hat_scale, not both")
             if "params_hat" in an:
@@ -418,23 +416,25 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         else:
             for k in ("params_hat", "params_hat_scale"):
                 if k in an:
-                    ctx.fail(_join(key, k), "only the redundant law uses a constant best guess")
+                    ctx.fail(_join(key, k), f"law {law} uses no constant best guess "
+                                            f"({_laws_with(lambda s: s.theta_hat_source == 'best_guess')} do)")
             theta_hat0 = (_param_vector(ctx, an["theta_hat0"], _join(key, "theta_hat0"), info)
                           if "theta_hat0" in an else np.zeros(info.n_params))
-            if "theta_hat0" in an and law != "adaptive":
-                ctx.fail(_join(key, "theta_hat0"), "only the adaptive law estimates parameters")
+            if "theta_hat0" in an and spec.theta_hat_source != "initial":
+                ctx.fail(_join(key, "theta_hat0"), f"law {law} estimates no parameters "
+                                                   f"({_laws_with(lambda s: s.theta_hat_source == 'initial')} do)")
         b_hat0 = ctx.vector(an.get("b_hat0", 0.0), _join(key, "b_hat0"), m, axes)
         merged = dict(gains_node)
         if "gains" in an:
             merged.update(ctx.mapping(an["gains"], _join(key, "gains"), GAIN_KEYS))
         gains = np.zeros((N_GAIN_ROWS, m))
-        for gk in LAW_GAINS[law]:
+        for gk in spec.gains:
             if gk in ("k3", "k4"):
                 continue
             gains[ROW_OF_KEY[gk]] = ctx.vector(merged[gk], f"gains.{gk}", m, axes, minimum=0.0)
         gamma_theta = (ctx.vector(merged["gamma_theta"], "gains.gamma_theta", info.n_params,
                                   f"parameters of model {model}: {', '.join(info.param_names)}", minimum=0.0)
-                       if law == "adaptive" else np.zeros(info.n_params))
+                       if "gamma_theta" in spec.param_gains else np.zeros(info.n_params))
         address = None
         if "address" in an:
             address = _address(ctx, an["address"], _join(key, "address"))
@@ -453,8 +453,9 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         if "encoder_resolution" in device and device["encoder_resolution"] != "touch":
             ctx.number(device["encoder_resolution"], _join(key, "device.encoder_resolution"), minimum=0.0)
         ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
-        if device["mode"] == "cartesian" and law != "robust_task":
-            ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs the robust_task law, not {law}")
+        if device["mode"] == "cartesian" and not spec.commands_force:
+            ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs a law that commands a force "
+                                                f"({_laws_with(lambda s: s.commands_force)}), not {law}")
         touch = device["type"] == "touch"
         ctx.choice(device.setdefault("clock", "device" if touch else "timer"), _join(key, "device.clock"),
                    ("device", "timer") if touch else ("timer",))
@@ -481,8 +482,9 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
                                  f"(vendor: {', '.join(f'{x:g}' for x in TOUCH_BASE_TORQUE_LIMIT_NM)} N m)")
         force_limit = np.full(m, np.inf)
         if "force_limit" in device:
-            if law != "robust_task":
-                ctx.fail(_join(key, "device.force_limit"), "only the robust_task law commands a force")
+            if not spec.commands_force:
+                ctx.fail(_join(key, "device.force_limit"), f"law {law} commands no force "
+                                                           f"({_laws_with(lambda s: s.commands_force)} do)")
             force_limit = ctx.vector(device["force_limit"], _join(key, "device.force_limit"), m, "task axes, N",
                                      positive=True)
             if touch_like:
@@ -555,6 +557,11 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
     return scen
 
 
+def _laws_with(pred) -> str:
+    """The registered laws with a property, for error messages."""
+    return ", ".join(s.name for s in registry.specs() if pred(s)) or "no law"
+
+
 def _network(ctx: _Ctx, node: Any) -> dict:
     """``network``: live-agent settings, validated here so that an agent never starts on a bad one."""
     ctx.mapping(node, "network", ("peer_timeout", "key_file", "key_env", "start_delay", "watchdog_overruns",
@@ -611,7 +618,7 @@ def reach(model: str, geometry: np.ndarray) -> tuple[np.ndarray, float, float]:
 
 
 def _check_reach(ctx: _Ctx, scen: Scenario) -> None:
-    from .signals import evaluate
+    from .models.signals import evaluate
 
     times = np.arange(0.0, scen.duration + scen.dt / 2, max(scen.dt, scen.duration / 20000))
     xd = evaluate(scen.desired.offset, scen.desired.terms, times)[:, 0, :]

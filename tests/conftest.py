@@ -16,7 +16,7 @@ SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
 def simulated(name: str, sync: bool = True, duration: float | None = None):
     """A simulated run of a shipped scenario (cached across tests: the runs are deterministic)."""
     from elsync_rt import config
-    from elsync_rt.simulator import simulate
+    from elsync_rt.sim.engine import simulate
 
     return simulate(config.load(CONFIGS / f"{name}.yaml").with_overrides(sync=sync, duration=duration))
 

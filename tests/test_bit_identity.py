@@ -24,8 +24,8 @@ import pytest
 from mcap.reader import make_reader
 
 from elsync_rt import config
-from elsync_rt import metrics
-from elsync_rt import simulator as engine, simlog
+from elsync_rt.analysis import metrics
+from elsync_rt.sim import engine, simlog
 
 ROOT = Path(__file__).resolve().parents[1]
 DIGESTS = Path(__file__).parent / "data" / "bit_identity.json"

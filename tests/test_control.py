@@ -5,8 +5,8 @@ import pytest
 from conftest import CONFIGS, simulated
 from elsync_rt import config
 from elsync_rt.control.filters import expm, filter_init, filter_matrices, filter_output, sync_terms
-from elsync_rt.controller import AgentController
-from elsync_rt.simulator import simulate
+from elsync_rt.runtime.controller import AgentController
+from elsync_rt.sim.engine import simulate
 
 
 def test_expm_against_series_and_known_cases():

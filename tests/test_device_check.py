@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from elsync_rt import devicecheck
+from elsync_rt.runtime import devicecheck
 from livehelpers import scenario_file
 
 ROW = re.compile(r"^  (\S.{%d}) (ok|WARN|FAILED)\s" % (devicecheck.NAME_W - 1))

@@ -806,7 +806,7 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
     sent as HD_CURRENT_FORCE, with gravity, the stand-in follows the project's
     simulator plant step (touch3, Heun, torque held over the tick) with the
     same law computed from touch3.fk/jacobian."""
-    from elsync_rt.simulator import _plant_step
+    from elsync_rt.sim.engine import _plant_step
 
     hd = load_hd_library(standin.path)
     q0 = np.array(touch3.CENTER_POSTURE) + np.array([0.15, -0.2, 0.15])

@@ -25,7 +25,7 @@ import devices
 from devices import DEV_NONFINITE_STATE, HD_COMM_ERROR, HD_DEVICE_FAULT, HD_EXCEEDED_MAX_FORCE, HD_INVALID_VALUE
 from elsync_rt import config as cfgmod
 from elsync_rt.log.reader import read_log
-from elsync_rt.signals import eval_signal
+from elsync_rt.models.signals import eval_signal
 from livehelpers import agent_cmd, events, scenario_file
 
 DURATION = 3.5       # s of experiment per run

@@ -9,9 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from elsync_rt import config, livesummary
+from elsync_rt import config
+from elsync_rt.analysis import livesummary
 from elsync_rt.log.reader import read_log
-from elsync_rt.simulator import simulate
+from elsync_rt.sim.engine import simulate
 from livehelpers import events, scenario_file, start_agent
 
 DURATION = 12.0

@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from elsync_rt import livesummary
+from elsync_rt.analysis import livesummary
 from elsync_rt.log.reader import read_log
 from livehelpers import agent_cmd, events, scenario_file
 

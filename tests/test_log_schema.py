@@ -4,7 +4,7 @@ For every topic of the schema registry (``elsync_rt.log.schema.TOPICS``):
 
 * the schema documents are valid JSON Schema (``check_schema``) of the draft they declare;
 * they stay inside the subset Foxglove's jsonschema parser accepts (a port of its rules below);
-* real messages -- a short simulated run written by ``elsync_rt.simlog`` and read back with
+* real messages -- a short simulated run written by ``elsync_rt.sim.simlog`` and read back with
   ``read_log`` -- and hand-built messages with every field, encoded with the project's own
   ``encode``, validate against the schema stored in the MCAP file (read with the ``mcap``
   package, not the project's reader) and against the Python dict;
@@ -30,7 +30,7 @@ from jsonschema import Draft202012Validator
 from jsonschema.validators import validator_for
 from mcap.reader import make_reader
 
-from elsync_rt import simlog
+from elsync_rt.sim import simlog
 from elsync_rt.log import McapLogWriter, encode, read_log
 from elsync_rt.log.schema import (
     CONFIG_TOPIC, EVENT_KINDS, TOPICS, TopicSpec, event, events_topic, peer_topic, register_topic,

@@ -527,7 +527,7 @@ def _cache_files(cache_dir):
 
 
 def test_dispatcher_cache_is_reused_and_notices_edits_to_inlined_models(tmp_path):
-    """What ``cache=True`` plus ``_numba_cache`` promise, by behaviour, on a copy of the models package:
+    """What ``cache=True`` plus ``elsync_rt.jit`` promise, by behaviour, on a copy of the models package:
     a first process compiles the dispatcher ``models.regressor`` and writes it to the on-disk cache; a second
     process reuses it (writes nothing: no recompile) and gets the same result; after an edit to
     ``planar2.regressor`` (inlined into the dispatcher, in another file) a third process gets the edited
@@ -539,7 +539,8 @@ def test_dispatcher_cache_is_reused_and_notices_edits_to_inlined_models(tmp_path
 
     pkg = tmp_path / "pkg" / "elsync_copy"  # another name: the editable install would shadow elsync_rt
     shutil.copytree(Path(models.__file__).parent, pkg / "models", ignore=shutil.ignore_patterns("__pycache__"))
-    (pkg / "__init__.py").write_text("")
+    shutil.copy(Path(models.__file__).parents[1] / "jit.py", pkg / "jit.py")
+    (pkg / "__init__.py").write_text((Path(models.__file__).parents[1] / "__init__.py").read_text())
     cache = tmp_path / "cache"
     env = {**os.environ, "PYTHONPATH": str(tmp_path / "pkg"), "NUMBA_CACHE_DIR": str(cache)}
 

@@ -1,4 +1,4 @@
-"""Figures (elsync_rt.plot) and the thesis reproduction (elsync_rt.reproduce)."""
+"""Figures (elsync_rt.analysis.plot) and the thesis reproduction (elsync_rt.analysis.reproduce)."""
 from __future__ import annotations
 
 import re
@@ -53,7 +53,7 @@ def sim_logs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def single_figures(sim_logs, tmp_path_factory):
     """The figure set of the sync-on simulation log alone: {name: (width, height)}."""
-    from elsync_rt.plot import plot_logs
+    from elsync_rt.analysis.plot import plot_logs
 
     return check_pngs(plot_logs([str(sim_logs[0])], tmp_path_factory.mktemp("one")), JOINT_FIGURES)
 
@@ -63,7 +63,7 @@ def test_simulation_log_figures(single_figures):
 
 
 def test_sync_on_off_side_by_side(sim_logs, single_figures, tmp_path):
-    from elsync_rt.plot import SYNC_OFF_TITLE, SYNC_ON_TITLE, from_logs, plot_logs
+    from elsync_rt.analysis.plot import SYNC_OFF_TITLE, SYNC_ON_TITLE, from_logs, plot_logs
 
     on, off = sim_logs
     runs = from_logs([off, on])
@@ -82,7 +82,7 @@ def test_sync_on_off_side_by_side(sim_logs, single_figures, tmp_path):
 
 def test_desired_trajectory_matches_the_logged_errors(sim_logs):
     """q_d recomputed from /config equals q + e as the simulator logged them."""
-    from elsync_rt.plot import _desired, from_logs
+    from elsync_rt.analysis.plot import _desired, from_logs
 
     (run,) = from_logs([sim_logs[0]])
     a = run.agents[0]
@@ -121,8 +121,8 @@ def _write_agent_logs(result, out_dir: Path, drop: dict[int, slice]) -> list[Pat
 def test_per_agent_logs_are_merged_and_aligned_by_tick(tmp_path):
     pytest.importorskip("matplotlib")
     from elsync_rt import config
-    from elsync_rt.plot import _sync_pairs, from_logs, plot_logs
-    from elsync_rt.simulator import simulate
+    from elsync_rt.analysis.plot import _sync_pairs, from_logs, plot_logs
+    from elsync_rt.sim.engine import simulate
 
     result = simulate(config.load(CONFIGS / "ch3_exp.yaml").with_overrides(duration=1.0))
     paths = _write_agent_logs(result, tmp_path, {2: slice(100, 250), 3: slice(600, 610)})
@@ -145,7 +145,7 @@ def test_live_run_logs(tmp_path):
     pytest.importorskip("matplotlib")
     from livehelpers import scenario_file
 
-    from elsync_rt.plot import from_logs, plot_logs
+    from elsync_rt.analysis.plot import from_logs, plot_logs
 
     cfg = scenario_file(tmp_path)
     out = tmp_path / "live"
@@ -163,8 +163,8 @@ def test_live_run_logs(tmp_path):
 def test_task_space_figures_from_arrays(tmp_path):
     pytest.importorskip("matplotlib")
     from elsync_rt import config
-    from elsync_rt.plot import from_result, plot_runs
-    from elsync_rt.simulator import simulate
+    from elsync_rt.analysis.plot import from_result, plot_runs
+    from elsync_rt.sim.engine import simulate
 
     scen = config.load(CONFIGS / "ch4_exp.yaml").with_overrides(duration=2.0)
     runs = [from_result(simulate(scen.with_overrides(sync=s))) for s in (False, True)]
@@ -175,7 +175,7 @@ def test_task_space_figures_from_arrays(tmp_path):
 
 def test_unreadable_logs_are_value_errors(tmp_path):
     pytest.importorskip("matplotlib")
-    from elsync_rt.plot import plot_logs
+    from elsync_rt.analysis.plot import plot_logs
 
     not_mcap = tmp_path / "x.mcap"
     not_mcap.write_text("hello")
@@ -187,7 +187,7 @@ def test_unreadable_logs_are_value_errors(tmp_path):
 
 
 def test_plot_unavailable_without_matplotlib(monkeypatch, tmp_path):
-    from elsync_rt import plot, reproduce
+    from elsync_rt.analysis import plot, reproduce
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(plot.PlotUnavailable) as exc:
@@ -201,7 +201,7 @@ def test_plot_unavailable_without_matplotlib(monkeypatch, tmp_path):
 
 def test_reproduce_writes_table_and_figures(tmp_path):
     pytest.importorskip("matplotlib")
-    from elsync_rt.reproduce import SCENARIOS, reproduce
+    from elsync_rt.analysis.reproduce import SCENARIOS, reproduce
 
     md = reproduce(tmp_path / "rep", duration=1.5)
     assert md == tmp_path / "rep" / "RESULTS.md"

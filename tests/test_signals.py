@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from elsync_rt import config
-from elsync_rt.signals import TERM_WIDTH, eval_scalar, evaluate, lower_bound, rate_bound
+from elsync_rt.models.signals import TERM_WIDTH, eval_scalar, evaluate, lower_bound, rate_bound
 
 
 def _thesis_337():

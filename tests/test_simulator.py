@@ -4,7 +4,7 @@ import pytest
 
 from conftest import CONFIGS, SCENARIOS, simulated
 from elsync_rt import config
-from elsync_rt.metrics import of_result as run_metrics
+from elsync_rt.analysis.metrics import of_result as run_metrics
 
 
 def early_spread(res):
@@ -75,7 +75,7 @@ def test_disturbance_applied_on_the_configured_joint_and_window():
     scen = config.load(CONFIGS / "ch3_sim.yaml")
     base = simulated("ch3_sim", True)
     no_dist = config.parse({**scen.raw, "disturbances": []}, "nodist")
-    from elsync_rt.simulator import simulate
+    from elsync_rt.sim.engine import simulate
     clean = simulate(no_dist)
     diff = np.abs(base.q - clean.q).max(axis=2)  # (agents, ticks)
     before = base.t < 25.0
@@ -114,7 +114,7 @@ def test_no_sync_decouples_the_agents(sync):
     """Without sync no agent hears another: the disturbance on robot 4 changes robot 4's trajectory only, the
     others' are bit for bit those of the run without it. With sync (the control) it reaches the others."""
     scen = config.load(CONFIGS / "ch3_sim.yaml")
-    from elsync_rt.simulator import simulate
+    from elsync_rt.sim.engine import simulate
     base = simulated("ch3_sim", sync)
     clean = simulate(config.parse({**scen.raw, "disturbances": []}, "nodist").with_overrides(sync=sync))
     diff = np.abs(base.q - clean.q).max(axis=(1, 2))  # per agent, over the whole run

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from elsync_rt import config, livesummary
-from elsync_rt.simulator import simulate
+from elsync_rt import config
+from elsync_rt.analysis import livesummary
+from elsync_rt.control import registry
+from elsync_rt.sim.engine import simulate
 
 
 def main() -> int:
@@ -60,7 +62,7 @@ def main() -> int:
         ok = lg.tick < len(sim.t)
         ticks = lg.tick[ok]
         y_live = lg.y[ok]
-        y_sim = (sim.x if scen.law == "robust_task" else sim.q)[i, ticks]
+        y_sim = (sim.x if registry.get(scen.law).measures == "x" else sim.q)[i, ticks]
         diff = np.abs(y_live - y_sim).max() * scale
         p = np.percentile(late, [50, 99, 99.9])
         c = np.percentile(comp, [50, 99])

@@ -23,7 +23,7 @@ import numpy as np
 import yaml
 
 import devices
-from elsync_rt import livesummary
+from elsync_rt.analysis import livesummary
 
 
 def main() -> int:

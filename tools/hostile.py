@@ -53,6 +53,7 @@ import numpy as np
 import yaml
 
 from elsync_rt import config as cfgmod
+from elsync_rt.control import registry
 from elsync_rt.net import wire
 from elsync_rt.net.auth import TAG_LEN, Hmac
 
@@ -280,7 +281,7 @@ class Attack:
         self.addr = {a.id: (a.address[0], a.address[1]) for a in scen.agents}
         self.vport = self.addr[self.victim][1]
         self.m = scen.error_dim
-        self.has_rf = scen.law != "adaptive"
+        self.has_rf = registry.get(scen.law).has_rf
         self.dt_ns = int(round(scen.dt * 1e9))
         senders = sorted({scen.links[l].sender for l in scen.in_links(self.victim)})
         if not senders:

@@ -625,7 +625,7 @@ def analyze(res: RunResult) -> dict:
     event, and ``grid_err_ns`` (its t = 0 minus the reference's, measured on the wire; the true
     offset is 0, so this is what the offset estimate got wrong, sign aside).
     """
-    from elsync_rt.livesummary import load_agent_log
+    from elsync_rt.analysis.livesummary import load_agent_log
 
     logs = {}
     for i, a in res.agents.items():

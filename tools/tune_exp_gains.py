@@ -39,9 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from devices.touchspec import (TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_CONTINUOUS_FORCE_N,  # noqa: E402
                                TOUCH_PEAK_FORCE_N, sustained_force_n)
 from elsync_rt import config  # noqa: E402
-from elsync_rt.metrics import of_result as run_metrics  # noqa: E402
+from elsync_rt.analysis.metrics import of_result as run_metrics  # noqa: E402
 from elsync_rt.models import touch3  # noqa: E402
-from elsync_rt.simulator import simulate  # noqa: E402
+from elsync_rt.sim.engine import simulate  # noqa: E402
 
 TORQUE_GAINS = ("gamma", "k3", "k4", "gamma_theta", "gamma_b", "beta")
 THESIS_GAINS = {

@@ -23,9 +23,9 @@ This package adds
 Numba caveat: ``cache=True`` on its own invalidates a cached function only
 when *its own* source file changes, so the dispatchers here (and control
 laws elsewhere) would keep stale copies of an edited model.
-``_numba_cache.install()``, run on import of this package, makes every
-cached function in the ``elsync_rt`` tree depend on the numba-using
-sources it may call (see that module).
+``elsync_rt.jit.install()``, run on import of the ``elsync_rt`` package,
+makes every cached function in the tree depend on the numba-using sources
+it may call (see that module).
 """
 
 from dataclasses import dataclass
@@ -33,11 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import numba
 
-from . import _numba_cache
-
-_numba_cache.install()  # before any cached njit decorator below or in the model modules
-
-from . import planar2, touch2, planar3, touch3  # noqa: E402
+from . import planar2, touch2, planar3, touch3
 
 __all__ = [
     "KIND", "MODELS", "ModelInfo", "planar2", "touch2", "planar3", "touch3",

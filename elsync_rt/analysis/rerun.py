@@ -4,7 +4,7 @@ The log holds every input of the law: the configuration (/config), per tick
 the time and the measurement (``q``, or ``x`` for the task-space law), and per
 in-link the peer sample used (``e``, ``ef``) and whether it entered the sync
 sums (``in_sync``; a simulation's links all follow its ``sync`` flag). The
-re-run builds the same :class:`~elsync_rt.controller.AgentController` the live
+re-run builds the same :class:`~elsync_rt.runtime.controller.AgentController` the live
 agent and the simulator use, initializes it at the first logged tick and
 steps it through every logged tick, comparing each command with the logged
 one with ``==`` on float64 (JSON carries floats exactly: shortest round-trip
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import config
-from .controller import AgentController
-from .log.reader import read_log
+from .. import config
+from ..runtime.controller import AgentController
+from ..log.reader import read_log
 
 
 @dataclass
@@ -61,8 +61,8 @@ def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
     pef = np.zeros((n_in, m))
     delta = np.zeros(n_in)
     sync = 1.0 if scen.sync else 0.0
-    key_in = "x" if scen.law == "robust_task" else "q"
-    key_out = "force" if scen.law == "robust_task" else "tau"
+    key_in = "x" if ctl.spec.measures == "x" else "q"  # what the law measured, and what it commanded
+    key_out = "force" if ctl.spec.commands_force else "tau"
     n_cmd = None
     for k, (t_ns, msg) in enumerate(zip(times, msgs)):
         y = np.array(msg[key_in], dtype=np.float64)

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from . import livesummary
-from .log.reader import read_log, recover
+from ..control import registry
+from ..log.reader import read_log, recover
 
 
 def files_table(paths: list[str]) -> str:
@@ -50,7 +51,7 @@ def describe(paths: list[str]) -> str:
         logs.extend(livesummary.load_agent_logs(p))
     logs.sort(key=lambda lg: lg.id)
     cfg = logs[0].config
-    task = cfg.get("law") in ("robust_task", "redundant")
+    task = registry.get(cfg.get("law")).task_space
     links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     parts = [f"{cfg.get('name', '?')}: law {cfg.get('law')}, model {cfg.get('model')}, "
              f"sync {'on' if cfg.get('sync', True) else 'off'}", files_table(paths), "",

@@ -37,21 +37,22 @@ import devices
 import numpy as np
 from devices.base import all_finite
 
-from . import models
-from .config import Scenario
+from .. import models
+from ..config import Scenario
+from ..control import registry
 from .controller import AgentController
 from .devicefactory import build_device
-from .log import encode
-from .log.async_writer import AsyncLogWriter
-from .log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
-from .net import auth, wire
-from .net.clock import ClockSync
-from .net.inject import FaultInjector
-from .net.peers import PeerInbox
-from .net.transport import UdpEndpoint, resolve
+from ..log import encode
+from ..log.async_writer import AsyncLogWriter
+from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
+from ..net import auth, wire
+from ..net.clock import ClockSync
+from ..net.inject import FaultInjector
+from ..net.peers import PeerInbox
+from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
-from .signals import eval_scalar, eval_signal
-from .smallmat import copy_head, lerp_into, split_row
+from ..models.signals import eval_scalar, eval_signal
+from ..models.smallmat import copy_head, lerp_into, split_row
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000
@@ -132,7 +133,8 @@ class Agent:
         self.start_timeout_ns = int(start_timeout_s * NS)
         self.dt_ns = int(round(scen.dt * NS))
         self.m = scen.error_dim
-        self.has_rf = scen.law != "adaptive"
+        self.spec = registry.get(scen.law)
+        self.has_rf = self.spec.has_rf
         self.ref_id = min(a.id for a in scen.agents)
         self.addresses = {a.id: (resolve(a.address[0]), a.address[1]) for a in scen.agents if a.address is not None}
         missing = [a.id for a in scen.agents if a.address is None]
@@ -319,7 +321,7 @@ class Agent:
         y = np.zeros(self.m)
         self._read(y)
         all_finite(y)
-        yy = y if self.scen.law != "redundant" else self.q_buf
+        yy = self._law_input(y)
         self.ctl.init(0.0, yy)
         n_in = len(self.in_links)
         self.ctl.step(0.0, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
@@ -458,9 +460,13 @@ class Agent:
             self.log.close()
         self.final_stats = stats
 
+    def _law_input(self, y: np.ndarray) -> np.ndarray:
+        """What the law measures: ``y`` (q, or x), or the joints ``q`` for a task-space law fed joint angles."""
+        return self.q_buf if self.spec.task_space and self.spec.measures == "q" else y
+
     def _joint_map(self) -> bool:
         """Whether a task-space force command must be mapped through J' for a joint-torque device."""
-        return self.scen.law == "robust_task" and not self.cartesian
+        return self.spec.commands_force and not self.cartesian
 
     def _loop(self, first_tick: int, duration: float) -> int:
         scen, ctl, dev, c = self.scen, self.ctl, self.device, self.counters
@@ -489,12 +495,13 @@ class Agent:
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
         codec, send_sample = self.codec, self._send_sample
         task = scen.task_space
-        law_in = self.q_buf if scen.law == "redundant" else y  # what the law measures: q or y (q or x)
+        spec = self.spec
+        law_in = self._law_input(y)
         log_rf = self.has_rf
-        log_theta = scen.law in ("adaptive", "redundant")
-        log_b = scen.law in ("adaptive", "robust", "robust_task")
-        x_out = y if scen.law == "robust_task" else ctl.x
-        force_is_cmd = scen.law == "robust_task"  # else (redundant) the bracket applied through J'
+        log_theta = "theta_hat" in spec.estimates
+        log_b = "b_hat" in spec.estimates
+        x_out = y if spec.measures == "x" else ctl.x
+        force_is_cmd = spec.commands_force  # else (chapter 5) the bracket applied through J'
         status_next = 0
         overrun_window = []
         next_ping = 0

@@ -102,7 +102,7 @@ class Target:
 
 def target_from_config(path: str, agent_id: int, name: str | None = None) -> Target:
     """The library / name (and Touch timing settings) of agent ``agent_id``'s ``device:`` section."""
-    from .config import TOUCH_TIMING_KEYS, load
+    from ..config import TOUCH_TIMING_KEYS, load
 
     scen = load(path)
     try:

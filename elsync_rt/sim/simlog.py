@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from .log import McapLogWriter, encode
-from .log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
-from .simulator import SimResult
+from ..control import registry
+from ..log import McapLogWriter, encode
+from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
+from .engine import SimResult
 
 
 def write(result: SimResult, path: str | Path, *, extra_config: dict | None = None) -> int:
@@ -24,6 +25,7 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
     scen = result.scenario
     ids = [a.id for a in scen.agents]
     m = scen.error_dim
+    has_rf = registry.get(scen.law).has_rf
     w = McapLogWriter(str(path), compression_level=1)  # zstd level 1: ~2x faster than 3, ~15 % larger
     count = 0
     try:
@@ -47,8 +49,8 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
         t_rows = _rows(result.t[:, None])
         columns = []  # (channel, [per-tick message bytes])
         for i in range(len(ids)):
-            names = ["q", "e", "ef"] + (["rf"] if scen.law != "adaptive" else []) + ["tau"]
-            arrays = [result.q[i], result.e[i], result.ef[i]] + ([result.rf[i]] if scen.law != "adaptive" else [])
+            names = ["q", "e", "ef"] + (["rf"] if has_rf else []) + ["tau"]
+            arrays = [result.q[i], result.e[i], result.ef[i]] + ([result.rf[i]] if has_rf else [])
             arrays.append(result.tau[i])
             for name, arr in (("x", result.x), ("force", result.force), ("theta_hat", result.theta_hat),
                               ("b_hat", result.b_hat)):

@@ -16,12 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .config import Scenario
-from .control.gains import K1, K2
-
-THEOREM = {"adaptive": "Theorem 3.1", "robust": "Theorem 4.2", "robust_task": "Theorem 4.2",
-           "redundant": "Theorem 5.1"}
-
+from ..config import Scenario
+from .gains import K1, K2
 
 @dataclass(frozen=True)
 class Condition:
@@ -40,7 +36,10 @@ def _k3_bound(d: float) -> float:
 
 
 def check(scen: Scenario) -> list[Condition]:
+    spec = scen.spec
     out: list[Condition] = []
+    if not spec.link_conditions:
+        return out
     by_id = {a.id: a for a in scen.agents}
     for link in scen.links:
         tag = f"link {link.sender}->{link.receiver}"
@@ -63,13 +62,7 @@ def check(scen: Scenario) -> list[Condition]:
         else:
             out.append(Condition(f"{tag}: k5 (from the alpha equality) > 1 + 1/(4(1-d))", "fails",
                                  "k5 = -inf", "finite", "d = 0 makes the alpha equality's 1/d^2 term infinite"))
-    rest = {
-        "adaptive": ("k1 lower bound", "k2 equality", "gamma equality", "k6, k7 inequalities"),
-        "robust": ("k1 lower bound", "gamma equality", "k2 equality", "k_f equality", "k6, k7, k8 inequalities"),
-        "redundant": ("k1 lower bound", "gamma equality", "k2 equality", "k_f equality",
-                      "k6, k7, k8 inequalities"),
-    }[scen.law if scen.law != "robust_task" else "robust"]
-    for name in rest:
+    for name in spec.unchecked_conditions:
         out.append(Condition(name, "not checkable", "-", "-",
                              "needs the model bounds zeta, rho, m1, m2, which the configuration does not give"))
     return out
@@ -78,8 +71,10 @@ def check(scen: Scenario) -> list[Condition]:
 def report(scen: Scenario) -> tuple[str, int]:
     """Text report and the number of failing conditions."""
     conds = check(scen)
+    if scen.spec.theorem is None or not conds:
+        return f"{scen.name}: law {scen.law} states no gain conditions to check", 0
     w = max(len(c.name) for c in conds)
-    lines = [f"{scen.name}: gain conditions of {THEOREM[scen.law]} (sufficient, not necessary)"]
+    lines = [f"{scen.name}: gain conditions of {scen.spec.theorem} (sufficient, not necessary)"]
     for c in conds:
         holds_op, fails_op = ("<", ">=") if c.less else (">", "<=")
         cmp = holds_op if c.status == "holds" else fails_op

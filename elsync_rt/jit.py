@@ -18,8 +18,9 @@ to files without numba (CLI, config, logging) invalidate nothing. Cache
 files still live where numba puts them (``__pycache__``, or
 ``NUMBA_CACHE_DIR`` when set). Functions outside the tree are untouched.
 ``install()`` must run before the ``@njit(cache=True)`` decorators it
-should cover execute; ``elsync_rt.models`` calls it on import, and code
-that calls the models imports them first.
+should cover execute; ``elsync_rt/__init__.py`` calls it, so importing
+any module of the package installs it first. This is the one place that
+handles numba's cache.
 
 This uses numba internals (``numba.core.caching``); if they are missing
 (another numba version), ``install()`` does nothing and returns False.
@@ -28,11 +29,11 @@ This uses numba internals (``numba.core.caching``); if they are missing
 import hashlib
 import os
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.abspath(__file__))
 _installed = False
 
 
-_MODELS_DIR = os.path.dirname(os.path.abspath(__file__))
+_MODELS_DIR = os.path.join(_ROOT, "models")
 _files = {}     # path -> (mtime_ns, size, content sha256 or None if no numba)
 _digests = {}   # tuple of per-file entries -> tree digest
 

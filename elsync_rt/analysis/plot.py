@@ -2,7 +2,7 @@
 
 One internal representation, :class:`RunData` (per agent ``t``, ``q``, ``y``,
 ``e``, ``tau``, ... arrays plus the parsed scenario), is built either from a
-:class:`~elsync_rt.simulator.SimResult` (:func:`from_result`, no MCAP
+:class:`~elsync_rt.sim.engine.SimResult` (:func:`from_result`, no MCAP
 round trip) or from MCAP logs (:func:`from_logs`): a simulation log holds
 every agent, a live run one file per agent, and per-agent files of one run
 are merged (aligned by tick ``= round(log_time / dt)``). :func:`plot_runs`
@@ -26,7 +26,7 @@ force.png           task-space robust law: Cartesian force F (N)                
 
 The desired trajectory is recomputed from the scenario (``/config`` of a
 log, parsed with :func:`elsync_rt.config.parse`; sync and duration as
-logged) with :func:`elsync_rt.signals.evaluate`. Disturbance windows are
+logged) with :func:`elsync_rt.models.signals.evaluate`. Disturbance windows are
 shaded. matplotlib is optional (extra ``plot``); without it every entry
 point raises :class:`PlotUnavailable` saying how to install it. Only the Agg
 canvas is used (no pyplot, no global backend state).
@@ -39,6 +39,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from ..control import registry
 
 INSTALL_HINT = ("plotting needs matplotlib: pip install 'elsync-rt[plot]' "
                 "(or pip install -e '.[plot]' from a checkout)")
@@ -116,6 +118,10 @@ class RunData:
     def law(self) -> str:
         return self.scenario.law
 
+    @property
+    def spec(self):
+        return registry.get(self.scenario.law)
+
     def agent(self, aid: int) -> AgentSeries:
         for a in self.agents:
             if a.id == aid:
@@ -149,7 +155,7 @@ def from_result(result, *, label: str | None = None) -> RunData:
 
 
 def _scenario_of(cfg: dict | None, path: str):
-    from .config import ConfigError, parse_logged
+    from ..config import ConfigError, parse_logged
 
     try:
         return parse_logged(cfg, path)
@@ -159,7 +165,7 @@ def _scenario_of(cfg: dict | None, path: str):
 
 def _log_units(path: str) -> tuple[object, str, list[AgentSeries]]:
     """(scenario, source kind, agents) of one log file."""
-    from .log.reader import LogReadError, read_log
+    from ..log.reader import LogReadError, read_log
 
     try:
         log = read_log(path)
@@ -282,7 +288,7 @@ def _param_symbol(name: str) -> str:
 
 def _desired(run: RunData, t: np.ndarray) -> np.ndarray:
     """q_d or x_d (SI) at ``t``, from the scenario."""
-    from .signals import evaluate
+    from ..models.signals import evaluate
 
     d = run.scenario.desired
     return evaluate(d.offset, d.terms, np.asarray(t, dtype=float))[:, 0, :]
@@ -505,8 +511,8 @@ def _fig_force(runs, out: Path, caption: str) -> Path:
         return [_Line(a.t, a.force[:, r], f"robot {a.id}", _agent_color(run, a.id))
                 for a in run.agents if a.force is not None]
 
-    what = ("task-space force F of $\\tau = Y\\hat{\\theta} + J^T F$" if runs[0].law == "redundant"
-            else "Cartesian force commands F")
+    what = ("Cartesian force commands F" if runs[0].spec.commands_force
+            else "task-space force F of $\\tau = Y\\hat{\\theta} + J^T F$")
     return _figure(runs, [f"F$_{{{ax}}}$ [N]" for ax in axes], lines, f"{caption}: control inputs ({what})",
                    out / "force.png")
 
@@ -542,8 +548,8 @@ def plot_runs(runs: Sequence[RunData], out_dir: str | Path, *, title: str | None
     written.append(_fig_errors(runs, out, caption))
     if any(r.links for r in runs):
         written.append(_fig_sync(runs, out, caption))
-    if first.law == "adaptive" and all(a.theta_hat is not None for r in runs for a in r.agents):
-        # the redundant law's theta is a constant best guess, not an estimate: not drawn
+    if first.spec.theta_hat_source == "initial" and all(a.theta_hat is not None for r in runs for a in r.agents):
+        # a constant best guess (chapter 5) is not an estimate: not drawn
         written.append(_fig_theta(runs, out, caption))
     if all(a.b_hat is not None for r in runs for a in r.agents):
         written.append(_fig_bhat(runs, out, caption))

@@ -2,13 +2,13 @@
 
 Each shipped scenario (configs/ch3_sim ... ch5_sim) is simulated twice, with
 every delta_ij = 1 and = 0, straight into arrays (no MCAP round trip unless
-``logs=True``); the figures of :mod:`elsync_rt.plot` go to
+``logs=True``); the figures of :mod:`elsync_rt.analysis.plot` go to
 ``out_dir/<scenario>/`` with the two runs side by side, and
 ``out_dir/RESULTS.md`` gets one table row per scenario and sync setting
 (10 rows) with links to the figures. The markdown holds no timings or dates,
 so re-running on the same code gives the same file.
 
-Metrics (``elsync_rt.metrics``, as ``elsync sim`` prints them): RMS and max
+Metrics (``elsync_rt.analysis.metrics``, as ``elsync sim`` prints them): RMS and max
 of ``|e_i|`` over the last 5 s, max over agents; the mean synchronization
 error (mean over time and agents of the mean over in-neighbours of
 ``|y_i - y_j|``); the early spread (mean over the first 10 s of the range of
@@ -163,12 +163,13 @@ def reproduce(out_dir: str | Path = "reproduce", *, duration: float | None = Non
     ``duration`` overrides every run's length (for quick checks and tests);
     ``scenarios`` picks config stems (default all five); ``logs`` also
     writes each run's MCAP log to ``out_dir/logs/`` (about 1.5 s per 40 s run).
-    Raises :class:`elsync_rt.plot.PlotUnavailable` without matplotlib (before
+    Raises :class:`elsync_rt.analysis.plot.PlotUnavailable` without matplotlib (before
     simulating anything).
     """
-    from . import config, plot
-    from .paths import default_config
-    from .simulator import simulate
+    from .. import config
+    from . import plot
+    from ..paths import default_config
+    from ..sim.engine import simulate
 
     plot._mpl()  # fail fast, before minutes of work
     say = progress or (lambda s: None)
@@ -194,7 +195,7 @@ def reproduce(out_dir: str | Path = "reproduce", *, duration: float | None = Non
             rows.append(row_of(stem, section, result))
             runs.append(plot.from_result(result))
             if logs:
-                from . import simlog
+                from ..sim import simlog
 
                 lp = out / "logs" / f"{stem}-{'sync' if sync else 'nosync'}.mcap"
                 lp.parent.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import metrics
-from .log.reader import read_log
+from ..control import registry
+from ..log.reader import read_log
 
 
 @dataclass
@@ -158,7 +159,7 @@ def summary(paths: list[str], *, title: str = "") -> str:
         return "\n".join([title] + skipped if title else skipped)
     logs.sort(key=lambda lg: lg.id)
     cfg = logs[0].config
-    task = cfg.get("law") in ("robust_task", "redundant")
+    task = registry.get(cfg.get("law")).task_space
     links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     parts = [title] if title else []
     parts += [tracking_table(logs, task, links), "", "timing (tick lateness = wake-up minus deadline)",

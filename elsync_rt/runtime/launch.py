@@ -7,8 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from .config import Scenario
-from .net.auth import is_loopback
+from ..config import Scenario
+from ..net.auth import is_loopback
 
 STARTUP_MARGIN_S = 120.0  # imports, compiled-kernel cache, log writer spawn, start barrier
 

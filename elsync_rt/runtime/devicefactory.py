@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import models
-from .config import TOUCH_TIMING_KEYS, Agent, Scenario
+from .. import models
+from ..config import TOUCH_TIMING_KEYS, Agent, Scenario
 
 
 def build_device(scen: Scenario, agent: Agent):
@@ -50,7 +50,7 @@ def build_device(scen: Scenario, agent: Agent):
     def jacobian(q):
         return models.jacobian(kind, q, geo)
 
-    from .simulator import plant_heun
+    from ..sim.engine import plant_heun
 
     def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
         plant_heun(kind, q, qd, tau, th, h, nsub)

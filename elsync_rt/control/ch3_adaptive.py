@@ -1,0 +1,149 @@
+"""Chapter 3: adaptive output-feedback synchronization in joint space, law (3.12).
+
+    tau = Y_d th^ - b^ - gamma (k1+1) e_f + gamma k2 e + sync terms
+
+with the velocity-free update laws (3.13) (SPEC, initial values explicit):
+
+    th^(t) = th^(0) + G1 [Y_d' e - Y_d'(0) e(0) - int (dY_d/dw)' e + int Y_d' (e_f + e)]
+    b^(t)  = b^(0)  - G2 [e - e(0) + int (e_f + e)]
+
+Integrals: trapezoid rule on the tick samples. The accumulators start at
+``-dt/2 f(0)`` so that ``acc + dt/2 f(t_k)`` is the trapezoid integral up to
+``t_k`` without a first-tick special case.
+
+The kernels follow ``control.law``: ``y = q`` (n,) in rad; state ``xf,
+e0, ye0 = Y_d(0)' e(0), acc_th, acc_s``; outputs ``e, ef, rf, theta_hat,
+b_hat`` and the command ``tau`` (N m).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .. import models
+from ..models.smallmat import matvec, tmatvec
+from ..models.signals import eval_signal
+from .filters import filter_advance, filter_init, filter_output, sync_terms
+from .gains import GAMMA, GAMMA_B, K1, K2
+from .law import JOINT, TORQUE, Equation, LawSpec
+
+
+@njit(cache=True)
+def _desired_regressors(t, kind, des_offset, des_terms):
+    des = np.empty((4, des_offset.shape[0]))
+    eval_signal(t, des_offset, des_terms, des)
+    yd = models.regressor(kind, des[0], des[1], des[2])
+    yd_dot = models.regressor_dot(kind, des[0], des[1], des[2], des[3])
+    return des, yd, yd_dot
+
+
+@njit(cache=True)
+def init(t, y, h, p, s):
+    """First tick: ``e(0)``, ``p(0) = (k1+1) e(0)`` and the update laws' start, from ``y = q`` (rad)."""
+    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    n = y.shape[0]
+    for a in range(n):
+        s.e0[a] = des[0, a] - y[a]
+    filter_init(s.e0, p.gains[K1], s.xf)  # e_f(0) = 0
+    ye = tmatvec(yd, s.e0)
+    f_th = ye - tmatvec(yd_dot, s.e0)  # Y_d'(e_f + e) - dY_d' e at t0, e_f = 0
+    for k in range(ye.shape[0]):
+        s.ye0[k] = ye[k]
+        s.acc_th[k] = -0.5 * h * f_th[k]
+    for a in range(n):
+        s.acc_s[a] = -0.5 * h * s.e0[a]
+
+
+@njit(cache=True)
+def _adaptive_tau(yd, th, b, e, ef, peer_e, peer_ef, delta, k3, k4, gains, tau):
+    sync = np.empty(e.shape[0])
+    sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, gains[K1], sync)
+    ydth = matvec(yd, th)
+    for a in range(e.shape[0]):
+        k = gains[K1, a] + 1.0
+        tau[a] = (ydth[a] - b[a] - gains[GAMMA, a] * k * ef[a] + gains[GAMMA, a] * gains[K2, a] * e[a]
+                  + sync[a])
+
+
+@njit(cache=True)
+def step(t, y, h, peers, p, s, o):
+    """One tick of law (3.12) with the velocity-free update laws (3.13). Advances the filter."""
+    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    n = y.shape[0]
+    e, th, b = o.e, o.theta_hat, o.b_hat
+    for a in range(n):
+        e[a] = des[0, a] - y[a]
+    filter_output(e, p.gains[K1], s.xf, o.ef, o.rf)
+    sv = o.ef + e
+    f_th = tmatvec(yd, sv) - tmatvec(yd_dot, e)
+    ye = tmatvec(yd, e)
+    for k in range(th.shape[0]):
+        th[k] = p.theta_hat0[k] + p.gamma_theta[k] * (ye[k] - s.ye0[k] + s.acc_th[k] + 0.5 * h * f_th[k])
+        s.acc_th[k] += h * f_th[k]
+    for a in range(n):
+        b[a] = p.b_hat0[a] - p.gains[GAMMA_B, a] * (e[a] - s.e0[a] + s.acc_s[a] + 0.5 * h * sv[a])
+        s.acc_s[a] += h * sv[a]
+    _adaptive_tau(yd, th, b, e, o.ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, p.gains, o.tau)
+    filter_advance(e, p.phi, p.gam, s.xf)
+
+
+@njit(cache=True)
+def init_velocity_form(t, y, h, p, s):
+    """Initial state for the velocity form; ``y = [q, q']`` (2n,): a simulator's cross-check only."""
+    n = y.shape[0] // 2
+    q, qdot = y[:n], y[n:]
+    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    for a in range(n):
+        s.e0[a] = des[0, a] - q[a]
+    filter_init(s.e0, p.gains[K1], s.xf)
+    eta = des[1] - qdot + s.e0  # e_f(0) = 0
+    f = tmatvec(yd, eta)
+    for k in range(f.shape[0]):
+        s.acc_th[k] = -0.5 * h * f[k]
+    for a in range(n):
+        s.acc_s[a] = -0.5 * h * eta[a]
+
+
+@njit(cache=True)
+def step_velocity_form(t, y, h, peers, p, s, o):
+    """The same law with ``th^' = G1 Y_d' eta``, ``b^' = -G2 eta``, ``eta = e' + e_f + e`` (3.5, 3.14).
+
+    Only a simulator can run this (``y = [q, q']``: it needs velocity); it
+    exists to check the velocity-free form against it. Same trapezoid rule and filter.
+    """
+    n = y.shape[0] // 2
+    q, qdot = y[:n], y[n:]
+    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    e, th, b = o.e, o.theta_hat, o.b_hat
+    for a in range(n):
+        e[a] = des[0, a] - q[a]
+    filter_output(e, p.gains[K1], s.xf, o.ef, o.rf)
+    eta = des[1] - qdot + o.ef + e
+    f = tmatvec(yd, eta)
+    for k in range(th.shape[0]):
+        th[k] = p.theta_hat0[k] + p.gamma_theta[k] * (s.acc_th[k] + 0.5 * h * f[k])
+        s.acc_th[k] += h * f[k]
+    for a in range(n):
+        b[a] = p.b_hat0[a] - p.gains[GAMMA_B, a] * (s.acc_s[a] + 0.5 * h * eta[a])
+        s.acc_s[a] += h * eta[a]
+    _adaptive_tau(yd, th, b, e, o.ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, p.gains, o.tau)
+    filter_advance(e, p.phi, p.gam, s.xf)
+
+
+_ME = "elsync_rt.control.ch3_adaptive"
+_COMMON = dict(
+    chapter="3", space=JOINT, measures="q", command=TORQUE,
+    gains=("k1", "k2", "gamma", "gamma_b", "k3", "k4"), param_gains=("gamma_theta",), has_rf=False,
+    estimates=("theta_hat", "b_hat"), theta_hat_source="initial", theorem="Theorem 3.1",
+    unchecked_conditions=("k1 lower bound", "k2 equality", "gamma equality", "k6, k7 inequalities"),
+)
+SPEC = LawSpec(
+    name="adaptive", law_id=0, init=init, step=step,
+    summary="adaptive output feedback in joint space: law (3.12), velocity-free update laws (3.13)",
+    equations=(Equation("(3.12)", "adaptive control law tau = Y_d th^ - b^ - ... + sync terms", f"{_ME}:step"),
+               Equation("(3.13)", "velocity-free update laws of th^ and b^", f"{_ME}:step"),
+               Equation("(3.14)", "velocity form of the update laws (cross-check)", f"{_ME}:step_velocity_form")),
+    velocity_form=LawSpec(name="adaptive (velocity form)", law_id=1, init=init_velocity_form,
+                          step=step_velocity_form, summary="law (3.12) with the velocity form (3.14): "
+                          "a simulator's cross-check, it needs velocity", **_COMMON),
+    **_COMMON)
