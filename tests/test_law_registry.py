@@ -245,3 +245,40 @@ def test_config_errors_name_the_laws_that_have_what_was_asked(tmp_path):
     data["law"] = "pd"
     with pytest.raises(config.ConfigError, match=r"law: .*adaptive.*robust_task.*redundant"):
         config.parse(data, "x.yaml")
+
+
+# --------------------------------------------------------------------------
+# docs/EQUATIONS.md
+
+REQUIRED_EQUATIONS = ("3.2", "3.3", "3.12", "3.13", "4.7", "4.13", "4.14", "4.15", "5.9", "5.15", "5.16", "5.29")
+
+
+def _numbers(label: str) -> list[str]:
+    """``"(4.14)-(4.15)"`` -> ``["4.14", "4.15"]``."""
+    return [x.strip("() ") for x in label.replace(",", "-").split("-") if x.strip("() ")]
+
+
+def test_equations_md_is_generated_from_the_registry():
+    text = (ROOT / "docs" / "EQUATIONS.md").read_text()
+    assert text == registry.equations_markdown(), \
+        "docs/EQUATIONS.md is stale: python -m elsync_rt.control.registry > docs/EQUATIONS.md"
+
+
+def test_every_mapped_equation_names_a_function_whose_docs_cite_it():
+    """Each row points at a real function in a real file, and that function's docstring (or its module's)
+    cites the equation number: the map cannot drift from the code it describes."""
+    import importlib
+    import inspect
+
+    covered = set()
+    for eq, _ in registry.equations():
+        module, _, name = eq.function.partition(":")
+        mod = importlib.import_module(module)
+        fn = getattr(mod, name)
+        assert (ROOT / (module.replace(".", "/") + ".py")).is_file()
+        docs = (inspect.getdoc(getattr(fn, "py_func", fn)) or "") + (mod.__doc__ or "")
+        for number in _numbers(eq.number):
+            assert number in docs, f"{eq.function} does not cite ({number})"
+            covered.add(number)
+    missing = [n for n in REQUIRED_EQUATIONS if n not in covered]
+    assert not missing, f"equations without a function: {missing}"

@@ -3,7 +3,7 @@
 Per axis the filter state is ``x = [p, r_f]``:
 
     e_f  = p - (k1+1) e                                  (3.2) / (4.2)
-    p'   = -(k1+1+alpha) p + ((k1+1)^2 - (k1+1) + alpha (k1+1) + k2) e - c r_f
+    p'   = -(k1+1+alpha) p + ((k1+1)^2 - (k1+1) + alpha (k1+1) + k2) e - c r_f      (3.3) / (4.3)
     r_f' = c (-k_f r_f + e_f)                            (4.4), c = 1 for ch.4/5, 0 for ch.3
 
 so chapter 3's filter (no ``r_f``) is the same system with ``c = 0``.

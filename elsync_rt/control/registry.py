@@ -28,11 +28,12 @@ PLUGINS_ENV = "ELSYNC_LAWS"
 
 # equations every law implements, through the shared filter and sync terms
 COMMON_EQUATIONS = (
-    Equation("(3.2)-(3.3)", "velocity-free filter e_f = p - (k1+1) e and its state equation "
-                            "(chapter 4's (4.2)-(4.4) with r_f), exact zero-order hold",
+    Equation("(3.2)-(3.3)", "velocity-free filter: e_f = p - (k1+1) e and the state equation of p, "
+                            "discretized by exact zero-order hold", "elsync_rt.control.filters:filter_matrices"),
+    Equation("(4.2)-(4.4)", "the same filter with the second state r_f (chapters 4 and 5)",
              "elsync_rt.control.filters:filter_matrices"),
     Equation("(3.2)", "filter output e_f and r_f from the filter state", "elsync_rt.control.filters:filter_output"),
-    Equation("(3.12), (4.13), (5.16)", "synchronization sums over delayed peer samples",
+    Equation("(3.12)", "synchronization sums over the delayed peer samples (also in (4.13), (5.16))",
              "elsync_rt.control.filters:sync_terms"),
 )
 
@@ -87,3 +88,48 @@ def specs() -> tuple[LawSpec, ...]:
 
 for _spec in BUILTIN:
     register(_spec)
+
+
+def _function(ref: str):
+    """The object a ``module:function`` reference names."""
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def equations() -> list[tuple[Equation, str]]:
+    """Every thesis equation the registered laws implement, with the law(s) using it, sorted by number."""
+    rows: dict[tuple[str, str], list[str]] = {}
+    for eq in COMMON_EQUATIONS:
+        rows[(eq.number, eq.function)] = [eq, "all laws"]
+    for spec in specs():
+        for variant in (spec, spec.velocity_form):
+            for eq in (variant.equations if variant else ()):
+                row = rows.setdefault((eq.number, eq.function), [eq, ""])
+                if spec.name not in row[1].split(", "):
+                    row[1] = ", ".join(filter(None, [row[1], spec.name]))
+    key = lambda r: [float(x) for x in r[0].number.strip("()").split(")")[0].split("-")[0].split(".")]
+    return sorted(((eq, laws) for eq, laws in rows.values()), key=lambda r: (key(r), r[0].function))
+
+
+def equations_markdown() -> str:
+    """docs/EQUATIONS.md: each thesis equation the code implements, its file and function."""
+    lines = ["# Thesis equations in the code", "",
+             "Generated from the law registry (`python -m elsync_rt.control.registry > docs/EQUATIONS.md`);",
+             "`tests/test_law_registry.py` keeps it equal to the registry. Equation numbers are the thesis's",
+             "(`../shared/seed/thesis.txt`); SPEC.md gives each law cleaned up, with the misprints fixed.", "",
+             "| equation | what | law | file | function |", "|---|---|---|---|---|"]
+    for eq, laws in equations():
+        module, _, name = eq.function.partition(":")
+        path = module.replace(".", "/") + ".py"
+        what = eq.what.replace("|", "\\|")  # a norm's bars would end the table cell
+        lines.append(f"| {eq.number} | {what} | {laws} | [`{path}`](../{path}) | `{name}` |")
+    lines += ["", "## Laws", "", "| law | chapter | space | measures | command | theorem | summary |",
+              "|---|---|---|---|---|---|---|"]
+    for spec in specs():
+        lines.append(f"| `{spec.name}` | {spec.chapter} | {spec.space} | {spec.measures} | {spec.command} | "
+                     f"{spec.theorem or '-'} | {spec.summary} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # python -m elsync_rt.control.registry > docs/EQUATIONS.md
+    print(equations_markdown(), end="")
