@@ -157,9 +157,100 @@ def _measure(measure, kind, q, qd, geo, y):
 
 
 @njit(cache=True)
+def _read_peers(i, k, t, dt, net, hist, hist_ticks, newest, buf, peer_e, peer_ef, peer_delta, peer_k3, peer_k4, rec):
+    """Agent ``i``'s in-neighbour samples at ``t - T_ij(t)`` into the peer buffers (and ``rec``); returns how many.
+
+    ``hist`` (N, T, 2m) is what every agent sent per tick; ``newest`` the last tick a peer's sample has
+    reached the receiver by (a sample sent at tick k arrives from tick k+1 on).
+    """
+    m = peer_e.shape[1]
+    nl = 0
+    for s in range(net.in_links.shape[1]):
+        l = net.in_links[i, s]
+        if l < 0:
+            break
+        req = eval_scalar(t, net.delay_offset[l], net.delay_terms[l])
+        src, late = sample_delayed(hist[net.sender[l]], hist_ticks, newest, (t - req) / dt, buf)
+        for a in range(m):
+            peer_e[s, a] = buf[a]
+            peer_ef[s, a] = buf[m + a]
+            peer_k3[s, a] = net.k3[l, a]
+            peer_k4[s, a] = net.k4[l, a]
+            rec.peer[l, k, a] = buf[a]
+            rec.peer[l, k, m + a] = buf[m + a]
+        peer_delta[s] = net.delta[l]
+        rec.delay_requested[l, k] = req
+        rec.delay_realized[l, k] = t - src * dt
+        rec.late[l, k] = late
+        nl += 1
+    return nl
+
+
+@njit(cache=True)
+def _apply_output(i, k, force_command, task, kind, q, y, o, plant, tau, force, hist, rec):
+    """The law's output ``o`` of agent ``i`` at tick ``k``: the joint torque ``tau[i]`` it asks for (a force
+    command clamped to the force limit and mapped by ``J(q)'``), the record and what the agent sends."""
+    m = o.e.shape[0]
+    n = q.shape[0]
+    if force_command:
+        for a in range(m):  # a force-controlled device clamps the force it is sent
+            force[a] = min(max(o.force[a], -plant.force_limit[i, a]), plant.force_limit[i, a])
+        tj = tmatvec(models.jacobian(kind, q, plant.geometry[i]), force)
+        for j in range(n):
+            tau[i, j] = tj[j]
+        for a in range(m):
+            rec.x[i, k, a] = y[a]
+    else:
+        for j in range(n):
+            tau[i, j] = o.tau[j]
+        if task:
+            for a in range(m):
+                rec.x[i, k, a] = o.x[a]
+    for a in range(m):
+        rec.e[i, k, a] = o.e[a]
+        rec.ef[i, k, a] = o.ef[a]
+        rec.rf[i, k, a] = o.rf[a]
+        rec.b_hat[i, k, a] = o.b_hat[a]
+        rec.force[i, k, a] = o.force[a]
+        hist[i, k, a] = o.e[a]
+        hist[i, k, m + a] = o.ef[a]
+    for j in range(o.theta_hat.shape[0]):
+        rec.theta_hat[i, k, j] = o.theta_hat[j]
+    for j in range(n):
+        rec.q[i, k, j] = q[j]
+        rec.tau[i, k, j] = tau[i, j]
+
+
+@njit(cache=True)
+def _advance_plant(i, t, dt, substeps, task, kind, q, qd, tau_i, plant, dist, force):
+    """Plant ``i`` from ``t`` to ``t + dt``: torque clamped to the device limits (as a device does) plus the
+    scenario's disturbance (a task-space force on the end effector for a task law), both held."""
+    n = q.shape[0]
+    applied = tau_i.copy()
+    for j in range(n):
+        if applied[j] > plant.torque_limit[i, j]:
+            applied[j] = plant.torque_limit[i, j]
+        elif applied[j] < -plant.torque_limit[i, j]:
+            applied[j] = -plant.torque_limit[i, j]
+    for d in range(dist.agent.shape[0]):
+        if dist.agent[d] == i and dist.start[d] <= t < dist.stop[d]:
+            if task:
+                force[:] = 0.0
+                force[dist.axis[d]] = dist.amplitude[d]
+                applied += tmatvec(models.jacobian(kind, q, plant.geometry[i]), force)
+            else:
+                applied[dist.axis[d]] += dist.amplitude[d]
+    _plant_step(kind, q, qd, applied, plant.params[i], dt, substeps)
+
+
+@njit(cache=True)
 def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps, plant, net, dist, params, states,
               outs, rec):
     """The whole run, in place on ``rec``.
+
+    Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
+    (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
+    (``_advance_plant``).
 
     Parameters
     ----------
@@ -172,12 +263,20 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
     task : bool
         A task-space law: disturbances are forces on the end effector.
     kind : int
-        Model id. dt : float, tick (s). n_ticks : int. substeps : int, Heun steps per tick.
+        Model id (``models.KIND``).
+    dt : float
+        Tick (s).
+    n_ticks : int
+        Ticks to run, ``t_k = k dt`` for ``k < n_ticks``.
+    substeps : int
+        Heun steps per tick.
     plant : Plant
     net : Network
     dist : Disturbances
-    params, states, outs : tuples of LawParams, LawState, LawOutput, one per agent
+    params, states, outs : tuple of LawParams, LawState, LawOutput
+        One per agent (``control.law``).
     rec : Record
+        Filled in place, index ``[agent, tick, axis]`` and ``[link, tick]``.
     """
     n_agents = plant.q0.shape[0]
     n = plant.q0.shape[1]
@@ -188,8 +287,7 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
     hist_ticks = np.arange(n_ticks)
     y = np.zeros(2 * n if measure == MEASURE_Q_QDOT else m)
     tau = np.zeros((n_agents, n))
-    in_links = net.in_links
-    max_in = in_links.shape[1]
+    max_in = net.in_links.shape[1]
     peer_e = np.zeros((max_in, m))
     peer_ef = np.zeros((max_in, m))
     peer_delta = np.zeros(max_in)
@@ -210,74 +308,15 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
         t = k * dt
         newest = k - 1 if k > 0 else 0
         for i in range(n_agents):
-            # peer samples at t - T_ij(t)
-            nl = 0
-            for s in range(max_in):
-                l = in_links[i, s]
-                if l < 0:
-                    break
-                req = eval_scalar(t, net.delay_offset[l], net.delay_terms[l])
-                src, late = sample_delayed(hist[net.sender[l]], hist_ticks, newest, (t - req) / dt, buf)
-                for a in range(m):
-                    peer_e[s, a] = buf[a]
-                    peer_ef[s, a] = buf[m + a]
-                    peer_k3[s, a] = net.k3[l, a]
-                    peer_k4[s, a] = net.k4[l, a]
-                    rec.peer[l, k, a] = buf[a]
-                    rec.peer[l, k, m + a] = buf[m + a]
-                peer_delta[s] = net.delta[l]
-                rec.delay_requested[l, k] = req
-                rec.delay_realized[l, k] = t - src * dt
-                rec.late[l, k] = late
-                nl += 1
+            nl = _read_peers(i, k, t, dt, net, hist, hist_ticks, newest, buf, peer_e, peer_ef, peer_delta, peer_k3,
+                             peer_k4, rec)
             peers = PeerInputs(peer_e[:nl], peer_ef[:nl], peer_delta[:nl], peer_k3[:nl], peer_k4[:nl])
             yy = _measure(measure, kind, q[i], qd[i], plant.geometry[i], y)
             o = outs[i]
             law_step(law_id, t, yy, dt, peers, params[i], states[i], o)
-            if force_command:
-                for a in range(m):  # a force-controlled device clamps the force it is sent
-                    force[a] = min(max(o.force[a], -plant.force_limit[i, a]), plant.force_limit[i, a])
-                tj = tmatvec(models.jacobian(kind, q[i], plant.geometry[i]), force)
-                for j in range(n):
-                    tau[i, j] = tj[j]
-                for a in range(m):
-                    rec.x[i, k, a] = yy[a]
-            else:
-                for j in range(n):
-                    tau[i, j] = o.tau[j]
-                if task:
-                    for a in range(m):
-                        rec.x[i, k, a] = o.x[a]
-            for a in range(m):
-                rec.e[i, k, a] = o.e[a]
-                rec.ef[i, k, a] = o.ef[a]
-                rec.rf[i, k, a] = o.rf[a]
-                rec.b_hat[i, k, a] = o.b_hat[a]
-                rec.force[i, k, a] = o.force[a]
-                hist[i, k, a] = o.e[a]
-                hist[i, k, m + a] = o.ef[a]
-            for j in range(o.theta_hat.shape[0]):
-                rec.theta_hat[i, k, j] = o.theta_hat[j]
-            for j in range(n):
-                rec.q[i, k, j] = q[i, j]
-                rec.tau[i, k, j] = tau[i, j]
-        # plants: torque (clamped to the device limits, as a device does) and disturbance held over the tick
+            _apply_output(i, k, force_command, task, kind, q[i], yy, o, plant, tau, force, hist, rec)
         for i in range(n_agents):
-            applied = tau[i].copy()
-            for j in range(n):
-                if applied[j] > plant.torque_limit[i, j]:
-                    applied[j] = plant.torque_limit[i, j]
-                elif applied[j] < -plant.torque_limit[i, j]:
-                    applied[j] = -plant.torque_limit[i, j]
-            for d in range(dist.agent.shape[0]):
-                if dist.agent[d] == i and dist.start[d] <= t < dist.stop[d]:
-                    if task:  # a task-space force on the end effector
-                        force[:] = 0.0
-                        force[dist.axis[d]] = dist.amplitude[d]
-                        applied += tmatvec(models.jacobian(kind, q[i], plant.geometry[i]), force)
-                    else:
-                        applied[dist.axis[d]] += dist.amplitude[d]
-            _plant_step(kind, q[i], qd[i], applied, plant.params[i], dt, substeps)
+            _advance_plant(i, t, dt, substeps, task, kind, q[i], qd[i], tau[i], plant, dist, force)
 
 
 _plugin_loops: dict = {}
