@@ -39,7 +39,21 @@ def _desired_regressors(t, kind, des_offset, des_terms):
 
 @njit(cache=True)
 def init(t, y, h, p, s):
-    """First tick: ``e(0)``, ``p(0) = (k1+1) e(0)`` and the update laws' start, from ``y = q`` (rad)."""
+    """First tick: ``e(0)``, ``p(0) = (k1+1) e(0)`` and the update laws' start, from ``y = q`` (rad).
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (n,) float
+        Joint angles ``q`` (rad).
+    h : float
+        The nominal tick ``dt`` (s): the first trapezoid weight.
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Set in place.
+    """
     des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
     n = y.shape[0]
     for a in range(n):
@@ -67,7 +81,25 @@ def _adaptive_tau(yd, th, b, e, ef, peer_e, peer_ef, delta, k3, k4, gains, tau):
 
 @njit(cache=True)
 def step(t, y, h, peers, p, s, o):
-    """One tick of law (3.12) with the velocity-free update laws (3.13). Advances the filter."""
+    """One tick of law (3.12) with the velocity-free update laws (3.13). Advances the filter.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (n,) float
+        Joint angles ``q`` (rad).
+    h : float
+        Interval since the previous tick (s): the quadrature weight.
+    peers : PeerInputs
+        The in-neighbours' delayed ``e_j``, ``e_fj`` (n_in, m), ``delta`` (n_in,), ``k3``, ``k4`` (n_in, m).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Advanced in place (filter, accumulators).
+    o : LawOutput
+        Written: ``e, ef, rf`` (n,), ``theta_hat`` (P,), ``b_hat`` (n,) and the torque ``tau`` (n,, N m).
+    """
     des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
     n = y.shape[0]
     e, th, b = o.e, o.theta_hat, o.b_hat
@@ -89,7 +121,21 @@ def step(t, y, h, peers, p, s, o):
 
 @njit(cache=True)
 def init_velocity_form(t, y, h, p, s):
-    """Initial state for the velocity form; ``y = [q, q']`` (2n,): a simulator's cross-check only."""
+    """Initial state for the velocity form; ``y = [q, q']`` (2n,): a simulator's cross-check only.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (2n,) float
+        ``[q, q']`` (rad, rad/s): the true velocity, a simulator's cross-check only.
+    h : float
+        The nominal tick ``dt`` (s): the first trapezoid weight.
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Set in place.
+    """
     n = y.shape[0] // 2
     q, qdot = y[:n], y[n:]
     des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
@@ -110,6 +156,23 @@ def step_velocity_form(t, y, h, peers, p, s, o):
 
     Only a simulator can run this (``y = [q, q']``: it needs velocity); it
     exists to check the velocity-free form against it. Same trapezoid rule and filter.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (2n,) float
+        ``[q, q']`` (rad, rad/s): the true velocity, a simulator's cross-check only.
+    h : float
+        Interval since the previous tick (s): the quadrature weight.
+    peers : PeerInputs
+        The in-neighbours' delayed ``e_j``, ``e_fj`` (n_in, m), ``delta`` (n_in,), ``k3``, ``k4`` (n_in, m).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Advanced in place (filter, accumulators).
+    o : LawOutput
+        Written: ``e, ef, rf`` (n,), ``theta_hat`` (P,), ``b_hat`` (n,) and the torque ``tau`` (n,, N m).
     """
     n = y.shape[0] // 2
     q, qdot = y[:n], y[n:]

@@ -25,7 +25,21 @@ from .law import FORCE, JOINT, TASK, TORQUE, Equation, LawSpec
 
 @njit(cache=True)
 def init(t, y, h, p, s):
-    """First tick from ``y`` (q in rad, or x in m): ``e(0)``, the filter and the trapezoid start."""
+    """First tick from ``y`` (q in rad, or x in m): ``e(0)``, the filter and the trapezoid start.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (m,) float
+        ``q`` (rad) in joint space, ``x`` (m) in task space.
+    h : float
+        The nominal tick ``dt`` (s): the first trapezoid weight.
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Set in place.
+    """
     des = np.empty((4, p.des_offset.shape[0]))
     eval_signal(t, p.des_offset, p.des_terms, des)
     for a in range(y.shape[0]):
@@ -58,13 +72,49 @@ def robust_law(t, y, h, peers, p, s, o, u):
 
 @njit(cache=True)
 def step(t, y, h, peers, p, s, o):
-    """Law (4.13) in joint space: ``y = q``, the torque into ``o.tau``."""
+    """Law (4.13) in joint space: ``y = q``, the torque into ``o.tau``.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (n,) float
+        Joint angles ``q`` (rad).
+    h : float
+        Interval since the previous tick (s): the quadrature weight.
+    peers : PeerInputs
+        The in-neighbours' delayed ``e_j``, ``e_fj`` (n_in, m), ``delta`` (n_in,), ``k3``, ``k4`` (n_in, m).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Advanced in place (filter, accumulators).
+    o : LawOutput
+        Written: ``e, ef, rf, b_hat`` (n,) and the torque ``tau`` (n,, N m).
+    """
     robust_law(t, y, h, peers, p, s, o, o.tau)
 
 
 @njit(cache=True)
 def step_task(t, y, h, peers, p, s, o):
-    """Law (4.13) in task space (4.7): ``y = x = f(q)``, the Cartesian force into ``o.force``."""
+    """Law (4.13) in task space (4.7): ``y = x = f(q)``, the Cartesian force into ``o.force``.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (m,) float
+        Task position ``x = f(q)`` (m).
+    h : float
+        Interval since the previous tick (s): the quadrature weight.
+    peers : PeerInputs
+        The in-neighbours' delayed ``e_j``, ``e_fj`` (n_in, m), ``delta`` (n_in,), ``k3``, ``k4`` (n_in, m).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Advanced in place (filter, accumulators).
+    o : LawOutput
+        Written: ``e, ef, rf, b_hat`` (m,) and the force ``force`` (m,, N).
+    """
     robust_law(t, y, h, peers, p, s, o, o.force)
 
 

@@ -38,7 +38,21 @@ from .law import TASK, TORQUE, Equation, LawSpec
 
 @njit(cache=True)
 def init(t, y, h, p, s):
-    """First tick from ``y = q`` (rad): ``e(0) = x_d(0) - f(q(0))`` and the filter."""
+    """First tick from ``y = q`` (rad): ``e(0) = x_d(0) - f(q(0))`` and the filter.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (n,) float
+        Joint angles ``q`` (rad).
+    h : float
+        Unused (no quadrature in this law).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Set in place.
+    """
     des = np.empty((4, p.des_offset.shape[0]))
     eval_signal(t, p.des_offset, p.des_terms, des)
     x = models.fk(p.kind, y, p.geometry)
@@ -83,7 +97,25 @@ def redundant_regressor(q, kind, geo, des, e, ef, rf, gains, alpha, subtask):
 
 @njit(cache=True)
 def step(t, y, h, peers, p, s, o):
-    """One tick of law (5.16) from ``y = q``: ``tau = Y th^ + J' force``. Advances the filter."""
+    """One tick of law (5.16) from ``y = q``: ``tau = Y th^ + J' force``. Advances the filter.
+
+    Parameters
+    ----------
+    t : float
+        Experiment time (s).
+    y : (n,) float
+        Joint angles ``q`` (rad).
+    h : float
+        Unused (no quadrature in this law).
+    peers : PeerInputs
+        The in-neighbours' delayed ``e_j``, ``e_fj`` (n_in, m), ``delta`` (n_in,), ``k3``, ``k4`` (n_in, m).
+    p : LawParams
+        The agent's constants (``control.law``).
+    s : LawState
+        Advanced in place (filter, accumulators).
+    o : LawOutput
+        Written: ``x, e, ef, rf`` (m,), ``force`` (m,, N) the bracket, ``theta_hat`` (P,) the constant guess and ``tau`` (n,, N m).
+    """
     des = np.empty((4, p.des_offset.shape[0]))
     eval_signal(t, p.des_offset, p.des_terms, des)
     q, gains = y, p.gains
