@@ -334,112 +334,148 @@ def parse_logged(cfg: Any, path: str) -> Scenario:
 
 
 def parse(data: Any, source: str = "<config>") -> Scenario:
+    """Validate a scenario mapping (a YAML document's content) into a :class:`Scenario`.
+
+    The sections are checked in a fixed order (top level, law and model, run settings, units,
+    integration, desired, gains, subtask, agents, links, disturbances, network, name, reach), so the
+    first error reported for an input is always the same one.
+    """
     ctx = _Ctx(source)
     ctx.mapping(data, "", TOP_KEYS, ("law", "model", "desired", "gains", "agents"))
+    law, spec, model, info = _law_and_model(ctx, data)
+    dt, duration, alpha, sync = _run_settings(ctx, data)
+    angle, length = _units(ctx, data)
+    substeps = _substeps(ctx, data)
+    lm = _LawModel(law, spec, model, info, angle)
+    desired = _vector_signal(ctx, data["desired"], "desired", lm.m, length if spec.task_space else angle, lm.axes)
+    gains_node = _gains(ctx, data, lm)
+    subtask = _subtask(ctx, data, lm)
+    agents = _agents(ctx, data, lm, gains_node)
+    agent_ids = {a.id for a in agents}
+    links = _links(ctx, data, lm, gains_node, agent_ids)
+    dists = _disturbances(ctx, data, lm, agent_ids)
+    network = _network(ctx, data.get("network", {}))
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        ctx.fail("name", f"expected a string, got {_kind(name)}")
+    scen = Scenario(source, name, law, model, dt, duration, alpha, sync, substeps, desired, agents,
+                    links, dists, subtask, dict(network), data)
+    if spec.task_space:
+        _check_reach(ctx, scen)
+    return scen
+
+
+@dataclass(frozen=True)
+class _LawModel:
+    """The law on the model: the dimensions and axis wording every section after them is checked against."""
+
+    law: str
+    spec: LawSpec
+    model: str
+    info: models.ModelInfo
+    angle: float  # rad per configured angle unit (units.angle)
+
+    @property
+    def n(self) -> int:
+        """Joints of the model."""
+        return self.info.n_dof
+
+    @property
+    def m(self) -> int:
+        """Axes of the law's error space: task axes or joints."""
+        return self.info.n_task if self.spec.task_space else self.info.n_dof
+
+    @property
+    def axes(self) -> str:
+        """What the ``m`` axes are, for messages."""
+        return f"{'task axes' if self.spec.task_space else 'joints'} of model {self.model}"
+
+
+def _law_and_model(ctx: _Ctx, data: dict) -> tuple[str, LawSpec, str, models.ModelInfo]:
+    """``law`` and ``model``, and whether the model has what the law needs (kinematics, redundancy)."""
     law = ctx.choice(data["law"], "law", registry.names())
     spec = registry.get(law)
     model = ctx.choice(data["model"], "model", tuple(models.MODELS))
     info = models.MODELS[model]
-    task = spec.task_space
-    if task and info.n_task == 0:
+    if spec.task_space and info.n_task == 0:
         ctx.fail("model", f"law {law} works in task space; model {model} has no kinematics "
                           f"(use one of {', '.join(m for m, i in models.MODELS.items() if i.n_task)})")
     if spec.needs_redundancy and info.n_dof <= info.n_task:
         ctx.fail("model", f"law {law} needs more joints than task axes; {model} has "
                           f"{info.n_dof} joints and {info.n_task} task axes")
-    n = info.n_dof
-    m = info.n_task if task else n
-    axes = f"{'task axes' if task else 'joints'} of model {model}"
+    return law, spec, model, info
 
+
+def _run_settings(ctx: _Ctx, data: dict) -> tuple[float, float, float, bool]:
+    """``dt``, ``duration``, ``alpha`` and ``sync``, with their defaults."""
     dt = ctx.number(data.get("dt", 0.001), "dt", positive=True, maximum=0.1)
     duration = ctx.number(data.get("duration", 30.0), "duration", positive=True)
     alpha = ctx.number(data.get("alpha", 0.0), "alpha", minimum=0.0)
     sync = data.get("sync", True)
     if not isinstance(sync, bool):
         ctx.fail("sync", f"expected true or false, got {_kind(sync)}")
+    return dt, duration, alpha, sync
 
+
+def _units(ctx: _Ctx, data: dict) -> tuple[float, float]:
+    """``units``: SI per configured angle unit and per configured length unit."""
     units = ctx.mapping(data.get("units", {}), "units", ("angle", "length"))
     angle = ANGLE_UNITS[ctx.choice(units.get("angle", "rad"), "units.angle", tuple(ANGLE_UNITS))]
     length = LENGTH_UNITS[ctx.choice(units.get("length", "m"), "units.length", tuple(LENGTH_UNITS))]
+    return angle, length
 
+
+def _substeps(ctx: _Ctx, data: dict) -> int:
+    """``integration``: the method (Heun only) and its substeps per tick."""
     integ = ctx.mapping(data.get("integration", {}), "integration", ("method", "substeps"))
     ctx.choice(integ.get("method", "heun"), "integration.method", ("heun",))
-    substeps = ctx.integer(integ.get("substeps", 1), "integration.substeps", minimum=1)
+    return ctx.integer(integ.get("substeps", 1), "integration.substeps", minimum=1)
 
-    desired = _vector_signal(ctx, data["desired"], "desired", m, length if task else angle, axes)
 
+def _gains(ctx: _Ctx, data: dict, lm: _LawModel) -> dict:
+    """The top-level ``gains`` mapping, which must hold every gain the law needs (agents and links may
+    override them; the vectors are checked where they are used)."""
     gains_node = ctx.mapping(data["gains"], "gains", GAIN_KEYS)
-    needed = spec.gains + spec.param_gains
+    needed = lm.spec.gains + lm.spec.param_gains
     for k in needed:
         if k not in gains_node:
-            ctx.fail(f"gains.{k}", f"missing (law {law} needs {', '.join(needed)})")
+            ctx.fail(f"gains.{k}", f"missing (law {lm.law} needs {', '.join(needed)})")
+    return gains_node
 
+
+def _subtask(ctx: _Ctx, data: dict, lm: _LawModel) -> np.ndarray:
+    """``subtask`` of a redundant law: (2, n) rows of weights and direction * gain; zeros if none."""
+    n, model = lm.n, lm.model
     subtask = np.zeros((2, n))
     if "subtask" in data and data["subtask"] is not None:
-        if not spec.subtask:
-            ctx.fail("subtask", f"law {law} has no sub-task ({_laws_with(lambda s: s.subtask)} have)")
+        if not lm.spec.subtask:
+            ctx.fail("subtask", f"law {lm.law} has no sub-task ({_laws_with(lambda s: s.subtask)} have)")
         st = ctx.mapping(data["subtask"], "subtask", ("weights", "direction", "gain"), ("weights", "direction"))
         subtask[0] = ctx.vector(st["weights"], "subtask.weights", n, f"joints of model {model}")
         subtask[1] = ctx.vector(st["direction"], "subtask.direction", n, f"joints of model {model}") * \
             ctx.number(st.get("gain", 1.0), "subtask.gain")
+    return subtask
 
-    # agents
+
+def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Agent, ...]:
+    """``agents``: a non-empty list; ids and addresses unique."""
     agents_node = data["agents"]
     if not isinstance(agents_node, list) or not agents_node:
         ctx.fail("agents", f"expected a non-empty list of agents, got {_kind(agents_node)}")
-    from .control.gains import N_GAIN_ROWS, ROW_OF_KEY
-
+    law, spec, model, n, m = lm.law, lm.spec, lm.model, lm.n, lm.m  # the names the device lines read
     agents = []
     seen_ids: set[int] = set()
     seen_addr: set = set()
     for i, an in enumerate(agents_node):
-        key = f"agents[{i}]"
-        ctx.mapping(an, key, AGENT_KEYS, ("id", "q0"))
-        aid = ctx.integer(an["id"], _join(key, "id"), minimum=0)
-        if aid in seen_ids:
-            ctx.fail(_join(key, "id"), f"duplicate agent id {aid}")
+        aid = _agent_id(ctx, an, f"agents[{i}]", seen_ids)
         seen_ids.add(aid)
         key = f"agents[{i}] (id {aid})"
-        q0 = ctx.vector(an["q0"], _join(key, "q0"), n, f"joints of model {model}") * angle
-        params = _param_vector(ctx, an.get("params", list(info.default_params)), _join(key, "params"), info)
-        geometry = (ctx.vector(an["geometry"], _join(key, "geometry"), len(info.geometry_names),
-                               f"{', '.join(info.geometry_names)}", positive=False)
-                    if "geometry" in an else np.array(info.default_geometry, dtype=float))
-        if spec.theta_hat_source == "best_guess":
-            if "params_hat" in an and "params_hat_scale" in an:
-                ctx.fail(_join(key, "params_hat"), "give params_hat or params_hat_scale, not both")
-            if "params_hat" in an:
-                theta_hat0 = _param_vector(ctx, an["params_hat"], _join(key, "params_hat"), info)
-            else:
-                scale = ctx.number(an.get("params_hat_scale", 1.0), _join(key, "params_hat_scale"), positive=True)
-                theta_hat0 = params * scale
-        else:
-            for k in ("params_hat", "params_hat_scale"):
-                if k in an:
-                    ctx.fail(_join(key, k), f"law {law} uses no constant best guess "
-                                            f"({_laws_with(lambda s: s.theta_hat_source == 'best_guess')} do)")
-            theta_hat0 = (_param_vector(ctx, an["theta_hat0"], _join(key, "theta_hat0"), info)
-                          if "theta_hat0" in an else np.zeros(info.n_params))
-            if "theta_hat0" in an and spec.theta_hat_source != "initial":
-                ctx.fail(_join(key, "theta_hat0"), f"law {law} estimates no parameters "
-                                                   f"({_laws_with(lambda s: s.theta_hat_source == 'initial')} do)")
-        b_hat0 = ctx.vector(an.get("b_hat0", 0.0), _join(key, "b_hat0"), m, axes)
-        merged = dict(gains_node)
-        if "gains" in an:
-            merged.update(ctx.mapping(an["gains"], _join(key, "gains"), GAIN_KEYS))
-        gains = np.zeros((N_GAIN_ROWS, m))
-        for gk in spec.gains:
-            if gk in ("k3", "k4"):
-                continue
-            gains[ROW_OF_KEY[gk]] = ctx.vector(merged[gk], f"gains.{gk}", m, axes, minimum=0.0)
-        gamma_theta = (ctx.vector(merged["gamma_theta"], "gains.gamma_theta", info.n_params,
-                                  f"parameters of model {model}: {', '.join(info.param_names)}", minimum=0.0)
-                       if "gamma_theta" in spec.param_gains else np.zeros(info.n_params))
-        address = None
-        if "address" in an:
-            address = _address(ctx, an["address"], _join(key, "address"))
-            if address in seen_addr:
-                ctx.fail(_join(key, "address"), f"address {address[0]}:{address[1]} used by two agents")
+        q0, params, geometry = _agent_plant(ctx, an, key, lm)
+        theta_hat0 = _theta_hat0(ctx, an, key, lm, params)
+        b_hat0 = ctx.vector(an.get("b_hat0", 0.0), _join(key, "b_hat0"), m, lm.axes)
+        gains, gamma_theta = _agent_gains(ctx, an, key, lm, gains_node)
+        address = _agent_address(ctx, an, key, seen_addr)
+        if address is not None:
             seen_addr.add(address)
         device = dict(data.get("device", {}) or {})
         if "device" in data:
@@ -494,8 +530,86 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
                                  f"{v:g} N is above the Touch's nominal maximum force {TOUCH_PEAK_FORCE_N:g} N")
         agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
                             device, torque_limit, force_limit))
+    return tuple(agents)
 
-    # links
+
+def _agent_id(ctx: _Ctx, an: Any, key: str, seen_ids: set[int]) -> int:
+    """One agent's keys and its id, which no agent before it may have."""
+    ctx.mapping(an, key, AGENT_KEYS, ("id", "q0"))
+    aid = ctx.integer(an["id"], _join(key, "id"), minimum=0)
+    if aid in seen_ids:
+        ctx.fail(_join(key, "id"), f"duplicate agent id {aid}")
+    return aid
+
+
+def _agent_plant(ctx: _Ctx, an: dict, key: str, lm: _LawModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One agent's start position ``q0`` (rad), true plant parameters and geometry."""
+    info = lm.info
+    q0 = ctx.vector(an["q0"], _join(key, "q0"), lm.n, f"joints of model {lm.model}") * lm.angle
+    params = _param_vector(ctx, an.get("params", list(info.default_params)), _join(key, "params"), info)
+    geometry = (ctx.vector(an["geometry"], _join(key, "geometry"), len(info.geometry_names),
+                           f"{', '.join(info.geometry_names)}", positive=False)
+                if "geometry" in an else np.array(info.default_geometry, dtype=float))
+    return q0, params, geometry
+
+
+def _theta_hat0(ctx: _Ctx, an: dict, key: str, lm: _LawModel, params: np.ndarray) -> np.ndarray:
+    """One agent's parameter estimate: the constant best guess or the initial estimate, as the law's
+    ``theta_hat_source`` says; a key the law does not use is an error."""
+    law, info = lm.law, lm.info
+    if lm.spec.theta_hat_source == "best_guess":
+        if "params_hat" in an and "params_hat_scale" in an:
+            ctx.fail(_join(key, "params_hat"), "give params_hat or params_hat_scale, not both")
+        if "params_hat" in an:
+            return _param_vector(ctx, an["params_hat"], _join(key, "params_hat"), info)
+        scale = ctx.number(an.get("params_hat_scale", 1.0), _join(key, "params_hat_scale"), positive=True)
+        return params * scale
+    for k in ("params_hat", "params_hat_scale"):
+        if k in an:
+            ctx.fail(_join(key, k), f"law {law} uses no constant best guess "
+                                    f"({_laws_with(lambda s: s.theta_hat_source == 'best_guess')} do)")
+    theta_hat0 = (_param_vector(ctx, an["theta_hat0"], _join(key, "theta_hat0"), info)
+                  if "theta_hat0" in an else np.zeros(info.n_params))
+    if "theta_hat0" in an and lm.spec.theta_hat_source != "initial":
+        ctx.fail(_join(key, "theta_hat0"), f"law {law} estimates no parameters "
+                                           f"({_laws_with(lambda s: s.theta_hat_source == 'initial')} do)")
+    return theta_hat0
+
+
+def _agent_gains(ctx: _Ctx, an: dict, key: str, lm: _LawModel, gains_node: dict) -> tuple[np.ndarray, np.ndarray]:
+    """One agent's gain rows (control/gains.py) and ``gamma_theta``: its own ``gains`` over the top-level
+    ones. k3 and k4 belong to links."""
+    from .control.gains import N_GAIN_ROWS, ROW_OF_KEY
+
+    spec, info = lm.spec, lm.info
+    merged = dict(gains_node)
+    if "gains" in an:
+        merged.update(ctx.mapping(an["gains"], _join(key, "gains"), GAIN_KEYS))
+    gains = np.zeros((N_GAIN_ROWS, lm.m))
+    for gk in spec.gains:
+        if gk in ("k3", "k4"):
+            continue
+        gains[ROW_OF_KEY[gk]] = ctx.vector(merged[gk], f"gains.{gk}", lm.m, lm.axes, minimum=0.0)
+    gamma_theta = (ctx.vector(merged["gamma_theta"], "gains.gamma_theta", info.n_params,
+                              f"parameters of model {lm.model}: {', '.join(info.param_names)}", minimum=0.0)
+                   if "gamma_theta" in spec.param_gains else np.zeros(info.n_params))
+    return gains, gamma_theta
+
+
+def _agent_address(ctx: _Ctx, an: dict, key: str, seen_addr: set) -> tuple[str, int] | None:
+    """One agent's ``address`` (live runs), if it has one; no agent before it may have the same."""
+    if "address" not in an:
+        return None
+    address = _address(ctx, an["address"], _join(key, "address"))
+    if address in seen_addr:
+        ctx.fail(_join(key, "address"), f"address {address[0]}:{address[1]} used by two agents")
+    return address
+
+
+def _links(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict, agent_ids: set[int]) -> tuple[Link, ...]:
+    """``links``: between known agents, none to itself, none twice; each link's delay and its k3, k4
+    (its own or the top-level ones)."""
+    m, axes = lm.m, lm.axes
     links = []
     pairs: set = set()
     links_node = data.get("links", [])
@@ -507,9 +621,9 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         s = ctx.integer(ln["from"], _join(key, "from"))
         r = ctx.integer(ln["to"], _join(key, "to"))
         for k, v in (("from", s), ("to", r)):
-            if v not in seen_ids:
+            if v not in agent_ids:
                 ctx.fail(_join(key, k), f"names agent {v}, which is not in agents "
-                                        f"(ids: {', '.join(map(str, sorted(seen_ids)))})")
+                                        f"(ids: {', '.join(map(str, sorted(agent_ids)))})")
         if s == r:
             ctx.fail(key, f"a link from agent {s} to itself")
         if (s, r) in pairs:
@@ -521,7 +635,12 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         k4 = ctx.vector(ln.get("k4", gains_node.get("k4")), _join(key, "k4") if "k4" in ln else "gains.k4", m,
                         axes, minimum=0.0)
         links.append(Link(s, r, delay, d, k3, k4))
+    return tuple(links)
 
+
+def _disturbances(ctx: _Ctx, data: dict, lm: _LawModel, agent_ids: set[int]) -> tuple[Disturbance, ...]:
+    """``disturbances``: force pulses on a known agent's axis (1-based, or x/y/z in task space)."""
+    m, axes = lm.m, lm.axes
     dists = []
     dn = data.get("disturbances", [])
     if not isinstance(dn, list):
@@ -531,10 +650,10 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         key = f"disturbances[{i}]"
         ctx.mapping(d, key, DIST_KEYS, ("agent", "axis", "start", "stop", "amplitude"))
         ag = ctx.integer(d["agent"], _join(key, "agent"))
-        if ag not in seen_ids:
+        if ag not in agent_ids:
             ctx.fail(_join(key, "agent"), f"names agent {ag}, which is not in agents")
         ax_node = d["axis"]
-        if task and isinstance(ax_node, str) and ax_node in axis_names:
+        if lm.spec.task_space and isinstance(ax_node, str) and ax_node in axis_names:
             ax = axis_names[ax_node]
         else:
             ax = ctx.integer(ax_node, _join(key, "axis"), minimum=1) - 1  # 1-based, as the thesis numbers links
@@ -545,16 +664,7 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
         if t1 <= t0:
             ctx.fail(_join(key, "stop"), f"expected stop > start ({t0}), got {t1}")
         dists.append(Disturbance(ag, ax, t0, t1, ctx.number(d["amplitude"], _join(key, "amplitude"))))
-
-    network = _network(ctx, data.get("network", {}))
-    name = data.get("name", Path(source).stem)
-    if not isinstance(name, str):
-        ctx.fail("name", f"expected a string, got {_kind(name)}")
-    scen = Scenario(source, name, law, model, dt, duration, alpha, sync, substeps, desired, tuple(agents),
-                    tuple(links), tuple(dists), subtask, dict(network), data)
-    if task:
-        _check_reach(ctx, scen)
-    return scen
+    return tuple(dists)
 
 
 def _laws_with(pred) -> str:
