@@ -65,11 +65,10 @@ def _agent_log(log, path: str, aid: int) -> AgentLog:
             timing[f] = tt.field(f)[1]
         timing["overrun"] = np.array([m["overrun"] for m in tt.messages], dtype=bool)
     peers = {}
-    prefix = f"/agent/{aid}/peer/"
     sync = bool(log.config.get("sync", True))
-    for name, data in log.topics.items():
-        if name.startswith(prefix) and len(data.log_time_ns):
-            j = int(name[len(prefix):])
+    for j in log.peer_ids(aid):
+        data = log.topics[f"/agent/{aid}/peer/{j}"]
+        if len(data.log_time_ns):
             peers[j] = {
                 "t": data.field("delay_requested")[0],
                 "delay_requested": data.field("delay_requested")[1],

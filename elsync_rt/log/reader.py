@@ -62,7 +62,7 @@ try:
 except ImportError:  # pragma: no cover
     _lz4 = None
 
-__all__ = ["read_log", "recover", "LogData", "TopicData", "LogReadError"]
+__all__ = ["read_log", "recover", "agent_topic", "LogData", "TopicData", "LogReadError"]
 
 _OPLEN = struct.Struct("<BQ")
 _MSGH = struct.Struct("<HIQQ")
@@ -168,21 +168,29 @@ class LogData:
         return td.field(name, dtype)
 
     def agent_ids(self) -> List[str]:
-        ids = set()
-        for t in self.topics:
-            p = t.split("/")
-            if len(p) >= 3 and p[1] == "agent":
-                ids.add(p[2])
+        """The ids of every ``/agent/<id>/...`` topic as written, numeric ones first in numeric order."""
+        ids = {parsed[0] for parsed in map(agent_topic, self.topics) if parsed is not None}
         return sorted(ids, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s))
 
     def state_agent_ids(self) -> List[int]:
         """The ids of the agents whose ``/agent/<id>/state`` topic is in the log (integer ids), sorted."""
-        ids = []
-        for t in self.topics:
-            p = t.split("/")
-            if len(p) == 4 and p[1] == "agent" and p[3] == "state" and p[2].lstrip("-").isdigit():
-                ids.append(int(p[2]))
-        return sorted(ids)
+        return sorted(aid for aid, rest in self._integer_agent_topics() if rest == "state")
+
+    def peer_ids(self, agent_id: int) -> List[int]:
+        """The ids of the peers whose samples ``agent_id`` logged (``/agent/<id>/peer/<j>`` topics), sorted."""
+        peers = []
+        for aid, rest in self._integer_agent_topics():
+            kind, _, j = rest.partition("/")
+            if aid == agent_id and kind == "peer" and _integer_id(j) is not None:
+                peers.append(int(j))
+        return sorted(peers)
+
+    def _integer_agent_topics(self):
+        """(agent id, rest) of every ``/agent/<id>/<rest>`` topic whose id is an integer."""
+        for topic in self.topics:
+            parsed = agent_topic(topic)
+            if parsed is not None and _integer_id(parsed[0]) is not None:
+                yield int(parsed[0]), parsed[1]
 
     def recovery_report(self) -> str:
         if not self.truncated:
@@ -194,6 +202,20 @@ class LogData:
                 f"{self.message_count} messages in {self.complete_chunks} complete chunks "
                 f"recovered up to t = {last}; log time lost: {lost}"
                 + (f"; stopped at a damaged record: {self.corrupt}" if self.corrupt else ""))
+
+
+def agent_topic(topic: str) -> Optional[Tuple[str, str]]:
+    """(agent id, rest) of an agent's topic ``/agent/<id>/<rest>`` (rest ``""`` for ``/agent/<id>``), None for
+    any other topic. The one place that reads agent ids out of topic names."""
+    parts = topic.split("/", 3)
+    if len(parts) < 3 or parts[0] or parts[1] != "agent":
+        return None
+    return parts[2], parts[3] if len(parts) == 4 else ""
+
+
+def _integer_id(text: str) -> Optional[int]:
+    """An id of a topic name as an integer, None if it is not one."""
+    return int(text) if text.lstrip("-").isdigit() else None
 
 
 # --------------------------------------------------------------------- scan
@@ -414,70 +436,128 @@ def read_log(path, *, engine: str = "fast", validate_crcs: bool = True,
              expected_end_ns: Optional[int] = None) -> LogData:
     """Read an elsync MCAP log (intact or truncated). See the module docstring."""
     path = os.fspath(path)
+    scan, intact = _scan_path(path, engine, validate_crcs)
+    topics = _topics_of(scan)
+    t_min, t_max = _time_span(topics)
+    truncated = not intact
+    return LogData(
+        path=path,
+        topics=topics,
+        config=_first_config(topics),
+        profile=scan.profile,
+        library=scan.library,
+        truncated=truncated,
+        data_complete=not truncated or (scan.data_end and scan.corrupt is None),
+        last_log_time_ns=t_max,
+        first_log_time_ns=t_min,
+        lost_log_time_ns=_lost_log_time(scan, truncated, t_max, expected_end_ns),
+        valid_bytes=scan.valid_bytes,
+        file_bytes=os.path.getsize(path),
+        complete_chunks=scan.complete_chunks,
+        corrupt=scan.corrupt,
+        statistics=_topic_statistics(scan) if intact else None,
+    )
+
+
+def _scan_path(path: str, engine: str, validate_crcs: bool) -> Tuple[_Scan, bool]:
+    """The scan of the file at ``path`` by ``engine``, and whether the file is intact (footer, DataEnd and
+    a summary the official reader accepts, nothing damaged)."""
     with open(path, "rb") as f:
         data = f.read()
     scan = _scan_file(data, decode_chunks=(engine == "fast"), validate_crcs=validate_crcs)
+    del data  # the scan holds copies of the messages; the file's bytes can go
     intact = scan.footer_ok and scan.data_end and scan.corrupt is None and _summary_ok(path)
     if engine == "mcap":
         _scan_with_mcap(path, intact, scan)
     elif engine != "fast":
         raise ValueError("engine must be 'fast' or 'mcap'")
-    del data
+    return scan, intact
 
-    # group by channel, stable-sorted by log time
-    per: Dict[int, Tuple[List[int], List[bytes]]] = {}
-    for cid, t, d in scan.msgs:
-        ent = per.get(cid)
-        if ent is None:
-            ent = per[cid] = ([], [])
-        ent[0].append(t)
-        ent[1].append(d)
+
+def _topics_of(scan: _Scan) -> Dict[str, TopicData]:
+    """The scan's messages per topic, each topic in log-time order; channels of one topic merged, topics
+    without messages included, messages of undefined channels counted in ``scan.orphans``."""
     topics: Dict[str, TopicData] = {}
-    t_min = None
-    t_max = None
-    for cid, (times, raws) in per.items():
+    for cid, (times, raws) in _messages_by_channel(scan.msgs).items():
         ch = scan.channels.get(cid)
         if ch is None:
             scan.orphans += len(times)
             continue
         topic, sid, _menc, md = ch
-        tarr = np.array(times, dtype=np.uint64).astype(np.int64)
-        if len(tarr) > 1 and bool((tarr[1:] < tarr[:-1]).any()):
-            order = np.argsort(tarr, kind="stable")
-            tarr = tarr[order]
-            raws = [raws[i] for i in order]
-        sch = scan.schemas.get(sid)
-        schema_dict = None
-        if sch is not None and sch[1] == "jsonschema":
-            try:
-                schema_dict = orjson.loads(sch[2])
-            except orjson.JSONDecodeError:
-                schema_dict = None
-        td = TopicData(topic, tarr, raws, sch[0] if sch else "", schema_dict, md)
+        td = _topic_data(topic, times, raws, scan.schemas.get(sid), md)
         if topic in topics:  # two channels, same topic: merge
-            old = topics[topic]
-            tt = np.concatenate([old.log_time_ns, tarr])
-            order = np.argsort(tt, kind="stable")
-            rr = old.raw + raws
-            td = TopicData(topic, tt[order], [rr[i] for i in order], td.schema_name, td.schema, md)
+            td = _merged(topics[topic], td)
         topics[topic] = td
-        if len(tarr):
-            lo, hi = int(tarr[0]), int(tarr[-1])
-            t_min = lo if t_min is None else min(t_min, lo)
-            t_max = hi if t_max is None else max(t_max, hi)
     # topics registered but with no messages
     for cid, (topic, sid, _menc, md) in scan.channels.items():
         if topic not in topics:
             sch = scan.schemas.get(sid)
             topics[topic] = TopicData(topic, np.empty(0, dtype=np.int64), [], sch[0] if sch else "",
                                       None, md)
+    return topics
 
-    config = None
+
+def _messages_by_channel(msgs: List[Tuple[int, int, bytes]]) -> Dict[int, Tuple[List[int], List[bytes]]]:
+    """Channel id -> (log times, payloads), in file order, channels in order of their first message."""
+    per: Dict[int, Tuple[List[int], List[bytes]]] = {}
+    for cid, t, d in msgs:
+        ent = per.get(cid)
+        if ent is None:
+            ent = per[cid] = ([], [])
+        ent[0].append(t)
+        ent[1].append(d)
+    return per
+
+
+def _topic_data(topic: str, times: List[int], raws: List[bytes], sch: Optional[Tuple[str, str, bytes]],
+                md: Dict[str, str]) -> TopicData:
+    """One channel's messages, stable-sorted by log time, with its schema decoded if it is a jsonschema."""
+    tarr = np.array(times, dtype=np.uint64).astype(np.int64)
+    if len(tarr) > 1 and bool((tarr[1:] < tarr[:-1]).any()):
+        order = np.argsort(tarr, kind="stable")
+        tarr = tarr[order]
+        raws = [raws[i] for i in order]
+    schema_dict = None
+    if sch is not None and sch[1] == "jsonschema":
+        try:
+            schema_dict = orjson.loads(sch[2])
+        except orjson.JSONDecodeError:
+            schema_dict = None
+    return TopicData(topic, tarr, raws, sch[0] if sch else "", schema_dict, md)
+
+
+def _merged(old: TopicData, new: TopicData) -> TopicData:
+    """The messages of two channels of one topic in one log-time order (``old``'s first at equal times);
+    schema and metadata of ``new``."""
+    tt = np.concatenate([old.log_time_ns, new.log_time_ns])
+    order = np.argsort(tt, kind="stable")
+    rr = old.raw + new.raw
+    return TopicData(new.topic, tt[order], [rr[i] for i in order], new.schema_name, new.schema, new.metadata)
+
+
+def _time_span(topics: Dict[str, TopicData]) -> Tuple[Optional[int], Optional[int]]:
+    """(oldest, newest) log time in ns over all topics; None, None if there are no messages."""
+    t_min = None
+    t_max = None
+    for td in topics.values():
+        if len(td.log_time_ns):
+            lo, hi = int(td.log_time_ns[0]), int(td.log_time_ns[-1])
+            t_min = lo if t_min is None else min(t_min, lo)
+            t_max = hi if t_max is None else max(t_max, hi)
+    return t_min, t_max
+
+
+def _first_config(topics: Dict[str, TopicData]) -> Optional[dict]:
+    """The first ``/config`` message, if there is one and it is a mapping."""
     if "/config" in topics and len(topics["/config"]):
         msgs = topics["/config"].messages
-        config = msgs[0] if isinstance(msgs[0], dict) else None
+        return msgs[0] if isinstance(msgs[0], dict) else None
+    return None
 
-    truncated = not intact
+
+def _lost_log_time(scan: _Scan, truncated: bool, t_max: Optional[int],
+                   expected_end_ns: Optional[int]) -> Optional[int]:
+    """Log time in ns the writer wrote but the file lost: 0, a span, or None if unknown (module docstring)."""
     if not truncated or scan.data_end:
         lost: Optional[int] = 0
     elif scan.partial_chunk is not None:
@@ -486,32 +566,19 @@ def read_log(path, *, engine: str = "fast", validate_crcs: bool = True,
         lost = None
     if truncated and expected_end_ns is not None:
         lost = max(0, int(expected_end_ns) - (t_max or 0))
+    return lost
 
-    stats = None
-    if intact and scan.stats_counts is not None:
-        stats = {}
-        for cid, c in scan.stats_counts.items():
-            if cid in scan.channels:
-                topic = scan.channels[cid][0]
-                stats[topic] = stats.get(topic, 0) + c
 
-    return LogData(
-        path=path,
-        topics=topics,
-        config=config,
-        profile=scan.profile,
-        library=scan.library,
-        truncated=truncated,
-        data_complete=not truncated or (scan.data_end and scan.corrupt is None),
-        last_log_time_ns=t_max,
-        first_log_time_ns=t_min,
-        lost_log_time_ns=lost,
-        valid_bytes=scan.valid_bytes,
-        file_bytes=os.path.getsize(path),
-        complete_chunks=scan.complete_chunks,
-        corrupt=scan.corrupt,
-        statistics=stats,
-    )
+def _topic_statistics(scan: _Scan) -> Optional[Dict[str, int]]:
+    """Topic -> message count from the file's Statistics record (channels of one topic added), if it has one."""
+    if scan.stats_counts is None:
+        return None
+    stats: Dict[str, int] = {}
+    for cid, c in scan.stats_counts.items():
+        if cid in scan.channels:
+            topic = scan.channels[cid][0]
+            stats[topic] = stats.get(topic, 0) + c
+    return stats
 
 
 def recover(path, out_path, *, compression: str = "zstd", **writer_kwargs) -> LogData:
