@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from elsync_rt.log import McapLogWriter, available_compressions, encode
 from elsync_rt.log.async_writer import AsyncLogWriter
-from elsync_rt.log.reader import read_log, recover
+from elsync_rt.log.reader import agent_topic, read_log, recover
 from elsync_rt.log.schema import (
     TOPICS,
     event,
@@ -392,6 +392,23 @@ def test_read_log_helpers(tmp_path):
         _, q2 = d.field(state_topic(2), "q")
         assert np.isnan(q2[0, 0]) and q2[0, 1] == 1.0
         assert d[state_topic(1)].schema["title"] == "elsync.AgentState"
+
+
+def test_agent_ids_come_from_topic_names(tmp_path):
+    assert agent_topic("/agent/2/state") == ("2", "state")
+    assert agent_topic("/agent/2/peer/13") == ("2", "peer/13")
+    assert agent_topic("/agent/x") == ("x", "")
+    assert agent_topic("/config") is None and agent_topic("/agent") is None and agent_topic("agent/2/state") is None
+    path = tmp_path / "ids.mcap"
+    w = McapLogWriter(path)
+    for topic in (state_topic(10), state_topic(2), peer_topic(2, 10), peer_topic(2, 3), peer_topic(10, 2),
+                  "/agent/bad/state", "/agent/2/peer/x", "/agent/2/state/extra", "/config"):
+        w.write(w.add_channel(topic, 0), 0, b"{}")
+    w.close()
+    d = read_log(path)
+    assert d.agent_ids() == ["2", "10", "bad"]
+    assert d.state_agent_ids() == [2, 10]
+    assert d.peer_ids(2) == [3, 10] and d.peer_ids(10) == [2] and d.peer_ids(7) == []
 
 
 def _chunk_ranges(path):

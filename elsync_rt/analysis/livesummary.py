@@ -81,13 +81,17 @@ def _agent_log(log, path: str, aid: int) -> AgentLog:
     return AgentLog(aid, str(path), tick, y, q, e, tau, timing, peers, events, log.config, log.truncated)
 
 
-def tracking_table(logs: list[AgentLog], task: bool, links) -> str:
+def tracking_table(logs: list[AgentLog]) -> str:
+    """The simulator's metrics table over the ticks every agent logged (law and links from the /config)."""
+    cfg = logs[0].config
+    task = registry.get(cfg.get("law")).task_space
+    links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     common = logs[0].tick
     for lg in logs[1:]:
         common = np.intersect1d(common, lg.tick)
     if len(common) < 2:
         return "no common ticks across the logs"
-    dt = float(logs[0].config.get("dt", 0.001))
+    dt = float(cfg.get("dt", 0.001))
 
     def pick(lg, arr):
         return arr[np.searchsorted(lg.tick, common)]
@@ -99,6 +103,12 @@ def tracking_table(logs: list[AgentLog], task: bool, links) -> str:
     idx_links = [(index[s], index[r]) for s, r in links if s in index and r in index]
     m = metrics.compute(common * dt, [lg.id for lg in logs], y, e, tau, idx_links, task)
     return metrics.table(m)
+
+
+def settled_samples(peer: dict) -> np.ndarray:
+    """Mask of the samples of a peer (``AgentLog.peers``) whose delay can be judged: on time, and from after
+    the first delay had passed (before that, t = 0 values stand in; 5 ms margin)."""
+    return (peer["t"] > peer["delay_requested"] + 0.005) & ~peer["late"]
 
 
 def _stop_stats(lg: AgentLog) -> dict:
@@ -136,8 +146,7 @@ def network_table(logs: list[AgentLog]) -> str:
         dev = []
         late = 0
         for j, p in lg.peers.items():
-            settled = p["t"] > p["delay_requested"] + 0.005  # before that, t = 0 values stand in
-            dev.append(np.abs(p["delay_realized"] - p["delay_requested"])[settled & ~p["late"]])
+            dev.append(np.abs(p["delay_realized"] - p["delay_requested"])[settled_samples(p)])
             late += int(p["late"].sum())
         d = np.concatenate(dev) * 1e3 if dev else np.zeros(0)
         p99 = f"{np.percentile(d, 99):.3f}" if len(d) else "-"
@@ -145,6 +154,12 @@ def network_table(logs: list[AgentLog]) -> str:
         rows.append(f"{lg.id:>5}  {st.get('sent', '-'):>7}  {st.get('received', '-'):>8}  "
                     f"{st.get('rejected', '-'):>8}  {st.get('lost', '-'):>5}  {late:>5}  {p99:>14}  {dmax:>8}")
     return "\n".join(rows)
+
+
+def timing_and_network(logs: list[AgentLog]) -> list[str]:
+    """The timing and the network table, each under its heading."""
+    return ["timing (tick lateness = wake-up minus deadline)", timing_table(logs), "", "network",
+            network_table(logs)]
 
 
 def summary(paths: list[str], *, title: str = "") -> str:
@@ -157,12 +172,8 @@ def summary(paths: list[str], *, title: str = "") -> str:
     if not logs:
         return "\n".join([title] + skipped if title else skipped)
     logs.sort(key=lambda lg: lg.id)
-    cfg = logs[0].config
-    task = registry.get(cfg.get("law")).task_space
-    links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     parts = [title] if title else []
-    parts += [tracking_table(logs, task, links), "", "timing (tick lateness = wake-up minus deadline)",
-              timing_table(logs), "", "network", network_table(logs)]
+    parts += [tracking_table(logs), ""] + timing_and_network(logs)
     parts += skipped
     bad = [lg.id for lg in logs if lg.truncated]
     if bad:

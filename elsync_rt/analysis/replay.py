@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 
 from . import livesummary
-from ..control import registry
 from ..log.reader import read_log, recover
 
 
@@ -36,7 +35,7 @@ def delay_table(logs: list[livesummary.AgentLog]) -> str:
     for lg in logs:
         for j, p in sorted(lg.peers.items()):
             req, real = p["delay_requested"] * 1e3, p["delay_realized"] * 1e3
-            settled = (p["t"] > p["delay_requested"] + 0.005) & ~p["late"] & np.isfinite(real)
+            settled = livesummary.settled_samples(p) & np.isfinite(real)
             dev = np.abs(real - req)[settled]
             rows.append(f"{f'{j}->{lg.id}':>7}  {req.mean():>14.3f}  {req.min():>7.2f}  {req.max():>7.2f}  "
                         f"{np.nanmean(real[settled]) if settled.any() else float('nan'):>13.3f}  "
@@ -51,15 +50,12 @@ def describe(paths: list[str]) -> str:
         logs.extend(livesummary.load_agent_logs(p))
     logs.sort(key=lambda lg: lg.id)
     cfg = logs[0].config
-    task = registry.get(cfg.get("law")).task_space
-    links = [(int(l["from"]), int(l["to"])) for l in cfg.get("links", [])]
     parts = [f"{cfg.get('name', '?')}: law {cfg.get('law')}, model {cfg.get('model')}, "
              f"sync {'on' if cfg.get('sync', True) else 'off'}", files_table(paths), "",
-             "tracking and synchronization", livesummary.tracking_table(logs, task, links), "",
+             "tracking and synchronization", livesummary.tracking_table(logs), "",
              "links (requested vs realized delay)", delay_table(logs)]
     if any(lg.timing for lg in logs):
-        parts += ["", "timing (tick lateness = wake-up minus deadline)", livesummary.timing_table(logs), "",
-                  "network", livesummary.network_table(logs)]
+        parts += [""] + livesummary.timing_and_network(logs)
     return "\n".join(parts)
 
 
