@@ -135,7 +135,8 @@ def _check_foxglove_subset(schema, where):
 
 
 def _validate(value, schema):
-    """Tiny validator for the schema subset used here (null accepted for numbers: non-finite)."""
+    """Tiny validator for the schema subset used here (null is not a number: the writers keep typed fields
+    finite, see elsync_rt.log.schema; tests/test_log_schema.py validates with the jsonschema library)."""
     t = schema.get("type")
     if t == "object":
         assert isinstance(value, dict)
@@ -149,7 +150,7 @@ def _validate(value, schema):
         for v in value:
             _validate(v, schema["items"])
     elif t == "number":
-        assert value is None or (isinstance(value, (int, float)) and not isinstance(value, bool))
+        assert isinstance(value, (int, float)) and not isinstance(value, bool), value
     elif t == "integer":
         assert isinstance(value, int) and not isinstance(value, bool)
     elif t == "boolean":
@@ -179,7 +180,7 @@ def test_schemas_foxglove_compatible_and_contract_fields():
 
 def test_example_messages_validate():
     examples = {
-        state_topic(1): orjson.loads(encode({**state_msg(1), "q": np.array([np.nan, 1.0])})),
+        state_topic(1): orjson.loads(encode(state_msg(1))),
         peer_topic(1, 2): {"t": 0.1, "e": [0.0, 1.0], "ef": [0.1, 0.2], "delay_requested": 0.1,
                            "delay_realized": 0.12, "late": False},
         timing_topic(1): {"t": 0.1, "period": 1e-3, "lateness": 1e-6, "compute": 1e-5, "overrun": False},
@@ -187,6 +188,9 @@ def test_example_messages_validate():
     }
     for topic, msg in examples.items():
         _validate(msg, schema_for_topic(topic)[1])
+    with pytest.raises(AssertionError):  # a NaN in a typed field is null, which is not a number
+        _validate(orjson.loads(encode({**state_msg(1), "q": np.array([np.nan, 1.0])})),
+                  schema_for_topic(state_topic(1))[1])
     assert examples[events_topic(1)]["detail"] == {"text": "peer 2 silent for 0.5 s"}
 
 

@@ -3,20 +3,26 @@
 For every topic of the schema registry (``elsync_rt.log.schema.TOPICS``):
 
 * the schema documents are valid JSON Schema (``check_schema``) of the draft they declare;
-* they stay inside the subset Foxglove's jsonschema parser accepts (a port of its rules below);
-* real messages -- a short simulated run written by ``elsync_rt.sim.simlog`` and read back with
-  ``read_log`` -- and hand-built messages with every field, encoded with the project's own
-  ``encode``, validate against the schema stored in the MCAP file (read with the ``mcap``
-  package, not the project's reader) and against the Python dict;
+* they stay inside the subset Foxglove's and Lichtblick's jsonschema parser accepts (a port of its
+  rules below: one string ``type`` per field);
+* real messages -- short simulated runs written by ``elsync_rt.sim.simlog`` (one of them
+  diverging), and a short live run whose agents stop one after the other -- and hand-built
+  messages with every field, encoded with the project's own ``encode``, validate against the
+  schema stored in the MCAP file (read with the ``mcap`` package, not the project's reader) and
+  against the Python dict;
 * a wrong type, a wrong item type or a missing required field fails validation (so these tests
   can fail).
 
-Known gap (xfail, strict): a message with a non-finite number. ``encode`` writes NaN/inf as JSON
-``null`` and the schemas say ``"type": "number"``, so a validator rejects it. Allowing ``null``
-takes ``"type": ["number", "null"]``, which Foxglove's parser (mcap-support ``parseJsonSchema``:
-``switch (fieldSchema.type)`` with string cases only, ``default: throw "Unsupported type"``)
-rejects for the whole channel. The two xfail tests pass, and must lose their marker, once the
-schemas allow ``null``; ``test_schemas_stay_in_the_foxglove_subset`` then says what that costs.
+Non-finite numbers: ``encode`` writes NaN/inf as JSON ``null``. Allowing ``null`` in a typed field
+would take ``"type": ["number", "null"]``, which the viewers' parser (mcap-support
+``parseJsonSchema``, Foxglove and lichtblick-suite/lichtblick
+packages/mcap-support/src/parseJsonSchema.ts: ``switch (fieldSchema.type)`` with string cases only,
+``case "null"`` and anything else throw) rejects for the whole channel. So ``null`` occurs only in
+the free-form fields (``/config``, an event's ``detail``), where it validates, and a ``null`` in a
+typed field fails validation (tested here): the writers keep typed fields finite at the source --
+a diverging simulation is logged up to its last finite tick and ends with a ``diverged`` event, a
+live agent writes no peer message on a tick without any sample of that peer, and the live state
+and timing fields are finite by construction (see the docstring of ``elsync_rt.log.schema``).
 """
 from __future__ import annotations
 
@@ -26,29 +32,28 @@ import math
 import numpy as np
 import orjson
 import pytest
+import yaml
 from jsonschema import Draft202012Validator
 from jsonschema.validators import validator_for
 from mcap.reader import make_reader
 
+from elsync_rt import config
+from elsync_rt.analysis import rerun
+from elsync_rt.control import registry
 from elsync_rt.sim import simlog
+from elsync_rt.sim.engine import simulate
 from elsync_rt.log import McapLogWriter, encode, read_log
 from elsync_rt.log.schema import (
     CONFIG_TOPIC, EVENT_KINDS, TOPICS, TopicSpec, event, events_topic, peer_topic, register_topic,
     schema_for_topic, spec_for_topic, state_topic, timing_topic,
 )
 
-from conftest import simulated
+from conftest import CONFIGS, simulated
+from livehelpers import events, scenario_file, start_agent
 
 # one concrete topic per registered pattern
 CONCRETE = {"/config": CONFIG_TOPIC, "/agent/<id>/state": state_topic(2), "/agent/<id>/peer/<j>": peer_topic(2, 1),
             "/agent/<id>/timing": timing_topic(2), "/agent/<id>/events": events_topic(2)}
-
-NAN_SCHEMAS = pytest.mark.xfail(
-    strict=True,
-    reason="non-finite numbers are written as null but the schemas say 'number'; allowing null "
-           "(type ['number', 'null']) is outside what Foxglove's jsonschema parser accepts",
-)
-
 
 def _validator(schema: dict):
     cls = validator_for(schema)
@@ -111,15 +116,9 @@ def _write_samples(path, value) -> None:
         w.close()
 
 
-def _sim_log(tmp_path, name: str, nan: bool = False):
-    res = simulated(name, True, 0.05)
-    if nan:  # the cached result stays untouched: copies with one non-finite value each
-        real, tau = res.delay_realized.copy(), res.tau.copy()
-        real[0, 0] = math.nan  # a peer sample before any arrived
-        tau[0, -1, 0] = math.inf
-        res = dataclasses.replace(res, delay_realized=real, tau=tau)
+def _sim_log(tmp_path, name: str):
     path = tmp_path / f"{name}.mcap"
-    simlog.write(res, path)
+    simlog.write(simulated(name, True, 0.05), path)
     return path
 
 
@@ -129,7 +128,8 @@ def _check_log(path) -> int:
     assert set(stored) == set(data.topics)
     n = 0
     for topic, td in data.topics.items():
-        assert td.schema == stored[topic] == schema_for_topic(topic)[1], topic
+        assert stored[topic] == schema_for_topic(topic)[1], topic
+        assert td.schema == stored[topic] or (td.schema is None and not td.messages), topic  # None: no message
         v = _validator(stored[topic])
         for m in td.messages:
             errs = [e.message for e in v.iter_errors(m)]
@@ -189,12 +189,85 @@ def test_a_simulated_run_validates_against_its_stored_schemas(tmp_path, name):
     assert n > 100
 
 
-@NAN_SCHEMAS
-def test_a_simulated_run_with_non_finite_numbers_validates(tmp_path):
-    path = _sim_log(tmp_path, "ch5_sim", nan=True)
-    raw = read_log(path)
-    assert any(b"null" in r for td in raw.topics.values() for r in td.raw)  # the NaN/inf made it to the file
-    _check_log(path)
+def _logged_arrays(res):
+    """(agent id or link, name, array [row, tick, ...]) of everything simlog writes as a typed field."""
+    spec = registry.get(res.scenario.law)
+    m = res.scenario.error_dim
+    state = ["q", "e", "ef"] + (["rf"] if spec.has_rf else []) + ["tau", "x", "force", "theta_hat", "b_hat"]
+    out = [("state", nm, getattr(res, nm)) for nm in state if getattr(res, nm) is not None]
+    return out + [("peer", "e", res.peer[:, :, :m]), ("peer", "ef", res.peer[:, :, m:]),
+                  ("peer", "delay_requested", res.delay_requested), ("peer", "delay_realized", res.delay_realized)]
+
+
+def _check_diverged_log(path, res) -> dict:
+    """The log of a result with a non-finite value: cut before the first such tick, every message valid."""
+    n_ticks = len(res.t)
+    arrays = _logged_arrays(res)
+    finite = [all(np.isfinite(a[:, k]).all() for _, _, a in arrays) for k in range(n_ticks)]
+    assert not all(finite)  # the run did go non-finite
+    first = finite.index(False)
+    ids = [a.id for a in res.scenario.agents]
+    links = res.scenario.links
+    paths = set()  # what went non-finite at that tick, as message paths
+    for kind, name, a in arrays:
+        for row in range(a.shape[0]):
+            if not np.isfinite(a[row, first]).all():
+                topic = state_topic(ids[row]) if kind == "state" else peer_topic(links[row].receiver,
+                                                                                 links[row].sender)
+                paths.add(f"{topic}.{name}")
+    assert _check_log(path) > 0  # every message validates against its stored schema: no null in a typed field
+    log = read_log(path)
+    for topic, td in log.topics.items():
+        if topic.endswith("/state") or "/peer/" in topic:
+            assert len(td.messages) == first, topic  # the ticks before the first non-finite one, and no more
+            assert not any(b"null" in r for r in td.raw), topic
+    t_div = float(res.t[first])
+    for aid in ids:
+        ev = events(log, aid)
+        assert [e["kind"] for e in ev] == ["start", "diverged", "stop"], ev
+        div, stop = ev[1], ev[2]
+        assert div["t"] == stop["t"] == t_div and stop["detail"] == {"reason": "diverged"}
+        d = div["detail"]
+        assert d["tick"] == first and d["t"] == t_div
+        assert set(d["paths"]) == paths
+        assert set(d["fields"]) == {p.rsplit(".", 1)[1] for p in paths}
+        assert d["agents"] == sorted({int(p.split("/")[2]) for p in paths})
+    return d
+
+
+def test_a_diverging_simulated_run_is_logged_up_to_its_last_finite_tick(tmp_path):
+    """ch3_sim with an absurd Gamma_1 (1e9): estimates, torques and arms blow up within 0.1 s. The log holds
+    the finite ticks, a ``diverged`` event and the stop; every message validates; the re-run reproduces
+    every logged command."""
+    data = yaml.safe_load((CONFIGS / "ch3_sim.yaml").read_text())
+    data["gains"]["gamma_theta"] = [1e9] * len(data["gains"]["gamma_theta"])
+    data["duration"] = 0.2
+    res = simulate(config.parse(data, "ch3_sim.yaml with gamma_theta = 1e9"))
+    path = tmp_path / "diverged.mcap"
+    n = simlog.write(res, path)
+    d = _check_diverged_log(path, res)
+    assert 10 < d["tick"] < len(res.t) - 10  # a run that went wrong on its way, not at once
+    assert n == _check_log(path)
+    assert all(r.ok and r.ticks == d["tick"] for r in rerun.rerun_file(str(path)))
+
+
+@pytest.mark.parametrize("tick", [0, 20])
+def test_an_injected_non_finite_value_cuts_the_log_at_its_tick(tmp_path, tick):
+    """Non-finite values put into copies of a cached result: the first tick names exactly what went wrong
+    (a state field of one agent, a link's realized delay), later ones are never written."""
+    res = simulated("ch5_sim", True, 0.05)
+    tau, real, peer, rf = res.tau.copy(), res.delay_realized.copy(), res.peer.copy(), res.rf.copy()
+    tau[1, tick, 0] = math.inf
+    real[2, tick] = math.nan
+    rf[0, tick + 3, 1] = -math.inf
+    peer[0, tick + 1, 0] = math.nan
+    res = dataclasses.replace(res, tau=tau, delay_realized=real, peer=peer, rf=rf)
+    path = tmp_path / "injected.mcap"
+    simlog.write(res, path)
+    d = _check_diverged_log(path, res)
+    ids, link = [a.id for a in res.scenario.agents], res.scenario.links[2]
+    assert d["tick"] == tick
+    assert set(d["paths"]) == {f"{state_topic(ids[1])}.tau", f"{peer_topic(link.receiver, link.sender)}.delay_realized"}
 
 
 def test_hand_built_messages_of_every_topic_validate(tmp_path):
@@ -213,33 +286,83 @@ def test_hand_built_messages_of_every_topic_validate(tmp_path):
         assert _errors(stored[CONCRETE["/agent/<id>/events"]], _roundtrip(event(1.0, "peer_down", detail))) == []
 
 
-def test_non_finite_numbers_in_free_form_fields_validate():
-    """/config and an event's detail are free-form objects: a NaN there is null and allowed today."""
-    for pattern, msg in ((CONFIG_TOPIC, _sample(TOPICS[0], math.nan)),
-                         ("/agent/<id>/events", event(2.0, "fault", {"source": "law", "command": [math.nan, math.inf]}))):
-        topic = CONCRETE.get(pattern, pattern)
-        decoded = _roundtrip(msg)
-        assert None in (decoded.get("detail", {}).get("command") or decoded["agents"][0]["q0"])
-        assert _errors(schema_for_topic(topic)[1], decoded) == []
+NON_FINITE = pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
 
 
-@NAN_SCHEMAS
-@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
-def test_messages_with_non_finite_numbers_validate(tmp_path, value):
-    path = tmp_path / "samples.mcap"
-    _write_samples(path, value)
+@NON_FINITE
+def test_non_finite_numbers_in_free_form_fields_validate(tmp_path, value):
+    """/config and an event's detail are free-form objects: a NaN or inf there is null, and valid (a law
+    fault logs its non-finite command so)."""
+    msgs = {CONFIG_TOPIC: _sample(TOPICS[0], value),
+            events_topic(2): event(2.0, "fault", {"source": "law", "command": [value, 1.0], "nested": {"x": value}})}
+    path = tmp_path / "free.mcap"
+    w = McapLogWriter(str(path))
+    try:
+        for topic, msg in msgs.items():
+            w.write(register_topic(w, topic), 0, encode(msg))
+    finally:
+        w.close()
     stored = _stored_schemas(path)
-    failures = {}
+    for topic, msg in msgs.items():
+        decoded = _roundtrip(msg)
+        assert None in (decoded["detail"]["command"] if "detail" in decoded else decoded["agents"][0]["q0"])
+        assert _errors(stored[topic], decoded) == []
+        assert _errors(schema_for_topic(topic)[1], decoded) == []
+    assert _check_log(path) == len(msgs)
+
+
+@NON_FINITE
+def test_non_finite_numbers_in_typed_fields_fail_validation(tmp_path, value):
+    """A null in a field typed number, or in a number array, fails: why no writer may put one there."""
+    path = tmp_path / "samples.mcap"
+    _write_samples(path, 0.5)
+    stored = _stored_schemas(path)
+    checked = set()
     for spec in TOPICS:
         topic = CONCRETE[spec.pattern]
-        msg = _roundtrip(_sample(spec, value))
-        if spec.fields:  # every number and every array's middle element is null now
-            assert all(msg[f.name] is None if f.type == "number" else msg[f.name][1] is None
-                       for f in spec.fields if f.type in ("number", "array")), msg
-        errs = _errors(stored[topic], msg)
-        if errs:
-            failures[topic] = errs
-    assert not failures, failures
+        good = _sample(spec, 0.5)
+        assert _errors(stored[topic], _roundtrip(good)) == []
+        for f in spec.fields:
+            if f.type not in ("number", "array"):
+                continue
+            bad = _roundtrip(dict(good, **{f.name: value if f.type == "number" else np.array([0.25, value])}))
+            assert (bad[f.name] if f.type == "number" else bad[f.name][1]) is None
+            assert _errors(stored[topic], bad), (topic, f.name)
+            assert _errors(schema_for_topic(topic)[1], bad), (topic, f.name)
+            checked.add((spec.pattern, f.name))
+    # among them: a state message with a NaN torque, and the peer's realized delay of a tick without a sample
+    assert {("/agent/<id>/state", "tau"), ("/agent/<id>/peer/<j>", "delay_realized"),
+            ("/agent/<id>/timing", "period")} <= checked
+
+
+def test_a_live_log_validates_and_has_no_peer_message_without_a_sample(tmp_path):
+    """Live agents of ch3_exp on loopback; agent 3 stops after 0.5 s and says BYE, the others run to 1.2 s.
+    The agent listening to 3 then holds no sample of 3 (the BYE emptied its ring) and logs no peer message
+    of 3 from that tick on (it used to log them with a null realized delay). Every message of every log
+    -- state, peer, timing, events -- validates against its stored schema, and the re-run is bit-exact."""
+    cfg = scenario_file(tmp_path)
+    scen = config.load(cfg)
+    early = 3
+    listeners = sorted(l.receiver for l in scen.links if l.sender == early)
+    assert listeners
+    procs = {a.id: start_agent(cfg, a.id, tmp_path / f"a{a.id}.mcap", 0.5 if a.id == early else 1.2)
+             for a in scen.agents}
+    for i, p in procs.items():
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    for i in procs:
+        path = tmp_path / f"a{i}.mcap"
+        assert _check_log(path) > 0
+        assert all(r.ok for r in rerun.rerun_file(str(path))), i
+    for i in listeners:
+        log = read_log(tmp_path / f"a{i}.mcap")
+        down = [e["t"] for e in events(log, i) if e["kind"] == "peer_down" and e["detail"].get("peer") == early]
+        assert len(down) == 1, events(log, i)
+        t_state = np.array([m["t"] for m in log.topics[state_topic(i)].messages])
+        peer = log.topics[peer_topic(i, early)].messages
+        assert (t_state >= down[0]).sum() > 100  # it ran on, with no sample of 3 held
+        assert peer and max(m["t"] for m in peer) < down[0]
+        assert all(m["delay_realized"] is not None for m in peer)
 
 
 @pytest.mark.parametrize("spec", [s for s in TOPICS if s.fields], ids=lambda s: s.pattern)

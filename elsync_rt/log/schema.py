@@ -9,15 +9,44 @@ specs come:
   autocomplete and plots;
 * the README's table of topics (:func:`schema_markdown`).
 
-Foxglove's jsonschema parser (mcap-support ``parseJsonSchema``) accepts only a
-single string ``type`` per field ("number", "integer", "boolean", "string",
+Foxglove's jsonschema parser (mcap-support ``parseJsonSchema``; Lichtblick has
+the same code, lichtblick-suite/lichtblick
+packages/mcap-support/src/parseJsonSchema.ts: ``switch (fieldSchema.type)``
+with string cases only, ``case "null"`` and anything else throw) accepts only
+a single string ``type`` per field ("number", "integer", "boolean", "string",
 "object" with ``properties``, "array" with typed ``items``) and needs
-``properties`` on every object. The schemas below stay inside that subset. A
-consequence: a number that was not finite is written as JSON ``null``
-(see :mod:`elsync_rt.log.encode`) although the schema says "number"; readers
-treat ``null`` as NaN. A strict jsonschema validator rejects such a message
-(``"type": ["number", "null"]`` would allow it but is outside that subset);
-tests/test_log_schema.py keeps both facts as tests.
+``properties`` on every object. The schemas below stay inside that subset, so
+``"type": ["number", "null"]`` (which would break the whole channel in both
+viewers) is not used: a field typed "number" must never hold ``null``.
+
+Non-finite numbers are written as JSON ``null`` (:mod:`elsync_rt.log.encode`;
+readers turn ``null`` back into NaN). ``null`` occurs only in the free-form
+fields, which the schemas leave untyped: the ``/config`` object and an
+event's ``detail`` (e.g. the non-finite command of a law fault). Every typed
+field is finite by construction, each writer stopping a non-finite value at
+its source:
+
+* a simulated run (:mod:`elsync_rt.sim.simlog`) with a non-finite value in any
+  logged array (state, peer samples, delays) is written up to its last tick
+  at which everything is finite, then a ``diverged`` event (the tick, the
+  agents and the fields that went non-finite) and the ``stop`` event with
+  reason "diverged";
+* a live agent writes a peer message only on a tick that used a sample of
+  that peer: with no sample held at all (``PeerInbox.sample`` gives a NaN
+  realized delay) it writes none, the peer is out of the sums, and the
+  ``peer_down``/``link`` events report the silence;
+* a live agent's state: a non-finite reading is a device fault and a
+  non-finite command a law fault, and the faulting tick is not logged (the
+  command goes into the fault event's free-form detail); e, e_f, r_f come
+  from a finite error through the stable filter, and every estimate enters
+  the command through sums and products, which carry a NaN or inf into it.
+  The peer samples it uses are finite (the wire rejects others,
+  ``Reason.NON_FINITE``), the delays are the configuration's finite signals,
+  and the timing fields are differences of integer clock readings.
+
+tests/test_log_schema.py validates logs and messages with the ``jsonschema``
+library: a diverging simulated run, ``null`` in the free-form fields, and a
+non-finite value in a typed field, which must fail.
 
 Conventions: field names lower-case; SI units (rad, m, N, N m, s); times
 ``t`` are experiment time in seconds since the common start (the MCAP
@@ -149,14 +178,15 @@ TIMING = TopicSpec(
 )
 
 EVENT_KINDS = (
-    "start", "stop", "peer_up", "peer_down", "rejected", "fault", "overrun",
+    "start", "stop", "diverged", "peer_up", "peer_down", "rejected", "fault", "overrun",
     "watchdog", "log_dropped", "link", "info", "command_stale", "warm_motors", "force_error", "device_fault",
     "device_error",
 )
 
 EVENTS = TopicSpec(
     "/agent/<id>/events", "elsync.Event",
-    "discrete events: peer up/down, packets rejected and why, faults, stop, log drops", "when they happen",
+    "discrete events: peer up/down, packets rejected and why, faults, a simulation's divergence, stop, log drops",
+    "when they happen",
     (
         _T,
         Field("kind", "string", "-", "event kind, e.g. " + ", ".join(EVENT_KINDS)),
@@ -259,8 +289,11 @@ def schema_markdown() -> str:
     lines.append("")
     lines.append(
         "Messages are JSON (MCAP message encoding `json`, schema encoding `jsonschema`); "
-        "log_time is experiment time in integer ns since the common start; arrays are JSON lists; "
-        "non-finite numbers are written as `null`."
+        "log_time is experiment time in integer ns since the common start; arrays are JSON lists. "
+        "A non-finite number is written as `null`, which occurs only in the free-form objects (`/config`, "
+        "an event's `detail`): the typed fields are finite by construction (a simulation that diverged is "
+        "logged up to its last finite tick and ends with a `diverged` event; a live agent logs no peer "
+        "message on a tick without a sample of that peer)."
     )
     return "\n".join(lines) + "\n"
 

@@ -596,9 +596,12 @@ class Agent:
                 if late:
                     c.late += 1
                 split_row(peer_buf, m, peer_e, peer_ef, s)
+                if math.isnan(realized):  # no sample of j held at all: out of the sums, no peer message
+                    delta[s] = 0.0
+                    continue
                 # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
                 # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
-                used = ok and not math.isnan(realized) and realized >= min(req, t) - dt
+                used = ok and realized >= min(req, t) - dt
                 delta[s] = sync if used else 0.0
                 put(ch_peer[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
                                                "delay_requested": req, "delay_realized": realized,

@@ -6,6 +6,15 @@ so it writes no ``/timing`` topic. Messages go out tick by tick in log-time
 order; arrays are converted to Python lists once per run (``tolist`` on the
 whole record), which keeps the per-message cost to one orjson call and one
 record append.
+
+A run that diverged (a NaN or inf in any logged array: the state arrays, the
+peer samples, the delays) is written up to the last tick at which everything
+logged is finite; then every agent's events get a ``diverged`` event at the
+first non-finite tick's time, naming the tick, the agents and the fields
+that went non-finite, and the ``stop`` event with reason "diverged". So no
+typed field of the log is ever ``null`` (see :mod:`elsync_rt.log.schema`).
+The scan is one ``np.isfinite`` per whole array; a finite run is written
+exactly as before.
 """
 from __future__ import annotations
 
@@ -44,9 +53,11 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
 
         # Pre-encode each field column with one orjson call per array and split it into
         # per-tick rows; a message is then one bytes %-format (about 10x cheaper than
-        # building a dict per message). Non-finite numbers become null, as in encode().
+        # building a dict per message). A diverged run is cut before its first non-finite tick.
         times = result.t.tolist()
-        t_rows = _rows(result.t[:, None])
+        diverged = _divergence(result, ids, has_rf)
+        n = diverged["tick"] if diverged else len(times)
+        t_rows = _rows(result.t[:n, None])
         columns = []  # (channel, [per-tick message bytes])
         for i in range(len(ids)):
             names = ["q", "e", "ef"] + (["rf"] if has_rf else []) + ["tau"]
@@ -58,29 +69,78 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
                     names.append(name)
                     arrays.append(arr[i])
             template = ('{"t":%s,' + ",".join(f'"{nm}":[%s]' for nm in names) + "}").encode()
-            cols = [t_rows] + [_rows(a) for a in arrays]
+            cols = [t_rows] + [_rows(a[:n]) for a in arrays]
             columns.append((state_ch[i], [template % row for row in zip(*cols)]))
         peer_template = b'{"t":%s,"e":[%s],"ef":[%s],"delay_requested":%s,"delay_realized":%s,"late":%s}'
         for l in range(len(scen.links)):
-            late = [b"true" if v else b"false" for v in result.late[l].tolist()]
-            cols = [t_rows, _rows(result.peer[l, :, :m]), _rows(result.peer[l, :, m:]),
-                    _rows(result.delay_requested[l][:, None]), _rows(result.delay_realized[l][:, None]), late]
+            late = [b"true" if v else b"false" for v in result.late[l, :n].tolist()]
+            cols = [t_rows, _rows(result.peer[l, :n, :m]), _rows(result.peer[l, :n, m:]),
+                    _rows(result.delay_requested[l, :n, None]), _rows(result.delay_realized[l, :n, None]), late]
             columns.append((peer_ch[l], [peer_template % row for row in zip(*cols)]))
         dt_ns = int(round(scen.dt * 1e9))
         write_msg = w.write
-        for k in range(len(times)):
+        for k in range(n):
             t_ns = k * dt_ns
             for chan, msgs in columns:
                 write_msg(chan, t_ns, msgs[k])
-        count += len(times) * len(columns)
-        t_end = int(round(times[-1] * 1e9))
+        count += n * len(columns)
+        if diverged:
+            t_stop, reason = times[n], "diverged"
+            for c in event_ch:
+                w.write(c, int(round(t_stop * 1e9)), encode(event(t_stop, "diverged", diverged)))
+            count += len(event_ch)
+        else:
+            t_stop, reason = times[-1], "end of run"
+        t_end = int(round(t_stop * 1e9))
         for c in event_ch:
-            w.write(c, t_end, encode(event(times[-1], "stop", {"reason": "end of run"})))
+            w.write(c, t_end, encode(event(t_stop, "stop", {"reason": reason})))
         count += len(event_ch)
     finally:
         w.close()
     return count
 
+
+
+def _divergence(result: SimResult, ids: list, has_rf: bool) -> dict | None:
+    """None if every logged array is finite, else the ``diverged`` event's detail.
+
+    ``{"tick": k, "t": t_k, "agents": [...], "fields": [...], "paths": [...]}``: the first tick
+    with a non-finite value in a logged array, the agents whose state or incoming peer
+    samples went non-finite at that tick, the field names and their message paths
+    (``/agent/2/state.tau``, ``/agent/2/peer/1.e``). One ``np.isfinite`` per whole array;
+    the per-tick search runs only for an array that has a non-finite value.
+    """
+    scen = result.scenario
+    m = scen.error_dim
+    state = [("q", result.q), ("e", result.e), ("ef", result.ef)] + ([("rf", result.rf)] if has_rf else [])
+    state += [(nm, a) for nm, a in (("tau", result.tau), ("x", result.x), ("force", result.force),
+                                    ("theta_hat", result.theta_hat), ("b_hat", result.b_hat)) if a is not None]
+    links = [("e", result.peer[:, :, :m]), ("ef", result.peer[:, :, m:]),
+             ("delay_requested", result.delay_requested), ("delay_realized", result.delay_realized)]
+    found = []  # (first bad tick, agent id, field, message path)
+    for kind, arrays in (("state", state), ("peer", links)):
+        for name, a in arrays:
+            ok = np.isfinite(a)
+            if ok.all():
+                continue
+            ok = ok.reshape(a.shape[0], a.shape[1], -1).all(axis=2)  # [agent or link, tick]
+            for row in np.flatnonzero(~ok.all(axis=1)).tolist():
+                k = int(np.argmin(ok[row]))
+                if kind == "state":
+                    found.append((k, ids[row], name, f"/agent/{ids[row]}/state.{name}"))
+                else:
+                    link = scen.links[row]
+                    found.append((k, link.receiver, name, f"/agent/{link.receiver}/peer/{link.sender}.{name}"))
+    if not found:
+        return None
+    tick = min(f[0] for f in found)
+    first = [f for f in found if f[0] == tick]
+    fields = []
+    for f in first:
+        if f[2] not in fields:
+            fields.append(f[2])
+    return {"tick": tick, "t": float(result.t[tick]), "agents": sorted({f[1] for f in first}), "fields": fields,
+            "paths": sorted(f[3] for f in first)}
 
 
 def _rows(a: np.ndarray) -> list[bytes]:
