@@ -32,12 +32,17 @@ def _load(path: str, *, sync: bool | None = None, duration: float | None = None)
     return load(path).with_overrides(sync=sync, duration=duration)
 
 
+def _load_run(args):
+    """The scenario of ``args.config`` with the overrides of :func:`_run_options` applied."""
+    return _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+
+
 def cmd_sim(args) -> int:
     from .analysis import metrics
     from .sim import simlog
     from .sim.engine import simulate
 
-    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    scen = _load_run(args)
     if args.out and args.no_log:
         raise UsageError("--out and --no-log contradict each other")
     out = None if args.no_log else Path(args.out or f"runs/{scen.name}{'-nosync' if not scen.sync else ''}.mcap")
@@ -65,7 +70,7 @@ def cmd_check_gains(args) -> int:
 def cmd_agent(args) -> int:
     from .runtime.agent import AgentFault, run_agent
 
-    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    scen = _load_run(args)
     try:
         scen.agent_index(args.id)
     except KeyError:
@@ -117,7 +122,7 @@ def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realti
 
 
 def cmd_launch(args) -> int:
-    scen = _load(args.config, sync=False if args.no_sync else None, duration=args.duration)
+    scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
