@@ -31,6 +31,8 @@ from numba import njit
 
 __all__ = [
     "Device",
+    "SimulatedPlant",
+    "ServoDriven",
     "DeviceError",
     "HD_ERROR_NAMES",
     "DEV_ERROR_NAMES",
@@ -209,8 +211,8 @@ class Device(abc.ABC):
     mode: str
     n: int
     limits: np.ndarray
-    last_error: tuple[int, str, str] | None
-    clamped: int
+    last_error: tuple[int, str, str] | None = None
+    clamped: int = 0
 
     @abc.abstractmethod
     def start(self) -> None:
@@ -243,6 +245,76 @@ class Device(abc.ABC):
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+# Optional abilities, beyond the Device contract. A device has one by subclassing its protocol
+# (nominal, not by having methods of these names); the runtime checks them with isinstance.
+
+class SimulatedPlant(abc.ABC):
+    """A device whose plant is a simulation, so the runtime may place it and push it.
+
+    The runtime holds it at the scenario's ``q0`` until ``t = 0`` (with zero torque since
+    ``start()`` it would be falling under gravity; the thesis's plants rest there), and applies
+    the scenario's disturbances to it as the world's torque (to a real device's command instead).
+    """
+
+    @abc.abstractmethod
+    def set_state(self, q, qd=None) -> None:
+        """Place the plant at ``(q, qd)`` now (rad, rad/s; ``qd`` default zero)."""
+
+    @abc.abstractmethod
+    def set_disturbance(self, tau_ext=None) -> None:
+        """Add the external joint torque ``tau_ext`` (N m, one per joint, in both modes) to the
+        plant's input from now on; ``None`` clears it. Not clamped: it models the world, not the
+        actuator."""
+
+    @abc.abstractmethod
+    def true_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the plant's exact ``(q, qd)`` (no encoder): ground truth, e.g. to map a world's
+        force on the tool through ``J(q)'``. Controllers never use it (output feedback)."""
+
+
+class ServoDriven(abc.ABC):
+    """A device whose own servo loop runs the hardware (a Touch's HD scheduler): it publishes frames,
+    sends the loop's latest command at every frame (zeroing it when stale), and reports what happened.
+
+    The runtime can let its frames drive the loop (``device.clock: device``), clears the warm-up
+    command before the loop, and logs its events, counters and servo periods.
+
+    Attributes: ``frame`` (count) and ``frame_t_ns`` (CLOCK_MONOTONIC, ns) of the frame the last
+    ``read`` returned.
+    """
+
+    frame: int
+    frame_t_ns: int
+
+    @abc.abstractmethod
+    def wait_frame(self) -> int:
+        """Block (without the GIL) until the servo publishes a frame newer than the last ``read``;
+        return a status (non-zero if none comes in time, or a latched fault)."""
+
+    @abc.abstractmethod
+    def write(self, cmd: np.ndarray, tick: int = 0) -> int:
+        """:meth:`Device.write`, the command stamped with the loop tick that wrote it."""
+
+    @abc.abstractmethod
+    def clear_command(self) -> None:
+        """Forget the stored command: zero output from the next frame, and nothing counts as stale
+        until the next ``write``."""
+
+    @abc.abstractmethod
+    def poll_events(self) -> list[dict]:
+        """What the servo reported since the last call, oldest first: dicts with ``kind`` and
+        ``t_ns`` (CLOCK_MONOTONIC) and the event's own fields."""
+
+    @abc.abstractmethod
+    def counters(self) -> dict:
+        """The servo's counts since start (frames, frames output as zero by cause, codes seen)."""
+
+    @abc.abstractmethod
+    def servo_periods(self, reset: bool = False) -> dict | None:
+        """Statistics of the servo's frame periods (s) since start or the last ``reset``; None before
+        any frame."""
 
 
 def as_limits(limits, n: int, what: str = "limits") -> np.ndarray:

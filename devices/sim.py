@@ -54,7 +54,14 @@ the config's ``torque_limit``.  The shipped gains keep every command inside
 all of these, so none of the clamps acts (the configs give the margins).
 
 Velocity is integrated internally but never returned by ``read`` (output
-feedback); :meth:`true_state` exists for tests and ground-truth logging only.
+feedback).  Beyond the device protocol a SimDevice is a
+:class:`~devices.base.SimulatedPlant`: the runtime may place the plant
+(:meth:`set_state`), push it with the world's torque (:meth:`set_disturbance`)
+and read its exact state (:meth:`true_state`, ground truth, never for control).
+
+Registered as device type ``sim`` (:mod:`devices.registry`): built from the
+scenario's plant model, with ``encoder_resolution`` (rad, 0 for none, or
+``touch``, the default :data:`TOUCH_JOINT_QUANTUM_RAD`).
 """
 
 from __future__ import annotations
@@ -73,13 +80,15 @@ from .base import (
     HD_INVALID_VALUE,
     Device,
     DeviceError,
+    SimulatedPlant,
     as_limits,
     Clamp,
     quantize,
     error_name,
 )
+from .registry import DeviceSetup, DeviceType, Setting, register
 
-__all__ = ["SimDevice", "TOUCH_JOINT_QUANTUM_RAD", "TOUCH_POSITION_RESOLUTION_M",
+__all__ = ["SimDevice", "SIM", "TOUCH_JOINT_QUANTUM_RAD", "TOUCH_POSITION_RESOLUTION_M",
            "TOUCH_LINK_LENGTH_M"]
 
 #: Nominal position resolution of the Touch at the stylus (3D Systems data
@@ -95,7 +104,7 @@ TOUCH_JOINT_QUANTUM_RAD = TOUCH_POSITION_RESOLUTION_M / TOUCH_LINK_LENGTH_M
 Dynamics = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
-class SimDevice(Device):
+class SimDevice(Device, SimulatedPlant):
     """A simulated plant behind the device protocol.
 
     Parameters
@@ -285,7 +294,7 @@ class SimDevice(Device):
             self.clamped += r
             return 0
 
-    # ------------------------------------------------------------ test hooks
+    # ------------------------------------------------ SimulatedPlant
     def set_disturbance(self, tau_ext=None) -> None:
         """Add an external joint torque ``tau_ext`` (N m, shape ``(n_q,)``,
         in both modes) to the plant input from now on; ``None`` clears it.
@@ -393,3 +402,21 @@ class SimDevice(Device):
         except Exception as exc:  # noqa: BLE001 -- never raise in the loop
             return self._latch(DEV_PLANT_EXCEPTION, f"dynamics raised {exc!r}")
         return 0
+
+
+def _build(setup: DeviceSetup) -> SimDevice:
+    """The scenario's plant integrated in real time with the simulator's own stepper (so live and simulated
+    plants agree), measured through the Touch's encoder unless ``encoder_resolution`` says otherwise."""
+    plant = setup.plant()
+    quantum = setup.settings.get("encoder_resolution", "touch")
+    kwargs = {} if quantum == "touch" else {"quantum_rad": float(quantum)}
+    cartesian = setup.mode == "cartesian"
+    return SimDevice(plant.dynamics, setup.q0, limits=setup.limits, mode=setup.mode,
+                     fk=plant.fk if cartesian else None, jacobian=plant.jacobian if cartesian else None,
+                     stepper=plant.stepper, **kwargs)
+
+
+#: device type ``sim``
+SIM = register(DeviceType("sim", "simulated device", SimDevice, _build, settings={
+    "encoder_resolution": Setting("number", minimum=0.0, words=("touch",)),
+}))

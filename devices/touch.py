@@ -63,6 +63,11 @@ the vendor's base torque clamp (0.200, 0.350, 0.200) N m; Cartesian force per
 axis and in norm at most HD_NOMINAL_MAX_FORCE, and the sustained force (the
 1 s exponential RMS of ``|F|``) at most HD_NOMINAL_MAX_CONTINUOUS_FORCE.
 User ``limits`` may be lower, never higher (they are capped).
+
+Registered as device type ``touch`` (:mod:`devices.registry`), a
+:class:`~devices.base.ServoDriven` device: its settings are the config keys
+``library``, ``name``, the watchdog and error settings and ``calibrate``
+(:data:`TOUCH_SETTINGS`); its vendor limits :data:`TOUCH_LIMITS`.
 """
 
 from __future__ import annotations
@@ -92,14 +97,19 @@ from .base import (
     Clamp,
     Device,
     DeviceError,
+    ServoDriven,
     as_limits,
     error_name,
 )
+from .registry import DeviceSetup, DeviceType, Setting, VendorLimits, register
 from .touchspec import (JOINT_TORQUE_HD_PER_NM, POSITION_M_PER_HD, TOUCH_BASE_TORQUE_LIMIT_NM,
                         TOUCH_CONTINUOUS_FORCE_N, TOUCH_PEAK_FORCE_N)
 
 __all__ = [
     "TouchDevice",
+    "TOUCH",
+    "TOUCH_SETTINGS",
+    "TOUCH_LIMITS",
     "HDErrorInfo",
     "HDCallback",
     "load_hd_library",
@@ -367,7 +377,7 @@ def _stop_live_devices() -> None:   # pragma: no cover - exercised at exit
             pass
 
 
-class TouchDevice(Device):
+class TouchDevice(Device, ServoDriven):
     """A Touch servoed by a native HD callback (see the module docstring).
 
     Parameters
@@ -857,3 +867,34 @@ class TouchDevice(Device):
     @property
     def running(self) -> bool:
         return self._running
+
+
+#: the config keys of a Touch (``device.<key>``), the bounds a config may set and the TouchDevice keyword
+#: each becomes (times in seconds)
+TOUCH_SETTINGS = {
+    "library": Setting("text", keyword="library_path"),
+    "name": Setting("text", keyword="device_name"),
+    "command_timeout": Setting("number", 0.0005, 1.0, keyword="command_timeout_s"),
+    "stall_timeout": Setting("number", 0.002, 10.0, keyword="stall_timeout_s"),
+    "force_error_limit": Setting("integer", 1, 64, keyword="force_error_limit"),
+    "force_error_window": Setting("number", 0.001, 600.0, keyword="force_error_window_s"),
+    "warm_clear": Setting("number", 0.001, 600.0, keyword="warm_clear_s"),
+    "device_fault_hold": Setting("number", 0.001, 60.0, keyword="device_fault_hold_s"),
+    "device_fault_clear": Setting("number", 0.001, 600.0, keyword="device_fault_clear_s"),
+    "calibrate": Setting("flag", keyword="calibrate"),
+}
+#: what the vendor allows a Touch (devices.touchspec); a config asking more is refused, also for a simulated Touch
+TOUCH_LIMITS = VendorLimits("Touch", TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N)
+
+
+def _build(setup: DeviceSetup) -> TouchDevice:
+    """A TouchDevice with the agent's limits (TouchDevice caps them at the vendor's) and its settings."""
+    limits = setup.limits
+    if len(limits) < 3:  # the Touch has 3 actuated joints; the model may use the first ones only
+        limits = np.concatenate([limits, np.full(3 - len(limits), limits.max())])
+    return TouchDevice(mode=setup.mode, limits=np.minimum(limits, 1e3), **TOUCH.keywords(setup.settings))
+
+
+#: device type ``touch``
+TOUCH = register(DeviceType("touch", "Touch", TouchDevice, _build, settings=TOUCH_SETTINGS,
+                            vendor_limits=TOUCH_LIMITS))

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import yaml
-from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N
+import devices
 
 from . import models
 from .control import registry
@@ -290,16 +290,7 @@ TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", 
 AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
               "gains", "address", "device", "notes")
 LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
-DEVICE_KEYS = ("type", "library", "name", "mode", "torque_limit", "force_limit", "encoder_resolution", "clock",
-               "command_timeout", "stall_timeout", "force_error_limit", "force_error_window", "warm_clear",
-               "device_fault_hold", "device_fault_clear", "calibrate", "notes")
-#: Touch device settings (devices.TouchDevice keyword, and the bounds a config may set), seconds
-TOUCH_TIMING_KEYS = {"command_timeout": ("command_timeout_s", 0.0005, 1.0),
-                     "stall_timeout": ("stall_timeout_s", 0.002, 10.0),
-                     "force_error_window": ("force_error_window_s", 0.001, 600.0),
-                     "warm_clear": ("warm_clear_s", 0.001, 600.0),
-                     "device_fault_hold": ("device_fault_hold_s", 0.001, 60.0),
-                     "device_fault_clear": ("device_fault_clear_s", 0.001, 600.0)}
+#: models of a Touch: a simulated one is held to the Touch's vendor limits too
 TOUCH_MODELS = ("touch2", "touch3")
 DIST_KEYS = ("agent", "axis", "start", "stop", "amplitude", "notes")
 GAIN_KEYS = GAIN_VECTOR_KEYS + ("gamma_theta",)
@@ -477,45 +468,50 @@ def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Age
         address = _agent_address(ctx, an, key, seen_addr)
         if address is not None:
             seen_addr.add(address)
+        # device: the registry's types, each with the settings it declares (devices.registry)
+        device_types = devices.registry
         device = dict(data.get("device", {}) or {})
         if "device" in data:
-            ctx.mapping(device, "device", DEVICE_KEYS)
+            ctx.mapping(device, "device", device_types.section_keys())
         if "device" in an:
-            device.update(ctx.mapping(an["device"], _join(key, "device"), DEVICE_KEYS))
-        ctx.choice(device.setdefault("type", "sim"), _join(key, "device.type"), ("sim", "touch"))
-        for k in ("library", "name"):
-            if k in device and (not isinstance(device[k], str) or not device[k]):
-                ctx.fail(_join(key, f"device.{k}"), f"expected a non-empty string, got {_kind(device[k])}")
-        if "encoder_resolution" in device and device["encoder_resolution"] != "touch":
-            ctx.number(device["encoder_resolution"], _join(key, "device.encoder_resolution"), minimum=0.0)
+            device.update(ctx.mapping(an["device"], _join(key, "device"), device_types.section_keys()))
+        type_name = ctx.choice(device.setdefault("type", device_types.DEFAULT_TYPE), _join(key, "device.type"),
+                               device_types.names())
+        dtype = device_types.get(type_name)
         ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
         if device["mode"] == "cartesian" and not spec.commands_force:
             ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs a law that commands a force "
                                                 f"({_laws_with(lambda s: s.commands_force)}), not {law}")
-        touch = device["type"] == "touch"
-        ctx.choice(device.setdefault("clock", "device" if touch else "timer"), _join(key, "device.clock"),
-                   ("device", "timer") if touch else ("timer",))
-        for k, (_, lo, hi) in TOUCH_TIMING_KEYS.items():
-            if k in device:
-                if not touch:
-                    ctx.fail(_join(key, f"device.{k}"), "only a Touch (device.type: touch) has this setting")
-                ctx.number(device[k], _join(key, f"device.{k}"), minimum=lo, maximum=hi)
-        if "force_error_limit" in device:
-            ctx.integer(device["force_error_limit"], _join(key, "device.force_error_limit"), minimum=1, maximum=64)
-        if "calibrate" in device and not isinstance(device["calibrate"], bool):
-            ctx.fail(_join(key, "device.calibrate"), f"expected true or false, got {_kind(device['calibrate'])}")
-        # a Touch (real or simulated) never gets more than the vendor's limits
-        touch_like = touch or model in TOUCH_MODELS
+        ctx.choice(device.setdefault("clock", dtype.clocks[0]), _join(key, "device.clock"), dtype.clocks)
+        for k, v in device.items():
+            if k in device_types.COMMON_KEYS:
+                continue
+            dkey = _join(key, f"device.{k}")
+            setting = dtype.settings.get(k)
+            if setting is None:
+                owners = " or ".join(f"a {t.title} (device.type: {t.name})" for t in device_types.types()
+                                     if k in t.settings)
+                ctx.fail(dkey, f"only {owners} has this setting")
+            if setting.kind == "number" and v not in setting.words:
+                ctx.number(v, dkey, minimum=setting.minimum, maximum=setting.maximum)
+            elif setting.kind == "integer":
+                ctx.integer(v, dkey, minimum=setting.minimum, maximum=setting.maximum)
+            elif setting.kind == "flag" and not isinstance(v, bool):
+                ctx.fail(dkey, f"expected true or false, got {_kind(v)}")
+            elif setting.kind == "text" and (not isinstance(v, str) or not v):
+                ctx.fail(dkey, f"expected a non-empty string, got {_kind(v)}")
+        # a device (real, or a simulated Touch) never gets more than its maker allows
+        vendor = dtype.vendor_limits or (devices.TOUCH_LIMITS if model in TOUCH_MODELS else None)
         torque_limit = np.full(n, np.inf)
         if "torque_limit" in device:
             torque_limit = ctx.vector(device["torque_limit"], _join(key, "device.torque_limit"), n,
                                       f"joints of model {model}, N m", positive=True)
-            if touch_like:
-                for j, (v, vmax) in enumerate(zip(torque_limit, TOUCH_BASE_TORQUE_LIMIT_NM)):
+            if vendor is not None:
+                for j, (v, vmax) in enumerate(zip(torque_limit, vendor.joint_torque_nm)):
                     if v > vmax:
                         ctx.fail(_join(key, f"device.torque_limit[{j}]"),
-                                 f"{v:g} N m is above the Touch's base joint torque limit {vmax:g} N m "
-                                 f"(vendor: {', '.join(f'{x:g}' for x in TOUCH_BASE_TORQUE_LIMIT_NM)} N m)")
+                                 f"{v:g} N m is above the {vendor.product}'s joint torque limit {vmax:g} N m "
+                                 f"(vendor: {', '.join(f'{x:g}' for x in vendor.joint_torque_nm)} N m)")
         force_limit = np.full(m, np.inf)
         if "force_limit" in device:
             if not spec.commands_force:
@@ -523,11 +519,11 @@ def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Age
                                                            f"({_laws_with(lambda s: s.commands_force)} do)")
             force_limit = ctx.vector(device["force_limit"], _join(key, "device.force_limit"), m, "task axes, N",
                                      positive=True)
-            if touch_like:
+            if vendor is not None:
                 for j, v in enumerate(force_limit):
-                    if v > TOUCH_PEAK_FORCE_N:
+                    if v > vendor.force_n:
                         ctx.fail(_join(key, f"device.force_limit[{j}]"),
-                                 f"{v:g} N is above the Touch's nominal maximum force {TOUCH_PEAK_FORCE_N:g} N")
+                                 f"{v:g} N is above the {vendor.product}'s nominal maximum force {vendor.force_n:g} N")
         agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
                             device, torque_limit, force_limit))
     return tuple(agents)

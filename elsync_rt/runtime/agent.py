@@ -159,13 +159,17 @@ class Agent:
                       for j in self.senders}
         self.ctl = AgentController(scen, agent_id)
         self.device = build_device(scen, self.me)
+        # the device's optional abilities: the protocols its class declares (devices.base)
+        self.simulated_plant = isinstance(self.device, devices.SimulatedPlant)
+        self.servo_driven = isinstance(self.device, devices.ServoDriven)
         self.cartesian = self.me.device.get("mode", "joint") == "cartesian"
-        self.device_clock = self.me.device.get("clock") == "device" and hasattr(self.device, "wait_frame")
+        self.device_clock = self.me.device.get("clock") == "device" and self.servo_driven
         self.test_stall = _test_stall()
         self.out_path = out_path
         # a slow path to the reference must still yield samples; the minimum-RTT choice prefers fast ones
         self.clock = ClockSync(max_rtt_ns=int(float(net.get("max_rtt", 1.0)) * NS))
         self.counters = Counters()
+        self.last_t: float | None = None  # t of the last tick run
         self.stop = _Stop()
         self.epoch = None
         self.start_local_ns = None  # t = 0 on our monotonic clock
@@ -288,7 +292,7 @@ class Agent:
                                                                    now < self.start_local_ns):
                 # the initial sample, for peers' t - T < 0; receivers accept samples of this run only
                 next_sample = now + 20_000_000
-                if hasattr(self.device, "set_state"):  # a simulated plant holds still before t = 0
+                if self.simulated_plant:  # a simulated plant holds still before t = 0
                     self.device.set_state(self.me.q0)
                 if self._read(y) == 0:
                     e0, ef0, rf0 = self._initial_sample(y)
@@ -335,13 +339,13 @@ class Agent:
             ib.sample(0, 0.1, buf)
         split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
         self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
-        if hasattr(self.device, "clear_command"):  # no command until the loop runs (nothing stale before)
+        if self.servo_driven:  # no command until the loop runs (nothing stale before)
             self.device.clear_command()
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
             eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
-        if hasattr(self.device, "true_state"):
+        if self.simulated_plant:
             models.jacobian(self.scen.model_info.kind, self.device.true_state()[0], self.me.geometry)
 
     # ------------------------------------------------------------------ device
@@ -411,10 +415,10 @@ class Agent:
     def _shutdown(self) -> None:
         leave_realtime()
         self.device_stats = None
-        if hasattr(self.device, "counters"):
+        if self.servo_driven:
             try:
                 if not self.faulted:  # after a fault the counters say the rest; the fault stays the last event
-                    self._device_events(getattr(self, "last_t", 0.0))
+                    self._device_events(self.last_t if self.last_t is not None else 0.0)
                 self.device_stats = self.device.counters()
                 periods = self.device.servo_periods()
                 if periods:
@@ -449,12 +453,12 @@ class Agent:
         if self.device_stats is not None:
             stats["device"] = self.device_stats
         t_end = self.counters.ticks * self.scen.dt
-        t_last = self.last_t if hasattr(self, "last_t") else t_end
+        t_last = self.last_t if self.last_t is not None else t_end
         rejects = self.codec.take_rejects()  # the drops of the last second before the stop
         if rejects:
             self._log_event(t_last, "rejected", {"counts": rejects})
         try:
-            self._log_event(self.last_t if hasattr(self, "last_t") else t_end, "stop", stats)
+            self._log_event(t_last, "stop", stats)
             self.log.end_tick()
         finally:
             self.log.close()
@@ -486,7 +490,7 @@ class Agent:
         n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
         zeros_cmd = np.zeros(n_cmd)
         dists = [d for d in scen.disturbances if d.agent == self.id]
-        sim_dev = hasattr(dev, "set_disturbance")
+        sim_dev = self.simulated_plant
         disturbing = False
         encode_ = encode
         put, end_tick = self.log.put, self.log.end_tick
@@ -524,7 +528,7 @@ class Agent:
         end_ns = int(round(duration * NS))
         first_ns = first_tick * dt_ns
         prev_frame, prev_frame_ns, prev_t = None, None, None
-        poll_device = hasattr(dev, "poll_events")
+        poll_device = self.servo_driven
         next_grid = first_tick  # the next grid tick whose sample goes to the peers (device clock)
         w = 3 if self.has_rf else 2
         sent_prev, sent_now, sent_val = np.zeros(w * m), np.zeros(w * m), np.zeros(w * m)
@@ -551,7 +555,7 @@ class Agent:
                 elif self.stop.reason:
                     break
                 else:
-                    t = self.last_t if hasattr(self, "last_t") else first_tick * dt
+                    t = self.last_t if self.last_t is not None else first_tick * dt
                     self._device_fault(t, status)
                     break
             else:
@@ -566,7 +570,7 @@ class Agent:
             c.ticks += 1
             if skipped:
                 c.skipped_ticks += skipped
-            if not initialized and hasattr(dev, "set_state"):
+            if not initialized and sim_dev:
                 # a simulated plant has been falling under gravity with zero torque since start():
                 # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
                 dev.set_state(self.me.q0)
@@ -580,7 +584,7 @@ class Agent:
                 break
             if not initialized:
                 ctl.init(t, law_in)
-                if hasattr(dev, "servo_periods"):  # the stop event's servo periods: those of the run itself
+                if self.servo_driven:  # the stop event's servo periods: those of the run itself
                     dev.servo_periods(reset=True)
                 initialized = True
             now_local = time.monotonic_ns()
@@ -737,9 +741,9 @@ class Agent:
             self._log_event(max(t_ev, 0.0), kind, ev)
 
     def _device_fault(self, t: float, status: int) -> None:
-        if hasattr(self.device, "poll_events"):  # what led to it comes first in the log
+        if self.servo_driven:  # what led to it comes first in the log
             self._device_events(t)
-        name = getattr(self.device, "last_error", None) or devices.error_name(status)
+        name = self.device.last_error or devices.error_name(status)
         self.faulted = f"device error {name}"
         self._log_event(t, "fault", {"source": "device", "code": status, "error": name})
 

@@ -102,7 +102,9 @@ class Target:
 
 def target_from_config(path: str, agent_id: int, name: str | None = None) -> Target:
     """The library / name (and Touch timing settings) of agent ``agent_id``'s ``device:`` section."""
-    from ..config import TOUCH_TIMING_KEYS, load
+    from devices.touch import TOUCH
+
+    from ..config import load
 
     scen = load(path)
     try:
@@ -111,12 +113,11 @@ def target_from_config(path: str, agent_id: int, name: str | None = None) -> Tar
         raise CheckUsageError(f"--id {agent_id}: no such agent in {path} "
                               f"(ids: {', '.join(str(a.id) for a in scen.agents)})") from None
     dev = agent.device
-    if dev.get("type", "sim") != "touch":
-        raise CheckUsageError(f"{path}: agent {agent_id}'s device is type {dev.get('type', 'sim')!r}, not touch; "
+    if dev["type"] != TOUCH.name:
+        raise CheckUsageError(f"{path}: agent {agent_id}'s device is type {dev['type']!r}, not touch; "
                               f"device check tests a Touch (device: {{type: touch, library: ..., name: ...}})")
-    kw = {arg: float(dev[k]) for k, (arg, _, _) in TOUCH_TIMING_KEYS.items() if k in dev}
-    if "force_error_limit" in dev:
-        kw["force_error_limit"] = int(dev["force_error_limit"])
+    # the watchdog and error settings (library and name are fields of their own; the check calibrates itself)
+    kw = {k: v for k, v in TOUCH.keywords(dev).items() if k not in ("library_path", "device_name", "calibrate")}
     return Target(str(dev.get("library", "libHD.so")), name or str(dev.get("name", "Default Device")), kw,
                   f"{path}, agent {agent_id}")
 

@@ -1,45 +1,39 @@
 """Build an agent's device from its configuration (the edge where runtime meets ``devices``).
 
-- ``type: sim``: :class:`devices.SimDevice` integrating the scenario's model
-  (its ``params`` are the simulated plant) with the Touch's encoder
-  quantization, in joint or Cartesian mode.
-- ``type: touch``: :class:`devices.TouchDevice` over the OpenHaptics HD API;
-  ``library`` (default ``libHD.so``) and ``name`` (default "Default Device"), and the
-  device-side watchdog and error settings (``command_timeout``, ``stall_timeout``,
-  ``force_error_limit``, ``force_error_window``, ``warm_clear``, ``device_fault_hold``,
-  ``device_fault_clear``, seconds) and ``calibrate``.
+The device type (``device.type``) and how it is built come from the device registry
+(:mod:`devices.registry`: ``sim`` in ``devices/sim.py``, ``touch`` in ``devices/touch.py``). This
+module resolves what every type is built from, a :class:`devices.registry.DeviceSetup`: the
+validated ``device:`` section, the command limits of the device's mode, ``q0``, and the
+scenario's model of the plant as plain functions (``elsync_rt.models``, and the simulator's
+compiled Heun, so that a simulated device and the simulator integrate alike).
 """
 from __future__ import annotations
 
 import numpy as np
+from devices import registry
+from devices.registry import DeviceSetup, PlantModel
 
 from .. import models
-from ..config import TOUCH_TIMING_KEYS, Agent, Scenario
+from ..config import Agent, Scenario
 
 
 def build_device(scen: Scenario, agent: Agent):
-    import devices
-
+    """The device of ``agent`` in ``scen`` (not started)."""
     dev_cfg = agent.device
     mode = dev_cfg.get("mode", "joint")
-    kind = scen.model_info.kind
-    geo = agent.geometry.copy()
-    if mode == "cartesian":
-        limits = agent.force_limit
-    else:
-        limits = agent.torque_limit
+    limits = agent.force_limit if mode == "cartesian" else agent.torque_limit
     limits = np.where(np.isfinite(limits), limits, 1e6)  # "unlimited" still needs a number
-    if dev_cfg.get("type", "sim") == "touch":
-        if len(limits) < 3:  # the Touch has 3 actuated joints; the model may use the first ones only
-            limits = np.concatenate([limits, np.full(3 - len(limits), limits.max())])
-        kw = {arg: float(dev_cfg[k]) for k, (arg, _, _) in TOUCH_TIMING_KEYS.items() if k in dev_cfg}
-        if "force_error_limit" in dev_cfg:
-            kw["force_error_limit"] = int(dev_cfg["force_error_limit"])
-        return devices.TouchDevice(library_path=str(dev_cfg.get("library", "libHD.so")),
-                                   device_name=dev_cfg.get("name", "Default Device"), mode=mode,
-                                   limits=np.minimum(limits, 1e3), calibrate=bool(dev_cfg.get("calibrate", True)),
-                                   **kw)
+    setup = DeviceSetup(dev_cfg, mode, limits, agent.q0, lambda: plant_model(scen, agent))
+    return registry.get(dev_cfg.get("type", registry.DEFAULT_TYPE)).make(setup)
+
+
+def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
+    """The scenario's model of ``agent``'s plant: its true parameters and geometry (copies)."""
+    from ..sim.engine import plant_heun
+
+    kind = scen.model_info.kind
     th = agent.params.copy()
+    geo = agent.geometry.copy()
 
     def dynamics(q, qd, tau):
         return models.forward_dynamics(kind, q, qd, tau, th)
@@ -50,13 +44,7 @@ def build_device(scen: Scenario, agent: Agent):
     def jacobian(q):
         return models.jacobian(kind, q, geo)
 
-    from ..sim.engine import plant_heun
-
     def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
         plant_heun(kind, q, qd, tau, th, h, nsub)
 
-    quantum = dev_cfg.get("encoder_resolution", "touch")
-    kwargs = {} if quantum == "touch" else {"quantum_rad": float(quantum)}
-    return devices.SimDevice(dynamics, agent.q0, limits=limits, mode=mode,
-                             fk=fk if mode == "cartesian" else None,
-                             jacobian=jacobian if mode == "cartesian" else None, stepper=stepper, **kwargs)
+    return PlantModel(dynamics, fk, jacobian, stepper)
