@@ -115,6 +115,39 @@ def _key_for(scen: Scenario) -> bytes:
     return auth.load_key(key_file, net.get("key_env"))
 
 
+@dataclass(slots=True)
+class _Tick:
+    """The tick being run (filled by the timer or by the device's servo frame)."""
+
+    k: int = 0  # grid tick: t = k dt on the timer; the frame's grid tick on the device clock
+    t: float = 0.0
+    t_ns: int = 0
+    lateness: int = 0  # ns after the deadline (timer) or after the frame's time stamp (device clock)
+    skipped: int = 0
+    wake: int = 0  # CLOCK_MONOTONIC ns of the wake-up
+    device_period: float | None = None  # s between this servo frame and the previous one
+    prev_frame: int | None = None
+    prev_frame_ns: int | None = None
+
+
+@dataclass
+class _PeerBuffers:
+    """What the loop reads its in-neighbours into, allocated once before the loop."""
+
+    links: list
+    inboxes: list
+    channels: list  # the log channel of each in-link's peer topic
+    buf: np.ndarray
+    e: np.ndarray  # (n_in, m)
+    ef: np.ndarray
+    delta: np.ndarray  # (n_in,)
+    alive: list
+
+
+# what the wait for the next servo frame says
+FRAME_RUN, FRAME_BEFORE_START, FRAME_STOP = 0, 1, 2
+
+
 class Agent:
     """The live agent of ``agent_id`` in ``scen`` (see the module docstring)."""
 
@@ -477,39 +510,29 @@ class Agent:
         m, dt, dt_ns = self.m, scen.dt, self.dt_ns
         n_in = len(self.in_links)
         links = [scen.links[l] for l in self.in_links]
-        inboxes = [self.inbox[l.sender] for l in links]
-        peer_buf = np.zeros((3 if self.has_rf else 2) * m)
-        peer_e = np.zeros((n_in, m))
-        peer_ef = np.zeros((n_in, m))
-        delta = np.zeros(n_in)
-        alive = [False] * n_in
+        peers = _PeerBuffers(links, [self.inbox[l.sender] for l in links], [self.ch_peer[l] for l in self.in_links],
+                             np.zeros((3 if self.has_rf else 2) * m), np.zeros((n_in, m)), np.zeros((n_in, m)),
+                             np.zeros(n_in), [False] * n_in)
+        peer_e, peer_ef, delta, alive = peers.e, peers.ef, peers.delta, peers.alive
         y = np.zeros(m)
-        sync = 1.0 if scen.sync else 0.0
         last_tick = int(round(duration / dt))
         joint_map = self._joint_map()
         n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
         zeros_cmd = np.zeros(n_cmd)
-        dists = [d for d in scen.disturbances if d.agent == self.id]
         sim_dev = self.simulated_plant
-        disturbing = False
+        self._dists = [d for d in scen.disturbances if d.agent == self.id]
+        self._disturbing = False
         encode_ = encode
         put, end_tick = self.log.put, self.log.end_tick
         ch_state, ch_timing = self.ch_state, self.ch_timing
-        ch_peer = [self.ch_peer[l] for l in self.in_links]
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
         codec, send_sample = self.codec, self._send_sample
-        task = scen.task_space
-        spec = self.spec
         law_in = self._law_input(y)
-        log_rf = self.has_rf
-        log_theta = "theta_hat" in spec.estimates
-        log_b = "b_hat" in spec.estimates
-        x_out = y if spec.measures == "x" else ctl.x
-        force_is_cmd = spec.commands_force  # else (chapter 5) the bracket applied through J'
+        x_out = y if self.spec.measures == "x" else ctl.x
         status_next = 0
-        overrun_window = []
-        next_ping = 0
-        next_reject_report = 0
+        self._overrun_window = []
+        self._next_ping = 0
+        self._next_reject_report = 0
         # first measurement and controller init, at the first tick we run
         rt_info = self.rt_info
         # under SCHED_FIFO with 1 ns timer slack the wake-up itself is accurate to ~10 us: spin little,
@@ -527,44 +550,29 @@ class Agent:
         device_clock = self.device_clock
         end_ns = int(round(duration * NS))
         first_ns = first_tick * dt_ns
-        prev_frame, prev_frame_ns, prev_t = None, None, None
+        tick = _Tick()
+        prev_t = None
         poll_device = self.servo_driven
         next_grid = first_tick  # the next grid tick whose sample goes to the peers (device clock)
         w = 3 if self.has_rf else 2
         sent_prev, sent_now, sent_val = np.zeros(w * m), np.zeros(w * m), np.zeros(w * m)
         stall = self.test_stall
-        device_period = None
+        status = 0
         for _ in iter(int, 1):
             if device_clock:  # the device's servo frame is the tick
-                status = dev.wait_frame()
-                wake = time.monotonic_ns()
-                if status == 0:
-                    status = self._read(y)
-                if status == 0:
-                    t_ns = dev.frame_t_ns - self.start_local_ns
-                    if t_ns < first_ns:  # a frame before our start
-                        continue
-                    if t_ns > end_ns or self.stop.reason:
-                        break
-                    lateness = wake - dev.frame_t_ns
-                    skipped = dev.frame - prev_frame - 1 if prev_frame is not None else 0
-                    device_period = (dev.frame_t_ns - prev_frame_ns) / NS if prev_frame is not None else dt
-                    prev_frame, prev_frame_ns = dev.frame, dev.frame_t_ns
-                    t = t_ns / NS
-                    k = t_ns // dt_ns
-                elif self.stop.reason:
-                    break
-                else:
-                    t = self.last_t if self.last_t is not None else first_tick * dt
-                    self._device_fault(t, status)
+                got = self._next_frame(tick, y, first_ns, end_ns)
+                if got == FRAME_BEFORE_START:
+                    continue
+                if got == FRAME_STOP:
                     break
             else:
-                k, lateness, skipped = ticker.wait()
-                wake = ticker.last_wake_ns
-                if k > last_tick or self.stop.reason:
+                tick.k, tick.lateness, tick.skipped = ticker.wait()
+                tick.wake = ticker.last_wake_ns
+                if tick.k > last_tick or self.stop.reason:
                     break
-                t = k * dt
-                t_ns = k * dt_ns
+                tick.t = tick.k * dt
+                tick.t_ns = tick.k * dt_ns
+            k, t, t_ns, lateness, skipped, wake = tick.k, tick.t, tick.t_ns, tick.lateness, tick.skipped, tick.wake
             t0 = time.perf_counter_ns()
             self.last_t = t
             c.ticks += 1
@@ -589,27 +597,7 @@ class Agent:
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)
-            for s in range(n_in):
-                ib = inboxes[s]
-                ok = ib.alive(now_local, self.peer_timeout_ns)
-                if ok != alive[s]:
-                    alive[s] = ok
-                    self._log_event(t, "peer_up" if ok else "peer_down", {"peer": links[s].sender})
-                req = eval_scalar(t, links[s].delay.offset[0], links[s].delay.terms)
-                realized, late = ib.sample(t_ns, req, peer_buf)
-                if late:
-                    c.late += 1
-                split_row(peer_buf, m, peer_e, peer_ef, s)
-                if math.isnan(realized):  # no sample of j held at all: out of the sums, no peer message
-                    delta[s] = 0.0
-                    continue
-                # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
-                # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
-                used = ok and realized >= min(req, t) - dt
-                delta[s] = sync if used else 0.0
-                put(ch_peer[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
-                                               "delay_requested": req, "delay_realized": realized,
-                                               "late": bool(late), "in_sync": bool(delta[s])}))
+            self._read_peers(t, t_ns, now_local, peers)
             cmd = ctl.step(t, law_in, peer_e, peer_ef, delta)
             out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
             if not all_finite(out):
@@ -617,24 +605,8 @@ class Agent:
                 self.faulted = "non-finite command"
                 self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
                 break
-            # scenario disturbance: the world's torque on a simulated device, added to a real one's command
-            d = None
-            for dist in dists:
-                if dist.start <= t < dist.stop:
-                    d = np.zeros(m) if d is None else d
-                    d[dist.axis] += dist.amplitude
-            if sim_dev:
-                if d is not None or disturbing:
-                    if d is None:
-                        dev.set_disturbance(None)
-                    else:
-                        q_true = dev.true_state()[0]
-                        dev.set_disturbance(models.jacobian(scen.model_info.kind, q_true, self.me.geometry).T @ d
-                                            if task else d)
-                    disturbing = d is not None
-            elif d is not None:
-                out = out + (models.jacobian(scen.model_info.kind, self.q_buf, self.me.geometry).T @ d
-                             if joint_map else d)
+            if self._dists:
+                out = self._disturb(t, out, joint_map, sim_dev)
             status = self._write(out, k)
             if status:
                 self._device_fault(t, status)
@@ -653,44 +625,17 @@ class Agent:
                     send_sample(codec.encode_sample(dest, k, e, ef, rf), addr)
             if poll_device:
                 self._device_events(t)
-            if self.id != self.ref_id and now_local >= next_ping:
-                next_ping = now_local + PING_PERIOD_RUNNING_NS
-                self._ping(self.ref_id)
-            if now_local >= next_reject_report:
-                next_reject_report = now_local + REJECT_EVENT_PERIOD_NS
-                rejects = codec.take_rejects()
-                if rejects:
-                    self._log_event(t, "rejected", {"counts": rejects})
-                self._link_report(t)
-            # a Cartesian device gives no joint angles: q and tau then hold the position and the force sent
-            state = {"t": t, "q": self.q_buf, "e": e, "ef": ef, "tau": out}
-            if log_rf:
-                state["rf"] = rf
-            if task:
-                state["x"] = x_out
-                state["force"] = cmd if force_is_cmd else ctl.force
-            if log_theta:
-                state["theta_hat"] = ctl.theta_hat
-            if log_b:
-                state["b_hat"] = ctl.b_hat
-            put(ch_state, t_ns, encode_(state))
+            self._housekeeping(t, now_local)
+            put(ch_state, t_ns, encode_(self._state_message(t, e, ef, rf, out, cmd, x_out)))
             period = (wake - prev_wake) / NS if prev_wake is not None else dt
             prev_wake = wake
             compute = (time.perf_counter_ns() - t0) / NS
             overrun = lateness >= dt_ns or skipped > 0
-            if overrun:
-                c.overruns += 1
-                overrun_window.append(k)
-                while overrun_window and overrun_window[0] < k - 1000:
-                    overrun_window.pop(0)
-                if len(overrun_window) > self.watchdog_overruns:
-                    self._write(zeros_cmd)
-                    self.faulted = "watchdog: repeated overruns"
-                    self._log_event(t, "watchdog", {"overruns_last_second": len(overrun_window)})
-                    break
+            if overrun and self._watchdog_trips(k, t, zeros_cmd):
+                break
             timing = {"t": t, "period": period, "lateness": lateness / NS, "compute": compute, "overrun": overrun}
-            if device_period is not None:
-                timing["device_period"] = device_period
+            if tick.device_period is not None:
+                timing["device_period"] = tick.device_period
             put(ch_timing, t_ns, encode_(timing))
             end_tick()
             if self.status_stream is not None and now_local >= status_next:
@@ -699,6 +644,125 @@ class Agent:
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
+
+    def _next_frame(self, tick: _Tick, y: np.ndarray, first_ns: int, end_ns: int) -> int:
+        """Device clock: wait for the servo's next frame, read it into ``y`` and fill ``tick`` from its time
+        stamp. FRAME_RUN, FRAME_BEFORE_START (a frame before our start) or FRAME_STOP (end, stop, fault)."""
+        dev = self.device
+        status = dev.wait_frame()
+        tick.wake = time.monotonic_ns()
+        if status == 0:
+            status = self._read(y)
+        if status != 0:
+            if not self.stop.reason:
+                self._device_fault(self.last_t if self.last_t is not None else first_ns / NS, status)
+            return FRAME_STOP
+        t_ns = dev.frame_t_ns - self.start_local_ns
+        if t_ns < first_ns:
+            return FRAME_BEFORE_START
+        if t_ns > end_ns or self.stop.reason:
+            return FRAME_STOP
+        first = tick.prev_frame is None
+        tick.lateness = tick.wake - dev.frame_t_ns
+        tick.skipped = 0 if first else dev.frame - tick.prev_frame - 1
+        tick.device_period = self.scen.dt if first else (dev.frame_t_ns - tick.prev_frame_ns) / NS
+        tick.prev_frame, tick.prev_frame_ns = dev.frame, dev.frame_t_ns
+        tick.t_ns = t_ns
+        tick.t = t_ns / NS
+        tick.k = t_ns // self.dt_ns
+        return FRAME_RUN
+
+    def _read_peers(self, t: float, t_ns: int, now_local: int, peers: _PeerBuffers) -> None:
+        """Each in-neighbour's value at ``t - T_ij(t)`` into ``peers.e``/``peers.ef``, whether it is in the
+        sums (``peers.delta``), its up/down events, and the peer message of every in-link with a sample."""
+        sync = 1.0 if self.scen.sync else 0.0
+        dt, m, put = self.scen.dt, self.m, self.log.put
+        for s, (link, ib) in enumerate(zip(peers.links, peers.inboxes)):
+            ok = ib.alive(now_local, self.peer_timeout_ns)
+            if ok != peers.alive[s]:
+                peers.alive[s] = ok
+                self._log_event(t, "peer_up" if ok else "peer_down", {"peer": link.sender})
+            req = eval_scalar(t, link.delay.offset[0], link.delay.terms)
+            realized, late = ib.sample(t_ns, req, peers.buf)
+            if late:
+                self.counters.late += 1
+            split_row(peers.buf, m, peers.e, peers.ef, s)
+            if math.isnan(realized):  # no sample of j held at all: out of the sums, no peer message
+                peers.delta[s] = 0.0
+                continue
+            # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
+            # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
+            used = ok and realized >= min(req, t) - dt
+            peers.delta[s] = sync if used else 0.0
+            put(peers.channels[s], t_ns, encode({"t": t, "e": peers.e[s], "ef": peers.ef[s],
+                                                 "delay_requested": req, "delay_realized": realized,
+                                                 "late": bool(late), "in_sync": bool(peers.delta[s])}))
+
+    def _disturb(self, t: float, out: np.ndarray, joint_map: bool, sim_dev: bool) -> np.ndarray:
+        """The scenario's disturbance at ``t``: the world's torque on a simulated plant (set on the device),
+        or added to a real device's command (the returned command)."""
+        d = None
+        for dist in self._dists:
+            if dist.start <= t < dist.stop:
+                d = np.zeros(self.m) if d is None else d
+                d[dist.axis] += dist.amplitude
+        kind, geo = self.scen.model_info.kind, self.me.geometry
+        if sim_dev:
+            if d is not None or self._disturbing:
+                if d is None:
+                    self.device.set_disturbance(None)
+                else:
+                    q_true = self.device.true_state()[0]
+                    self.device.set_disturbance(models.jacobian(kind, q_true, geo).T @ d
+                                                if self.scen.task_space else d)
+                self._disturbing = d is not None
+        elif d is not None:
+            out = out + (models.jacobian(kind, self.q_buf, geo).T @ d if joint_map else d)
+        return out
+
+    def _housekeeping(self, t: float, now_local: int) -> None:
+        """Clock pings to the reference agent, and the rate-limited reports of rejects and links."""
+        if self.id != self.ref_id and now_local >= self._next_ping:
+            self._next_ping = now_local + PING_PERIOD_RUNNING_NS
+            self._ping(self.ref_id)
+        if now_local >= self._next_reject_report:
+            self._next_reject_report = now_local + REJECT_EVENT_PERIOD_NS
+            rejects = self.codec.take_rejects()
+            if rejects:
+                self._log_event(t, "rejected", {"counts": rejects})
+            self._link_report(t)
+
+    def _state_message(self, t, e, ef, rf, out, cmd, x_out) -> dict:
+        """``/agent/<id>/state`` with the fields the law logs (``LawSpec.state_fields``).
+
+        A Cartesian device gives no joint angles: q and tau then hold the position and the force sent.
+        """
+        spec, ctl = self.spec, self.ctl
+        state = {"t": t, "q": self.q_buf, "e": e, "ef": ef, "tau": out}
+        if spec.has_rf:
+            state["rf"] = rf
+        if spec.task_space:
+            state["x"] = x_out
+            state["force"] = cmd if spec.commands_force else ctl.force  # else (chapter 5) the bracket through J'
+        if "theta_hat" in spec.estimates:
+            state["theta_hat"] = ctl.theta_hat
+        if "b_hat" in spec.estimates:
+            state["b_hat"] = ctl.b_hat
+        return state
+
+    def _watchdog_trips(self, k: int, t: float, zeros_cmd: np.ndarray) -> bool:
+        """Count an overrun at tick ``k``; past ``watchdog_overruns`` in the last second: zero, log, stop."""
+        c, window = self.counters, self._overrun_window
+        c.overruns += 1
+        window.append(k)
+        while window and window[0] < k - 1000:
+            window.pop(0)
+        if len(window) <= self.watchdog_overruns:
+            return False
+        self._write(zeros_cmd)
+        self.faulted = "watchdog: repeated overruns"
+        self._log_event(t, "watchdog", {"overruns_last_second": len(window)})
+        return True
 
     def _send_grid(self, t, prev_t, first, last, e, ef, rf, prev, now, val, outs) -> None:
         """Device clock: send a sample for every grid tick in ``first..last`` (those passed since the previous
