@@ -226,3 +226,16 @@ def test_the_runtime_probes_no_device_attribute():
     for path in ("elsync_rt/runtime/agent.py", "elsync_rt/runtime/devicefactory.py", "elsync_rt/config.py"):
         text = (ROOT / path).read_text()
         assert not re.search(r"""["'](sim|touch)["']""", text), f"{path} spells a device type"
+
+
+def test_launch_refuses_a_device_that_is_no_simulated_plant(tmp_path):
+    """`elsync launch` runs every agent on this machine with simulated plants: it asks the registry."""
+    from elsync_rt.runtime.launch import LaunchError, launch
+
+    dtype = registry.register(_toy_type(ToyMotor))
+    try:
+        scen = config.load(_single_agent(tmp_path, {"type": "toy", "damping": 2.0}))
+        with pytest.raises(LaunchError, match="launch uses simulated devices, got device type toy"):
+            launch(str(tmp_path / "one.yaml"), scen, tmp_path / "out", realtime=False, quiet=True)
+    finally:
+        registry.unregister(dtype.name)

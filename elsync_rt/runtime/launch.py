@@ -7,6 +7,9 @@ import sys
 import time
 from pathlib import Path
 
+from devices import registry as device_registry
+from devices.base import SimulatedPlant
+
 from ..config import Scenario
 from ..net.auth import is_loopback
 
@@ -28,9 +31,10 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
         if a.address is None or not is_loopback(a.address[0]):
             raise LaunchError(f"{scen.source}: agents[{scen.agent_index(a.id)}].address: launch runs every agent "
                               f"on this machine and needs a loopback address, got {a.address}")
-        if a.device.get("type", "sim") != "sim":
+        dtype = device_registry.get(a.device.get("type", device_registry.DEFAULT_TYPE))
+        if not issubclass(dtype.device_class, SimulatedPlant):
             raise LaunchError(f"{scen.source}: agent {a.id}: launch uses simulated devices, "
-                              f"got device type {a.device.get('type')}")
+                              f"got device type {dtype.name}")
     out_dir.mkdir(parents=True, exist_ok=True)
     paths, procs = [], []
     import os
