@@ -40,7 +40,7 @@ def _load_run(args):
 def cmd_sim(args) -> int:
     from .analysis import metrics
     from .sim import simlog
-    from .sim.engine import simulate
+    from .sim.engine import DIVERGENCE_BOUND, simulate
 
     scen = _load_run(args)
     if args.out and args.no_log:
@@ -51,6 +51,9 @@ def cmd_sim(args) -> int:
     result = simulate(scen)
     print(metrics.table(metrics.of_result(result), f"{scen.name}: {len(scen.agents)} agents, "
                                                    f"{scen.duration:g} s, sync {'on' if scen.sync else 'off'}"))
+    if result.diverged_at is not None:
+        print(f"diverged at t = {result.diverged_at:g} s (|e| past {DIVERGENCE_BOUND:g} or not finite): "
+              f"the run stopped there")
     print(f"simulated {scen.duration:g} s in {result.wall_time:.2f} s "
           f"({scen.duration / max(result.wall_time, 1e-9):.0f}x real time)")
     if out is not None:

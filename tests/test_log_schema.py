@@ -40,7 +40,7 @@ from mcap.reader import make_reader
 from elsync_rt import config
 from elsync_rt.analysis import rerun
 from elsync_rt.control import registry
-from elsync_rt.sim import simlog
+from elsync_rt.sim import engine, simlog
 from elsync_rt.sim.engine import simulate
 from elsync_rt.log import McapLogWriter, encode, read_log
 from elsync_rt.log.schema import (
@@ -204,11 +204,17 @@ def _check_diverged_log(path, res) -> dict:
     n_ticks = len(res.t)
     arrays = _logged_arrays(res)
     finite = [all(np.isfinite(a[:, k]).all() for _, _, a in arrays) for k in range(n_ticks)]
-    assert not all(finite)  # the run did go non-finite
-    first = finite.index(False)
     ids = [a.id for a in res.scenario.agents]
     links = res.scenario.links
-    paths = set()  # what went non-finite at that tick, as message paths
+    paths = set()  # what went non-finite (or past the engine's bound) at that tick, as message paths
+    if all(finite):  # the engine stopped it at its last tick: an error past the bound
+        assert res.diverged_at == res.t[-1]
+        first = n_ticks - 1
+        paths = {f"{state_topic(ids[row])}.e" for row in range(len(ids))
+                 if not (np.abs(res.e[row, first]) <= engine.DIVERGENCE_BOUND).all()}
+        assert paths
+    else:
+        first = finite.index(False)
     for kind, name, a in arrays:
         for row in range(a.shape[0]):
             if not np.isfinite(a[row, first]).all():
@@ -236,9 +242,9 @@ def _check_diverged_log(path, res) -> dict:
 
 
 def test_a_diverging_simulated_run_is_logged_up_to_its_last_finite_tick(tmp_path):
-    """ch3_sim with an absurd Gamma_1 (1e9): estimates, torques and arms blow up within 0.1 s. The log holds
-    the finite ticks, a ``diverged`` event and the stop; every message validates; the re-run reproduces
-    every logged command."""
+    """ch3_sim with an absurd Gamma_1 (1e9): estimates, torques and arms blow up within 0.1 s; the engine
+    stops the run at the tick its error passes the bound. The log holds the ticks before, a ``diverged``
+    event and the stop; every message validates; the re-run reproduces every logged command."""
     data = yaml.safe_load((CONFIGS / "ch3_sim.yaml").read_text())
     data["gains"]["gamma_theta"] = [1e9] * len(data["gains"]["gamma_theta"])
     data["duration"] = 0.2
@@ -246,7 +252,7 @@ def test_a_diverging_simulated_run_is_logged_up_to_its_last_finite_tick(tmp_path
     path = tmp_path / "diverged.mcap"
     n = simlog.write(res, path)
     d = _check_diverged_log(path, res)
-    assert 10 < d["tick"] < len(res.t) - 10  # a run that went wrong on its way, not at once
+    assert res.diverged_at is not None and 10 < d["tick"] < 0.2 / res.scenario.dt - 10  # wrong on its way
     assert n == _check_log(path)
     assert all(r.ok and r.ticks == d["tick"] for r in rerun.rerun_file(str(path)))
 

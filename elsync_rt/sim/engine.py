@@ -137,6 +137,23 @@ class Record(NamedTuple):
 
 
 MEASURE_Q, MEASURE_X, MEASURE_Q_QDOT = 0, 1, 2
+#: |e| (rad or m) past which a run counts as diverged and stops (any non-finite e or command does too)
+DIVERGENCE_BOUND = 1e3
+
+
+@njit(cache=True)
+def _diverged(o):
+    """The law's output of one agent-tick is non-finite or past ``DIVERGENCE_BOUND``."""
+    for a in range(o.e.shape[0]):
+        v = o.e[a]
+        if not (abs(v) <= DIVERGENCE_BOUND):  # also true for NaN
+            return True
+        if not np.isfinite(o.force[a]):
+            return True
+    for j in range(o.tau.shape[0]):
+        if not np.isfinite(o.tau[j]):
+            return True
+    return False
 
 
 @njit(cache=True)
@@ -243,14 +260,16 @@ def _advance_plant(i, t, dt, substeps, task, kind, q, qd, tau_i, plant, dist, fo
     _plant_step(kind, q, qd, applied, plant.params[i], dt, substeps)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps, plant, net, dist, params, states,
               outs, rec):
-    """The whole run, in place on ``rec``.
+    """The whole run, in place on ``rec``; returns the number of ticks run.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
     (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
-    (``_advance_plant``).
+    (``_advance_plant``). A run whose error or command goes non-finite or past
+    ``DIVERGENCE_BOUND`` stops after recording that tick (``k + 1`` ticks run). The GIL is
+    released, so runs on several threads use several cores.
 
     Parameters
     ----------
@@ -295,6 +314,7 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
     peer_k4 = np.zeros((max_in, m))
     buf = np.zeros(2 * m)
     force = np.zeros(m)
+    diverged = False
 
     # t = 0: initial states, and the initial samples agents exchange before the start
     for i in range(n_agents):
@@ -315,8 +335,13 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
             o = outs[i]
             law_step(law_id, t, yy, dt, peers, params[i], states[i], o)
             _apply_output(i, k, force_command, task, kind, q[i], yy, o, plant, tau, force, hist, rec)
+            if _diverged(o):
+                diverged = True
+        if diverged:
+            return k + 1
         for i in range(n_agents):
             _advance_plant(i, t, dt, substeps, task, kind, q[i], qd[i], tau[i], plant, dist, force)
+    return n_ticks
 
 
 _plugin_loops: dict = {}
@@ -342,7 +367,8 @@ def _loop_for(spec: LawSpec):
 
         py = _simulate.py_func
         g = dict(py.__globals__, law_init=plugin_init, law_step=plugin_step)
-        loop = njit(types.FunctionType(py.__code__, g, f"_simulate_{spec.name}", py.__defaults__, py.__closure__))
+        loop = njit(nogil=True)(types.FunctionType(py.__code__, g, f"_simulate_{spec.name}", py.__defaults__,
+                                                   py.__closure__))
         _plugin_loops[key] = loop
     return loop
 
@@ -367,6 +393,11 @@ class SimResult:
     delay_realized: np.ndarray
     late: np.ndarray
     wall_time: float
+    diverged_at: float | None = None  # t (s) of the tick where the run diverged and stopped; None: it did not
+
+    @property
+    def n_agent_ticks(self) -> int:
+        return self.q.shape[0] * self.q.shape[1]
 
 
 def pack(scen: Scenario, spec: LawSpec):
@@ -430,14 +461,19 @@ def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
     measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
     loop = _loop_for(spec)
     start = time.perf_counter()
-    loop(spec.law_id, measure, spec.commands_force, spec.task_space, info.kind, scen.dt, n_ticks, scen.substeps,
-         plant, net, dist, params, states, outs, rec)
+    ran = loop(spec.law_id, measure, spec.commands_force, spec.task_space, info.kind, scen.dt, n_ticks,
+               scen.substeps, plant, net, dist, params, states, outs, rec)
     wall = time.perf_counter() - start
     task = spec.task_space
+    diverged_at = None
+    if ran < n_ticks:  # stopped at a diverged tick: the arrays end there
+        diverged_at = (ran - 1) * scen.dt
+        rec = Record(*(a[:, :ran] for a in rec))
+        n_ticks = ran
     return SimResult(
         scenario=scen, t=np.arange(n_ticks) * scen.dt, q=rec.q, x=rec.x if task else None, e=rec.e, ef=rec.ef,
         rf=rec.rf, tau=rec.tau, force=rec.force if task else None,
         theta_hat=rec.theta_hat if "theta_hat" in spec.estimates else None,
         b_hat=rec.b_hat if "b_hat" in spec.estimates else None,
         peer=rec.peer, delay_requested=rec.delay_requested, delay_realized=rec.delay_realized,
-        late=rec.late, wall_time=wall)
+        late=rec.late, wall_time=wall, diverged_at=diverged_at)

@@ -26,7 +26,7 @@ import orjson
 from ..control import registry
 from ..log import McapLogWriter, encode
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
-from .engine import SimResult
+from .engine import DIVERGENCE_BOUND, SimResult
 
 
 def write(result: SimResult, path: str | Path, *, extra_config: dict | None = None) -> int:
@@ -102,13 +102,15 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
 
 
 def _divergence(result: SimResult, ids: list, has_rf: bool) -> dict | None:
-    """None if every logged array is finite, else the ``diverged`` event's detail.
+    """None if every logged array is finite (and the engine did not stop the run), else the ``diverged``
+    event's detail.
 
     ``{"tick": k, "t": t_k, "agents": [...], "fields": [...], "paths": [...]}``: the first tick
     with a non-finite value in a logged array, the agents whose state or incoming peer
     samples went non-finite at that tick, the field names and their message paths
     (``/agent/2/state.tau``, ``/agent/2/peer/1.e``). One ``np.isfinite`` per whole array;
-    the per-tick search runs only for an array that has a non-finite value.
+    the per-tick search runs only for an array that has a non-finite value. A run the engine
+    stopped with finite values (an error past ``engine.DIVERGENCE_BOUND``) diverged at its last tick.
     """
     scen = result.scenario
     m = scen.error_dim
@@ -131,6 +133,11 @@ def _divergence(result: SimResult, ids: list, has_rf: bool) -> dict | None:
                 else:
                     link = scen.links[row]
                     found.append((k, link.receiver, name, f"/agent/{link.receiver}/peer/{link.sender}.{name}"))
+    if not found and result.diverged_at is not None:
+        # the engine stopped the run at its last tick: an error past the bound (finite, but diverged)
+        last = len(result.t) - 1
+        bad = np.flatnonzero(~(np.abs(result.e[:, last]) <= DIVERGENCE_BOUND).all(axis=1)).tolist()
+        found = [(last, ids[row], "e", f"/agent/{ids[row]}/state.e") for row in bad]
     if not found:
         return None
     tick = min(f[0] for f in found)
