@@ -105,7 +105,21 @@ def bench_tick(config: str, repeat: int) -> None:
         print(f"  {name:<12} p50 {p50:6.2f} us   p99 {p99:6.2f} us   p99.9 {p999:6.2f} us   (n={len(arr)})")
 
 
+def bench_sweep(config: str, repeat: int) -> None:
+    """ch3_sim variants (k3 over 2 x cores values) through the sweep machinery on every core."""
+    from .sim.sweep import sweep
+
+    cores = os.cpu_count() or 1
+    best = None
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            s = sweep(config, [f"gains.k3=30:120:{2 * cores}"], out_dir=tmp, quiet=True, chunk=2 * cores)
+        best = s if best is None or s.rate > best.rate else best
+    print(f"bench sweep: {best.variants} variants of {config} on {cores} cores in {best.wall_s:.2f} s: "
+          f"{best.rate / 1e6:.2f} M agent-ticks/s")
+
+
 def main(args) -> int:
     config = args.config or str(default_config("ch3_sim.yaml"))
-    {"sim": bench_sim, "tick": bench_tick}[args.what](config, max(1, args.repeat))
+    {"sim": bench_sim, "tick": bench_tick, "sweep": bench_sweep}[args.what](config, max(1, args.repeat))
     return 0

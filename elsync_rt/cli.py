@@ -62,6 +62,27 @@ def cmd_sim(args) -> int:
     return EXIT_OK
 
 
+def cmd_sweep(args) -> int:
+    from .sim.sweep import SweepError, sweep
+
+    if args.resume and (args.config or args.set):
+        raise UsageError("--resume DIR takes no CONFIG or --set (they are in DIR/sweep.json)")
+    if not args.resume and not args.config:
+        raise UsageError("give CONFIG (or --resume DIR)")
+    if args.workers is not None and args.scheduler:
+        raise UsageError("--workers and --scheduler contradict each other")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: expected 1 or more")
+    try:
+        summary = sweep(args.config, args.set or [], seeds=args.seeds, duration=args.duration, out_dir=args.out,
+                        resume=args.resume, workers=args.workers, scheduler=args.scheduler, chunk=args.chunk)
+    except SweepError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"{summary.variants} variants ({summary.run} run now) in {summary.wall_s:.1f} s, "
+          f"{summary.rate / 1e6:.2f} M agent-ticks/s; results: {summary.results}")
+    return EXIT_OK
+
+
 def cmd_check_gains(args) -> int:
     from .control.gaincheck import report
 
@@ -260,6 +281,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-log", action="store_true", help="write no log")
     s.set_defaults(func=cmd_sim)
 
+    sw = sub.add_parser("sweep", help="run a grid of variants of a scenario (and random delay realizations)",
+                        description="Simulate every variant of CONFIG in the product of the --set axes (times "
+                        "--seeds random delay realizations) and write DIR/results.csv (one row per variant: "
+                        "the swept keys, seed and the metrics of elsync sim) and DIR/sweep.json. KEY: a config "
+                        "path such as alpha, gains.k3, gains.k3[1], links[0].k3, links[*].delay.amp, "
+                        "agents[0].params.p1 (list indices 0-based, [*] every element). VALUES: a,b,c | a:b:n | "
+                        "a:b:n:log | [v1,v2];[w1,w2] for vectors.")
+    sw.add_argument("config", nargs="?", help="scenario YAML")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUES", help="a swept axis (repeat for a grid)")
+    sw.add_argument("--seeds", type=int, default=0, metavar="N", help="N random delay realizations per variant")
+    sw.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    sw.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-<config name>)")
+    sw.add_argument("--resume", metavar="DIR", help="finish the sweep in DIR (skips finished chunks)")
+    sw.add_argument("--workers", type=int, metavar="N", help="run on a local Dask cluster of N processes "
+                    "(extra 'cluster')")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster, e.g. tcp://host:8786")
+    sw.add_argument("--chunk", type=int, metavar="N", help="variants per chunk (default: ~2 M agent-ticks)")
+    sw.set_defaults(func=cmd_sweep)
+
     g = sub.add_parser("check-gains", help="evaluate the gain conditions of Theorems 3.1, 4.2, 5.1",
                        description="Report each gain condition checkable from CONFIG as holds / fails / not "
                        "checkable, with the numbers on both sides.")
@@ -358,8 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")
-    b.add_argument("what", choices=("sim", "tick"), help="sim: ch3_sim speed with and without the log; "
-                   "tick: per-tick cost of one agent's control step")
+    b.add_argument("what", choices=("sim", "tick", "sweep"), help="sim: ch3_sim speed with and without the log; "
+                   "tick: per-tick cost of one agent's control step; sweep: ch3_sim variants on all cores")
     b.add_argument("--config", default=None, help="scenario (default configs/ch3_sim.yaml)")
     b.add_argument("--repeat", type=int, default=3, help="repetitions (best is reported)")
     b.set_defaults(func=cmd_bench)

@@ -1,0 +1,418 @@
+"""Parameter sweeps: a grid of config variants (times random delay realizations), run in chunks.
+
+A sweep is the product of ``--set KEY=VALUES`` axes over a base config, each
+variant optionally with ``--seeds N`` random realizations of its delays.
+
+KEY is a path into the config's YAML: dotted mapping keys and ``[i]`` list
+indices (0-based), ``[*]`` for every element of a list::
+
+    alpha   sync   gains.k3   gains.k3[1]   links[0].k3   links[*].delay.amp
+    disturbances[0].amplitude   agents[2].q0   agents[0].params.p1   agents[*].params_hat_scale
+
+A scalar given for a list value (``gains.k3=60``) sets every axis.
+VALUES is a comma list (``1,2,5``, ``true,false``), ``a:b:n`` (n points from a
+to b, linear) or ``a:b:n:log`` (geometric); a vector is bracketed and vectors
+are separated by ``;`` (``agents[0].q0=[10,20];[30,40]``).
+
+``--seeds N`` draws, per variant and seed, each link's delay as a sum of three
+sinusoids with random phases, frequencies in [freq/2, freq] and amplitudes
+that sum to the link's ``amp``: inside the configured bounds on ``T_ij`` and on
+``d_ij = sup |dT/dt|`` (``amp * freq``), reproducible from the seed.
+
+Every variant is validated by ``config.parse`` (so a bad value is a config
+error naming the key) and simulated by ``sim.engine``, the same engine as
+``elsync sim``; a chunk of variants runs on threads (the engine releases the
+GIL) or as one task on a Dask cluster, and its rows are written to
+``DIR/chunks/`` atomically, so a killed sweep loses at most the chunks that
+were running, and ``--resume DIR`` skips the finished ones.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import re
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import config
+from ..analysis import metrics
+
+#: the columns of results.csv after the swept keys and ``seed``
+METRIC_COLUMNS = ("rms_e_last5s", "max_e_last5s", "mean_sync_err", "early_spread", "peak_tau", "diverged",
+                  "diverged_at")
+RANDOM_DELAY_TERMS = 3
+
+
+class SweepError(ValueError):
+    """Bad usage of a sweep (key, values, directory): one line, exit 2."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    key: str  # as the user wrote it: the results.csv column
+    path: tuple  # parsed: mapping keys (str), list indices (int), "*"
+    values: tuple
+
+
+# ---------------------------------------------------------------- parsing
+
+_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+|\*)\]|(\.)")
+
+
+def parse_key(key: str) -> tuple:
+    path, pos, expect_name = [], 0, True
+    while pos < len(key):
+        m = _TOKEN.match(key, pos)
+        if not m or (m.group(1) and not expect_name) or (m.group(3) and expect_name):
+            raise SweepError(f"--set {key}: cannot read the key at {key[pos:]!r} "
+                             f"(expected names, [i] or [*], e.g. links[0].delay.amp)")
+        if m.group(1):
+            path.append(m.group(1))
+            expect_name = False
+        elif m.group(2):
+            path.append("*" if m.group(2) == "*" else int(m.group(2)))
+        else:
+            expect_name = True
+        pos = m.end()
+    if not path or expect_name or not isinstance(path[0], str):
+        raise SweepError(f"--set {key}: expected a config key such as alpha, gains.k3 or links[0].delay.amp")
+    return tuple(path)
+
+
+def _scalar(text: str, key: str):
+    t = text.strip()
+    if t.lower() in ("true", "false"):
+        return t.lower() == "true"
+    try:
+        v = float(t)
+    except ValueError:
+        raise SweepError(f"--set {key}: {t!r} is not a number or true/false") from None
+    if not math.isfinite(v):
+        raise SweepError(f"--set {key}: {t!r} is not finite")
+    return int(v) if v.is_integer() and "." not in t and "e" not in t.lower() else v
+
+
+def parse_values(text: str, key: str) -> tuple:
+    text = text.strip()
+    if not text:
+        raise SweepError(f"--set {key}: no values")
+    if text.startswith("["):
+        vectors = []
+        for part in text.split(";"):
+            part = part.strip()
+            if not (part.startswith("[") and part.endswith("]")):
+                raise SweepError(f"--set {key}: {part!r}: vectors are [a,b,...] separated by ';'")
+            vectors.append([_scalar(x, key) for x in part[1:-1].split(",")])
+        return tuple(vectors)
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "log"):
+            raise SweepError(f"--set {key}: {text!r}: a range is a:b:n or a:b:n:log")
+        a, b = float(_scalar(parts[0], key)), float(_scalar(parts[1], key))
+        try:
+            n = int(parts[2])
+        except ValueError:
+            raise SweepError(f"--set {key}: {text!r}: n must be an integer") from None
+        if n < 1:
+            raise SweepError(f"--set {key}: {text!r}: n must be at least 1")
+        if len(parts) == 4:
+            if a <= 0 or b <= 0:
+                raise SweepError(f"--set {key}: {text!r}: a log range needs a, b > 0")
+            return tuple(float(v) for v in np.geomspace(a, b, n))
+        return tuple(float(v) for v in np.linspace(a, b, n))
+    return tuple(_scalar(x, key) for x in text.split(","))
+
+
+def parse_set(text: str) -> Axis:
+    key, sep, values = text.partition("=")
+    if not sep:
+        raise SweepError(f"--set {text}: expected KEY=VALUES")
+    key = key.strip()
+    return Axis(key, parse_key(key), parse_values(values, key))
+
+
+# ---------------------------------------------------------------- applying
+
+def _describe(path: tuple) -> str:
+    return "".join(f"[{p}]" if not isinstance(p, str) else (f".{p}" if i else p) for i, p in enumerate(path))
+
+
+def apply(raw: dict, axis_key: str, path: tuple, value) -> None:
+    """Set ``value`` at ``path`` in the raw config, in place (every element of a ``[*]`` list)."""
+    def walk(node, i):
+        here = _describe(path[:i]) or "the config"
+        step = path[i]
+        last = i == len(path) - 1
+        if step == "*" or isinstance(step, int):
+            if not isinstance(node, list):
+                raise SweepError(f"--set {axis_key}: {here} is not a list")
+            idx = range(len(node)) if step == "*" else [step]
+            if step != "*" and step >= len(node):
+                raise SweepError(f"--set {axis_key}: {here} has {len(node)} entries, no [{step}]")
+        else:
+            if not isinstance(node, dict):
+                raise SweepError(f"--set {axis_key}: {here} is not a mapping")
+            if not last and step not in node:
+                raise SweepError(f"--set {axis_key}: {here} has no key {step!r}")
+            idx = [step]
+        for j in idx:
+            if last:
+                old = node[j] if (isinstance(node, dict) and j in node) or isinstance(node, list) else None
+                node[j] = ([value] * len(old) if isinstance(old, list) and not isinstance(value, list)
+                           else copy.deepcopy(value))
+            else:
+                walk(node[j], i + 1)
+    walk(raw, 0)
+
+
+def random_delays(raw: dict, seed: int) -> None:
+    """Each link's ``{mean, amp, freq}`` delay replaced by a random-phase sum of sinusoids in its bounds."""
+    for l, link in enumerate(raw.get("links", [])):
+        d = link.get("delay")
+        if not isinstance(d, dict) or "mean" not in d:
+            continue  # a constant delay or explicit terms: nothing to randomize
+        amp, freq = float(d.get("amp", 0.0)), float(d.get("freq", 0.0))
+        rng = np.random.default_rng([seed, l])
+        w = rng.dirichlet(np.ones(RANDOM_DELAY_TERMS))
+        r = rng.uniform(0.5, 1.0, RANDOM_DELAY_TERMS)
+        phase = rng.uniform(0.0, 2 * math.pi, RANDOM_DELAY_TERMS)
+        link["delay"] = {"offset": float(d["mean"]),
+                         "terms": [{"amp": float(amp * w[k]), "freq": float(freq * r[k]), "phase": float(phase[k])}
+                                   for k in range(RANDOM_DELAY_TERMS) if amp * w[k] != 0.0]}
+
+
+@dataclass(frozen=True)
+class Variant:
+    index: int
+    values: tuple  # one value per axis
+    seed: int | None
+
+
+def variants(axes: list[Axis], seeds: int) -> list[Variant]:
+    combos = list(itertools.product(*[a.values for a in axes])) if axes else [()]
+    seed_list = list(range(seeds)) if seeds else [None]
+    return [Variant(i, combo, seed) for i, (combo, seed) in enumerate(itertools.product(combos, seed_list))]
+
+
+def variant_raw(base: dict, axes: list[Axis], v: Variant, duration: float | None) -> dict:
+    raw = copy.deepcopy(base)
+    for axis, value in zip(axes, v.values):
+        apply(raw, axis.key, axis.path, value)
+    if v.seed is not None:
+        random_delays(raw, v.seed)
+    if duration is not None:
+        raw["duration"] = duration
+    return raw
+
+
+def validate(base: dict, source: str, axes: list[Axis], duration: float | None) -> None:
+    """Every value of every axis, alone on the base config, parses (one line naming key and value if not)."""
+    for axis in axes:
+        for value in axis.values:
+            raw = copy.deepcopy(base)
+            apply(raw, axis.key, axis.path, value)
+            if duration is not None:
+                raw["duration"] = duration
+            try:
+                config.parse(raw, source)
+            except config.ConfigError as exc:
+                raise SweepError(f"--set {axis.key}={_fmt(value)}: {exc}") from None
+
+
+# ---------------------------------------------------------------- running
+
+def run_variant(base: dict, source: str, axes: list[Axis], v: Variant, duration: float | None) -> dict:
+    """Simulate one variant; its results.csv row."""
+    from .engine import simulate
+
+    scen = config.parse(variant_raw(base, axes, v, duration), source)
+    result = simulate(scen)
+    row = {a.key: _fmt(val) for a, val in zip(axes, v.values)}
+    row["seed"] = "" if v.seed is None else v.seed
+    row.update(metric_row(result))
+    row["_agent_ticks"] = result.n_agent_ticks
+    return row
+
+
+def metric_row(result) -> dict:
+    m = metrics.of_result(result)
+    sync = [a.sync_mean for a in m.agents if not math.isnan(a.sync_mean)]
+    return {"rms_e_last5s": max(a.rms_tail for a in m.agents), "max_e_last5s": max(a.max_tail for a in m.agents),
+            "mean_sync_err": float(np.mean(sync)) if sync else math.nan, "early_spread": m.early_spread,
+            "peak_tau": max(a.peak_torque for a in m.agents), "diverged": result.diverged_at is not None,
+            "diverged_at": "" if result.diverged_at is None else result.diverged_at}
+
+
+def run_chunk(base: dict, source: str, axes: list[Axis], chunk: list[Variant], duration: float | None,
+              threads: int = 1) -> list[dict]:
+    """The rows of a chunk of variants, in variant order (``threads`` run variants side by side)."""
+    if threads <= 1 or len(chunk) == 1:
+        return [run_variant(base, source, axes, v, duration) for v in chunk]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(lambda v: run_variant(base, source, axes, v, duration), chunk))
+
+
+def _fmt(value) -> str:
+    if isinstance(value, list):
+        return "[" + ",".join(_fmt(x) for x in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _columns(axes: list[Axis]) -> list[str]:
+    return [a.key for a in axes] + ["seed", *METRIC_COLUMNS]
+
+
+def _csv(rows: list[dict], columns: list[str], header: bool) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, columns, extrasaction="ignore", lineterminator="\n")
+    if header:
+        w.writeheader()
+    for r in rows:
+        w.writerow({k: _fmt(v) if isinstance(v, (bool, list)) else (repr(v) if isinstance(v, float) else v)
+                    for k, v in r.items()})
+    return buf.getvalue()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+@dataclass
+class SweepSummary:
+    variants: int
+    run: int  # run now (the rest were finished before a --resume)
+    agent_ticks: int
+    wall_s: float
+    results: Path
+
+    @property
+    def rate(self) -> float:
+        return self.agent_ticks / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float = 2e6) -> int:
+    """Variants per chunk: about ``target_agent_ticks`` of work (about a second or more at today's speed),
+    so that a Dask task's ~1 ms overhead does not matter."""
+    dt = float(base.get("dt", 0.001))
+    dur = float(duration if duration is not None else base.get("duration", 30.0))
+    per_variant = max(1.0, len(base.get("agents", [])) * (dur / dt + 1))
+    return max(1, int(math.ceil(target_agent_ticks / per_variant)))
+
+
+def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float | None = None,
+          out_dir: str | None = None, resume: str | None = None, workers: int | None = None,
+          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False) -> SweepSummary:
+    """Run (or finish) a sweep; returns where the results are and how fast it went."""
+
+    if resume:
+        out = Path(resume)
+        try:
+            spec = json.loads((out / "sweep.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise SweepError(f"--resume {resume}: no readable sweep.json ({exc})") from None
+        base, source, sets, seeds, duration = (spec["base"], spec["config"], spec["sets"], spec["seeds"],
+                                               spec["duration"])
+        chunk = spec["chunk"]
+    else:
+        if not sets:
+            raise SweepError("give at least one --set KEY=VALUES")
+        source = str(config_path)
+        import yaml
+
+        try:
+            base = yaml.safe_load(Path(config_path).read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise SweepError(f"{config_path}: cannot read ({exc})") from None
+        config.parse(copy.deepcopy(base), source)  # the base itself must be valid (ConfigError: exit 2)
+        out = Path(out_dir or f"runs/sweep-{Path(config_path).stem}")
+    if seeds < 0:
+        raise SweepError(f"--seeds {seeds}: expected 0 or more")
+    axes = [parse_set(s) for s in sets]
+    if len({a.key for a in axes}) != len(axes):
+        raise SweepError("a key is swept twice")
+    validate(base, source, axes, duration)
+    todo_all = variants(axes, seeds)
+    chunk = chunk or chunk_size_for(base, duration)
+    chunks = [todo_all[i:i + chunk] for i in range(0, len(todo_all), chunk)]
+    chunk_dir = out / "chunks"
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _write_atomic(out / "sweep.json", json.dumps({
+            "config": source, "base": base, "sets": sets, "seeds": seeds, "duration": duration, "chunk": chunk,
+            "grid": {a.key: [_fmt(v) for v in a.values] for a in axes}, "variants": len(todo_all),
+            "versions": _versions()}, indent=1) + "\n")
+    columns = _columns(axes)
+    pending = [(n, c) for n, c in enumerate(chunks) if not (chunk_dir / f"chunk-{n:06d}.csv").exists()]
+    start = time.perf_counter()
+    ticks = 0
+
+    def done(n: int, rows: list[dict]) -> None:
+        nonlocal ticks
+        ticks += sum(r["_agent_ticks"] for r in rows)
+        _write_atomic(chunk_dir / f"chunk-{n:06d}.csv", _csv(rows, columns, header=False))
+        if not quiet:
+            print(f"chunk {n + 1}/{len(chunks)}: {len(rows)} variants", flush=True)
+
+    if scheduler or workers:
+        _run_on_dask(pending, base, source, axes, duration, scheduler, workers, done)
+    else:
+        threads = os.cpu_count() or 1
+        for n, c in pending:
+            done(n, run_chunk(base, source, axes, c, duration, threads))
+    wall = time.perf_counter() - start
+    parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
+    _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
+    return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv")
+
+
+def _run_on_dask(pending, base, source, axes, duration, scheduler, workers, done) -> None:
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise SweepError("--workers / --scheduler need Dask: pip install 'elsync-rt[cluster]'") from None
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futures = {client.submit(run_chunk, base, source, axes, c, duration, 1, pure=False): n for n, c in pending}
+        for fut in as_completed(futures):
+            done(futures[fut], fut.result())
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _versions() -> dict:
+    import platform
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("elsync-rt", "numpy", "numba", "dask", "distributed"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
