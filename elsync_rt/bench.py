@@ -113,7 +113,7 @@ def bench_sweep(config: str, repeat: int) -> None:
     best = None
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
-            s = sweep(config, [f"gains.k3=30:120:{2 * cores}"], out_dir=tmp, quiet=True, chunk=2 * cores)
+            s = sweep(config, [f"gains.k3=30:120:{2 * cores}"], out_dir=tmp, quiet=True, chunk=2 * cores, plot=False)
         best = s if best is None or s.rate > best.rate else best
     print(f"bench sweep: {best.variants} variants of {config} on {cores} cores in {best.wall_s:.2f} s: "
           f"{best.rate / 1e6:.2f} M agent-ticks/s")

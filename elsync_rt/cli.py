@@ -80,6 +80,8 @@ def cmd_sweep(args) -> int:
         raise UsageError(str(exc)) from None
     print(f"{summary.variants} variants ({summary.run} run now) in {summary.wall_s:.1f} s, "
           f"{summary.rate / 1e6:.2f} M agent-ticks/s; results: {summary.results}")
+    for fig in summary.figures:
+        print(f"figure: {fig}")
     return EXIT_OK
 
 

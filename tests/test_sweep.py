@@ -189,3 +189,22 @@ def test_seeds_multiply_the_grid():
     assert [(v.values, v.seed) for v in vs] == [((1,), 0), ((1,), 1), ((1,), 2), ((2,), 0), ((2,), 1), ((2,), 2)]
     raw = variant_raw(yaml.safe_load(CH3.read_text()), axes, vs[4], 1.0)
     assert raw["gains"]["k3"] == [2, 2] and "terms" in raw["links"][0]["delay"] and raw["duration"] == 1.0
+
+
+def test_figures_map_for_two_axes_lines_for_one(k3_sweep, tmp_path):
+    out, summary = k3_sweep
+    assert summary.figures == (out / "map.png",) and (out / "map.png").stat().st_size > 10_000
+    one = sweep(str(CH3), ["gains.k3=20,90"], duration=DURATION, out_dir=str(tmp_path), quiet=True)
+    assert one.figures == (tmp_path / "lines.png",) and (tmp_path / "lines.png").stat().st_size > 10_000
+
+
+def test_the_shipped_sweep_file_is_a_k3_by_delay_grid_of_ch3_sim():
+    from elsync_rt.sim.sweep import _read_yaml, _sweep_file, validate
+
+    path = CONFIGS / "sweeps" / "ch3_k3_delay.yaml"
+    base, source, sets, seeds, duration = _sweep_file(path, _read_yaml(path), [], 0, None)
+    axes = [parse_set(s) for s in sets]
+    assert [a.key for a in axes] == ["gains.k3", "links[*].delay.amp"] and len(variants(axes, seeds)) == 54
+    assert all(l["delay"]["freq"] == 1.0 and l["delay"]["mean"] == 0.5 for l in base["links"])  # d_ij = amp
+    validate(base, source, axes, duration)
+    assert (CONFIGS.parent / "docs" / "sweeps" / "ch3_k3_delay" / "map.png").exists()

@@ -298,6 +298,7 @@ class SweepSummary:
     agent_ticks: int
     wall_s: float
     results: Path
+    figures: tuple = ()  # map.png / lines.png with matplotlib (extra 'plot')
 
     @property
     def rate(self) -> float:
@@ -315,7 +316,8 @@ def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float
 
 def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float | None = None,
           out_dir: str | None = None, resume: str | None = None, workers: int | None = None,
-          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False) -> SweepSummary:
+          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False,
+          plot: bool = True) -> SweepSummary:
     """Run (or finish) a sweep; returns where the results are and how fast it went."""
 
     if resume:
@@ -328,16 +330,13 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
                                                spec["duration"])
         chunk = spec["chunk"]
     else:
+        source = str(config_path)
+        base = _read_yaml(config_path)
+        if isinstance(base, dict) and "set" in base and "config" in base:  # a sweep file (configs/sweeps/)
+            base, source, sets, seeds, duration = _sweep_file(config_path, base, sets, seeds, duration)
+        config.parse(copy.deepcopy(base), source)  # the base itself must be valid (ConfigError: exit 2)
         if not sets:
             raise SweepError("give at least one --set KEY=VALUES")
-        source = str(config_path)
-        import yaml
-
-        try:
-            base = yaml.safe_load(Path(config_path).read_text())
-        except (OSError, yaml.YAMLError) as exc:
-            raise SweepError(f"{config_path}: cannot read ({exc})") from None
-        config.parse(copy.deepcopy(base), source)  # the base itself must be valid (ConfigError: exit 2)
         out = Path(out_dir or f"runs/sweep-{Path(config_path).stem}")
     if seeds < 0:
         raise SweepError(f"--seeds {seeds}: expected 0 or more")
@@ -376,7 +375,48 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
     wall = time.perf_counter() - start
     parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
     _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
-    return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv")
+    figures = ()
+    if plot:
+        from ..analysis.plot import PlotUnavailable
+        from ..analysis.sweepplot import plot_sweep
+
+        try:
+            figures = tuple(plot_sweep(out, read_results(out / "results.csv"), axes, base, source, duration))
+        except PlotUnavailable:
+            pass  # the figures need the 'plot' extra; results.csv is the result
+    return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv", figures)
+
+
+def _read_yaml(path) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise SweepError(f"{path}: cannot read ({exc})") from None
+
+
+SWEEP_FILE_KEYS = ("config", "set", "fixed", "seeds", "duration", "notes")
+
+
+def _sweep_file(path, spec: dict, sets: list[str], seeds: int, duration: float | None):
+    """A sweep file: ``config`` (the base scenario, relative to the file), ``fixed`` (KEY=VALUE set on the
+    base first), ``set`` (the axes; --set on the command line adds more), ``seeds``, ``duration``."""
+    bad = sorted(set(spec) - set(SWEEP_FILE_KEYS))
+    if bad:
+        raise SweepError(f"{path}: unknown keys {bad} (a sweep file has {', '.join(SWEEP_FILE_KEYS)})")
+    for key in ("set", "fixed"):
+        if not isinstance(spec.get(key, []), list) or not all(isinstance(x, str) for x in spec.get(key, [])):
+            raise SweepError(f"{path}: {key}: expected a list of KEY=VALUES strings")
+    source = str(Path(path).parent / str(spec["config"]))
+    base = _read_yaml(source)
+    for text in spec.get("fixed", []):
+        axis = parse_set(text)
+        if len(axis.values) != 1:
+            raise SweepError(f"{path}: fixed: {text}: one value, not {len(axis.values)}")
+        apply(base, axis.key, axis.path, axis.values[0])
+    return (base, source, list(spec["set"]) + list(sets), seeds or int(spec.get("seeds", 0)),
+            duration if duration is not None else spec.get("duration"))
 
 
 def _run_on_dask(pending, base, source, axes, duration, scheduler, workers, done) -> None:
