@@ -137,9 +137,9 @@ def test_a_law_registered_from_a_test_runs_in_sim_live_and_rerun(tmp_path, toy_e
         # starved loop on a busy machine skips ticks and tracks worse, but not this much worse)
         en = np.linalg.norm(lg.e, axis=1)
         assert np.all(np.isfinite(en)) and en.min() < 0.5 * en[0] and en.max() < 1.0, (en[0], en.min(), en.max())
-        r = _elsync(toy_env, "replay", str(path), "--rerun")
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "bit for bit" in r.stdout
+    r = _elsync(toy_env, "replay", *map(str, logs), "--rerun")  # one process re-runs all three logs
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("every command equal to the logged one bit for bit") == 3, r.stdout
 
 
 def test_without_the_plugin_the_law_is_an_unknown_law(tmp_path, toy_env):
