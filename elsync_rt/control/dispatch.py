@@ -11,6 +11,7 @@ from __future__ import annotations
 from numba import njit
 
 from . import ch3_adaptive, ch4_robust, ch5_redundant
+from .law import LawOutput, LawParams, LawState, PeerInputs
 
 
 @njit(cache=True)
@@ -38,3 +39,20 @@ def law_step(law_id, t, y, h, peers, p, s, o):
     elif law_id == 4:
         ch5_redundant.step(t, y, h, peers, p, s, o)
 
+
+
+@njit(cache=True)
+def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
+                  kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0, b_hat0, phi,
+                  gam, xf, e0, ye0, acc_th, acc_s, e, ef, rf, x, theta_hat, b_hat, force, tau):
+    """``law_step`` with the records' fields as arguments: the live controller's entry from Python.
+
+    Calling a compiled function with four NamedTuples from Python costs ~4 us more per call than
+    with their arrays as plain arguments (numba types a tuple in Python, an array on its fast path;
+    measured: 14-15.7 us against 10.4-10.7 us per controller step, ch3_sim agent 1). The fields
+    are in the records' order (``control.law``).
+    """
+    law_step(law_id, t, y, h, PeerInputs(peer_e, peer_ef, delta, k3, k4),
+             LawParams(kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0,
+                       b_hat0, phi, gam),
+             LawState(xf, e0, ye0, acc_th, acc_s), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))

@@ -30,7 +30,8 @@ from ..config import Scenario
 from ..control import registry
 from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2, KF
-from ..control.law import PeerInputs, new_output, new_state, params_for
+from ..control.dispatch import law_step_flat
+from ..control.law import LawOutput, LawParams, LawState, PeerInputs, new_output, new_state, params_for
 from ..models.smallmat import tmatvec
 
 
@@ -66,6 +67,10 @@ class AgentController:
         self.theta_hat, self.b_hat, self.force = o.theta_hat, o.b_hat, o.force
         self.theta_hat[:] = self.params.theta_hat0
         self.command = o.force if spec.commands_force else o.tau
+        # the law's entry from Python takes the records' fields flat (numba unboxes arrays fast, tuples not)
+        self._fields = (*self.params, *self.state, *self.out)
+        self._law_id = spec.law_id
+        self._step = law_step_flat if spec.law_id >= 0 else _flat_entry(spec)
 
     @property
     def n_in(self) -> int:
@@ -92,11 +97,34 @@ class AgentController:
                 filter_advance(self._e_prev, self._phi_h, self._gam_h, xf)
         np.copyto(self._xf_prev, xf)
         self._t_prev = t
-        self.spec.step(t, y, dt, PeerInputs(peer_e, peer_ef, delta, self.k3, self.k4), self.params, self.state,
-                       self.out)
+        self._step(self._law_id, t, y, dt, peer_e, peer_ef, delta, self.k3, self.k4, *self._fields)
         np.copyto(self._e_prev, self.e)
         return self.command
 
     def joint_torque(self, q: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``J(q)' F`` for a task-space command on a joint-torque device."""
         return tmatvec(models.jacobian(self.kind, q, self.geometry), force)
+
+
+_flat_entries: dict = {}
+
+
+def _flat_entry(spec):
+    """``law_step_flat`` for a law without a dispatch branch: compiled for it in this process (not cached)."""
+    entry = _flat_entries.get(spec.name)
+    if entry is None:
+        from numba import njit
+
+        step = spec.step
+
+        @njit
+        def entry(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4, kind, geometry, des_offset, des_terms, gains,
+                  gamma_theta, alpha, subtask, theta_hat0, b_hat0, phi, gam, xf, e0, ye0, acc_th, acc_s, e, ef, rf,
+                  x, theta_hat, b_hat, force, tau):
+            step(t, y, h, PeerInputs(peer_e, peer_ef, delta, k3, k4),
+                 LawParams(kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0,
+                           b_hat0, phi, gam),
+                 LawState(xf, e0, ye0, acc_th, acc_s), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))
+
+        _flat_entries[spec.name] = entry
+    return entry
