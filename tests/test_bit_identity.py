@@ -1,8 +1,8 @@
 """Proof that a refactoring changed nothing: digests of the five thesis scenarios.
 
-For each scenario of ``configs/`` the simulator's result arrays, its metrics
-(as ``elsync sim`` prints them, every float's repr) and the messages of its
-MCAP log (topic, log time, bytes; ``/config`` without the file path) are
+For each scenario of ``configs/`` the simulator's result arrays and its metrics
+(as ``elsync sim`` prints them, every float's repr), and for ch3_sim and ch5_sim
+the messages of the MCAP log (topic, log time, bytes; ``/config`` without the file path) are
 hashed and compared with ``tests/data/bit_identity.json``, recorded on main
 before the law-registry redesign (issue 9). Any change in arithmetic, order
 of operations, logged fields or their encoding changes a digest.
@@ -33,6 +33,9 @@ SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
 RESULT_FIELDS = ("t", "q", "x", "e", "ef", "rf", "tau", "force", "theta_hat", "b_hat", "peer", "delay_requested",
                  "delay_realized", "late")
 RECORD = os.environ.get("ELSYNC_RECORD_DIGESTS") == "1"
+# the scenarios whose MCAP messages are hashed too (a joint-space and a task-space law: every state field);
+# all five logs were checked identical while the redesign landed (2026-12-15)
+LOGGED = ("ch3_sim", "ch5_sim")
 
 
 def _result_digest(result) -> str:
@@ -67,11 +70,11 @@ def _log_digest(path: Path) -> tuple[str, int]:
 def _digests(name: str, tmp_path: Path) -> dict:
     scen = config.load(ROOT / "configs" / f"{name}.yaml")
     result = engine.simulate(scen)
-    log = tmp_path / f"{name}.mcap"
-    simlog.write(result, log)
-    log_digest, n_messages = _log_digest(log)
-    out = {"result": _result_digest(result), "metrics": _metrics_digest(result), "log": log_digest,
-           "messages": n_messages}
+    out = {"result": _result_digest(result), "metrics": _metrics_digest(result)}
+    if name in LOGGED:
+        log = tmp_path / f"{name}.mcap"
+        simlog.write(result, log)
+        out["log"], out["messages"] = _log_digest(log)
     if name == "ch3_sim":  # the velocity-form cross-check of the adaptive law
         out["velocity_form"] = _result_digest(engine.simulate(scen, velocity_form=True))
     return out

@@ -694,8 +694,7 @@ def test_touch_cartesian_reads_metres_and_force_moves_along_it(standin):
     np.testing.assert_allclose(x0, touch_fk(standin.joints()), atol=1e-12)
     assert 0.02 < np.linalg.norm(x0) < 0.5               # metres, not millimetres
     F = np.array([1.0, 0.0, 0.0])
-    assert d.write(F) == 0
-    assert wait_until(lambda: standin.last_frame()[0][0] == 1.0)
+    assert wait_until(lambda: d.write(F) == 0 and standin.last_frame()[0][0] == 1.0)  # rewritten: see below
     q_out, tau = standin.output_state()
     np.testing.assert_allclose(tau, touch_jacobian(q_out).T @ F, atol=1e-12)
     t_end = time.monotonic() + 0.06
@@ -736,8 +735,9 @@ def test_touch_cartesian_is_touch3_fk_and_jt_force(standin):
         np.testing.assert_array_equal(standin.joints(), q)
         np.testing.assert_allclose(x, touch3.fk(q, GEO), rtol=0, atol=1e-9)
         F = rng.uniform(-1.5, 1.5, 3)
-        assert d.write(F) == 0
-        assert wait_until(lambda: np.array_equal(standin.last_frame()[0], F))
+        # written again until a frame shows it, as the loop writes every tick: a single write goes stale
+        # after command_timeout (3 ms) if the VM holds the servo thread that long, and is then zeroed
+        assert wait_until(lambda: d.write(F) == 0 and np.array_equal(standin.last_frame()[0], F))
         q_out, tau = standin.output_state()          # atomic: torque and where it was computed
         np.testing.assert_allclose(tau, touch3.jacobian(q_out, GEO).T @ F, rtol=0, atol=1e-12)
         np.testing.assert_allclose(q_out, q, atol=0.05)      # the arm has barely moved
