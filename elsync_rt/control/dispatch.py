@@ -2,11 +2,13 @@
 
 The simulator's loop calls ``law_init`` / ``law_step`` with the law's id;
 numba compiles (and caches) one loop that serves every law here. A law
-without a branch runs on a copy of the loop compiled for it alone
-(``sim.engine``), so a branch is an optimisation (on-disk cache), not a
-requirement.
+without a branch runs on a copy of the loop (or of the controller's entry)
+compiled for it alone (``for_law``), so a branch is an optimisation (on-disk
+cache), not a requirement.
 """
 from __future__ import annotations
+
+import types
 
 from numba import njit
 
@@ -56,3 +58,33 @@ def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
              LawParams(kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0,
                        b_hat0, phi, gam),
              LawState(xf, e0, ye0, acc_th, acc_s), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))
+
+
+_copies: dict = {}
+
+
+def for_law(fn, spec, **jit_options):
+    """``fn`` (a compiled function that calls ``law_init``/``law_step``) for ``spec``: ``fn`` itself for a law
+    with a branch here, else a copy of ``fn`` whose ``law_init``/``law_step`` call that law's kernels
+    (the same code with other globals; compiled in this process, not cached)."""
+    if spec.law_id >= 0:
+        return fn
+    key = (fn, spec.name, spec.init, spec.step)
+    copy = _copies.get(key)
+    if copy is None:
+        init_, step_ = spec.init, spec.step
+
+        @njit
+        def plugin_init(law_id, t, y, h, p, s):
+            init_(t, y, h, p, s)
+
+        @njit
+        def plugin_step(law_id, t, y, h, peers, p, s, o):
+            step_(t, y, h, peers, p, s, o)
+
+        py = fn.py_func
+        g = dict(py.__globals__, law_init=plugin_init, law_step=plugin_step)
+        copy = njit(**jit_options)(types.FunctionType(py.__code__, g, f"{py.__name__}_{spec.name}",
+                                                      py.__defaults__, py.__closure__))
+        _copies[key] = copy
+    return copy

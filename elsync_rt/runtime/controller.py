@@ -30,8 +30,8 @@ from ..config import Scenario
 from ..control import registry
 from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2, KF
-from ..control.dispatch import law_step_flat
-from ..control.law import LawOutput, LawParams, LawState, PeerInputs, new_output, new_state, params_for
+from ..control.dispatch import for_law, law_step_flat
+from ..control.law import new_output, new_state, params_for
 from ..models.smallmat import tmatvec
 
 
@@ -70,7 +70,7 @@ class AgentController:
         # the law's entry from Python takes the records' fields flat (numba unboxes arrays fast, tuples not)
         self._fields = (*self.params, *self.state, *self.out)
         self._law_id = spec.law_id
-        self._step = law_step_flat if spec.law_id >= 0 else _flat_entry(spec)
+        self._step = for_law(law_step_flat, spec)
 
     @property
     def n_in(self) -> int:
@@ -105,26 +105,3 @@ class AgentController:
         """``J(q)' F`` for a task-space command on a joint-torque device."""
         return tmatvec(models.jacobian(self.kind, q, self.geometry), force)
 
-
-_flat_entries: dict = {}
-
-
-def _flat_entry(spec):
-    """``law_step_flat`` for a law without a dispatch branch: compiled for it in this process (not cached)."""
-    entry = _flat_entries.get(spec.name)
-    if entry is None:
-        from numba import njit
-
-        step = spec.step
-
-        @njit
-        def entry(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4, kind, geometry, des_offset, des_terms, gains,
-                  gamma_theta, alpha, subtask, theta_hat0, b_hat0, phi, gam, xf, e0, ye0, acc_th, acc_s, e, ef, rf,
-                  x, theta_hat, b_hat, force, tau):
-            step(t, y, h, PeerInputs(peer_e, peer_ef, delta, k3, k4),
-                 LawParams(kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0,
-                           b_hat0, phi, gam),
-                 LawState(xf, e0, ye0, acc_th, acc_s), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))
-
-        _flat_entries[spec.name] = entry
-    return entry

@@ -10,27 +10,26 @@ the result is arrays, which ``run`` turns into a summary and an MCAP log.
 
 The loop calls the law through ``control.dispatch`` (one compiled, cached
 loop for the built-in laws). A law registered without a branch there gets a
-copy of the same loop, compiled for it in this process (``_loop_for``).
+copy of the same loop, compiled for it in this process (``dispatch.for_law``).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-import types
-from typing import NamedTuple
-
 from .. import models
 from ..config import Scenario
-from ..control import registry
+from ..control import dispatch, registry
 from ..control.dispatch import law_init, law_step
 from ..control.law import LawSpec, PeerInputs, new_output, new_state, params_for
 from ..models.signals import TERM_WIDTH, eval_scalar
 from ..models.smallmat import tmatvec
 from ..net.delay import sample_delayed
+
 
 @njit(cache=True)
 def _plant_step(kind, q, qd, tau, th, dt, substeps):
@@ -344,33 +343,9 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
     return n_ticks
 
 
-_plugin_loops: dict = {}
-
-
 def _loop_for(spec: LawSpec):
-    """The compiled loop for ``spec``: the cached one, or for a law without a dispatch branch a copy of
-    ``_simulate`` whose ``law_init``/``law_step`` call that law (compiled here, not cached: same code)."""
-    if spec.law_id >= 0:
-        return _simulate
-    key = (spec.name, spec.init, spec.step)
-    loop = _plugin_loops.get(key)
-    if loop is None:
-        init_, step_ = spec.init, spec.step
-
-        @njit
-        def plugin_init(law_id, t, y, h, p, s):
-            init_(t, y, h, p, s)
-
-        @njit
-        def plugin_step(law_id, t, y, h, peers, p, s, o):
-            step_(t, y, h, peers, p, s, o)
-
-        py = _simulate.py_func
-        g = dict(py.__globals__, law_init=plugin_init, law_step=plugin_step)
-        loop = njit(nogil=True)(types.FunctionType(py.__code__, g, f"_simulate_{spec.name}", py.__defaults__,
-                                                   py.__closure__))
-        _plugin_loops[key] = loop
-    return loop
+    """The compiled loop for ``spec`` (for a law without a dispatch branch, a copy compiled for it)."""
+    return dispatch.for_law(_simulate, spec, nogil=True)
 
 
 @dataclass
