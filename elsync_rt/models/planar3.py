@@ -49,7 +49,9 @@ but stiff near the stretched posture (checked on a grid by the tests).
 0.90 and 0.85 m.
 
 All functions are ``numba.njit(cache=True)``, pure, take float64 1-D arrays
-and return new float64 arrays.
+and return new float64 arrays. Each model function ``f`` (mass ... jacobian_dir) has
+a twin ``f_into(..., out)`` that writes every element of a preallocated
+``out`` of the same shape instead, allocates nothing and gives the same bits.
 """
 
 import numpy as np
@@ -76,56 +78,69 @@ DEFAULT_GEOMETRY = TABLE_5_1[0][1]
 
 
 @numba.njit(cache=True)
-def mass(q, th):
-    """Inertia matrix M(q) as printed in 5.6, (3, 3)."""
+def mass_into(q, th, out):
+    """``mass`` into ``out`` (3, 3): no allocation."""
     c2 = np.cos(q[1])
     c3 = np.cos(q[2])
     c23 = np.cos(q[1] + q[2])
     p1, p2, p3, b1, b2, b3 = th[0], th[1], th[2], th[3], th[4], th[5]
-    M = np.empty((3, 3))
-    M[0, 0] = b1 + 2.0 * p1 * c2 + 2.0 * p2 * c23 + 2.0 * p3 * c3
-    M[0, 1] = b2 + p1 * c2 + p2 * c23 + 2.0 * p3 * c3
-    M[0, 2] = b3 + p2 * c23 + p3 * c3
-    M[1, 1] = b2 + 2.0 * p3 * c3
-    M[1, 2] = b3 + p3 * c3
-    M[2, 2] = b3
-    M[1, 0] = M[0, 1]
-    M[2, 0] = M[0, 2]
-    M[2, 1] = M[1, 2]
-    return M
+    out[0, 0] = b1 + 2.0 * p1 * c2 + 2.0 * p2 * c23 + 2.0 * p3 * c3
+    out[0, 1] = b2 + p1 * c2 + p2 * c23 + 2.0 * p3 * c3
+    out[0, 2] = b3 + p2 * c23 + p3 * c3
+    out[1, 1] = b2 + 2.0 * p3 * c3
+    out[1, 2] = b3 + p3 * c3
+    out[2, 2] = b3
+    out[1, 0] = out[0, 1]
+    out[2, 0] = out[0, 2]
+    out[2, 1] = out[1, 2]
 
 
 @numba.njit(cache=True)
-def mass_partials(q, th):
-    """dM/dq_k, (3, 3, 3); ``[0]`` is zero (M does not depend on q1)."""
+def mass(q, th):
+    """Inertia matrix M(q) as printed in 5.6, (3, 3)."""
+    out = np.empty((3, 3))
+    mass_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def mass_partials_into(q, th, out):
+    """``mass_partials`` into ``out`` (3, 3, 3): no allocation."""
     s3 = np.sin(q[2])
     s23 = np.sin(q[1] + q[2])
     p1, p2, p3 = th[0], th[1], th[2]
     A = p1 * np.sin(q[1]) + p2 * s23
     B = p2 * s23 + p3 * s3
     D = p3 * s3
-    dM = np.zeros((3, 3, 3))
+    out[:] = 0.0
     # d/dq2
-    dM[1, 0, 0] = -2.0 * A
-    dM[1, 0, 1] = -A
-    dM[1, 1, 0] = -A
-    dM[1, 0, 2] = -p2 * s23
-    dM[1, 2, 0] = -p2 * s23
+    out[1, 0, 0] = -2.0 * A
+    out[1, 0, 1] = -A
+    out[1, 1, 0] = -A
+    out[1, 0, 2] = -p2 * s23
+    out[1, 2, 0] = -p2 * s23
     # d/dq3
-    dM[2, 0, 0] = -2.0 * B
-    dM[2, 0, 1] = -(B + D)
-    dM[2, 1, 0] = -(B + D)
-    dM[2, 0, 2] = -B
-    dM[2, 2, 0] = -B
-    dM[2, 1, 1] = -2.0 * D
-    dM[2, 1, 2] = -D
-    dM[2, 2, 1] = -D
-    return dM
+    out[2, 0, 0] = -2.0 * B
+    out[2, 0, 1] = -(B + D)
+    out[2, 1, 0] = -(B + D)
+    out[2, 0, 2] = -B
+    out[2, 2, 0] = -B
+    out[2, 1, 1] = -2.0 * D
+    out[2, 1, 2] = -D
+    out[2, 2, 1] = -D
 
 
 @numba.njit(cache=True)
-def coriolis(q, qd, th):
-    """Christoffel C(q, q') of M (equal to the printed C), (3, 3)."""
+def mass_partials(q, th):
+    """dM/dq_k, (3, 3, 3); ``[0]`` is zero (M does not depend on q1)."""
+    out = np.empty((3, 3, 3))
+    mass_partials_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def coriolis_into(q, qd, th, out):
+    """``coriolis`` into ``out`` (3, 3): no allocation."""
     s23 = np.sin(q[1] + q[2])
     s3 = np.sin(q[2])
     p1, p2, p3 = th[0], th[1], th[2]
@@ -133,38 +148,58 @@ def coriolis(q, qd, th):
     B = p2 * s23 + p3 * s3
     D = p3 * s3
     v1, v2, v3 = qd[0], qd[1], qd[2]
-    C = np.empty((3, 3))
-    C[0, 0] = -A * v2 - B * v3
-    C[0, 1] = -A * (v1 + v2) - B * v3
-    C[0, 2] = -B * (v1 + v2 + v3)
-    C[1, 0] = A * v1 - D * v3
-    C[1, 1] = -D * v3
-    C[1, 2] = -D * (v1 + v2 + v3)
-    C[2, 0] = B * v1 + D * v2
-    C[2, 1] = D * (v1 + v2)
-    C[2, 2] = 0.0
-    return C
+    out[0, 0] = -A * v2 - B * v3
+    out[0, 1] = -A * (v1 + v2) - B * v3
+    out[0, 2] = -B * (v1 + v2 + v3)
+    out[1, 0] = A * v1 - D * v3
+    out[1, 1] = -D * v3
+    out[1, 2] = -D * (v1 + v2 + v3)
+    out[2, 0] = B * v1 + D * v2
+    out[2, 1] = D * (v1 + v2)
+    out[2, 2] = 0.0
+
+
+@numba.njit(cache=True)
+def coriolis(q, qd, th):
+    """Christoffel C(q, q') of M (equal to the printed C), (3, 3)."""
+    out = np.empty((3, 3))
+    coriolis_into(q, qd, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def friction_into(th, out):
+    """``friction`` into ``out`` (3,): no allocation."""
+    out[0] = th[6]
+    out[1] = th[7]
+    out[2] = th[8]
 
 
 @numba.njit(cache=True)
 def friction(th):
     """Diagonal of F_d, (3,)."""
-    f = np.empty(3)
-    f[0] = th[6]
-    f[1] = th[7]
-    f[2] = th[8]
-    return f
+    out = np.empty(3)
+    friction_into(th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def gravity_into(q, th, out):
+    """``gravity`` into ``out`` (3,): no allocation."""
+    out[:] = 0.0
 
 
 @numba.njit(cache=True)
 def gravity(q, th):
     """G(q): zero (horizontal plane), (3,)."""
-    return np.zeros(3)
+    out = np.empty(3)
+    gravity_into(q, th, out)
+    return out
 
 
 @numba.njit(cache=True)
-def regressor(q, qd, qdd):
-    """Y(q, q', q''), (3, 9), with ``Y @ th == M qdd + C qd + F_d qd``."""
+def regressor_into(q, qd, qdd, out):
+    """``regressor`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
@@ -180,30 +215,37 @@ def regressor(q, qd, qdd):
     u = v12 * v12 - v1 * v1        # 2 q1' q2' + q2'^2
     w = v123 * v123 - v12 * v12    # 2 q1' q3' + 2 q2' q3' + q3'^2
     L3 = a12 + a123                # 2 qdd1 + 2 qdd2 + qdd3
-    Y = np.zeros((3, 9))
-    Y[0, 0] = c2 * (a1 + a12) - s2 * u
-    Y[0, 1] = c23 * (a1 + a123) - s23 * (u + w)
-    Y[0, 2] = c3 * L3 - s3 * w
-    Y[0, 3] = qdd[0]
-    Y[0, 4] = qdd[1]
-    Y[0, 5] = qdd[2]
-    Y[0, 6] = qd[0]
-    Y[1, 0] = c2 * a1 + s2 * v1 * v1
-    Y[1, 1] = c23 * a1 + s23 * v1 * v1
-    Y[1, 2] = Y[0, 2]
-    Y[1, 4] = a12
-    Y[1, 5] = qdd[2]
-    Y[1, 7] = qd[1]
-    Y[2, 1] = Y[1, 1]
-    Y[2, 2] = c3 * a12 + s3 * v12 * v12
-    Y[2, 5] = a123
-    Y[2, 8] = qd[2]
-    return Y
+    out[:] = 0.0
+    out[0, 0] = c2 * (a1 + a12) - s2 * u
+    out[0, 1] = c23 * (a1 + a123) - s23 * (u + w)
+    out[0, 2] = c3 * L3 - s3 * w
+    out[0, 3] = qdd[0]
+    out[0, 4] = qdd[1]
+    out[0, 5] = qdd[2]
+    out[0, 6] = qd[0]
+    out[1, 0] = c2 * a1 + s2 * v1 * v1
+    out[1, 1] = c23 * a1 + s23 * v1 * v1
+    out[1, 2] = out[0, 2]
+    out[1, 4] = a12
+    out[1, 5] = qdd[2]
+    out[1, 7] = qd[1]
+    out[2, 1] = out[1, 1]
+    out[2, 2] = c3 * a12 + s3 * v12 * v12
+    out[2, 5] = a123
+    out[2, 8] = qd[2]
 
 
 @numba.njit(cache=True)
-def regressor_dot(q, qd, qdd, qddd):
-    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (3, 9)."""
+def regressor(q, qd, qdd):
+    """Y(q, q', q''), (3, 9), with ``Y @ th == M qdd + C qd + F_d qd``."""
+    out = np.empty((3, 9))
+    regressor_into(q, qd, qdd, out)
+    return out
+
+
+@numba.njit(cache=True)
+def regressor_dot_into(q, qd, qdd, qddd, out):
+    """``regressor_dot`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
@@ -228,47 +270,60 @@ def regressor_dot(q, qd, qdd, qddd):
     wd = 2.0 * (v123 * a123 - v12 * a12)
     L3 = a12 + a123
     L3d = j12 + j123
-    Yd = np.zeros((3, 9))
-    Yd[0, 0] = (-s2 * r2 * (a1 + a12) + c2 * (j1 + j12)
-                - c2 * r2 * u - s2 * ud)
-    Yd[0, 1] = (-s23 * r23 * (a1 + a123) + c23 * (j1 + j123)
-                - c23 * r23 * (u + w) - s23 * (ud + wd))
-    Yd[0, 2] = -s3 * r3 * L3 + c3 * L3d - c3 * r3 * w - s3 * wd
-    Yd[0, 3] = qddd[0]
-    Yd[0, 4] = qddd[1]
-    Yd[0, 5] = qddd[2]
-    Yd[0, 6] = qdd[0]
-    Yd[1, 0] = -s2 * r2 * a1 + c2 * j1 + c2 * r2 * v1 * v1 + 2.0 * s2 * v1 * a1
-    Yd[1, 1] = (-s23 * r23 * a1 + c23 * j1 + c23 * r23 * v1 * v1
-                + 2.0 * s23 * v1 * a1)
-    Yd[1, 2] = Yd[0, 2]
-    Yd[1, 4] = j12
-    Yd[1, 5] = qddd[2]
-    Yd[1, 7] = qdd[1]
-    Yd[2, 1] = Yd[1, 1]
-    Yd[2, 2] = (-s3 * r3 * a12 + c3 * j12 + c3 * r3 * v12 * v12
-                + 2.0 * s3 * v12 * a12)
-    Yd[2, 5] = j123
-    Yd[2, 8] = qdd[2]
-    return Yd
+    out[:] = 0.0
+    out[0, 0] = (-s2 * r2 * (a1 + a12) + c2 * (j1 + j12)
+                 - c2 * r2 * u - s2 * ud)
+    out[0, 1] = (-s23 * r23 * (a1 + a123) + c23 * (j1 + j123)
+                 - c23 * r23 * (u + w) - s23 * (ud + wd))
+    out[0, 2] = -s3 * r3 * L3 + c3 * L3d - c3 * r3 * w - s3 * wd
+    out[0, 3] = qddd[0]
+    out[0, 4] = qddd[1]
+    out[0, 5] = qddd[2]
+    out[0, 6] = qdd[0]
+    out[1, 0] = -s2 * r2 * a1 + c2 * j1 + c2 * r2 * v1 * v1 + 2.0 * s2 * v1 * a1
+    out[1, 1] = (-s23 * r23 * a1 + c23 * j1 + c23 * r23 * v1 * v1
+                 + 2.0 * s23 * v1 * a1)
+    out[1, 2] = out[0, 2]
+    out[1, 4] = j12
+    out[1, 5] = qddd[2]
+    out[1, 7] = qdd[1]
+    out[2, 1] = out[1, 1]
+    out[2, 2] = (-s3 * r3 * a12 + c3 * j12 + c3 * r3 * v12 * v12
+                 + 2.0 * s3 * v12 * a12)
+    out[2, 5] = j123
+    out[2, 8] = qdd[2]
+
+
+@numba.njit(cache=True)
+def regressor_dot(q, qd, qdd, qddd):
+    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (3, 9)."""
+    out = np.empty((3, 9))
+    regressor_dot_into(q, qd, qdd, qddd, out)
+    return out
+
+
+@numba.njit(cache=True)
+def fk_into(q, geo, out):
+    """``fk`` into ``out`` (2,): no allocation."""
+    l1, l2, l3 = geo[0], geo[1], geo[2]
+    t1 = q[0]
+    t12 = q[0] + q[1]
+    t123 = t12 + q[2]
+    out[0] = l1 * np.cos(t1) + l2 * np.cos(t12) + l3 * np.cos(t123)
+    out[1] = l1 * np.sin(t1) + l2 * np.sin(t12) + l3 * np.sin(t123)
 
 
 @numba.njit(cache=True)
 def fk(q, geo):
     """End-effector position x = f(q) in the plane, (2,), m."""
-    l1, l2, l3 = geo[0], geo[1], geo[2]
-    t1 = q[0]
-    t12 = q[0] + q[1]
-    t123 = t12 + q[2]
-    x = np.empty(2)
-    x[0] = l1 * np.cos(t1) + l2 * np.cos(t12) + l3 * np.cos(t123)
-    x[1] = l1 * np.sin(t1) + l2 * np.sin(t12) + l3 * np.sin(t123)
-    return x
+    out = np.empty(2)
+    fk_into(q, geo, out)
+    return out
 
 
 @numba.njit(cache=True)
-def jacobian(q, geo):
-    """J(q) = df/dq, (2, 3)."""
+def jacobian_into(q, geo, out):
+    """``jacobian`` into ``out`` (2, 3): no allocation."""
     l1, l2, l3 = geo[0], geo[1], geo[2]
     t1 = q[0]
     t12 = q[0] + q[1]
@@ -279,19 +334,25 @@ def jacobian(q, geo):
     b3 = l3 * np.cos(t123)
     b2 = l2 * np.cos(t12) + b3
     b1 = l1 * np.cos(t1) + b2
-    J = np.empty((2, 3))
-    J[0, 0] = -a1
-    J[0, 1] = -a2
-    J[0, 2] = -a3
-    J[1, 0] = b1
-    J[1, 1] = b2
-    J[1, 2] = b3
-    return J
+    out[0, 0] = -a1
+    out[0, 1] = -a2
+    out[0, 2] = -a3
+    out[1, 0] = b1
+    out[1, 1] = b2
+    out[1, 2] = b3
 
 
 @numba.njit(cache=True)
-def jacobian_dir(q, v, geo):
-    """sum_k dJ/dq_k v_k, the derivative of J along v (dJ/dt for v = q'), (2, 3)."""
+def jacobian(q, geo):
+    """J(q) = df/dq, (2, 3)."""
+    out = np.empty((2, 3))
+    jacobian_into(q, geo, out)
+    return out
+
+
+@numba.njit(cache=True)
+def jacobian_dir_into(q, v, geo, out):
+    """``jacobian_dir`` into ``out`` (2, 3): no allocation."""
     l1, l2, l3 = geo[0], geo[1], geo[2]
     t1 = q[0]
     t12 = q[0] + q[1]
@@ -305,11 +366,17 @@ def jacobian_dir(q, v, geo):
     b3 = l3 * np.sin(t123) * w123
     b2 = l2 * np.sin(t12) * w12 + b3
     b1 = l1 * np.sin(t1) * w1 + b2
-    dJ = np.empty((2, 3))
-    dJ[0, 0] = -a1
-    dJ[0, 1] = -a2
-    dJ[0, 2] = -a3
-    dJ[1, 0] = -b1
-    dJ[1, 1] = -b2
-    dJ[1, 2] = -b3
-    return dJ
+    out[0, 0] = -a1
+    out[0, 1] = -a2
+    out[0, 2] = -a3
+    out[1, 0] = -b1
+    out[1, 1] = -b2
+    out[1, 2] = -b3
+
+
+@numba.njit(cache=True)
+def jacobian_dir(q, v, geo):
+    """sum_k dJ/dq_k v_k, the derivative of J along v (dJ/dt for v = q'), (2, 3)."""
+    out = np.empty((2, 3))
+    jacobian_dir_into(q, v, geo, out)
+    return out

@@ -27,6 +27,10 @@ a2 and g1 still contain m2: link 2's mass is kept, lumped at the elbow;
 only its extent and its angle q3 are ignored. The tests check that touch2
 equals touch3's first two rows with a3 = a4 = g2 = 0, for any q3.
 No task-space kinematics (``N_TASK = 0``).
+
+Each model function ``f`` has a twin ``f_into(..., out)`` that writes every
+element of a preallocated ``out`` of the same shape, allocates nothing and
+gives the same bits as ``f``.
 """
 
 import numpy as np
@@ -50,81 +54,130 @@ DEFAULT_GEOMETRY = ()
 
 
 @numba.njit(cache=True)
+def mass_into(q, th, out):
+    """``mass`` into ``out`` (2, 2): no allocation."""
+    c2 = np.cos(q[1])
+    out[:] = 0.0
+    out[0, 0] = th[0] * c2 * c2 + th[1]
+    out[1, 1] = th[2]
+
+
+@numba.njit(cache=True)
 def mass(q, th):
     """Inertia matrix M(q), (2, 2)."""
+    out = np.empty((2, 2))
+    mass_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def mass_partials_into(q, th, out):
+    """``mass_partials`` into ``out`` (2, 2, 2): no allocation."""
+    s2 = np.sin(q[1])
     c2 = np.cos(q[1])
-    M = np.zeros((2, 2))
-    M[0, 0] = th[0] * c2 * c2 + th[1]
-    M[1, 1] = th[2]
-    return M
+    out[:] = 0.0
+    out[1, 0, 0] = -2.0 * th[0] * s2 * c2
 
 
 @numba.njit(cache=True)
 def mass_partials(q, th):
     """dM/dq_k, (2, 2, 2)."""
-    s2 = np.sin(q[1])
-    c2 = np.cos(q[1])
-    dM = np.zeros((2, 2, 2))
-    dM[1, 0, 0] = -2.0 * th[0] * s2 * c2
-    return dM
+    out = np.empty((2, 2, 2))
+    mass_partials_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def coriolis_into(q, qd, th, out):
+    """``coriolis`` into ``out`` (2, 2): no allocation."""
+    c = th[0] * np.sin(q[1]) * np.cos(q[1])
+    out[0, 0] = -c * qd[1]
+    out[0, 1] = -c * qd[0]
+    out[1, 0] = c * qd[0]
+    out[1, 1] = 0.0
 
 
 @numba.njit(cache=True)
 def coriolis(q, qd, th):
     """C(q, q') as printed in (3.39), (2, 2)."""
-    c = th[0] * np.sin(q[1]) * np.cos(q[1])
-    C = np.empty((2, 2))
-    C[0, 0] = -c * qd[1]
-    C[0, 1] = -c * qd[0]
-    C[1, 0] = c * qd[0]
-    C[1, 1] = 0.0
-    return C
+    out = np.empty((2, 2))
+    coriolis_into(q, qd, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def friction_into(th, out):
+    """``friction`` into ``out`` (2,): no allocation."""
+    out[:] = 0.0
 
 
 @numba.njit(cache=True)
 def friction(th):
     """Diagonal of F_d: zeros (the model has no friction parameters), (2,)."""
-    return np.zeros(2)
+    out = np.empty(2)
+    friction_into(th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def gravity_into(q, th, out):
+    """``gravity`` into ``out`` (2,): no allocation."""
+    out[:] = 0.0
+    out[1] = th[3] * np.cos(q[1])
 
 
 @numba.njit(cache=True)
 def gravity(q, th):
     """G(q) = [0, p4 cos(q2)], (2,)."""
-    G = np.zeros(2)
-    G[1] = th[3] * np.cos(q[1])
-    return G
+    out = np.empty(2)
+    gravity_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def regressor_into(q, qd, qdd, out):
+    """``regressor`` into ``out`` (2, 4): no allocation."""
+    s2 = np.sin(q[1])
+    c2 = np.cos(q[1])
+    sc = s2 * c2
+    v1, v2 = qd[0], qd[1]
+    out[:] = 0.0
+    out[0, 0] = c2 * c2 * qdd[0] - 2.0 * sc * v1 * v2
+    out[0, 1] = qdd[0]
+    out[1, 0] = sc * v1 * v1
+    out[1, 2] = qdd[1]
+    out[1, 3] = c2
 
 
 @numba.njit(cache=True)
 def regressor(q, qd, qdd):
     """Y(q, q', q''), (2, 4), with ``Y @ th == M qdd + C qd + G``."""
-    s2 = np.sin(q[1])
-    c2 = np.cos(q[1])
-    sc = s2 * c2
-    v1, v2 = qd[0], qd[1]
-    Y = np.zeros((2, 4))
-    Y[0, 0] = c2 * c2 * qdd[0] - 2.0 * sc * v1 * v2
-    Y[0, 1] = qdd[0]
-    Y[1, 0] = sc * v1 * v1
-    Y[1, 2] = qdd[1]
-    Y[1, 3] = c2
-    return Y
+    out = np.empty((2, 4))
+    regressor_into(q, qd, qdd, out)
+    return out
 
 
 @numba.njit(cache=True)
-def regressor_dot(q, qd, qdd, qddd):
-    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (2, 4)."""
+def regressor_dot_into(q, qd, qdd, qddd, out):
+    """``regressor_dot`` into ``out`` (2, 4): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     sc = s2 * c2
     c2x = c2 * c2 - s2 * s2  # cos(2 q2) = d(sc)/dq2
     v1, v2 = qd[0], qd[1]
     a1, a2 = qdd[0], qdd[1]
-    Yd = np.zeros((2, 4))
-    Yd[0, 0] = (-2.0 * sc * v2 * a1 + c2 * c2 * qddd[0]
-                - 2.0 * (c2x * v2 * v1 * v2 + sc * (a1 * v2 + v1 * a2)))
-    Yd[0, 1] = qddd[0]
-    Yd[1, 0] = c2x * v2 * v1 * v1 + 2.0 * sc * v1 * a1
-    Yd[1, 2] = qddd[1]
-    Yd[1, 3] = -s2 * v2
-    return Yd
+    out[:] = 0.0
+    out[0, 0] = (-2.0 * sc * v2 * a1 + c2 * c2 * qddd[0]
+                 - 2.0 * (c2x * v2 * v1 * v2 + sc * (a1 * v2 + v1 * a2)))
+    out[0, 1] = qddd[0]
+    out[1, 0] = c2x * v2 * v1 * v1 + 2.0 * sc * v1 * a1
+    out[1, 2] = qddd[1]
+    out[1, 3] = -s2 * v2
+
+
+@numba.njit(cache=True)
+def regressor_dot(q, qd, qdd, qddd):
+    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (2, 4)."""
+    out = np.empty((2, 4))
+    regressor_dot_into(q, qd, qdd, qddd, out)
+    return out

@@ -161,7 +161,10 @@ of the two.) tests/test_models.py solves the IK along the path and checks
 this.
 
 All functions are ``numba.njit(cache=True)``, pure, take float64 1-D arrays
-and return new float64 arrays (``in_range`` a bool).
+and return new float64 arrays (``in_range`` a bool). Each model function ``f``
+(mass ... jacobian_dir) has a twin ``f_into(..., out)`` that writes every
+element of a preallocated ``out`` of the same shape instead, allocates
+nothing and gives the same bits.
 """
 
 import math
@@ -250,42 +253,56 @@ def in_range(q, margin=0.0):
 
 
 @numba.njit(cache=True)
-def mass(q, th):
-    """Inertia matrix M(q), (3, 3)."""
+def mass_into(q, th, out):
+    """``mass`` into ``out`` (3, 3): no allocation."""
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
     a1, a2, a3, a4 = th[0], th[1], th[2], th[3]
-    M = np.zeros((3, 3))
-    M[0, 0] = a1 + a2 * c2 * c2 + a3 * c2 * s3 + a4 * s3 * s3
-    M[1, 1] = a2
-    M[2, 2] = a4
-    M[1, 2] = 0.5 * a3 * np.sin(q[2] - q[1])
-    M[2, 1] = M[1, 2]
-    return M
+    out[:] = 0.0
+    out[0, 0] = a1 + a2 * c2 * c2 + a3 * c2 * s3 + a4 * s3 * s3
+    out[1, 1] = a2
+    out[2, 2] = a4
+    out[1, 2] = 0.5 * a3 * np.sin(q[2] - q[1])
+    out[2, 1] = out[1, 2]
 
 
 @numba.njit(cache=True)
-def mass_partials(q, th):
-    """dM/dq_k, (3, 3, 3); ``[0]`` is zero."""
+def mass(q, th):
+    """Inertia matrix M(q), (3, 3)."""
+    out = np.empty((3, 3))
+    mass_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def mass_partials_into(q, th, out):
+    """``mass_partials`` into ``out`` (3, 3, 3): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
     c3 = np.cos(q[2])
     a2, a3, a4 = th[1], th[2], th[3]
     w = 0.5 * a3 * np.cos(q[2] - q[1])
-    dM = np.zeros((3, 3, 3))
-    dM[1, 0, 0] = -2.0 * a2 * c2 * s2 - a3 * s2 * s3
-    dM[1, 1, 2] = -w
-    dM[1, 2, 1] = -w
-    dM[2, 0, 0] = a3 * c2 * c3 + 2.0 * a4 * s3 * c3
-    dM[2, 1, 2] = w
-    dM[2, 2, 1] = w
-    return dM
+    out[:] = 0.0
+    out[1, 0, 0] = -2.0 * a2 * c2 * s2 - a3 * s2 * s3
+    out[1, 1, 2] = -w
+    out[1, 2, 1] = -w
+    out[2, 0, 0] = a3 * c2 * c3 + 2.0 * a4 * s3 * c3
+    out[2, 1, 2] = w
+    out[2, 2, 1] = w
 
 
 @numba.njit(cache=True)
-def coriolis(q, qd, th):
-    """Christoffel C(q, q') of M, (3, 3)."""
+def mass_partials(q, th):
+    """dM/dq_k, (3, 3, 3); ``[0]`` is zero."""
+    out = np.empty((3, 3, 3))
+    mass_partials_into(q, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def coriolis_into(q, qd, th, out):
+    """``coriolis`` into ``out`` (3, 3): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
@@ -294,40 +311,59 @@ def coriolis(q, qd, th):
     m2 = -2.0 * a2 * c2 * s2 - a3 * s2 * s3   # dM11/dq2
     m3 = a3 * c2 * c3 + 2.0 * a4 * s3 * c3    # dM11/dq3
     w = 0.5 * a3 * np.cos(q[2] - q[1])        # dM23/dq3 = -dM23/dq2
-    C = np.zeros((3, 3))
-    C[0, 0] = 0.5 * (m2 * qd[1] + m3 * qd[2])
-    C[0, 1] = 0.5 * m2 * qd[0]
-    C[0, 2] = 0.5 * m3 * qd[0]
-    C[1, 0] = -0.5 * m2 * qd[0]
-    C[1, 2] = w * qd[2]
-    C[2, 0] = -0.5 * m3 * qd[0]
-    C[2, 1] = -w * qd[1]
-    return C
+    out[:] = 0.0
+    out[0, 0] = 0.5 * (m2 * qd[1] + m3 * qd[2])
+    out[0, 1] = 0.5 * m2 * qd[0]
+    out[0, 2] = 0.5 * m3 * qd[0]
+    out[1, 0] = -0.5 * m2 * qd[0]
+    out[1, 2] = w * qd[2]
+    out[2, 0] = -0.5 * m3 * qd[0]
+    out[2, 1] = -w * qd[1]
+
+
+@numba.njit(cache=True)
+def coriolis(q, qd, th):
+    """Christoffel C(q, q') of M, (3, 3)."""
+    out = np.empty((3, 3))
+    coriolis_into(q, qd, th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def friction_into(th, out):
+    """``friction`` into ``out`` (3,): no allocation."""
+    out[0] = th[6]
+    out[1] = th[7]
+    out[2] = th[8]
 
 
 @numba.njit(cache=True)
 def friction(th):
     """Diagonal of F_d, (3,)."""
-    f = np.empty(3)
-    f[0] = th[6]
-    f[1] = th[7]
-    f[2] = th[8]
-    return f
+    out = np.empty(3)
+    friction_into(th, out)
+    return out
+
+
+@numba.njit(cache=True)
+def gravity_into(q, th, out):
+    """``gravity`` into ``out`` (3,): no allocation."""
+    out[0] = 0.0
+    out[1] = th[4] * np.cos(q[1])
+    out[2] = th[5] * np.sin(q[2])
 
 
 @numba.njit(cache=True)
 def gravity(q, th):
     """G(q) = [0, g1 c2, g2 s3], (3,)."""
-    G = np.empty(3)
-    G[0] = 0.0
-    G[1] = th[4] * np.cos(q[1])
-    G[2] = th[5] * np.sin(q[2])
-    return G
+    out = np.empty(3)
+    gravity_into(q, th, out)
+    return out
 
 
 @numba.njit(cache=True)
-def regressor(q, qd, qdd):
-    """Y(q, q', q''), (3, 9), with ``Y @ th == M qdd + C qd + F_d qd + G``."""
+def regressor_into(q, qd, qdd, out):
+    """``regressor`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
@@ -336,26 +372,33 @@ def regressor(q, qd, qdd):
     K = np.cos(q[2] - q[1])
     v1, v2, v3 = qd[0], qd[1], qd[2]
     a1, a2, a3 = qdd[0], qdd[1], qdd[2]
-    Y = np.zeros((3, 9))
-    Y[0, 0] = a1
-    Y[0, 1] = c2 * c2 * a1 - 2.0 * c2 * s2 * v1 * v2
-    Y[0, 2] = c2 * s3 * a1 - s2 * s3 * v1 * v2 + c2 * c3 * v1 * v3
-    Y[0, 3] = s3 * s3 * a1 + 2.0 * s3 * c3 * v1 * v3
-    Y[0, 6] = v1
-    Y[1, 1] = a2 + c2 * s2 * v1 * v1
-    Y[1, 2] = 0.5 * (S * a3 + s2 * s3 * v1 * v1 + K * v3 * v3)
-    Y[1, 4] = c2
-    Y[1, 7] = v2
-    Y[2, 2] = 0.5 * (S * a2 - c2 * c3 * v1 * v1 - K * v2 * v2)
-    Y[2, 3] = a3 - s3 * c3 * v1 * v1
-    Y[2, 5] = s3
-    Y[2, 8] = v3
-    return Y
+    out[:] = 0.0
+    out[0, 0] = a1
+    out[0, 1] = c2 * c2 * a1 - 2.0 * c2 * s2 * v1 * v2
+    out[0, 2] = c2 * s3 * a1 - s2 * s3 * v1 * v2 + c2 * c3 * v1 * v3
+    out[0, 3] = s3 * s3 * a1 + 2.0 * s3 * c3 * v1 * v3
+    out[0, 6] = v1
+    out[1, 1] = a2 + c2 * s2 * v1 * v1
+    out[1, 2] = 0.5 * (S * a3 + s2 * s3 * v1 * v1 + K * v3 * v3)
+    out[1, 4] = c2
+    out[1, 7] = v2
+    out[2, 2] = 0.5 * (S * a2 - c2 * c3 * v1 * v1 - K * v2 * v2)
+    out[2, 3] = a3 - s3 * c3 * v1 * v1
+    out[2, 5] = s3
+    out[2, 8] = v3
 
 
 @numba.njit(cache=True)
-def regressor_dot(q, qd, qdd, qddd):
-    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (3, 9)."""
+def regressor(q, qd, qdd):
+    """Y(q, q', q''), (3, 9), with ``Y @ th == M qdd + C qd + F_d qd + G``."""
+    out = np.empty((3, 9))
+    regressor_into(q, qd, qdd, out)
+    return out
+
+
+@numba.njit(cache=True)
+def regressor_dot_into(q, qd, qdd, qddd, out):
+    """``regressor_dot`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     s3 = np.sin(q[2])
@@ -378,47 +421,60 @@ def regressor_dot(q, qd, qdd, qddd):
     c2c3_d = -s2 * c3 * v2 - c2 * s3 * v3
     S_d = K * v32
     K_d = -S * v32
-    Yd = np.zeros((3, 9))
-    Yd[0, 0] = j1
-    Yd[0, 1] = (c2c2_d * a1 + c2 * c2 * j1
-                - 2.0 * (c2s2_d * v1 * v2 + c2s2 * (a1 * v2 + v1 * a2)))
-    Yd[0, 2] = (c2s3_d * a1 + c2 * s3 * j1
-                - s2s3_d * v1 * v2 - s2 * s3 * (a1 * v2 + v1 * a2)
-                + c2c3_d * v1 * v3 + c2 * c3 * (a1 * v3 + v1 * a3))
-    Yd[0, 3] = (s3s3_d * a1 + s3 * s3 * j1
-                + 2.0 * (s3c3_d * v1 * v3 + s3c3 * (a1 * v3 + v1 * a3)))
-    Yd[0, 6] = a1
-    Yd[1, 1] = j2 + c2s2_d * v1 * v1 + 2.0 * c2s2 * v1 * a1
-    Yd[1, 2] = 0.5 * (S_d * a3 + S * j3
-                      + s2s3_d * v1 * v1 + 2.0 * s2 * s3 * v1 * a1
-                      + K_d * v3 * v3 + 2.0 * K * v3 * a3)
-    Yd[1, 4] = -s2 * v2
-    Yd[1, 7] = a2
-    Yd[2, 2] = 0.5 * (S_d * a2 + S * j2
-                      - c2c3_d * v1 * v1 - 2.0 * c2 * c3 * v1 * a1
-                      - K_d * v2 * v2 - 2.0 * K * v2 * a2)
-    Yd[2, 3] = j3 - s3c3_d * v1 * v1 - 2.0 * s3c3 * v1 * a1
-    Yd[2, 5] = c3 * v3
-    Yd[2, 8] = a3
-    return Yd
+    out[:] = 0.0
+    out[0, 0] = j1
+    out[0, 1] = (c2c2_d * a1 + c2 * c2 * j1
+                 - 2.0 * (c2s2_d * v1 * v2 + c2s2 * (a1 * v2 + v1 * a2)))
+    out[0, 2] = (c2s3_d * a1 + c2 * s3 * j1
+                 - s2s3_d * v1 * v2 - s2 * s3 * (a1 * v2 + v1 * a2)
+                 + c2c3_d * v1 * v3 + c2 * c3 * (a1 * v3 + v1 * a3))
+    out[0, 3] = (s3s3_d * a1 + s3 * s3 * j1
+                 + 2.0 * (s3c3_d * v1 * v3 + s3c3 * (a1 * v3 + v1 * a3)))
+    out[0, 6] = a1
+    out[1, 1] = j2 + c2s2_d * v1 * v1 + 2.0 * c2s2 * v1 * a1
+    out[1, 2] = 0.5 * (S_d * a3 + S * j3
+                       + s2s3_d * v1 * v1 + 2.0 * s2 * s3 * v1 * a1
+                       + K_d * v3 * v3 + 2.0 * K * v3 * a3)
+    out[1, 4] = -s2 * v2
+    out[1, 7] = a2
+    out[2, 2] = 0.5 * (S_d * a2 + S * j2
+                       - c2c3_d * v1 * v1 - 2.0 * c2 * c3 * v1 * a1
+                       - K_d * v2 * v2 - 2.0 * K * v2 * a2)
+    out[2, 3] = j3 - s3c3_d * v1 * v1 - 2.0 * s3c3 * v1 * a1
+    out[2, 5] = c3 * v3
+    out[2, 8] = a3
+
+
+@numba.njit(cache=True)
+def regressor_dot(q, qd, qdd, qddd):
+    """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (3, 9)."""
+    out = np.empty((3, 9))
+    regressor_dot_into(q, qd, qdd, qddd, out)
+    return out
+
+
+@numba.njit(cache=True)
+def fk_into(q, geo, out):
+    """``fk`` into ``out`` (3,): no allocation."""
+    l1, l2, y0, z0 = geo[0], geo[1], geo[2], geo[3]
+    rho = l1 * np.cos(q[1]) + l2 * np.sin(q[2])
+    h = l1 * np.sin(q[1]) - l2 * np.cos(q[2])
+    out[0] = -np.sin(q[0]) * rho
+    out[1] = y0 + h
+    out[2] = z0 + np.cos(q[0]) * rho
 
 
 @numba.njit(cache=True)
 def fk(q, geo):
     """Gimbal-centre position in the OpenHaptics device frame (x right, y up, z toward the user), (3,), m."""
-    l1, l2, y0, z0 = geo[0], geo[1], geo[2], geo[3]
-    rho = l1 * np.cos(q[1]) + l2 * np.sin(q[2])
-    h = l1 * np.sin(q[1]) - l2 * np.cos(q[2])
-    x = np.empty(3)
-    x[0] = -np.sin(q[0]) * rho
-    x[1] = y0 + h
-    x[2] = z0 + np.cos(q[0]) * rho
-    return x
+    out = np.empty(3)
+    fk_into(q, geo, out)
+    return out
 
 
 @numba.njit(cache=True)
-def jacobian(q, geo):
-    """J(q) = df/dq, (3, 3)."""
+def jacobian_into(q, geo, out):
+    """``jacobian`` into ``out`` (3, 3): no allocation."""
     l1, l2 = geo[0], geo[1]
     s1 = np.sin(q[0])
     c1 = np.cos(q[0])
@@ -427,22 +483,28 @@ def jacobian(q, geo):
     s3 = np.sin(q[2])
     c3 = np.cos(q[2])
     rho = l1 * c2 + l2 * s3
-    J = np.empty((3, 3))
-    J[0, 0] = -c1 * rho
-    J[0, 1] = s1 * l1 * s2
-    J[0, 2] = -s1 * l2 * c3
-    J[1, 0] = 0.0
-    J[1, 1] = l1 * c2
-    J[1, 2] = l2 * s3
-    J[2, 0] = -s1 * rho
-    J[2, 1] = -c1 * l1 * s2
-    J[2, 2] = c1 * l2 * c3
-    return J
+    out[0, 0] = -c1 * rho
+    out[0, 1] = s1 * l1 * s2
+    out[0, 2] = -s1 * l2 * c3
+    out[1, 0] = 0.0
+    out[1, 1] = l1 * c2
+    out[1, 2] = l2 * s3
+    out[2, 0] = -s1 * rho
+    out[2, 1] = -c1 * l1 * s2
+    out[2, 2] = c1 * l2 * c3
 
 
 @numba.njit(cache=True)
-def jacobian_dir(q, v, geo):
-    """sum_k dJ/dq_k v_k, the derivative of J along v (dJ/dt for v = q'), (3, 3)."""
+def jacobian(q, geo):
+    """J(q) = df/dq, (3, 3)."""
+    out = np.empty((3, 3))
+    jacobian_into(q, geo, out)
+    return out
+
+
+@numba.njit(cache=True)
+def jacobian_dir_into(q, v, geo, out):
+    """``jacobian_dir`` into ``out`` (3, 3): no allocation."""
     l1, l2 = geo[0], geo[1]
     s1 = np.sin(q[0])
     c1 = np.cos(q[0])
@@ -452,14 +514,20 @@ def jacobian_dir(q, v, geo):
     c3 = np.cos(q[2])
     rho = l1 * c2 + l2 * s3
     rv = -l1 * s2 * v[1] + l2 * c3 * v[2]   # d(rho) along v
-    dJ = np.empty((3, 3))
-    dJ[0, 0] = s1 * v[0] * rho - c1 * rv
-    dJ[0, 1] = l1 * (c1 * v[0] * s2 + s1 * c2 * v[1])
-    dJ[0, 2] = l2 * (-c1 * v[0] * c3 + s1 * s3 * v[2])
-    dJ[1, 0] = 0.0
-    dJ[1, 1] = -l1 * s2 * v[1]
-    dJ[1, 2] = l2 * c3 * v[2]
-    dJ[2, 0] = -c1 * v[0] * rho - s1 * rv
-    dJ[2, 1] = l1 * (s1 * v[0] * s2 - c1 * c2 * v[1])
-    dJ[2, 2] = -l2 * (s1 * v[0] * c3 + c1 * s3 * v[2])
-    return dJ
+    out[0, 0] = s1 * v[0] * rho - c1 * rv
+    out[0, 1] = l1 * (c1 * v[0] * s2 + s1 * c2 * v[1])
+    out[0, 2] = l2 * (-c1 * v[0] * c3 + s1 * s3 * v[2])
+    out[1, 0] = 0.0
+    out[1, 1] = -l1 * s2 * v[1]
+    out[1, 2] = l2 * c3 * v[2]
+    out[2, 0] = -c1 * v[0] * rho - s1 * rv
+    out[2, 1] = l1 * (s1 * v[0] * s2 - c1 * c2 * v[1])
+    out[2, 2] = -l2 * (s1 * v[0] * c3 + c1 * s3 * v[2])
+
+
+@numba.njit(cache=True)
+def jacobian_dir(q, v, geo):
+    """sum_k dJ/dq_k v_k, the derivative of J along v (dJ/dt for v = q'), (3, 3)."""
+    out = np.empty((3, 3))
+    jacobian_dir_into(q, v, geo, out)
+    return out
