@@ -106,14 +106,17 @@ def bench_tick(config: str, repeat: int) -> None:
 
 
 def bench_sweep(config: str, repeat: int) -> None:
-    """ch3_sim variants (k3 over 2 x cores values) through the sweep machinery on every core."""
+    """ch3_sim variants (k3 over 8 x cores values, in chunks of 4 x cores) through the sweep machinery
+    on every core: config parsing, the batched engine and the metrics, as ``elsync sweep`` runs them."""
     from .sim.sweep import sweep
 
     cores = os.cpu_count() or 1
     best = None
+    with tempfile.TemporaryDirectory() as tmp:  # compile (or load the cache) outside the timing
+        sweep(config, ["gains.k3=30"], duration=0.1, out_dir=tmp, quiet=True, plot=False)
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
-            s = sweep(config, [f"gains.k3=30:120:{2 * cores}"], out_dir=tmp, quiet=True, chunk=2 * cores, plot=False)
+            s = sweep(config, [f"gains.k3=30:120:{8 * cores}"], out_dir=tmp, quiet=True, chunk=4 * cores, plot=False)
         best = s if best is None or s.rate > best.rate else best
     print(f"bench sweep: {best.variants} variants of {config} on {cores} cores in {best.wall_s:.2f} s: "
           f"{best.rate / 1e6:.2f} M agent-ticks/s")

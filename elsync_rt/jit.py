@@ -143,3 +143,27 @@ def install(root=_ROOT):
     impl._locator_classes.insert(0, PackageTreeLocator)
     _installed = True
     return True
+
+
+def kernel(fn=None, *, inline: bool = False):
+    """``numba.njit(cache=True)`` compiled without reference counting: the allocation-free hot path.
+
+    numba increfs every array of every argument on entry to a function and decrefs it on exit
+    (a record of 13 arrays costs 26 atomic operations per call, ~0.3 us); the simulator's tick
+    went through ~10 such calls per agent. A kernel skips that. Its rule: it allocates no array and
+    returns no array to a caller that counts references (scalars, tuples of scalars or nothing), so
+    nothing it hands back is owned. numba refuses to compile an allocation in it (and in the plain
+    ``njit`` functions it calls, which inherit the setting).
+
+    ``inline=True`` inlines it into its callers in numba's IR: a call that passes records passes
+    every field of every array by value (a law step's four records are ~300 machine words), which
+    costs more than many a kernel's arithmetic.
+    """
+    import numba
+
+    options = dict(cache=True, _nrt=False)
+    if inline:
+        options["inline"] = "always"
+    if fn is None:
+        return lambda f: numba.njit(**options)(f)
+    return numba.njit(**options)(fn)

@@ -21,6 +21,28 @@ def simulated(name: str, sync: bool = True, duration: float | None = None):
     return simulate(config.load(CONFIGS / f"{name}.yaml").with_overrides(sync=sync, duration=duration))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Compile (or load) the live controller's kernels for every shipped law once, in this process, before
+    any test: agent processes then load them from numba's on-disk cache instead of three of them compiling
+    the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
+    from the device's start)."""
+    import numpy as np
+
+    from elsync_rt import config, models
+    from elsync_rt.runtime.controller import AgentController
+
+    for name in SCENARIOS:
+        scen = config.load(CONFIGS / f"{name}.yaml")
+        a = scen.agents[0]
+        ctl = AgentController(scen, a.id)
+        q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of chapter 5)
+        y = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float)) if ctl.spec.measures == "x" else q0
+        ctl.init(0.0, y)
+        ctl.step(scen.dt, y, np.zeros((ctl.n_in, scen.error_dim)), np.zeros((ctl.n_in, scen.error_dim)),
+                 np.ones(ctl.n_in))
+
+
 @pytest.fixture
 def configs_dir() -> Path:
     return CONFIGS

@@ -181,7 +181,7 @@ def test_the_compiled_dispatch_runs_each_builtin_law_as_its_own_kernels(spec):
                        np.full((1, m), 3.0), np.full((1, m), 0.5))
     results = []
     for via_dispatch in (False, True):
-        s, o = new_state(m, p), new_output(m, n, p)
+        s, o = new_state(m, p, n), new_output(m, n, p)
         if via_dispatch:
             dispatch.law_init(spec.law_id, 0.0, y, scen.dt, params, s)
             for k in range(3):

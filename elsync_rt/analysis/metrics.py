@@ -35,6 +35,15 @@ class RunMetrics:
     final_time: float
 
 
+def _row_norms(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=1)`` of a (T, m) array, the same sums in the same order, column by column
+    (numpy's reduction along a short strided axis is ~10x slower)."""
+    acc = x[:, 0] * x[:, 0]
+    for k in range(1, x.shape[1]):
+        acc += x[:, k] * x[:, k]
+    return np.sqrt(acc)
+
+
 def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, links, task: bool) -> RunMetrics:
     """``y``, ``e``: (N, T, m); ``tau``: (N, T, n); ``links``: (sender index, receiver index) pairs."""
     scale, unit = (1e3, "mm") if task else (180.0 / np.pi, "deg")
@@ -42,10 +51,10 @@ def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, l
     early = t <= EARLY_S
     out = []
     for i, aid in enumerate(ids):
-        en = np.linalg.norm(e[i], axis=1) * scale
+        en = _row_norms(e[i]) * scale
         peers = [s for s, r in links if r == i]
         if peers:
-            sync = np.mean([np.linalg.norm(y[i] - y[s], axis=1) for s in peers], axis=0) * scale
+            sync = np.mean([_row_norms(y[i] - y[s]) for s in peers], axis=0) * scale
             sync_mean, sync_max = float(sync.mean()), float(sync[tail].max())
         else:
             sync_mean = sync_max = float("nan")

@@ -17,27 +17,27 @@ b_hat`` and the command ``tau`` (N m).
 """
 from __future__ import annotations
 
-import numpy as np
-from numba import njit
 
 from .. import models
-from ..models.smallmat import matvec, tmatvec
+from ..models.smallmat import matvec_into, tmatvec_into
 from ..models.signals import eval_signal
 from .filters import filter_advance, filter_init, filter_output, sync_terms
 from .gains import GAMMA, GAMMA_B, K1, K2
 from .law import JOINT, TORQUE, Equation, LawSpec
 
+from ..jit import kernel
 
-@njit(cache=True)
-def _desired_regressors(t, kind, des_offset, des_terms):
-    des = np.empty((4, des_offset.shape[0]))
+
+@kernel(inline=True)
+def _desired_regressors(t, kind, des_offset, des_terms, s):
+    """The desired trajectory at ``t`` into ``s.des``, ``Y_d`` into ``s.reg[0]`` and ``dY_d/dt`` into ``s.reg[1]``."""
+    des = s.des
     eval_signal(t, des_offset, des_terms, des)
-    yd = models.regressor(kind, des[0], des[1], des[2])
-    yd_dot = models.regressor_dot(kind, des[0], des[1], des[2], des[3])
-    return des, yd, yd_dot
+    models.regressor_into(kind, des[0], des[1], des[2], s.reg[0])
+    models.regressor_dot_into(kind, des[0], des[1], des[2], des[3], s.reg[1])
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def init(t, y, h, p, s):
     """First tick: ``e(0)``, ``p(0) = (k1+1) e(0)`` and the update laws' start, from ``y = q`` (rad).
 
@@ -54,32 +54,38 @@ def init(t, y, h, p, s):
     s : LawState
         Set in place.
     """
-    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+    des, yd, yd_dot = s.des, s.reg[0], s.reg[1]
     n = y.shape[0]
+    n_par = s.ye0.shape[0]
     for a in range(n):
         s.e0[a] = des[0, a] - y[a]
     filter_init(s.e0, p.gains[K1], s.xf)  # e_f(0) = 0
-    ye = tmatvec(yd, s.e0)
-    f_th = ye - tmatvec(yd_dot, s.e0)  # Y_d'(e_f + e) - dY_d' e at t0, e_f = 0
-    for k in range(ye.shape[0]):
+    ye, ye_dot = s.vec[0, :n_par], s.vec[1, :n_par]
+    tmatvec_into(yd, s.e0, ye)
+    tmatvec_into(yd_dot, s.e0, ye_dot)
+    for k in range(n_par):
+        f_th = ye[k] - ye_dot[k]  # Y_d'(e_f + e) - dY_d' e at t0, e_f = 0
         s.ye0[k] = ye[k]
-        s.acc_th[k] = -0.5 * h * f_th[k]
+        s.acc_th[k] = -0.5 * h * f_th
     for a in range(n):
         s.acc_s[a] = -0.5 * h * s.e0[a]
 
 
-@njit(cache=True)
-def _adaptive_tau(yd, th, b, e, ef, peer_e, peer_ef, delta, k3, k4, gains, tau):
-    sync = np.empty(e.shape[0])
-    sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, gains[K1], sync)
-    ydth = matvec(yd, th)
-    for a in range(e.shape[0]):
+@kernel(inline=True)
+def _adaptive_tau(yd, th, b, e, ef, peers, gains, s, tau):
+    """The torque of (3.12) into ``tau``; ``s.vec`` rows 2 and 3 are its scratch."""
+    n = e.shape[0]
+    sync, ydth = s.vec[2, :n], s.vec[3, :n]
+    sync_terms(e, ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, gains[K1], sync)
+    matvec_into(yd, th, ydth)
+    for a in range(n):
         k = gains[K1, a] + 1.0
         tau[a] = (ydth[a] - b[a] - gains[GAMMA, a] * k * ef[a] + gains[GAMMA, a] * gains[K2, a] * e[a]
                   + sync[a])
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def step(t, y, h, peers, p, s, o):
     """One tick of law (3.12) with the velocity-free update laws (3.13). Advances the filter.
 
@@ -100,26 +106,33 @@ def step(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``e, ef, rf`` (n,), ``theta_hat`` (P,), ``b_hat`` (n,) and the torque ``tau`` (n,, N m).
     """
-    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+    des, yd, yd_dot = s.des, s.reg[0], s.reg[1]
     n = y.shape[0]
     e, th, b = o.e, o.theta_hat, o.b_hat
+    n_par = th.shape[0]
     for a in range(n):
         e[a] = des[0, a] - y[a]
     filter_output(e, p.gains[K1], s.xf, o.ef, o.rf)
-    sv = o.ef + e
-    f_th = tmatvec(yd, sv) - tmatvec(yd_dot, e)
-    ye = tmatvec(yd, e)
-    for k in range(th.shape[0]):
-        th[k] = p.theta_hat0[k] + p.gamma_theta[k] * (ye[k] - s.ye0[k] + s.acc_th[k] + 0.5 * h * f_th[k])
-        s.acc_th[k] += h * f_th[k]
+    sv = s.vec[2, :n]
+    for a in range(n):
+        sv[a] = o.ef[a] + e[a]
+    ysv, ye_dot, ye = s.vec[0, :n_par], s.vec[1, :n_par], s.vec[3, :n_par]
+    tmatvec_into(yd, sv, ysv)
+    tmatvec_into(yd_dot, e, ye_dot)
+    tmatvec_into(yd, e, ye)
+    for k in range(n_par):
+        f_th = ysv[k] - ye_dot[k]
+        th[k] = p.theta_hat0[k] + p.gamma_theta[k] * (ye[k] - s.ye0[k] + s.acc_th[k] + 0.5 * h * f_th)
+        s.acc_th[k] += h * f_th
     for a in range(n):
         b[a] = p.b_hat0[a] - p.gains[GAMMA_B, a] * (e[a] - s.e0[a] + s.acc_s[a] + 0.5 * h * sv[a])
         s.acc_s[a] += h * sv[a]
-    _adaptive_tau(yd, th, b, e, o.ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, p.gains, o.tau)
+    _adaptive_tau(yd, th, b, e, o.ef, peers, p.gains, s, o.tau)
     filter_advance(e, p.phi, p.gam, s.xf)
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def init_velocity_form(t, y, h, p, s):
     """Initial state for the velocity form; ``y = [q, q']`` (2n,): a simulator's cross-check only.
 
@@ -138,19 +151,22 @@ def init_velocity_form(t, y, h, p, s):
     """
     n = y.shape[0] // 2
     q, qdot = y[:n], y[n:]
-    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+    des, yd = s.des, s.reg[0]
     for a in range(n):
         s.e0[a] = des[0, a] - q[a]
     filter_init(s.e0, p.gains[K1], s.xf)
-    eta = des[1] - qdot + s.e0  # e_f(0) = 0
-    f = tmatvec(yd, eta)
+    eta, f = s.vec[2, :n], s.vec[0, :s.acc_th.shape[0]]
+    for a in range(n):
+        eta[a] = des[1, a] - qdot[a] + s.e0[a]  # e_f(0) = 0
+    tmatvec_into(yd, eta, f)
     for k in range(f.shape[0]):
         s.acc_th[k] = -0.5 * h * f[k]
     for a in range(n):
         s.acc_s[a] = -0.5 * h * eta[a]
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def step_velocity_form(t, y, h, peers, p, s, o):
     """The same law with ``th^' = G1 Y_d' eta``, ``b^' = -G2 eta``, ``eta = e' + e_f + e`` (3.5, 3.14).
 
@@ -176,20 +192,23 @@ def step_velocity_form(t, y, h, peers, p, s, o):
     """
     n = y.shape[0] // 2
     q, qdot = y[:n], y[n:]
-    des, yd, yd_dot = _desired_regressors(t, p.kind, p.des_offset, p.des_terms)
+    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+    des, yd = s.des, s.reg[0]
     e, th, b = o.e, o.theta_hat, o.b_hat
     for a in range(n):
         e[a] = des[0, a] - q[a]
     filter_output(e, p.gains[K1], s.xf, o.ef, o.rf)
-    eta = des[1] - qdot + o.ef + e
-    f = tmatvec(yd, eta)
+    eta, f = s.vec[2, :n], s.vec[0, :th.shape[0]]
+    for a in range(n):
+        eta[a] = des[1, a] - qdot[a] + o.ef[a] + e[a]
+    tmatvec_into(yd, eta, f)
     for k in range(th.shape[0]):
         th[k] = p.theta_hat0[k] + p.gamma_theta[k] * (s.acc_th[k] + 0.5 * h * f[k])
         s.acc_th[k] += h * f[k]
     for a in range(n):
         b[a] = p.b_hat0[a] - p.gains[GAMMA_B, a] * (s.acc_s[a] + 0.5 * h * eta[a])
         s.acc_s[a] += h * eta[a]
-    _adaptive_tau(yd, th, b, e, o.ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, p.gains, o.tau)
+    _adaptive_tau(yd, th, b, e, o.ef, peers, p.gains, s, o.tau)
     filter_advance(e, p.phi, p.gam, s.xf)
 
 

@@ -15,15 +15,16 @@ Two registered laws share the kernel: ``robust`` (joint space, ``u`` into
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from ..models.signals import eval_signal
 from .filters import filter_advance, filter_init, filter_output, sync_terms
 from .gains import BETA, GAMMA, GAMMA_B, K1, K2, KF
 from .law import FORCE, JOINT, TASK, TORQUE, Equation, LawSpec
 
+from ..jit import kernel
 
-@njit(cache=True)
+
+@kernel(inline=True)
 def init(t, y, h, p, s):
     """First tick from ``y`` (q in rad, or x in m): ``e(0)``, the filter and the trapezoid start.
 
@@ -40,7 +41,7 @@ def init(t, y, h, p, s):
     s : LawState
         Set in place.
     """
-    des = np.empty((4, p.des_offset.shape[0]))
+    des = s.des
     eval_signal(t, p.des_offset, p.des_terms, des)
     for a in range(y.shape[0]):
         s.e0[a] = des[0, a] - y[a]
@@ -48,17 +49,17 @@ def init(t, y, h, p, s):
     filter_init(s.e0, p.gains[K1], s.xf)
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def robust_law(t, y, h, peers, p, s, o, u):
     """One tick of law (4.13) with the update (4.14)-(4.15), the command into ``u`` (m,). Advances the filter."""
-    des = np.empty((4, p.des_offset.shape[0]))
+    des = s.des
     eval_signal(t, p.des_offset, p.des_terms, des)
     m = y.shape[0]
     e, ef, rf, b, gains = o.e, o.ef, o.rf, o.b_hat, p.gains
     for a in range(m):
         e[a] = des[0, a] - y[a]
     filter_output(e, gains[K1], s.xf, ef, rf)
-    sync = np.empty(m)
+    sync = s.vec[0, :m]
     sync_terms(e, ef, peers.e, peers.ef, peers.delta, peers.k3, peers.k4, gains[K1], sync)
     for a in range(m):
         sa = ef[a] + e[a]
@@ -70,7 +71,7 @@ def robust_law(t, y, h, peers, p, s, o, u):
     filter_advance(e, p.phi, p.gam, s.xf)
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def step(t, y, h, peers, p, s, o):
     """Law (4.13) in joint space: ``y = q``, the torque into ``o.tau``.
 
@@ -94,7 +95,7 @@ def step(t, y, h, peers, p, s, o):
     robust_law(t, y, h, peers, p, s, o, o.tau)
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def step_task(t, y, h, peers, p, s, o):
     """Law (4.13) in task space (4.7): ``y = x = f(q)``, the Cartesian force into ``o.force``.
 

@@ -15,8 +15,10 @@ from numba import njit
 from . import ch3_adaptive, ch4_robust, ch5_redundant
 from .law import LawOutput, LawParams, LawState, PeerInputs
 
+from ..jit import kernel
 
-@njit(cache=True)
+
+@kernel(inline=True)
 def law_init(law_id, t, y, h, p, s):
     if law_id == 0:
         ch3_adaptive.init(t, y, h, p, s)
@@ -28,7 +30,7 @@ def law_init(law_id, t, y, h, p, s):
         ch5_redundant.init(t, y, h, p, s)
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def law_step(law_id, t, y, h, peers, p, s, o):
     if law_id == 0:
         ch3_adaptive.step(t, y, h, peers, p, s, o)
@@ -46,7 +48,7 @@ def law_step(law_id, t, y, h, peers, p, s, o):
 @njit(cache=True)
 def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
                   kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0, b_hat0, phi,
-                  gam, xf, e0, ye0, acc_th, acc_s, e, ef, rf, x, theta_hat, b_hat, force, tau):
+                  gam, xf, e0, ye0, acc_th, acc_s, des, reg, vec, mat, e, ef, rf, x, theta_hat, b_hat, force, tau):
     """``law_step`` with the records' fields as arguments: the live controller's entry from Python.
 
     Calling a compiled function with four NamedTuples from Python costs ~4 us more per call than
@@ -57,21 +59,35 @@ def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
     law_step(law_id, t, y, h, PeerInputs(peer_e, peer_ef, delta, k3, k4),
              LawParams(kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0,
                        b_hat0, phi, gam),
-             LawState(xf, e0, ye0, acc_th, acc_s), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))
+             LawState(xf, e0, ye0, acc_th, acc_s, des, reg, vec, mat), LawOutput(e, ef, rf, x, theta_hat, b_hat, force, tau))
 
 
 _copies: dict = {}
 
 
-def for_law(fn, spec, **jit_options):
-    """``fn`` (a compiled function that calls ``law_init``/``law_step``) for ``spec``: ``fn`` itself for a law
-    with a branch here, else a copy of ``fn`` whose ``law_init``/``law_step`` call that law's kernels
+def recompiled(fn, suffix: str, replace: dict, **jit_options):
+    """A copy of the compiled function ``fn`` whose global names in ``replace`` refer to other objects
     (the same code with other globals; compiled in this process, not cached)."""
-    if spec.law_id >= 0:
-        return fn
-    key = (fn, spec.name, spec.init, spec.step)
+    key = (fn, suffix, tuple(sorted((k, id(v)) for k, v in replace.items())), tuple(sorted(jit_options.items())))
     copy = _copies.get(key)
     if copy is None:
+        py = fn.py_func
+        g = dict(py.__globals__, **replace)
+        copy = njit(**jit_options)(types.FunctionType(py.__code__, g, f"{py.__name__}_{suffix}", py.__defaults__,
+                                                      py.__closure__))
+        _copies[key] = (copy, tuple(replace.values()))  # keeps the replacements alive for their ids
+        return copy
+    return copy[0]
+
+
+def for_law(fn, spec, **jit_options):
+    """``fn`` (a compiled function that calls ``law_init``/``law_step``) for ``spec``: ``fn`` itself for a law
+    with a branch here, else a copy of ``fn`` whose ``law_init``/``law_step`` call that law's kernels."""
+    if spec.law_id >= 0:
+        return fn
+    key = (spec.name, spec.init, spec.step)
+    entries = _copies.get(key)
+    if entries is None:
         init_, step_ = spec.init, spec.step
 
         @njit
@@ -82,9 +98,5 @@ def for_law(fn, spec, **jit_options):
         def plugin_step(law_id, t, y, h, peers, p, s, o):
             step_(t, y, h, peers, p, s, o)
 
-        py = fn.py_func
-        g = dict(py.__globals__, law_init=plugin_init, law_step=plugin_step)
-        copy = njit(**jit_options)(types.FunctionType(py.__code__, g, f"{py.__name__}_{spec.name}",
-                                                      py.__defaults__, py.__closure__))
-        _copies[key] = copy
-    return copy
+        entries = _copies[key] = (plugin_init, plugin_step)
+    return recompiled(fn, spec.name, {"law_init": entries[0], "law_step": entries[1]}, **jit_options)

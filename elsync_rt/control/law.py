@@ -87,6 +87,17 @@ class LawState(NamedTuple):
         Trapezoid accumulator of the parameter update's integral.
     acc_s : (m,) float
         Trapezoid accumulator of ``int (e_f + e)`` (disturbance estimates).
+    des : (4, m) float
+        Scratch: the desired trajectory and its first three derivatives at this tick.
+    reg : (2, n, P) float
+        Scratch: regressors (chapter 3: ``Y_d`` and ``dY_d/dt``).
+    vec : (N_SCRATCH_VECTORS, max(n, m, P)) float
+        Scratch vectors.
+    mat : (N_SCRATCH_MATRICES, max(n, m), max(n, m)) float
+        Scratch matrices (chapter 5: ``J``, ``J+``, ``N`` and their derivatives).
+
+    The scratch fields mean nothing between ticks: they are buffers allocated
+    with the state, so that a tick allocates nothing (DESIGN, rule 5).
     """
 
     xf: np.ndarray
@@ -94,6 +105,10 @@ class LawState(NamedTuple):
     ye0: np.ndarray
     acc_th: np.ndarray
     acc_s: np.ndarray
+    des: np.ndarray
+    reg: np.ndarray
+    vec: np.ndarray
+    mat: np.ndarray
 
 
 class LawOutput(NamedTuple):
@@ -145,8 +160,15 @@ class PeerInputs(NamedTuple):
     k4: np.ndarray
 
 
-def new_state(m: int, n_params: int) -> LawState:
-    return LawState(np.zeros((m, 2)), np.zeros(m), np.zeros(n_params), np.zeros(n_params), np.zeros(m))
+N_SCRATCH_VECTORS = 12
+N_SCRATCH_MATRICES = 10
+
+
+def new_state(m: int, n_params: int, n: int) -> LawState:
+    """A zero state for ``m`` error axes, ``n_params`` model parameters and ``n`` joints, its scratch included."""
+    return LawState(np.zeros((m, 2)), np.zeros(m), np.zeros(n_params), np.zeros(n_params), np.zeros(m),
+                    np.zeros((4, m)), np.zeros((2, n, n_params)), np.zeros((N_SCRATCH_VECTORS, max(n, m, n_params))),
+                    np.zeros((N_SCRATCH_MATRICES, max(n, m), max(n, m))))
 
 
 def new_output(m: int, n: int, n_params: int) -> LawOutput:

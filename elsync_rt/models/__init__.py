@@ -35,11 +35,15 @@ import numba
 
 from . import planar2, touch2, planar3, touch3
 
+from ..jit import kernel
+
 __all__ = [
     "KIND", "MODELS", "ModelInfo", "planar2", "touch2", "planar3", "touch3",
     "mass", "mass_partials", "coriolis", "friction", "gravity", "regressor",
     "regressor_dot", "fk", "jacobian", "jacobian_dir", "forward_dynamics",
-    "inverse_dynamics", "christoffel_coriolis",
+    "inverse_dynamics", "christoffel_coriolis", "forward_dynamics_into",
+    "mass_into", "mass_partials_into", "coriolis_into", "friction_into", "gravity_into", "regressor_into",
+    "regressor_dot_into", "fk_into", "jacobian_into", "jacobian_dir_into",
 ]
 
 KIND = {"planar2": 0, "touch2": 1, "planar3": 2, "touch3": 3}
@@ -81,138 +85,249 @@ MODELS = {
 # --------------------------------------------------------------------------
 # dispatchers (kind: 0 planar2, 1 touch2, 2 planar3, 3 touch3)
 
+#: per kind: joints, model parameters and task axes (the shapes the allocating dispatchers return)
+_N_DOF = tuple(_MODULES[name].N_DOF for name in sorted(KIND, key=KIND.get))
+_N_PARAMS = tuple(_MODULES[name].N_PARAMS for name in sorted(KIND, key=KIND.get))
+_N_TASK = tuple(_MODULES[name].N_TASK for name in sorted(KIND, key=KIND.get))
+
+
+@numba.njit(cache=True)
+def _check_kind(kind):
+    if kind < 0 or kind >= len(_N_DOF):
+        raise ValueError("unknown model kind")
+
+
 @numba.njit(cache=True)
 def mass(kind, q, th):
     """M(q), (n, n)."""
-    if kind == 0:
-        return planar2.mass(q, th)
-    elif kind == 1:
-        return touch2.mass(q, th)
-    elif kind == 2:
-        return planar3.mass(q, th)
-    elif kind == 3:
-        return touch3.mass(q, th)
-    raise ValueError("unknown model kind")
+    out = np.empty((q.shape[0], q.shape[0]))
+    mass_into(kind, q, th, out)
+    return out
 
 
 @numba.njit(cache=True)
 def mass_partials(kind, q, th):
     """dM/dq_k, (n, n, n)."""
-    if kind == 0:
-        return planar2.mass_partials(q, th)
-    elif kind == 1:
-        return touch2.mass_partials(q, th)
-    elif kind == 2:
-        return planar3.mass_partials(q, th)
-    elif kind == 3:
-        return touch3.mass_partials(q, th)
-    raise ValueError("unknown model kind")
+    n = q.shape[0]
+    out = np.empty((n, n, n))
+    mass_partials_into(kind, q, th, out)
+    return out
 
 
 @numba.njit(cache=True)
 def coriolis(kind, q, qd, th):
     """C(q, q'), (n, n)."""
-    if kind == 0:
-        return planar2.coriolis(q, qd, th)
-    elif kind == 1:
-        return touch2.coriolis(q, qd, th)
-    elif kind == 2:
-        return planar3.coriolis(q, qd, th)
-    elif kind == 3:
-        return touch3.coriolis(q, qd, th)
-    raise ValueError("unknown model kind")
+    out = np.empty((q.shape[0], q.shape[0]))
+    coriolis_into(kind, q, qd, th, out)
+    return out
 
 
 @numba.njit(cache=True)
 def friction(kind, th):
     """Diagonal of F_d, (n,)."""
-    if kind == 0:
-        return planar2.friction(th)
-    elif kind == 1:
-        return touch2.friction(th)
-    elif kind == 2:
-        return planar3.friction(th)
-    elif kind == 3:
-        return touch3.friction(th)
-    raise ValueError("unknown model kind")
+    _check_kind(kind)
+    out = np.empty(_N_DOF[kind])
+    friction_into(kind, th, out)
+    return out
 
 
 @numba.njit(cache=True)
 def gravity(kind, q, th):
     """G(q), (n,)."""
-    if kind == 0:
-        return planar2.gravity(q, th)
-    elif kind == 1:
-        return touch2.gravity(q, th)
-    elif kind == 2:
-        return planar3.gravity(q, th)
-    elif kind == 3:
-        return touch3.gravity(q, th)
-    raise ValueError("unknown model kind")
+    out = np.empty(q.shape[0])
+    gravity_into(kind, q, th, out)
+    return out
 
 
 @numba.njit(cache=True)
 def regressor(kind, q, qd, qdd):
     """Y(q, q', q''), (n, P)."""
-    if kind == 0:
-        return planar2.regressor(q, qd, qdd)
-    elif kind == 1:
-        return touch2.regressor(q, qd, qdd)
-    elif kind == 2:
-        return planar3.regressor(q, qd, qdd)
-    elif kind == 3:
-        return touch3.regressor(q, qd, qdd)
-    raise ValueError("unknown model kind")
+    _check_kind(kind)
+    out = np.empty((q.shape[0], _N_PARAMS[kind]))
+    regressor_into(kind, q, qd, qdd, out)
+    return out
 
 
 @numba.njit(cache=True)
 def regressor_dot(kind, q, qd, qdd, qddd):
     """d/dt Y along a trajectory, (n, P)."""
-    if kind == 0:
-        return planar2.regressor_dot(q, qd, qdd, qddd)
-    elif kind == 1:
-        return touch2.regressor_dot(q, qd, qdd, qddd)
-    elif kind == 2:
-        return planar3.regressor_dot(q, qd, qdd, qddd)
-    elif kind == 3:
-        return touch3.regressor_dot(q, qd, qdd, qddd)
-    raise ValueError("unknown model kind")
+    _check_kind(kind)
+    out = np.empty((q.shape[0], _N_PARAMS[kind]))
+    regressor_dot_into(kind, q, qd, qdd, qddd, out)
+    return out
 
 
 @numba.njit(cache=True)
 def fk(kind, q, geo):
     """Task-space position f(q), (m,); (0,) for joint-space-only models."""
-    if kind == 0 or kind == 1:
-        return np.zeros(0)
-    elif kind == 2:
-        return planar3.fk(q, geo)
-    elif kind == 3:
-        return touch3.fk(q, geo)
-    raise ValueError("unknown model kind")
+    _check_kind(kind)
+    out = np.zeros(_N_TASK[kind])
+    fk_into(kind, q, geo, out)
+    return out
 
 
 @numba.njit(cache=True)
 def jacobian(kind, q, geo):
     """J(q), (m, n); (0, n) for joint-space-only models."""
-    if kind == 0 or kind == 1:
-        return np.zeros((0, q.shape[0]))
-    elif kind == 2:
-        return planar3.jacobian(q, geo)
-    elif kind == 3:
-        return touch3.jacobian(q, geo)
-    raise ValueError("unknown model kind")
+    _check_kind(kind)
+    out = np.zeros((_N_TASK[kind], q.shape[0]))
+    jacobian_into(kind, q, geo, out)
+    return out
 
 
 @numba.njit(cache=True)
 def jacobian_dir(kind, q, v, geo):
     """sum_k dJ/dq_k v_k, (m, n); (0, n) for joint-space-only models."""
-    if kind == 0 or kind == 1:
-        return np.zeros((0, q.shape[0]))
+    _check_kind(kind)
+    out = np.zeros((_N_TASK[kind], q.shape[0]))
+    jacobian_dir_into(kind, q, v, geo, out)
+    return out
+
+
+# --------------------------------------------------------------------------
+# the same dispatchers writing into a given array (loops that allocate nothing per tick)
+@kernel
+def mass_into(kind, q, th, out):
+    """M(q) into ``out`` (n, n)."""
+    if kind == 0:
+        planar2.mass_into(q, th, out)
+    elif kind == 1:
+        touch2.mass_into(q, th, out)
     elif kind == 2:
-        return planar3.jacobian_dir(q, v, geo)
+        planar3.mass_into(q, th, out)
     elif kind == 3:
-        return touch3.jacobian_dir(q, v, geo)
-    raise ValueError("unknown model kind")
+        touch3.mass_into(q, th, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def mass_partials_into(kind, q, th, out):
+    """dM/dq_k into ``out`` (n, n, n)."""
+    if kind == 0:
+        planar2.mass_partials_into(q, th, out)
+    elif kind == 1:
+        touch2.mass_partials_into(q, th, out)
+    elif kind == 2:
+        planar3.mass_partials_into(q, th, out)
+    elif kind == 3:
+        touch3.mass_partials_into(q, th, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def coriolis_into(kind, q, qd, th, out):
+    """C(q, q') into ``out`` (n, n)."""
+    if kind == 0:
+        planar2.coriolis_into(q, qd, th, out)
+    elif kind == 1:
+        touch2.coriolis_into(q, qd, th, out)
+    elif kind == 2:
+        planar3.coriolis_into(q, qd, th, out)
+    elif kind == 3:
+        touch3.coriolis_into(q, qd, th, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def friction_into(kind, th, out):
+    """Diagonal of F_d into ``out`` (n,)."""
+    if kind == 0:
+        planar2.friction_into(th, out)
+    elif kind == 1:
+        touch2.friction_into(th, out)
+    elif kind == 2:
+        planar3.friction_into(th, out)
+    elif kind == 3:
+        touch3.friction_into(th, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def gravity_into(kind, q, th, out):
+    """G(q) into ``out`` (n,)."""
+    if kind == 0:
+        planar2.gravity_into(q, th, out)
+    elif kind == 1:
+        touch2.gravity_into(q, th, out)
+    elif kind == 2:
+        planar3.gravity_into(q, th, out)
+    elif kind == 3:
+        touch3.gravity_into(q, th, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def regressor_into(kind, q, qd, qdd, out):
+    """Y(q, q', q'') into ``out`` (n, P)."""
+    if kind == 0:
+        planar2.regressor_into(q, qd, qdd, out)
+    elif kind == 1:
+        touch2.regressor_into(q, qd, qdd, out)
+    elif kind == 2:
+        planar3.regressor_into(q, qd, qdd, out)
+    elif kind == 3:
+        touch3.regressor_into(q, qd, qdd, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def regressor_dot_into(kind, q, qd, qdd, qddd, out):
+    """d/dt Y along a trajectory into ``out`` (n, P)."""
+    if kind == 0:
+        planar2.regressor_dot_into(q, qd, qdd, qddd, out)
+    elif kind == 1:
+        touch2.regressor_dot_into(q, qd, qdd, qddd, out)
+    elif kind == 2:
+        planar3.regressor_dot_into(q, qd, qdd, qddd, out)
+    elif kind == 3:
+        touch3.regressor_dot_into(q, qd, qdd, qddd, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def fk_into(kind, q, geo, out):
+    """f(q) into ``out`` (m,); nothing for joint-space-only models."""
+    if kind == 0 or kind == 1:
+        return
+    elif kind == 2:
+        planar3.fk_into(q, geo, out)
+    elif kind == 3:
+        touch3.fk_into(q, geo, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def jacobian_into(kind, q, geo, out):
+    """J(q) into ``out`` (m, n); nothing for joint-space-only models."""
+    if kind == 0 or kind == 1:
+        return
+    elif kind == 2:
+        planar3.jacobian_into(q, geo, out)
+    elif kind == 3:
+        touch3.jacobian_into(q, geo, out)
+    else:
+        raise ValueError("unknown model kind")
+
+
+@kernel
+def jacobian_dir_into(kind, q, v, geo, out):
+    """sum_k dJ/dq_k v_k into ``out`` (m, n); nothing for joint-space-only models."""
+    if kind == 0 or kind == 1:
+        return
+    elif kind == 2:
+        planar3.jacobian_dir_into(q, v, geo, out)
+    elif kind == 3:
+        touch3.jacobian_dir_into(q, v, geo, out)
+    else:
+        raise ValueError("unknown model kind")
 
 
 # --------------------------------------------------------------------------
@@ -242,9 +357,16 @@ def _solve_gauss(M, b):
     (numba's ``np.linalg`` needs SciPy's LAPACK bindings, which are not a
     dependency of this project.)
     """
-    n = b.shape[0]
     A = M.copy()
     x = b.copy()
+    _gauss_in_place(A, x)
+    return x
+
+
+@kernel
+def _gauss_in_place(A, x):
+    """``_solve_gauss`` on ``A`` and ``x`` themselves: ``x`` <- ``A^-1 x``, ``A`` is lost."""
+    n = x.shape[0]
     for col in range(n):
         piv = col
         big = abs(A[col, col])
@@ -270,14 +392,20 @@ def _solve_gauss(M, b):
         for c in range(r + 1, n):
             acc -= A[r, c] * x[c]
         x[r] = acc / A[r, r]
-    return x
 
 
 @numba.njit(cache=True)
 def _solve_spd_small(M, b):
     """Solve M x = b; closed form for n <= 3 (M symmetric), elimination otherwise."""
+    x = np.empty(b.shape[0])
+    _solve_spd_small_into(M.copy() if b.shape[0] > 3 else M, b, x)  # beyond 3 it eliminates on M itself
+    return x
+
+
+@kernel
+def _solve_spd_small_into(M, b, x):
+    """``_solve_spd_small`` into ``x`` (n,); beyond n = 3 it eliminates in place on ``M`` and ``x`` (``M`` is lost)."""
     n = b.shape[0]
-    x = np.empty(n)
     if n == 1:
         x[0] = b[0] / M[0, 0]
     elif n == 2:
@@ -299,25 +427,36 @@ def _solve_spd_small(M, b):
         x[1] = (A01 * b[0] + A11 * b[1] + A12 * b[2]) / det
         x[2] = (A02 * b[0] + A12 * b[1] + A22 * b[2]) / det
     else:
-        x[:] = _solve_gauss(M, b)
-    return x
+        for k in range(n):
+            x[k] = b[k]
+        _gauss_in_place(M, x)
 
 
 @numba.njit(cache=True)
 def forward_dynamics(kind, q, qd, tau, th):
     """q'' solving ``M(q) q'' = tau - C(q, q') q' - F_d q' - G(q)``, (n,)."""
-    M = mass(kind, q, th)
-    C = coriolis(kind, q, qd, th)
-    fd = friction(kind, th)
-    G = gravity(kind, q, th)
     n = q.shape[0]
-    rhs = np.empty(n)
+    out = np.empty(n)
+    forward_dynamics_into(kind, q, qd, tau, th, np.empty((2, n, n)), np.empty((3, n)), out)
+    return out
+
+
+@kernel
+def forward_dynamics_into(kind, q, qd, tau, th, mats, vecs, out):
+    """``forward_dynamics`` into ``out`` (n,), with scratch ``mats`` (2, n, n) and ``vecs`` (3, n): no allocation."""
+    M, C = mats[0], mats[1]
+    fd, G, rhs = vecs[0], vecs[1], vecs[2]
+    mass_into(kind, q, th, M)
+    coriolis_into(kind, q, qd, th, C)
+    friction_into(kind, th, fd)
+    gravity_into(kind, q, th, G)
+    n = q.shape[0]
     for k in range(n):
         acc = tau[k] - fd[k] * qd[k] - G[k]
         for j in range(n):
             acc -= C[k, j] * qd[j]
         rhs[k] = acc
-    return _solve_spd_small(M, rhs)
+    _solve_spd_small_into(M, rhs, out)
 
 
 @numba.njit(cache=True)

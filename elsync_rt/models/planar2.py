@@ -16,11 +16,14 @@ The printed C is the Christoffel C of the printed M (the tests check it).
 Robot 1. No task-space kinematics (``N_TASK = 0``).
 
 All functions are ``numba.njit(cache=True)``, pure, take float64 1-D arrays
-and return new float64 arrays; angles in rad, torques in N m.
+and return new float64 arrays (each ``<name>_into`` twin writes into a given
+array instead, for loops that allocate nothing per tick); angles in rad, torques in N m.
 """
 
 import numpy as np
 import numba
+
+from ..jit import kernel
 
 N_DOF = 2
 N_PARAMS = 5
@@ -43,47 +46,72 @@ DEFAULT_GEOMETRY = ()
 @numba.njit(cache=True)
 def mass(q, th):
     """Inertia matrix M(q), (2, 2)."""
+    M = np.empty((2, 2))
+    mass_into(q, th, M)
+    return M
+
+
+@kernel
+def mass_into(q, th, M):
+    """``mass`` into ``M`` (2, 2): no allocation."""
     c2 = np.cos(q[1])
     p1, p2, p3 = th[0], th[1], th[2]
-    M = np.empty((2, 2))
     M[0, 0] = p1 + 2.0 * p3 * c2
     M[0, 1] = p2 + p3 * c2
     M[1, 0] = M[0, 1]
     M[1, 1] = p2
-    return M
 
 
 @numba.njit(cache=True)
 def mass_partials(q, th):
     """dM/dq_k, (2, 2, 2); ``[k]`` is the partial derivative along q_k."""
+    dM = np.empty((2, 2, 2))
+    mass_partials_into(q, th, dM)
+    return dM
+
+
+@kernel
+def mass_partials_into(q, th, dM):
+    """``mass_partials`` into ``dM`` (2, 2, 2): no allocation."""
     s2 = np.sin(q[1])
     p3 = th[2]
-    dM = np.zeros((2, 2, 2))
+    dM[:] = 0.0
     dM[1, 0, 0] = -2.0 * p3 * s2
     dM[1, 0, 1] = -p3 * s2
     dM[1, 1, 0] = -p3 * s2
-    return dM
 
 
 @numba.njit(cache=True)
 def coriolis(q, qd, th):
     """Coriolis/centripetal matrix C(q, q') as printed in (3.35), (2, 2)."""
-    a = th[2] * np.sin(q[1])
     C = np.empty((2, 2))
+    coriolis_into(q, qd, th, C)
+    return C
+
+
+@kernel
+def coriolis_into(q, qd, th, C):
+    """``coriolis`` into ``C`` (2, 2): no allocation."""
+    a = th[2] * np.sin(q[1])
     C[0, 0] = -a * qd[1]
     C[0, 1] = -a * (qd[0] + qd[1])
     C[1, 0] = a * qd[0]
     C[1, 1] = 0.0
-    return C
 
 
 @numba.njit(cache=True)
 def friction(th):
     """Diagonal of the viscous friction matrix F_d, (2,)."""
     f = np.empty(2)
+    friction_into(th, f)
+    return f
+
+
+@kernel
+def friction_into(th, f):
+    """``friction`` into ``f`` (2,): no allocation."""
     f[0] = th[3]
     f[1] = th[4]
-    return f
 
 
 @numba.njit(cache=True)
@@ -92,14 +120,29 @@ def gravity(q, th):
     return np.zeros(2)
 
 
+@kernel
+def gravity_into(q, th, G):
+    """``gravity`` into ``G`` (2,): no allocation."""
+    G[0] = 0.0
+    G[1] = 0.0
+
+
 @numba.njit(cache=True)
 def regressor(q, qd, qdd):
     """Y(q, q', q''), (2, 5), with ``Y @ th == M qdd + C qd + F_d qd``."""
+    Y = np.empty((2, 5))
+    regressor_into(q, qd, qdd, Y)
+    return Y
+
+
+@kernel
+def regressor_into(q, qd, qdd, Y):
+    """``regressor`` into ``Y`` (2, 5): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     v1, v2 = qd[0], qd[1]
     a1, a2 = qdd[0], qdd[1]
-    Y = np.zeros((2, 5))
+    Y[:] = 0.0
     Y[0, 0] = a1
     Y[0, 1] = a2
     Y[0, 2] = c2 * (2.0 * a1 + a2) - s2 * (2.0 * v1 * v2 + v2 * v2)
@@ -107,18 +150,25 @@ def regressor(q, qd, qdd):
     Y[1, 1] = a1 + a2
     Y[1, 2] = c2 * a1 + s2 * v1 * v1
     Y[1, 4] = v2
-    return Y
 
 
 @numba.njit(cache=True)
 def regressor_dot(q, qd, qdd, qddd):
     """d/dt Y(q(t), q'(t), q''(t)) along a trajectory, (2, 5)."""
+    Yd = np.empty((2, 5))
+    regressor_dot_into(q, qd, qdd, qddd, Yd)
+    return Yd
+
+
+@kernel
+def regressor_dot_into(q, qd, qdd, qddd, Yd):
+    """``regressor_dot`` into ``Yd`` (2, 5): no allocation."""
     s2 = np.sin(q[1])
     c2 = np.cos(q[1])
     v1, v2 = qd[0], qd[1]
     a1, a2 = qdd[0], qdd[1]
     j1, j2 = qddd[0], qddd[1]
-    Yd = np.zeros((2, 5))
+    Yd[:] = 0.0
     Yd[0, 0] = j1
     Yd[0, 1] = j2
     Yd[0, 2] = (-s2 * v2 * (2.0 * a1 + a2) + c2 * (2.0 * j1 + j2)
@@ -128,4 +178,3 @@ def regressor_dot(q, qd, qdd, qddd):
     Yd[1, 1] = j1 + j2
     Yd[1, 2] = -s2 * v2 * a1 + c2 * j1 + c2 * v2 * v1 * v1 + 2.0 * s2 * v1 * a1
     Yd[1, 4] = a2
-    return Yd

@@ -57,6 +57,8 @@ a twin ``f_into(..., out)`` that writes every element of a preallocated
 import numpy as np
 import numba
 
+from ..jit import kernel
+
 N_DOF = 3
 N_PARAMS = 9
 PARAM_NAMES = ("p1", "p2", "p3", "beta1", "beta2", "beta3", "fd1", "fd2", "fd3")
@@ -77,7 +79,7 @@ DEFAULT_PARAMS = TABLE_5_1[0][0]
 DEFAULT_GEOMETRY = TABLE_5_1[0][1]
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_into(q, th, out):
     """``mass`` into ``out`` (3, 3): no allocation."""
     c2 = np.cos(q[1])
@@ -103,7 +105,7 @@ def mass(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_partials_into(q, th, out):
     """``mass_partials`` into ``out`` (3, 3, 3): no allocation."""
     s3 = np.sin(q[2])
@@ -138,7 +140,7 @@ def mass_partials(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def coriolis_into(q, qd, th, out):
     """``coriolis`` into ``out`` (3, 3): no allocation."""
     s23 = np.sin(q[1] + q[2])
@@ -167,7 +169,7 @@ def coriolis(q, qd, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def friction_into(th, out):
     """``friction`` into ``out`` (3,): no allocation."""
     out[0] = th[6]
@@ -183,7 +185,7 @@ def friction(th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def gravity_into(q, th, out):
     """``gravity`` into ``out`` (3,): no allocation."""
     out[:] = 0.0
@@ -197,7 +199,7 @@ def gravity(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_into(q, qd, qdd, out):
     """``regressor`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
@@ -243,7 +245,7 @@ def regressor(q, qd, qdd):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_dot_into(q, qd, qdd, qddd, out):
     """``regressor_dot`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
@@ -302,7 +304,7 @@ def regressor_dot(q, qd, qdd, qddd):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def fk_into(q, geo, out):
     """``fk`` into ``out`` (2,): no allocation."""
     l1, l2, l3 = geo[0], geo[1], geo[2]
@@ -321,7 +323,7 @@ def fk(q, geo):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def jacobian_into(q, geo, out):
     """``jacobian`` into ``out`` (2, 3): no allocation."""
     l1, l2, l3 = geo[0], geo[1], geo[2]
@@ -350,7 +352,7 @@ def jacobian(q, geo):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def jacobian_dir_into(q, v, geo, out):
     """``jacobian_dir`` into ``out`` (2, 3): no allocation."""
     l1, l2, l3 = geo[0], geo[1], geo[2]

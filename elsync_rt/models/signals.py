@@ -17,7 +17,8 @@ Packed form, shared by the live loop and the simulator (numba-friendly):
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from ..jit import kernel
 
 TERM_COMPONENT = 0
 TERM_AMP = 1
@@ -27,7 +28,7 @@ TERM_RAMP = 4  # 1/s^3
 TERM_WIDTH = 5
 
 
-@njit(cache=True)
+@kernel
 def eval_signal(t, offset, terms, out):
     """Value and first three time derivatives at ``t`` into ``out`` (4, d).
 
@@ -70,7 +71,7 @@ def eval_signal(t, offset, terms, out):
             out[3, c] += s3
 
 
-@njit(cache=True)
+@kernel
 def eval_scalar(t, offset0, terms):
     """Value of a scalar signal (a delay) at ``t``; derivatives not needed."""
     v = offset0

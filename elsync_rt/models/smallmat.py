@@ -9,40 +9,65 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..jit import kernel
+
 
 @njit(cache=True)
 def matvec(a, x):
     """``a @ x``."""
     out = np.zeros(a.shape[0])
+    matvec_into(a, x, out)
+    return out
+
+
+@kernel
+def matvec_into(a, x, out):
+    """``out <- a @ x`` (no allocation)."""
     for i in range(a.shape[0]):
         s = 0.0
         for j in range(a.shape[1]):
             s += a[i, j] * x[j]
         out[i] = s
-    return out
 
 
 @njit(cache=True)
 def tmatvec(a, x):
     """``a.T @ x``."""
     out = np.zeros(a.shape[1])
+    tmatvec_into(a, x, out)
+    return out
+
+
+@kernel
+def tmatvec_into(a, x, out):
+    """``out <- a.T @ x`` (no allocation; the same sums in the same order as ``tmatvec``)."""
+    for j in range(a.shape[1]):
+        out[j] = 0.0
     for i in range(a.shape[0]):
         xi = x[i]
         for j in range(a.shape[1]):
             out[j] += a[i, j] * xi
-    return out
 
 
 @njit(cache=True)
 def matmul(a, b):
     """``a @ b``."""
     out = np.zeros((a.shape[0], b.shape[1]))
+    matmul_into(a, b, out)
+    return out
+
+
+@kernel
+def matmul_into(a, b, out):
+    """``out <- a @ b`` (no allocation; the same sums in the same order as ``matmul``)."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            out[i, j] = 0.0
     for i in range(a.shape[0]):
         for k in range(a.shape[1]):
             aik = a[i, k]
             for j in range(b.shape[1]):
                 out[i, j] += aik * b[k, j]
-    return out
 
 
 @njit(cache=True)
@@ -50,6 +75,14 @@ def inv_small(a):
     """Inverse of a 1x1, 2x2 or 3x3 matrix by cofactors; Gauss-Jordan beyond."""
     n = a.shape[0]
     out = np.empty((n, n))
+    inv_small_into(a, out, np.empty((n, n)) if n > 3 else np.empty((0, 0)))
+    return out
+
+
+@kernel
+def inv_small_into(a, out, work):
+    """``inv_small`` into ``out`` (n, n); ``work`` (n, n) is the Gauss-Jordan scratch beyond n = 3 (else unused)."""
+    n = a.shape[0]
     if n == 1:
         out[0, 0] = 1.0 / a[0, 0]
     elif n == 2:
@@ -73,7 +106,10 @@ def inv_small(a):
         out[1, 2] = (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) / det
         out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / det
     else:
-        w = a.copy()
+        w = work
+        for i in range(n):
+            for j in range(n):
+                w[i, j] = a[i, j]
         for i in range(n):
             for j in range(n):
                 out[i, j] = 1.0 if i == j else 0.0
@@ -95,17 +131,16 @@ def inv_small(a):
                     for j in range(n):
                         w[r, j] -= f * w[c, j]
                         out[r, j] -= f * out[c, j]
-    return out
 
 
-@njit(cache=True)
+@kernel
 def copy_head(src, dst):
     """``dst[:] = src[:len(dst)]`` (or ``dst[:len(src)] = src`` when ``src`` is the shorter), no slicing."""
     for i in range(min(src.shape[0], dst.shape[0])):
         dst[i] = src[i]
 
 
-@njit(cache=True)
+@kernel
 def split_row(buf, m, first, second, row):
     """``first[row] = buf[:m]``, ``second[row] = buf[m:2m]`` (a peer sample into the law's arrays)."""
     for a in range(m):
@@ -113,7 +148,7 @@ def split_row(buf, m, first, second, row):
         second[row, a] = buf[m + a]
 
 
-@njit(cache=True)
+@kernel
 def lerp_into(a, b, frac, out):
     """``out <- a + frac (b - a)`` (small vectors, no allocation)."""
     for i in range(out.shape[0]):

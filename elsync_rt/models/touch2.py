@@ -38,6 +38,8 @@ import numba
 
 from . import touch3 as _touch3
 
+from ..jit import kernel
+
 N_DOF = 2
 N_PARAMS = 4
 PARAM_NAMES = ("p1", "p2", "p3", "p4")
@@ -53,7 +55,7 @@ DEFAULT_PARAMS = (
 DEFAULT_GEOMETRY = ()
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_into(q, th, out):
     """``mass`` into ``out`` (2, 2): no allocation."""
     c2 = np.cos(q[1])
@@ -70,7 +72,7 @@ def mass(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_partials_into(q, th, out):
     """``mass_partials`` into ``out`` (2, 2, 2): no allocation."""
     s2 = np.sin(q[1])
@@ -87,7 +89,7 @@ def mass_partials(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def coriolis_into(q, qd, th, out):
     """``coriolis`` into ``out`` (2, 2): no allocation."""
     c = th[0] * np.sin(q[1]) * np.cos(q[1])
@@ -105,7 +107,7 @@ def coriolis(q, qd, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def friction_into(th, out):
     """``friction`` into ``out`` (2,): no allocation."""
     out[:] = 0.0
@@ -119,7 +121,7 @@ def friction(th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def gravity_into(q, th, out):
     """``gravity`` into ``out`` (2,): no allocation."""
     out[:] = 0.0
@@ -134,7 +136,7 @@ def gravity(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_into(q, qd, qdd, out):
     """``regressor`` into ``out`` (2, 4): no allocation."""
     s2 = np.sin(q[1])
@@ -157,7 +159,7 @@ def regressor(q, qd, qdd):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_dot_into(q, qd, qdd, qddd, out):
     """``regressor_dot`` into ``out`` (2, 4): no allocation."""
     s2 = np.sin(q[1])

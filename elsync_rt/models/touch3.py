@@ -172,6 +172,8 @@ import math
 import numpy as np
 import numba
 
+from ..jit import kernel
+
 N_DOF = 3
 N_PARAMS = 9
 PARAM_NAMES = ("a1", "a2", "a3", "a4", "g1", "g2", "fd1", "fd2", "fd3")
@@ -252,7 +254,7 @@ def in_range(q, margin=0.0):
     return range_margin(q).min() >= margin
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_into(q, th, out):
     """``mass`` into ``out`` (3, 3): no allocation."""
     c2 = np.cos(q[1])
@@ -274,7 +276,7 @@ def mass(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def mass_partials_into(q, th, out):
     """``mass_partials`` into ``out`` (3, 3, 3): no allocation."""
     s2 = np.sin(q[1])
@@ -300,7 +302,7 @@ def mass_partials(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def coriolis_into(q, qd, th, out):
     """``coriolis`` into ``out`` (3, 3): no allocation."""
     s2 = np.sin(q[1])
@@ -329,7 +331,7 @@ def coriolis(q, qd, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def friction_into(th, out):
     """``friction`` into ``out`` (3,): no allocation."""
     out[0] = th[6]
@@ -345,7 +347,7 @@ def friction(th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def gravity_into(q, th, out):
     """``gravity`` into ``out`` (3,): no allocation."""
     out[0] = 0.0
@@ -361,7 +363,7 @@ def gravity(q, th):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_into(q, qd, qdd, out):
     """``regressor`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
@@ -396,7 +398,7 @@ def regressor(q, qd, qdd):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def regressor_dot_into(q, qd, qdd, qddd, out):
     """``regressor_dot`` into ``out`` (3, 9): no allocation."""
     s2 = np.sin(q[1])
@@ -453,7 +455,7 @@ def regressor_dot(q, qd, qdd, qddd):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def fk_into(q, geo, out):
     """``fk`` into ``out`` (3,): no allocation."""
     l1, l2, y0, z0 = geo[0], geo[1], geo[2], geo[3]
@@ -472,7 +474,7 @@ def fk(q, geo):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def jacobian_into(q, geo, out):
     """``jacobian`` into ``out`` (3, 3): no allocation."""
     l1, l2 = geo[0], geo[1]
@@ -502,7 +504,7 @@ def jacobian(q, geo):
     return out
 
 
-@numba.njit(cache=True)
+@kernel
 def jacobian_dir_into(q, v, geo, out):
     """``jacobian_dir`` into ``out`` (3, 3): no allocation."""
     l1, l2 = geo[0], geo[1]

@@ -16,18 +16,19 @@ identically.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from ..jit import kernel
 
 NO_SAMPLE = -1.0
 GAP_SEARCH_TICKS = 64  # how far a lost sample is bridged before giving up on a side
 
 
-@njit(cache=True)
+@kernel
 def _held(ticks, tick):
     return tick >= 0 and ticks[tick % ticks.shape[0]] == tick
 
 
-@njit(cache=True)
+@kernel
 def sample_delayed(vals, ticks, newest, query_tick, out):
     """Fill ``out`` with the peer's value at sender tick ``query_tick`` (float, ``(t - T)/dt``).
 

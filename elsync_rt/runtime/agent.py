@@ -352,11 +352,10 @@ class Agent:
             # with a valid tag must not become a peer's newest tick before the start
             self._drain(None if self.start_local_ns is None else time.monotonic_ns() - self.start_local_ns)
 
-    def _warm_up(self) -> None:
-        """Call every compiled function of the tick once before the start, so the first ticks do not
-        load or compile kernels (hundreds of ms) and skip ahead."""
+    def _warm_up_compute(self) -> None:
+        """Call every compiled function of the tick that needs no device once, before the device starts:
+        with a cold numba cache this compiles for seconds, and a device's servo must not run meanwhile."""
         y = np.zeros(self.m)
-        self._read(y)
         all_finite(y)
         yy = self._law_input(y)
         self.ctl.init(0.0, yy)
@@ -371,13 +370,18 @@ class Agent:
         for ib in self.inbox.values():
             ib.sample(0, 0.1, buf)
         split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
-        self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
-        if self.servo_driven:  # no command until the loop runs (nothing stale before)
-            self.device.clear_command()
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
             eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
+
+    def _warm_up_device(self) -> None:
+        """The device's side of the tick once after its start (its read and a zero command), so the first
+        ticks do not load kernels (hundreds of ms) and skip ahead."""
+        self._read(np.zeros(self.m))
+        self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
+        if self.servo_driven:  # no command until the loop runs (nothing stale before)
+            self.device.clear_command()
         if self.simulated_plant:
             models.jacobian(self.scen.model_info.kind, self.device.true_state()[0], self.me.geometry)
 
@@ -426,8 +430,9 @@ class Agent:
             self.log.put(self.ch_config, 0, encode(cfg))
             self.log.end_tick()
             self.ep = UdpEndpoint(self.addresses[self.id])
+            self._warm_up_compute()
             self.device.start()
-            self._warm_up()
+            self._warm_up_device()
             # before the barrier: mlockall and gc.collect take ~0.1 s, which must not delay tick 0
             self.rt_info = enter_realtime(fifo=True, cpu=self.cpu) if self.realtime else {}
             first_tick = self._barrier()

@@ -57,7 +57,7 @@ class AgentController:
         self.k3 = np.array([scen.links[l].k3 for l in self.in_links]).reshape(n_in, m)
         self.k4 = np.array([scen.links[l].k4 for l in self.in_links]).reshape(n_in, m)
         self.geometry = self.params.geometry
-        self.state = new_state(m, p)
+        self.state = new_state(m, p, n)
         self.out = o = new_output(m, n, p)
         self._xf_prev = np.zeros((m, 2))
         self._e_prev = np.zeros(m)

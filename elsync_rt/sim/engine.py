@@ -19,16 +19,19 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+import numba
+from numba import njit, prange
 
 from .. import models
 from ..config import Scenario
 from ..control import dispatch, registry
 from ..control.dispatch import law_init, law_step
-from ..control.law import LawSpec, PeerInputs, new_output, new_state, params_for
-from ..models.signals import TERM_WIDTH, eval_scalar
-from ..models.smallmat import tmatvec
-from ..net.delay import sample_delayed
+from ..control.law import LawOutput, LawParams, LawSpec, LawState, PeerInputs, new_output, new_state, params_for
+from ..models.signals import TERM_AMP, TERM_WIDTH, eval_scalar
+from ..models.smallmat import tmatvec_into
+from ..net.delay import GAP_SEARCH_TICKS, sample_delayed
+
+from ..jit import kernel
 
 
 @njit(cache=True)
@@ -44,11 +47,21 @@ def plant_heun(kind, q, qd, tau, th, h, substeps):
     Also the simulated device's integrator (devicefactory), so a live agent's
     simulated plant integrates exactly as the simulator's.
     """
+    n = q.shape[0]
+    plant_heun_into(kind, q, qd, tau, th, h, substeps, np.empty((4, n)), np.empty((2, n, n)), np.empty((3, n)))
+
+
+@kernel
+def plant_heun_into(kind, q, qd, tau, th, h, substeps, vecs, mats, fd_vecs):
+    """``plant_heun`` with its scratch given: ``vecs`` (4, n), and ``mats`` (2, n, n) and ``fd_vecs`` (3, n) for
+    ``models.forward_dynamics_into``. No allocation."""
+    a0, q1, v1, a1 = vecs[0], vecs[1], vecs[2], vecs[3]
     for _ in range(substeps):
-        a0 = models.forward_dynamics(kind, q, qd, tau, th)
-        q1 = q + h * qd
-        v1 = qd + h * a0
-        a1 = models.forward_dynamics(kind, q1, v1, tau, th)
+        models.forward_dynamics_into(kind, q, qd, tau, th, mats, fd_vecs, a0)
+        for j in range(q.shape[0]):
+            q1[j] = q[j] + h * qd[j]
+            v1[j] = qd[j] + h * a0[j]
+        models.forward_dynamics_into(kind, q1, v1, tau, th, mats, fd_vecs, a1)
         for j in range(q.shape[0]):
             q[j] += 0.5 * h * (qd[j] + v1[j])
             qd[j] += 0.5 * h * (a0[j] + a1[j])
@@ -138,9 +151,76 @@ class Record(NamedTuple):
 MEASURE_Q, MEASURE_X, MEASURE_Q_QDOT = 0, 1, 2
 #: |e| (rad or m) past which a run counts as diverged and stops (any non-finite e or command does too)
 DIVERGENCE_BOUND = 1e3
+#: ring slots of the sent-sample history beyond the longest delay (ticks): the reads of a tick stay inside it
+HISTORY_MARGIN_TICKS = GAP_SEARCH_TICKS + 4
 
 
-@njit(cache=True)
+class Scratch(NamedTuple):
+    """The loop's buffers, allocated before it; index ``[variant, ...]`` (``_scratch``).
+
+    Parameters
+    ----------
+    q, qd : (V, N, n) float
+        The plants' joint angles (rad) and velocities (rad/s).
+    hist : (V, N, R, 2m) float
+        Ring of what each agent sent, ``[e, e_f]``; slot ``k % R`` holds tick ``k``.
+    hist_ticks : (V, R) int
+        The tick each slot holds (-1: none yet).
+    y : (V, ny) float
+        The law's measurement (``x``, or ``[q, q']`` for the velocity form).
+    tau : (V, N, n) float
+        The joint torque each law asks for (N m).
+    peer_e, peer_ef, peer_k3, peer_k4 : (V, max_in, m) float
+        One agent's in-link samples and gains (``control.law.PeerInputs``).
+    peer_delta : (V, max_in) float
+    sample : (V, 2m) float
+        One delayed read.
+    force : (V, m) float
+        A task force (N): the clamped command, or a disturbance.
+    applied, jtf : (V, n) float
+        The torque applied to a plant, and ``J' F`` (N m).
+    jac : (V, m, n) float
+        ``J(q)`` of a task-space model.
+    heun : (V, 4, n) float
+        ``plant_heun_into``'s stages.
+    fd_mats : (V, 2, n, n) float
+    fd_vecs : (V, 3, n) float
+        ``models.forward_dynamics_into``'s scratch.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    hist: np.ndarray
+    hist_ticks: np.ndarray
+    y: np.ndarray
+    tau: np.ndarray
+    peer_e: np.ndarray
+    peer_ef: np.ndarray
+    peer_delta: np.ndarray
+    peer_k3: np.ndarray
+    peer_k4: np.ndarray
+    sample: np.ndarray
+    force: np.ndarray
+    applied: np.ndarray
+    jtf: np.ndarray
+    jac: np.ndarray
+    heun: np.ndarray
+    fd_mats: np.ndarray
+    fd_vecs: np.ndarray
+
+
+def _scratch(n_variants: int, q0: np.ndarray, m: int, max_in: int, ring: int, ny: int) -> Scratch:
+    v, n_agents, n = q0.shape
+    hist_ticks = np.full((v, ring), -1, dtype=np.int64)
+    hist_ticks[:, 0] = 0  # the initial samples, exchanged before t = 0
+    z = np.zeros
+    return Scratch(q0.copy(), z((v, n_agents, n)), z((v, n_agents, ring, 2 * m)), hist_ticks, z((v, ny)),
+                   z((v, n_agents, n)), z((v, max_in, m)), z((v, max_in, m)), z((v, max_in)), z((v, max_in, m)),
+                   z((v, max_in, m)), z((v, 2 * m)), z((v, m)), z((v, n)), z((v, n)), z((v, m, n)),
+                   z((v, 4, n)), z((v, 2, n, n)), z((v, 3, n)))
+
+
+@kernel(inline=True)
 def _diverged(o):
     """The law's output of one agent-tick is non-finite or past ``DIVERGENCE_BOUND``."""
     for a in range(o.e.shape[0]):
@@ -155,95 +235,97 @@ def _diverged(o):
     return False
 
 
-@njit(cache=True)
+@kernel(inline=True)
 def _measure(measure, kind, q, qd, geo, y):
-    """The law's input: ``q`` itself, ``x = f(q)`` into ``y``, or ``[q, q']`` into ``y`` (velocity form)."""
-    if measure == MEASURE_Q:
-        return q
+    """The law's input into ``y`` when it is not ``q`` itself: ``x = f(q)``, or ``[q, q']`` (velocity form)."""
     if measure == MEASURE_X:
-        x = models.fk(kind, q, geo)
-        for a in range(x.shape[0]):
-            y[a] = x[a]
-    else:
+        models.fk_into(kind, q, geo, y)
+    elif measure == MEASURE_Q_QDOT:
         n = q.shape[0]
         for j in range(n):
             y[j] = q[j]
             y[n + j] = qd[j]
-    return y
 
 
-@njit(cache=True)
-def _read_peers(i, k, t, dt, net, hist, hist_ticks, newest, buf, peer_e, peer_ef, peer_delta, peer_k3, peer_k4, rec):
-    """Agent ``i``'s in-neighbour samples at ``t - T_ij(t)`` into the peer buffers (and ``rec``); returns how many.
+@kernel(inline=True)
+def _read_peers(i, k, t, dt, record_all, net, w, newest, rec):
+    """Agent ``i``'s in-neighbour samples at ``t - T_ij(t)`` into ``w``'s peer buffers (and ``rec``); returns how many.
 
-    ``hist`` (N, T, 2m) is what every agent sent per tick; ``newest`` the last tick a peer's sample has
+    ``w.hist`` holds what every agent sent per tick; ``newest`` is the last tick a peer's sample has
     reached the receiver by (a sample sent at tick k arrives from tick k+1 on).
     """
-    m = peer_e.shape[1]
+    m = w.peer_e.shape[1]
+    buf = w.sample
     nl = 0
     for s in range(net.in_links.shape[1]):
         l = net.in_links[i, s]
         if l < 0:
             break
         req = eval_scalar(t, net.delay_offset[l], net.delay_terms[l])
-        src, late = sample_delayed(hist[net.sender[l]], hist_ticks, newest, (t - req) / dt, buf)
+        src, late = sample_delayed(w.hist[net.sender[l]], w.hist_ticks, newest, (t - req) / dt, buf)
         for a in range(m):
-            peer_e[s, a] = buf[a]
-            peer_ef[s, a] = buf[m + a]
-            peer_k3[s, a] = net.k3[l, a]
-            peer_k4[s, a] = net.k4[l, a]
-            rec.peer[l, k, a] = buf[a]
-            rec.peer[l, k, m + a] = buf[m + a]
-        peer_delta[s] = net.delta[l]
-        rec.delay_requested[l, k] = req
-        rec.delay_realized[l, k] = t - src * dt
-        rec.late[l, k] = late
+            w.peer_e[s, a] = buf[a]
+            w.peer_ef[s, a] = buf[m + a]
+            w.peer_k3[s, a] = net.k3[l, a]
+            w.peer_k4[s, a] = net.k4[l, a]
+        w.peer_delta[s] = net.delta[l]
+        if record_all:
+            for a in range(2 * m):
+                rec.peer[l, k, a] = buf[a]
+            rec.delay_requested[l, k] = req
+            rec.delay_realized[l, k] = t - src * dt
+            rec.late[l, k] = late
         nl += 1
     return nl
 
 
-@njit(cache=True)
-def _apply_output(i, k, force_command, task, kind, q, y, o, plant, tau, force, hist, rec):
-    """The law's output ``o`` of agent ``i`` at tick ``k``: the joint torque ``tau[i]`` it asks for (a force
-    command clamped to the force limit and mapped by ``J(q)'``), the record and what the agent sends."""
+@kernel(inline=True)
+def _apply_output(i, k, slot, force_command, task, record_all, kind, q, y, o, plant, w, rec):
+    """The law's output ``o`` of agent ``i`` at tick ``k``: the joint torque ``w.tau[i]`` it asks for (a force
+    command clamped to the force limit and mapped by ``J(q)'``), the record and what the agent sends
+    (into history slot ``slot``)."""
     m = o.e.shape[0]
     n = q.shape[0]
+    tau, force = w.tau[i], w.force
     if force_command:
         for a in range(m):  # a force-controlled device clamps the force it is sent
             force[a] = min(max(o.force[a], -plant.force_limit[i, a]), plant.force_limit[i, a])
-        tj = tmatvec(models.jacobian(kind, q, plant.geometry[i]), force)
-        for j in range(n):
-            tau[i, j] = tj[j]
+        models.jacobian_into(kind, q, plant.geometry[i], w.jac)
+        tmatvec_into(w.jac, force, tau)
         for a in range(m):
             rec.x[i, k, a] = y[a]
     else:
         for j in range(n):
-            tau[i, j] = o.tau[j]
+            tau[j] = o.tau[j]
         if task:
             for a in range(m):
                 rec.x[i, k, a] = o.x[a]
+    hist = w.hist[i, slot]
     for a in range(m):
         rec.e[i, k, a] = o.e[a]
-        rec.ef[i, k, a] = o.ef[a]
-        rec.rf[i, k, a] = o.rf[a]
-        rec.b_hat[i, k, a] = o.b_hat[a]
-        rec.force[i, k, a] = o.force[a]
-        hist[i, k, a] = o.e[a]
-        hist[i, k, m + a] = o.ef[a]
-    for j in range(o.theta_hat.shape[0]):
-        rec.theta_hat[i, k, j] = o.theta_hat[j]
+        hist[a] = o.e[a]
+        hist[m + a] = o.ef[a]
     for j in range(n):
         rec.q[i, k, j] = q[j]
-        rec.tau[i, k, j] = tau[i, j]
+        rec.tau[i, k, j] = tau[j]
+    if record_all:
+        for a in range(m):
+            rec.ef[i, k, a] = o.ef[a]
+            rec.rf[i, k, a] = o.rf[a]
+            rec.b_hat[i, k, a] = o.b_hat[a]
+            rec.force[i, k, a] = o.force[a]
+        for j in range(o.theta_hat.shape[0]):
+            rec.theta_hat[i, k, j] = o.theta_hat[j]
 
 
-@njit(cache=True)
-def _advance_plant(i, t, dt, substeps, task, kind, q, qd, tau_i, plant, dist, force):
+@kernel(inline=True)
+def _advance_plant(i, t, dt, substeps, task, kind, plant, dist, w):
     """Plant ``i`` from ``t`` to ``t + dt``: torque clamped to the device limits (as a device does) plus the
     scenario's disturbance (a task-space force on the end effector for a task law), both held."""
+    q, qd, applied, force = w.q[i], w.qd[i], w.applied, w.force
     n = q.shape[0]
-    applied = tau_i.copy()
     for j in range(n):
+        applied[j] = w.tau[i, j]
         if applied[j] > plant.torque_limit[i, j]:
             applied[j] = plant.torque_limit[i, j]
         elif applied[j] < -plant.torque_limit[i, j]:
@@ -253,22 +335,100 @@ def _advance_plant(i, t, dt, substeps, task, kind, q, qd, tau_i, plant, dist, fo
             if task:
                 force[:] = 0.0
                 force[dist.axis[d]] = dist.amplitude[d]
-                applied += tmatvec(models.jacobian(kind, q, plant.geometry[i]), force)
+                models.jacobian_into(kind, q, plant.geometry[i], w.jac)
+                tmatvec_into(w.jac, force, w.jtf)
+                for j in range(n):
+                    applied[j] += w.jtf[j]
             else:
                 applied[dist.axis[d]] += dist.amplitude[d]
-    _plant_step(kind, q, qd, applied, plant.params[i], dt, substeps)
+    plant_heun_into(kind, q, qd, applied, plant.params[i], dt / substeps, substeps, w.heun, w.fd_mats, w.fd_vecs)
 
 
-@njit(cache=True, nogil=True)
-def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps, plant, net, dist, params, states,
-              outs, rec):
-    """The whole run, in place on ``rec``; returns the number of ticks run.
+@njit(cache=True, inline='always')
+def _law_records(params, states, outs, v, i):
+    """Agent ``i``'s ``LawParams``, ``LawState`` and ``LawOutput`` in variant ``v`` (views of the batch)."""
+    b, s, o = params, states, outs
+    p = LawParams(b.kind[v, i], b.geometry[v, i], b.des_offset[v, i], b.des_terms[v, i], b.gains[v, i],
+                  b.gamma_theta[v, i], b.alpha[v, i], b.subtask[v, i], b.theta_hat0[v, i], b.b_hat0[v, i],
+                  b.phi[v, i], b.gam[v, i])
+    st = LawState(s.xf[v, i], s.e0[v, i], s.ye0[v, i], s.acc_th[v, i], s.acc_s[v, i], s.des[v, i], s.reg[v, i],
+                  s.vec[v, i], s.mat[v, i])
+    out = LawOutput(o.e[v, i], o.ef[v, i], o.rf[v, i], o.x[v, i], o.theta_hat[v, i], o.b_hat[v, i],
+                    o.force[v, i], o.tau[v, i])
+    return p, st, out
+
+
+@njit(cache=True, inline='always')
+def _variant(plant, net, dist, rec, scratch, v):
+    """The records of variant ``v`` (views of the batch)."""
+    pl = Plant(plant.params[v], plant.geometry[v], plant.q0[v], plant.torque_limit[v], plant.force_limit[v])
+    nt = Network(net.sender[v], net.delay_offset[v], net.delay_terms[v], net.delta[v], net.k3[v], net.k4[v],
+                 net.in_links[v])
+    ds = Disturbances(dist.agent[v], dist.axis[v], dist.start[v], dist.stop[v], dist.amplitude[v])
+    rc = Record(rec.q[v], rec.x[v], rec.e[v], rec.ef[v], rec.rf[v], rec.tau[v], rec.force[v], rec.theta_hat[v],
+                rec.b_hat[v], rec.peer[v], rec.delay_requested[v], rec.delay_realized[v], rec.late[v])
+    w = scratch
+    sc = Scratch(w.q[v], w.qd[v], w.hist[v], w.hist_ticks[v], w.y[v], w.tau[v], w.peer_e[v], w.peer_ef[v],
+                 w.peer_delta[v], w.peer_k3[v], w.peer_k4[v], w.sample[v], w.force[v], w.applied[v], w.jtf[v],
+                 w.jac[v], w.heun[v], w.fd_mats[v], w.fd_vecs[v])
+    return pl, nt, ds, rc, sc
+
+
+@kernel
+def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net, dist,
+                 params, states, outs, rec, scratch, v):
+    """Variant ``v`` of the batch from start to end (or to its diverged tick); returns the ticks it ran.
+
+    A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
+    ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
+    """
+    pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v)
+    n_agents = w.q.shape[0]
+    m = w.peer_e.shape[1]
+    ring = w.hist_ticks.shape[0]
+    diverged = False
+
+    # t = 0: initial states, and the initial samples agents exchange before the start
+    for i in range(n_agents):
+        p, s, o = _law_records(params, states, outs, v, i)
+        _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
+        yy = w.q[i] if measure == MEASURE_Q else w.y
+        law_init(law_id, 0.0, yy, dt, p, s)
+        for a in range(m):
+            w.hist[i, 0, a] = s.e0[a]  # e_f(0) = 0
+
+    for k in range(n_ticks):
+        t = k * dt
+        newest = k - 1 if k > 0 else 0
+        slot = k % ring
+        for i in range(n_agents):
+            nl = _read_peers(i, k, t, dt, record_all, nt, w, newest, rc)
+            peers = PeerInputs(w.peer_e[:nl], w.peer_ef[:nl], w.peer_delta[:nl], w.peer_k3[:nl], w.peer_k4[:nl])
+            _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
+            yy = w.q[i] if measure == MEASURE_Q else w.y
+            p, s, o = _law_records(params, states, outs, v, i)
+            law_step(law_id, t, yy, dt, peers, p, s, o)
+            _apply_output(i, k, slot, force_command, task, record_all, kind, w.q[i], yy, o, pl, w, rc)
+            if _diverged(o):
+                diverged = True
+        w.hist_ticks[slot] = k  # readers of this tick read up to tick k - 1 only
+        if diverged:
+            return k + 1
+        for i in range(n_agents):
+            _advance_plant(i, t, dt, substeps, task, kind, pl, ds, w)
+    return n_ticks
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net, dist,
+              params, states, outs, rec, scratch, ran):
+    """A batch of runs, in place on ``rec``, in parallel over the variant axis; ``ran[v]``: ticks variant ``v`` ran.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
     (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
-    (``_advance_plant``). A run whose error or command goes non-finite or past
-    ``DIVERGENCE_BOUND`` stops after recording that tick (``k + 1`` ticks run). The GIL is
-    released, so runs on several threads use several cores.
+    (``_advance_plant``). A variant whose error or command goes non-finite or past
+    ``DIVERGENCE_BOUND`` stops after recording that tick (``k + 1`` ticks run); the others go on.
+    Nothing is allocated in the loop: every buffer is in ``scratch``.
 
     Parameters
     ----------
@@ -280,6 +440,9 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
         The law commands a task force (``o.force``, clamped to the force limit, applied as ``J' F``).
     task : bool
         A task-space law: disturbances are forces on the end effector.
+    record_all : bool
+        Record every field; else only ``q``, ``x``, ``e`` and ``tau`` (what the metrics need; the other
+        fields of ``rec`` may have no ticks).
     kind : int
         Model id (``models.KIND``).
     dt : float
@@ -291,61 +454,40 @@ def _simulate(law_id, measure, force_command, task, kind, dt, n_ticks, substeps,
     plant : Plant
     net : Network
     dist : Disturbances
-    params, states, outs : tuple of LawParams, LawState, LawOutput
-        One per agent (``control.law``).
+    params : LawParams
+    states : LawState
+    outs : LawOutput
+        Every field with two leading axes ``[variant, agent]`` (``control.law``).
     rec : Record
-        Filled in place, index ``[agent, tick, axis]`` and ``[link, tick]``.
+        Filled in place, index ``[variant, agent, tick, axis]`` and ``[variant, link, tick]``.
+    scratch : Scratch
+    ran : (V,) int
+        Written: the ticks each variant ran.
+
+    ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
-    n_agents = plant.q0.shape[0]
-    n = plant.q0.shape[1]
-    m = rec.e.shape[2]
-    q = plant.q0.copy()
-    qd = np.zeros((n_agents, n))
-    hist = np.zeros((n_agents, n_ticks, 2 * m))  # what each agent sent: [e, e_f] per tick
-    hist_ticks = np.arange(n_ticks)
-    y = np.zeros(2 * n if measure == MEASURE_Q_QDOT else m)
-    tau = np.zeros((n_agents, n))
-    max_in = net.in_links.shape[1]
-    peer_e = np.zeros((max_in, m))
-    peer_ef = np.zeros((max_in, m))
-    peer_delta = np.zeros(max_in)
-    peer_k3 = np.zeros((max_in, m))
-    peer_k4 = np.zeros((max_in, m))
-    buf = np.zeros(2 * m)
-    force = np.zeros(m)
-    diverged = False
-
-    # t = 0: initial states, and the initial samples agents exchange before the start
-    for i in range(n_agents):
-        yy = _measure(measure, kind, q[i], qd[i], plant.geometry[i], y)
-        law_init(law_id, 0.0, yy, dt, params[i], states[i])
-        e0 = states[i].e0
-        for a in range(m):
-            hist[i, 0, a] = e0[a]  # e_f(0) = 0
-
-    for k in range(n_ticks):
-        t = k * dt
-        newest = k - 1 if k > 0 else 0
-        for i in range(n_agents):
-            nl = _read_peers(i, k, t, dt, net, hist, hist_ticks, newest, buf, peer_e, peer_ef, peer_delta, peer_k3,
-                             peer_k4, rec)
-            peers = PeerInputs(peer_e[:nl], peer_ef[:nl], peer_delta[:nl], peer_k3[:nl], peer_k4[:nl])
-            yy = _measure(measure, kind, q[i], qd[i], plant.geometry[i], y)
-            o = outs[i]
-            law_step(law_id, t, yy, dt, peers, params[i], states[i], o)
-            _apply_output(i, k, force_command, task, kind, q[i], yy, o, plant, tau, force, hist, rec)
-            if _diverged(o):
-                diverged = True
-        if diverged:
-            return k + 1
-        for i in range(n_agents):
-            _advance_plant(i, t, dt, substeps, task, kind, q[i], qd[i], tau[i], plant, dist, force)
-    return n_ticks
+    for v in prange(ran.shape[0]):
+        ran[v] = _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant,
+                              net, dist, params, states, outs, rec, scratch, v)
 
 
-def _loop_for(spec: LawSpec):
-    """The compiled loop for ``spec`` (for a law without a dispatch branch, a copy compiled for it)."""
-    return dispatch.for_law(_simulate, spec, nogil=True)
+@njit(cache=True, nogil=True)
+def _simulate_serial(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
+                     dist, params, states, outs, rec, scratch, ran):
+    """``_simulate`` on the calling thread alone (GIL released): for one core, or for callers that run
+    batches on threads of their own (numba's default threading layer must not be entered from two)."""
+    for v in range(ran.shape[0]):
+        ran[v] = _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant,
+                              net, dist, params, states, outs, rec, scratch, v)
+
+
+def _loop_for(spec: LawSpec, parallel: bool):
+    """The compiled loop for ``spec``: for a law without a dispatch branch, copies compiled for it."""
+    loop = _simulate if parallel else _simulate_serial
+    if spec.law_id >= 0:
+        return loop
+    run = dispatch.for_law(_run_variant, spec)  # with reference counts: a plug-in law may allocate
+    return dispatch.recompiled(loop, spec.name, {"_run_variant": run}, parallel=parallel, nogil=True)
 
 
 @dataclass
@@ -378,7 +520,7 @@ class SimResult:
 def pack(scen: Scenario, spec: LawSpec):
     """The scenario as the records the loop takes: ``(Plant, Network, Disturbances, params)``.
 
-    ``params`` is a tuple of one ``LawParams`` per agent (also what a sweep would batch).
+    ``params`` is a tuple of one ``LawParams`` per agent.
     """
     m = scen.error_dim
     ids = [a.id for a in scen.agents]
@@ -412,39 +554,122 @@ def pack(scen: Scenario, spec: LawSpec):
     return plant, net, dist, params
 
 
-def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
-    """Run the scenario (sync and duration as configured) and return the arrays."""
+def _stack(records):
+    """One record of the same type whose fields stack the records' fields on a new leading axis.
+
+    Fields of unequal shape (the packed terms of delays or of the desired trajectory, where variants
+    have more or fewer terms) are zero-padded: a zero term adds exactly nothing.
+    """
+    fields = []
+    for values in zip(*records):
+        arrays = [np.asarray(x) for x in values]
+        shape = tuple(max(s) for s in zip(*(a.shape for a in arrays)))
+        if all(a.shape == shape for a in arrays):
+            fields.append(np.ascontiguousarray(np.stack(arrays)))
+            continue
+        out = np.zeros((len(arrays), *shape), dtype=arrays[0].dtype)
+        for k, a in enumerate(arrays):
+            out[(k, *(slice(0, d) for d in a.shape))] = a
+        fields.append(out)
+    return type(records[0])(*fields)
+
+
+def _longest_delay_ticks(net: Network, dt: float) -> int:
+    """An upper bound of every link's delay, in ticks: the mean plus every term's amplitude."""
+    if net.delay_offset.size == 0:
+        return 0
+    bound = net.delay_offset + np.abs(net.delay_terms[..., TERM_AMP]).sum(axis=-1)
+    return int(np.ceil(float(bound.max()) / dt))
+
+
+def _spec_of(scen: Scenario, velocity_form: bool) -> LawSpec:
     spec = registry.get(scen.law)
     if velocity_form:
         if spec.velocity_form is None:
             raise ValueError(f"law {scen.law} has no velocity-form cross-check")
         spec = spec.velocity_form
-    info = scen.model_info
-    n_agents, n, m, n_par = len(scen.agents), info.n_dof, scen.error_dim, info.n_params
-    n_links = len(scen.links)
-    n_ticks = int(round(scen.duration / scen.dt)) + 1
-    plant, net, dist, params = pack(scen, spec)
-    states = tuple(new_state(m, n_par) for _ in range(n_agents))
-    outs = tuple(new_output(m, n, n_par) for _ in range(n_agents))
-    for p, o in zip(params, outs):
-        o.theta_hat[:] = p.theta_hat0
-    rec = Record(np.zeros((n_agents, n_ticks, n)), np.zeros((n_agents, n_ticks, m)), np.zeros((n_agents, n_ticks, m)),
-                 np.zeros((n_agents, n_ticks, m)), np.zeros((n_agents, n_ticks, m)), np.zeros((n_agents, n_ticks, n)),
-                 np.zeros((n_agents, n_ticks, m)), np.zeros((n_agents, n_ticks, n_par)),
-                 np.zeros((n_agents, n_ticks, m)), np.zeros((n_links, n_ticks, 2 * m)), np.zeros((n_links, n_ticks)),
-                 np.zeros((n_links, n_ticks)), np.zeros((n_links, n_ticks), dtype=np.bool_))
-    measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
-    loop = _loop_for(spec)
-    start = time.perf_counter()
-    ran = loop(spec.law_id, measure, spec.commands_force, spec.task_space, info.kind, scen.dt, n_ticks,
-               scen.substeps, plant, net, dist, params, states, outs, rec)
-    wall = time.perf_counter() - start
+    return spec
+
+
+def _batch_key(scen: Scenario, packed) -> tuple:
+    """Variants with equal keys run in one batch: the same law, model, grid and shapes (term counts aside)."""
+    plant, net, dist, params = packed
+    shapes = tuple(np.shape(f) for rec in (plant, net._replace(delay_terms=0), dist) for f in rec)
+    shapes += tuple(np.shape(f) for f in params[0]._replace(des_terms=0)) + (len(params),)
+    return (scen.law, scen.model_info.kind, scen.dt, int(round(scen.duration / scen.dt)) + 1, scen.substeps, shapes)
+
+
+def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_form: bool = False,
+                   threads: int | None = None) -> list[SimResult]:
+    """Run many scenarios on the compiled loop, in parallel over variants; one ``SimResult`` each, in order.
+
+    Scenarios of the same law, model, grid and shapes share one batch (a variant axis in every array).
+    With ``record_all`` false only ``q``, ``x``, ``e`` and ``tau`` are recorded (enough for
+    ``analysis.metrics``; the other arrays of the results have no ticks). ``threads``: at most this many
+    cores (default: all numba may use).
+    """
+    packed = [pack(s, _spec_of(s, velocity_form)) for s in scens]
+    groups: dict[tuple, list[int]] = {}
+    for k, (scen, pk) in enumerate(zip(scens, packed)):
+        groups.setdefault(_batch_key(scen, pk), []).append(k)
+    results: list = [None] * len(scens)
+    for members in groups.values():
+        for k, res in zip(members, _simulate_group([scens[k] for k in members], [packed[k] for k in members],
+                                                   record_all, velocity_form, threads)):
+            results[k] = res
+    return results
+
+
+def _simulate_group(scens, packed, record_all, velocity_form, threads) -> list[SimResult]:
+    scen0 = scens[0]
+    spec = _spec_of(scen0, velocity_form)
+    info = scen0.model_info
+    n_var, n_agents, n, m, n_par = len(scens), len(scen0.agents), info.n_dof, scen0.error_dim, info.n_params
+    n_links = len(scen0.links)
+    n_ticks = int(round(scen0.duration / scen0.dt)) + 1
+    plant = _stack([pk[0] for pk in packed])
+    net = _stack([pk[1] for pk in packed])
+    dist = _stack([pk[2] for pk in packed])
+    params = _stack([_stack(pk[3]) for pk in packed])
+    states = _stack([_stack([new_state(m, n_par, n) for _ in range(n_agents)]) for _ in range(n_var)])
+    outs = _stack([_stack([new_output(m, n, n_par) for _ in range(n_agents)]) for _ in range(n_var)])
+    outs.theta_hat[:] = params.theta_hat0
     task = spec.task_space
+    z = np.zeros
+    full = n_ticks if record_all else 0
+    rec = Record(z((n_var, n_agents, n_ticks, n)), z((n_var, n_agents, n_ticks if task else 0, m)),
+                 z((n_var, n_agents, n_ticks, m)), z((n_var, n_agents, full, m)), z((n_var, n_agents, full, m)),
+                 z((n_var, n_agents, n_ticks, n)), z((n_var, n_agents, full, m)), z((n_var, n_agents, full, n_par)),
+                 z((n_var, n_agents, full, m)), z((n_var, n_links, full, 2 * m)), z((n_var, n_links, full)),
+                 z((n_var, n_links, full)), z((n_var, n_links, full), dtype=np.bool_))
+    measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
+    ny = 2 * n if measure == MEASURE_Q_QDOT else m
+    ring = min(n_ticks, max(_longest_delay_ticks(pk[1], scen0.dt) for pk in packed) + HISTORY_MARGIN_TICKS)
+    scratch = _scratch(n_var, plant.q0, m, net.in_links.shape[2], max(ring, 1), ny)
+    ran = np.zeros(n_var, dtype=np.int64)
+    cores = min(threads or numba.config.NUMBA_NUM_THREADS, numba.config.NUMBA_NUM_THREADS, n_var)
+    loop = _loop_for(spec, parallel=cores > 1)
+    threads_before = numba.get_num_threads()
+    if cores > 1:
+        numba.set_num_threads(cores)
+    start = time.perf_counter()
+    try:
+        loop(spec.law_id, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
+             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
+    finally:
+        numba.set_num_threads(threads_before)
+    wall = time.perf_counter() - start
+    return [_result(scen, spec, Record(*(f[v] for f in rec)), int(ran[v]), n_ticks, wall / n_var)
+            for v, scen in enumerate(scens)]
+
+
+def _result(scen: Scenario, spec: LawSpec, rec: Record, ran: int, n_ticks: int, wall: float) -> SimResult:
     diverged_at = None
     if ran < n_ticks:  # stopped at a diverged tick: the arrays end there
         diverged_at = (ran - 1) * scen.dt
         rec = Record(*(a[:, :ran] for a in rec))
         n_ticks = ran
+    task = spec.task_space
     return SimResult(
         scenario=scen, t=np.arange(n_ticks) * scen.dt, q=rec.q, x=rec.x if task else None, e=rec.e, ef=rec.ef,
         rf=rec.rf, tau=rec.tau, force=rec.force if task else None,
@@ -452,3 +677,8 @@ def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
         b_hat=rec.b_hat if "b_hat" in spec.estimates else None,
         peer=rec.peer, delay_requested=rec.delay_requested, delay_realized=rec.delay_realized,
         late=rec.late, wall_time=wall, diverged_at=diverged_at)
+
+
+def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
+    """Run the scenario (sync and duration as configured) and return every array (a batch of one)."""
+    return simulate_batch([scen], record_all=True, velocity_form=velocity_form)[0]

@@ -37,7 +37,6 @@ import math
 import os
 import re
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -231,17 +230,21 @@ def validate(base: dict, source: str, axes: list[Axis], duration: float | None) 
 
 # ---------------------------------------------------------------- running
 
-def run_variant(base: dict, source: str, axes: list[Axis], v: Variant, duration: float | None) -> dict:
-    """Simulate one variant; its results.csv row."""
-    from .engine import simulate
+def run_chunk(base: dict, source: str, axes: list[Axis], chunk: list[Variant], duration: float | None,
+              threads: int | None = None) -> list[dict]:
+    """The rows of a chunk of variants, in variant order: one batch on the compiled engine, parallel over
+    variants on ``threads`` cores (default: all)."""
+    from .engine import simulate_batch
 
-    scen = config.parse(variant_raw(base, axes, v, duration), source)
-    result = simulate(scen)
-    row = {a.key: _fmt(val) for a, val in zip(axes, v.values)}
-    row["seed"] = "" if v.seed is None else v.seed
-    row.update(metric_row(result))
-    row["_agent_ticks"] = result.n_agent_ticks
-    return row
+    scens = [config.parse(variant_raw(base, axes, v, duration), source) for v in chunk]
+    rows = []
+    for v, result in zip(chunk, simulate_batch(scens, threads=threads)):
+        row = {a.key: _fmt(val) for a, val in zip(axes, v.values)}
+        row["seed"] = "" if v.seed is None else v.seed
+        row.update(metric_row(result))
+        row["_agent_ticks"] = result.n_agent_ticks
+        rows.append(row)
+    return rows
 
 
 def metric_row(result) -> dict:
@@ -251,15 +254,6 @@ def metric_row(result) -> dict:
             "mean_sync_err": float(np.mean(sync)) if sync else math.nan, "early_spread": m.early_spread,
             "peak_tau": max(a.peak_torque for a in m.agents), "diverged": result.diverged_at is not None,
             "diverged_at": "" if result.diverged_at is None else result.diverged_at}
-
-
-def run_chunk(base: dict, source: str, axes: list[Axis], chunk: list[Variant], duration: float | None,
-              threads: int = 1) -> list[dict]:
-    """The rows of a chunk of variants, in variant order (``threads`` run variants side by side)."""
-    if threads <= 1 or len(chunk) == 1:
-        return [run_variant(base, source, axes, v, duration) for v in chunk]
-    with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(lambda v: run_variant(base, source, axes, v, duration), chunk))
 
 
 def _fmt(value) -> str:
@@ -305,9 +299,14 @@ class SweepSummary:
         return self.agent_ticks / self.wall_s if self.wall_s > 0 else 0.0
 
 
-def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float = 2e6) -> int:
-    """Variants per chunk: about ``target_agent_ticks`` of work (about a second or more at today's speed),
-    so that a Dask task's ~1 ms overhead does not matter."""
+#: agent-ticks per chunk: a few seconds of one core's work (a Dask task costs ~1 ms), and ~200 MB of
+#: recorded q, e, tau (48 bytes per agent-tick), whatever the sweep's size
+CHUNK_AGENT_TICKS = 4e6
+
+
+def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float = CHUNK_AGENT_TICKS) -> int:
+    """Variants per chunk: about ``target_agent_ticks`` of work, so that a Dask task's ~1 ms overhead does not
+    matter and a chunk's arrays stay small."""
     dt = float(base.get("dt", 0.001))
     dur = float(duration if duration is not None else base.get("duration", 30.0))
     per_variant = max(1.0, len(base.get("agents", [])) * (dur / dt + 1))
@@ -369,9 +368,8 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
     if scheduler or workers:
         _run_on_dask(pending, base, source, axes, duration, scheduler, workers, done)
     else:
-        threads = os.cpu_count() or 1
         for n, c in pending:
-            done(n, run_chunk(base, source, axes, c, duration, threads))
+            done(n, run_chunk(base, source, axes, c, duration))
     wall = time.perf_counter() - start
     parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
     _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
