@@ -6,7 +6,9 @@ writes ~0.5 M messages and has ~2-3 us per message for encode + write, so
 this writer keeps the per-message path to one ``struct.pack_into`` into a
 preallocated chunk buffer, one slice copy and two ``array.append`` calls for
 the message index. Everything else (compression, index and summary records)
-happens once per chunk or once per file.
+happens once per chunk or once per file. :meth:`McapLogWriter.write_batch`
+writes the same bytes for many messages at once with a few numpy operations
+per chunk instead of Python work per message (the simulator's whole log).
 
 File layout written (MCAP spec v0, https://mcap.dev/spec)::
 
@@ -87,6 +89,13 @@ _Q = struct.Struct("<Q")
 _I = struct.Struct("<I")
 _H = struct.Struct("<H")
 _OPLEN = struct.Struct("<BQ")
+# The same message record header as a packed numpy record (31 bytes, no alignment padding), so that
+# write_batch can frame a chunk's worth of records in a few array operations.
+_MSG_DTYPE = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                       ("log_time", "<u8"), ("publish_time", "<u8")])
+assert _MSG_DTYPE.itemsize == _MSG_HDR
+_MSG_VOID = np.dtype(f"V{_MSG_HDR}")
+_HDR_GAP = bytes(_MSG_HDR)  # room for a header between two messages' data, filled in afterwards
 
 if sys.byteorder != "little":  # pragma: no cover - MCAP is little-endian
     raise ImportError("elsync_rt.log.writer assumes a little-endian host")
@@ -182,7 +191,7 @@ class McapLogWriter:
     fsync : bool
         fsync the file after every chunk (power-loss safety; slow).
 
-    Hot path: :meth:`write` (and :meth:`write_many`). Not thread-safe.
+    Hot path: :meth:`write` (and :meth:`write_many`, :meth:`write_batch`). Not thread-safe.
     """
 
     def __init__(
@@ -327,6 +336,82 @@ class McapLogWriter:
             ix.append(off)
             self._pos = end
 
+    def write_batch(self, channel_ids, log_times_ns, datas: Sequence[bytes]) -> None:
+        """Append message ``datas[k]`` on channel ``channel_ids[k]`` at ``log_times_ns[k]`` for every k in order.
+
+        The file gets exactly the bytes of calling :meth:`write` once per message (same chunk
+        boundaries, records and indexes) for ~1/2 to 1/3 of the cost without compression
+        (~0.3 us per message instead of ~0.8 on the simulator's log): per chunk, the data go into
+        the buffer with one ``join`` that leaves 31-byte gaps, the record headers into the gaps with
+        one numpy assignment, and the message index gets one array per channel. ``channel_ids``
+        and ``log_times_ns`` are sequences (or numpy arrays) of ints, or one int for all messages.
+        """
+        self._check_open()
+        count = len(datas)
+        if count == 0:
+            return
+        chans = np.broadcast_to(np.asarray(channel_ids), (count,))
+        times = np.broadcast_to(np.asarray(log_times_ns), (count,))
+        if chans.dtype.kind not in "iu" or times.dtype.kind not in "iu":
+            raise TypeError("channel ids and log times must be integers")
+        if not ((chans >= 1) & (chans < len(self._index))).all():
+            raise ValueError("unknown channel id")
+        if times.dtype.kind == "i" and (times < 0).any():
+            raise struct.error("log_time_ns must be >= 0 (unsigned 64-bit ns)")
+        times = times.astype(np.uint64)
+        lens = np.fromiter(map(len, datas), np.int64, count)
+        ends = np.cumsum(lens + _MSG_HDR)  # end of record k, counted from the first record of the batch
+        i = 0
+        while i < count:
+            if self._t_close < 0:  # empty chunk: what write() does for a chunk's first message
+                self._roll(int(times[i]), int(lens[i]))
+            # write() rolls at the first message whose record would end past the limit or whose log
+            # time is at or past the chunk's closing time; every message before it goes into this chunk
+            base = int(ends[i - 1]) if i else 0
+            j = int(np.searchsorted(ends, base + self._limit - self._pos, side="right"))
+            late = np.flatnonzero(times[i:j] >= self._t_close)
+            if len(late):
+                j = i + int(late[0])
+            if j == i:
+                self._close_chunk()
+                continue
+            self._frame(chans[i:j], times[i:j], lens[i:j], datas[i:j], (ends[i:j] - lens[i:j] - _MSG_HDR) - base)
+            i = j
+
+    def _frame(self, chans, times, lens, datas, rel) -> None:
+        """Put records into the open chunk; ``rel`` are their offsets from the chunk's current end."""
+        off = self._pos
+        end = off + int(rel[-1] + _MSG_HDR + lens[-1])
+        self._buf[off + _MSG_HDR:end] = _HDR_GAP.join(datas)
+        offsets = rel + off
+        hdr = np.empty(len(lens), _MSG_DTYPE)
+        hdr["op"] = OP_MESSAGE
+        hdr["length"] = lens + _MSG_FIXED
+        hdr["channel"] = chans
+        hdr["sequence"] = 0
+        hdr["log_time"] = times
+        hdr["publish_time"] = times
+        # A view with a 31-byte item starting at every byte of the buffer puts the headers at their
+        # unaligned offsets in one assignment; as opaque V31 items it is ~5x faster than as records.
+        at = np.ndarray((len(self._buf) - _MSG_HDR + 1,), _MSG_VOID, self._buf, strides=(1,))
+        at[offsets] = hdr.view(_MSG_VOID)
+        del at
+        # message index: (log_time, offset) pairs per channel, in write order
+        pairs = np.empty((len(lens), 2), np.uint64)
+        pairs[:, 0] = times
+        pairs[:, 1] = offsets
+        first = int(chans[0])
+        if (chans == first).all():
+            self._index[first].frombytes(pairs.tobytes())
+        else:
+            order = np.argsort(chans, kind="stable")
+            by_channel = chans[order]
+            data = pairs[order].tobytes()
+            cuts = [0, *(np.flatnonzero(by_channel[1:] != by_channel[:-1]) + 1).tolist(), len(order)]
+            for a, b in zip(cuts, cuts[1:]):
+                self._index[int(by_channel[a])].frombytes(data[16 * a:16 * b])
+        self._pos = end
+
     def write_obj(self, channel_id: int, log_time_ns: int, obj) -> None:
         """Encode ``obj`` with :func:`encode` and write it."""
         self.write(channel_id, log_time_ns, encode(obj))
@@ -381,8 +466,8 @@ class McapLogWriter:
                 body = pairs.tobytes()
             else:
                 body = ix.tobytes()
-            lo = int(times[0]) if len(times) == 1 else int(times.min())
-            hi = int(times.max())
+            lo = int(times[0])  # sorted by now
+            hi = int(times[-1])
             t_lo = lo if t_lo is None or lo < t_lo else t_lo
             t_hi = hi if t_hi is None or hi > t_hi else t_hi
             k = len(pairs)

@@ -3,9 +3,9 @@
 Topics: ``/config``, ``/agent/<id>/state`` and ``/agent/<id>/peer/<j>`` every
 tick, ``/agent/<id>/events`` (start, stop). A simulation has no wall clock,
 so it writes no ``/timing`` topic. Messages go out tick by tick in log-time
-order; arrays are converted to Python lists once per run (``tolist`` on the
-whole record), which keeps the per-message cost to one orjson call and one
-record append.
+order, encoded and framed a block of ticks at a time: one orjson call per
+field column and block, one bytes %-format per message, one
+:meth:`~elsync_rt.log.McapLogWriter.write_batch` per block.
 
 A run that diverged (a NaN or inf in any logged array: the state arrays, the
 peer samples, the delays) is written up to the last tick at which everything
@@ -18,6 +18,7 @@ exactly as before.
 """
 from __future__ import annotations
 
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,8 @@ from ..control import registry
 from ..log import McapLogWriter, encode
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
 from .engine import DIVERGENCE_BOUND, SimResult
+
+_BLOCK = 1000  # ticks encoded and framed at a time: bounds the memory of the per-message bytes
 
 
 def write(result: SimResult, path: str | Path, *, extra_config: dict | None = None) -> int:
@@ -51,39 +54,37 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
             w.write(c, 0, encode(event(0.0, "start", {"mode": "simulation", "sync": scen.sync})))
         count += 1 + len(event_ch)
 
-        # Pre-encode each field column with one orjson call per array and split it into
-        # per-tick rows; a message is then one bytes %-format (about 10x cheaper than
-        # building a dict per message). A diverged run is cut before its first non-finite tick.
+        # The ticks go out in blocks of _BLOCK. Per block, each field column is encoded with one
+        # orjson call and split into per-tick rows; a message is one bytes %-format of its
+        # channel's template (about 10x cheaper than building a dict per message); the block's
+        # messages, in write order (tick by tick, each tick's channels in order), are framed by one
+        # write_batch (the bytes of a write per message, several times cheaper). A diverged run is
+        # cut before its first non-finite tick.
         times = result.t.tolist()
         diverged = _divergence(result, ids, has_rf)
         n = diverged["tick"] if diverged else len(times)
-        t_rows = _rows(result.t[:n, None])
-        columns = []  # (channel, [per-tick message bytes])
-        for i in range(len(ids)):
-            names = ["q", "e", "ef"] + (["rf"] if has_rf else []) + ["tau"]
-            arrays = [result.q[i], result.e[i], result.ef[i]] + ([result.rf[i]] if has_rf else [])
-            arrays.append(result.tau[i])
-            for name, arr in (("x", result.x), ("force", result.force), ("theta_hat", result.theta_hat),
-                              ("b_hat", result.b_hat)):
-                if arr is not None:
-                    names.append(name)
-                    arrays.append(arr[i])
-            template = ('{"t":%s,' + ",".join(f'"{nm}":[%s]' for nm in names) + "}").encode()
-            cols = [t_rows] + [_rows(a[:n]) for a in arrays]
-            columns.append((state_ch[i], [template % row for row in zip(*cols)]))
+        fields = [("q", result.q), ("e", result.e), ("ef", result.ef)] + ([("rf", result.rf)] if has_rf else [])
+        fields += [(nm, a) for nm, a in (("tau", result.tau), ("x", result.x), ("force", result.force),
+                                         ("theta_hat", result.theta_hat), ("b_hat", result.b_hat)) if a is not None]
+        template = ('{"t":%s,' + ",".join(f'"{nm}":[%s]' for nm, _ in fields) + "}").encode()
         peer_template = b'{"t":%s,"e":[%s],"ef":[%s],"delay_requested":%s,"delay_realized":%s,"late":%s}'
-        for l in range(len(scen.links)):
-            late = [b"true" if v else b"false" for v in result.late[l, :n].tolist()]
-            cols = [t_rows, _rows(result.peer[l, :n, :m]), _rows(result.peer[l, :n, m:]),
-                    _rows(result.delay_requested[l, :n, None]), _rows(result.delay_realized[l, :n, None]), late]
-            columns.append((peer_ch[l], [peer_template % row for row in zip(*cols)]))
+        chans = np.array(state_ch + peer_ch, dtype=np.int64)  # one tick's messages, in write order
         dt_ns = int(round(scen.dt * 1e9))
-        write_msg = w.write
-        for k in range(n):
-            t_ns = k * dt_ns
-            for chan, msgs in columns:
-                write_msg(chan, t_ns, msgs[k])
-        count += n * len(columns)
+        for lo in range(0, n, _BLOCK):
+            hi = min(n, lo + _BLOCK)
+            t_rows = _values(result.t[lo:hi])
+            columns = []  # per channel: [message bytes per tick]
+            for i in range(len(ids)):
+                cols = [t_rows] + [_rows(a[i, lo:hi]) for _, a in fields]
+                columns.append([template % row for row in zip(*cols)])
+            for l in range(len(scen.links)):
+                late = [b"true" if v else b"false" for v in result.late[l, lo:hi].tolist()]
+                cols = [t_rows, _rows(result.peer[l, lo:hi, :m]), _rows(result.peer[l, lo:hi, m:]),
+                        _values(result.delay_requested[l, lo:hi]), _values(result.delay_realized[l, lo:hi]), late]
+                columns.append([peer_template % row for row in zip(*cols)])
+            t_ns = np.repeat(np.arange(lo, hi, dtype=np.int64) * dt_ns, len(chans))
+            w.write_batch(np.tile(chans, hi - lo), t_ns, list(chain.from_iterable(zip(*columns))))
+        count += n * len(chans)
         if diverged:
             t_stop, reason = times[n], "diverged"
             for c in event_ch:
@@ -151,6 +152,13 @@ def _divergence(result: SimResult, ids: list, has_rf: bool) -> dict | None:
 
 
 def _rows(a: np.ndarray) -> list[bytes]:
-    """Per-row JSON of a 2-D float array, without the brackets: [b"1.0,2.0", ...]."""
+    """Per-row JSON of a non-empty 2-D float array, without the brackets: [b"1.0,2.0", ...]."""
     text = orjson.dumps(np.ascontiguousarray(a, dtype=np.float64), option=orjson.OPT_SERIALIZE_NUMPY)
     return text[2:-2].split(b"],[")
+
+
+def _values(a: np.ndarray) -> list[bytes]:
+    """JSON of each value of a non-empty 1-D float array: [b"1.0", ...]. Same text as a row of
+    :func:`_rows`; orjson writes a 1-D array ~2x faster than the same values as a column."""
+    text = orjson.dumps(np.ascontiguousarray(a, dtype=np.float64), option=orjson.OPT_SERIALIZE_NUMPY)
+    return text[1:-1].split(b",")
