@@ -141,3 +141,50 @@ def test_metrics_table_columns():
         assert a.rms_tail == pytest.approx(np.sqrt(np.mean(en ** 2)), rel=1e-12)
         assert a.peak_torque == pytest.approx(np.abs(res.tau[i]).max(), rel=1e-12)
         assert 0.0 < a.max_tail < 1.0  # converged (test_adaptive_errors_converge's bound)
+
+
+# --------------------------------------------------------------------------
+# the batched engine
+
+def _variant(name, duration, **changes):
+    import yaml
+
+    raw = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    raw["duration"] = duration
+    for key, value in changes.items():
+        if key == "delay_terms":  # three sinusoids on link 0: more terms than the others (zero-padded)
+            raw["links"][0]["delay"] = {"offset": 0.1, "terms": value}
+        else:
+            raw["gains"][key] = value
+    return config.parse(raw, name)
+
+
+@pytest.mark.parametrize("name", ["ch3_sim", "ch4_exp", "ch5_sim"])
+def test_a_batch_gives_every_variant_exactly_what_it_gives_alone(name):
+    """Variants in one batch, in parallel, with padded delay terms, give the same bits as each run alone
+    (one law per chapter: joint torque, task force, redundant arm)."""
+    from elsync_rt.sim.engine import simulate, simulate_batch
+
+    terms = [{"amp": 0.03, "freq": 1.1, "phase": 0.3}, {"amp": 0.02, "freq": 0.7}, {"amp": 0.01, "freq": 2.0}]
+    k3 = [3.0 * float(x) for x in config.load(CONFIGS / f"{name}.yaml").links[0].k3]
+    scens = [_variant(name, 1.5), _variant(name, 1.5, delay_terms=terms), _variant(name, 1.5, k3=k3)]
+    batch = simulate_batch(scens, record_all=True, threads=2)
+    for scen, got in zip(scens, batch):
+        want = simulate(scen)
+        for field in ("q", "x", "e", "ef", "rf", "tau", "force", "theta_hat", "b_hat", "peer", "delay_requested",
+                      "delay_realized", "late"):
+            a, b = getattr(got, field), getattr(want, field)
+            assert (a is None) == (b is None), field
+            if a is not None:
+                assert a.shape == b.shape and np.array_equal(a, b), field
+    assert not np.array_equal(batch[0].e, batch[1].e) and not np.array_equal(batch[0].e, batch[2].e)
+
+
+def test_a_sweep_batch_records_only_what_the_metrics_need():
+    from elsync_rt.sim.engine import simulate, simulate_batch
+
+    scen = _variant("ch3_sim", 1.0)
+    lean, full = simulate_batch([scen, scen])[0], simulate(scen)
+    assert lean.ef.shape[1] == 0 and lean.peer.shape[1] == 0
+    assert np.array_equal(lean.e, full.e) and np.array_equal(lean.q, full.q) and np.array_equal(lean.tau, full.tau)
+    assert run_metrics(lean) == run_metrics(full)
