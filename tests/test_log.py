@@ -770,3 +770,76 @@ def test_async_writer_skips_unknown_channel_ids(tmp_path):
     assert [g[2] for g in got if g[0] == "/x"] == [b'{"i":1}', b'{"i":4}']
     ev = [orjson.loads(g[2]) for g in got if g[0] == "/log/events"]
     assert ev[0]["detail"]["unknown_channel"] == 2
+
+
+# --------------------------------------------------------------------------
+# write_batch: the simulator's bulk path writes exactly what one write per message writes
+
+def _ops_for(seed: int):
+    import random
+
+    rng = random.Random(seed)
+    kw = dict(chunk_size=rng.choice([1024, 2048, 5000, 1 << 20]), chunk_span_ns=rng.choice([1, 10, 100, 10**9]),
+              compression=rng.choice(available_compressions()), crc=rng.random() < 0.8)
+    ops, t = [], 0
+    for _ in range(rng.randint(0, 10)):
+        r = rng.random()
+        if r < 0.2:
+            ops.append(("one", rng.randint(1, 5), rng.randint(0, 2000), bytes(rng.randrange(256) for _ in
+                                                                             range(rng.choice([0, 5, 100, 3000])))))
+        elif r < 0.28:
+            ops.append(("flush",))
+        else:
+            k = rng.randint(0, 200)
+            ts = ([t + i * rng.randint(0, 3) for i in range(k)] if rng.random() < 0.6 else
+                  [rng.randint(0, 2000) for _ in range(k)])  # unsorted times too
+            t = max(ts + [t])
+            ch = rng.randint(1, 5) if rng.random() < 0.3 else np.array([rng.randint(1, 5) for _ in range(k)])
+            ds = [bytes([65 + i % 26]) * rng.choice([0, 1, 10, 200, 1500, 6000]) for i in range(k)]
+            ops.append(("batch", ch, np.array(ts, dtype=np.int64), ds))
+    return kw, ops
+
+
+def _write_ops(path, kw, ops, batch: bool) -> int:
+    w = McapLogWriter(path, **kw)
+    for i in range(5):
+        w.add_channel(f"/c{i}", 0)
+    for op in ops:
+        if op[0] == "one":
+            w.write(*op[1:])
+        elif op[0] == "flush":
+            w.flush()
+        elif batch:
+            w.write_batch(*op[1:])
+        else:
+            _, ch, ts, ds = op
+            for c, t, d in zip(np.broadcast_to(ch, len(ds)), ts, ds):
+                w.write(int(c), int(t), d)
+    n = w.message_count
+    w.close()
+    return n
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_write_batch_writes_the_bytes_of_one_write_per_message(tmp_path, seed):
+    kw, ops = _ops_for(seed)
+    a = _write_ops(tmp_path / "a.mcap", kw, ops, batch=False)
+    b = _write_ops(tmp_path / "b.mcap", kw, ops, batch=True)
+    assert a == b and (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+    with open(tmp_path / "b.mcap", "rb") as f:
+        r = make_reader(f)
+        assert sum(1 for _ in r.iter_messages()) == r.get_summary().statistics.message_count == b
+
+
+def test_write_batch_rejects_what_write_rejects(tmp_path):
+    w = McapLogWriter(tmp_path / "e.mcap")
+    c = w.add_channel("/x", 0)
+    for bad, exc in (((c, -1, [b"{}"]), struct.error), ((c + 1, 0, [b"{}"]), ValueError),
+                     ((c, 0.5, [b"{}"]), TypeError)):
+        with pytest.raises(exc):
+            w.write_batch(*bad)
+    w.write_batch(c, 0, [])
+    assert w.message_count == 0
+    w.close()
+    with pytest.raises(ValueError):
+        w.write_batch(c, 0, [b"{}"])
