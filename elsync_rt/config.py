@@ -671,7 +671,7 @@ def _laws_with(pred) -> str:
 def _network(ctx: _Ctx, node: Any) -> dict:
     """``network``: live-agent settings, validated here so that an agent never starts on a bad one."""
     ctx.mapping(node, "network", ("peer_timeout", "key_file", "key_env", "start_delay", "watchdog_overruns",
-                                  "max_rtt", "inject"))
+                                  "max_rtt", "inject", "drain_max", "drain_budget_us"))
     out = dict(node)
     if "peer_timeout" in node:
         out["peer_timeout"] = ctx.number(node["peer_timeout"], "network.peer_timeout", positive=True)
@@ -679,6 +679,11 @@ def _network(ctx: _Ctx, node: Any) -> dict:
         out["max_rtt"] = ctx.number(node["max_rtt"], "network.max_rtt", positive=True)
     if "start_delay" in node:
         out["start_delay"] = ctx.number(node["start_delay"], "network.start_delay", positive=True, maximum=60)
+    if "drain_max" in node:
+        out["drain_max"] = ctx.integer(node["drain_max"], "network.drain_max", minimum=1)
+    if "drain_budget_us" in node:
+        out["drain_budget_us"] = ctx.number(node["drain_budget_us"], "network.drain_budget_us", positive=True,
+                                            maximum=1000)
     if "watchdog_overruns" in node:
         out["watchdog_overruns"] = ctx.integer(node["watchdog_overruns"], "network.watchdog_overruns", minimum=1)
     for k in ("key_file", "key_env"):

@@ -138,9 +138,10 @@ def timing_table(logs: list[AgentLog]) -> str:
 
 
 def network_table(logs: list[AgentLog]) -> str:
-    head = (f"{'agent':>5}  {'sent':>7}  {'received':>8}  {'rejected':>8}  {'lost':>5}  {'late':>5}  "
-            f"{'|real-req| p99':>14}  {'max':>8}")
-    rows = [head, f"{'':>5}  {'':>7}  {'':>8}  {'':>8}  {'':>5}  {'samples':>5}  {'ms':>14}  {'ms':>8}"]
+    head = (f"{'agent':>5}  {'sent':>7}  {'received':>8}  {'rejected':>8}  {'deferred':>8}  {'k-drop':>6}  "
+            f"{'lost':>5}  {'late':>5}  {'|real-req| p99':>14}  {'max':>8}")
+    rows = [head, f"{'':>5}  {'':>7}  {'':>8}  {'':>8}  {'ticks':>8}  {'':>6}  {'':>5}  {'samples':>5}  "
+                  f"{'ms':>14}  {'ms':>8}"]
     for lg in logs:
         st = _stop_stats(lg)
         dev = []
@@ -152,7 +153,8 @@ def network_table(logs: list[AgentLog]) -> str:
         p99 = f"{np.percentile(d, 99):.3f}" if len(d) else "-"
         dmax = f"{d.max():.3f}" if len(d) else "-"
         rows.append(f"{lg.id:>5}  {st.get('sent', '-'):>7}  {st.get('received', '-'):>8}  "
-                    f"{st.get('rejected', '-'):>8}  {st.get('lost', '-'):>5}  {late:>5}  {p99:>14}  {dmax:>8}")
+                    f"{st.get('rejected', '-'):>8}  {st.get('drain_deferred', '-'):>8}  "
+                    f"{st.get('kernel_dropped', '-'):>6}  {st.get('lost', '-'):>5}  {late:>5}  {p99:>14}  {dmax:>8}")
     return "\n".join(rows)
 
 

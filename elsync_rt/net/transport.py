@@ -19,6 +19,7 @@ import collections
 import errno
 import select
 import socket
+import struct
 import time
 
 MAX_UDP = 65536
@@ -31,12 +32,21 @@ def resolve(host: str) -> str:
     return socket.gethostbyname(host)
 
 
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux <asm-generic/socket.h>
+_OVFL_SPACE = socket.CMSG_SPACE(4)
+
+
 class UdpEndpoint:
     def __init__(self, bind: tuple[str, int], *, rcvbuf: int = DEFAULT_RCVBUF, sndbuf: int = DEFAULT_SNDBUF,
                  tos: int | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf))
+            try:  # the kernel's count of datagrams it dropped on a full buffer, on each received one
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self._ovfl = True
+            except OSError:
+                self._ovfl = False
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(sndbuf))
             if tos is not None:
                 try:
@@ -63,6 +73,7 @@ class UdpEndpoint:
         self.send_errors: collections.Counter[str] = collections.Counter()
         self.received = 0
         self.recv_errors: collections.Counter[str] = collections.Counter()
+        self.kernel_dropped = 0  # datagrams the kernel dropped on a full receive buffer (SO_RXQ_OVFL)
         self.closed = False
 
     def fileno(self) -> int:
@@ -84,15 +95,27 @@ class UdpEndpoint:
         return True
 
     def drain(self, max_n: int = 1024) -> list[tuple[bytes, tuple[str, int], int]]:
-        """Every pending datagram, at most ``max_n``: ``[(data, (ip, port), recv_monotonic_ns), ...]``."""
+        """Every pending datagram, at most ``max_n``: ``[(data, (ip, port), recv_monotonic_ns), ...]``.
+
+        The first one is read with its ancillary data: the kernel's running count of datagrams it
+        dropped on a full buffer (``kernel_dropped``), once per call, at no cost to the others.
+        """
         out = []
         if not self._poll.poll(0):
             return out
         recv = self.sock.recvfrom_into
         buf, view, now = self._buf, self._view, time.monotonic_ns
+        first = self._ovfl
         for _ in range(max_n):
             try:
-                n, addr = recv(buf)
+                if first:
+                    first = False
+                    n, anc, _flags, addr = self.sock.recvmsg_into([buf], _OVFL_SPACE)
+                    for level, kind, data in anc:
+                        if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= 4:
+                            self.kernel_dropped = struct.unpack_from("=I", data)[0]
+                else:
+                    n, addr = recv(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:  # e.g. ECONNREFUSED queued by an ICMP error: skip it, keep reading

@@ -82,6 +82,13 @@ def _test_stall() -> tuple[float, float] | None:
     return at, dur
 
 
+#: the drain's default budget per tick: datagrams, and time (us) for reading and checking them
+#: (an honest tick brings one datagram per in-link; 200 junk datagrams take ~300 us to reject)
+DRAIN_MAX = 64
+DRAIN_BUDGET_US = 150.0
+DRAIN_SLICE = 16  # datagrams read between two looks at the clock
+
+
 class AgentFault(RuntimeError):
     """A runtime fault that stops the agent (exit code 1)."""
 
@@ -96,6 +103,7 @@ class Counters:
     overruns: int = 0
     skipped_ticks: int = 0
     ticks: int = 0
+    drain_deferred: int = 0  # ticks whose drain stopped on its budget, leaving datagrams for the next tick
 
 
 class _Stop:
@@ -175,6 +183,8 @@ class Agent:
             raise AgentFault(f"agents {missing} have no address in {scen.source}")
         net = scen.network
         self.peer_timeout_ns = int(float(net.get("peer_timeout", 0.25)) * NS)
+        self.drain_max = int(net.get("drain_max", DRAIN_MAX))
+        self.drain_budget_ns = int(float(net.get("drain_budget_us", DRAIN_BUDGET_US)) * 1000)
         self.watchdog_overruns = int(net.get("watchdog_overruns", 100))  # per 1000 ticks
         self.start_delay_ns = int(float(net.get("start_delay", 0.5)) * NS)
         key = _key_for(scen)
@@ -276,21 +286,35 @@ class Agent:
         self._send(self.codec.encode_ping(peer, now), peer)
 
     def _drain(self, now_exp_ns: int | None) -> None:
-        for data, addr, recv_ns in self.ep.drain():
-            msg, reason = self.codec.decode(data, addr, now_exp_ns)
-            if msg is None:
-                self.counters.rejected += 1
-                continue
-            if msg.kind == wire.SAMPLE:
-                inbox = self.inbox.get(msg.sender)
-                if inbox is None:
+        """The pending datagrams, within the tick's drain budget (``network.drain_max`` datagrams and
+        ``network.drain_budget_us``): what is left waits for the next tick, or the kernel drops it
+        when its buffer fills, so a flood cannot decide how long a tick takes."""
+        deadline = time.monotonic_ns() + self.drain_budget_ns
+        taken = 0
+        while taken < self.drain_max:
+            want = min(DRAIN_SLICE, self.drain_max - taken)
+            batch = self.ep.drain(want)
+            for data, addr, recv_ns in batch:
+                msg, reason = self.codec.decode(data, addr, now_exp_ns)
+                if msg is None:
                     self.counters.rejected += 1
-                    self.codec.rejected["not_an_in_neighbour"] += 1
                     continue
-                inbox.put(msg, recv_ns)
-                self.counters.received += 1
-            else:
-                self._handle_control(msg, recv_ns)
+                if msg.kind == wire.SAMPLE:
+                    inbox = self.inbox.get(msg.sender)
+                    if inbox is None:
+                        self.counters.rejected += 1
+                        self.codec.rejected["not_an_in_neighbour"] += 1
+                        continue
+                    inbox.put(msg, recv_ns)
+                    self.counters.received += 1
+                else:
+                    self._handle_control(msg, recv_ns)
+            taken += len(batch)
+            if len(batch) < want:
+                return  # the socket is empty
+            if time.monotonic_ns() >= deadline:
+                break
+        self.counters.drain_deferred += 1
 
     # ------------------------------------------------------------------ start barrier
     def _initial_sample(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -482,6 +506,8 @@ class Agent:
                  "send_failed": c.send_failed, "received": c.received, "rejected": c.rejected,
                  "reject_reasons": dict(self.codec.rejected), "lost": lost, "late": c.late,
                  "ticks": c.ticks, "overruns": c.overruns, "skipped_ticks": c.skipped_ticks,
+                 "drain_deferred": c.drain_deferred,
+                 "kernel_dropped": self.ep.kernel_dropped if self.ep is not None else 0,
                  "peers": {str(j): {"received": ib.received, "lost": ib.lost, "duplicates": ib.duplicates,
                                     "out_of_order": ib.out_of_order, "late": ib.late, "restarts": ib.restarts}
                            for j, ib in self.inbox.items()},
@@ -839,7 +865,8 @@ class Agent:
         self.status_stream.write(
             f"\ragent {self.id}  t {t:7.2f} s  max|e| {float(np.abs(self.ctl.e).max()) * scale:7.3f} {unit}  "
             f"sync err {sync_err:7.3f} {unit}  peers {sum(alive)}/{len(alive)}  late {self.counters.late}  "
-            f"lost {lost}  rejected {self.counters.rejected}  overruns {self.counters.overruns}  ")
+            f"lost {lost}  rejected {self.counters.rejected}  deferred {self.counters.drain_deferred}  "
+            f"kernel-dropped {self.ep.kernel_dropped}  overruns {self.counters.overruns}  ")
         self.status_stream.flush()
 
 
