@@ -14,13 +14,14 @@ copy of the same loop, compiled for it in this process (``dispatch.for_law``).
 """
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import numba
-from numba import njit, prange
+from numba import njit
 
 from .. import models
 from ..config import Scenario
@@ -419,16 +420,18 @@ def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_t
     return n_ticks
 
 
-@njit(cache=True, parallel=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net, dist,
-              params, states, outs, rec, scratch, ran):
-    """A batch of runs, in place on ``rec``, in parallel over the variant axis; ``ran[v]``: ticks variant ``v`` ran.
+              params, states, outs, rec, scratch, ran, first, stop):
+    """Variants ``first <= v < stop`` of a batch, in place on ``rec``; ``ran[v]``: the ticks variant ``v`` ran.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
     (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
     (``_advance_plant``). A variant whose error or command goes non-finite or past
     ``DIVERGENCE_BOUND`` stops after recording that tick (``k + 1`` ticks run); the others go on.
-    Nothing is allocated in the loop: every buffer is in ``scratch``.
+    Nothing is allocated in the loop: every buffer is in ``scratch``. The GIL is released: threads
+    that run disjoint ranges of one batch use as many cores (``simulate_batch``; numba's own
+    ``parallel=True`` compiled the whole tick a second time, for two minutes on a cold cache).
 
     Parameters
     ----------
@@ -463,31 +466,22 @@ def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_tick
     scratch : Scratch
     ran : (V,) int
         Written: the ticks each variant ran.
+    first, stop : int
+        The range of variants to run.
 
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
-    for v in prange(ran.shape[0]):
+    for v in range(first, stop):
         ran[v] = _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant,
                               net, dist, params, states, outs, rec, scratch, v)
 
 
-@njit(cache=True, nogil=True)
-def _simulate_serial(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
-                     dist, params, states, outs, rec, scratch, ran):
-    """``_simulate`` on the calling thread alone (GIL released): for one core, or for callers that run
-    batches on threads of their own (numba's default threading layer must not be entered from two)."""
-    for v in range(ran.shape[0]):
-        ran[v] = _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant,
-                              net, dist, params, states, outs, rec, scratch, v)
-
-
-def _loop_for(spec: LawSpec, parallel: bool):
+def _loop_for(spec: LawSpec):
     """The compiled loop for ``spec``: for a law without a dispatch branch, copies compiled for it."""
-    loop = _simulate if parallel else _simulate_serial
     if spec.law_id >= 0:
-        return loop
+        return _simulate
     run = dispatch.for_law(_run_variant, spec)  # with reference counts: a plug-in law may allocate
-    return dispatch.recompiled(loop, spec.name, {"_run_variant": run}, parallel=parallel, nogil=True)
+    return dispatch.recompiled(_simulate, spec.name, {"_run_variant": run}, nogil=True)
 
 
 @dataclass
@@ -647,20 +641,27 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads) -> list[S
     ring = min(n_ticks, max(_longest_delay_ticks(pk[1], scen0.dt) for pk in packed) + HISTORY_MARGIN_TICKS)
     scratch = _scratch(n_var, plant.q0, m, net.in_links.shape[2], max(ring, 1), ny)
     ran = np.zeros(n_var, dtype=np.int64)
-    cores = min(threads or numba.config.NUMBA_NUM_THREADS, numba.config.NUMBA_NUM_THREADS, n_var)
-    loop = _loop_for(spec, parallel=cores > 1)
-    threads_before = numba.get_num_threads()
-    if cores > 1:
-        numba.set_num_threads(cores)
+    cores = max(1, min(threads or _usable_cores(), n_var))
+    loop = _loop_for(spec)
+    args = (spec.law_id, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
+            scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
     start = time.perf_counter()
-    try:
-        loop(spec.law_id, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
-             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
-    finally:
-        numba.set_num_threads(threads_before)
+    if cores == 1:
+        loop(*args, 0, n_var)
+    else:  # disjoint ranges of variants on threads: the loop releases the GIL
+        bounds = np.linspace(0, n_var, cores + 1).astype(int)
+        with ThreadPoolExecutor(cores) as pool:
+            list(pool.map(lambda k: loop(*args, bounds[k], bounds[k + 1]), range(cores)))
     wall = time.perf_counter() - start
     return [_result(scen, spec, Record(*(f[v] for f in rec)), int(ran[v]), n_ticks, wall / n_var)
             for v, scen in enumerate(scens)]
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _result(scen: Scenario, spec: LawSpec, rec: Record, ran: int, n_ticks: int, wall: float) -> SimResult:

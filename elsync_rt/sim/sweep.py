@@ -21,8 +21,9 @@ that sum to the link's ``amp``: inside the configured bounds on ``T_ij`` and on
 
 Every variant is validated by ``config.parse`` (so a bad value is a config
 error naming the key) and simulated by ``sim.engine``, the same engine as
-``elsync sim``; a chunk of variants runs on threads (the engine releases the
-GIL) or as one task on a Dask cluster, and its rows are written to
+``elsync sim``; a chunk of variants is one batch of that engine, on every
+core (threads on disjoint variants; the engine releases the GIL), or one
+task on one core of a Dask cluster, and its rows are written to
 ``DIR/chunks/`` atomically, so a killed sweep loses at most the chunks that
 were running, and ``--resume DIR`` skips the finished ones.
 """
