@@ -29,11 +29,13 @@ def build_device(scen: Scenario, agent: Agent):
 
 def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     """The scenario's model of ``agent``'s plant: its true parameters and geometry (copies)."""
-    from ..sim.engine import plant_heun
+    from ..sim.engine import plant_heun_into
 
     kind = scen.model_info.kind
     th = agent.params.copy()
     geo = agent.geometry.copy()
+    n = scen.model_info.n_dof
+    heun, fd_mats, fd_vecs = np.empty((4, n)), np.empty((2, n, n)), np.empty((3, n))  # scratch, once
 
     def dynamics(q, qd, tau):
         return models.forward_dynamics(kind, q, qd, tau, th)
@@ -45,6 +47,6 @@ def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
         return models.jacobian(kind, q, geo)
 
     def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
-        plant_heun(kind, q, qd, tau, th, h, nsub)
+        plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
 
     return PlantModel(dynamics, fk, jacobian, stepper)
