@@ -30,7 +30,9 @@ def compiled_kernels():
     import numpy as np
 
     from elsync_rt import config, models
+    from elsync_rt.net.peers import new_store
     from elsync_rt.runtime.controller import AgentController
+    from elsync_rt.runtime.tick import TickCore
 
     for name in SCENARIOS:
         scen = config.load(CONFIGS / f"{name}.yaml")
@@ -38,9 +40,20 @@ def compiled_kernels():
         ctl = AgentController(scen, a.id)
         q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of chapter 5)
         y = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float)) if ctl.spec.measures == "x" else q0
-        ctl.init(0.0, y)
+        links = [scen.links[l] for l in ctl.in_links]
+        n = scen.model_info.n_dof
+        joint_map = bool(ctl.spec.commands_force)
+        core = TickCore(ctl, links, new_store(1, 16, (3 if ctl.spec.has_rf else 2) * scen.error_dim),
+                        [0] * len(links), sync=True, y=np.zeros(scen.error_dim), q_buf=q0.copy(),
+                        law_reads_q=bool(ctl.spec.task_space and ctl.spec.measures == "q"),
+                        n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map, timeout_ns=1,
+                        dt_ns=1_000_000)
+        core.y[:] = y[:scen.error_dim]
+        ctl.init(0.0, core.q if core.law_reads_q else core.y)
+        core.started()
+        core.run(scen.dt, 1_000_000, 0)
         ctl.step(scen.dt, y, np.zeros((ctl.n_in, scen.error_dim)), np.zeros((ctl.n_in, scen.error_dim)),
-                 np.ones(ctl.n_in))
+                 np.ones(ctl.n_in))  # the controller's own entry (replay, tests)
 
 
 @pytest.fixture

@@ -31,7 +31,21 @@ import math
 
 import numpy as np
 
+from ..jit import kernel
 from .delay import NO_SAMPLE, sample_delayed
+
+#: ``PeerInbox.st`` slots: the inbox's scalars in one int64 row, so compiled code (``runtime.tick``)
+#: and this class share one state
+(NEWEST, SESSION, HAS_SESSION, LAST_RECV_NS, LAST_MSG_NS, RECEIVED, DUPLICATES, OUT_OF_ORDER, TOO_OLD, LATE,
+ EARLY, RESTARTS, LOST, SEQ_LO, SEQ_HI, SEQ_N) = range(16)
+N_STATE = 16
+NEVER = -(1 << 63)  # LAST_RECV_NS / LAST_MSG_NS before any message
+_U64 = (1 << 64) - 1
+
+
+def session_bits(session: int) -> int:
+    """A uint64 session id as the int64 with the same bits (how compiled code holds it)."""
+    return session - (1 << 64) if session >= 1 << 63 else session
 
 
 def ring_ticks_for(max_delay_s: float, dt_ns: int, margin_s: float = 0.1) -> int:
@@ -39,8 +53,126 @@ def ring_ticks_for(max_delay_s: float, dt_ns: int, margin_s: float = 0.1) -> int
     return int(math.ceil((max_delay_s + margin_s) * 1e9 / dt_ns)) + 2
 
 
+def new_store(n_senders: int, ring_ticks: int, width: int):
+    """The arrays of ``n_senders`` inboxes (``PeerInbox(..., store=(arrays, s))``): vals (S, R, w),
+    ticks (S, R), seqs (S, R), st (S, N_STATE)."""
+    st = np.zeros((n_senders, N_STATE), dtype=np.int64)
+    st[:, NEWEST] = -1
+    st[:, LAST_RECV_NS] = NEVER
+    st[:, LAST_MSG_NS] = NEVER
+    st[:, SEQ_LO] = st[:, SEQ_HI] = -1
+    return (np.zeros((n_senders, ring_ticks, width)), np.full((n_senders, ring_ticks), -1, dtype=np.int64),
+            np.full((n_senders, ring_ticks), -1, dtype=np.int64), st)
+
+
+@kernel
+def _account(st, session, seq, recv_ns):
+    """Sequence accounting of a message of ``session``; False if that is not the current session."""
+    if st[HAS_SESSION] == 0 or session != st[SESSION]:
+        return False
+    if st[SEQ_N] == 0:
+        st[SEQ_LO] = seq
+        st[SEQ_HI] = seq
+    elif seq > st[SEQ_HI]:
+        st[SEQ_HI] = seq
+    elif seq < st[SEQ_LO]:
+        st[SEQ_LO] = seq
+    st[SEQ_N] += 1
+    gap = st[SEQ_HI] - st[SEQ_LO] + 1 - st[SEQ_N]
+    st[LOST] = gap if gap > 0 else 0
+    st[LAST_MSG_NS] = recv_ns
+    return True
+
+
+@kernel
+def inbox_seen(st, session, seq, recv_ns):
+    """A non-sample message of the sender (``PeerInbox.seen``)."""
+    if st[HAS_SESSION] != 0 and session == st[SESSION]:
+        _account(st, session, seq, recv_ns)
+    else:
+        st[LAST_MSG_NS] = recv_ns
+
+
+@kernel
+def inbox_put(vals, ticks, seqs, st, session, seq, tick, recv_ns, sample):
+    """Store a sample of ``session`` (int64 bits) at sender ``tick`` (``PeerInbox.put``); False if too old."""
+    if st[HAS_SESSION] == 0 or session != st[SESSION]:  # a new session of the sender (a restart): clear the ring
+        if st[HAS_SESSION] != 0:
+            st[RESTARTS] += 1
+        st[SESSION] = session
+        st[HAS_SESSION] = 1
+        ticks[:] = -1
+        seqs[:] = -1
+        st[NEWEST] = -1
+        st[SEQ_LO] = -1
+        st[SEQ_HI] = -1
+        st[SEQ_N] = 0
+    _account(st, session, seq, recv_ns)
+    st[LAST_RECV_NS] = recv_ns
+    r = ticks.shape[0]
+    newest = st[NEWEST]
+    if tick <= newest - r:
+        st[TOO_OLD] += 1
+        return False
+    slot = tick % r
+    if ticks[slot] == tick:
+        st[DUPLICATES] += 1
+        if seq < seqs[slot]:
+            return True  # an earlier copy arriving late: keep the later one
+    elif tick < newest:
+        st[OUT_OF_ORDER] += 1
+    for c in range(vals.shape[1]):
+        vals[slot, c] = sample[c]
+    ticks[slot] = tick
+    seqs[slot] = seq
+    if tick > newest:
+        st[NEWEST] = tick
+    st[RECEIVED] += 1
+    return True
+
+
+@kernel
+def inbox_sample(vals, ticks, st, t_ns, dt_ns, dt_s, delay_s, out):
+    """``PeerInbox.sample``: ``out`` <- the value at sender time ``t - delay_s``; returns
+    ``(realized_delay_s, late)``, ``(nan, True)`` with nothing held (``out`` untouched)."""
+    k = t_ns // dt_ns
+    t = k * dt_s if t_ns - k * dt_ns == 0 else t_ns / 1e9  # on the grid: t = k dt exactly as the simulator
+    src, late = sample_delayed(vals, ticks, st[NEWEST], (t - delay_s) / dt_s, out)
+    if src == NO_SAMPLE:
+        st[LATE] += 1
+        return math.nan, True
+    if late:
+        st[LATE] += 1
+    realized = t - src * dt_s
+    if realized < delay_s - dt_s and t > delay_s:
+        st[EARLY] += 1  # the ring does not reach back to t - T yet (just (re)joined): a newer value
+    return realized, late
+
+
+def _field(index: int, doc: str):
+    def get(self):
+        return int(self.st[index])
+
+    def set_(self, v):
+        self.st[index] = v
+    return property(get, set_, doc=doc)
+
+
+def _time_field(index: int, doc: str):
+    def get(self):
+        v = int(self.st[index])
+        return None if v == NEVER else v
+
+    def set_(self, v):
+        self.st[index] = NEVER if v is None else v
+    return property(get, set_, doc=doc)
+
+
 class PeerInbox:
-    def __init__(self, sender_id: int, dim: int, has_rf: bool, dt_ns: int, ring_ticks: int):
+    """One sender's ring (see the module docstring). Its state is arrays (``vals``, ``ticks``, ``seqs`` and
+    the scalars in ``st``), its own or one row of a ``new_store`` shared with compiled code."""
+
+    def __init__(self, sender_id: int, dim: int, has_rf: bool, dt_ns: int, ring_ticks: int, *, store=None):
         if ring_ticks < 2:
             raise ValueError("ring_ticks must be >= 2")
         self.sender_id = int(sender_id)
@@ -49,87 +181,47 @@ class PeerInbox:
         self.dt_ns = int(dt_ns)
         self._dt_s = self.dt_ns / 1e9  # == the config's dt (both correctly rounded)
         self.ring_ticks = int(ring_ticks)
-        self.vals = np.zeros((self.ring_ticks, self.width))
-        self.ticks = np.full(self.ring_ticks, -1, dtype=np.int64)
-        self.seqs = np.full(self.ring_ticks, -1, dtype=np.int64)
-        self.newest = -1
-        self.session: int | None = None
-        self.last_recv_ns: int | None = None  # last sample
-        self.last_msg_ns: int | None = None  # last message of any kind
-        self.received = self.duplicates = self.out_of_order = self.too_old = self.late = self.early = 0
-        self.restarts = 0
-        self.lost = 0
-        self._seq_lo = self._seq_hi = -1
-        self._seq_n = 0
+        arrays, row = (new_store(1, self.ring_ticks, self.width), 0) if store is None else store
+        vals, ticks, seqs, st = arrays
+        if vals.shape[1:] != (self.ring_ticks, self.width):
+            raise ValueError(f"store rows {vals.shape[1:]} != ({self.ring_ticks}, {self.width})")
+        self.vals, self.ticks, self.seqs, self.st = vals[row], ticks[row], seqs[row], st[row]
+
+    newest = _field(NEWEST, "newest sender tick held (-1: none)")
+    received = _field(RECEIVED, "samples stored")
+    duplicates = _field(DUPLICATES, "a tick already held (the later datagram wins)")
+    out_of_order = _field(OUT_OF_ORDER, "a tick older than the newest")
+    too_old = _field(TOO_OLD, "older than the ring: dropped")
+    late = _field(LATE, "sample calls flagged late")
+    early = _field(EARLY, "sample calls whose value is newer than t - T (the ring does not reach back yet)")
+    restarts = _field(RESTARTS, "new sessions of the sender")
+    lost = _field(LOST, "missing sequence numbers of the current session")
+    last_recv_ns = _time_field(LAST_RECV_NS, "receipt of the last sample (None: none yet)")
+    last_msg_ns = _time_field(LAST_MSG_NS, "receipt of the last message of any kind (None: none yet)")
+
+    @property
+    def session(self) -> int | None:
+        """The sender's current session (uint64), None before its first sample."""
+        return int(self.st[SESSION]) & _U64 if self.st[HAS_SESSION] else None
 
     @classmethod
     def for_delay(cls, sender_id: int, dim: int, has_rf: bool, dt_ns: int, max_delay_s: float,
-                  margin_s: float = 0.1) -> "PeerInbox":
-        return cls(sender_id, dim, has_rf, dt_ns, ring_ticks_for(max_delay_s, dt_ns, margin_s))
+                  margin_s: float = 0.1, *, store=None) -> "PeerInbox":
+        return cls(sender_id, dim, has_rf, dt_ns, ring_ticks_for(max_delay_s, dt_ns, margin_s), store=store)
 
     def covers(self, delay_s: float) -> bool:
         """Whether the ring holds samples as old as ``delay_s`` (plus one tick to interpolate)."""
         return delay_s * 1e9 / self.dt_ns + 2 <= self.ring_ticks
 
     # -- intake
-    def _reset(self, session: int) -> None:
-        if self.session is not None:
-            self.restarts += 1
-        self.session = session
-        self.ticks.fill(-1)
-        self.seqs.fill(-1)
-        self.newest = -1
-        self._seq_lo = self._seq_hi = -1
-        self._seq_n = 0
-
-    def _account(self, session: int, seq: int, recv_ns: int) -> bool:
-        """Sequence accounting; False if the message belongs to another session than the current one."""
-        if session != self.session:
-            return False
-        if self._seq_n == 0:
-            self._seq_lo = self._seq_hi = seq
-        elif seq > self._seq_hi:
-            self._seq_hi = seq
-        elif seq < self._seq_lo:
-            self._seq_lo = seq
-        self._seq_n += 1
-        gap = self._seq_hi - self._seq_lo + 1 - self._seq_n
-        self.lost = gap if gap > 0 else 0
-        self.last_msg_ns = recv_ns
-        return True
-
     def seen(self, msg, recv_ns: int) -> None:
         """A non-sample message of this sender (HELLO, PING, ...): liveness of the link, seq accounting."""
-        if msg.session == self.session:
-            self._account(msg.session, msg.seq, recv_ns)
-        else:
-            self.last_msg_ns = recv_ns
+        inbox_seen(self.st, session_bits(msg.session), msg.seq, recv_ns)
 
     def put(self, s, recv_ns: int) -> bool:
         """Store a decoded sample; False if it was too old for the ring."""
-        if s.session != self.session:
-            self._reset(s.session)
-        self._account(s.session, s.seq, recv_ns)
-        self.last_recv_ns = recv_ns
-        tick = s.tick
-        newest = self.newest
-        if tick <= newest - self.ring_ticks:
-            self.too_old += 1
-            return False
-        slot = tick % self.ring_ticks
-        if self.ticks[slot] == tick:
-            self.duplicates += 1
-            if s.seq < self.seqs[slot]:
-                return True  # an earlier copy arriving late: keep the later one
-        elif tick < newest:
-            self.out_of_order += 1
-        self.vals[slot] = s.vals
-        self.ticks[slot] = tick
-        self.seqs[slot] = s.seq
-        if tick > newest:
-            self.newest = tick
-        self.received += 1
-        return True
+        return inbox_put(self.vals, self.ticks, self.seqs, self.st, session_bits(s.session), s.seq, s.tick,
+                         recv_ns, s.vals)
 
     # -- read through the delay
     def sample(self, t_ns: int, delay_s: float, out: np.ndarray) -> tuple[float, bool]:
@@ -139,22 +231,12 @@ class PeerInbox:
         whether the network had not delivered that sample yet. With nothing usable held, ``out`` is
         left as is and ``(nan, True)`` is returned.
         """
-        k, rem = divmod(t_ns, self.dt_ns)
-        t = k * self._dt_s if rem == 0 else t_ns / 1e9  # on the grid: t = k dt exactly as the simulator
-        src, late = sample_delayed(self.vals, self.ticks, self.newest, (t - delay_s) / self._dt_s, out)
-        if src == NO_SAMPLE:
-            self.late += 1
-            return math.nan, True
-        if late:
-            self.late += 1
-        realized = t - src * self._dt_s
-        if realized < delay_s - self._dt_s and t > delay_s:
-            self.early += 1  # the ring does not reach back to t - T yet (just (re)joined): a newer value
-        return realized, late
+        return inbox_sample(self.vals, self.ticks, self.st, t_ns, self.dt_ns, self._dt_s, delay_s, out)
 
     def alive(self, now_ns: int, timeout_ns: int) -> bool:
         """A sample arrived within ``timeout_ns`` of ``now_ns`` (same clock as the ``recv_ns`` given)."""
-        return self.last_recv_ns is not None and now_ns - self.last_recv_ns <= timeout_ns
+        last = int(self.st[LAST_RECV_NS])
+        return last != NEVER and now_ns - last <= timeout_ns
 
     def forget(self, session: int | None = None) -> None:
         """The sender left (BYE): drop its samples and count it not alive until it sends again.
@@ -162,9 +244,9 @@ class PeerInbox:
         With ``session`` given, only a BYE of the current session counts (a BYE of another session,
         e.g. replayed from an earlier run, is ignored). Counters are kept.
         """
-        if self.session is None or (session is not None and session != self.session):
+        if not self.st[HAS_SESSION] or (session is not None and session_bits(session) != self.st[SESSION]):
             return
         self.ticks.fill(-1)
         self.seqs.fill(-1)
-        self.newest = -1
-        self.last_recv_ns = None
+        self.st[NEWEST] = -1
+        self.st[LAST_RECV_NS] = NEVER

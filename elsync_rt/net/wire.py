@@ -183,6 +183,52 @@ class _Stream:
         self.mask = 0
 
 
+#: ``ReplayGuard.bound`` columns of a bound sender's current session (int64): present, session bits, highest seq
+CUR_PRESENT, CUR_SESSION, CUR_HI = 0, 1, 2
+_W64 = (1 << 64) - 1
+
+
+class _BoundStream:
+    """A bound sender's current stream: its state is row ``row`` of the guard's arrays (``ReplayGuard.bind``),
+    which compiled code (``runtime.tick``) reads and advances too."""
+    __slots__ = ("cur", "words")
+
+    def __init__(self, cur, words):
+        self.cur, self.words = cur, words
+
+    @property
+    def session(self) -> int:
+        return int(self.cur[CUR_SESSION]) & U64
+
+    @property
+    def hi(self) -> int:
+        return int(self.cur[CUR_HI])
+
+    @hi.setter
+    def hi(self, v: int) -> None:
+        self.cur[CUR_HI] = v
+
+    @property
+    def mask(self) -> int:
+        m = 0
+        for i in range(self.words.shape[0] - 1, -1, -1):
+            m = (m << 64) | int(self.words[i])
+        return m
+
+    @mask.setter
+    def mask(self, m: int) -> None:
+        for i in range(self.words.shape[0]):
+            self.words[i] = (m >> (64 * i)) & _W64
+
+    def load(self, s: _Stream) -> "_BoundStream":
+        b = s.session
+        self.cur[CUR_SESSION] = b - (1 << 64) if b >= 1 << 63 else b
+        self.cur[CUR_PRESENT] = 1
+        self.hi = s.hi
+        self.mask = s.mask
+        return self
+
+
 class _SenderState:
     __slots__ = ("current", "candidates", "retired", "retired_order")
 
@@ -220,6 +266,22 @@ class ReplayGuard:
         self.retired_memory = retired_memory
         self._senders: dict[int, _SenderState] = {}
         self.restarts = 0  # promotions that retired an earlier session
+        self._bound: dict[int, _BoundStream] = {}
+        self.bound_ids = np.zeros(0, dtype=np.int64)
+        self.bound = np.zeros((0, 3), dtype=np.int64)
+        self.bound_mask = np.zeros((0, (window + 63) // 64), dtype=np.uint64)
+
+    def bind(self, senders) -> None:
+        """Keep the current session of each of ``senders`` in arrays shared with compiled code: row ``r`` of
+        ``bound`` (``CUR_*`` columns) and ``bound_mask`` (the seen-mask, 64 bits per word, bit d = seq
+        hi - d) is ``bound_ids[r]``. Call before any datagram is admitted."""
+        if self._senders:
+            raise RuntimeError("bind before the first admit")
+        ids = [int(x) for x in senders]
+        self.bound_ids = np.array(ids, dtype=np.int64)
+        self.bound = np.zeros((len(ids), 3), dtype=np.int64)
+        self.bound_mask = np.zeros((len(ids), (self.window + 63) // 64), dtype=np.uint64)
+        self._bound = {j: _BoundStream(self.bound[r], self.bound_mask[r]) for r, j in enumerate(ids)}
 
     def current(self, sender: int) -> int | None:
         st = self._senders.get(sender)
@@ -251,7 +313,7 @@ class ReplayGuard:
         while len(st.retired_order) > self.retired_memory:
             st.retired.discard(st.retired_order.popleft())
 
-    def _promote(self, st: _SenderState, stream: _Stream) -> None:
+    def _promote(self, sender: int, st: _SenderState, stream: _Stream) -> None:
         if st.current is not None:
             self._retire(st, st.current.session)
             self.restarts += 1
@@ -259,7 +321,8 @@ class ReplayGuard:
             if sess != stream.session:
                 self._retire(st, sess)
         st.candidates.clear()
-        st.current = stream
+        bound = self._bound.get(sender)
+        st.current = stream if bound is None else bound.load(stream)
 
     def admit(self, sender: int, session: int, seq: int, promote: bool = False) -> str | None:
         """None if accepted (state updated), else the reason."""
@@ -288,7 +351,7 @@ class ReplayGuard:
             cand = _Stream(session)
         self._mark(cand, seq)
         if promote:
-            self._promote(st, cand)
+            self._promote(sender, st, cand)
         else:
             st.candidates[session] = cand
             st.candidates.move_to_end(session)
@@ -305,7 +368,7 @@ class ReplayGuard:
             return True
         if session in st.retired:
             return False
-        self._promote(st, st.candidates.get(session) or _Stream(session))
+        self._promote(sender, st, st.candidates.get(session) or _Stream(session))
         return True
 
 

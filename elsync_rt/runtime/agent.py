@@ -48,11 +48,12 @@ from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register
 from ..net import auth, wire
 from ..net.clock import ClockSync
 from ..net.inject import FaultInjector
-from ..net.peers import PeerInbox
+from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
+from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from ..models.signals import eval_scalar, eval_signal
-from ..models.smallmat import copy_head, lerp_into, split_row
+from ..models.smallmat import copy_head, lerp_into
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000
@@ -138,20 +139,6 @@ class _Tick:
     prev_frame_ns: int | None = None
 
 
-@dataclass
-class _PeerBuffers:
-    """What the loop reads its in-neighbours into, allocated once before the loop."""
-
-    links: list
-    inboxes: list
-    channels: list  # the log channel of each in-link's peer topic
-    buf: np.ndarray
-    e: np.ndarray  # (n_in, m)
-    ef: np.ndarray
-    delta: np.ndarray  # (n_in,)
-    alive: list
-
-
 # what the wait for the next servo frame says
 FRAME_RUN, FRAME_BEFORE_START, FRAME_STOP = 0, 1, 2
 
@@ -198,8 +185,12 @@ class Agent:
                                 self_id=agent_id, dt_ns=self.dt_ns)
         max_delay = max([scen.links[l].delay.offset[0] + float(np.abs(scen.links[l].delay.terms[:, 1]).sum())
                          for l in self.in_links] + [0.0])
-        self.inbox = {j: PeerInbox.for_delay(j, self.m, self.has_rf, self.dt_ns, max_delay, margin_s=0.5)
-                      for j in self.senders}
+        # the inboxes' state is one store of arrays, shared with the compiled tick (runtime.tick)
+        ring = ring_ticks_for(max_delay, self.dt_ns, margin_s=0.5)
+        self.inbox_store = new_store(len(self.senders), ring, (3 if self.has_rf else 2) * self.m)
+        self.inbox_row = {j: r for r, j in enumerate(self.senders)}
+        self.inbox = {j: PeerInbox(j, self.m, self.has_rf, self.dt_ns, ring, store=(self.inbox_store, r))
+                      for r, j in enumerate(self.senders)}
         self.ctl = AgentController(scen, agent_id)
         self.device = build_device(scen, self.me)
         # the device's optional abilities: the protocols its class declares (devices.base)
@@ -382,22 +373,19 @@ class Agent:
         y = np.zeros(self.m)
         all_finite(y)
         yy = self._law_input(y)
+        arena, inbox_state = self.core.f.copy(), self.inbox_store[3].copy()
         self.ctl.init(0.0, yy)
-        n_in = len(self.in_links)
-        self.ctl.step(0.0, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
-        # and over an off-nominal period (a device-driven loop's path); the loop's first tick re-initializes
-        self.ctl.step(1.3 * self.scen.dt, yy, np.zeros((n_in, self.m)), np.zeros((n_in, self.m)), np.zeros(n_in))
         lerp_into(np.zeros(2), np.zeros(2), 0.5, np.zeros(2))
-        if self._joint_map():
-            self.ctl.joint_torque(self.q_buf, self.ctl.command)
-        buf = np.zeros((3 if self.has_rf else 2) * self.m)
-        for ib in self.inbox.values():
-            ib.sample(0, 0.1, buf)
-        split_row(buf, self.m, np.zeros((1, self.m)), np.zeros((1, self.m)), 0)
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
             eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
+        self.core.started()
+        self.core.run(0.0, 0, 0)
+        self.core.run(1.3 * self.scen.dt, int(1.3 * self.dt_ns), 0)  # the off-nominal period's path
+        # the loop's first tick initializes the law again; nothing of this run stays
+        self.core.f[:] = arena
+        self.inbox_store[3][:] = inbox_state
 
     def _warm_up_device(self) -> None:
         """The device's side of the tick once after its start (its read and a zero command), so the first
@@ -435,7 +423,16 @@ class Agent:
         scen = self.scen
         duration = scen.duration if duration is None else duration
         n = scen.model_info.n_dof
-        self.q_buf = np.zeros(n if not self.cartesian else self.m)
+        links = [scen.links[l] for l in self.in_links]
+        joint_map = self._joint_map()
+        # the tick's compiled core owns the measurement buffers (q, and the law's y), the law's records
+        # and the peer buffers: one arena (runtime.tick)
+        self.core = TickCore(self.ctl, links, self.inbox_store, [self.inbox_row[l.sender] for l in links],
+                             sync=scen.sync, y=np.zeros(self.m), q_buf=np.zeros(n if not self.cartesian else self.m),
+                             law_reads_q=bool(self.spec.task_space and self.spec.measures == "q"),
+                             n_cmd=n if joint_map else self.ctl.command.shape[0], joint_map=joint_map,
+                             timeout_ns=self.peer_timeout_ns, dt_ns=self.dt_ns)
+        self.q_buf = self.core.q
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -540,12 +537,14 @@ class Agent:
         scen, ctl, dev, c = self.scen, self.ctl, self.device, self.counters
         m, dt, dt_ns = self.m, scen.dt, self.dt_ns
         n_in = len(self.in_links)
+        core = self.core
         links = [scen.links[l] for l in self.in_links]
-        peers = _PeerBuffers(links, [self.inbox[l.sender] for l in links], [self.ch_peer[l] for l in self.in_links],
-                             np.zeros((3 if self.has_rf else 2) * m), np.zeros((n_in, m)), np.zeros((n_in, m)),
-                             np.zeros(n_in), [False] * n_in)
-        peer_e, peer_ef, delta, alive = peers.e, peers.ef, peers.delta, peers.alive
-        y = np.zeros(m)
+        peer_channels = [self.ch_peer[l] for l in self.in_links]
+        peer_e, peer_ef, delta, alive = core.peer_e, core.peer_ef, core.delta, core.alive
+        alive_before = [False] * n_in
+        req_, realized_, late_, used_ = core.req, core.realized, core.late, core.used
+        y = core.y
+        run_core = core.run
         last_tick = int(round(duration / dt))
         joint_map = self._joint_map()
         n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
@@ -623,15 +622,25 @@ class Agent:
                 break
             if not initialized:
                 ctl.init(t, law_in)
+                core.started()
                 if self.servo_driven:  # the stop event's servo periods: those of the run itself
                     dev.servo_periods(reset=True)
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)
-            self._read_peers(t, t_ns, now_local, peers)
-            cmd = ctl.step(t, law_in, peer_e, peer_ef, delta)
-            out = ctl.joint_torque(self.q_buf, cmd) if joint_map else cmd
-            if not all_finite(out):
+            flags = run_core(t, t_ns, now_local)  # peer reads, law, command (runtime.tick)
+            if flags & ALIVE_CHANGED:
+                self._peer_events(t, links, alive, alive_before)
+            c.late = core.late_count()
+            for s in range(n_in):
+                if used_[s]:
+                    put(peer_channels[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
+                                                         "delay_requested": req_[s],
+                                                         "delay_realized": realized_[s], "late": bool(late_[s]),
+                                                         "in_sync": bool(delta[s])}))
+            cmd = ctl.command
+            out = core.out
+            if flags & NONFINITE:
                 self._write(zeros_cmd)
                 self.faulted = "non-finite command"
                 self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
@@ -703,31 +712,13 @@ class Agent:
         tick.k = t_ns // self.dt_ns
         return FRAME_RUN
 
-    def _read_peers(self, t: float, t_ns: int, now_local: int, peers: _PeerBuffers) -> None:
-        """Each in-neighbour's value at ``t - T_ij(t)`` into ``peers.e``/``peers.ef``, whether it is in the
-        sums (``peers.delta``), its up/down events, and the peer message of every in-link with a sample."""
-        sync = 1.0 if self.scen.sync else 0.0
-        dt, m, put = self.scen.dt, self.m, self.log.put
-        for s, (link, ib) in enumerate(zip(peers.links, peers.inboxes)):
-            ok = ib.alive(now_local, self.peer_timeout_ns)
-            if ok != peers.alive[s]:
-                peers.alive[s] = ok
+    def _peer_events(self, t: float, links, alive, before: list) -> None:
+        """The in-links whose liveness the tick's core found changed: their up/down events."""
+        for s, link in enumerate(links):
+            ok = bool(alive[s])
+            if ok != before[s]:
+                before[s] = ok
                 self._log_event(t, "peer_up" if ok else "peer_down", {"peer": link.sender})
-            req = eval_scalar(t, link.delay.offset[0], link.delay.terms)
-            realized, late = ib.sample(t_ns, req, peers.buf)
-            if late:
-                self.counters.late += 1
-            split_row(peers.buf, m, peers.e, peers.ef, s)
-            if math.isnan(realized):  # no sample of j held at all: out of the sums, no peer message
-                peers.delta[s] = 0.0
-                continue
-            # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
-            # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
-            used = ok and realized >= min(req, t) - dt
-            peers.delta[s] = sync if used else 0.0
-            put(peers.channels[s], t_ns, encode({"t": t, "e": peers.e[s], "ef": peers.ef[s],
-                                                 "delay_requested": req, "delay_realized": realized,
-                                                 "late": bool(late), "in_sync": bool(peers.delta[s])}))
 
     def _disturb(self, t: float, out: np.ndarray, joint_map: bool, sim_dev: bool) -> np.ndarray:
         """The scenario's disturbance at ``t``: the world's torque on a simulated plant (set on the device),
@@ -864,7 +855,7 @@ class Agent:
         sync_err = max((float(np.abs(self.ctl.e - peer_e[s]).max()) * scale for s in used), default=0.0)
         self.status_stream.write(
             f"\ragent {self.id}  t {t:7.2f} s  max|e| {float(np.abs(self.ctl.e).max()) * scale:7.3f} {unit}  "
-            f"sync err {sync_err:7.3f} {unit}  peers {sum(alive)}/{len(alive)}  late {self.counters.late}  "
+            f"sync err {sync_err:7.3f} {unit}  peers {int(sum(alive))}/{len(alive)}  late {self.counters.late}  "
             f"lost {lost}  rejected {self.counters.rejected}  deferred {self.counters.drain_deferred}  "
             f"kernel-dropped {self.ep.kernel_dropped}  overruns {self.counters.overruns}  ")
         self.status_stream.flush()

@@ -1,0 +1,274 @@
+"""The live tick's compiled core: the delayed peer reads, the law, the command, in one call.
+
+Calling a compiled function from Python costs about 100-300 ns per array
+argument (numba checks and unboxes each one); the law alone takes ~38 arrays,
+which made its call cost ~10 us for < 1 us of arithmetic. So every float
+array a tick touches lives in one flat ``float64`` *arena*, each a block
+of it, and the compiled code cuts its views from a layout table (offset and
+shape per block). The Python side keeps views of the same blocks (the
+controller's records are rebound to them), so both see one state and the
+slow paths (status line, events, tests) keep working unchanged.
+
+``TickCore(agent_controller, links, inbox_store, inbox_rows, ...)`` builds
+the arena once; ``core.run(t, t_ns, now_local_ns)`` then does, per tick:
+
+1. each in-link's liveness (a sample within the peer timeout), requested
+   delay ``T_ij(t)`` and value at ``t - T_ij(t)`` from the inbox ring
+   (``net.peers.inbox_sample``, the same kernel ``PeerInbox.sample`` runs),
+   and whether the peer is in the sums (as ``Agent._read_peers`` decides);
+2. the law (``control.dispatch.law_step``) with the measured interval when
+   it is off the nominal period (as ``AgentController.step``);
+3. the command: a task force mapped through ``J(q)'`` for a joint-torque
+   device, and the finite check.
+
+It returns flags (``NONFINITE``, ``ALIVE_CHANGED``); the per-link results
+(``alive``, ``req``, ``realized``, ``late``, ``used``) are arena views.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .. import models
+from ..control.dispatch import for_law, law_step, recompiled
+from ..control.filters import filter_advance, filter_matrices_into
+from ..control.gains import K1, K2
+from ..control.law import LawOutput, LawParams, LawState, PeerInputs
+from ..models.signals import eval_scalar
+from ..models.smallmat import tmatvec_into
+from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
+
+# arena blocks, in this order (``_BLOCKS`` gives each one's rank)
+(GEOMETRY, DES_OFFSET, DES_TERMS, GAINS, GAMMA_THETA, SUBTASK, THETA_HAT0, B_HAT0, PHI, GAM,
+ XF, E0, YE0, ACC_TH, ACC_S, DES, REG, VEC, MAT,
+ E, EF, RF, X, THETA_HAT, B_HAT, FORCE, TAU,
+ PEER_E, PEER_EF, DELTA, K3, K4, Y, Q, PHI_H, GAM_H, XF_PREV, E_PREV, KF,
+ DELAY_OFFSET, DELAY_TERMS, REQ, REALIZED, LATE, USED, ALIVE, PEER_BUF, OUT, JAC, SCALARS) = range(50)
+_RANKS = (1, 1, 2, 2, 1, 2, 1, 1, 3, 2,
+          2, 1, 1, 1, 1, 2, 3, 2, 3,
+          1, 1, 1, 1, 1, 1, 1, 1,
+          2, 2, 1, 2, 2, 1, 1, 3, 2, 2, 1, 1,
+          1, 3, 1, 1, 1, 1, 1, 1, 1, 2, 1)
+#: SCALARS slots
+S_T_PREV, S_HAS_T_PREV, S_DT, S_ALPHA, S_C, S_SYNC, S_LATE_COUNT, N_SCALARS = 0, 1, 2, 3, 4, 5, 6, 7
+#: ``run``'s flags
+NONFINITE, ALIVE_CHANGED = 1, 2
+
+
+@njit(cache=True, inline="always")
+def _v1(f, lay, b):
+    o = lay[b, 0]
+    return f[o:o + lay[b, 1]]
+
+
+@njit(cache=True, inline="always")
+def _v2(f, lay, b):
+    o = lay[b, 0]
+    d0, d1 = lay[b, 1], lay[b, 2]
+    return f[o:o + d0 * d1].reshape((d0, d1))
+
+
+@njit(cache=True, inline="always")
+def _v3(f, lay, b):
+    o = lay[b, 0]
+    d0, d1, d2 = lay[b, 1], lay[b, 2], lay[b, 3]
+    return f[o:o + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@njit(cache=True)
+def _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
+    """Step 1 (see the module docstring); returns whether a link's liveness changed."""
+    sc = _v1(f, lay, SCALARS)
+    dt = sc[S_DT]
+    dt_s = dt_ns / 1e9
+    sync = sc[S_SYNC]
+    m = _v2(f, lay, PEER_E).shape[1]
+    peer_e, peer_ef, delta = _v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA)
+    off, terms = _v1(f, lay, DELAY_OFFSET), _v3(f, lay, DELAY_TERMS)
+    req_, real_, late_, used_, alive_ = (_v1(f, lay, REQ), _v1(f, lay, REALIZED), _v1(f, lay, LATE),
+                                         _v1(f, lay, USED), _v1(f, lay, ALIVE))
+    buf = _v1(f, lay, PEER_BUF)
+    changed = False
+    for s in range(link_row.shape[0]):
+        r = link_row[s]
+        last = st[r, LAST_RECV_NS]
+        ok = last != NEVER and now_local - last <= timeout_ns
+        okf = 1.0 if ok else 0.0
+        if okf != alive_[s]:
+            alive_[s] = okf
+            changed = True
+        req = eval_scalar(t, off[s], terms[s])
+        realized, late = inbox_sample(vals[r], ticks[r], st[r], t_ns, dt_ns, dt_s, req, buf)
+        if late:
+            sc[S_LATE_COUNT] += 1.0
+        for a in range(m):
+            peer_e[s, a] = buf[a]
+            peer_ef[s, a] = buf[m + a]
+        req_[s] = req
+        real_[s] = realized
+        late_[s] = 1.0 if late else 0.0
+        if math.isnan(realized):  # no sample of j held at all: out of the sums, no peer message
+            delta[s] = 0.0
+            used_[s] = 0.0
+            continue
+        # right after a peer (re)joins its history does not reach back to t - T yet: keep it out
+        # (for t < T the value at t = 0 stands in by design, and the realized delay is t)
+        used = ok and realized >= min(req, t) - dt
+        delta[s] = sync if used else 0.0
+        used_[s] = 1.0
+    return changed
+
+
+@njit(cache=True)
+def _law(f, lay, law_id, kind, law_reads_q, t):
+    """Step 2: the law over the measured interval (``AgentController.step``)."""
+    sc = _v1(f, lay, SCALARS)
+    dt = sc[S_DT]
+    xf, gains = _v2(f, lay, XF), _v2(f, lay, GAINS)
+    xf_prev, e_prev = _v2(f, lay, XF_PREV), _v1(f, lay, E_PREV)
+    if sc[S_HAS_T_PREV] != 0.0:
+        h = t - sc[S_T_PREV]
+        if abs(h - dt) > 1e-9:  # off the nominal period (more than rounding): the measured one
+            dt = h
+            phi_h, gam_h = _v3(f, lay, PHI_H), _v2(f, lay, GAM_H)
+            filter_matrices_into(gains[K1], gains[K2], _v1(f, lay, KF), sc[S_C], sc[S_ALPHA], h, phi_h, gam_h)
+            xf[:, :] = xf_prev
+            filter_advance(e_prev, phi_h, gam_h, xf)
+    xf_prev[:, :] = xf
+    sc[S_T_PREV] = t
+    sc[S_HAS_T_PREV] = 1.0
+    peers = PeerInputs(_v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA), _v2(f, lay, K3),
+                       _v2(f, lay, K4))
+    p = LawParams(kind, _v1(f, lay, GEOMETRY), _v1(f, lay, DES_OFFSET), _v2(f, lay, DES_TERMS), gains,
+                  _v1(f, lay, GAMMA_THETA), sc[S_ALPHA], _v2(f, lay, SUBTASK), _v1(f, lay, THETA_HAT0),
+                  _v1(f, lay, B_HAT0), _v3(f, lay, PHI), _v2(f, lay, GAM))
+    s = LawState(xf, _v1(f, lay, E0), _v1(f, lay, YE0), _v1(f, lay, ACC_TH), _v1(f, lay, ACC_S),
+                 _v2(f, lay, DES), _v3(f, lay, REG), _v2(f, lay, VEC), _v3(f, lay, MAT))
+    o = LawOutput(_v1(f, lay, E), _v1(f, lay, EF), _v1(f, lay, RF), _v1(f, lay, X), _v1(f, lay, THETA_HAT),
+                  _v1(f, lay, B_HAT), _v1(f, lay, FORCE), _v1(f, lay, TAU))
+    law_step(law_id, t, _v1(f, lay, Q) if law_reads_q else _v1(f, lay, Y), dt, peers, p, s, o)
+    e_prev[:] = o.e
+
+
+@njit(cache=True)
+def tick_run(f, lay, link_row, vals, ticks, st, law_id, kind, law_reads_q, command_force, joint_map, t, t_ns,
+             now_local, timeout_ns, dt_ns):
+    """One tick's compiled core (the module docstring); returns ``NONFINITE | ALIVE_CHANGED`` flags."""
+    flags = 0
+    if _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
+        flags |= ALIVE_CHANGED
+    _law(f, lay, law_id, kind, law_reads_q, t)
+    out = _v1(f, lay, OUT)
+    cmd = _v1(f, lay, FORCE) if command_force else _v1(f, lay, TAU)
+    if joint_map:
+        jac = _v2(f, lay, JAC)
+        models.jacobian_into(kind, _v1(f, lay, Q), _v1(f, lay, GEOMETRY), jac)
+        tmatvec_into(jac, cmd, out)
+    else:
+        for j in range(out.shape[0]):
+            out[j] = cmd[j]
+    for j in range(out.shape[0]):
+        if not np.isfinite(out[j]):
+            flags |= NONFINITE
+    return flags
+
+
+class TickCore:
+    """The arena of one agent's tick and its compiled call (the module docstring).
+
+    ``ctl`` is the agent's ``AgentController``: its records, peer gains and off-period filter buffers are
+    moved into the arena (the controller keeps working on them). ``links`` are the agent's in-links
+    (``config.Link``) in ``in_links`` order, ``inbox_rows`` each one's row of the inbox store
+    ``(vals, ticks, seqs, st)``; ``q_buf`` is the agent's joint-angle buffer (read for ``J(q)``);
+    ``y`` the law's input buffer. After ``__init__`` use ``self.y``, ``self.q``, ``self.out``,
+    ``self.peer_e`` ... (views of the arena).
+    """
+
+    def __init__(self, ctl, links, store, inbox_rows, *, sync: bool, y, q_buf, law_reads_q: bool, n_cmd: int,
+                 joint_map: bool, timeout_ns: int, dt_ns: int):
+        spec = ctl.spec
+        m = ctl.e.shape[0]
+        n_in = len(links)
+        width = store[0].shape[2]
+        n_terms = max([l.delay.terms.shape[0] for l in links] + [1])
+        delay_terms = np.zeros((n_in, n_terms, links[0].delay.terms.shape[1] if links else 5))
+        for s, l in enumerate(links):
+            delay_terms[s, :l.delay.terms.shape[0]] = l.delay.terms
+        p, st, o = ctl.params, ctl.state, ctl.out
+        n = ctl.scenario.model_info.n_dof
+        scalars = np.zeros(N_SCALARS)
+        scalars[S_DT] = ctl.dt
+        scalars[S_ALPHA] = ctl.alpha
+        scalars[S_C] = ctl._c
+        scalars[S_SYNC] = 1.0 if sync else 0.0
+        blocks = [p.geometry, p.des_offset, p.des_terms, p.gains, p.gamma_theta, p.subtask, p.theta_hat0, p.b_hat0,
+                  p.phi, p.gam, *st, *o,
+                  np.zeros((n_in, m)), np.zeros((n_in, m)), np.zeros(n_in), ctl.k3, ctl.k4, y, q_buf,
+                  ctl._phi_h, ctl._gam_h, ctl._xf_prev, ctl._e_prev, ctl._kf,
+                  np.array([l.delay.offset[0] for l in links], dtype=float), delay_terms, np.zeros(n_in),
+                  np.zeros(n_in), np.zeros(n_in), np.zeros(n_in), np.zeros(n_in), np.zeros(width), np.zeros(n_cmd),
+                  np.zeros((m, n)), scalars]
+        assert len(blocks) == len(_RANKS)
+        lay = np.zeros((len(blocks), 4), dtype=np.int64)
+        off = 0
+        for b, (arr, rank) in enumerate(zip(blocks, _RANKS)):
+            arr = np.asarray(arr, dtype=np.float64)
+            if arr.ndim != rank:
+                raise ValueError(f"arena block {b}: rank {arr.ndim}, expected {rank}")
+            lay[b, 0] = off
+            lay[b, 1:1 + rank] = arr.shape
+            off += arr.size
+        self.f = np.zeros(off)
+        self.lay = lay
+        views = []
+        for b, arr in enumerate(blocks):
+            o_, shape = lay[b, 0], tuple(int(d) for d in lay[b, 1:1 + _RANKS[b]])
+            v = self.f[o_:o_ + int(np.prod(shape))].reshape(shape)
+            v[...] = arr
+            views.append(v)
+        self.views = views
+        # the controller works on the arena from now on (its Python path, e.g. init, stays valid)
+        ctl.params = ctl.params._make([ctl.params.kind, *views[GEOMETRY:GEOMETRY + 5], ctl.params.alpha,
+                                       *views[SUBTASK:PHI + 2]])
+        ctl.state = type(ctl.state)._make(views[XF:MAT + 1])
+        ctl.out = type(ctl.out)._make(views[E:TAU + 1])
+        ctl.phi, ctl.gam = views[PHI], views[GAM]
+        ctl.e, ctl.ef, ctl.rf, ctl.x = views[E], views[EF], views[RF], views[X]
+        ctl.theta_hat, ctl.b_hat, ctl.force = views[THETA_HAT], views[B_HAT], views[FORCE]
+        ctl.command = views[FORCE] if spec.commands_force else views[TAU]
+        ctl.k3, ctl.k4 = views[K3], views[K4]
+        ctl._phi_h, ctl._gam_h, ctl._xf_prev, ctl._e_prev, ctl._kf = views[PHI_H:KF + 1]
+        ctl._fields = (*ctl.params, *ctl.state, *ctl.out)
+        self.ctl = ctl
+        self.y, self.q, self.out = views[Y], views[Q], views[OUT]
+        self.peer_e, self.peer_ef, self.delta = views[PEER_E], views[PEER_EF], views[DELTA]
+        self.req, self.realized, self.late, self.used, self.alive = views[REQ:ALIVE + 1]
+        self.scalars = views[SCALARS]
+        self.link_row = np.asarray(inbox_rows, dtype=np.int64)
+        self.store = store
+        self.law_id = spec.law_id
+        self.kind = int(ctl.params.kind)
+        self.command_force = bool(spec.commands_force)
+        self.joint_map = bool(joint_map)
+        self.timeout_ns = int(timeout_ns)
+        self.dt_ns = int(dt_ns)
+        self.law_reads_q = bool(law_reads_q)
+        self._run = tick_run
+        if spec.law_id < 0:  # a plug-in law: the same core compiled for its kernels (this process only)
+            law = for_law(_law, spec)
+            self._run = recompiled(tick_run, spec.name, {"_law": law})
+
+    def started(self) -> None:
+        """After the controller's init: the first run uses the nominal period (``AgentController.init``
+        forgets the previous tick's time too)."""
+        self.scalars[S_HAS_T_PREV] = 0.0
+
+    def run(self, t: float, t_ns: int, now_local_ns: int) -> int:
+        vals, ticks, _seqs, st = self.store
+        return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.law_id, self.kind,
+                         self.law_reads_q, self.command_force, self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns)
+
+    def late_count(self) -> int:
+        return int(self.scalars[S_LATE_COUNT])
