@@ -817,3 +817,49 @@ def test_start_barrier_and_restart_over_loopback():
     finally:
         for a in agents:
             a.ep.close()
+
+
+@pytest.mark.parametrize("window", [8, 64, 100, 256])
+def test_bound_guard_and_its_compiled_check_equal_the_python_guard(window):
+    """A bound sender's current stream lives in arrays; the compiled check (net.fastguard) decides the
+    current-session cases exactly as ReplayGuard.admit, and falls back for every other session."""
+    from elsync_rt.net.fastguard import GUARD_FALLBACK, GUARD_OK, guard_admit_bound
+    from elsync_rt.net.peers import session_bits
+    from elsync_rt.net.wire import REASONS
+
+    rng = np.random.default_rng(window)
+    plain, bound = ReplayGuard(window=window), ReplayGuard(window=window)
+    bound.bind([1, 2])
+    own = {1: 5, 2: 2**64 - 3}  # each sender's session; now and then a new one (a restart, or a replay)
+    hi = {5: 0, 2**64 - 3: 0}
+    decided = fell_back = 0
+    for i in range(6000):
+        sender = int(rng.integers(1, 3))
+        sess = own[sender]
+        if rng.random() < 0.01:
+            sess = int(rng.integers(1, 2**64 - 1, dtype=np.uint64))
+            hi[sess] = int(rng.integers(0, 50))
+        step = int(rng.choice([1, 1, 1, 2, -1, -3, -window, window, 3 * window, 0]))
+        hi[sess] = max(0, hi[sess] + step)
+        seq = max(0, hi[sess] + int(rng.integers(-window - 2, 3)) if rng.random() < 0.3 else hi[sess])
+        promote = rng.random() < 0.5
+        want = plain.admit(sender, sess, seq, promote)
+        r = 0 if sender == 1 else 1
+        code = guard_admit_bound(bound.bound, bound.bound_mask, r, session_bits(sess), seq, window)
+        if code == GUARD_FALLBACK:
+            got = bound.admit(sender, sess, seq, promote)
+            fell_back += 1
+            assert bound.current(sender) != sess or want is not None or got is None
+        else:
+            got = None if code == GUARD_OK else REASONS[code - 1]
+            decided += 1
+            assert plain.current(sender) == sess  # only the current session is decided there
+        assert got == want, (i, sender, sess, seq)
+        if plain.current(sender) is not None:
+            own[sender] = plain.current(sender)
+        assert bound.current(sender) == plain.current(sender)
+        st_p = plain._senders[sender].current
+        st_b = bound._senders[sender].current if sender in bound._senders else None
+        if st_p is not None:
+            assert (st_b.session, st_b.hi, st_b.mask) == (st_p.session, st_p.hi, st_p.mask)
+    assert decided > 1000 and fell_back > 20
