@@ -4,10 +4,12 @@
 - :class:`AsyncLogWriter` (async_writer.py): the live loop's non-blocking handle on a writer process.
 - :func:`read_log`, :func:`recover` (reader.py): read intact or truncated logs.
 - schema.py: topics, their fields and units, jsonschema dicts, README table.
+- :class:`RowLayout` (rows.py): messages as float64 rows for compiled code, JSON-encoded in the writer.
 - :func:`encode` (encode.py): orjson with numpy support; non-finite -> null.
 """
 from .async_writer import AsyncLogWriter
 from .encode import decode, encode
+from .rows import RowLayout
 from .reader import LogData, TopicData, read_log, recover
 from .writer import McapLogWriter, available_compressions
 
@@ -15,6 +17,7 @@ __all__ = [
     "AsyncLogWriter",
     "LogData",
     "McapLogWriter",
+    "RowLayout",
     "TopicData",
     "available_compressions",
     "decode",

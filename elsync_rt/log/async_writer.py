@@ -34,6 +34,28 @@ half-way). The cumulative drop count travels to the writer in the next batch
 that gets through, so the writer knows it even if the agent is killed; at the
 end it logs one ``log_dropped`` event on ``events_topic``.
 
+Rows (:mod:`elsync_rt.log.rows`): a channel registered with a
+:class:`~elsync_rt.log.rows.RowLayout` (``add_row_topic``/``add_row_channel``,
+or ``rows.register_row_topic``) also takes messages as rows of float64, so a
+compiled tick can log by filling a preallocated block and the loop makes one
+call per tick::
+
+    lay = state_layout(2, 2, 2)                        # t, q[2], e[2], ef[2], tau[2]: width 9
+    cs = register_row_topic(log, state_topic(2), lay)  # before the loop
+    ch = np.zeros(8, np.int64); tn = np.zeros(8, np.int64); rows = np.zeros((8, 32))
+    ...
+    # the compiled tick: ch[i] = cs; tn[i] = t_ns; rows[i, lay.offset("q"):...] = q; ...; returns n
+    log.put_rows(ch, tn, rows, n)                      # one frame for the n rows
+    log.end_tick()
+
+A rows frame is ``u32 length, u8 kind, u32 n, u32 width, i64 channel[n],
+i64 log_time_ns[n], f64 row[n][width]`` (``width``: the widest layout among
+the n rows, the slots past a row's own layout are ignored); the writer process
+turns row i into ``layout.encode(row)`` -- the bytes ``encode(dict)`` gives --
+and writes it as an ordinary message on channel i with log time i, in block
+order and in order with the ``put`` calls around it. The layout travels to the
+writer once, in a ``K_LAYOUT`` control frame after the channel's.
+
 Start method: **spawn**. The writer gets exactly the read end of its pipe
 (multiprocessing passes only the fds it pickles), so it sees EOF as soon as
 the agent dies; with fork it would inherit the write end of its own pipe
@@ -65,7 +87,10 @@ import time
 import traceback
 from typing import Mapping, Optional, Sequence
 
+import numpy as np
+
 from .encode import encode
+from .rows import RowLayout
 
 __all__ = ["AsyncLogWriter"]
 
@@ -75,6 +100,8 @@ K_CHANNEL = 2
 K_FLUSH = 3
 K_DROPPED = 4
 K_CLOSE = 5
+K_LAYOUT = 6  # [channel id, RowLayout.spec()] (JSON), after that channel's K_CHANNEL
+K_ROWS = 7  # a block of rows, see the module docstring
 
 # frame: u32 length of what follows, u8 kind; message: u16 channel, u64 log_time
 _FMSG = struct.Struct("<IBHQ")
@@ -82,6 +109,10 @@ _FMSG_HDR = _FMSG.size  # 15
 _FHDR = struct.Struct("<IB")
 _FDROP = struct.Struct("<IBQQ")  # cumulative dropped messages, dropped batches
 _U32 = struct.Struct("<I")
+_FROWS = struct.Struct("<IBII")  # length, kind, n rows, width (float64 slots per row sent)
+_FROWS_HDR = _FROWS.size  # 13
+_F64 = np.dtype(np.float64)
+_MAX_CHANNEL = 0xFFFF  # channel ids are u16 in message frames and in MCAP
 
 F_SETPIPE_SZ = 1031
 F_GETPIPE_SZ = 1032
@@ -169,7 +200,7 @@ class AsyncLogWriter:
         self.dropped = 0
         self.dropped_batches = 0
         self.sent = 0
-        self.rejected = 0  # put() calls with an invalid channel id / negative time
+        self.rejected = 0  # put() calls with an invalid channel id / negative time; rows likewise (per row)
         self.alive = True
         self._closed = False
         self._timeout = float(control_timeout_s)
@@ -178,6 +209,9 @@ class AsyncLogWriter:
         self._schema_keys: dict = {}
         self._topics: dict = {}
         self._reported_drops = 0
+        self._row_layouts: dict = {}  # channel id -> RowLayout
+        self._row_widths: dict = {}  # channel id -> layout width (the hot path's check)
+        self._ids_structs: dict = {}  # n -> Struct("<2n q") packing a block's channel ids and log times
 
         self._cap = int(max_batch)
         self._buf = bytearray(self._cap)
@@ -261,6 +295,28 @@ class AsyncLogWriter:
             sid = self.add_schema(schema_name, data)
         return self.add_channel(topic, sid, metadata=metadata)
 
+    def add_row_channel(self, topic: str, schema_id: int, layout: RowLayout,
+                        metadata: Optional[Mapping[str, str]] = None) -> int:
+        """``add_channel`` for a channel that also takes rows (``put_rows``/``put_row``) of ``layout``."""
+        if not isinstance(layout, RowLayout):
+            raise TypeError(f"layout must be a RowLayout, got {type(layout).__name__}")
+        cid = self.add_channel(topic, schema_id, "json", metadata)
+        self._control(K_LAYOUT, encode([cid, layout.spec()]))
+        self._row_layouts[cid] = layout
+        self._row_widths[cid] = layout.width
+        return cid
+
+    def add_row_topic(self, topic: str, schema_name: str, schema, layout: RowLayout, metadata=None) -> int:
+        """``add_topic`` for a row channel (schema registered once per name and content)."""
+        data = schema if isinstance(schema, (bytes, bytearray)) else encode(schema)
+        sid = self._schema_keys.get((schema_name, bytes(data)))
+        if sid is None:
+            sid = self.add_schema(schema_name, data)
+        return self.add_row_channel(topic, sid, layout, metadata=metadata)
+
+    def row_layout(self, channel_id: int) -> Optional[RowLayout]:
+        return self._row_layouts.get(channel_id)
+
     @property
     def channels(self) -> dict:
         return dict(self._topics)
@@ -287,6 +343,86 @@ class AsyncLogWriter:
     def put_obj(self, channel_id: int, log_time_ns: int, obj) -> bool:
         """``put(channel_id, log_time_ns, encode(obj))``."""
         return self.put(channel_id, log_time_ns, encode(obj))
+
+    def put_rows(self, channel_ids, log_times_ns, rows, n: Optional[int] = None) -> int:
+        """Queue rows ``0..n-1`` of a block as n messages, in order. Never blocks; returns the rows queued.
+
+        ``channel_ids``: int64[>= n], each a row channel; ``log_times_ns``: int64[>= n], each >= 0;
+        ``rows``: C-contiguous float64[>= n, W], row i holding the message in its channel's layout in
+        ``rows[i, :layout.width]`` (``W`` >= that width; slots past it are not read). ``n`` defaults to
+        ``len(channel_ids)``. A row whose channel is not a row channel, whose layout is wider than ``W``, or
+        whose time is negative is left out and counted in ``rejected``; the others go ahead. A malformed
+        block (not 2-D float64, fewer than n rows) rejects all n. If the tick's batch has no room for the
+        frame, the rows are counted in ``dropped``.
+        """
+        try:
+            if n is None:
+                n = len(channel_ids)
+            if n <= 0:
+                return 0
+            cids = channel_ids[:n].tolist()
+            ts = log_times_ns[:n].tolist()
+            n_rows, cap = rows.shape
+            if rows.dtype is not _F64 and rows.dtype != _F64:
+                raise TypeError
+        except (TypeError, ValueError, AttributeError):
+            self.rejected += max(int(n or 0), 0)
+            return 0
+        if n_rows < n or len(cids) != n or len(ts) != n:
+            self.rejected += n
+            return 0
+        widths = self._row_widths
+        wmax = 0
+        bad = False
+        for c, t in zip(cids, ts):  # ~0.1 us a row: the one per-row Python step of the hot path
+            w = widths.get(c)
+            if w is None or w > cap or t < 0:
+                bad = True
+            elif w > wmax:
+                wmax = w
+        if bad:  # rare: keep the good rows only
+            keep = [i for i, (c, t) in enumerate(zip(cids, ts)) if widths.get(c, cap + 1) <= cap and t >= 0]
+            self.rejected += n - len(keep)
+            if not keep:
+                return 0
+            cids = [cids[i] for i in keep]
+            ts = [ts[i] for i in keep]
+            data = rows[keep, :wmax].tobytes()
+            n = len(keep)
+        elif wmax == cap:
+            data = rows[:n].tobytes()  # contiguous: the cheapest copy (size the block's W to the widest layout)
+        else:
+            data = rows[:n, :wmax].tobytes()
+        off = self._pos
+        ids_len = 16 * n
+        end = off + _FROWS_HDR + ids_len + len(data)
+        if end > self._cap:
+            self.dropped += n
+            return 0
+        ids = self._ids_structs.get(n)
+        if ids is None:
+            ids = self._ids_structs[n] = struct.Struct(f"<{2 * n}q")
+        _FROWS.pack_into(self._buf, off, end - off - 4, K_ROWS, n, wmax)
+        ids.pack_into(self._buf, off + _FROWS_HDR, *cids, *ts)
+        self._view[off + _FROWS_HDR + ids_len:end] = data
+        self._pos = end
+        self._count += n
+        return n
+
+    def put_row(self, channel_id: int, log_time_ns: int, row) -> bool:
+        """Queue one row (float64[layout.width] exactly) on a row channel. Never blocks; False if rejected
+        (not a row channel, wrong width or dtype, negative time: counted in ``rejected``) or dropped."""
+        w = self._row_widths.get(channel_id)
+        try:
+            ok = (w is not None and log_time_ns >= 0 and row.ndim == 1 and row.shape[0] == w
+                  and row.dtype == _F64)
+        except AttributeError:
+            ok = False
+        if not ok:
+            self.rejected += 1
+            return False
+        return self.put_rows(np.array([channel_id], np.int64), np.array([log_time_ns], np.int64),
+                             row.reshape(1, w), 1) == 1
 
     def end_tick(self) -> bool:
         """Send this tick's batch with one non-blocking write. False if (part of) it was dropped."""
@@ -474,6 +610,7 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
     broken_tail = 0
     exit_code = 0
     buf = bytearray()
+    layouts: dict = {}  # channel id -> RowLayout, from K_LAYOUT frames
     try:
         os.set_blocking(fd, False)
         idle_since = time.monotonic()
@@ -497,7 +634,7 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
                     break  # EOF: the agent closed its end or died
                 got = True
                 buf += chunk
-                p, last_t, info = _consume(buf, w, last_t)
+                p, last_t, info = _consume(buf, w, last_t, layouts)
                 if p:
                     del buf[:p]
                 if info is not None:
@@ -537,11 +674,15 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
         sys.exit(exit_code)
 
 
-_BAD = [0]  # messages with an unregistered channel id (writer process only)
+_BAD = [0]  # messages with an unregistered channel id (writer process only); rows without a layout too
 
 
-def _consume(buf: bytearray, w, last_t: int):
-    """Apply every complete frame in buf; returns (bytes consumed, last log time, control info)."""
+def _consume(buf: bytearray, w, last_t: int, layouts: Optional[dict] = None):
+    """Apply every complete frame in buf; returns (bytes consumed, last log time, control info).
+
+    ``layouts``: the writer's channel id -> RowLayout map, filled by K_LAYOUT frames, used by K_ROWS."""
+    if layouts is None:
+        layouts = {}
     n = len(buf)
     p = 0
     unpack_hdr = _FHDR.unpack_from
@@ -566,6 +707,25 @@ def _consume(buf: bytearray, w, last_t: int):
                         raise
                 if t > last_t:
                     last_t = t
+            elif kind == K_ROWS:
+                _l, _k, nr, wd = _FROWS.unpack_from(buf, p)
+                q = p + _FROWS_HDR
+                ids = struct.unpack_from(f"<{2 * nr}q", buf, q)
+                q += 16 * nr
+                # one tolist for the block (the array, a view of buf, dies at once: buf stays resizable)
+                vals = np.frombuffer(buf, dtype="<f8", count=nr * wd, offset=q).tolist() if nr * wd else []
+                for i in range(nr):
+                    cid, t = ids[i], ids[nr + i]
+                    lay = layouts.get(cid)
+                    if lay is None or lay.width > wd:  # the loop side checks this; a bad frame must not kill us
+                        _BAD[0] += 1
+                        continue
+                    write(cid, t, encode(lay.dict_from_list(vals[i * wd:i * wd + lay.width])))
+                    if t > last_t:
+                        last_t = t
+            elif kind == K_LAYOUT:
+                cid, spec = _loads(mv[p + 5:end])
+                layouts[int(cid)] = RowLayout.from_spec(spec)
             elif kind == K_SCHEMA:
                 name, enc, data = _loads(mv[p + 5:end])
                 w.add_schema(name, data.encode("utf-8"), encoding=enc)
