@@ -112,6 +112,18 @@ _U32 = struct.Struct("<I")
 _FROWS = struct.Struct("<IBII")  # length, kind, n rows, width (float64 slots per row sent)
 _FROWS_HDR = _FROWS.size  # 13
 _F64 = np.dtype(np.float64)
+_I64DT = np.dtype("<i8")
+_ROW1 = struct.Struct("<qq")  # one row's channel id and log time
+
+
+def _as_count(n, channel_ids) -> int:
+    """Rows a rejected put_rows call counts: n if it is a count, else the ids' length, else 1."""
+    if n is None:
+        try:
+            n = len(channel_ids)
+        except TypeError:
+            n = 1
+    return n if isinstance(n, int) and n > 0 else 1
 _MAX_CHANNEL = 0xFFFF  # channel ids are u16 in message frames and in MCAP
 
 F_SETPIPE_SZ = 1031
@@ -211,7 +223,7 @@ class AsyncLogWriter:
         self._reported_drops = 0
         self._row_layouts: dict = {}  # channel id -> RowLayout
         self._row_widths: dict = {}  # channel id -> layout width (the hot path's check)
-        self._ids_structs: dict = {}  # n -> Struct("<2n q") packing a block's channel ids and log times
+        self._block = None  # put_rows' bound block: the arrays, their views, W, rows (see _bind_block)
 
         self._cap = int(max_batch)
         self._buf = bytearray(self._cap)
@@ -350,79 +362,135 @@ class AsyncLogWriter:
         ``channel_ids``: int64[>= n], each a row channel; ``log_times_ns``: int64[>= n], each >= 0;
         ``rows``: C-contiguous float64[>= n, W], row i holding the message in its channel's layout in
         ``rows[i, :layout.width]`` (``W`` >= that width; slots past it are not read). ``n`` defaults to
-        ``len(channel_ids)``. A row whose channel is not a row channel, whose layout is wider than ``W``, or
+        the block's length. A row whose channel is not a row channel, whose layout is wider than ``W``, or
         whose time is negative is left out and counted in ``rejected``; the others go ahead. A malformed
-        block (not 2-D float64, fewer than n rows) rejects all n. If the tick's batch has no room for the
-        frame, the rows are counted in ``dropped``.
+        block (rows not 2-D C-contiguous float64, ids/times not 1-D integer, fewer than n entries) rejects
+        all n. If the tick's batch has no room for the frame, the rows are counted in ``dropped``.
+
+        Pass the same three arrays every tick: the first call binds byte views of them (kept, with a
+        reference to the arrays), later calls copy from those views without any numpy call (a numpy call
+        costs ~0.5 us here; slicing the arrays with numpy made this call ~9 us for 3 rows, the views ~2.6 us). Integer arrays of
+        another dtype or non-contiguous ones are converted (copied) on every call instead.
         """
-        try:
-            if n is None:
-                n = len(channel_ids)
-            if n <= 0:
+        b = self._block
+        if b is None or b[0] is not channel_ids or b[1] is not log_times_ns or b[2] is not rows:
+            b = self._bind_block(channel_ids, log_times_ns, rows)
+            if b is None:
+                self.rejected += _as_count(n, channel_ids)
                 return 0
-            cids = channel_ids[:n].tolist()
-            ts = log_times_ns[:n].tolist()
-            n_rows, cap = rows.shape
-            if rows.dtype is not _F64 and rows.dtype != _F64:
-                raise TypeError
-        except (TypeError, ValueError, AttributeError):
-            self.rejected += max(int(n or 0), 0)
+        _a, _b, _c, ch, tn, ch_b, tn_b, rows_b, cap, n_max = b
+        if n is None:
+            n = n_max
+        elif not 0 <= n <= n_max:
+            self.rejected += _as_count(n, channel_ids)
             return 0
-        if n_rows < n or len(cids) != n or len(ts) != n:
-            self.rejected += n
+        if n == 0:
             return 0
         widths = self._row_widths
         wmax = 0
         bad = False
-        for c, t in zip(cids, ts):  # ~0.1 us a row: the one per-row Python step of the hot path
-            w = widths.get(c)
-            if w is None or w > cap or t < 0:
+        for i in range(n):  # ~0.1 us a row: the one per-row Python step of the hot path
+            w = widths.get(ch[i])
+            if w is None or w > cap or tn[i] < 0:
                 bad = True
             elif w > wmax:
                 wmax = w
         if bad:  # rare: keep the good rows only
-            keep = [i for i, (c, t) in enumerate(zip(cids, ts)) if widths.get(c, cap + 1) <= cap and t >= 0]
+            keep = [i for i in range(n) if widths.get(ch[i], cap + 1) <= cap and tn[i] >= 0]
             self.rejected += n - len(keep)
             if not keep:
                 return 0
-            cids = [cids[i] for i in keep]
-            ts = [ts[i] for i in keep]
-            data = rows[keep, :wmax].tobytes()
-            n = len(keep)
-        elif wmax == cap:
-            data = rows[:n].tobytes()  # contiguous: the cheapest copy (size the block's W to the widest layout)
         else:
-            data = rows[:n, :wmax].tobytes()
+            keep = None
+        k = n if keep is None else len(keep)
+        # width sent: the block's W if the widest row fills (nearly) all of it -- one copy; else wmax per row
+        full = keep is None and 2 * wmax > cap
+        wd = cap if full else wmax
         off = self._pos
-        ids_len = 16 * n
-        end = off + _FROWS_HDR + ids_len + len(data)
+        p = off + _FROWS_HDR
+        end = p + 16 * k + 8 * k * wd
         if end > self._cap:
-            self.dropped += n
+            self.dropped += k
             return 0
-        ids = self._ids_structs.get(n)
-        if ids is None:
-            ids = self._ids_structs[n] = struct.Struct(f"<{2 * n}q")
-        _FROWS.pack_into(self._buf, off, end - off - 4, K_ROWS, n, wmax)
-        ids.pack_into(self._buf, off + _FROWS_HDR, *cids, *ts)
-        self._view[off + _FROWS_HDR + ids_len:end] = data
+        _FROWS.pack_into(self._buf, off, end - off - 4, K_ROWS, k, wd)
+        view = self._view
+        if keep is None:
+            view[p:p + 8 * k] = ch_b[:8 * k]
+            p += 8 * k
+            view[p:p + 8 * k] = tn_b[:8 * k]
+            p += 8 * k
+            if full:
+                view[p:end] = rows_b[:8 * k * cap]
+            else:
+                step, sz = 8 * cap, 8 * wd
+                for i in range(k):
+                    view[p:p + sz] = rows_b[i * step:i * step + sz]
+                    p += sz
+        else:
+            struct.pack_into(f"<{k}q", self._buf, p, *[ch[i] for i in keep])
+            p += 8 * k
+            struct.pack_into(f"<{k}q", self._buf, p, *[tn[i] for i in keep])
+            p += 8 * k
+            step, sz = 8 * cap, 8 * wd
+            for i in keep:
+                view[p:p + sz] = rows_b[i * step:i * step + sz]
+                p += sz
         self._pos = end
-        self._count += n
-        return n
+        self._count += k
+        return k
+
+    def _bind_block(self, channel_ids, log_times_ns, rows):
+        """Validate a block and make the views put_rows copies from; cache it if no conversion was needed.
+        None if the block is malformed."""
+        try:
+            if rows.dtype != _F64 or rows.ndim != 2 or not rows.flags.c_contiguous:
+                return None
+            ch = np.asarray(channel_ids)
+            tn = np.asarray(log_times_ns)
+            if ch.ndim != 1 or tn.ndim != 1 or ch.dtype.kind not in "iu" or tn.dtype.kind not in "iu":
+                return None
+            exact = ch is channel_ids and tn is log_times_ns and ch.dtype == _I64DT and tn.dtype == _I64DT \
+                and ch.flags.c_contiguous and tn.flags.c_contiguous
+            if not exact:
+                ch = np.ascontiguousarray(ch, dtype=_I64DT)
+                tn = np.ascontiguousarray(tn, dtype=_I64DT)
+            ch_b, tn_b = memoryview(ch).cast("B"), memoryview(tn).cast("B")
+            rows_b = memoryview(rows).cast("B") if rows.size else memoryview(b"")
+        except (AttributeError, TypeError, ValueError, OverflowError):
+            return None
+        n_max = min(ch.shape[0], tn.shape[0], rows.shape[0])
+        b = (channel_ids, log_times_ns, rows, memoryview(ch), memoryview(tn), ch_b, tn_b, rows_b,
+             int(rows.shape[1]), n_max)
+        if exact:
+            self._block = b
+        return b
 
     def put_row(self, channel_id: int, log_time_ns: int, row) -> bool:
-        """Queue one row (float64[layout.width] exactly) on a row channel. Never blocks; False if rejected
-        (not a row channel, wrong width or dtype, negative time: counted in ``rejected``) or dropped."""
+        """Queue one row (C-contiguous float64[layout.width] exactly) on a row channel. Never blocks; False if
+        rejected (not a row channel, wrong width or dtype, negative time: counted in ``rejected``) or dropped.
+        For the odd message outside the tick's block; a block goes through ``put_rows``."""
         w = self._row_widths.get(channel_id)
         try:
-            ok = (w is not None and log_time_ns >= 0 and row.ndim == 1 and row.shape[0] == w
-                  and row.dtype == _F64)
-        except AttributeError:
+            ok = (w is not None and 0 <= log_time_ns < 1 << 63 and row.ndim == 1 and row.shape[0] == w
+                  and row.dtype == _F64 and row.flags.c_contiguous)
+        except (AttributeError, TypeError):
             ok = False
         if not ok:
             self.rejected += 1
             return False
-        return self.put_rows(np.array([channel_id], np.int64), np.array([log_time_ns], np.int64),
-                             row.reshape(1, w), 1) == 1
+        off = self._pos
+        p = off + _FROWS_HDR + 16
+        end = p + 8 * w
+        if end > self._cap:
+            self.dropped += 1
+            return False
+        _FROWS.pack_into(self._buf, off, end - off - 4, K_ROWS, 1, w)
+        _ROW1.pack_into(self._buf, off + _FROWS_HDR, channel_id, log_time_ns)
+        if w:
+            self._view[p:end] = memoryview(row).cast("B")
+        self._pos = end
+        self._count += 1
+        return True
 
     def end_tick(self) -> bool:
         """Send this tick's batch with one non-blocking write. False if (part of) it was dropped."""
