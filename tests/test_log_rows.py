@@ -367,3 +367,62 @@ def test_writer_skips_rows_it_has_no_layout_for(tmp_path):
     w.close()
     got, _ = _read_all(tmp_path / "c.mcap")
     assert got == [("/p", 10, encode(msgs[0])), ("/p", 30, encode(msgs[2])), ("/q", 40, b"{}")]
+
+
+def test_random_blocks_mixed_with_puts_keep_order(tmp_path):
+    """Random ticks: blocks of random length with invalid rows sprinkled in (unknown channel, no layout,
+    negative time), other blocks (new arrays, int32 ids, lists: bound or converted), put_row and put between
+    them. The file holds exactly the valid messages, in call and block order; the counts add up."""
+    rng = np.random.default_rng(11)
+    path = tmp_path / "mix.mcap"
+    w = AsyncLogWriter(path)
+    lays = [RowLayout([scalar("t"), vector("v", int(k)), boolean("ok")]) for k in (0, 1, 3, 9)]
+    cids = [w.add_row_channel(f"/r{i}", 0, lay) for i, lay in enumerate(lays)]
+    cx = w.add_channel("/x", 0)
+    lay_of = dict(zip(cids, lays))
+    W = 12
+    blocks = [(np.zeros(6, np.int64), np.zeros(6, np.int64), np.zeros((6, W))) for _ in range(2)]
+    expected, n_rej = [], 0
+    for tick in range(400):
+        t0 = tick * 1_000_000
+        for _ in range(int(rng.integers(1, 4))):
+            r = rng.random()
+            if r < 0.15:
+                d = encode({"tick": tick})
+                assert w.put(cx, t0, d)
+                expected.append(("/x", t0, d))
+                continue
+            if r < 0.25:
+                c = cids[int(rng.integers(len(cids)))]
+                row = rng.standard_normal(lay_of[c].width)
+                assert w.put_row(c, t0 + 7, row)
+                expected.append((f"/r{cids.index(c)}", t0 + 7, lay_of[c].encode(row)))
+                continue
+            ch, tn, rows = blocks[int(rng.integers(2))]
+            n = int(rng.integers(0, 7))
+            for i in range(n):
+                ch[i] = rng.choice(cids + [cx, 0, 77]) if rng.random() < 0.2 else rng.choice(cids)
+                tn[i] = t0 + int(rng.integers(-3, 1000)) if rng.random() < 0.1 else t0 + int(rng.integers(0, 1000))
+                rows[i] = rng.standard_normal(W)
+                rows[i, rng.random(W) < 0.1] = np.nan
+                c = int(ch[i])
+                if c in lay_of:
+                    rows[i, lay_of[c].width - 1] = float(rng.random() < 0.5)  # the bool slot
+                if c in lay_of and tn[i] >= 0:
+                    expected.append((f"/r{cids.index(c)}", int(tn[i]), lay_of[c].encode(rows[i])))
+                else:
+                    n_rej += 1
+            how = rng.random()
+            if how < 0.1:
+                got = w.put_rows(ch.astype(np.int32), tn.tolist(), rows, n)  # converted, not bound
+            elif how < 0.2:
+                got = w.put_rows(ch[:n].copy(), tn[:n].copy(), rows[:n].copy())  # new arrays, n from the length
+            else:
+                got = w.put_rows(ch, tn, rows, n)
+            assert got == n - sum(1 for i in range(n) if int(ch[i]) not in lay_of or tn[i] < 0)
+        assert w.end_tick()
+    assert w.close() == 0
+    assert w.rejected == n_rej and w.dropped == 0 and w.sent == len(expected)
+    got, summary = _read_all(path)
+    assert got == expected
+    assert summary.statistics.message_count == len(expected)
