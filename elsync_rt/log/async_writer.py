@@ -48,9 +48,13 @@ call per tick::
     log.put_rows(ch, tn, rows, n)                      # one frame for the n rows
     log.end_tick()
 
+``put_row(channel_id, log_time_ns, row)`` queues a single row (exactly the
+layout's width) for the odd message outside the block.
+
 A rows frame is ``u32 length, u8 kind, u32 n, u32 width, i64 channel[n],
-i64 log_time_ns[n], f64 row[n][width]`` (``width``: the widest layout among
-the n rows, the slots past a row's own layout are ignored); the writer process
+i64 log_time_ns[n], f64 row[n][width]`` (``width``: the block's W, copied in
+one piece, or the widest layout among the n rows if that is at most half of W;
+the slots past a row's own layout are ignored); the writer process
 turns row i into ``layout.encode(row)`` -- the bytes ``encode(dict)`` gives --
 and writes it as an ordinary message on channel i with log time i, in block
 order and in order with the ``put`` calls around it. The layout travels to the
@@ -124,7 +128,7 @@ def _as_count(n, channel_ids) -> int:
         except TypeError:
             n = 1
     return n if isinstance(n, int) and n > 0 else 1
-_MAX_CHANNEL = 0xFFFF  # channel ids are u16 in message frames and in MCAP
+
 
 F_SETPIPE_SZ = 1031
 F_GETPIPE_SZ = 1032
@@ -368,9 +372,10 @@ class AsyncLogWriter:
         all n. If the tick's batch has no room for the frame, the rows are counted in ``dropped``.
 
         Pass the same three arrays every tick: the first call binds byte views of them (kept, with a
-        reference to the arrays), later calls copy from those views without any numpy call (a numpy call
-        costs ~0.5 us here; slicing the arrays with numpy made this call ~9 us for 3 rows, the views ~2.6 us). Integer arrays of
-        another dtype or non-contiguous ones are converted (copied) on every call instead.
+        reference to the arrays), later calls copy from those views without any numpy call (one costs
+        ~0.3-0.7 us on the 2-CPU VM here: slicing with numpy made this call ~9 us for 3 rows, the views
+        ~2.6 us). New arrays are bound anew (~5 us); integer arrays of another dtype, non-contiguous ones
+        or lists are converted (copied) on every call.
         """
         b = self._block
         if b is None or b[0] is not channel_ids or b[1] is not log_times_ns or b[2] is not rows:
