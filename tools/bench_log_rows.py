@@ -12,8 +12,8 @@ writer process reading the pipe, per tick one state (2 DOF + theta_hat[5] + b_ha
   ``end_tick``;
 * ``rows, numba fill``: an njit function (the future compiled tick's hand-off) writes the block
   (channel ids, log times, rows) by offsets, then ``put_rows`` once and ``end_tick``; also the part
-  ``put_rows + end_tick`` alone, which is what stays in Python once the fill is inside the compiled
-  tick's own call (the whole figure includes a separate njit call's dispatch, ~1-5 us here);
+  ``put_rows`` and ``end_tick`` alone, which is what stays in Python once the fill is inside the
+  compiled tick's own call (the whole figure includes a separate njit call's dispatch, ~1-5 us here);
 * ``rows, python fill``: the same block filled from Python with numpy slice assignments (what the row
   path costs a tick that stays in Python).
 
@@ -139,6 +139,7 @@ def run(mode, seconds, n_peers, tmp, fill=None):
     n = int(seconds * 1000)
     total = np.zeros(n, np.int64)
     part = np.zeros(n, np.int64)
+    ends = np.zeros(n, np.int64)
     clock = time.perf_counter_ns
     put, put_rows, end_tick = w.put, w.put_rows, w.end_tick
     gc.collect()
@@ -166,11 +167,13 @@ def run(mode, seconds, n_peers, tmp, fill=None):
                 timing = {"t": t, "period": period, "lateness": lateness, "compute": compute, "overrun": overrun}
                 put(ct, t_ns, encode(timing))
                 c = clock()
+                c2 = c
                 end_tick()
             elif mode == "rows, numba fill":
                 k = fill(ch, tn, rows, off, cids, sv, pe, pef, sc)  # in the real tick: inside its one call
                 c = clock()
                 put_rows(ch, tn, rows, k)
+                c2 = clock()
                 end_tick()
             else:  # rows, python fill
                 r = rows[0]
@@ -204,17 +207,19 @@ def run(mode, seconds, n_peers, tmp, fill=None):
                 r[to["overrun"]] = overrun
                 c = clock()
                 put_rows(ch, tn, rows, 2 + n_peers)
+                c2 = clock()
                 end_tick()
             d = clock()
             total[i] = d - a
-            part[i] = (d - c) if mode != "dicts" else (c - a)
+            part[i] = (c2 - c) if mode != "dicts" else (c - a)
+            ends[i] = d - c2
     finally:
         gc.enable()
         gc.unfreeze()
     assert w.close() == 0
     got = sum(len(td) for td in read_log(path).topics.values())
     assert w.dropped == 0 and w.rejected == 0 and got == n * (2 + n_peers), (w.dropped, w.rejected, got)
-    return total / 1e3, part / 1e3, path
+    return total / 1e3, part / 1e3, ends / 1e3
 
 
 def writer_cost(n_ticks, n_peers, tmp):
@@ -339,9 +344,9 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         print("\n## producer, paced 1 kHz loop, us per tick: p50 / p99 / max")
         for mode in ("dicts", "rows, numba fill", "rows, python fill"):
-            total, part, _ = run(mode, args.seconds, args.peers, tmp, fill if "numba" in mode else None)
-            what = "dicts + encode + put (no end_tick)" if mode == "dicts" else "put_rows + end_tick"
-            print(f"{mode:18s} whole hand-off {pct(total)}   of which {what}: {pct(part)}")
+            total, part, ends = run(mode, args.seconds, args.peers, tmp, fill if "numba" in mode else None)
+            what = "dicts+encode+put" if mode == "dicts" else "put_rows"
+            print(f"{mode:18s} whole {pct(total)} | {what:16s} {pct(part)} | end_tick {pct(ends)}")
         print("\n## writer process, per message (us; bytes through the pipe per message)")
         for name, (us, size) in writer_cost(20_000, args.peers, tmp).items():
             print(f"{name:30s} {us:6.2f} us" + (f"   {size:6.0f} B" if size else ""))
