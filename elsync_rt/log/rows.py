@@ -127,7 +127,8 @@ class RowLayout:
         self._build = self._compile()
 
     def _compile(self):
-        """A function list-of-floats -> dict, generated once: a dict display is ~2x faster than a loop.
+        """A function list-of-floats -> dict, generated once: a dict display, no per-field loop or branch
+        in the writer's per-message path.
 
         Only ``repr`` of the field names and integer offsets enter the source, so no name can inject code.
         """
