@@ -44,6 +44,7 @@ from .controller import AgentController
 from .devicefactory import build_device
 from ..log import encode
 from ..log.async_writer import AsyncLogWriter
+from ..log.rows import peer_layout, register_row_topic, state_layout, timing_layout
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
 from ..net import auth, wire
 from ..net.clock import ClockSync
@@ -440,11 +441,23 @@ class Agent:
         self.ep = None
         try:
             self.ch_config = register_topic(self.log, CONFIG_TOPIC)
-            self.ch_state = register_topic(self.log, state_topic(self.id))
-            self.ch_timing = register_topic(self.log, timing_topic(self.id))
+            # the tick's messages go to the writer process as rows of numbers (log.rows): it writes the JSON
+            spec, m = self.spec, self.m
+            n_tau = self.core.out.shape[0]
+            self.state_layout = state_layout(
+                self.q_buf.shape[0], m, n_tau, rf=spec.has_rf, n_x=m if spec.task_space else 0,
+                n_force=self.ctl.force.shape[0] if spec.task_space else 0,
+                n_theta=self.ctl.theta_hat.shape[0] if "theta_hat" in spec.estimates else 0,
+                n_b=self.ctl.b_hat.shape[0] if "b_hat" in spec.estimates else 0)
+            self.timing_layout = timing_layout(device_period=self.device_clock)
+            self.ch_state = register_row_topic(self.log, state_topic(self.id), self.state_layout)
+            self.ch_timing = register_row_topic(self.log, timing_topic(self.id), self.timing_layout)
             self.ch_events = register_topic(self.log, events_topic(self.id))
-            self.ch_peer = {l: register_topic(self.log, peer_topic(self.id, scen.links[l].sender))
+            p_layout = peer_layout(m)
+            self.ch_peer = {l: register_row_topic(self.log, peer_topic(self.id, scen.links[l].sender), p_layout)
                             for l in self.in_links}
+            self.core.log_rows(self.state_layout, p_layout, self.ch_state, self.ch_timing,
+                               [self.ch_peer[l] for l in self.in_links], self.timing_layout.width)
             cfg = dict(scen.raw)
             cfg.update(sync=scen.sync, duration=duration, _source={"kind": "live", "file": scen.source,
                                                                     "agent": self.id})
@@ -539,10 +552,14 @@ class Agent:
         n_in = len(self.in_links)
         core = self.core
         links = [scen.links[l] for l in self.in_links]
-        peer_channels = [self.ch_peer[l] for l in self.in_links]
-        peer_e, peer_ef, delta, alive = core.peer_e, core.peer_ef, core.delta, core.alive
+        rows, row_ch, row_t, put_rows = core.rows, core.row_ch, core.row_t, self.log.put_rows
+        tau_slot = self.state_layout.slot("tau")
+        tl = self.timing_layout
+        t_t, t_period, t_late, t_compute, t_overrun = (tl.offset(x) for x in ("t", "period", "lateness", "compute",
+                                                                            "overrun"))
+        t_devp = tl.offset("device_period") if self.device_clock else -1
+        peer_e, delta, alive = core.peer_e, core.delta, core.alive
         alive_before = [False] * n_in
-        req_, realized_, late_, used_ = core.req, core.realized, core.late, core.used
         y = core.y
         run_core = core.run
         last_tick = int(round(duration / dt))
@@ -552,13 +569,11 @@ class Agent:
         sim_dev = self.simulated_plant
         self._dists = [d for d in scen.disturbances if d.agent == self.id]
         self._disturbing = False
-        encode_ = encode
-        put, end_tick = self.log.put, self.log.end_tick
-        ch_state, ch_timing = self.ch_state, self.ch_timing
+        end_tick = self.log.end_tick
+        ch_timing = self.ch_timing
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
         codec, send_sample = self.codec, self._send_sample
         law_in = self._law_input(y)
-        x_out = y if self.spec.measures == "x" else ctl.x
         status_next = 0
         self._overrun_window = []
         self._next_ping = 0
@@ -632,13 +647,6 @@ class Agent:
             if flags & ALIVE_CHANGED:
                 self._peer_events(t, links, alive, alive_before)
             c.late = core.late_count()
-            for s in range(n_in):
-                if used_[s]:
-                    put(peer_channels[s], t_ns, encode_({"t": t, "e": peer_e[s], "ef": peer_ef[s],
-                                                         "delay_requested": req_[s],
-                                                         "delay_realized": realized_[s], "late": bool(late_[s]),
-                                                         "in_sync": bool(delta[s])}))
-            cmd = ctl.command
             out = core.out
             if flags & NONFINITE:
                 self._write(zeros_cmd)
@@ -647,6 +655,8 @@ class Agent:
                 break
             if self._dists:
                 out = self._disturb(t, out, joint_map, sim_dev)
+                if out is not core.out:  # the command a real device got (the state row logged core.out)
+                    rows[0, tau_slot] = out
             status = self._write(out, k)
             if status:
                 self._device_fault(t, status)
@@ -666,17 +676,24 @@ class Agent:
             if poll_device:
                 self._device_events(t)
             self._housekeeping(t, now_local)
-            put(ch_state, t_ns, encode_(self._state_message(t, e, ef, rf, out, cmd, x_out)))
+            n_rows = core.n_rows()  # the state and peer rows the core wrote; the timing row goes after them
             period = (wake - prev_wake) / NS if prev_wake is not None else dt
             prev_wake = wake
-            compute = (time.perf_counter_ns() - t0) / NS
             overrun = lateness >= dt_ns or skipped > 0
             if overrun and self._watchdog_trips(k, t, zeros_cmd):
+                put_rows(row_ch, row_t, rows, n_rows)
                 break
-            timing = {"t": t, "period": period, "lateness": lateness / NS, "compute": compute, "overrun": overrun}
-            if tick.device_period is not None:
-                timing["device_period"] = tick.device_period
-            put(ch_timing, t_ns, encode_(timing))
+            timing = rows[n_rows]
+            timing[t_t] = t
+            timing[t_period] = period
+            timing[t_late] = lateness / NS
+            timing[t_overrun] = overrun
+            if t_devp >= 0:
+                timing[t_devp] = tick.device_period
+            row_ch[n_rows] = ch_timing
+            row_t[n_rows] = t_ns
+            timing[t_compute] = (time.perf_counter_ns() - t0) / NS
+            put_rows(row_ch, row_t, rows, n_rows + 1)
             end_tick()
             if self.status_stream is not None and now_local >= status_next:
                 status_next = now_local + STATUS_PERIOD_NS

@@ -52,7 +52,13 @@ _RANKS = (1, 1, 2, 2, 1, 2, 1, 1, 3, 2,
           2, 2, 1, 2, 2, 1, 1, 3, 2, 2, 1, 1,
           1, 3, 1, 1, 1, 1, 1, 1, 1, 2, 1)
 #: SCALARS slots
-S_T_PREV, S_HAS_T_PREV, S_DT, S_ALPHA, S_C, S_SYNC, S_LATE_COUNT, N_SCALARS = 0, 1, 2, 3, 4, 5, 6, 7
+S_T_PREV, S_HAS_T_PREV, S_DT, S_ALPHA, S_C, S_SYNC, S_LATE_COUNT, S_ROWS, N_SCALARS = 0, 1, 2, 3, 4, 5, 6, 7, 8
+#: ``rowinfo`` slots: offsets in a row of the state fields (-1: not logged) and of the peer fields, then the
+#: channel ids of state, timing and each in-link's peer topic (``log.rows``, ``AsyncLogWriter.put_rows``)
+(R_T, R_Q, R_E, R_EF, R_TAU, R_RF, R_X, R_FORCE, R_THETA, R_B,
+ RP_T, RP_E, RP_EF, RP_REQ, RP_REAL, RP_LATE, RP_SYNC, R_CH_STATE, R_CH_TIMING, R_CH_PEER) = range(20)
+STATE_FIELDS = ("t", "q", "e", "ef", "tau", "rf", "x", "force", "theta_hat", "b_hat")
+PEER_FIELDS = ("t", "e", "ef", "delay_requested", "delay_realized", "late", "in_sync")
 #: ``run``'s flags
 NONFINITE, ALIVE_CHANGED = 1, 2
 
@@ -152,9 +158,53 @@ def _law(f, lay, law_id, kind, law_reads_q, t):
     e_prev[:] = o.e
 
 
+@njit(cache=True, inline="always")
+def _put(row, at, v):
+    if at >= 0:
+        for i in range(v.shape[0]):
+            row[at + i] = v[i]
+
+
 @njit(cache=True)
-def tick_run(f, lay, link_row, vals, ticks, st, law_id, kind, law_reads_q, command_force, joint_map, t, t_ns,
-             now_local, timeout_ns, dt_ns):
+def _rows(f, lay, rows, row_ch, row_t, ri, measures_x, t, t_ns):
+    """Step 4: the log's state row and each used in-link's peer row (``log.rows`` layouts at the offsets
+    ``ri``), from row 0 on; their count into ``SCALARS[S_ROWS]``."""
+    r = rows[0]
+    r[ri[R_T]] = t
+    _put(r, ri[R_Q], _v1(f, lay, Q))
+    _put(r, ri[R_E], _v1(f, lay, E))
+    _put(r, ri[R_EF], _v1(f, lay, EF))
+    _put(r, ri[R_TAU], _v1(f, lay, OUT))
+    _put(r, ri[R_RF], _v1(f, lay, RF))
+    _put(r, ri[R_X], _v1(f, lay, Y) if measures_x else _v1(f, lay, X))
+    _put(r, ri[R_FORCE], _v1(f, lay, FORCE))
+    _put(r, ri[R_THETA], _v1(f, lay, THETA_HAT))
+    _put(r, ri[R_B], _v1(f, lay, B_HAT))
+    row_ch[0] = ri[R_CH_STATE]
+    row_t[0] = t_ns
+    n = 1
+    pe, pef, delta = _v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA)
+    req, real, late, used = _v1(f, lay, REQ), _v1(f, lay, REALIZED), _v1(f, lay, LATE), _v1(f, lay, USED)
+    for s in range(used.shape[0]):
+        if used[s] == 0.0:
+            continue
+        r = rows[n]
+        r[ri[RP_T]] = t
+        _put(r, ri[RP_E], pe[s])
+        _put(r, ri[RP_EF], pef[s])
+        r[ri[RP_REQ]] = req[s]
+        r[ri[RP_REAL]] = real[s]
+        r[ri[RP_LATE]] = late[s]
+        r[ri[RP_SYNC]] = 1.0 if delta[s] != 0.0 else 0.0
+        row_ch[n] = ri[R_CH_PEER + s]
+        row_t[n] = t_ns
+        n += 1
+    _v1(f, lay, SCALARS)[S_ROWS] = n
+
+
+@njit(cache=True)
+def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, law_id, kind, law_reads_q, measures_x,
+             command_force, joint_map, t, t_ns, now_local, timeout_ns, dt_ns):
     """One tick's compiled core (the module docstring); returns ``NONFINITE | ALIVE_CHANGED`` flags."""
     flags = 0
     if _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
@@ -172,6 +222,8 @@ def tick_run(f, lay, link_row, vals, ticks, st, law_id, kind, law_reads_q, comma
     for j in range(out.shape[0]):
         if not np.isfinite(out[j]):
             flags |= NONFINITE
+    if rows.shape[0] > 0:
+        _rows(f, lay, rows, row_ch, row_t, rowinfo, measures_x, t, t_ns)
     return flags
 
 
@@ -255,6 +307,11 @@ class TickCore:
         self.timeout_ns = int(timeout_ns)
         self.dt_ns = int(dt_ns)
         self.law_reads_q = bool(law_reads_q)
+        self.measures_x = spec.measures == "x"
+        # no log rows until log_rows() says where they go
+        self.rows = np.zeros((0, 1))
+        self.row_ch = self.row_t = np.zeros(0, dtype=np.int64)
+        self.rowinfo = np.zeros(R_CH_PEER, dtype=np.int64)
         self._run = tick_run
         if spec.law_id < 0:  # a plug-in law: the same core compiled for its kernels (this process only)
             law = for_law(_law, spec)
@@ -265,10 +322,33 @@ class TickCore:
         forgets the previous tick's time too)."""
         self.scalars[S_HAS_T_PREV] = 0.0
 
+    def log_rows(self, state_layout, peer_layout, state_channel: int, timing_channel: int, peer_channels,
+                 timing_width: int) -> None:
+        """Have ``run`` write the log's state and peer rows (``log.rows`` layouts, channel ids of an
+        ``AsyncLogWriter``) into ``self.rows``, one row beyond them left for the caller's timing row:
+        ``self.n_rows()`` after a run is where it goes."""
+        n_in = self.link_row.shape[0]
+        ri = np.full(R_CH_PEER + n_in, -1, dtype=np.int64)
+        for i, name in enumerate(STATE_FIELDS):
+            if name in state_layout.names:
+                ri[R_T + i] = state_layout.offset(name)
+        for i, name in enumerate(PEER_FIELDS):
+            ri[RP_T + i] = peer_layout.offset(name)
+        ri[R_CH_STATE], ri[R_CH_TIMING] = state_channel, timing_channel
+        ri[R_CH_PEER:] = peer_channels
+        width = max(state_layout.width, peer_layout.width, timing_width)
+        self.rows = np.zeros((n_in + 2, width))
+        self.row_ch = np.zeros(n_in + 2, dtype=np.int64)
+        self.row_t = np.zeros(n_in + 2, dtype=np.int64)
+        self.rowinfo = ri
+
+    def n_rows(self) -> int:
+        return int(self.scalars[S_ROWS])
+
     def run(self, t: float, t_ns: int, now_local_ns: int) -> int:
         vals, ticks, _seqs, st = self.store
-        return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.law_id, self.kind,
-                         self.law_reads_q, self.command_force, self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns)
+        return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t,
+                         self.rowinfo, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force, self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns)
 
     def late_count(self) -> int:
         return int(self.scalars[S_LATE_COUNT])
