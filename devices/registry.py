@@ -90,6 +90,7 @@ class PlantModel:
     fk: Callable         # q -> x, the task position
     jacobian: Callable   # q -> dx/dq
     stepper: Callable | None = None  # (q, qd, tau, h, nsub): nsub Heun steps of length h, in place
+    sim_kernels: Any = None          # devices.sim.SimKernels: the stepper fused with SimDevice's read/write
 
 
 @dataclass(frozen=True)

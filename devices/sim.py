@@ -53,6 +53,16 @@ nor the sustained (1 s RMS) force; the offline simulator clamps ``J' F`` to
 the config's ``torque_limit``.  The shipped gains keep every command inside
 all of these, so none of the clamps acts (the configs give the margins).
 
+Fast path
+---------
+Given ``kernels`` (a :class:`SimKernels`, which the runtime passes for the
+scenario's models: :mod:`elsync_rt.runtime.simkernel`), ``read``, ``write``,
+``set_state`` and ``set_disturbance`` advance the plant with one compiled call
+each (time model, held torque, Heun, finite check, and the quantization and
+copy into ``out`` or the clamp of the command).  It is the stepper path's
+arithmetic, bit for bit; the device keeps its state in arrays the kernels
+update (``t``, ``substeps``, ``time_dropped``, ``clamped`` read them).
+
 Velocity is integrated internally but never returned by ``read`` (output
 feedback).  Beyond the device protocol a SimDevice is a
 :class:`~devices.base.SimulatedPlant`: the runtime may place the plant
@@ -69,7 +79,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -88,7 +98,7 @@ from .base import (
 )
 from .registry import DeviceSetup, DeviceType, Setting, register
 
-__all__ = ["SimDevice", "SIM", "TOUCH_JOINT_QUANTUM_RAD", "TOUCH_POSITION_RESOLUTION_M",
+__all__ = ["SimDevice", "SimKernels", "SIM", "TOUCH_JOINT_QUANTUM_RAD", "TOUCH_POSITION_RESOLUTION_M",
            "TOUCH_LINK_LENGTH_M"]
 
 #: Nominal position resolution of the Touch at the stylus (3D Systems data
@@ -102,6 +112,42 @@ TOUCH_LINK_LENGTH_M = 0.135
 TOUCH_JOINT_QUANTUM_RAD = TOUCH_POSITION_RESOLUTION_M / TOUCH_LINK_LENGTH_M
 
 Dynamics = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+# What a SimKernels kernel returns (0: done); the device latches the fault with its code and text.
+KERNEL_NONFINITE_STATE = 1   # the state became non-finite (DEV_NONFINITE_STATE)
+KERNEL_ENCODER_OVERFLOW = 2  # q / quantum overflowed in read (DEV_NONFINITE_STATE)
+KERNEL_INVALID_COMMAND = 3   # a non-finite command in write (HD_INVALID_VALUE)
+# slots of the device's state arrays f (float64) and c (int64) that the kernels read and update
+_F_T, _F_DROPPED, _F_H_MAX, _F_GAP_MAX, _F_QUANTUM = range(5)   # t, time_dropped, max_substep, max_gap, quantum
+_C_SUBSTEPS, _C_CLAMPED = range(2)                              # substeps, clamped
+
+
+class SimKernels(NamedTuple):
+    """A plant's compiled fast path for :class:`SimDevice`: the stepper path of ``_advance`` fused
+    with the rest of ``read`` / ``write``, over the device's own buffers (no allocation).
+
+    With ``S = (q, qd, tau, dist, cmd)`` (float64 arrays: state, input torque, disturbance, held
+    command), ``f`` and ``c`` (the ``_F_*`` and ``_C_*`` slots), ``cartesian`` (bool) and the
+    plant's arguments ``P = plant``, each returns 0 or a ``KERNEL_*`` code:
+
+    * ``read(t_now, out, *S, qq, f, c, cartesian, *P)``: advance to ``t_now``, then ``out`` <-
+      the angles quantized by ``f[_F_QUANTUM]`` (0: none) through ``qq``, or in Cartesian mode
+      their ``fk``;
+    * ``write(t_now, cmd_in, *S, limits, f, c, cartesian, *P)``: advance, then ``cmd`` <-
+      ``cmd_in`` clamped to ``limits`` (``c[_C_CLAMPED] += 1`` if it was);
+    * ``advance(t_now, *S, f, c, cartesian, *P)``: advance only.
+
+    To advance is what ``SimDevice._advance`` does with a stepper: if ``t_now > f[_F_T]``, set
+    ``f[_F_T]``, drop and count the time beyond ``f[_F_GAP_MAX]``, take ``nsub`` Heun substeps of
+    the same length with ``tau = cmd + dist`` held (Cartesian mode: ``tau`` holds ``J(q)' F`` on
+    entry, computed by the device, and the kernel adds ``dist``), add ``nsub`` to
+    ``c[_C_SUBSTEPS]`` and report a non-finite state.
+    """
+
+    read: Callable
+    write: Callable
+    advance: Callable
+    plant: tuple
 
 
 class SimDevice(Device, SimulatedPlant):
@@ -137,20 +183,27 @@ class SimDevice(Device, SimulatedPlant):
         compiled one). With it, the actuator torque of a Cartesian command,
         ``J(q)' F``, is evaluated once per call and held, as a device that
         updates its motors once per servo frame does.
+    kernels : SimKernels, optional
+        The same integration (as ``stepper``) fused with the rest of each call:
+        ``read``/``write``/``set_state``/``set_disturbance`` then make one
+        compiled call each (plus, in Cartesian mode, ``jacobian`` and one
+        numpy product for ``J(q)' F``), with the same numbers.  ``stepper``
+        is then unused.
 
     Attributes (besides the protocol's): ``n_q``, ``t`` (clock time of the
     state), ``substeps`` (total Heun substeps taken), ``time_dropped`` (s).
     Zero array allocations in the device's own code on the read/write path
     (the ``dynamics``/``fk``/``jacobian`` callables may allocate).  All methods
-    are thread-safe (one lock), so a test harness may call
-    :meth:`set_disturbance` from another thread.
+    are thread-safe (one lock, also on the fast path), so a test harness may
+    call :meth:`set_disturbance` from another thread.
     """
 
     def __init__(self, dynamics: Dynamics, q0, *, limits, mode: str = "joint",
                  fk: Callable | None = None, jacobian: Callable | None = None,
                  qd0=None, quantum_rad: float | None = TOUCH_JOINT_QUANTUM_RAD,
                  clock: Callable[[], float] = time.monotonic,
-                 max_substep: float = 1e-3, max_gap: float = 1.0, stepper: Callable | None = None):
+                 max_substep: float = 1e-3, max_gap: float = 1.0, stepper: Callable | None = None,
+                 kernels: SimKernels | None = None):
         if mode not in ("joint", "cartesian"):
             raise ValueError(f"mode: expected 'joint' or 'cartesian', got {mode!r}")
         if not callable(dynamics):
@@ -185,10 +238,6 @@ class SimDevice(Device, SimulatedPlant):
         self.n_q = n_q
         self.limits = as_limits(limits, n)
         self.last_error = None
-        self.clamped = 0
-        self.substeps = 0
-        self.time_dropped = 0.0
-        self.t = float("nan")
 
         self._dyn = dynamics
         self._stepper = stepper
@@ -198,6 +247,9 @@ class SimDevice(Device, SimulatedPlant):
         self._h_max = float(max_substep)
         self._gap_max = float(max_gap)
         self._quantum = float(quantum_rad) if quantum_rad else 0.0
+        # t, time_dropped, ...; substeps, clamped: arrays, so that the kernels update them in place
+        self._f = np.array([math.nan, 0.0, self._h_max, self._gap_max, self._quantum])
+        self._c = np.zeros(2, dtype=np.int64)
         self._q0 = q0
         self._qd0 = qd0
         self._lock = threading.Lock()
@@ -219,6 +271,38 @@ class SimDevice(Device, SimulatedPlant):
         self._cmd = z(n)                         # held command (N m or N)
         self._clamp = Clamp(n)
         self._finy = Clamp(2 * n_q)              # (its all_finite) for the state
+        self._cart = mode == "cartesian"
+        self._kread = self._kwrite = self._kadvance = None
+        if kernels is not None:
+            if not isinstance(kernels, SimKernels):
+                raise TypeError(f"kernels: expected a SimKernels, got {type(kernels).__name__}")
+            self._kread, self._kwrite, self._kadvance = kernels.read, kernels.write, kernels.advance
+            S = (self._q, self._qd, self._tau, self._dist, self._cmd)
+            plant = tuple(kernels.plant)
+            self._kargs_read = S + (self._qq, self._f, self._c, self._cart) + plant
+            self._kargs_write = S + (self.limits, self._f, self._c, self._cart) + plant
+            self._kargs_advance = S + (self._f, self._c, self._cart) + plant
+
+    # ------------------------------------------------------------ counters
+    @property
+    def t(self) -> float:
+        """Clock time of the state (s); NaN before the first ``start()``."""
+        return float(self._f[_F_T])
+
+    @property
+    def substeps(self) -> int:
+        """Heun substeps taken in total."""
+        return int(self._c[_C_SUBSTEPS])
+
+    @property
+    def time_dropped(self) -> float:
+        """Time not integrated (beyond ``max_gap`` in one call), s."""
+        return float(self._f[_F_DROPPED])
+
+    @property
+    def clamped(self) -> int:
+        """Commands that ``write`` clamped."""
+        return int(self._c[_C_CLAMPED])
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -240,7 +324,7 @@ class SimDevice(Device, SimulatedPlant):
                 raise DeviceError(DEV_PLANT_EXCEPTION,
                                   f"SimDevice.start: dynamics returned shape {qdd.shape}, "
                                   f"expected {(self.n_q,)}")
-            self.t = float(self._clock())
+            self._f[_F_T] = float(self._clock())
             self._started = True
 
     def stop(self) -> None:
@@ -259,6 +343,15 @@ class SimDevice(Device, SimulatedPlant):
                 return DEV_NOT_STARTED
             if self._fault:
                 return self._fault
+            if self._kread is not None:
+                t_now = self._clock()
+                if self._cart and self._jt_force(t_now):
+                    return self._fault
+                try:
+                    r = self._kread(t_now, out, *self._kargs_read)
+                except Exception as exc:  # noqa: BLE001 -- never raise in the loop
+                    return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
+                return self._kernel_fault(r, t_now) if r else 0
             status = self._advance(self._clock())
             if status:
                 return status
@@ -285,13 +378,22 @@ class SimDevice(Device, SimulatedPlant):
                 return DEV_NOT_STARTED
             if self._fault:
                 return self._fault
+            if self._kwrite is not None:
+                t_now = self._clock()
+                if self._cart and self._jt_force(t_now):
+                    return self._fault
+                try:
+                    r = self._kwrite(t_now, cmd, *self._kargs_write)
+                except Exception as exc:  # noqa: BLE001 -- never raise in the loop
+                    return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
+                return self._kernel_fault(r, t_now) if r else 0
             status = self._advance(self._clock())
             if status:
                 return status
             r = self._clamp.apply(cmd, self.limits, self._cmd)
             if r < 0:
                 return self._latch(HD_INVALID_VALUE, "non-finite command")
-            self.clamped += r
+            self._c[_C_CLAMPED] += r
             return 0
 
     # ------------------------------------------------ SimulatedPlant
@@ -301,7 +403,7 @@ class SimDevice(Device, SimulatedPlant):
         Not clamped: it models the world, not the actuator."""
         with self._lock:
             if self._started and not self._fault:
-                self._advance(self._clock())
+                self._advance_now()
             if tau_ext is None:
                 self._dist.fill(0.0)
             else:
@@ -311,7 +413,7 @@ class SimDevice(Device, SimulatedPlant):
         """Place the plant at ``(q, qd)`` now (``qd`` default zero)."""
         with self._lock:
             if self._started and not self._fault:
-                self._advance(self._clock())
+                self._advance_now()
             np.copyto(self._q, np.asarray(q, dtype=np.float64).reshape(self.n_q))
             if qd is None:
                 self._qd.fill(0.0)
@@ -337,6 +439,41 @@ class SimDevice(Device, SimulatedPlant):
         self._cmd.fill(0.0)
         return code
 
+    def _advance_now(self) -> int:
+        """Advance to ``clock()`` (the kernel's or the Python path)."""
+        t_now = self._clock()
+        if self._kadvance is None:
+            return self._advance(t_now)
+        if self._cart and self._jt_force(t_now):
+            return self._fault
+        try:
+            r = self._kadvance(t_now, *self._kargs_advance)
+        except Exception as exc:  # noqa: BLE001
+            return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
+        return self._kernel_fault(r, t_now) if r else 0
+
+    def _jt_force(self, t_now) -> int:
+        """Fast path, Cartesian mode: ``tau <- J(q)' F`` if the kernel will step (numpy's product,
+        as ``_input_torque``: a compiled loop would round differently); non-zero if it latched."""
+        if t_now - self._f[_F_T] > 0.0:
+            try:
+                np.matmul(self._cmd, self._jac(self._q), out=self._tau)   # (J^T F)^T = F^T J
+            except Exception as exc:  # noqa: BLE001
+                return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
+        return 0
+
+    def _kernel_fault(self, r: int, t_now) -> int:
+        """Latch what a kernel reported, with the codes and texts of the Python path."""
+        q, qd = self._q, self._qd
+        if r == KERNEL_NONFINITE_STATE:
+            return self._latch(DEV_NONFINITE_STATE, f"simulated state became non-finite at t={t_now:.6f} "
+                                                    f"(q={q.tolist()}, qd={qd.tolist()})")
+        if r == KERNEL_ENCODER_OVERFLOW:
+            return self._latch(DEV_NONFINITE_STATE, f"encoder reading overflowed at q={q.tolist()}")
+        if r == KERNEL_INVALID_COMMAND:
+            return self._latch(HD_INVALID_VALUE, "non-finite command")
+        return self._latch(DEV_PLANT_EXCEPTION, f"stepper kernel returned {r}")
+
     def _input_torque(self, q: np.ndarray) -> None:
         """self._tau <- actuator torque at q (+ disturbance)."""
         if self.mode == "joint":
@@ -346,12 +483,13 @@ class SimDevice(Device, SimulatedPlant):
             np.add(self._tau, self._dist, out=self._tau)
 
     def _advance(self, t_now: float) -> int:
-        dt = t_now - self.t
+        f = self._f
+        dt = t_now - float(f[_F_T])
         if not dt > 0.0:          # same instant, clock went backwards, or NaN
             return 0
-        self.t = t_now
+        f[_F_T] = t_now
         if dt > self._gap_max:
-            self.time_dropped += dt - self._gap_max
+            f[_F_DROPPED] += dt - self._gap_max
             dt = self._gap_max
         nsub = int(math.ceil(dt / self._h_max - 1e-9))
         if nsub < 1:
@@ -370,7 +508,7 @@ class SimDevice(Device, SimulatedPlant):
                 self._stepper(q, qd, tau, h, nsub)
             except Exception as exc:  # noqa: BLE001 -- never raise in the loop
                 return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
-            self.substeps += nsub
+            self._c[_C_SUBSTEPS] += nsub
             if not finite(y):
                 return self._latch(DEV_NONFINITE_STATE,
                                    f"simulated state became non-finite at t={t_now:.6f} "
@@ -394,7 +532,7 @@ class SimDevice(Device, SimulatedPlant):
                 np.add(K1, K2, out=K1)
                 np.multiply(K1, hh, out=K1)
                 np.add(y, K1, out=y)
-                self.substeps += 1
+                self._c[_C_SUBSTEPS] += 1
                 if not finite(y):
                     return self._latch(DEV_NONFINITE_STATE,
                                        f"simulated state became non-finite at t={t_now:.6f} "
@@ -413,7 +551,7 @@ def _build(setup: DeviceSetup) -> SimDevice:
     cartesian = setup.mode == "cartesian"
     return SimDevice(plant.dynamics, setup.q0, limits=setup.limits, mode=setup.mode,
                      fk=plant.fk if cartesian else None, jacobian=plant.jacobian if cartesian else None,
-                     stepper=plant.stepper, **kwargs)
+                     stepper=plant.stepper, kernels=plant.sim_kernels, **kwargs)
 
 
 #: device type ``sim``

@@ -5,13 +5,15 @@ The device type (``device.type``) and how it is built come from the device regis
 module resolves what every type is built from, a :class:`devices.registry.DeviceSetup`: the
 validated ``device:`` section, the command limits of the device's mode, ``q0``, and the
 scenario's model of the plant as plain functions (``elsync_rt.models``, and the simulator's
-compiled Heun, so that a simulated device and the simulator integrate alike).
+compiled Heun, so that a simulated device and the simulator integrate alike; with it the simulated
+device's read and write as one compiled call each, :mod:`elsync_rt.runtime.simkernel`).
 """
 from __future__ import annotations
 
 import numpy as np
 from devices import registry
 from devices.registry import DeviceSetup, PlantModel
+from devices.sim import SimKernels
 
 from .. import models
 from ..config import Agent, Scenario
@@ -30,6 +32,7 @@ def build_device(scen: Scenario, agent: Agent):
 def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     """The scenario's model of ``agent``'s plant: its true parameters and geometry (copies)."""
     from ..sim.engine import plant_heun_into
+    from .simkernel import sim_advance, sim_read, sim_write
 
     kind = scen.model_info.kind
     th = agent.params.copy()
@@ -49,4 +52,6 @@ def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
         plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
 
-    return PlantModel(dynamics, fk, jacobian, stepper)
+    # the same Heun on the same scratch, fused with the device's own arithmetic (SimDevice's fast path)
+    kernels = SimKernels(sim_read, sim_write, sim_advance, (kind, th, geo, heun, fd_mats, fd_vecs))
+    return PlantModel(dynamics, fk, jacobian, stepper, kernels)

@@ -1,0 +1,122 @@
+"""The simulated device's read and write as one compiled call each (the fast path of ``devices.sim``).
+
+:class:`devices.sim.SimDevice` integrates any plant given as Python functions; when the plant is
+one of ``elsync_rt.models``, :func:`elsync_rt.runtime.devicefactory.plant_model` also hands it
+these two kernels (a :class:`devices.sim.SimKernels`), which do in one call what its generic
+stepper path does in a dozen Python and numpy calls: the time model (substep count, the gap
+longer than ``max_gap`` dropped and counted), the held torque (command + disturbance in joint
+mode), the simulator's Heun (``plant_heun_into``, as the stepper did), the finite check, then the
+encoder quantization and the copy into ``out`` (``read``) or the clamp of the new command
+(``write``). The arithmetic is that of the generic path, operation for operation, so the numbers
+are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two).
+
+The kernels' arguments and return codes are the contract in ``devices/sim.py`` (``SimKernels``,
+``KERNEL_*``): the device's own buffers, then the plant's arguments ``(kind, th, geo, heun,
+fd_mats, fd_vecs)``. In Cartesian mode the device computes ``tau = J(q)' F`` before the call
+(numpy's BLAS, as before: a loop here would round differently); the kernel adds the disturbance.
+
+The device-side arithmetic (``quantize``, the clamp) is repeated here rather than called from
+``devices/base.py``: numba's cache would not notice edits there (``elsync_rt.jit`` tracks this
+package only), and the tests check that both agree.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import models
+from ..jit import kernel
+from ..sim.engine import plant_heun_into
+
+# codes of devices.sim.KERNEL_* (repeated: numba needs them as globals here)
+_OK, _NONFINITE_STATE, _ENCODER_OVERFLOW, _INVALID_COMMAND = 0, 1, 2, 3
+# f[] and c[] slots of devices.sim (_F_*, _C_*)
+_T, _DROPPED, _H_MAX, _GAP_MAX, _QUANTUM = 0, 1, 2, 3, 4
+_SUBSTEPS, _CLAMPED = 0, 1
+
+
+@kernel(inline=True)
+def _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs):
+    """``SimDevice._advance`` with the stepper: 0 or ``_NONFINITE_STATE``."""
+    dt = t_now - f[_T]
+    if not dt > 0.0:          # same instant, clock went backwards, or NaN
+        return _OK
+    f[_T] = t_now
+    gap_max = f[_GAP_MAX]
+    if dt > gap_max:
+        f[_DROPPED] += dt - gap_max
+        dt = gap_max
+    nsub = int(math.ceil(dt / f[_H_MAX] - 1e-9))
+    if nsub < 1:
+        nsub = 1
+    h = dt / nsub
+    n = q.shape[0]
+    if cartesian:             # tau = J(q)' F, computed by the device
+        for i in range(n):
+            tau[i] = tau[i] + dist[i]
+    else:
+        for i in range(n):
+            tau[i] = cmd[i] + dist[i]
+    plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
+    c[_SUBSTEPS] += nsub
+    for i in range(n):
+        if not (np.isfinite(q[i]) and np.isfinite(qd[i])):
+            return _NONFINITE_STATE
+    return _OK
+
+
+@kernel
+def sim_read(t_now, out, q, qd, tau, dist, cmd, qq, f, c, cartesian, kind, th, geo, heun, fd_mats, fd_vecs):
+    """Advance to ``t_now``, then ``out`` <- the quantized angles (joint mode) or ``fk`` of them."""
+    status = _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
+    if status:
+        return status
+    src = q
+    quantum = f[_QUANTUM]
+    if quantum > 0.0:         # devices.base.quantize
+        ok = True
+        for i in range(q.shape[0]):
+            v = np.rint(q[i] / quantum) * quantum
+            qq[i] = v
+            if not np.isfinite(v):
+                ok = False
+        if not ok:
+            return _ENCODER_OVERFLOW
+        src = qq
+    if cartesian:
+        models.fk_into(kind, src, geo, out)
+    else:
+        for i in range(src.shape[0]):
+            out[i] = src[i]
+    return _OK
+
+
+@kernel
+def sim_write(t_now, cmd_in, q, qd, tau, dist, cmd, limits, f, c, cartesian, kind, th, geo, heun, fd_mats,
+              fd_vecs):
+    """Advance to ``t_now`` under the held command, then hold ``cmd_in`` clamped to ``limits``."""
+    status = _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
+    if status:
+        return status
+    for i in range(cmd_in.shape[0]):   # devices.base._clamp
+        if not np.isfinite(cmd_in[i]):
+            return _INVALID_COMMAND
+    clamped = 0
+    for i in range(cmd_in.shape[0]):
+        v = cmd_in[i]
+        if v > limits[i]:
+            v = limits[i]
+            clamped = 1
+        elif v < -limits[i]:
+            v = -limits[i]
+            clamped = 1
+        cmd[i] = v
+    c[_CLAMPED] += clamped
+    return _OK
+
+
+@kernel
+def sim_advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, geo, heun, fd_mats, fd_vecs):
+    """Only advance to ``t_now`` (``set_state``, ``set_disturbance``)."""
+    return _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
