@@ -119,23 +119,35 @@ KERNEL_ENCODER_OVERFLOW = 2  # q / quantum overflowed in read (DEV_NONFINITE_STA
 KERNEL_INVALID_COMMAND = 3   # a non-finite command in write (HD_INVALID_VALUE)
 # slots of the device's state arrays f (float64) and c (int64) that the kernels read and update
 _F_T, _F_DROPPED, _F_H_MAX, _F_GAP_MAX, _F_QUANTUM = range(5)   # t, time_dropped, max_substep, max_gap, quantum
-_C_SUBSTEPS, _C_CLAMPED = range(2)                              # substeps, clamped
+_C_SUBSTEPS, _C_CLAMPED, _C_CARTESIAN, _C_NQ, _C_N = range(5)   # substeps, clamped, mode, n_q, n
+
+
+def _buffer_size(n_q: int, n: int) -> int:
+    return 5 * n_q + 2 * n + 5
+
+
+def _buffer_layout(buf: np.ndarray, n_q: int, n: int):
+    """Views of a SimDevice's buffer: ``y = [q | qd]``, ``tau``, ``dist``, ``qq`` (``n_q`` each), ``cmd``,
+    ``limits`` (``n`` each), ``f`` (the ``_F_*`` slots)."""
+    o = 5 * n_q
+    return (buf[:2 * n_q], buf[2 * n_q:3 * n_q], buf[3 * n_q:4 * n_q], buf[4 * n_q:o], buf[o:o + n],
+            buf[o + n:o + 2 * n], buf[o + 2 * n:])
 
 
 class SimKernels(NamedTuple):
     """A plant's compiled fast path for :class:`SimDevice`: the stepper path of ``_advance`` fused
     with the rest of ``read`` / ``write``, over the device's own buffers (no allocation).
 
-    With ``S = (q, qd, tau, dist, cmd)`` (float64 arrays: state, input torque, disturbance, held
-    command), ``f`` and ``c`` (the ``_F_*`` and ``_C_*`` slots), ``cartesian`` (bool) and the
-    plant's arguments ``P = plant``, each returns 0 or a ``KERNEL_*`` code:
+    With ``buf`` (float64, :func:`_buffer_layout`: ``q, qd, tau`` (input torque), ``dist``
+    (disturbance), ``qq`` (quantized angles), ``cmd`` (held command), ``limits``, ``f`` (the
+    ``_F_*`` slots)), ``c`` (int64, the ``_C_*`` slots: counters, Cartesian mode, ``n_q``, ``n``)
+    and the plant's arguments ``P = plant``, each returns 0 or a ``KERNEL_*`` code:
 
-    * ``read(t_now, out, *S, qq, f, c, cartesian, *P)``: advance to ``t_now``, then ``out`` <-
-      the angles quantized by ``f[_F_QUANTUM]`` (0: none) through ``qq``, or in Cartesian mode
-      their ``fk``;
-    * ``write(t_now, cmd_in, *S, limits, f, c, cartesian, *P)``: advance, then ``cmd`` <-
-      ``cmd_in`` clamped to ``limits`` (``c[_C_CLAMPED] += 1`` if it was);
-    * ``advance(t_now, *S, f, c, cartesian, *P)``: advance only.
+    * ``read(t_now, out, buf, c, *P)``: advance to ``t_now``, then ``out`` <- the angles
+      quantized by ``f[_F_QUANTUM]`` (0: none) through ``qq``, or in Cartesian mode their ``fk``;
+    * ``write(t_now, cmd_in, buf, c, *P)``: advance, then ``cmd`` <- ``cmd_in`` clamped to
+      ``limits`` (``c[_C_CLAMPED] += 1`` if it was);
+    * ``advance(t_now, buf, c, *P)``: advance only.
 
     To advance is what ``SimDevice._advance`` does with a stepper: if ``t_now > f[_F_T]``, set
     ``f[_F_T]``, drop and count the time beyond ``f[_F_GAP_MAX]``, take ``nsub`` Heun substeps of
@@ -247,9 +259,6 @@ class SimDevice(Device, SimulatedPlant):
         self._h_max = float(max_substep)
         self._gap_max = float(max_gap)
         self._quantum = float(quantum_rad) if quantum_rad else 0.0
-        # t, time_dropped, ...; substeps, clamped: arrays, so that the kernels update them in place
-        self._f = np.array([math.nan, 0.0, self._h_max, self._gap_max, self._quantum])
-        self._c = np.zeros(2, dtype=np.int64)
         self._q0 = q0
         self._qd0 = qd0
         self._lock = threading.Lock()
@@ -258,17 +267,23 @@ class SimDevice(Device, SimulatedPlant):
 
         # preallocated buffers (never reallocated)
         z = lambda m: np.zeros(m, dtype=np.float64)  # noqa: E731
-        # state y = [q | qd], predictor yp, stage derivatives K1, K2 = [qd | qdd];
-        # q, qd, ... are views into them, made once
-        self._y, self._yp, self._K1, self._K2 = z(2 * n_q), z(2 * n_q), z(2 * n_q), z(2 * n_q)
+        # one buffer [q | qd | tau | dist | qq | cmd | limits | f] (_buffer_layout) and the counters c,
+        # the state the kernels update in place (two arguments instead of nine); views made once
+        self._buf = z(_buffer_size(n_q, n))
+        v = _buffer_layout(self._buf, n_q, n)
+        self._y, self._tau, self._dist, self._qq, self._cmd, lim, self._f = v
+        np.copyto(lim, self.limits)
+        self.limits = lim
+        self._f[:] = (math.nan, 0.0, self._h_max, self._gap_max, self._quantum)
+        self._c = np.array([0, 0, mode == "cartesian", n_q, n], dtype=np.int64)
+        # predictor yp, stage derivatives K1, K2 = [qd | qdd] of the Python path
+        self._yp, self._K1, self._K2 = z(2 * n_q), z(2 * n_q), z(2 * n_q)
         self._q, self._qd = self._y[:n_q], self._y[n_q:]
         self._qp, self._qdp = self._yp[:n_q], self._yp[n_q:]
         self._K1q, self._K1qd = self._K1[:n_q], self._K1[n_q:]
         self._K2q, self._K2qd = self._K2[:n_q], self._K2[n_q:]
-        self._tau = z(n_q)
-        self._dist = z(n_q)                      # external joint torque (N m)
-        self._qq = z(n_q)                        # quantized angles
-        self._cmd = z(n)                         # held command (N m or N)
+        # self._tau: input torque, _dist: external joint torque (N m), _qq: quantized angles,
+        # _cmd: held command (N m or N)
         self._clamp = Clamp(n)
         self._finy = Clamp(2 * n_q)              # (its all_finite) for the state
         self._cart = mode == "cartesian"
@@ -277,11 +292,7 @@ class SimDevice(Device, SimulatedPlant):
             if not isinstance(kernels, SimKernels):
                 raise TypeError(f"kernels: expected a SimKernels, got {type(kernels).__name__}")
             self._kread, self._kwrite, self._kadvance = kernels.read, kernels.write, kernels.advance
-            S = (self._q, self._qd, self._tau, self._dist, self._cmd)
-            plant = tuple(kernels.plant)
-            self._kargs_read = S + (self._qq, self._f, self._c, self._cart) + plant
-            self._kargs_write = S + (self.limits, self._f, self._c, self._cart) + plant
-            self._kargs_advance = S + (self._f, self._c, self._cart) + plant
+            self._kargs = (self._buf, self._c) + tuple(kernels.plant)
 
     # ------------------------------------------------------------ counters
     @property
@@ -348,7 +359,7 @@ class SimDevice(Device, SimulatedPlant):
                 if self._cart and self._jt_force(t_now):
                     return self._fault
                 try:
-                    r = self._kread(t_now, out, *self._kargs_read)
+                    r = self._kread(t_now, out, *self._kargs)
                 except Exception as exc:  # noqa: BLE001 -- never raise in the loop
                     return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
                 return self._kernel_fault(r, t_now) if r else 0
@@ -383,7 +394,7 @@ class SimDevice(Device, SimulatedPlant):
                 if self._cart and self._jt_force(t_now):
                     return self._fault
                 try:
-                    r = self._kwrite(t_now, cmd, *self._kargs_write)
+                    r = self._kwrite(t_now, cmd, *self._kargs)
                 except Exception as exc:  # noqa: BLE001 -- never raise in the loop
                     return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
                 return self._kernel_fault(r, t_now) if r else 0
@@ -447,7 +458,7 @@ class SimDevice(Device, SimulatedPlant):
         if self._cart and self._jt_force(t_now):
             return self._fault
         try:
-            r = self._kadvance(t_now, *self._kargs_advance)
+            r = self._kadvance(t_now, *self._kargs)
         except Exception as exc:  # noqa: BLE001
             return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
         return self._kernel_fault(r, t_now) if r else 0

@@ -35,10 +35,17 @@ def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     from .simkernel import sim_advance, sim_read, sim_write
 
     kind = scen.model_info.kind
-    th = agent.params.copy()
-    geo = agent.geometry.copy()
     n = scen.model_info.n_dof
-    heun, fd_mats, fd_vecs = np.empty((4, n)), np.empty((2, n, n)), np.empty((3, n))  # scratch, once
+    n_th, n_geo = agent.params.size, agent.geometry.size
+    # one buffer [th | geo | vecs | fd_mats] (copies of the parameters and geometry, then the Heun's
+    # scratch, allocated once), so the fast path's kernels take the plant as one array (simkernel._plant)
+    p = np.zeros(n_th + n_geo + 7 * n + 2 * n * n)
+    o = n_th + n_geo
+    th, geo = p[:n_th], p[n_th:o]
+    th[:] = agent.params
+    geo[:] = agent.geometry
+    vecs, fd_mats = p[o:o + 7 * n].reshape(7, n), p[o + 7 * n:].reshape(2, n, n)
+    heun, fd_vecs = vecs[:4], vecs[4:]
 
     def dynamics(q, qd, tau):
         return models.forward_dynamics(kind, q, qd, tau, th)
@@ -53,5 +60,5 @@ def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
         plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
 
     # the same Heun on the same scratch, fused with the device's own arithmetic (SimDevice's fast path)
-    kernels = SimKernels(sim_read, sim_write, sim_advance, (kind, th, geo, heun, fd_mats, fd_vecs))
+    kernels = SimKernels(sim_read, sim_write, sim_advance, (kind, n_th, n_geo, p))
     return PlantModel(dynamics, fk, jacobian, stepper, kernels)

@@ -11,8 +11,11 @@ encoder quantization and the copy into ``out`` (``read``) or the clamp of the ne
 are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two).
 
 The kernels' arguments and return codes are the contract in ``devices/sim.py`` (``SimKernels``,
-``KERNEL_*``): the device's own buffers, then the plant's arguments ``(kind, th, geo, heun,
-fd_mats, fd_vecs)``. In Cartesian mode the device computes ``tau = J(q)' F`` before the call
+``KERNEL_*``): the device's buffer and counters (two arrays: every array argument costs the call
+~0.1-0.2 us to unbox), then the plant's arguments ``(kind, n_th, n_geo, p)``: one buffer ``p = [th | geo | vecs | mats]``
+(parameters, geometry, and the scratch of ``plant_heun_into``: ``vecs`` (7, n), the Heun's (4, n)
+over ``forward_dynamics_into``'s (3, n), and ``mats`` (2, n, n)), which the stepper's closure uses
+through views. In Cartesian mode the device computes ``tau = J(q)' F`` before the call
 (numpy's BLAS, as before: a loop here would round differently); the kernel adds the disturbance.
 
 The device-side arithmetic (``quantize``, the clamp) is repeated here rather than called from
@@ -31,14 +34,23 @@ from ..sim.engine import plant_heun_into
 
 # codes of devices.sim.KERNEL_* (repeated: numba needs them as globals here)
 _OK, _NONFINITE_STATE, _ENCODER_OVERFLOW, _INVALID_COMMAND = 0, 1, 2, 3
-# f[] and c[] slots of devices.sim (_F_*, _C_*)
+# slots of devices.sim's f (the tail of the buffer) and c (_F_*, _C_*)
 _T, _DROPPED, _H_MAX, _GAP_MAX, _QUANTUM = 0, 1, 2, 3, 4
-_SUBSTEPS, _CLAMPED = 0, 1
+_SUBSTEPS, _CLAMPED, _CARTESIAN, _NQ, _N = 0, 1, 2, 3, 4
 
 
 @kernel(inline=True)
-def _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs):
+def _plant(n, n_th, n_geo, p):
+    """Views of the plant's buffer (devicefactory's layout): ``th``, ``geo``, ``vecs`` (7, n), ``mats`` (2, n, n)."""
+    o = n_th + n_geo
+    return p[:n_th], p[n_th:o], p[o:o + 7 * n].reshape((7, n)), p[o + 7 * n:o + 7 * n + 2 * n * n].reshape((2, n, n))
+
+
+@kernel(inline=True)
+def _advance(t_now, buf, c, kind, th, vecs, mats):
     """``SimDevice._advance`` with the stepper: 0 or ``_NONFINITE_STATE``."""
+    nq, n = c[_NQ], c[_N]
+    f = buf[5 * nq + 2 * n:]
     dt = t_now - f[_T]
     if not dt > 0.0:          # same instant, clock went backwards, or NaN
         return _OK
@@ -51,54 +63,60 @@ def _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_m
     if nsub < 1:
         nsub = 1
     h = dt / nsub
-    n = q.shape[0]
-    if cartesian:             # tau = J(q)' F, computed by the device
-        for i in range(n):
+    q, qd, tau, dist = buf[:nq], buf[nq:2 * nq], buf[2 * nq:3 * nq], buf[3 * nq:4 * nq]
+    if c[_CARTESIAN]:         # tau = J(q)' F, computed by the device
+        for i in range(nq):
             tau[i] = tau[i] + dist[i]
     else:
-        for i in range(n):
+        cmd = buf[5 * nq:5 * nq + n]
+        for i in range(nq):
             tau[i] = cmd[i] + dist[i]
-    plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
+    plant_heun_into(kind, q, qd, tau, th, h, nsub, vecs[:4], mats, vecs[4:])
     c[_SUBSTEPS] += nsub
-    for i in range(n):
-        if not (np.isfinite(q[i]) and np.isfinite(qd[i])):
+    for i in range(2 * nq):
+        if not np.isfinite(buf[i]):
             return _NONFINITE_STATE
     return _OK
 
 
 @kernel
-def sim_read(t_now, out, q, qd, tau, dist, cmd, qq, f, c, cartesian, kind, th, geo, heun, fd_mats, fd_vecs):
+def sim_read(t_now, out, buf, c, kind, n_th, n_geo, p):
     """Advance to ``t_now``, then ``out`` <- the quantized angles (joint mode) or ``fk`` of them."""
-    status = _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
+    th, geo, vecs, mats = _plant(c[_NQ], n_th, n_geo, p)
+    status = _advance(t_now, buf, c, kind, th, vecs, mats)
     if status:
         return status
-    src = q
-    quantum = f[_QUANTUM]
+    nq, n = c[_NQ], c[_N]
+    src = buf[:nq]
+    quantum = buf[5 * nq + 2 * n + _QUANTUM]
     if quantum > 0.0:         # devices.base.quantize
+        qq = buf[4 * nq:5 * nq]
         ok = True
-        for i in range(q.shape[0]):
-            v = np.rint(q[i] / quantum) * quantum
+        for i in range(nq):
+            v = np.rint(src[i] / quantum) * quantum
             qq[i] = v
             if not np.isfinite(v):
                 ok = False
         if not ok:
             return _ENCODER_OVERFLOW
         src = qq
-    if cartesian:
+    if c[_CARTESIAN]:
         models.fk_into(kind, src, geo, out)
     else:
-        for i in range(src.shape[0]):
+        for i in range(nq):
             out[i] = src[i]
     return _OK
 
 
 @kernel
-def sim_write(t_now, cmd_in, q, qd, tau, dist, cmd, limits, f, c, cartesian, kind, th, geo, heun, fd_mats,
-              fd_vecs):
+def sim_write(t_now, cmd_in, buf, c, kind, n_th, n_geo, p):
     """Advance to ``t_now`` under the held command, then hold ``cmd_in`` clamped to ``limits``."""
-    status = _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
+    th, geo, vecs, mats = _plant(c[_NQ], n_th, n_geo, p)
+    status = _advance(t_now, buf, c, kind, th, vecs, mats)
     if status:
         return status
+    nq, n = c[_NQ], c[_N]
+    cmd, limits = buf[5 * nq:5 * nq + n], buf[5 * nq + n:5 * nq + 2 * n]
     for i in range(cmd_in.shape[0]):   # devices.base._clamp
         if not np.isfinite(cmd_in[i]):
             return _INVALID_COMMAND
@@ -117,6 +135,7 @@ def sim_write(t_now, cmd_in, q, qd, tau, dist, cmd, limits, f, c, cartesian, kin
 
 
 @kernel
-def sim_advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, geo, heun, fd_mats, fd_vecs):
+def sim_advance(t_now, buf, c, kind, n_th, n_geo, p):
     """Only advance to ``t_now`` (``set_state``, ``set_disturbance``)."""
-    return _advance(t_now, q, qd, tau, dist, cmd, f, c, cartesian, kind, th, heun, fd_mats, fd_vecs)
+    th, geo, vecs, mats = _plant(c[_NQ], n_th, n_geo, p)
+    return _advance(t_now, buf, c, kind, th, vecs, mats)
