@@ -41,6 +41,14 @@ def compiled_kernels():
         ctl.init(0.0, y)
         ctl.step(scen.dt, y, np.zeros((ctl.n_in, scen.error_dim)), np.zeros((ctl.n_in, scen.error_dim)),
                  np.ones(ctl.n_in))
+        if a.device.get("type", "sim") == "sim":  # and the simulated device's read / write kernels
+            from elsync_rt.runtime.devicefactory import build_device
+
+            dev = build_device(scen, a)
+            dev.start()
+            dev.read(np.zeros(dev.n))
+            dev.write(np.zeros(dev.n))
+            dev.stop()
 
 
 @pytest.fixture
