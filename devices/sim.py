@@ -466,10 +466,15 @@ class SimDevice(Device, SimulatedPlant):
     def _jt_force(self, t_now) -> int:
         """Fast path, Cartesian mode: ``tau <- J(q)' F`` if the kernel will step (numpy's product,
         as ``_input_torque``: a compiled loop would round differently); non-zero if it latched."""
-        if t_now - self._f[_F_T] > 0.0:
+        f = self._f
+        dt = t_now - float(f[_F_T])
+        if dt > 0.0:
             try:
                 np.matmul(self._cmd, self._jac(self._q), out=self._tau)   # (J^T F)^T = F^T J
             except Exception as exc:  # noqa: BLE001
+                f[_F_T] = t_now            # as _advance, which had moved the clock before it raised
+                if dt > self._gap_max:
+                    f[_F_DROPPED] += dt - self._gap_max
                 return self._latch(DEV_PLANT_EXCEPTION, f"stepper raised {exc!r}")
         return 0
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from devices import SimDevice
-from devices.base import DEV_NONFINITE_STATE, DEV_NOT_STARTED, HD_INVALID_VALUE
+from devices.base import DEV_NONFINITE_STATE, DEV_NOT_STARTED, DEV_PLANT_EXCEPTION, HD_INVALID_VALUE
 from devices.sim import TOUCH_JOINT_QUANTUM_RAD, SimKernels
 from elsync_rt import config
 from elsync_rt.runtime.devicefactory import build_device, plant_model
@@ -245,3 +245,25 @@ def test_fast_read_write_do_not_allocate():
         fast.write(cmd)
     grown, peak = _peak_alloc(tick)
     assert grown <= 64 and peak < 600, (grown, peak)   # the fake clock's own float stays
+
+
+def test_jacobian_exception_latches_as_before():
+    """Cartesian mode: a jacobian that raises is a plant exception, latched alike (clock and counters too)."""
+    fast, ref, cf, cr = _pair("touch3", "cartesian", None)
+    for d in (fast, ref):
+        jac, calls = d._jac, [0]
+
+        def bad(q, jac=jac, calls=calls):
+            calls[0] += 1
+            if calls[0] > 3:
+                raise ZeroDivisionError("jacobian broke")
+            return jac(q)
+        d._jac = bad
+    fast.start(); ref.start()
+    out = np.zeros(3)
+    for _ in range(6):
+        cf.t += 1.5; cr.t = cf.t                      # beyond max_gap: counted in time_dropped
+        assert fast.write(np.full(3, 0.5)) == ref.write(np.full(3, 0.5))
+        assert fast.read(out) == ref.read(out)
+        _same(fast, ref)
+    assert fast.last_error[0] == DEV_PLANT_EXCEPTION and "jacobian broke" in fast.last_error[2]
