@@ -2,18 +2,18 @@
 
 :class:`devices.sim.SimDevice` integrates any plant given as Python functions; when the plant is
 one of ``elsync_rt.models``, :func:`elsync_rt.runtime.devicefactory.plant_model` also hands it
-these two kernels (a :class:`devices.sim.SimKernels`), which do in one call what its generic
-stepper path does in a dozen Python and numpy calls: the time model (substep count, the gap
+these kernels (a :class:`devices.sim.SimKernels`: read, write, advance), which do in one call
+what its stepper path does in a dozen Python and numpy calls: the time model (substep count, the gap
 longer than ``max_gap`` dropped and counted), the held torque (command + disturbance in joint
 mode), the simulator's Heun (``plant_heun_into``, as the stepper did), the finite check, then the
 encoder quantization and the copy into ``out`` (``read``) or the clamp of the new command
 (``write``). The arithmetic is that of the generic path, operation for operation, so the numbers
-are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two).
+are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two paths).
 
 The kernels' arguments and return codes are the contract in ``devices/sim.py`` (``SimKernels``,
 ``KERNEL_*``): the device's buffer and counters (two arrays: every array argument costs the call
-~0.1-0.2 us to unbox), then the plant's arguments ``(kind, n_th, n_geo, p)``: one buffer ``p = [th | geo | vecs | mats]``
-(parameters, geometry, and the scratch of ``plant_heun_into``: ``vecs`` (7, n), the Heun's (4, n)
+~0.1-0.2 us to unbox), then the plant's arguments ``(kind, n_th, n_geo, p)``: one buffer
+``p = [th | geo | vecs | mats]`` (parameters, geometry, and the scratch of ``plant_heun_into``: ``vecs`` (7, n), the Heun's (4, n)
 over ``forward_dynamics_into``'s (3, n), and ``mats`` (2, n, n)), which the stepper's closure uses
 through views. In Cartesian mode the device computes ``tau = J(q)' F`` before the call
 (numpy's BLAS, as before: a loop here would round differently); the kernel adds the disturbance.
