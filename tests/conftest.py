@@ -54,6 +54,14 @@ def compiled_kernels():
         core.run(scen.dt, 1_000_000, 0)
         ctl.step(scen.dt, y, np.zeros((ctl.n_in, scen.error_dim)), np.zeros((ctl.n_in, scen.error_dim)),
                  np.ones(ctl.n_in))  # the controller's own entry (replay, tests)
+        if a.device.get("type", "sim") == "sim":  # and the simulated device's read / write kernels
+            from elsync_rt.runtime.devicefactory import build_device
+
+            dev = build_device(scen, a)
+            dev.start()
+            dev.read(np.zeros(dev.n))
+            dev.write(np.zeros(dev.n))
+            dev.stop()
 
 
 @pytest.fixture
