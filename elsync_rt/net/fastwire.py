@@ -38,9 +38,10 @@ canonical or not: they decode to the same Python int) or a bin (8, 16, 32),
 ending exactly at the tag's bin header. Only then is the datagram known to
 be exactly the tuple ``msgpack.unpackb`` would give Codec.decode, and every
 later verdict (BAD_TYPE for a bin where an int belongs, WRONG_DIM, ...) is
-the same as Codec's. Anything else in the body (nil, bool, float, str,
-array, map, ext, a length running into the tag) is FALLBACK: Codec.decode
-decides it. The kind must be SAMPLE (an int 2..6 is FALLBACK, any other int
+the same as Codec's. nil, bool and float elements are parsed too (they are
+always the wrong type: BAD_TYPE where Codec says so). Anything else in the
+body (str: msgpack rejects bad UTF-8 as NOT_MSGPACK; array, map, ext, a
+length running into the tag) is FALLBACK: Codec.decode decides it. The kind must be SAMPLE (an int 2..6 is FALLBACK, any other int
 UNKNOWN_KIND, as Codec says).
 
 Senders: ``senders`` is an int64 array of the allowed sender ids;
@@ -530,6 +531,7 @@ def encode_sample_into(mac, buf, self_id, dest, session, seq, epoch, t_ns, vals,
 _T_BAD = 0  # outside the grammar (or running past the end): FALLBACK
 _T_INT = 1
 _T_BIN = 2
+_T_OTHER = 3  # nil, bool, float32, float64: well-formed scalars that are never the right type (BAD_TYPE)
 
 
 @kernel(inline=True)
@@ -589,6 +591,14 @@ def _read(data, p, end):
         if length > end - q:
             return end, _T_BAD, 0, 0
         return q + length, _T_BIN, q, length
+    if b == 0xC0 or b == 0xC2 or b == 0xC3:
+        return p + 1, _T_OTHER, 0, 0
+    if b == 0xCA or b == 0xCB:
+        w = 5 if b == 0xCA else 9
+        if p + w > end:
+            return end, _T_BAD, 0, 0
+        return p + w, _T_OTHER, 0, 0
+    # str (msgpack raises on bad UTF-8: NOT_MSGPACK), arrays, maps, ext, 0xc1: Codec.decode's
     return end, _T_BAD, 0, 0
 
 
