@@ -312,7 +312,8 @@ def test_forged_sample_fields_agree(data):
     """A correctly tagged sample with any header / payload field replaced by an edge value or another type."""
     f = net_tests.sample_fields()
     edge_ints = st.sampled_from([-2**63, -1, 0, 1, 2, 3, 77, EPOCH, EPOCH + 1, 5 * DT, 5 * DT + 1, 2**63 - 1,
-                                 2**63, U64, 10**12, 7 * DT, 3000 * DT])
+                                 2**63, U64, 10**12, 7 * DT, 3000 * DT,
+                                 BIG_EPOCH, BIG_EPOCH - 2**64])  # the same 64 bits: not the same epoch
     nan, inf = float("nan"), float("inf")
     blob = st.lists(st.sampled_from([0.0, -1.5, 1e6, -1e6, 1e6 + 1, 3e9, -1e300, nan, -nan, inf, -inf, 5e-324]),
                     min_size=0, max_size=4).map(lambda v: np.array(v, "<f8").tobytes())
@@ -376,6 +377,18 @@ def test_every_named_rejection_agrees_and_sample_checks_are_decided():
     assert agree(rx_factory(dt_ns=2 * DT), KEY, good, A1) == fw.reason_code(Reason.OFF_GRID)
     assert agree(rx_factory(dim=3), KEY, good, A1) == fw.reason_code(Reason.WRONG_DIM)
     assert agree(rx_factory(has_rf=True), KEY, good, A1) == fw.reason_code(Reason.WRONG_DIM)
+    # a uint64 epoch >= 2**63 and the negative int64 with its bits are different epochs
+    f = net_tests.sample_fields
+    assert agree(_RX_BIG_EPOCH, KEY, net_tests.forge(f(epoch=BIG_EPOCH)), A1) == fw.FAST_OK
+    assert agree(_RX_BIG_EPOCH, KEY, net_tests.forge(f(epoch=BIG_EPOCH - 2**64)), A1) == \
+        fw.reason_code(Reason.WRONG_EPOCH)
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(session=2**64 - 1)), A1) == fw.FAST_OK
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(session=-1)), A1) == fw.reason_code(Reason.OUT_OF_RANGE)
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(seq=2**63)), A1) == fw.reason_code(Reason.OUT_OF_RANGE)
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(t_ns=2**64 - 1)), A1) == fw.reason_code(Reason.OUT_OF_RANGE)
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(sender=2**64 - 1)), A1) == fw.reason_code(Reason.UNKNOWN_SENDER)
+    assert agree(_RX_PLAIN, KEY, net_tests.forge(f(dest=2**63 + 2)), A1) == \
+        fw.reason_code(Reason.WRONG_DEST)
     # wrong types that are scalars of the grammar (nil, bool, float, bin for an int, int for a bin): decided
     f = net_tests.sample_fields
     bad_type = fw.reason_code(Reason.BAD_TYPE)

@@ -5,7 +5,8 @@
 Each compiled number is the best of ``--repeat`` loops of ``--n`` calls inside one numba function (so no
 Python call per datagram, as in the compiled tick); each Python number the best of ``--repeat`` loops of
 ``--n`` calls of ``Codec.encode_sample`` / ``Codec.decode`` / ``Hmac.tag``. Tags are measured on a
-59-byte and a 77-byte message (the bodies of a 2-dim sample without and with rf) with both
+59-byte and a 71-byte message (bodies of a 2-dim sample without rf: small session and epoch, or
+both >= 2**63 as random uint64s are half the time) with both
 implementations: libcrypto through ``ExternalFunction`` (``tag_into``, the one the kernels use) and the
 SHA-256 compression written in numba (``tag_into_numba``).
 """
@@ -93,7 +94,7 @@ def main() -> int:
     st = fw.mac_state_numba(KEY)
     out = np.zeros(16, np.uint8)
     rows = []
-    for length in (59, 77):
+    for length in (59, 71):
         data = np.frombuffer(bytes(range(length)), np.uint8).copy()
         rows.append((f"tag {length} B, libcrypto (tag_into)",
                      best_ns(lambda: _loop_tag(mac, data, length, out, n), n, rep)))
