@@ -29,7 +29,7 @@ EPOCH = (1 << 63) + 0x5EED  # a run epoch >= 2**63: the uint64 path
 DT = 1_000_000
 
 
-@njit(cache=True)
+@njit  # not cached: numba would not notice an edit of fastwire.py (outside the package's cache locator)
 def _loop_tag(mac, data, n, out, reps):
     s = 0
     for r in range(reps):
@@ -39,7 +39,7 @@ def _loop_tag(mac, data, n, out, reps):
     return s
 
 
-@njit(cache=True)
+@njit  # not cached: numba would not notice an edit of fastwire.py (outside the package's cache locator)
 def _loop_tag_numba(st, data, n, out, reps):
     s = 0
     for r in range(reps):
@@ -49,7 +49,7 @@ def _loop_tag_numba(st, data, n, out, reps):
     return s
 
 
-@njit(cache=True)
+@njit  # not cached: numba would not notice an edit of fastwire.py (outside the package's cache locator)
 def _loop_encode(mac, buf, self_id, dest, session, epoch, vals, dim, n_blobs, dt_ns, reps):
     s = 0
     for r in range(reps):
@@ -58,7 +58,7 @@ def _loop_encode(mac, buf, self_id, dest, session, epoch, vals, dim, n_blobs, dt
     return s
 
 
-@njit(cache=True)
+@njit  # not cached: numba would not notice an edit of fastwire.py (outside the package's cache locator)
 def _loop_decode(mac, data, n, self_id, senders, sender_addr, src_index, dim, n_blobs, max_datagram, dt_ns,
                  max_abs, past_ns, future_ns, epoch, now_ns, hdr, vals, reps):
     s = 0

@@ -59,17 +59,22 @@ False: no time window (``now_ns=None``).
 The tag
 -------
 HMAC-SHA256 with the key's pads absorbed once (RFC 2104, as ``auth.Hmac``):
-a tag of a 59-byte body (a 2-dim sample without rf) is three SHA-256
+a tag of a 59..71-byte body (a 2-dim sample without rf) is three SHA-256
 compressions. Two implementations were measured (``tools/bench_fastwire.py``,
-ns per tag of a 59-byte message in a compiled loop, this VM's Xeon with the
-SHA extensions):
+best-of ns per tag inside a compiled loop of 10**5, on this 2-vCPU Xeon VM
+with the SHA extensions; the VM's speed varies ~30 % between runs):
 
-    libcrypto (OpenSSL 3.0 SHA256_Update / SHA256_Final on copied contexts)   ~225 ns
-    SHA-256 compression written here in numba (from the same midstates)      ~1000 ns
+    libcrypto (OpenSSL 3.0 SHA256_Update / SHA256_Final on copied contexts)    225-320 ns
+    SHA-256 compression written here in numba (from the same midstates)      1300-2200 ns
+    (for scale: auth.Hmac.tag from Python, hashlib's C path                   1100-1900 ns)
 
+Driving SHA256_Transform with this module's own padding instead of
+Update / Final measured the same within the noise (264-322 vs 275-319 ns),
+so the documented calls stay. The numba compression cannot catch up: even
+a perfect software SHA-256 costs several times the CPU's SHA instructions,
 so ``tag_into`` calls the system's libcrypto (the one hashlib uses; its
-SHA-256 uses the CPU's SHA instructions). The functions are declared as
-``numba.types.ExternalFunction``: the compiled code refers to them by
+SHA-256 uses the CPU's SHA instructions when present). The functions are
+declared as ``numba.types.ExternalFunction``: the compiled code refers to them by
 symbol name, resolved when the code is linked, so numba's on-disk cache
 (``cache=True``) works in a fresh process -- provided the library is loaded
 into LLVM's symbol table first, which importing this module does
@@ -85,6 +90,21 @@ reference the tests check.
 ``mac`` holds scratch space (the working SHA-256 context and digest): the
 kernels write into it, so one ``mac`` must not be used by two threads at
 once (make one per thread).
+
+Measured per call (same VM, 2-dim sample without rf, session and epoch >= 2**63: 87 bytes; compiled
+loops of 10**5; Python per call):
+
+    encode_sample_into   250-550 ns      Codec.encode_sample   2.6-4.7 us
+    decode_sample, valid 320-700 ns      Codec.decode          4.7-6.9 us (with the ReplayGuard)
+    decode_sample, bad   250-370 ns      Codec.decode          2.0-4.4 us
+    tag                                                        (most of both: ~230-300 ns)
+
+For the integrator: pass flags as bool and ints as int (int64), data as a
+writable C-contiguous uint8 array (a read-only one compiles a second
+specialization); keep ``hdr_out`` (int64, 6) and ``vals_out`` (float64,
+n_blobs * dim) allocated once. A kernel that calls these and lives outside
+the ``elsync_rt`` tree (e.g. tools/) must not be ``cache=True``: the
+package's cache locator (``jit.py``) would not notice edits of this file.
 
 Reason codes and layout constants are compiled into the kernels. numba's
 cache does not notice an edit to ``wire.py`` or ``auth.py`` (they contain no
@@ -542,7 +562,7 @@ def _get_be(data, p, nbytes):
     return v
 
 
-@kernel
+@kernel(inline=True)  # ~20-40 ns per valid decode measured (10 call sites)
 def _read(data, p, end):
     """One element at data[p:end] -> (next p, type, value, aux).
 
