@@ -143,6 +143,21 @@ def test_encode_is_byte_identical(self_id, dest, session, seq, epoch, dt_ns, tic
     assert buf[:n].tobytes() == want
 
 
+def test_encode_refuses_short_buffers():
+    tx = tx_codec(epoch=BIG_EPOCH, session=U64)
+    want = tx.encode_sample(2, 5, *vals_for(2, 2))
+    vals = np.concatenate(vals_for(2, 2))
+    for size in (0, len(want) - 1, len(want), tx.sample_size()):
+        buf = np.full(size + 8, 0xAB, np.uint8)
+        n = fw.encode_sample_into(fw.mac_state(KEY), buf[:size], 1, 2, fw.as_i64(U64), 0, fw.as_i64(BIG_EPOCH),
+                                  5 * DT, vals, 2, 2)
+        if size < len(want):
+            assert n == -1 and (buf == 0xAB).all()
+        else:
+            assert buf[:n].tobytes() == want and (buf[size:] == 0xAB).all()
+    assert fw.encode_sample_into(fw.mac_state(KEY), np.zeros(200, np.uint8), 1, 2, 5, 0, 0, 0, vals[:3], 2, 2) == -1
+
+
 def test_fast_codec_encode_follows_the_codec_seq():
     tx = tx_codec(has_rf=True, epoch=BIG_EPOCH, session=U64)
     ref = tx_codec(has_rf=True, epoch=BIG_EPOCH, session=U64)

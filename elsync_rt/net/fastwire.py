@@ -7,6 +7,7 @@ datagrams (the only per-tick traffic) as allocation-free kernels
     mac = mac_state(key)                              # once: the key's precomputed HMAC material
     tag_into(mac, data, n, out)                       # out[:16] = HMAC-SHA256(key, data[:n])[:16]
     n = encode_sample_into(mac, buf, self_id, dest, session, seq, epoch, t_ns, vals, dim, n_blobs)
+                                                      # the length, -1 if buf / vals are too short
     code = decode_sample(mac, data, n, self_id, senders, sender_addr, check_addr, src_index,
                          dim, n_blobs, max_datagram, dt_ns, max_abs, past_ns, future_ns,
                          has_epoch, epoch, has_now, now_ns, hdr_out, vals_out)
@@ -500,6 +501,24 @@ def _put_uint_bits(buf, p, bits):
 
 
 @kernel(inline=True)
+def _int_len(v):
+    """Bytes of ``_put_int(v)``."""
+    if v >= 0:
+        return 1 if v < 0x80 else (2 if v <= 0xFF else (3 if v <= 0xFFFF else (5 if v <= 0xFFFFFFFF else 9)))
+    return 1 if v >= -32 else (2 if v >= -128 else (3 if v >= -32768 else (5 if v >= -2147483648 else 9)))
+
+
+@kernel(inline=True)
+def _uint_bits_len(bits):
+    return 9 if bits < 0 else _int_len(bits)
+
+
+@kernel(inline=True)
+def _bin_header_len(length):
+    return 2 if length < 0x100 else (3 if length < 0x10000 else 5)
+
+
+@kernel(inline=True)
 def _put_bin_header(buf, p, length):
     if length < 0x100:
         buf[p] = 0xC4
@@ -515,7 +534,12 @@ def _put_bin_header(buf, p, length):
 def encode_sample_into(mac, buf, self_id, dest, session, seq, epoch, t_ns, vals, dim, n_blobs):
     """``Codec.encode_sample``'s bytes into ``buf`` (uint8, long enough: ``Codec.sample_size()``); returns the
     length. session, epoch: int64 bits of the uint64 (``as_i64``); epoch 0 when the codec has none; t_ns =
-    tick * dt_ns; vals: float64, e, ef(, rf) concatenated; n_blobs: 2, or 3 with rf."""
+    tick * dt_ns; vals: float64, e, ef(, rf) concatenated; n_blobs: 2, or 3 with rf.
+    -1 (nothing written) if buf or vals is too short: kernels do not check bounds."""
+    size = 3 + _int_len(self_id) + _int_len(dest) + _uint_bits_len(session) + _int_len(seq) \
+        + _uint_bits_len(epoch) + _int_len(t_ns) + n_blobs * (_bin_header_len(8 * dim) + 8 * dim) + _TAIL
+    if buf.shape[0] < size or vals.shape[0] < n_blobs * dim or dim < 1:
+        return -1
     buf[0] = 0x90 + _HEADER_FIELDS + 2 + n_blobs + 1  # fixarray: header, epoch, t_ns, blobs, tag
     buf[1] = _VERSION
     buf[2] = _SAMPLE
@@ -639,7 +663,7 @@ def decode_sample(mac, data, n, self_id, senders, sender_addr, check_addr, src_i
     parameters; has_epoch, epoch (int64 bits): the receiver's run epoch; has_now, now_ns: the time window.
     -> FAST_OK (hdr_out[:6], vals_out[:n_blobs * dim] filled), FALLBACK, or a reason code.
     """
-    if n < 0 or n > data.shape[0] or hdr_out.shape[0] < 6 or vals_out.shape[0] < n_blobs * dim:
+    if n < 0 or dim < 1 or dt_ns < 1 or n > data.shape[0] or hdr_out.shape[0] < 6 or vals_out.shape[0] < n_blobs * dim:
         return FALLBACK  # the caller's bug: never read or write outside the arrays
     # -- Codec.decode's order: length, trailer and header (else _classify), version, tag
     if n == 0:
@@ -824,8 +848,10 @@ class FastSampleCodec:
         if why is not None:
             return c._drop(why), True
         c.accepted += 1
+        vals = self.vals.copy()
+        vals.flags.writeable = False  # as Codec's (a view of the datagram's bytes)
         msg = Sample(sender, session, seq, as_u64(int(self.hdr[3])), int(self.hdr[4]), int(self.hdr[5]),
-                     self.vals.copy(), c.dim)
+                     vals, c.dim)
         return (msg, None), True
 
 
