@@ -26,8 +26,7 @@ import test_net as net_tests
 from conftest import ROOT
 from elsync_rt.net import fastwire as fw
 from elsync_rt.net.auth import TAG_LEN, Hmac
-from elsync_rt.net.wire import (BYE, HELLO, I64, MAX_ID, PING, REASONS, SAMPLE, U64, VERSION, Codec, Reason,
-                                Sample)
+from elsync_rt.net.wire import I64, MAX_ID, REASONS, SAMPLE, U64, VERSION, Codec, Reason, Sample
 
 KEY = net_tests.KEY
 A1, A2, A3 = ("127.0.0.1", 9001), ("127.0.0.1", 9002), ("127.0.0.1", 9003)
@@ -472,13 +471,14 @@ def hostile_corpus(key: bytes, m: int, has_rf: bool, rounds: int, seed: int):
 @pytest.mark.parametrize("key", [b"", KEY], ids=["no-key", "key"])
 @pytest.mark.parametrize("m,has_rf", [(2, False), (3, True)])
 def test_hostile_tool_corpus_agrees(key, m, has_rf):
+    hostile = _load_hostile()
     corpus = hostile_corpus(key, m, has_rf, rounds=8, seed=m)
     make = rx_factory(key, m, has_rf, senders={1: A1, 3: A3})
     kinds = collections.Counter()
     for kind, data, src, now in corpus:
         code = agree(make, key, data, src, now)
         kinds[kind] += 1
-        want = hostile.KIND_REASON.get(kind) if (hostile := sys.modules["hostile"]) else None
+        want = hostile.KIND_REASON[kind]
         if kind in ("bad tag", "wrong key"):
             assert code == fw.reason_code(Reason.BAD_TAG), kind
         if kind in ("NaN / inf", "absurd magnitude", "wrong run epoch", "time off grid",
@@ -555,4 +555,3 @@ def test_reason_codes():
     with pytest.raises(ValueError):
         fw.as_i64(-1)
     assert not fw._ensure_fresh_cache()  # the compiled-in constants are the current ones
-    _ = (BYE, HELLO, PING)

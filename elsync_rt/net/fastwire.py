@@ -42,8 +42,9 @@ later verdict (BAD_TYPE for a bin where an int belongs, WRONG_DIM, ...) is
 the same as Codec's. nil, bool and float elements are parsed too (they are
 always the wrong type: BAD_TYPE where Codec says so). Anything else in the
 body (str: msgpack rejects bad UTF-8 as NOT_MSGPACK; array, map, ext, a
-length running into the tag) is FALLBACK: Codec.decode decides it. The kind must be SAMPLE (an int 2..6 is FALLBACK, any other int
-UNKNOWN_KIND, as Codec says).
+length running into the tag) is FALLBACK: Codec.decode decides it. The
+kind must be SAMPLE (an int 2..6 is FALLBACK, any other int UNKNOWN_KIND,
+as Codec says). A fixarray of fewer than 9 elements is FALLBACK too.
 
 Senders: ``senders`` is an int64 array of the allowed sender ids;
 ``sender_addr[i]`` the *address id* of sender ``i``: the index of the first
@@ -195,7 +196,7 @@ def _find_libcrypto() -> tuple[str, ctypes.CDLL]:
     tried = []
     candidates = []
     try:
-        import _hashlib  # noqa: F401  (maps the libcrypto Python itself uses)
+        import _hashlib  # noqa: F401  # pyflakes: ignore  (maps the libcrypto Python itself uses)
         with open("/proc/self/maps") as f:
             for line in f:
                 path = line.split()[-1] if len(line.split()) >= 6 else ""
