@@ -548,6 +548,32 @@ def test_kernels_load_from_the_cache_in_a_fresh_process():
     assert hits == 1 and misses == 0
 
 
+def test_changed_wire_constants_flush_the_cache(tmp_path):
+    """numba does not see an edit of wire.REASONS: the import compares the compiled-in codes and recompiles.
+
+    Simulated in a private cache: one process compiles, the next changes REASONS before the import."""
+    prog = (
+        "import sys, numpy as np\n"
+        "from elsync_rt.net import wire\n"
+        "if sys.argv[1] == 'changed':\n"
+        "    wire.REASONS = tuple(reversed(wire.REASONS))\n"
+        "from elsync_rt.net import fastwire as fw\n"
+        f"tx = wire.Codec({KEY!r}, 2, False, {{2: ('127.0.0.1', 9002)}}, self_id=1, epoch={EPOCH})\n"
+        f"rx = wire.Codec({KEY!r}, 2, False, {{1: ('127.0.0.1', 9001)}}, self_id=2, epoch={EPOCH})\n"
+        "d = tx.encode_sample(2, 5, np.ones(2), np.ones(2))\n"
+        f"code = fw.FastSampleCodec(rx, {KEY!r}).verdict(d[:-1] + bytes([d[-1] ^ 1]), ('127.0.0.1', 9001))\n"
+        "print(int(fw.CACHE_FLUSHED_AT_IMPORT), code, 1 + wire.REASONS.index('bad tag'))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path))
+    out = []
+    for mode in ("plain", "changed"):
+        r = subprocess.run([sys.executable, "-c", prog, mode], capture_output=True, text=True, env=env, timeout=900)
+        assert r.returncode == 0, r.stderr
+        out.append(list(map(int, r.stdout.split())))
+    (f0, c0, w0), (f1, c1, w1) = out
+    assert (f0, c0) == (0, w0) and w1 != w0 and (f1, c1) == (1, w1)
+
+
 def test_reason_codes():
     assert [fw.reason_of(fw.reason_code(r)) for r in REASONS] == list(REASONS)
     assert fw.reason_of(fw.FAST_OK) is None and fw.reason_of(fw.FALLBACK) is None

@@ -196,7 +196,7 @@ def _find_libcrypto() -> tuple[str, ctypes.CDLL]:
     tried = []
     candidates = []
     try:
-        import _hashlib  # noqa: F401  # pyflakes: ignore  (maps the libcrypto Python itself uses)
+        import _hashlib  # noqa: F401  (maps the libcrypto Python itself uses)
         with open("/proc/self/maps") as f:
             for line in f:
                 path = line.split()[-1] if len(line.split()) >= 6 else ""
@@ -894,4 +894,4 @@ def _ensure_fresh_cache() -> bool:
     return True
 
 
-_ensure_fresh_cache()
+CACHE_FLUSHED_AT_IMPORT = _ensure_fresh_cache()  # True: the cached kernels had other constants (recompiled)
