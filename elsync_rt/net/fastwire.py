@@ -64,11 +64,11 @@ HMAC-SHA256 with the key's pads absorbed once (RFC 2104, as ``auth.Hmac``):
 a tag of a 59..71-byte body (a 2-dim sample without rf) is three SHA-256
 compressions. Two implementations were measured (``tools/bench_fastwire.py``,
 best-of ns per tag inside a compiled loop of 10**5, on this 2-vCPU Xeon VM
-with the SHA extensions; the VM's speed varies ~30 % between runs):
+with the SHA extensions; the VM's speed varied up to 2x between runs):
 
-    libcrypto (OpenSSL 3.0 SHA256_Update / SHA256_Final on copied contexts)    225-320 ns
-    SHA-256 compression written here in numba (from the same midstates)      1300-2200 ns
-    (for scale: auth.Hmac.tag from Python, hashlib's C path                   1100-1900 ns)
+    libcrypto (OpenSSL 3.0 SHA256_Update / SHA256_Final on copied contexts)    190-320 ns
+    SHA-256 compression written here in numba (from the same midstates)      1100-2200 ns
+    (for scale: auth.Hmac.tag from Python, hashlib's C path                    900-1900 ns)
 
 Driving SHA256_Transform with this module's own padding instead of
 Update / Final measured the same within the noise (264-322 vs 275-319 ns),
@@ -96,10 +96,10 @@ once (make one per thread).
 Measured per call (same VM, 2-dim sample without rf, session and epoch >= 2**63: 87 bytes; compiled
 loops of 10**5; Python per call):
 
-    encode_sample_into   250-550 ns      Codec.encode_sample   2.6-4.7 us
-    decode_sample, valid 320-700 ns      Codec.decode          4.7-6.9 us (with the ReplayGuard)
-    decode_sample, bad   250-370 ns      Codec.decode          2.0-4.4 us
-    tag                                                        (most of both: ~230-300 ns)
+    encode_sample_into   215-550 ns      Codec.encode_sample   2.0-4.7 us
+    decode_sample, valid 280-700 ns      Codec.decode          4.2-6.9 us (with the ReplayGuard)
+    decode_sample, bad   210-370 ns      Codec.decode          1.8-4.4 us
+    tag                                                        (most of both: 190-320 ns)
 
 For the integrator: pass flags as bool and ints as int (int64), data as a
 writable C-contiguous uint8 array (a read-only one compiles a second
