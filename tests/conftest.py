@@ -27,41 +27,11 @@ def compiled_kernels():
     any test: agent processes then load them from numba's on-disk cache instead of three of them compiling
     the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
     from the device's start)."""
-    import numpy as np
-
-    from elsync_rt import config, models
-    from elsync_rt.net.peers import new_store
-    from elsync_rt.runtime.controller import AgentController
-    from elsync_rt.runtime.tick import TickCore
+    from elsync_rt import config
+    from elsync_rt.runtime.precompile import compile_kernels
 
     for name in SCENARIOS:
-        scen = config.load(CONFIGS / f"{name}.yaml")
-        a = scen.agents[0]
-        ctl = AgentController(scen, a.id)
-        q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of chapter 5)
-        y = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float)) if ctl.spec.measures == "x" else q0
-        links = [scen.links[l] for l in ctl.in_links]
-        n = scen.model_info.n_dof
-        joint_map = bool(ctl.spec.commands_force)
-        core = TickCore(ctl, links, new_store(1, 16, (3 if ctl.spec.has_rf else 2) * scen.error_dim),
-                        [0] * len(links), sync=True, y=np.zeros(scen.error_dim), q_buf=q0.copy(),
-                        law_reads_q=bool(ctl.spec.task_space and ctl.spec.measures == "q"),
-                        n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map, timeout_ns=1,
-                        dt_ns=1_000_000)
-        core.y[:] = y[:scen.error_dim]
-        ctl.init(0.0, core.q if core.law_reads_q else core.y)
-        core.started()
-        core.run(scen.dt, 1_000_000, 0)
-        ctl.step(scen.dt, y, np.zeros((ctl.n_in, scen.error_dim)), np.zeros((ctl.n_in, scen.error_dim)),
-                 np.ones(ctl.n_in))  # the controller's own entry (replay, tests)
-        if a.device.get("type", "sim") == "sim":  # and the simulated device's read / write kernels
-            from elsync_rt.runtime.devicefactory import build_device
-
-            dev = build_device(scen, a)
-            dev.start()
-            dev.read(np.zeros(dev.n))
-            dev.write(np.zeros(dev.n))
-            dev.stop()
+        compile_kernels(config.load(CONFIGS / f"{name}.yaml"))
 
 
 @pytest.fixture

@@ -66,7 +66,7 @@ the agent dies; with fork it would inherit the write end of its own pipe
 (unless closed by hand) and of every other pipe and socket of the agent --
 a second AsyncLogWriter's child would then keep the first one's pipe open
 and the first writer would never see EOF. Fork is also unsafe in a process
-with threads (UDP receiver, device callback threads, numba's thread pool;
+with threads (UDP receiver, device callback threads, the compiler's thread pool;
 deprecated by CPython 3.12 for that reason) and copies a large, possibly
 mlock'ed, heap. The price is ~0.2-0.5 s of start-up (a fresh interpreter
 importing numpy), paid once before the loop, and the usual spawn rule that

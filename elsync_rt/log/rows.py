@@ -1,6 +1,6 @@
 """Row layouts: log messages as fixed rows of float64, JSON-encoded off the loop.
 
-Why: the live agent's 1 kHz tick is moving into numba-compiled code, which
+Why: the live agent's 1 kHz tick is moving into compiled code, which
 cannot build Python dicts or call orjson. With a :class:`RowLayout` the tick
 writes a message as numbers into a preallocated float64 array (a *row*), the
 loop hands a block of rows to :meth:`AsyncLogWriter.put_rows

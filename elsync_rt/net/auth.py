@@ -24,7 +24,7 @@ import os
 from pathlib import Path
 from typing import Iterable, Mapping
 
-TAG_LEN = 16  # bytes of HMAC-SHA256 kept on the wire (128 bits)
+TAG_LEN = 16  # bytes of HMAC-SHA256 kept on the wire (128 bits); compiled into numba kernels (net.fastwire)
 MIN_KEY_LEN = 16  # a configured key shorter than this is refused
 _BLOCK = 64  # SHA-256 block size
 

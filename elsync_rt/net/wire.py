@@ -44,6 +44,9 @@ import numpy as np
 
 from .auth import TAG_LEN, Hmac
 
+# The constants here (kinds, REASONS, CUR_*) are compiled into numba kernels (net.fastwire, net.fastguard):
+# this comment names numba so that jit.py's cache digest covers this file and an edit recompiles them.
+
 VERSION = 1
 SAMPLE, HELLO, PING, PONG, START, BYE = 1, 2, 3, 4, 5, 6
 KIND_NAMES = {SAMPLE: "sample", HELLO: "hello", PING: "ping", PONG: "pong", START: "start", BYE: "bye"}
@@ -447,6 +450,8 @@ class Codec:
             self.check_addr = False
         self.guard = ReplayGuard(replay_window)
         self._seq: dict[int, int] = {}
+        self._seq_slot: dict[int, int] = {}
+        self._seq_arr = np.zeros(0, dtype=np.int64)
         self._nbytes = 8 * self.dim
         self._vals = struct.Struct(f"<{self.width}d")
         self._sample_len = HEADER_FIELDS + (5 if has_rf else 4) + 1
@@ -476,7 +481,20 @@ class Codec:
         return 1 + 1 + 1 + 5 + 5 + 9 + 9 + 9 + 9 + (3 if self.has_rf else 2) * (2 + self._nbytes) + _TAIL
 
     # -- encoding
+    def bind_seq(self, dests) -> np.ndarray:
+        """Keep the next seq of each of ``dests`` in an int64 array (returned; slot ``i`` is ``dests[i]``) that
+        compiled encoding advances too (``runtime.tick``). Call before the first datagram to them."""
+        dests = [int(d) for d in dests]
+        self._seq_arr = np.array([self._seq.get(d, 0) for d in dests], dtype=np.int64)
+        self._seq_slot = {d: i for i, d in enumerate(dests)}
+        return self._seq_arr
+
     def _next_seq(self, dest: int) -> int:
+        i = self._seq_slot.get(dest)
+        if i is not None:
+            s = int(self._seq_arr[i])
+            self._seq_arr[i] = s + 1
+            return s
         s = self._seq.get(dest, 0)
         self._seq[dest] = s + 1
         return s

@@ -52,6 +52,7 @@ from ..net.inject import FaultInjector
 from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
+from .drain import FastDrain
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from ..models.signals import eval_scalar, eval_signal
 from ..models.smallmat import copy_head, lerp_into
@@ -175,7 +176,7 @@ class Agent:
         self.drain_budget_ns = int(float(net.get("drain_budget_us", DRAIN_BUDGET_US)) * 1000)
         self.watchdog_overruns = int(net.get("watchdog_overruns", 100))  # per 1000 ticks
         self.start_delay_ns = int(float(net.get("start_delay", 0.5)) * NS)
-        key = _key_for(scen)
+        key = self.key = _key_for(scen)
         auth.require_key_for(list(self.addresses.values()), key)
         self.in_links = scen.in_links(agent_id)
         self.out_links = [l for l in scen.links if l.sender == agent_id]
@@ -192,6 +193,12 @@ class Agent:
         self.inbox_row = {j: r for r, j in enumerate(self.senders)}
         self.inbox = {j: PeerInbox(j, self.m, self.has_rf, self.dt_ns, ring, store=(self.inbox_store, r))
                       for r, j in enumerate(self.senders)}
+        # the in-neighbours' current sessions and our seq per out-neighbour in arrays the compiled drain and
+        # encoding share with the codec (runtime.drain, runtime.tick)
+        self.codec.guard.bind(self.senders)
+        self.out_dests = [l.receiver for l in scen.links if l.sender == agent_id]
+        self.codec.bind_seq(self.out_dests)
+        self.fast_drain = FastDrain(self.codec, key, self.senders, self.inbox_store, DRAIN_SLICE)
         self.ctl = AgentController(scen, agent_id)
         self.device = build_device(scen, self.me)
         # the device's optional abilities: the protocols its class declares (devices.base)
@@ -227,8 +234,8 @@ class Agent:
     def _send_sample(self, data: bytes, addr) -> None:
         """A sample datagram to an out-neighbour, through the fault injector when the config has one."""
         c = self.counters
-        if self.injector is not None:
-            c.sent += self.injector.send(self.ep.send, data, addr)
+        if self.injector is not None:  # it may hold a datagram back: its own copy
+            c.sent += self.injector.send(self.ep.send, bytes(data), addr)
         elif self.ep.send(data, addr):
             c.sent += 1
         else:
@@ -280,33 +287,42 @@ class Agent:
     def _drain(self, now_exp_ns: int | None) -> None:
         """The pending datagrams, within the tick's drain budget (``network.drain_max`` datagrams and
         ``network.drain_budget_us``): what is left waits for the next tick, or the kernel drops it
-        when its buffer fills, so a flood cannot decide how long a tick takes."""
+        when its buffer fills, so a flood cannot decide how long a tick takes. Compiled (runtime.drain),
+        but for the datagrams it leaves to ``_take`` (control messages, restarts, anything unusual)."""
         deadline = time.monotonic_ns() + self.drain_budget_ns
+        fd, ep = self.fast_drain, self.ep
         taken = 0
         while taken < self.drain_max:
             want = min(DRAIN_SLICE, self.drain_max - taken)
-            batch = self.ep.drain(want)
-            for data, addr, recv_ns in batch:
-                msg, reason = self.codec.decode(data, addr, now_exp_ns)
-                if msg is None:
-                    self.counters.rejected += 1
-                    continue
-                if msg.kind == wire.SAMPLE:
-                    inbox = self.inbox.get(msg.sender)
-                    if inbox is None:
-                        self.counters.rejected += 1
-                        self.codec.rejected["not_an_in_neighbour"] += 1
-                        continue
-                    inbox.put(msg, recv_ns)
-                    self.counters.received += 1
-                else:
-                    self._handle_control(msg, recv_ns)
-            taken += len(batch)
-            if len(batch) < want:
+            got = ep.drain_into(fd.views, fd.lens, fd.srcs, fd.stamps, fd.addrs, fd.addr_index, 0, want)
+            i = fd.run(0, got, now_exp_ns) if got else 0
+            while i < got:
+                self._take(fd.datagram(i), fd.addrs[i], int(fd.stamps[i]), now_exp_ns)
+                i = fd.run(i + 1, got, now_exp_ns)
+            fd.settle(self.counters)
+            taken += got
+            if got < want:
                 return  # the socket is empty
             if time.monotonic_ns() >= deadline:
                 break
         self.counters.drain_deferred += 1
+
+    def _take(self, data: bytes, addr, recv_ns: int, now_exp_ns: int | None) -> None:
+        """One datagram through the Python path: ``Codec.decode`` and what the agent does with it."""
+        msg, reason = self.codec.decode(data, addr, now_exp_ns)
+        if msg is None:
+            self.counters.rejected += 1
+            return
+        if msg.kind == wire.SAMPLE:
+            inbox = self.inbox.get(msg.sender)
+            if inbox is None:
+                self.counters.rejected += 1
+                self.codec.rejected["not_an_in_neighbour"] += 1
+                return
+            inbox.put(msg, recv_ns)
+            self.counters.received += 1
+        else:
+            self._handle_control(msg, recv_ns)
 
     # ------------------------------------------------------------------ start barrier
     def _initial_sample(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -370,7 +386,7 @@ class Agent:
 
     def _warm_up_compute(self) -> None:
         """Call every compiled function of the tick that needs no device once, before the device starts:
-        with a cold numba cache this compiles for seconds, and a device's servo must not run meanwhile."""
+        with a cold compile cache this compiles for seconds, and a device's servo must not run meanwhile."""
         y = np.zeros(self.m)
         all_finite(y)
         yy = self._law_input(y)
@@ -381,9 +397,19 @@ class Agent:
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
             eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
+        seqs = self.core.seqs.copy()
         self.core.started()
-        self.core.run(0.0, 0, 0)
+        self.core.run(0.0, 0, 0, 0)
         self.core.run(1.3 * self.scen.dt, int(1.3 * self.dt_ns), 0)  # the off-nominal period's path
+        self.core.seqs[:] = seqs
+        self.fast_drain.run(0, 0, None)
+        # the Python path's inbox kernels (a sample's values are a read-only view of its datagram)
+        spare = PeerInbox(0, self.m, self.has_rf, self.dt_ns, 4)
+        vals = np.zeros(spare.width)
+        vals.flags.writeable = False
+        spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, self.m), 0)
+        spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, self.m), 0)
+        spare.sample(0, 0.0, np.zeros(spare.width))
         # the loop's first tick initializes the law again; nothing of this run stays
         self.core.f[:] = arena
         self.inbox_store[3][:] = inbox_state
@@ -434,6 +460,7 @@ class Agent:
                              n_cmd=n if joint_map else self.ctl.command.shape[0], joint_map=joint_map,
                              timeout_ns=self.peer_timeout_ns, dt_ns=self.dt_ns)
         self.q_buf = self.core.q
+        self.core.send_samples(self.codec, self.key, self.out_dests)
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -562,6 +589,8 @@ class Agent:
         alive_before = [False] * n_in
         y = core.y
         run_core = core.run
+        out_addrs = [self.addresses[d] for d in self.out_dests]  # core.tx rows, in Codec.bind_seq's order
+        tx_views, tx_len = core.tx_views, core.tx_len
         last_tick = int(round(duration / dt))
         joint_map = self._joint_map()
         n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
@@ -572,7 +601,7 @@ class Agent:
         end_tick = self.log.end_tick
         ch_timing = self.ch_timing
         outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
-        codec, send_sample = self.codec, self._send_sample
+        send_sample = self._send_sample
         law_in = self._law_input(y)
         status_next = 0
         self._overrun_window = []
@@ -618,6 +647,7 @@ class Agent:
                 tick.t = tick.k * dt
                 tick.t_ns = tick.k * dt_ns
             k, t, t_ns, lateness, skipped, wake = tick.k, tick.t, tick.t_ns, tick.lateness, tick.skipped, tick.wake
+            encode_at = -1 if device_clock else t_ns  # on the timer t_ns = k dt_ns; the device clock: _send_grid
             t0 = time.perf_counter_ns()
             self.last_t = t
             c.ticks += 1
@@ -643,7 +673,8 @@ class Agent:
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)
-            flags = run_core(t, t_ns, now_local)  # peer reads, law, command (runtime.tick)
+            # peer reads, law, command, log rows and (on the timer) the samples to send (runtime.tick)
+            flags = run_core(t, t_ns, now_local, encode_at)
             if flags & ALIVE_CHANGED:
                 self._peer_events(t, links, alive, alive_before)
             c.late = core.late_count()
@@ -659,6 +690,7 @@ class Agent:
                     rows[0, tau_slot] = out
             status = self._write(out, k)
             if status:
+                core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
                 self._device_fault(t, status)
                 break
             if stall is not None and t >= stall[0]:
@@ -671,8 +703,8 @@ class Agent:
                 next_grid = int(k) + 1
                 prev_t = t
             else:
-                for dest, addr in outs:
-                    send_sample(codec.encode_sample(dest, k, e, ef, rf), addr)
+                for i, addr in enumerate(out_addrs):
+                    send_sample(tx_views[i][:tx_len[i]], addr)
             if poll_device:
                 self._device_events(t)
             self._housekeeping(t, now_local)

@@ -40,6 +40,10 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
     import os
 
     env = dict(os.environ, **(extra_env or {}))
+    # the agents load the tick's kernels from the cache instead of each compiling them on a cold one
+    from .precompile import compile_kernels
+
+    compile_kernels(scen)
     for n, a in enumerate(scen.agents):
         path = agent_log_path(out_dir, scen, a.id, scen.sync)
         cmd = [sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(config_path), "--id", str(a.id),

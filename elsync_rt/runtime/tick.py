@@ -38,6 +38,7 @@ from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
 from ..models.signals import eval_scalar
 from ..models.smallmat import tmatvec_into
+from ..net.fastwire import as_i64, encode_sample_into, mac_state
 from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
 
 # arena blocks, in this order (``_BLOCKS`` gives each one's rank)
@@ -203,8 +204,22 @@ def _rows(f, lay, rows, row_ch, row_t, ri, measures_x, t, t_ns):
 
 
 @njit(cache=True)
-def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, law_id, kind, law_reads_q, measures_x,
-             command_force, joint_map, t, t_ns, now_local, timeout_ns, dt_ns):
+def _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs):
+    """Step 5: the sample ``[e, ef(, rf)]`` of this tick for each out-neighbour into ``tx`` (``tx_len``: its
+    bytes), each with the next seq of its destination (``Codec.bind_seq``'s array)."""
+    o = lay[E, 0]
+    m = lay[E, 1]
+    vals = f[o:o + n_blobs * m]  # E, EF, RF are consecutive blocks
+    for i in range(dests.shape[0]):
+        tx_len[i] = encode_sample_into(mac, tx[i], self_id, dests[i], session, seqs[i], epoch, t_ns, vals, m,
+                                       n_blobs)
+        seqs[i] += 1
+
+
+@njit(cache=True)
+def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, mac, tx, tx_len, seqs, dests, self_id,
+             session, epoch, n_blobs, law_id, kind, law_reads_q, measures_x, command_force, joint_map, t, t_ns,
+             now_local, timeout_ns, dt_ns, encode_at_ns):
     """One tick's compiled core (the module docstring); returns ``NONFINITE | ALIVE_CHANGED`` flags."""
     flags = 0
     if _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
@@ -224,6 +239,8 @@ def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, la
             flags |= NONFINITE
     if rows.shape[0] > 0:
         _rows(f, lay, rows, row_ch, row_t, rowinfo, measures_x, t, t_ns)
+    if encode_at_ns >= 0 and not flags & NONFINITE:
+        _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, encode_at_ns, n_blobs)
     return flags
 
 
@@ -312,6 +329,12 @@ class TickCore:
         self.rows = np.zeros((0, 1))
         self.row_ch = self.row_t = np.zeros(0, dtype=np.int64)
         self.rowinfo = np.zeros(R_CH_PEER, dtype=np.int64)
+        # no samples encoded until send_samples() says for whom
+        self.codec = None
+        self.mac = mac_state(b"")
+        self.tx = np.zeros((0, 1), dtype=np.uint8)
+        self.tx_len = self.seqs = self.dests = np.zeros(0, dtype=np.int64)
+        self.n_blobs = 2
         self._run = tick_run
         if spec.law_id < 0:  # a plug-in law: the same core compiled for its kernels (this process only)
             law = for_law(_law, spec)
@@ -342,13 +365,34 @@ class TickCore:
         self.row_t = np.zeros(n_in + 2, dtype=np.int64)
         self.rowinfo = ri
 
+    def send_samples(self, codec, key: bytes, dests) -> None:
+        """Have ``run`` (given ``encode_at_ns``) encode the tick's sample for each of ``dests`` into
+        ``self.tx[i, :self.tx_len[i]]`` with ``codec``'s ids, session, epoch and seqs (``Codec.bind_seq`` of
+        exactly ``dests``): the bytes ``codec.encode_sample`` gives."""
+        if list(codec._seq_slot) != [int(d) for d in dests]:
+            raise ValueError("the codec's seqs must be bound to the destinations, in order")
+        self.codec = codec
+        self.mac = mac_state(key)
+        self.tx = np.zeros((len(dests), codec.sample_size()), dtype=np.uint8)
+        self.tx_len = np.zeros(len(dests), dtype=np.int64)
+        self.tx_views = [memoryview(row) for row in self.tx]
+        self.seqs = codec._seq_arr
+        self.dests = np.array(dests, dtype=np.int64)
+        self.n_blobs = 3 if codec.has_rf else 2
+
     def n_rows(self) -> int:
         return int(self.scalars[S_ROWS])
 
-    def run(self, t: float, t_ns: int, now_local_ns: int) -> int:
+    def run(self, t: float, t_ns: int, now_local_ns: int, encode_at_ns: int = -1) -> int:
+        """One tick (the module docstring); with ``encode_at_ns >= 0`` (the sender time ``tick * dt_ns``) also
+        step 5, the samples for the out-neighbours (``send_samples``)."""
         vals, ticks, _seqs, st = self.store
+        c = self.codec
+        session, epoch, self_id = (as_i64(c.session), as_i64(c.epoch or 0), c.self_id) if c is not None else (0, 0, 0)
         return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t,
-                         self.rowinfo, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force, self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns)
+                         self.rowinfo, self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch,
+                         self.n_blobs, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
+                         self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns, encode_at_ns)
 
     def late_count(self) -> int:
         return int(self.scalars[S_LATE_COUNT])

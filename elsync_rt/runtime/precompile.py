@@ -1,0 +1,60 @@
+"""Compile (or load from the on-disk cache) everything an agent's tick calls, in this process.
+
+An agent compiles its kernels before its device starts (``Agent._warm_up_compute``); on a cold cache that
+takes about a minute. ``elsync launch`` calls ``compile_kernels`` once before it starts the agents, so
+they load the kernels from the cache instead of each compiling the same code side by side on the
+machine's cores (the tests' session fixture does the same for every shipped scenario).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import models
+from ..config import Scenario
+from ..net import wire
+from ..net.peers import PeerInbox, new_store
+from .controller import AgentController
+from .drain import FastDrain
+from .tick import TickCore
+
+
+def compile_kernels(scen: Scenario) -> None:
+    """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
+    the compiled drain, the inbox kernels, and the simulated device's read and write."""
+    a = scen.agents[0]
+    ctl = AgentController(scen, a.id)
+    spec = ctl.spec
+    m, n = scen.error_dim, scen.model_info.n_dof
+    q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of chapter 5)
+    links = [scen.links[l] for l in ctl.in_links]
+    joint_map = bool(spec.commands_force)
+    width = (3 if spec.has_rf else 2) * m
+    store = new_store(1, 16, width)
+    core = TickCore(ctl, links, store, [0] * len(links), sync=True, y=np.zeros(m), q_buf=q0.copy(),
+                    law_reads_q=bool(spec.task_space and spec.measures == "q"),
+                    n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map, timeout_ns=1, dt_ns=1_000_000)
+    core.y[:] = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float))[:m] if spec.measures == "x" \
+        else q0[:m]
+    codec = wire.Codec(b"", m, spec.has_rf, [a.id + 1], self_id=a.id)
+    codec.guard.bind([a.id + 1])
+    codec.bind_seq([a.id + 1])
+    core.send_samples(codec, b"", [a.id + 1])
+    ctl.init(0.0, core.q if core.law_reads_q else core.y)
+    core.started()
+    core.run(scen.dt, 1_000_000, 0, 1_000_000)
+    core.run(1.3 * scen.dt, 1_300_000, 0)  # the off-nominal period's path
+    FastDrain(codec, b"", [a.id + 1], store, 1).run(0, 0, None)
+    spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
+    vals = np.zeros(width)
+    vals.flags.writeable = False  # as a decoded sample's (a view of its datagram)
+    spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, m), 0)
+    spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, m), 0)
+    spare.sample(0, 0.0, np.zeros(width))
+    if a.device.get("type", "sim") == "sim":  # the simulated device's read / write kernels
+        from .devicefactory import build_device
+
+        dev = build_device(scen, a)
+        dev.start()
+        dev.read(np.zeros(dev.n))
+        dev.write(np.zeros(dev.n))
+        dev.stop()
