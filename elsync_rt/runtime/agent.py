@@ -52,7 +52,7 @@ from ..net.inject import FaultInjector
 from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
-from .drain import FastDrain
+from .drain import FALLBACK_ROW, FastDrain
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from ..models.signals import eval_scalar, eval_signal
 from ..models.smallmat import copy_head, lerp_into
@@ -287,25 +287,18 @@ class Agent:
     def _drain(self, now_exp_ns: int | None) -> None:
         """The pending datagrams, within the tick's drain budget (``network.drain_max`` datagrams and
         ``network.drain_budget_us``): what is left waits for the next tick, or the kernel drops it
-        when its buffer fills, so a flood cannot decide how long a tick takes. Compiled (runtime.drain),
-        but for the datagrams it leaves to ``_take`` (control messages, restarts, anything unusual)."""
-        deadline = time.monotonic_ns() + self.drain_budget_ns
-        fd, ep = self.fast_drain, self.ep
-        taken = 0
-        while taken < self.drain_max:
-            want = min(DRAIN_SLICE, self.drain_max - taken)
-            got = ep.drain_into(fd.views, fd.lens, fd.srcs, fd.stamps, fd.addrs, fd.addr_index, 0, want)
-            i = fd.run(0, got, now_exp_ns) if got else 0
-            while i < got:
-                self._take(fd.datagram(i), fd.addrs[i], int(fd.stamps[i]), now_exp_ns)
-                i = fd.run(i + 1, got, now_exp_ns)
-            fd.settle(self.counters)
-            taken += got
-            if got < want:
-                return  # the socket is empty
-            if time.monotonic_ns() >= deadline:
-                break
-        self.counters.drain_deferred += 1
+        when its buffer fills, so a flood cannot decide how long a tick takes. Compiled, socket calls
+        included (runtime.drain), but for the datagrams it leaves to ``_take`` (control messages,
+        restarts, anything unusual)."""
+        fd = self.fast_drain
+        code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns)
+        while code == FALLBACK_ROW:
+            data, addr, recv_ns = fd.fallback()
+            self._take(data, addr, recv_ns, now_exp_ns)
+            code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns, resume=True)
+        fd.settle(self.counters, self.ep)
+        if fd.deferred:
+            self.counters.drain_deferred += 1
 
     def _take(self, data: bytes, addr, recv_ns: int, now_exp_ns: int | None) -> None:
         """One datagram through the Python path: ``Codec.decode`` and what the agent does with it."""
@@ -397,12 +390,14 @@ class Agent:
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
             eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
-        seqs = self.core.seqs.copy()
+        seqs, sock = self.core.seqs.copy(), self.core.sock_fd
+        self.core.sock_fd = -1  # encode, but send nothing
         self.core.started()
         self.core.run(0.0, 0, 0, 0)
         self.core.run(1.3 * self.scen.dt, int(1.3 * self.dt_ns), 0)  # the off-nominal period's path
         self.core.seqs[:] = seqs
-        self.fast_drain.run(0, 0, None)
+        self.core.sock_fd = sock
+        self.fast_drain.tick(None, 0, 0)  # max 0: reads nothing
         # the Python path's inbox kernels (a sample's values are a read-only view of its datagram)
         spare = PeerInbox(0, self.m, self.has_rf, self.dt_ns, 4)
         vals = np.zeros(spare.width)
@@ -460,7 +455,7 @@ class Agent:
                              n_cmd=n if joint_map else self.ctl.command.shape[0], joint_map=joint_map,
                              timeout_ns=self.peer_timeout_ns, dt_ns=self.dt_ns)
         self.q_buf = self.core.q
-        self.core.send_samples(self.codec, self.key, self.out_dests)
+        self.core.send_samples(self.codec, self.key, self.out_dests)  # the socket once it exists (run)
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -491,6 +486,10 @@ class Agent:
             self.log.put(self.ch_config, 0, encode(cfg))
             self.log.end_tick()
             self.ep = UdpEndpoint(self.addresses[self.id])
+            self.fast_drain.ring.fd = self.ep.fileno()
+            # the core sends the tick's samples itself, unless a fault injector must see each datagram
+            self.core.send_samples(self.codec, self.key, self.out_dests, [self.addresses[d] for d in self.out_dests],
+                                   self.ep.fileno() if self.injector is None else -1)
             self._warm_up_compute()
             self.device.start()
             self._warm_up_device()
@@ -537,6 +536,7 @@ class Agent:
                 if p != self.id:
                     self._send(self.codec.encode_bye(p), p)
             self.ep.close()
+        self._settle_sends()
         c = self.counters
         lost = sum(ib.lost for ib in self.inbox.values())
         stats = {"reason": self.stop.reason or self.faulted or "end of run", "sent": c.sent,
@@ -591,6 +591,7 @@ class Agent:
         run_core = core.run
         out_addrs = [self.addresses[d] for d in self.out_dests]  # core.tx rows, in Codec.bind_seq's order
         tx_views, tx_len = core.tx_views, core.tx_len
+        python_sends = core.sock_fd < 0
         last_tick = int(round(duration / dt))
         joint_map = self._joint_map()
         n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
@@ -690,7 +691,8 @@ class Agent:
                     rows[0, tau_slot] = out
             status = self._write(out, k)
             if status:
-                core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
+                if python_sends:
+                    core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
                 self._device_fault(t, status)
                 break
             if stall is not None and t >= stall[0]:
@@ -702,7 +704,7 @@ class Agent:
                 self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
                 next_grid = int(k) + 1
                 prev_t = t
-            else:
+            elif python_sends:
                 for i, addr in enumerate(out_addrs):
                     send_sample(tx_views[i][:tx_len[i]], addr)
             if poll_device:
@@ -897,7 +899,22 @@ class Agent:
                                             "received": ib.received})
                 self.link_counts[j] = (now, ib.lost)
 
+    def _settle_sends(self) -> None:
+        """The core's counts of the samples it sent (and failed to send) into the counters and the endpoint's
+        (no errno names: the compiled sendto gives none)."""
+        st = getattr(getattr(self, "core", None), "send_stats", None)
+        if st is None or not (st[0] or st[1]):
+            return
+        sent, failed = int(st[0]), int(st[1])
+        st[0] = st[1] = 0
+        self.counters.sent += sent
+        self.counters.send_failed += failed
+        if self.ep is not None:
+            self.ep.sent += sent
+            self.ep.send_failed += failed
+
     def _status(self, t: float, alive, peer_e, delta) -> None:
+        self._settle_sends()
         lost = sum(ib.lost for ib in self.inbox.values())
         unit, scale = ("mm", 1e3) if self.scen.task_space else ("deg", 180 / math.pi)
         used = [s for s in range(len(alive)) if delta[s]]

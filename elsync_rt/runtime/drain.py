@@ -1,8 +1,8 @@
-"""The drain's compiled path: a slice of received datagrams decoded, checked and stored in one call.
+"""The drain, compiled: the tick's datagrams read, decoded, checked and stored in one call.
 
-``Agent._drain`` reads a slice of datagrams into preallocated rows
-(``UdpEndpoint.drain_into``: the socket calls stay in Python), then
-``FastDrain.run`` goes through them in order. For each one it runs
+``FastDrain.tick`` reads slices of pending datagrams with ``recvmmsg``
+(``net.fastsock``) within the tick's budget, and goes through them in
+order. For each one it runs
 
 - ``net.fastwire.decode_sample`` -- the tag check and every check of
   ``Codec.decode`` for a sample -- which accepts, rejects with Codec's
@@ -12,9 +12,9 @@
   (``net.peers.inbox_put``, the kernel ``PeerInbox.put`` runs).
 
 It stops at the first datagram it cannot decide (a control message, a new
-session, anything unusual) and returns its index: the caller hands that one
-to the Python path (``Codec.decode`` and the agent's handling) and calls
-``run`` again from the next, so datagrams are taken in arrival order and
+session, anything unusual): the caller hands that one to the Python path
+(``Codec.decode`` and the agent's handling, ``FastDrain.fallback``) and
+calls ``tick`` again to resume, so datagrams are taken in arrival order and
 every verdict is the one the Python path gives. Counts go to ``stats``
 (accepted) and ``rejects`` (by reason code) until ``settle`` moves them to
 the codec and the agent's counters.
@@ -27,18 +27,23 @@ from numba import njit
 from ..net import fastwire
 from ..net.fastguard import GUARD_FALLBACK, GUARD_OK, guard_admit_bound
 from ..net.fastwire import FALLBACK, decode_sample, mac_state, reason_of, sender_tables
+from ..net.fastsock import RecvRing, address_key, now_ns as now, recv_batch
 from ..net.peers import inbox_put
 
 #: ``stats`` slots
-ST_ACCEPTED, ST_REJECTED = 0, 1
+ST_ACCEPTED, ST_REJECTED, ST_RECEIVED = 0, 1, 2
+#: ``state`` slots of a drain in progress: the batch read, the next row of it, datagrams taken, the time
+#: budget's end (monotonic ns), the last batch's request, whether the budget cut the drain, the batch's stamp
+S_BATCH, S_NEXT, S_TAKEN, S_DEADLINE, S_WANT, S_DEFERRED, S_STAMP = range(7)
+#: ``drain_tick``'s results
+DONE, FALLBACK_ROW = 0, 1
 
 
 @njit(cache=True)
-def drain_run(rx, lens, srcs, stamps, start, count, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs,
-              max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals,
-              bound_ids, bound, bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects):
-    """Datagrams ``start..count-1`` of ``rx`` (see the module docstring); returns the index of the first one
-    left to the Python path, or ``count``."""
+def _decide(rx, lens, srcs, stamp, start, count, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs,
+            max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals,
+            bound_ids, bound, bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects):
+    """Rows ``start..count-1`` (see the module docstring); returns the first row left to Python, or ``count``."""
     for i in range(start, count):
         code = decode_sample(mac, rx[i], lens[i], self_id, senders, sender_addr, check_addr, srcs[i], dim, n_blobs,
                              max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns,
@@ -64,56 +69,122 @@ def drain_run(rx, lens, srcs, stamps, start, count, mac, self_id, senders, sende
             stats[ST_REJECTED] += 1
             continue
         stats[ST_ACCEPTED] += 1
-        inbox_put(in_vals[r], in_ticks[r], in_seqs[r], in_st[r], hdr[1], hdr[2], hdr[5], stamps[i], vals)
+        inbox_put(in_vals[r], in_ticks[r], in_seqs[r], in_st[r], hdr[1], hdr[2], hdr[5], stamp, vals)
     return count
 
 
+@njit(cache=True)
+def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, state, slice_n, max_n, budget_ns,
+               addr_keys, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns,
+               max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound,
+               bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects):
+    """One tick's drain (the module docstring): slices of at most ``slice_n`` datagrams read with
+    ``recvmmsg`` until the socket is empty, ``max_n`` are taken or ``budget_ns`` have passed
+    (``state[S_DEFERRED]`` then says so). Returns ``DONE``, or ``FALLBACK_ROW`` with the row left to Python
+    in ``state[S_NEXT]``; the caller takes it and calls again with ``resume`` to go on."""
+    if resume:
+        state[S_NEXT] += 1
+    else:
+        state[S_BATCH] = 0
+        state[S_NEXT] = 0
+        state[S_TAKEN] = 0
+        state[S_WANT] = 0
+        state[S_DEFERRED] = 0
+        state[S_DEADLINE] = now(timespec) + budget_ns
+    while True:
+        i = _decide(rx, lens, srcs, state[S_STAMP], state[S_NEXT], state[S_BATCH], mac, self_id, senders,
+                    sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns, max_abs, past_ns, future_ns,
+                    has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound, bound_mask, window, in_vals,
+                    in_ticks, in_seqs, in_st, stats, rejects)
+        if i < state[S_BATCH]:
+            state[S_NEXT] = i
+            return FALLBACK_ROW
+        if state[S_WANT] > 0:  # a slice is done
+            if state[S_BATCH] < state[S_WANT]:
+                return DONE  # the socket is empty
+            if now(timespec) >= state[S_DEADLINE]:
+                state[S_DEFERRED] = 1
+                return DONE
+        if state[S_TAKEN] >= max_n:
+            state[S_DEFERRED] = 1
+            return DONE
+        want = min(slice_n, max_n - state[S_TAKEN])
+        got = recv_batch(fd, mm, names, control, lens, want, addr_keys, srcs, ovfl)
+        state[S_STAMP] = now(timespec)
+        state[S_BATCH] = got
+        state[S_NEXT] = 0
+        state[S_WANT] = want
+        state[S_TAKEN] += got
+        stats[ST_RECEIVED] += got
+        if got == 0:
+            return DONE
+
+
 class FastDrain:
-    """The receive buffers and the compiled drain of one agent (the module docstring).
+    """The receive ring and the compiled drain of one agent (the module docstring).
 
     ``codec``'s guard must be bound to ``in_senders`` (``ReplayGuard.bind``) in the order of the inbox
-    ``store`` rows; ``key`` is the codec's key (for the compiled tag); ``slice_len`` datagrams per call.
+    ``store`` rows; ``key`` is the codec's key (for the compiled tag); ``fd`` the agent's UDP socket;
+    ``slice_len`` datagrams per ``recvmmsg``.
     """
 
-    def __init__(self, codec, key: bytes, in_senders, store, slice_len: int):
+    def __init__(self, codec, key: bytes, in_senders, store, slice_len: int, fd: int = -1):
         guard = codec.guard
         if list(guard.bound_ids) != [int(j) for j in in_senders]:
             raise ValueError("the codec's guard must be bound to the in-neighbours, in the store's order")
         self.codec = codec
         self.mac = mac_state(key)
         self.senders, self.sender_addr, self.addr_index = sender_tables(codec)
+        # the source addresses as recv_batch compares them, in addr_index's order of address ids
+        keys = np.full(max(self.addr_index.values(), default=-1) + 1, -1, dtype=np.int64)
+        for (ip, port), idx in self.addr_index.items():
+            keys[idx] = address_key(ip, port)
+        self.addr_keys = keys
         self.n_blobs = 3 if codec.has_rf else 2
         # one byte more than the largest datagram accepted: a longer one reads as longer, not cut to fit
-        self.rx = np.zeros((slice_len, codec.max_datagram + 1), dtype=np.uint8)
-        self.views = [memoryview(row) for row in self.rx]
-        self.lens = np.zeros(slice_len, dtype=np.int64)
+        self.ring = RecvRing(fd, slice_len, codec.max_datagram + 1)
         self.srcs = np.zeros(slice_len, dtype=np.int64)
-        self.stamps = np.zeros(slice_len, dtype=np.int64)
-        self.addrs = [None] * slice_len
+        self.ovfl = np.zeros(1, dtype=np.int64)
+        self.state = np.zeros(7, dtype=np.int64)
         self.hdr = np.zeros(6, dtype=np.int64)
         self.vals = np.zeros(self.n_blobs * codec.dim)
-        self.stats = np.zeros(2, dtype=np.int64)
+        self.stats = np.zeros(3, dtype=np.int64)
         self.rejects = np.zeros(len(fastwire.REASONS) + 1, dtype=np.int64)
         self.store = store
+        self.slice_len = int(slice_len)
         self._guard = guard
 
-    def run(self, start: int, count: int, now_ns: int | None) -> int:
-        c, g = self.codec, self._guard
+    def tick(self, now_ns: int | None, max_n: int, budget_ns: int, resume: bool = False) -> int:
+        c, g, r = self.codec, self._guard, self.ring
         vals, ticks, seqs, st = self.store
         epoch = c.epoch
-        return drain_run(self.rx, self.lens, self.srcs, self.stamps, start, count, self.mac, c.self_id, self.senders,
-                         self.sender_addr, c.check_addr, c.dim, self.n_blobs, c.max_datagram, c.dt_ns, c.max_abs,
-                         c.past_ns, c.future_ns, epoch is not None,
-                         fastwire.as_i64(epoch) if epoch is not None else 0, now_ns is not None,
-                         now_ns if now_ns is not None else 0, self.hdr, self.vals, g.bound_ids, g.bound,
-                         g.bound_mask, g.window, vals, ticks, seqs, st, self.stats, self.rejects)
+        return drain_tick(resume, r.fd, r.mm, r.names, r.control, r.rows, r.lens, self.srcs, self.ovfl, r.timespec,
+                          self.state, self.slice_len, max_n, budget_ns, self.addr_keys, self.mac, c.self_id,
+                          self.senders, self.sender_addr, c.check_addr, c.dim, self.n_blobs, c.max_datagram, c.dt_ns,
+                          c.max_abs, c.past_ns, c.future_ns, epoch is not None,
+                          fastwire.as_i64(epoch) if epoch is not None else 0, now_ns is not None,
+                          now_ns if now_ns is not None else 0, self.hdr, self.vals, g.bound_ids, g.bound,
+                          g.bound_mask, g.window, vals, ticks, seqs, st, self.stats, self.rejects)
 
-    def datagram(self, i: int) -> bytes:
-        return bytes(self.views[i][:self.lens[i]])
+    def fallback(self):
+        """The row left to Python: ``(datagram bytes, (ip, port), receive time ns)``."""
+        i = int(self.state[S_NEXT])
+        r = self.ring
+        return bytes(r.rows[i, :r.lens[i]]), r.address(i), int(self.state[S_STAMP])
 
-    def settle(self, counters) -> None:
-        """Move the compiled counts to the codec (accepted, rejected by reason) and the agent's counters."""
+    @property
+    def deferred(self) -> bool:
+        return bool(self.state[S_DEFERRED])
+
+    def settle(self, counters, ep) -> None:
+        """Move the compiled counts to the codec (accepted, rejected by reason), the agent's counters and the
+        endpoint's (received, the kernel's drops)."""
         stats = self.stats
+        if stats[ST_RECEIVED]:
+            ep.received += int(stats[ST_RECEIVED])
+            stats[ST_RECEIVED] = 0
+            if self.ovfl[0]:
+                ep.kernel_dropped = int(self.ovfl[0])
         if stats[ST_ACCEPTED]:
             n = int(stats[ST_ACCEPTED])
             self.codec.accepted += n

@@ -43,7 +43,7 @@ def compile_kernels(scen: Scenario) -> None:
     core.started()
     core.run(scen.dt, 1_000_000, 0, 1_000_000)
     core.run(1.3 * scen.dt, 1_300_000, 0)  # the off-nominal period's path
-    FastDrain(codec, b"", [a.id + 1], store, 1).run(0, 0, None)
+    FastDrain(codec, b"", [a.id + 1], store, 1).tick(None, 0, 0)  # max 0: reads nothing
     spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
     vals = np.zeros(width)
     vals.flags.writeable = False  # as a decoded sample's (a view of its datagram)

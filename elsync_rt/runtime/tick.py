@@ -38,6 +38,7 @@ from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
 from ..models.signals import eval_scalar
 from ..models.smallmat import tmatvec_into
+from ..net.fastsock import send_rows, sockaddr
 from ..net.fastwire import as_i64, encode_sample_into, mac_state
 from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
 
@@ -218,8 +219,8 @@ def _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns,
 
 @njit(cache=True)
 def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, mac, tx, tx_len, seqs, dests, self_id,
-             session, epoch, n_blobs, law_id, kind, law_reads_q, measures_x, command_force, joint_map, t, t_ns,
-             now_local, timeout_ns, dt_ns, encode_at_ns):
+             session, epoch, n_blobs, sock_fd, tx_addrs, send_stats, law_id, kind, law_reads_q, measures_x,
+             command_force, joint_map, t, t_ns, now_local, timeout_ns, dt_ns, encode_at_ns):
     """One tick's compiled core (the module docstring); returns ``NONFINITE | ALIVE_CHANGED`` flags."""
     flags = 0
     if _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
@@ -241,6 +242,11 @@ def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, ma
         _rows(f, lay, rows, row_ch, row_t, rowinfo, measures_x, t, t_ns)
     if encode_at_ns >= 0 and not flags & NONFINITE:
         _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, encode_at_ns, n_blobs)
+        if sock_fd >= 0:  # step 6: send them (else the caller does, e.g. through a fault injector)
+            n = dests.shape[0]
+            sent = send_rows(sock_fd, tx, tx_len, tx_addrs, n, send_stats[2:])
+            send_stats[0] += sent
+            send_stats[1] += n - sent
     return flags
 
 
@@ -335,6 +341,9 @@ class TickCore:
         self.tx = np.zeros((0, 1), dtype=np.uint8)
         self.tx_len = self.seqs = self.dests = np.zeros(0, dtype=np.int64)
         self.n_blobs = 2
+        self.sock_fd = -1
+        self.tx_addrs = np.zeros((0, 16), dtype=np.uint8)
+        self.send_stats = np.zeros(2, dtype=np.int64)
         self._run = tick_run
         if spec.law_id < 0:  # a plug-in law: the same core compiled for its kernels (this process only)
             law = for_law(_law, spec)
@@ -365,10 +374,12 @@ class TickCore:
         self.row_t = np.zeros(n_in + 2, dtype=np.int64)
         self.rowinfo = ri
 
-    def send_samples(self, codec, key: bytes, dests) -> None:
+    def send_samples(self, codec, key: bytes, dests, addresses=None, sock_fd: int = -1) -> None:
         """Have ``run`` (given ``encode_at_ns``) encode the tick's sample for each of ``dests`` into
         ``self.tx[i, :self.tx_len[i]]`` with ``codec``'s ids, session, epoch and seqs (``Codec.bind_seq`` of
-        exactly ``dests``): the bytes ``codec.encode_sample`` gives."""
+        exactly ``dests``): the bytes ``codec.encode_sample`` gives. With a socket ``sock_fd`` (>= 0) and the
+        ``(ip, port)`` of each destination, it sends them too: ``send_stats`` counts sent, failed, then
+        the last tick's result per destination (1 sent)."""
         if list(codec._seq_slot) != [int(d) for d in dests]:
             raise ValueError("the codec's seqs must be bound to the destinations, in order")
         self.codec = codec
@@ -379,6 +390,10 @@ class TickCore:
         self.seqs = codec._seq_arr
         self.dests = np.array(dests, dtype=np.int64)
         self.n_blobs = 3 if codec.has_rf else 2
+        self.sock_fd = int(sock_fd)
+        self.tx_addrs = np.array([sockaddr(*a) for a in addresses], dtype=np.uint8).reshape(len(dests), 16) \
+            if addresses is not None else np.zeros((len(dests), 16), dtype=np.uint8)
+        self.send_stats = np.zeros(2 + len(dests), dtype=np.int64)
 
     def n_rows(self) -> int:
         return int(self.scalars[S_ROWS])
@@ -391,7 +406,7 @@ class TickCore:
         session, epoch, self_id = (as_i64(c.session), as_i64(c.epoch or 0), c.self_id) if c is not None else (0, 0, 0)
         return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t,
                          self.rowinfo, self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch,
-                         self.n_blobs, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
+                         self.n_blobs, self.sock_fd, self.tx_addrs, self.send_stats, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
                          self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns, encode_at_ns)
 
     def late_count(self) -> int:
