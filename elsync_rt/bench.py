@@ -55,54 +55,77 @@ def bench_sim(config: str, repeat: int) -> None:
 
 
 def bench_tick(config: str, repeat: int) -> None:
+    """The live loop's compiled core (``runtime.tick``: peer reads, law, command, log rows, sample encoding)
+    of agent 1 with samples in its peers' rings, tight and paced at 1 kHz; and the controller's own entry
+    (``AgentController.step``, what the loop called before the core) for comparison."""
     from .config import load
+    from .net.peers import PeerInbox, new_store
+    from .net.wire import Codec, Sample
     from .runtime.controller import AgentController
-    from .net.delay import sample_delayed
+    from .runtime.tick import TickCore
 
     scen = load(config)
     pinned = _pin_one_core()
     agent = scen.agents[0]
-    ctl = AgentController(scen, agent.id)
-    m = scen.error_dim
-    y = np.zeros(m) if ctl.spec.measures == "x" else agent.q0.copy()
+    ctl, ref = AgentController(scen, agent.id), AgentController(scen, agent.id)
+    m, n = scen.error_dim, scen.model_info.n_dof
+    links = [scen.links[l] for l in ctl.in_links]
+    senders = sorted({l.sender for l in links})
+    width = (3 if ctl.spec.has_rf else 2) * m
     ring = 1024
-    hist = [np.zeros((ring, 2 * m)) for _ in range(ctl.n_in)]
-    ticks = [np.arange(ring, dtype=np.int64) for _ in range(ctl.n_in)]
-    peer_e = np.zeros((ctl.n_in, m))
-    peer_ef = np.zeros((ctl.n_in, m))
-    delta = np.ones(ctl.n_in)
-    buf = np.zeros(2 * m)
-    ctl.init(0.0, y)
+    store = new_store(len(senders), ring, width)
+    for r, j in enumerate(senders):  # a full ring of samples from each in-neighbour
+        ib = PeerInbox(j, m, ctl.spec.has_rf, 1_000_000, ring, store=(store, r))
+        for k in range(ring):
+            ib.put(Sample(j, 7, k, 1, k * 1_000_000, k, np.full(width, 1e-3 * k), m), 0)
+    joint_map = bool(ctl.spec.commands_force)
+    core = TickCore(ctl, links, store, [senders.index(l.sender) for l in links], sync=True, y=np.zeros(m),
+                    q_buf=np.asarray(agent.q0, float).copy(), law_reads_q=bool(ctl.spec.task_space and
+                                                                              ctl.spec.measures == "q"),
+                    n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map, timeout_ns=10**18,
+                    dt_ns=1_000_000)
+    codec = Codec(b"", m, ctl.spec.has_rf, [0], self_id=agent.id, epoch=1)
+    dests = [l.receiver for l in scen.links if l.sender == agent.id]
+    codec.bind_seq(dests)
+    core.send_samples(codec, b"", dests)  # encoded, not sent (no socket)
+    core.y[:] = core.q[:m]
+    ctl.init(0.0, core.q if core.law_reads_q else core.y)
+    core.started()
+    yin = (core.q if core.law_reads_q else core.y).copy()
+    ref.init(0.0, yin)
+    pe, pef, delta = np.zeros((len(links), m)), np.zeros((len(links), m)), np.ones(len(links))
+    base = ring - 200  # t such that t - T lands inside the ring
 
     def one(k):
-        t = k * scen.dt
-        for s in range(ctl.n_in):
-            sample_delayed(hist[s], ticks[s], ring - 1, ring - 100.5, buf)
-            peer_e[s] = buf[:m]
-            peer_ef[s] = buf[m:]
-        ctl.step(t, y, peer_e, peer_ef, delta)
+        t_ns = (base + k % 150) * 1_000_000
+        core.run(t_ns / 1e9, t_ns, 0, t_ns)
 
-    one(0)
-    n = 20000
-    tight = np.empty(n)
+    def controller(k):
+        ref.step((base + k % 150) * 1e-3, yin, pe, pef, delta)
+
     clock = time.perf_counter_ns
-    for k in range(n):
-        t0 = clock()
-        one(k)
-        tight[k] = clock() - t0
-    paced = np.empty(3000)
-    nxt = time.perf_counter() + 1e-3
-    for k in range(len(paced)):
-        while time.perf_counter() < nxt:
-            time.sleep(max(0.0, nxt - time.perf_counter() - 2e-4))
-        nxt += 1e-3
-        t0 = clock()
-        one(k)
-        paced[k] = clock() - t0
-    print(f"bench tick: {scen.name} agent {agent.id} ({scen.law}, {scen.model}, {ctl.n_in} in-links; {pinned})")
-    for name, arr in (("tight loop", tight), ("paced 1 kHz", paced)):
-        p50, p99, p999 = np.percentile(arr, [50, 99, 99.9]) / 1e3
-        print(f"  {name:<12} p50 {p50:6.2f} us   p99 {p99:6.2f} us   p99.9 {p999:6.2f} us   (n={len(arr)})")
+    print(f"bench tick: {scen.name} agent {agent.id} ({scen.law}, {scen.model}, {len(links)} in-links, "
+          f"{len(dests)} out-links; {pinned})")
+    for label, fn in (("core", one), ("controller step", controller)):
+        fn(0)
+        tight = np.empty(20000)
+        for k in range(len(tight)):
+            t0 = clock()
+            fn(k)
+            tight[k] = clock() - t0
+        paced = np.empty(3000)
+        nxt = time.perf_counter() + 1e-3
+        for k in range(len(paced)):
+            while time.perf_counter() < nxt:
+                time.sleep(max(0.0, nxt - time.perf_counter() - 2e-4))
+            nxt += 1e-3
+            t0 = clock()
+            fn(k)
+            paced[k] = clock() - t0
+        for name, arr in (("tight loop", tight), ("paced 1 kHz", paced)):
+            p50, p99, p999 = np.percentile(arr, [50, 99, 99.9]) / 1e3
+            print(f"  {label:<15} {name:<12} p50 {p50:6.2f} us   p99 {p99:6.2f} us   p99.9 {p999:6.2f} us   "
+                  f"(n={len(arr)})")
 
 
 def bench_sweep(config: str, repeat: int) -> None:

@@ -127,55 +127,6 @@ class UdpEndpoint:
         self.received += len(out)
         return out
 
-    def drain_into(self, rows, lens, srcs, stamps, addrs: list, addr_index: dict, start: int, max_n: int) -> int:
-        """``drain`` into preallocated arrays for compiled decoding: datagram ``i`` (from ``start`` on) goes to
-        ``rows[i]`` (uint8; one byte longer than the largest datagram accepted, so a longer one shows as
-        longer, not cut to fit), its length to ``lens[i]``, ``addr_index.get((ip, port), -1)`` to ``srcs[i]``,
-        the receive time (monotonic ns) to ``stamps[i]`` and the address to ``addrs[i]``. Returns how many
-        were read (at most ``max_n``)."""
-        if not self._poll.poll(0):
-            return 0
-        recv = self.sock.recvfrom_into
-        now = time.monotonic_ns
-        get = addr_index.get
-        i = start
-        end = start + max_n
-        if self._ovfl:  # the first one with its ancillary data: the kernel's drop count
-            try:
-                n, anc, _flags, addr = self.sock.recvmsg_into([rows[i]], _OVFL_SPACE)
-            except (BlockingIOError, InterruptedError):
-                return 0
-            except OSError as exc:
-                self.recv_errors[errno.errorcode.get(exc.errno, str(exc.errno))] += 1
-                if exc.errno in (errno.EBADF, errno.ENOTSOCK):
-                    return 0
-            else:
-                for level, kind, data in anc:
-                    if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= 4:
-                        self.kernel_dropped = struct.unpack_from("=I", data)[0]
-                lens[i] = n
-                srcs[i] = get(addr, -1)
-                stamps[i] = now()
-                addrs[i] = addr
-                i += 1
-        while i < end:
-            try:
-                n, addr = recv(rows[i])
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:  # e.g. ECONNREFUSED queued by an ICMP error: skip it, keep reading
-                self.recv_errors[errno.errorcode.get(exc.errno, str(exc.errno))] += 1
-                if exc.errno in (errno.EBADF, errno.ENOTSOCK):
-                    break
-                continue
-            lens[i] = n
-            srcs[i] = get(addr, -1)
-            stamps[i] = now()
-            addrs[i] = addr
-            i += 1
-        self.received += i - start
-        return i - start
-
     def wait(self, timeout_s: float) -> bool:
         """True when a datagram is pending within ``timeout_s`` (start phase only; blocks)."""
         try:

@@ -418,6 +418,9 @@ class Agent:
             self.device.clear_command()
         if self.simulated_plant:
             models.jacobian(self.scen.model_info.kind, self.device.true_state()[0], self.me.geometry)
+            # what the start and the disturbances call (the barrier places the plant once t = 0 is known)
+            self.device.set_state(self.me.q0)
+            self.device.set_disturbance(None)
 
     # ------------------------------------------------------------------ device
     def _read(self, y: np.ndarray) -> int:

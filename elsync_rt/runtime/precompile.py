@@ -57,4 +57,7 @@ def compile_kernels(scen: Scenario) -> None:
         dev.start()
         dev.read(np.zeros(dev.n))
         dev.write(np.zeros(dev.n))
+        dev.set_state(q0)  # the barrier's placing of the plant
+        dev.set_disturbance(np.zeros(n))
+        dev.set_disturbance(None)
         dev.stop()
