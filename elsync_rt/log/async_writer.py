@@ -204,7 +204,7 @@ class AsyncLogWriter:
         max_batch: int = 256 * 1024,
         events_topic: Optional[str] = None,
         start_method: str = "spawn",
-        nice: int = 5,
+        nice: int = 10,  # it JSON-encodes the loop's rows (~20 % of a core per agent at 1 kHz): yield to the loops
         cpus: Optional[Sequence[int]] = None,
         idle_flush_s: float = 0.5,
         poll_s: float = 0.02,
