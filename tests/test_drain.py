@@ -9,7 +9,7 @@ import pytest
 
 from elsync_rt.net.peers import PeerInbox, new_store
 from elsync_rt.net.wire import SAMPLE, Codec
-from elsync_rt.runtime.drain import FALLBACK_ROW, FastDrain
+from elsync_rt.runtime.drain import DONE, FALLBACK_ROW, JUNK_ROWS, FastDrain
 
 KEY = b"k" * 32
 DT = 1_000_000
@@ -107,17 +107,21 @@ def test_compiled_drain_equals_the_python_path(seed):
     traffic = _traffic(rng, senders, epoch)
     fc, rc, ep = _Counters(), _Counters(), _Ep()
     now = 50 * DT
-    fell_back = 0
+    fell_back = junk = 0
     for batch in np.array_split(np.arange(len(traffic)), 20):
         for i in batch:
             j, d = traffic[i]
             socks[j].sendto(d, addresses[1])
         time.sleep(0.005)
         code = fast.tick(now, 64, 10**9)
-        while code == FALLBACK_ROW:
-            data, addr, recv_ns = fast.fallback()
-            _python_take(fast_codec, fast_inbox, fc, data, addr, recv_ns, now)
-            fell_back += 1
+        while code != DONE:
+            for data, addr, recv_ns in fast.junk_rows():
+                _python_take(fast_codec, fast_inbox, fc, data, addr, recv_ns, now)
+                junk += 1
+            if code == FALLBACK_ROW:
+                data, addr, recv_ns = fast.fallback()
+                _python_take(fast_codec, fast_inbox, fc, data, addr, recv_ns, now)
+                fell_back += 1
             code = fast.tick(now, 64, 10**9, resume=True)
         fast.settle(fc, ep)
     # the reference: the same datagrams, in the same order, through the Python path alone
@@ -133,7 +137,7 @@ def test_compiled_drain_equals_the_python_path(seed):
         assert (f.newest, f.session, f.received, f.duplicates, f.out_of_order, f.restarts, f.lost) == \
             (r.newest, r.session, r.received, r.duplicates, r.out_of_order, r.restarts, r.lost)
         assert fast_codec.guard.current(j) == ref_codec.guard.current(j)
-    assert fc.received > 100 and fc.rejected > 50 and fell_back > 20  # every path was taken
+    assert fc.received > 100 and fc.rejected > 50 and fell_back > 20 and junk > 10  # every path was taken
     for s in socks.values():
         s.close()
 
@@ -152,16 +156,18 @@ def test_the_budget_defers_and_leaves_the_rest_in_the_socket():
     time.sleep(0.01)
     c, ep = _Counters(), _Ep()
     code = fast.tick(0, 40, 10**9)  # at most 40 a tick
-    while code == FALLBACK_ROW:  # junk without a tag trailer is classified by the Python path
-        data, addr, recv_ns = fast.fallback()
-        _python_take(codec, inbox, c, data, addr, recv_ns, 0)
+    while code != DONE:  # junk without a tag trailer: its reason comes from the Python path, a slice at a time
+        assert code == JUNK_ROWS
+        for data, addr, recv_ns in fast.junk_rows():
+            _python_take(codec, inbox, c, data, addr, recv_ns, 0)
         code = fast.tick(0, 40, 10**9, resume=True)
     fast.settle(c, ep)
     assert fast.deferred and ep.received == 40 and c.rejected == 40
     code = fast.tick(0, 1000, 10**9)
-    while code == FALLBACK_ROW:
-        data, addr, recv_ns = fast.fallback()
-        _python_take(codec, inbox, c, data, addr, recv_ns, 0)
+    while code != DONE:
+        assert code == JUNK_ROWS
+        for data, addr, recv_ns in fast.junk_rows():
+            _python_take(codec, inbox, c, data, addr, recv_ns, 0)
         code = fast.tick(0, 1000, 10**9, resume=True)
     fast.settle(c, ep)
     assert not fast.deferred and ep.received == 100 and c.rejected == 100

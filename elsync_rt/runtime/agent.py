@@ -52,7 +52,7 @@ from ..net.inject import FaultInjector
 from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
-from .drain import FALLBACK_ROW, FastDrain
+from .drain import DONE, FALLBACK_ROW, FastDrain
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from ..models.signals import eval_scalar, eval_signal
 from ..models.smallmat import copy_head, lerp_into
@@ -292,9 +292,12 @@ class Agent:
         restarts, anything unusual)."""
         fd = self.fast_drain
         code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns)
-        while code == FALLBACK_ROW:
-            data, addr, recv_ns = fd.fallback()
-            self._take(data, addr, recv_ns, now_exp_ns)
+        while code != DONE:
+            for data, addr, recv_ns in fd.junk_rows():  # stateless rejects: the reason is all that is left
+                self._take(data, addr, recv_ns, now_exp_ns)
+            if code == FALLBACK_ROW:
+                data, addr, recv_ns = fd.fallback()
+                self._take(data, addr, recv_ns, now_exp_ns)
             code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns, resume=True)
         fd.settle(self.counters, self.ep)
         if fd.deferred:

@@ -28,27 +28,42 @@ from ..net import fastwire
 from ..net.fastguard import GUARD_FALLBACK, GUARD_OK, guard_admit_bound
 from ..net.fastwire import FALLBACK, decode_sample, mac_state, reason_of, sender_tables
 from ..net.fastsock import RecvRing, address_key, now_ns as now, recv_batch
+from ..net.auth import TAG_LEN
 from ..net.peers import inbox_put
+from ..net.wire import MIN_LEN
 
 #: ``stats`` slots
 ST_ACCEPTED, ST_REJECTED, ST_RECEIVED = 0, 1, 2
 #: ``state`` slots of a drain in progress: the batch read, the next row of it, datagrams taken, the time
 #: budget's end (monotonic ns), the last batch's request, whether the budget cut the drain, the batch's stamp
-S_BATCH, S_NEXT, S_TAKEN, S_DEADLINE, S_WANT, S_DEFERRED, S_STAMP = range(7)
+S_BATCH, S_NEXT, S_TAKEN, S_DEADLINE, S_WANT, S_DEFERRED, S_STAMP, S_JUNK = range(8)
 #: ``drain_tick``'s results
-DONE, FALLBACK_ROW = 0, 1
+DONE, FALLBACK_ROW, JUNK_ROWS = 0, 1, 2
+_TAIL = TAG_LEN + 2  # bin8 header of the tag, the tag
+
+
+@njit(cache=True, inline="always")
+def _stateless_reject(row, n):
+    """Bytes ``Codec.decode`` rejects before any state is read (no tag trailer, no fixarray header): only its
+    reason needs the Python path (``_classify``), so it can wait until the slice is done."""
+    return n < MIN_LEN or row[n - _TAIL] != 0xC4 or row[n - _TAIL + 1] != TAG_LEN or row[0] < 0x90 or row[0] > 0x9F
 
 
 @njit(cache=True)
 def _decide(rx, lens, srcs, stamp, start, count, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs,
             max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals,
-            bound_ids, bound, bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects):
-    """Rows ``start..count-1`` (see the module docstring); returns the first row left to Python, or ``count``."""
+            bound_ids, bound, bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects, junk, state):
+    """Rows ``start..count-1`` (see the module docstring); returns the first row left to Python, or ``count``.
+    Stateless rejects go to ``junk`` (``state[S_JUNK]`` of them) for the Python path to name their reason."""
     for i in range(start, count):
         code = decode_sample(mac, rx[i], lens[i], self_id, senders, sender_addr, check_addr, srcs[i], dim, n_blobs,
                              max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns,
                              hdr, vals)
         if code == FALLBACK:
+            if _stateless_reject(rx[i], lens[i]):
+                junk[state[S_JUNK]] = i
+                state[S_JUNK] += 1
+                continue
             return i
         if code > 0:
             rejects[code] += 1
@@ -77,14 +92,16 @@ def _decide(rx, lens, srcs, stamp, start, count, mac, self_id, senders, sender_a
 def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, state, slice_n, max_n, budget_ns,
                addr_keys, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns,
                max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound,
-               bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects):
+               bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects, junk):
     """One tick's drain (the module docstring): slices of at most ``slice_n`` datagrams read with
     ``recvmmsg`` until the socket is empty, ``max_n`` are taken or ``budget_ns`` have passed
     (``state[S_DEFERRED]`` then says so). Returns ``DONE``, or ``FALLBACK_ROW`` with the row left to Python
     in ``state[S_NEXT]``; the caller takes it and calls again with ``resume`` to go on."""
-    if resume:
+    if resume:  # Python took the row at S_NEXT (if any) and the junk rows
         state[S_NEXT] += 1
+        state[S_JUNK] = 0
     else:
+        state[S_JUNK] = 0
         state[S_BATCH] = 0
         state[S_NEXT] = 0
         state[S_TAKEN] = 0
@@ -95,10 +112,13 @@ def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, s
         i = _decide(rx, lens, srcs, state[S_STAMP], state[S_NEXT], state[S_BATCH], mac, self_id, senders,
                     sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns, max_abs, past_ns, future_ns,
                     has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound, bound_mask, window, in_vals,
-                    in_ticks, in_seqs, in_st, stats, rejects)
+                    in_ticks, in_seqs, in_st, stats, rejects, junk, state)
         if i < state[S_BATCH]:
             state[S_NEXT] = i
             return FALLBACK_ROW
+        if state[S_JUNK] > 0:  # the slice's stateless rejects: named by Python before the rows are reused
+            state[S_NEXT] = state[S_BATCH]
+            return JUNK_ROWS
         if state[S_WANT] > 0:  # a slice is done
             if state[S_BATCH] < state[S_WANT]:
                 return DONE  # the socket is empty
@@ -145,7 +165,8 @@ class FastDrain:
         self.ring = RecvRing(fd, slice_len, codec.max_datagram + 1)
         self.srcs = np.zeros(slice_len, dtype=np.int64)
         self.ovfl = np.zeros(1, dtype=np.int64)
-        self.state = np.zeros(7, dtype=np.int64)
+        self.state = np.zeros(8, dtype=np.int64)
+        self.junk = np.zeros(slice_len, dtype=np.int64)
         self.hdr = np.zeros(6, dtype=np.int64)
         self.vals = np.zeros(self.n_blobs * codec.dim)
         self.stats = np.zeros(3, dtype=np.int64)
@@ -164,7 +185,13 @@ class FastDrain:
                           c.max_abs, c.past_ns, c.future_ns, epoch is not None,
                           fastwire.as_i64(epoch) if epoch is not None else 0, now_ns is not None,
                           now_ns if now_ns is not None else 0, self.hdr, self.vals, g.bound_ids, g.bound,
-                          g.bound_mask, g.window, vals, ticks, seqs, st, self.stats, self.rejects)
+                          g.bound_mask, g.window, vals, ticks, seqs, st, self.stats, self.rejects, self.junk)
+
+    def junk_rows(self):
+        """The stateless rejects of the current slice: ``[(datagram bytes, (ip, port), receive time ns)]``."""
+        r = self.ring
+        stamp = int(self.state[S_STAMP])
+        return [(bytes(r.rows[i, :r.lens[i]]), r.address(i), stamp) for i in self.junk[:self.state[S_JUNK]]]
 
     def fallback(self):
         """The row left to Python: ``(datagram bytes, (ip, port), receive time ns)``."""
