@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from pathlib import Path
 
 EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
@@ -48,7 +49,7 @@ def cmd_sim(args) -> int:
     out = None if args.no_log else Path(args.out or f"runs/{scen.name}{'-nosync' if not scen.sync else ''}.mcap")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-    result = simulate(scen)
+    result = simulate(scen, record_all=out is not None)  # without a log, only what the metrics need
     print(metrics.table(metrics.of_result(result), f"{scen.name}: {len(scen.agents)} agents, "
                                                    f"{scen.duration:g} s, sync {'on' if scen.sync else 'off'}"))
     if result.diverged_at is not None:
@@ -57,8 +58,11 @@ def cmd_sim(args) -> int:
     print(f"simulated {scen.duration:g} s in {result.wall_time:.2f} s "
           f"({scen.duration / max(result.wall_time, 1e-9):.0f}x real time)")
     if out is not None:
+        t0 = time.perf_counter()
         n = simlog.write(result, out)
-        print(f"log: {out} ({n} messages)")
+        took = time.perf_counter() - t0
+        print(f"log: {out} ({n} messages in {took:.2f} s; with the log, "
+              f"{scen.duration / max(result.wall_time + took, 1e-9):.0f}x real time)")
     return EXIT_OK
 
 

@@ -843,3 +843,29 @@ def test_write_batch_rejects_what_write_rejects(tmp_path):
     w.close()
     with pytest.raises(ValueError):
         w.write_batch(c, 0, [b"{}"])
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_background_compression_writes_the_same_bytes(tmp_path, seed):
+    """Chunks compressed on the worker thread (several in flight, flushes and oversized messages between)
+    give the file of the writer that compresses each chunk as it closes."""
+    kw, ops = _ops_for(seed)
+    kw = dict(kw, compression="zstd")
+    a = _write_ops(tmp_path / "a.mcap", kw, ops, batch=True)
+    b = _write_ops(tmp_path / "b.mcap", dict(kw, background=True), ops, batch=True)
+    assert a == b and (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+
+
+def test_background_flush_puts_every_chunk_in_the_file(tmp_path):
+    """``flush`` with chunks in flight waits for them: the file then holds every message written (as the
+    reader of a cut log sees it)."""
+    from elsync_rt.log.reader import read_log
+
+    w = McapLogWriter(tmp_path / "f.mcap", chunk_size=4096, background=True)
+    ch = w.add_channel("/c", 0)
+    w.write_batch(np.full(3000, ch), np.arange(3000, dtype=np.int64), [b"{\"t\":1}"] * 3000)
+    assert w._pending  # several chunks closed inside the batch are still compressing or waiting
+    w.flush()
+    assert not w._pending
+    assert len(read_log(tmp_path / "f.mcap").topics["/c"].messages) == 3000  # no summary yet: a cut log
+    w.close()

@@ -188,3 +188,21 @@ def test_a_sweep_batch_records_only_what_the_metrics_need():
     assert lean.ef.shape[1] == 0 and lean.peer.shape[1] == 0
     assert np.array_equal(lean.e, full.e) and np.array_equal(lean.q, full.q) and np.array_equal(lean.tau, full.tau)
     assert run_metrics(lean) == run_metrics(full)
+
+
+@pytest.mark.parametrize("name, velocity_form", [("ch3_sim", False), ("ch3_sim", True), ("ch4_exp", False),
+                                                 ("ch5_sim", False)])
+def test_the_trajectory_once_per_tick_gives_the_bits_of_once_per_agent(name, velocity_form):
+    """The engine evaluates the desired trajectory (and ch. 3's Y_d) once per tick for all agents of a variant
+    (``LawSpec.desired``): every recorded array equals a run that evaluates it in every agent's own step."""
+    from elsync_rt.control import registry
+    from elsync_rt.sim.engine import simulate_batch
+
+    scen = _variant(name, 1.0)
+    spec = registry.get(scen.law)
+    assert spec.shared_desired > 0
+    shared, own = (simulate_batch([scen], record_all=True, velocity_form=velocity_form, share_desired=share)[0]
+                   for share in (True, False))
+    for field in ("q", "e", "ef", "rf", "tau", "peer"):
+        assert np.array_equal(getattr(shared, field), getattr(own, field)), field
+    assert np.abs(shared.e).max() > 0

@@ -86,6 +86,14 @@ def _adaptive_tau(yd, th, b, e, ef, peers, gains, s, tau):
 
 
 @kernel(inline=True)
+def desired(t, p, s):
+    """The part of a tick that depends on ``t`` and the trajectory only: ``q_d`` and its derivatives into
+    ``s.des``, ``Y_d`` and ``dY_d/dt`` into ``s.reg`` (``LawSpec.desired``: a simulator computes it once per
+    tick for agents that share the trajectory)."""
+    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+
+
+@kernel(inline=True)
 def step(t, y, h, peers, p, s, o):
     """One tick of law (3.12) with the velocity-free update laws (3.13). Advances the filter.
 
@@ -106,7 +114,13 @@ def step(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``e, ef, rf`` (n,), ``theta_hat`` (P,), ``b_hat`` (n,) and the torque ``tau`` (n,, N m).
     """
-    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
+    desired(t, p, s)
+    step_given_desired(t, y, h, peers, p, s, o)
+
+
+@kernel(inline=True)
+def step_given_desired(t, y, h, peers, p, s, o):
+    """``step`` after ``desired(t, p, s)``: reads ``s.des`` and ``s.reg``, writes neither."""
     des, yd, yd_dot = s.des, s.reg[0], s.reg[1]
     n = y.shape[0]
     e, th, b = o.e, o.theta_hat, o.b_hat
@@ -190,9 +204,15 @@ def step_velocity_form(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``e, ef, rf`` (n,), ``theta_hat`` (P,), ``b_hat`` (n,) and the torque ``tau`` (n,, N m).
     """
+    desired(t, p, s)
+    step_velocity_form_given_desired(t, y, h, peers, p, s, o)
+
+
+@kernel(inline=True)
+def step_velocity_form_given_desired(t, y, h, peers, p, s, o):
+    """``step_velocity_form`` after ``desired(t, p, s)``: reads ``s.des`` and ``s.reg``, writes neither."""
     n = y.shape[0] // 2
     q, qdot = y[:n], y[n:]
-    _desired_regressors(t, p.kind, p.des_offset, p.des_terms, s)
     des, yd = s.des, s.reg[0]
     e, th, b = o.e, o.theta_hat, o.b_hat
     for a in range(n):
@@ -220,12 +240,15 @@ _COMMON = dict(
     unchecked_conditions=("k1 lower bound", "k2 equality", "gamma equality", "k6, k7 inequalities"),
 )
 SPEC = LawSpec(
-    name="adaptive", law_id=0, init=init, step=step,
+    name="adaptive", law_id=0, init=init, step=step, desired=desired, step_given_desired=step_given_desired,
+    desired_writes=("des", "reg"),
     summary="adaptive output feedback in joint space: law (3.12), velocity-free update laws (3.13)",
     equations=(Equation("(3.12)", "adaptive control law tau = Y_d th^ - b^ - ... + sync terms", f"{_ME}:step"),
                Equation("(3.13)", "velocity-free update laws of th^ and b^", f"{_ME}:step"),
                Equation("(3.14)", "velocity form of the update laws (cross-check)", f"{_ME}:step_velocity_form")),
     velocity_form=LawSpec(name="adaptive (velocity form)", law_id=1, init=init_velocity_form,
-                          step=step_velocity_form, summary="law (3.12) with the velocity form (3.14): "
+                          step=step_velocity_form, desired=desired,
+                          step_given_desired=step_velocity_form_given_desired, desired_writes=("des", "reg"),
+                          summary="law (3.12) with the velocity form (3.14): "
                           "a simulator's cross-check, it needs velocity", **_COMMON),
     **_COMMON)

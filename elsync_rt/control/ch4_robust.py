@@ -50,10 +50,17 @@ def init(t, y, h, p, s):
 
 
 @kernel(inline=True)
+def desired(t, p, s):
+    """The part of a tick that depends on ``t`` and the trajectory only: ``x_d`` (or ``q_d``) and its
+    derivatives into ``s.des`` (``LawSpec.desired``)."""
+    eval_signal(t, p.des_offset, p.des_terms, s.des)
+
+
+@kernel(inline=True)
 def robust_law(t, y, h, peers, p, s, o, u):
-    """One tick of law (4.13) with the update (4.14)-(4.15), the command into ``u`` (m,). Advances the filter."""
+    """One tick of law (4.13) with the update (4.14)-(4.15), the command into ``u`` (m,), after
+    ``desired(t, p, s)``. Advances the filter."""
     des = s.des
-    eval_signal(t, p.des_offset, p.des_terms, des)
     m = y.shape[0]
     e, ef, rf, b, gains = o.e, o.ef, o.rf, o.b_hat, p.gains
     for a in range(m):
@@ -92,6 +99,13 @@ def step(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``e, ef, rf, b_hat`` (n,) and the torque ``tau`` (n,, N m).
     """
+    desired(t, p, s)
+    robust_law(t, y, h, peers, p, s, o, o.tau)
+
+
+@kernel(inline=True)
+def step_given_desired(t, y, h, peers, p, s, o):
+    """``step`` after ``desired(t, p, s)``: reads ``s.des``, writes it not."""
     robust_law(t, y, h, peers, p, s, o, o.tau)
 
 
@@ -116,20 +130,29 @@ def step_task(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``e, ef, rf, b_hat`` (m,) and the force ``force`` (m,, N).
     """
+    desired(t, p, s)
+    robust_law(t, y, h, peers, p, s, o, o.force)
+
+
+@kernel(inline=True)
+def step_task_given_desired(t, y, h, peers, p, s, o):
+    """``step_task`` after ``desired(t, p, s)``: reads ``s.des``, writes it not."""
     robust_law(t, y, h, peers, p, s, o, o.force)
 
 
 _ME = "elsync_rt.control.ch4_robust"
 _COMMON = dict(chapter="4", gains=("k1", "k2", "kf", "gamma", "beta", "gamma_b", "k3", "k4"), estimates=("b_hat",),
-               theorem="Theorem 4.2", init=init,
+               theorem="Theorem 4.2", init=init, desired=desired, desired_writes=("des",),
                unchecked_conditions=("k1 lower bound", "gamma equality", "k2 equality", "k_f equality",
                                      "k6, k7, k8 inequalities"))
 _LAW = (Equation("(4.13)", "robust model-free control law", f"{_ME}:robust_law"),
         Equation("(4.14)-(4.15)", "disturbance estimate b^ (SPEC fix: initial value explicit)", f"{_ME}:robust_law"))
 SPEC = LawSpec(name="robust", law_id=2, space=JOINT, measures="q", command=TORQUE, step=step,
+               step_given_desired=step_given_desired,
                summary="robust model-free output feedback in joint space: law (4.13), update (4.14)-(4.15)",
                equations=_LAW, **_COMMON)
 SPEC_TASK = LawSpec(name="robust_task", law_id=3, space=TASK, measures="x", command=FORCE, step=step_task,
+                    step_given_desired=step_task_given_desired,
                     summary="law (4.13) in task space (4.7): a Cartesian force from the task position",
                     equations=_LAW + (Equation("(4.7)", "task-space error e = x_d - f(q), force command",
                                                f"{_ME}:step_task"),), **_COMMON)

@@ -147,6 +147,13 @@ def redundant_regressor(q, kind, geo, des, e, ef, rf, gains, alpha, subtask, s):
 
 
 @kernel(inline=True)
+def desired(t, p, s):
+    """The part of a tick that depends on ``t`` and the trajectory only: ``x_d`` and its derivatives into
+    ``s.des`` (``LawSpec.desired``; ``s.reg`` is the regressor at ``q``, the step's own)."""
+    eval_signal(t, p.des_offset, p.des_terms, s.des)
+
+
+@kernel(inline=True)
 def step(t, y, h, peers, p, s, o):
     """One tick of law (5.16) from ``y = q``: ``tau = Y th^ + J' force``. Advances the filter.
 
@@ -167,8 +174,14 @@ def step(t, y, h, peers, p, s, o):
     o : LawOutput
         Written: ``x, e, ef, rf`` (m,), ``force`` (m,, N) the bracket, ``theta_hat`` (P,) the constant guess and ``tau`` (n,, N m).
     """
+    desired(t, p, s)
+    step_given_desired(t, y, h, peers, p, s, o)
+
+
+@kernel(inline=True)
+def step_given_desired(t, y, h, peers, p, s, o):
+    """``step`` after ``desired(t, p, s)``: reads ``s.des``, writes it not."""
     des = s.des
-    eval_signal(t, p.des_offset, p.des_terms, des)
     q, gains = y, p.gains
     m = s.e0.shape[0]
     n = q.shape[0]
@@ -204,6 +217,7 @@ def step(t, y, h, peers, p, s, o):
 _ME = "elsync_rt.control.ch5_redundant"
 SPEC = LawSpec(
     name="redundant", law_id=4, chapter="5", space=TASK, measures="q", command=TORQUE, init=init, step=step,
+    desired=desired, step_given_desired=step_given_desired, desired_writes=("des",),
     summary="task-space synchronization of redundant arms: law (5.16), constant best-guess parameters",
     gains=("k1", "k2", "kf", "gamma", "gamma_y", "k3", "k4"), estimates=("theta_hat",),
     theta_hat_source="best_guess", subtask=True, needs_redundancy=True, theorem="Theorem 5.1",

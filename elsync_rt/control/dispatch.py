@@ -45,6 +45,32 @@ def law_step(law_id, t, y, h, peers, p, s, o):
 
 
 
+@kernel(inline=True)
+def law_desired(law_id, t, p, s):
+    """The law's ``desired`` (``LawSpec.desired``): the trajectory's part of a tick."""
+    if law_id == 0 or law_id == 1:
+        ch3_adaptive.desired(t, p, s)
+    elif law_id == 2 or law_id == 3:
+        ch4_robust.desired(t, p, s)
+    elif law_id == 4:
+        ch5_redundant.desired(t, p, s)
+
+
+@kernel(inline=True)
+def law_step_given_desired(law_id, t, y, h, peers, p, s, o):
+    """``law_step`` after ``law_desired`` (``LawSpec.step_given_desired``)."""
+    if law_id == 0:
+        ch3_adaptive.step_given_desired(t, y, h, peers, p, s, o)
+    elif law_id == 1:
+        ch3_adaptive.step_velocity_form_given_desired(t, y, h, peers, p, s, o)
+    elif law_id == 2:
+        ch4_robust.step_given_desired(t, y, h, peers, p, s, o)
+    elif law_id == 3:
+        ch4_robust.step_task_given_desired(t, y, h, peers, p, s, o)
+    elif law_id == 4:
+        ch5_redundant.step_given_desired(t, y, h, peers, p, s, o)
+
+
 @njit(cache=True)
 def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
                   kind, geometry, des_offset, des_terms, gains, gamma_theta, alpha, subtask, theta_hat0, b_hat0, phi,

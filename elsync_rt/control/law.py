@@ -182,6 +182,8 @@ def new_output(m: int, n: int, n_params: int) -> LawOutput:
 JOINT, TASK = "joint", "task"
 TORQUE, FORCE = "torque", "force"
 ESTIMATES = ("theta_hat", "b_hat")
+#: the state fields a law's ``desired`` may write, in the order of ``LawSpec.shared_desired``'s levels
+DESIRED_FIELDS = ("des", "reg")
 
 
 @dataclass(frozen=True)
@@ -210,6 +212,14 @@ class LawSpec:
     constant) or ``None``. ``law_id`` is its branch in the compiled dispatch
     (``control.dispatch``); a law without one (``-1``) still runs everywhere,
     on a simulator loop compiled for it in each process (not cached).
+
+    ``desired(t, p, s)`` (optional, with ``step_given_desired``) is the part of
+    ``step`` that depends on ``t`` and the desired trajectory only (it reads
+    ``p.kind``, ``p.des_offset`` and ``p.des_terms``, and writes the state
+    fields named in ``desired_writes``); ``step`` must equal ``desired`` then
+    ``step_given_desired``, which reads those fields and writes them not. The
+    simulator then evaluates the trajectory once per tick for every agent that
+    shares it, instead of once per agent.
     """
 
     name: str
@@ -233,6 +243,9 @@ class LawSpec:
     equations: tuple[Equation, ...] = ()
     law_id: int = -1
     velocity_form: "LawSpec | None" = None  # the same law fed the true velocity (simulator cross-check)
+    desired: Callable | None = None
+    step_given_desired: Callable | None = None
+    desired_writes: tuple[str, ...] = ()  # of DESIRED_FIELDS
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -243,10 +256,22 @@ class LawSpec:
         bad = [e for e in self.estimates if e not in ESTIMATES]
         if bad:
             raise ValueError(f"law {self.name}: unknown estimates {bad} (allowed: {ESTIMATES})")
+        if (self.desired is None) != (self.step_given_desired is None) or (self.desired is None) != (
+                not self.desired_writes):
+            raise ValueError(f"law {self.name}: desired, step_given_desired and desired_writes go together")
+        bad = [f for f in self.desired_writes if f not in DESIRED_FIELDS]
+        if bad:
+            raise ValueError(f"law {self.name}: desired_writes {bad} not of {DESIRED_FIELDS}")
         if self.measures == "x" and self.space != TASK:
             raise ValueError(f"law {self.name}: only a task-space law can measure x")
         if self.command == FORCE and self.space != TASK:
             raise ValueError(f"law {self.name}: only a task-space law can command a force")
+
+    @property
+    def shared_desired(self) -> int:
+        """What agents on one trajectory can share per tick: 0 nothing (no ``desired``), 1 ``s.des``,
+        2 ``s.des`` and ``s.reg``."""
+        return len(self.desired_writes)
 
     @property
     def task_space(self) -> bool:

@@ -163,6 +163,9 @@ class _Named:
         self.name = name
 
 
+_CHUNKS_IN_FLIGHT = 8  # background compression: at most this many closed chunks not yet written (~8 MiB)
+
+
 class McapLogWriter:
     """Write one MCAP file of JSON messages with jsonschema schemas.
 
@@ -190,6 +193,12 @@ class McapLogWriter:
         which the spec defines as "not computed").
     fsync : bool
         fsync the file after every chunk (power-loss safety; slow).
+    background : bool
+        Compress (and CRC) each closed chunk on a worker thread while the caller fills the next one
+        (zstd and zlib release the GIL, so a second core does it): the file is the same, byte for byte,
+        and a closed chunk reaches the OS when the next one closes (or on ``flush``/``close``) instead
+        of at once. For a writer that produces far faster than real time (the simulator's log, where
+        compression was 40 % of the time); off by default.
 
     Hot path: :meth:`write` (and :meth:`write_many`, :meth:`write_batch`). Not thread-safe.
     """
@@ -206,6 +215,7 @@ class McapLogWriter:
         library: str = LIBRARY,
         crc: bool = True,
         fsync: bool = False,
+        background: bool = False,
     ) -> None:
         if chunk_size < 1024:
             raise ValueError("chunk_size must be >= 1024 bytes")
@@ -226,6 +236,13 @@ class McapLogWriter:
 
         # chunk state
         self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))  # slice-assign via a view: ~2x faster
+        self._pool = None  # background: one worker thread, the chunks in flight (in order) and free buffers
+        self._pending: list = []
+        self._spare: list = []
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunk")
         self._limit = self._chunk_size
         self._pos = 0
         self._t_close = -1  # < 0: no message in the open chunk yet
@@ -436,17 +453,43 @@ class McapLogWriter:
         return self._pos
 
     # ------------------------------------------------------------- chunking
+    def _squeeze(self, raw):
+        """(uncompressed CRC, compressed bytes) of a chunk's records; on the worker thread when ``background``."""
+        ucrc = zlib.crc32(raw) if self._crc else 0
+        data = self._compressor.compress(raw)
+        raw.release()
+        return ucrc, data
+
+    def _finish_pending(self, keep: int = 0) -> None:
+        """Write the chunks in flight (``background``), in order, as their compression is done, until at most
+        ``keep`` are left; ones already done are written too."""
+        while self._pending and (len(self._pending) > keep or self._pending[0][0].done()):
+            future, buf, rest = self._pending.pop(0)
+            self._emit_chunk(*future.result(), *rest)
+            if len(buf) == self._chunk_size + 64 * 1024:
+                self._spare.append(buf)
+
     def _close_chunk(self) -> None:
         pos = self._pos
         if pos == 0:
+            self._finish_pending()
             return
         raw = self._buf[:pos]
-        ucrc = zlib.crc32(raw) if self._crc else 0
-        comp = self._compressor
-        data = comp.compress(raw)
-        raw.release()
-        cname = comp.name.encode()
+        rest = self._index_chunk(pos)
+        if self._pool is None:
+            self._emit_chunk(*self._squeeze(raw), *rest)
+        else:  # it compresses while the caller fills the next chunk; a batch closes several chunks at once
+            self._finish_pending(keep=_CHUNKS_IN_FLIGHT - 1)
+            self._pending.append((self._pool.submit(self._squeeze, raw), self._buf, rest))
+            self._buf = self._spare.pop() if self._spare else memoryview(bytearray(self._chunk_size + 64 * 1024))
+        self._pos = 0
+        self._t_close = -1
+        self._limit = self._chunk_size
+        if len(self._buf) > self._chunk_size + 64 * 1024:  # shrink after an oversized message
+            self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))
 
+    def _index_chunk(self, pos):
+        """The open chunk's message indexes and time range (the indexes restart empty); counts it."""
         # message indexes and time range
         t_lo = None
         t_hi = None
@@ -478,7 +521,15 @@ class McapLogWriter:
             self._index[cid] = array("Q")
         if t_lo is None:
             t_lo = t_hi = 0
+        if nmsg:
+            self._message_count += nmsg
+            self._t_min = t_lo if self._t_min is None else min(self._t_min, t_lo)
+            self._t_max = t_hi if self._t_max is None else max(self._t_max, t_hi)
+        return pos, t_lo, t_hi, mi_channels, mi_parts
 
+    def _emit_chunk(self, ucrc, data, pos, t_lo, t_hi, mi_channels, mi_parts) -> None:
+        """Write a chunk record and its message indexes, and note its chunk index."""
+        cname = self._compressor.name.encode()
         chunk_content_len = 8 + 8 + 8 + 4 + 4 + len(cname) + 8 + len(data)
         header = (_OPLEN.pack(OP_CHUNK, chunk_content_len)
                   + struct.pack("<QQQI", t_lo, t_hi, pos, ucrc)
@@ -502,16 +553,6 @@ class McapLogWriter:
             + _I.pack(len(mio)) + mio + _Q.pack(mi_length) + _I.pack(len(cname)) + cname
             + _Q.pack(len(data)) + _Q.pack(pos)))
         self.chunk_count += 1
-        if nmsg:
-            self._message_count += nmsg
-            self._t_min = t_lo if self._t_min is None else min(self._t_min, t_lo)
-            self._t_max = t_hi if self._t_max is None else max(self._t_max, t_hi)
-
-        self._pos = 0
-        self._t_close = -1
-        self._limit = self._chunk_size
-        if len(self._buf) > self._chunk_size + 64 * 1024:  # shrink after an oversized message
-            self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))
 
     @property
     def message_count(self) -> int:
@@ -532,6 +573,7 @@ class McapLogWriter:
         """Close the open chunk and write it to the OS (a crash then loses nothing written so far)."""
         self._check_open()
         self._close_chunk()
+        self._finish_pending()
 
     def _check_open(self) -> None:
         if self._closed:
@@ -543,6 +585,7 @@ class McapLogWriter:
             return
         try:
             self._close_chunk()
+            self._finish_pending()
             self._put(_record(OP_DATA_END, _I.pack(self._data_crc if self._crc else 0)))
             summary_start = self._offset
             groups = []  # (opcode, bytes)
@@ -576,6 +619,8 @@ class McapLogWriter:
         finally:
             self._closed = True
             self._f.close()
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
 
     @property
     def closed(self) -> bool:

@@ -40,13 +40,15 @@ def tmatvec(a, x):
 
 @kernel
 def tmatvec_into(a, x, out):
-    """``out <- a.T @ x`` (no allocation; the same sums in the same order as ``tmatvec``)."""
+    """``out <- a.T @ x`` (no allocation; the same sums in the same order as ``tmatvec``).
+
+    Each sum is kept in a local: accumulating in ``out`` made the compiler reload and store it per term
+    (``out`` may alias ``a`` or ``x``), five times slower for the 2x5 regressors."""
     for j in range(a.shape[1]):
-        out[j] = 0.0
-    for i in range(a.shape[0]):
-        xi = x[i]
-        for j in range(a.shape[1]):
-            out[j] += a[i, j] * xi
+        s = 0.0
+        for i in range(a.shape[0]):
+            s += a[i, j] * x[i]
+        out[j] = s
 
 
 @njit(cache=True)
@@ -62,12 +64,10 @@ def matmul_into(a, b, out):
     """``out <- a @ b`` (no allocation; the same sums in the same order as ``matmul``)."""
     for i in range(a.shape[0]):
         for j in range(b.shape[1]):
-            out[i, j] = 0.0
-    for i in range(a.shape[0]):
-        for k in range(a.shape[1]):
-            aik = a[i, k]
-            for j in range(b.shape[1]):
-                out[i, j] += aik * b[k, j]
+            s = 0.0
+            for k in range(a.shape[1]):
+                s += a[i, k] * b[k, j]
+            out[i, j] = s
 
 
 @njit(cache=True)

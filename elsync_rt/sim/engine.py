@@ -26,7 +26,7 @@ from numba import njit
 from .. import models
 from ..config import Scenario
 from ..control import dispatch, registry
-from ..control.dispatch import law_init, law_step
+from ..control.dispatch import law_desired, law_init, law_step, law_step_given_desired
 from ..control.law import LawOutput, LawParams, LawSpec, LawState, PeerInputs, new_output, new_state, params_for
 from ..models.signals import TERM_AMP, TERM_WIDTH, eval_scalar
 from ..models.smallmat import tmatvec_into
@@ -346,14 +346,18 @@ def _advance_plant(i, t, dt, substeps, task, kind, plant, dist, w):
 
 
 @njit(cache=True, inline='always')
-def _law_records(params, states, outs, v, i):
-    """Agent ``i``'s ``LawParams``, ``LawState`` and ``LawOutput`` in variant ``v`` (views of the batch)."""
+def _law_records(params, states, outs, v, i, share):
+    """Agent ``i``'s ``LawParams``, ``LawState`` and ``LawOutput`` in variant ``v`` (views of the batch).
+
+    ``share`` (``LawSpec.shared_desired``): 1, the state's ``des`` is agent 0's; 2, its ``reg`` too (the
+    trajectory's part of the tick, evaluated once per variant-tick into agent 0's state).
+    """
     b, s, o = params, states, outs
     p = LawParams(b.kind[v, i], b.geometry[v, i], b.des_offset[v, i], b.des_terms[v, i], b.gains[v, i],
                   b.gamma_theta[v, i], b.alpha[v, i], b.subtask[v, i], b.theta_hat0[v, i], b.b_hat0[v, i],
                   b.phi[v, i], b.gam[v, i])
-    st = LawState(s.xf[v, i], s.e0[v, i], s.ye0[v, i], s.acc_th[v, i], s.acc_s[v, i], s.des[v, i], s.reg[v, i],
-                  s.vec[v, i], s.mat[v, i])
+    st = LawState(s.xf[v, i], s.e0[v, i], s.ye0[v, i], s.acc_th[v, i], s.acc_s[v, i],
+                  s.des[v, 0 if share >= 1 else i], s.reg[v, 0 if share >= 2 else i], s.vec[v, i], s.mat[v, i])
     out = LawOutput(o.e[v, i], o.ef[v, i], o.rf[v, i], o.x[v, i], o.theta_hat[v, i], o.b_hat[v, i],
                     o.force[v, i], o.tau[v, i])
     return p, st, out
@@ -376,9 +380,12 @@ def _variant(plant, net, dist, rec, scratch, v):
 
 
 @kernel
-def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net, dist,
-                 params, states, outs, rec, scratch, v):
+def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
+                 dist, params, states, outs, rec, scratch, v):
     """Variant ``v`` of the batch from start to end (or to its diverged tick); returns the ticks it ran.
+
+    With ``share`` > 0 (its agents share the desired trajectory, and the law has a ``desired``), the
+    trajectory's part of a tick runs once per tick, for agent 0, and every agent's step reads it there.
 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
@@ -391,7 +398,7 @@ def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_t
 
     # t = 0: initial states, and the initial samples agents exchange before the start
     for i in range(n_agents):
-        p, s, o = _law_records(params, states, outs, v, i)
+        p, s, o = _law_records(params, states, outs, v, i, 0)
         _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
         yy = w.q[i] if measure == MEASURE_Q else w.y
         law_init(law_id, 0.0, yy, dt, p, s)
@@ -402,13 +409,19 @@ def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_t
         t = k * dt
         newest = k - 1 if k > 0 else 0
         slot = k % ring
+        if share > 0:
+            p, s, o = _law_records(params, states, outs, v, 0, 0)
+            law_desired(law_id, t, p, s)
         for i in range(n_agents):
             nl = _read_peers(i, k, t, dt, record_all, nt, w, newest, rc)
             peers = PeerInputs(w.peer_e[:nl], w.peer_ef[:nl], w.peer_delta[:nl], w.peer_k3[:nl], w.peer_k4[:nl])
             _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
             yy = w.q[i] if measure == MEASURE_Q else w.y
-            p, s, o = _law_records(params, states, outs, v, i)
-            law_step(law_id, t, yy, dt, peers, p, s, o)
+            p, s, o = _law_records(params, states, outs, v, i, share)
+            if share > 0:
+                law_step_given_desired(law_id, t, yy, dt, peers, p, s, o)
+            else:
+                law_step(law_id, t, yy, dt, peers, p, s, o)
             _apply_output(i, k, slot, force_command, task, record_all, kind, w.q[i], yy, o, pl, w, rc)
             if _diverged(o):
                 diverged = True
@@ -421,8 +434,8 @@ def _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_t
 
 
 @njit(cache=True, nogil=True)
-def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net, dist,
-              params, states, outs, rec, scratch, ran, first, stop):
+def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
+              dist, params, states, outs, rec, scratch, ran, first, stop):
     """Variants ``first <= v < stop`` of a batch, in place on ``rec``; ``ran[v]``: the ticks variant ``v`` ran.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
@@ -437,6 +450,9 @@ def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_tick
     ----------
     law_id : int
         The law's branch in ``control.dispatch`` (``LawSpec.law_id``).
+    share : int
+        ``LawSpec.shared_desired`` when every agent of every variant shares its variant's desired
+        trajectory, else 0 (``_run_variant``).
     measure : int
         What the law measures: ``MEASURE_Q``, ``MEASURE_X`` or ``MEASURE_Q_QDOT``.
     force_command : bool
@@ -472,8 +488,8 @@ def _simulate(law_id, measure, force_command, task, record_all, kind, dt, n_tick
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
     for v in range(first, stop):
-        ran[v] = _run_variant(law_id, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant,
-                              net, dist, params, states, outs, rec, scratch, v)
+        ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
+                              plant, net, dist, params, states, outs, rec, scratch, v)
 
 
 def _loop_for(spec: LawSpec):
@@ -594,13 +610,14 @@ def _batch_key(scen: Scenario, packed) -> tuple:
 
 
 def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_form: bool = False,
-                   threads: int | None = None) -> list[SimResult]:
+                   threads: int | None = None, share_desired: bool = True) -> list[SimResult]:
     """Run many scenarios on the compiled loop, in parallel over variants; one ``SimResult`` each, in order.
 
     Scenarios of the same law, model, grid and shapes share one batch (a variant axis in every array).
     With ``record_all`` false only ``q``, ``x``, ``e`` and ``tau`` are recorded (enough for
     ``analysis.metrics``; the other arrays of the results have no ticks). ``threads``: at most this many
-    cores (default: all numba may use).
+    cores (default: all numba may use). ``share_desired`` false evaluates the desired trajectory per agent
+    (the same numbers, slower: for the tests that show it).
     """
     packed = [pack(s, _spec_of(s, velocity_form)) for s in scens]
     groups: dict[tuple, list[int]] = {}
@@ -609,12 +626,20 @@ def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_
     results: list = [None] * len(scens)
     for members in groups.values():
         for k, res in zip(members, _simulate_group([scens[k] for k in members], [packed[k] for k in members],
-                                                   record_all, velocity_form, threads)):
+                                                   record_all, velocity_form, threads, share_desired)):
             results[k] = res
     return results
 
 
-def _simulate_group(scens, packed, record_all, velocity_form, threads) -> list[SimResult]:
+def _shares_desired(params) -> bool:
+    """Every agent of every variant (``params`` stacked ``[variant, agent]``) follows its variant's agent 0's
+    desired trajectory (true of every config: the trajectory is the scenario's)."""
+    return bool(np.all(params.kind == params.kind[:, :1])
+                and np.all(params.des_offset == params.des_offset[:, :1])
+                and np.all(params.des_terms == params.des_terms[:, :1]))
+
+
+def _simulate_group(scens, packed, record_all, velocity_form, threads, share_desired) -> list[SimResult]:
     scen0 = scens[0]
     spec = _spec_of(scen0, velocity_form)
     info = scen0.model_info
@@ -643,8 +668,10 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads) -> list[S
     ran = np.zeros(n_var, dtype=np.int64)
     cores = max(1, min(threads or _usable_cores(), n_var))
     loop = _loop_for(spec)
-    args = (spec.law_id, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
+    share = spec.shared_desired if share_desired and spec.law_id >= 0 and _shares_desired(params) else 0
+    args = (spec.law_id, share, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
+    loop(*args, 0, 0)  # no variant: loads (or compiles) the loop outside the timing
     start = time.perf_counter()
     if cores == 1:
         loop(*args, 0, n_var)
@@ -680,6 +707,7 @@ def _result(scen: Scenario, spec: LawSpec, rec: Record, ran: int, n_ticks: int, 
         late=rec.late, wall_time=wall, diverged_at=diverged_at)
 
 
-def simulate(scen: Scenario, *, velocity_form: bool = False) -> SimResult:
-    """Run the scenario (sync and duration as configured) and return every array (a batch of one)."""
-    return simulate_batch([scen], record_all=True, velocity_form=velocity_form)[0]
+def simulate(scen: Scenario, *, velocity_form: bool = False, record_all: bool = True) -> SimResult:
+    """Run the scenario (sync and duration as configured) and return every array (a batch of one); with
+    ``record_all`` false only what the metrics need (``simulate_batch``)."""
+    return simulate_batch([scen], record_all=record_all, velocity_form=velocity_form)[0]

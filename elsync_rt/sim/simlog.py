@@ -38,7 +38,8 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
     ids = [a.id for a in scen.agents]
     m = scen.error_dim
     has_rf = registry.get(scen.law).has_rf
-    w = McapLogWriter(str(path), compression_level=1)  # zstd level 1: ~2x faster than 3, ~15 % larger
+    # zstd level 1: ~2x faster than 3, ~15 % larger; compressed on a second thread while the next chunk fills
+    w = McapLogWriter(str(path), compression_level=1, background=True)
     count = 0
     try:
         cfg = dict(scen.raw)
