@@ -186,7 +186,7 @@ def jacobian_dir(kind, q, v, geo):
 
 # --------------------------------------------------------------------------
 # the same dispatchers writing into a given array (loops that allocate nothing per tick)
-@kernel
+@kernel(inline=True)  # forward_dynamics_into's: a call passed every array by value
 def mass_into(kind, q, th, out):
     """M(q) into ``out`` (n, n)."""
     if kind == 0:
@@ -216,7 +216,7 @@ def mass_partials_into(kind, q, th, out):
         raise ValueError("unknown model kind")
 
 
-@kernel
+@kernel(inline=True)  # forward_dynamics_into's: a call passed every array by value
 def coriolis_into(kind, q, qd, th, out):
     """C(q, q') into ``out`` (n, n)."""
     if kind == 0:
@@ -231,7 +231,7 @@ def coriolis_into(kind, q, qd, th, out):
         raise ValueError("unknown model kind")
 
 
-@kernel
+@kernel(inline=True)  # forward_dynamics_into's: a call passed every array by value
 def friction_into(kind, th, out):
     """Diagonal of F_d into ``out`` (n,)."""
     if kind == 0:
@@ -246,7 +246,7 @@ def friction_into(kind, th, out):
         raise ValueError("unknown model kind")
 
 
-@kernel
+@kernel(inline=True)  # forward_dynamics_into's: a call passed every array by value
 def gravity_into(kind, q, th, out):
     """G(q) into ``out`` (n,)."""
     if kind == 0:
@@ -402,7 +402,7 @@ def _solve_spd_small(M, b):
     return x
 
 
-@kernel
+@kernel(inline=True)  # forward_dynamics_into's: a call passed every array by value
 def _solve_spd_small_into(M, b, x):
     """``_solve_spd_small`` into ``x`` (n,); beyond n = 3 it eliminates in place on ``M`` and ``x`` (``M`` is lost)."""
     n = b.shape[0]
