@@ -65,7 +65,7 @@ def filter_matrices(k1: np.ndarray, k2: np.ndarray, kf: np.ndarray | None, alpha
     return phi, gam
 
 
-@kernel
+@kernel(inline=True)
 def filter_init(e0, k1, xf):
     """``p(0) = (k1+1) e(0)`` so that ``e_f(0) = 0``; ``r_f(0) = 0``."""
     for a in range(e0.shape[0]):
@@ -73,7 +73,7 @@ def filter_init(e0, k1, xf):
         xf[a, 1] = 0.0
 
 
-@kernel
+@kernel(inline=True)
 def filter_output(e, k1, xf, ef, rf):
     """``e_f = p - (k1+1) e`` and ``r_f`` from the filter state."""
     for a in range(e.shape[0]):
@@ -81,7 +81,7 @@ def filter_output(e, k1, xf, ef, rf):
         rf[a] = xf[a, 1]
 
 
-@kernel
+@kernel(inline=True)
 def filter_advance(e, phi, gam, xf):
     """One tick of the exact ZOH discretization, in place."""
     for a in range(e.shape[0]):
@@ -91,7 +91,7 @@ def filter_advance(e, phi, gam, xf):
         xf[a, 1] = phi[a, 1, 0] * p + phi[a, 1, 1] * r + gam[a, 1] * e[a]
 
 
-@kernel
+@kernel(inline=True)
 def sync_terms(e, ef, peer_e, peer_ef, delta, k3, k4, k1, out):
     """The two synchronization sums of (3.12)/(4.13)/(5.16), into ``out``.
 
