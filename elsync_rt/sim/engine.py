@@ -14,6 +14,7 @@ copy of the same loop, compiled for it in this process (``dispatch.for_law``).
 """
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -675,10 +676,19 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     start = time.perf_counter()
     if cores == 1:
         loop(*args, 0, n_var)
-    else:  # disjoint ranges of variants on threads: the loop releases the GIL
-        bounds = np.linspace(0, n_var, cores + 1).astype(int)
+    else:  # threads (the loop releases the GIL) take the next variant when done with one: a variant that
+        # stops early (diverged) frees its core for the others, where fixed ranges left it idle
+        order = itertools.count()
+
+        def work():
+            for v in iter(lambda: next(order), None):
+                if v >= n_var:
+                    return
+                loop(*args, v, v + 1)
+
         with ThreadPoolExecutor(cores) as pool:
-            list(pool.map(lambda k: loop(*args, bounds[k], bounds[k + 1]), range(cores)))
+            for f in [pool.submit(work) for _ in range(cores)]:
+                f.result()
     wall = time.perf_counter() - start
     return [_result(scen, spec, Record(*(f[v] for f in rec)), int(ran[v]), n_ticks, wall / n_var)
             for v, scen in enumerate(scens)]
