@@ -1,8 +1,9 @@
 """``elsync bench``: measured numbers, never assertions.
 
 - ``sim``: a scenario (default ch3_sim: 5 agents, 40 s at 1 kHz) simulated
-  with the full MCAP log and with no log, pinned to one core, as simulated
-  time over wall time (best of ``--repeat``; compilation excluded by a warm-up).
+  with no log (pinned to one core) and with the full MCAP log (on every core:
+  the writer compresses on a second one), as simulated time over wall time
+  (best of ``--repeat``; compilation excluded by a warm-up).
 - ``tick``: one agent's control step as the live loop calls it (Python ->
   compiled kernel, buffers preallocated, plus the delayed-sample reads of its
   in-links): p50 / p99 / p99.9 in a tight loop and paced at 1 kHz.
@@ -34,24 +35,27 @@ def bench_sim(config: str, repeat: int) -> None:
     from .sim.engine import simulate
 
     scen = load(config)
-    pinned = _pin_one_core()
     simulate(scen.with_overrides(duration=1.0))  # compile / load the cache
     no_log, full = [], []
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         for _ in range(repeat):
+            pinned = _pin_one_core()  # the loop runs on one core
             t0 = time.perf_counter()
-            r = simulate(scen)
+            r = simulate(scen, record_all=False)  # as elsync sim --no-log
             no_log.append(time.perf_counter() - t0)
+            if cpus:  # the log compresses its chunks on a second core
+                os.sched_setaffinity(0, cpus)
             t0 = time.perf_counter()
             r = simulate(scen)
             n = simlog.write(r, out)
             full.append(time.perf_counter() - t0)
         size = out.stat().st_size
-    print(f"bench sim: {scen.name}, {len(scen.agents)} agents, {scen.duration:g} s at {1 / scen.dt:g} Hz ({pinned})")
-    print(f"  no log:   best {min(no_log):.3f} s wall -> {scen.duration / min(no_log):.1f}x real time")
-    print(f"  full log: best {min(full):.3f} s wall -> {scen.duration / min(full):.1f}x real time "
-          f"({n} messages, {size / 1e6:.1f} MB, {1e6 * (min(full) - min(no_log)) / n:.2f} us per message)")
+    print(f"bench sim: {scen.name}, {len(scen.agents)} agents, {scen.duration:g} s at {1 / scen.dt:g} Hz")
+    print(f"  no log ({pinned}):   best {min(no_log):.3f} s wall -> {scen.duration / min(no_log):.1f}x real time")
+    print(f"  full log ({len(cpus) if cpus else 'all'} cores): best {min(full):.3f} s wall -> "
+          f"{scen.duration / min(full):.1f}x real time ({n} messages, {size / 1e6:.1f} MB)")
 
 
 def bench_tick(config: str, repeat: int) -> None:
