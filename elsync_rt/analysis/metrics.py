@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 TAIL_S = 5.0
 EARLY_S = 10.0
@@ -35,33 +36,88 @@ class RunMetrics:
     final_time: float
 
 
-def _row_norms(x: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(x, axis=1)`` of a (T, m) array, the same sums in the same order, column by column
-    (numpy's reduction along a short strided axis is ~10x slower)."""
-    acc = x[:, 0] * x[:, 0]
-    for k in range(1, x.shape[1]):
-        acc += x[:, k] * x[:, k]
-    return np.sqrt(acc)
-
-
 def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, links, task: bool) -> RunMetrics:
     """``y``, ``e``: (N, T, m); ``tau``: (N, T, n); ``links``: (sender index, receiver index) pairs."""
     scale, unit = (1e3, "mm") if task else (180.0 / np.pi, "deg")
-    tail = t >= t[-1] - TAIL_S
-    early = t <= EARLY_S
-    out = []
-    for i, aid in enumerate(ids):
-        en = _row_norms(e[i]) * scale
-        peers = [s for s, r in links if r == i]
-        if peers:
-            sync = np.mean([_row_norms(y[i] - y[s]) for s in peers], axis=0) * scale
-            sync_mean, sync_max = float(sync.mean()), float(sync[tail].max())
-        else:
-            sync_mean = sync_max = float("nan")
-        out.append(AgentMetrics(aid, float(np.sqrt(np.mean(en[tail] ** 2))), float(en[tail].max()), sync_mean,
-                                sync_max, float(np.abs(tau[i]).max())))
-    spread = float(np.mean(y[:, early].max(axis=0) - y[:, early].min(axis=0)) * scale) if len(ids) > 1 else 0.0
-    return RunMetrics(unit, tuple(out), spread, float(t[-1]))
+    n = len(ids)
+    senders = np.array([s for s, _ in links], dtype=np.int64).reshape(-1)
+    receivers = np.array([r for _, r in links], dtype=np.int64).reshape(-1)
+    c = np.ascontiguousarray
+    per_agent = np.empty((n, 5))
+    spread = _metrics_kernel(c(t, dtype=float), c(y, dtype=float), c(e, dtype=float), c(tau, dtype=float),
+                             senders, receivers, scale, TAIL_S, EARLY_S, per_agent)
+    out = tuple(AgentMetrics(aid, *(float(v) for v in per_agent[i])) for i, aid in enumerate(ids))
+    return RunMetrics(unit, out, float(spread) if n > 1 else 0.0, float(t[-1]))
+
+
+@njit(cache=True, nogil=True)
+def _metrics_kernel(t, y, e, tau, senders, receivers, scale, tail_s, early_s, per_agent):
+    """``compute``'s numbers in one pass per agent (numpy's took ~12 ms per ch3_sim run, a fifth of a sweep's
+    time); returns the early spread, fills ``per_agent[i] = rms_tail, max_tail, sync_mean, sync_max_tail,
+    peak_torque``. A NaN anywhere in what a number covers makes it NaN, as numpy's max and mean do."""
+    n_ticks, m = y.shape[1], y.shape[2]
+    t_tail = t[n_ticks - 1] - tail_s
+    for i in range(y.shape[0]):
+        sq, n_tail, mx = 0.0, 0, -np.inf
+        sync_sum, sync_mx, n_peers = 0.0, -np.inf, 0
+        for l in range(receivers.shape[0]):
+            if receivers[l] == i:
+                n_peers += 1
+        for k in range(n_ticks):
+            tail = t[k] >= t_tail
+            if tail:
+                acc = e[i, k, 0] * e[i, k, 0]
+                for a in range(1, m):
+                    acc += e[i, k, a] * e[i, k, a]
+                en = np.sqrt(acc) * scale
+                sq += en * en
+                n_tail += 1
+                mx = _nan_max(mx, en)
+            if n_peers:
+                sync = 0.0
+                for l in range(receivers.shape[0]):
+                    if receivers[l] == i:
+                        s = senders[l]
+                        d = y[i, k, 0] - y[s, k, 0]
+                        acc = d * d
+                        for a in range(1, m):
+                            d = y[i, k, a] - y[s, k, a]
+                            acc += d * d
+                        sync += np.sqrt(acc)
+                sync = sync / n_peers * scale
+                sync_sum += sync
+                if tail:
+                    sync_mx = _nan_max(sync_mx, sync)
+        peak = -np.inf
+        for k in range(n_ticks):
+            for j in range(tau.shape[2]):
+                peak = _nan_max(peak, abs(tau[i, k, j]))
+        per_agent[i, 0] = np.sqrt(sq / n_tail)
+        per_agent[i, 1] = mx
+        per_agent[i, 2] = sync_sum / n_ticks if n_peers else np.nan
+        per_agent[i, 3] = sync_mx if n_peers else np.nan
+        per_agent[i, 4] = peak
+    total, count = 0.0, 0
+    for k in range(n_ticks):
+        if t[k] <= early_s:
+            for a in range(m):
+                lo, hi = y[0, k, a], y[0, k, a]
+                for i in range(1, y.shape[0]):
+                    lo = _nan_min(lo, y[i, k, a])
+                    hi = _nan_max(hi, y[i, k, a])
+                total += hi - lo
+                count += 1
+    return total / count * scale
+
+
+@njit(cache=True, inline="always")
+def _nan_max(a, b):
+    return a if (a != a or a >= b) else b
+
+
+@njit(cache=True, inline="always")
+def _nan_min(a, b):
+    return a if (a != a or a <= b) else b
 
 
 def of_result(result) -> RunMetrics:
