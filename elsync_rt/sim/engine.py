@@ -153,6 +153,8 @@ class Record(NamedTuple):
 MEASURE_Q, MEASURE_X, MEASURE_Q_QDOT = 0, 1, 2
 #: |e| (rad or m) past which a run counts as diverged and stops (any non-finite e or command does too)
 DIVERGENCE_BOUND = 1e3
+#: rows between two threads' states and scratch (``_simulate_group``): enough bytes that no cache line holds both
+ROWS_APART = 16
 #: ring slots of the sent-sample history beyond the longest delay (ticks): the reads of a tick stay inside it
 HISTORY_MARGIN_TICKS = GAP_SEARCH_TICKS + 4
 
@@ -347,8 +349,9 @@ def _advance_plant(i, t, dt, substeps, task, kind, plant, dist, w):
 
 
 @njit(cache=True, inline='always')
-def _law_records(params, states, outs, v, i, share):
-    """Agent ``i``'s ``LawParams``, ``LawState`` and ``LawOutput`` in variant ``v`` (views of the batch).
+def _law_records(params, states, outs, v, row, i, share):
+    """Agent ``i``'s ``LawParams`` in variant ``v``, and its ``LawState`` and ``LawOutput`` in the thread's
+    ``row`` (views of the batch).
 
     ``share`` (``LawSpec.shared_desired``): 1, the state's ``des`` is agent 0's; 2, its ``reg`` too (the
     trajectory's part of the tick, evaluated once per variant-tick into agent 0's state).
@@ -357,33 +360,34 @@ def _law_records(params, states, outs, v, i, share):
     p = LawParams(b.kind[v, i], b.geometry[v, i], b.des_offset[v, i], b.des_terms[v, i], b.gains[v, i],
                   b.gamma_theta[v, i], b.alpha[v, i], b.subtask[v, i], b.theta_hat0[v, i], b.b_hat0[v, i],
                   b.phi[v, i], b.gam[v, i])
-    st = LawState(s.xf[v, i], s.e0[v, i], s.ye0[v, i], s.acc_th[v, i], s.acc_s[v, i],
-                  s.des[v, 0 if share >= 1 else i], s.reg[v, 0 if share >= 2 else i], s.vec[v, i], s.mat[v, i])
-    out = LawOutput(o.e[v, i], o.ef[v, i], o.rf[v, i], o.x[v, i], o.theta_hat[v, i], o.b_hat[v, i],
-                    o.force[v, i], o.tau[v, i])
+    u = row
+    st = LawState(s.xf[u, i], s.e0[u, i], s.ye0[u, i], s.acc_th[u, i], s.acc_s[u, i],
+                  s.des[u, 0 if share >= 1 else i], s.reg[u, 0 if share >= 2 else i], s.vec[u, i], s.mat[u, i])
+    out = LawOutput(o.e[u, i], o.ef[u, i], o.rf[u, i], o.x[u, i], o.theta_hat[u, i], o.b_hat[u, i],
+                    o.force[u, i], o.tau[u, i])
     return p, st, out
 
 
 @njit(cache=True, inline='always')
-def _variant(plant, net, dist, rec, scratch, v):
-    """The records of variant ``v`` (views of the batch)."""
+def _variant(plant, net, dist, rec, scratch, v, row):
+    """The records of variant ``v``, and the scratch of the thread's ``row`` (views of the batch)."""
     pl = Plant(plant.params[v], plant.geometry[v], plant.q0[v], plant.torque_limit[v], plant.force_limit[v])
     nt = Network(net.sender[v], net.delay_offset[v], net.delay_terms[v], net.delta[v], net.k3[v], net.k4[v],
                  net.in_links[v])
     ds = Disturbances(dist.agent[v], dist.axis[v], dist.start[v], dist.stop[v], dist.amplitude[v])
     rc = Record(rec.q[v], rec.x[v], rec.e[v], rec.ef[v], rec.rf[v], rec.tau[v], rec.force[v], rec.theta_hat[v],
                 rec.b_hat[v], rec.peer[v], rec.delay_requested[v], rec.delay_realized[v], rec.late[v])
-    w = scratch
-    sc = Scratch(w.q[v], w.qd[v], w.hist[v], w.hist_ticks[v], w.y[v], w.tau[v], w.peer_e[v], w.peer_ef[v],
-                 w.peer_delta[v], w.peer_k3[v], w.peer_k4[v], w.sample[v], w.force[v], w.applied[v], w.jtf[v],
-                 w.jac[v], w.heun[v], w.fd_mats[v], w.fd_vecs[v])
+    w, u = scratch, row
+    sc = Scratch(w.q[u], w.qd[u], w.hist[u], w.hist_ticks[u], w.y[u], w.tau[u], w.peer_e[u], w.peer_ef[u],
+                 w.peer_delta[u], w.peer_k3[u], w.peer_k4[u], w.sample[u], w.force[u], w.applied[u], w.jtf[u],
+                 w.jac[u], w.heun[u], w.fd_mats[u], w.fd_vecs[u])
     return pl, nt, ds, rc, sc
 
 
 @kernel
 def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
-                 dist, params, states, outs, rec, scratch, v):
-    """Variant ``v`` of the batch from start to end (or to its diverged tick); returns the ticks it ran.
+                 dist, params, states, outs, rec, scratch, v, row):
+    """Variant ``v`` of the batch (in the state and scratch ``row``) from start to end (or to its diverged tick); returns the ticks it ran.
 
     With ``share`` > 0 (its agents share the desired trajectory, and the law has a ``desired``), the
     trajectory's part of a tick runs once per tick, for agent 0, and every agent's step reads it there.
@@ -391,7 +395,7 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
     """
-    pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v)
+    pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v, row)
     n_agents = w.q.shape[0]
     m = w.peer_e.shape[1]
     ring = w.hist_ticks.shape[0]
@@ -399,7 +403,7 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
 
     # t = 0: initial states, and the initial samples agents exchange before the start
     for i in range(n_agents):
-        p, s, o = _law_records(params, states, outs, v, i, 0)
+        p, s, o = _law_records(params, states, outs, v, row, i, 0)
         _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
         yy = w.q[i] if measure == MEASURE_Q else w.y
         law_init(law_id, 0.0, yy, dt, p, s)
@@ -411,14 +415,14 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
         newest = k - 1 if k > 0 else 0
         slot = k % ring
         if share > 0:
-            p, s, o = _law_records(params, states, outs, v, 0, 0)
+            p, s, o = _law_records(params, states, outs, v, row, 0, 0)
             law_desired(law_id, t, p, s)
         for i in range(n_agents):
             nl = _read_peers(i, k, t, dt, record_all, nt, w, newest, rc)
             peers = PeerInputs(w.peer_e[:nl], w.peer_ef[:nl], w.peer_delta[:nl], w.peer_k3[:nl], w.peer_k4[:nl])
             _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
             yy = w.q[i] if measure == MEASURE_Q else w.y
-            p, s, o = _law_records(params, states, outs, v, i, share)
+            p, s, o = _law_records(params, states, outs, v, row, i, share)
             if share > 0:
                 law_step_given_desired(law_id, t, yy, dt, peers, p, s, o)
             else:
@@ -436,8 +440,9 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
 
 @njit(cache=True, nogil=True)
 def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
-              dist, params, states, outs, rec, scratch, ran, first, stop):
-    """Variants ``first <= v < stop`` of a batch, in place on ``rec``; ``ran[v]``: the ticks variant ``v`` ran.
+              dist, params, states, outs, rec, scratch, ran, v, row):
+    """Variant ``v`` of a batch, in place on ``rec``, in the state and scratch ``row`` (set up by
+    ``_fresh_row``); ``ran[v]``: the ticks it ran.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
     (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
@@ -475,22 +480,26 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
     net : Network
     dist : Disturbances
     params : LawParams
+    params : LawParams
+        Every field with two leading axes ``[variant, agent]`` (``control.law``).
     states : LawState
     outs : LawOutput
-        Every field with two leading axes ``[variant, agent]`` (``control.law``).
+        Every field with two leading axes ``[row, agent]``: a thread's state, ``ROWS_APART`` rows apart.
     rec : Record
         Filled in place, index ``[variant, agent, tick, axis]`` and ``[variant, link, tick]``.
     scratch : Scratch
+        Index ``[row, ...]``.
     ran : (V,) int
         Written: the ticks each variant ran.
-    first, stop : int
-        The range of variants to run.
+    v : int
+        The variant.
+    row : int
+        The row of ``states``, ``outs`` and ``scratch`` it runs in (a thread's own).
 
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
-    for v in range(first, stop):
-        ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
-                              plant, net, dist, params, states, outs, rec, scratch, v)
+    ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
+                          plant, net, dist, params, states, outs, rec, scratch, v, row)
 
 
 def _loop_for(spec: LawSpec):
@@ -651,9 +660,10 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     net = _stack([pk[1] for pk in packed])
     dist = _stack([pk[2] for pk in packed])
     params = _stack([_stack(pk[3]) for pk in packed])
-    states = _stack([_stack([new_state(m, n_par, n) for _ in range(n_agents)]) for _ in range(n_var)])
-    outs = _stack([_stack([new_output(m, n, n_par) for _ in range(n_agents)]) for _ in range(n_var)])
-    outs.theta_hat[:] = params.theta_hat0
+    cores = max(1, min(threads or _usable_cores(), n_var))
+    rows = cores * ROWS_APART  # thread j runs its variants in row j * ROWS_APART of the states and scratch
+    states = _stack([_stack([new_state(m, n_par, n) for _ in range(n_agents)]) for _ in range(rows)])
+    outs = _stack([_stack([new_output(m, n, n_par) for _ in range(n_agents)]) for _ in range(rows)])
     task = spec.task_space
     z = np.zeros
     full = n_ticks if record_all else 0
@@ -665,33 +675,47 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
     ny = 2 * n if measure == MEASURE_Q_QDOT else m
     ring = min(n_ticks, max(_longest_delay_ticks(pk[1], scen0.dt) for pk in packed) + HISTORY_MARGIN_TICKS)
-    scratch = _scratch(n_var, plant.q0, m, net.in_links.shape[2], max(ring, 1), ny)
+    scratch = _scratch(rows, np.zeros((rows, *plant.q0.shape[1:])), m, net.in_links.shape[2], max(ring, 1), ny)
     ran = np.zeros(n_var, dtype=np.int64)
-    cores = max(1, min(threads or _usable_cores(), n_var))
     loop = _loop_for(spec)
     share = spec.shared_desired if share_desired and spec.law_id >= 0 and _shares_desired(params) else 0
     args = (spec.law_id, share, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
-    loop(*args, 0, 0)  # no variant: loads (or compiles) the loop outside the timing
+    # compile (or load the cache) outside the timing: a variant of 0 ticks
+    loop(*args[:8], 0, *args[9:], 0, 0)
+    order = itertools.count()
+
+    def work(row):
+        """Variants one at a time, the next one free (a variant that stops early, diverged, frees its core),
+        each in this thread's own row: threads writing the rows of neighbouring variants shared cache
+        lines, and two threads ran slower than one."""
+        for v in iter(lambda: next(order), None):
+            if v >= n_var:
+                return
+            _fresh_row(plant, params, states, outs, scratch, v, row)
+            loop(*args, v, row)
+
     start = time.perf_counter()
     if cores == 1:
-        loop(*args, 0, n_var)
-    else:  # threads (the loop releases the GIL) take the next variant when done with one: a variant that
-        # stops early (diverged) frees its core for the others, where fixed ranges left it idle
-        order = itertools.count()
-
-        def work():
-            for v in iter(lambda: next(order), None):
-                if v >= n_var:
-                    return
-                loop(*args, v, v + 1)
-
+        work(0)
+    else:  # threads: the loop releases the GIL
         with ThreadPoolExecutor(cores) as pool:
-            for f in [pool.submit(work) for _ in range(cores)]:
+            for f in [pool.submit(work, j * ROWS_APART) for j in range(cores)]:
                 f.result()
     wall = time.perf_counter() - start
     return [_result(scen, spec, Record(*(f[v] for f in rec)), int(ran[v]), n_ticks, wall / n_var)
             for v, scen in enumerate(scens)]
+
+
+def _fresh_row(plant, params, states, outs, scratch, v, row) -> None:
+    """The state and scratch of ``row`` as a run of variant ``v`` starts (what a new state and
+    ``_scratch`` hold): zeros, the plants at ``q0``, ``theta_hat = theta_hat0``, only tick 0's samples held."""
+    for f in (*states, *outs, *scratch):
+        f[row] = 0
+    scratch.q[row] = plant.q0[v]
+    outs.theta_hat[row] = params.theta_hat0[v]
+    scratch.hist_ticks[row] = -1
+    scratch.hist_ticks[row, 0] = 0
 
 
 def _usable_cores() -> int:
