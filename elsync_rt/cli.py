@@ -26,6 +26,39 @@ def _duration(text: str) -> float:
     return v
 
 
+def _live_address(text: str) -> tuple[str, int]:
+    from .live import LiveUsageError, parse_address
+
+    try:
+        return parse_address(text)
+    except LiveUsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _start_live(args, name: str):
+    """The live aggregator for ``--live`` (None without it); UsageError (exit 2) if it cannot serve there."""
+    if args.live is None:
+        return None
+    from .live import LiveUsageError, check_bind, require_sdk
+    from .live.server import AggregatorError, start_aggregator
+
+    host, port = args.live
+    try:
+        require_sdk()
+        warning = check_bind(host, args.live_public)
+    except LiveUsageError as exc:
+        raise UsageError(f"--live: {exc}") from None
+    if warning:
+        print(f"elsync {args.verb}: {warning}", file=sys.stderr)
+    try:
+        srv = start_aggregator(host, port, name=name)
+    except AggregatorError as exc:
+        raise UsageError(f"--live {host}:{port}: cannot start the live server: {exc}") from None
+    print(f"live view: {srv.url} (Foxglove: Open connection > Foxglove WebSocket; layout: docs/foxglove/)",
+          file=sys.stderr, flush=True)
+    return srv
+
+
 def _load(path: str, *, sync: bool | None = None, duration: float | None = None):
     from .config import load
 
@@ -108,12 +141,16 @@ def cmd_agent(args) -> int:
 
     from .net.auth import AuthSetupError
 
+    if not 0.0 <= args.phase_us < scen.dt * 1e6:
+        raise UsageError(f"--phase-us {args.phase_us}: expected 0 <= phase < the tick period "
+                         f"({scen.dt * 1e6:g} us)")
+    if args.live is not None and args.live_forward:
+        raise UsageError("--live and --live-forward contradict each other")
+    live = _start_live(args, f"elsync agent {args.id} ({scen.name})")
     try:
-        if not 0.0 <= args.phase_us < scen.dt * 1e6:
-            raise UsageError(f"--phase-us {args.phase_us}: expected 0 <= phase < the tick period "
-                             f"({scen.dt * 1e6:g} us)")
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,
-                         phase_ns=int(args.phase_us * 1000))
+                         phase_ns=int(args.phase_us * 1000),
+                         live=live.listen if live is not None else args.live_forward)
     except AuthSetupError as exc:
         raise UsageError(f"{args.config}: {exc}") from None
     except devices.DeviceError as exc:
@@ -128,16 +165,24 @@ def cmd_agent(args) -> int:
     except (AgentFault, OSError) as exc:
         print(f"elsync agent {args.id}: {exc}", file=sys.stderr)
         return EXIT_FAULT
+    finally:
+        if live is not None:
+            live.stop()
 
 
-def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realtime: bool = True) -> int:
+def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realtime: bool = True,
+                       live=None) -> int:
     from .analysis import livesummary
     from .runtime.launch import LaunchError, launch
 
     try:
-        paths, codes = launch(config_path, scen, out_dir, realtime=realtime)
+        paths, codes = launch(config_path, scen, out_dir, realtime=realtime,
+                              live_forward=live.listen if live is not None else None)
     except LaunchError as exc:
         raise UsageError(str(exc)) from None
+    finally:
+        if live is not None:
+            live.stop()
     present = [p for p in paths if p.exists()]
     if present:
         print(livesummary.summary([str(p) for p in present], title=title))
@@ -150,9 +195,10 @@ def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realti
 def cmd_launch(args) -> int:
     scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
+    live = _start_live(args, f"elsync launch ({scen.name})")
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
-                              realtime=not args.no_realtime)
+                              realtime=not args.no_realtime, live=live)
 
 
 def cmd_demo(args) -> int:
@@ -198,6 +244,40 @@ def cmd_replay(args) -> int:
             print(f"re-run of {p}:\n{text}")
             ok_all &= ok
         return EXIT_OK if ok_all else EXIT_FAULT
+    return EXIT_OK
+
+
+def cmd_view(args) -> int:
+    from .live import LiveUsageError, check_bind, require_sdk
+
+    missing = [p for p in args.logs if not Path(p).is_file()]
+    if missing:
+        raise UsageError(f"no such log file: {', '.join(missing)}")
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: expected 0..65535")
+    if not (args.speed > 0 and math.isfinite(args.speed)):
+        raise UsageError(f"--speed {args.speed}: expected a positive factor")
+    try:
+        require_sdk()
+        warning = check_bind(args.host, args.live_public)
+    except LiveUsageError as exc:
+        raise UsageError(str(exc)) from None
+    if warning:
+        print(f"elsync view: {warning}", file=sys.stderr)
+    from .live.view import serve
+
+    def ready(port, tl):
+        print(f"serving {len(tl)} messages of {len(tl.topics)} topics from {len(args.logs)} logs "
+              f"({(tl.end_ns - tl.start_ns) * 1e-9:.1f} s) on ws://{args.host}:{port}; "
+              f"Ctrl-C to stop", flush=True)
+
+    try:
+        n = serve(args.logs, args.host, args.port, speed=args.speed, on_ready=ready)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except RuntimeError as exc:  # the SDK's bind failure (port in use, address not local)
+        raise UsageError(f"cannot serve on {args.host}:{args.port}: {' '.join(str(exc).split())}") from None
+    print(f"played {n} messages")
     return EXIT_OK
 
 
@@ -262,6 +342,16 @@ def cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def _live_options(p: argparse.ArgumentParser) -> None:
+    from .live import DEFAULT_HOST, DEFAULT_PORT
+
+    p.add_argument("--live", nargs="?", type=_live_address, const=(DEFAULT_HOST, DEFAULT_PORT),
+                   metavar="[HOST:]PORT", help="serve the log's topics live on a Foxglove WebSocket (default "
+                   f"{DEFAULT_HOST}:{DEFAULT_PORT}; extra 'live'); read-only, outside the loop")
+    p.add_argument("--live-public", action="store_true", help="allow --live on a non-loopback address (the "
+                   "stream is not authenticated)")
+
+
 def _run_options(p: argparse.ArgumentParser) -> None:
     """The overrides every verb that runs a scenario takes."""
     p.add_argument("--no-sync", action="store_true", help="set every delta_ij to 0")
@@ -319,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--cpu", type=int, metavar="N", help="pin the loop to CPU N (with real-time settings)")
     a.add_argument("--phase-us", type=float, default=0.0, metavar="US",
                    help="wake this many microseconds after each tick's instant (agents sharing a machine)")
+    _live_options(a)
+    a.add_argument("--live-forward", metavar="NAME", help=argparse.SUPPRESS)  # launch's shared aggregator
     a.set_defaults(func=cmd_agent)
 
     la = sub.add_parser("launch", help="run every agent as a process on this machine (loopback)",
@@ -328,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     _run_options(la)
     la.add_argument("--out", metavar="DIR", help="log directory (default runs/<name>-live)")
     la.add_argument("--no-realtime", action="store_true", help="agents without SCHED_FIFO / memory locking")
+    _live_options(la)
     la.set_defaults(func=cmd_launch)
 
     d = sub.add_parser("demo", help="the thesis's Touch experiment (ch. 3) as three processes, ~20 s",
@@ -347,6 +440,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rerun", action="store_true", help="re-run the control law from the log and check that the "
                    "commands equal the logged ones bit for bit (exit 1 on a mismatch)")
     r.set_defaults(func=cmd_replay)
+
+    v = sub.add_parser("view", help="serve recorded logs to Foxglove with play, pause, seek and speed",
+                       description="Serve LOG... (the agents of one run, or a simulation) on one timeline over a "
+                       "Foxglove WebSocket with playback control; open ws://HOST:PORT in Foxglove. Runs until "
+                       "Ctrl-C. Needs foxglove-sdk (extra 'live').")
+    v.add_argument("logs", nargs="+", metavar="LOG")
+    v.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    v.add_argument("--live-public", action="store_true", help="allow a non-loopback --host (not authenticated)")
+    v.add_argument("--speed", type=float, default=1.0, help="initial playback speed (the app can change it)")
+    v.set_defaults(func=cmd_view)
 
     pl = sub.add_parser("plot", help="thesis-style figures of one or more logs (sync on/off side by side)",
                         description="Write PNG figures of LOG...: positions with the desired trajectory, tracking "

@@ -76,6 +76,12 @@ the main script must be import-safe (``if __name__ == "__main__":``).
 The writer process lowers its priority (``nice``), drops SCHED_FIFO if it
 inherited it, and optionally pins itself to ``cpus`` so it never competes
 with the loop's core.
+
+Live view (``live="name"``, :mod:`elsync_rt.live`): the writer process also hands
+every schema, channel and message it writes to the live aggregator listening on
+that abstract Unix socket, without ever waiting for it (``live.forward``): what
+does not fit is dropped there and counted, the file is written exactly as without
+it, and the counts end the log in a ``live_dropped`` event.
 """
 
 from __future__ import annotations
@@ -189,6 +195,8 @@ class AsyncLogWriter:
         the loop never starts before the writer reads.
     control_timeout_s : how long blocking calls (``add_*``, ``flush``,
         ``close``) wait for pipe space before giving up.
+    live : name of a live aggregator's abstract Unix socket (``elsync_rt.live``)
+        the writer process forwards every message to; None: no live view.
     **writer_kwargs : passed to McapLogWriter (chunk_size, chunk_span_ns,
         compression, profile, ...).
 
@@ -210,6 +218,7 @@ class AsyncLogWriter:
         poll_s: float = 0.02,
         start_timeout_s: float = 30.0,
         control_timeout_s: float = 10.0,
+        live: Optional[str] = None,
         **writer_kwargs,
     ) -> None:
         self.path = os.fspath(path)
@@ -246,7 +255,7 @@ class AsyncLogWriter:
             target=_writer_main,
             name="elsync-log-writer",
             args=(r_conn, st_w, self.path, dict(writer_kwargs), events_topic, float(idle_flush_s),
-                  float(poll_s), int(nice), list(cpus) if cpus is not None else None),
+                  float(poll_s), int(nice), list(cpus) if cpus is not None else None, live),
             daemon=False,
         )
         self.process.start()
@@ -640,7 +649,8 @@ class AsyncLogWriter:
 # ======================================================================
 # writer process
 # ======================================================================
-def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_flush_s, poll_s, nice, cpus) -> None:
+def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_flush_s, poll_s, nice, cpus,
+                 live=None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     stop = []
@@ -675,6 +685,14 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
         status_conn.send_bytes(f"{type(exc).__name__}: {exc}".encode())
         status_conn.close()
         sys.exit(1)
+    tee = None
+    if live:
+        try:  # the live view must never stop the log: without it, log as before
+            from ..live.forward import LiveForwarder, LiveTee
+
+            w = tee = LiveTee(w, LiveForwarder(live), events_topic)
+        except Exception:  # noqa: BLE001
+            traceback.print_exc()
     status_conn.send_bytes(b"ok")
     status_conn.close()
     dropped = 0
@@ -716,6 +734,8 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
                     if kind == K_CLOSE:
                         eof = True
                         break
+            if tee is not None:
+                _pump(tee)
             if stop:
                 break  # SIGTERM: finish with what has arrived
             now = time.monotonic()
@@ -734,6 +754,10 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
             w.write(cid, last_t, encode(event(last_t * 1e-9, "log_dropped", {
                 "dropped": dropped, "ticks": dropped_batches, "incomplete_bytes_at_eof": broken_tail,
                 "unknown_channel": _BAD[0]})))
+        if tee is not None:
+            tee.event("live_dropped", tee.fwd.stats(), final=True)  # always: the stream's account of itself
+            _pump(tee)
+            tee.fwd.close()
     except BaseException:
         exit_code = 1
         traceback.print_exc()
@@ -745,6 +769,14 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
             traceback.print_exc()
     if exit_code:
         sys.exit(exit_code)
+
+
+def _pump(tee) -> None:
+    """Forward what the live tee queued; a fault of the live view is printed, never passed to the log."""
+    try:
+        tee.pump()
+    except Exception:  # noqa: BLE001
+        traceback.print_exc()
 
 
 _BAD = [0]  # messages with an unregistered channel id (writer process only); rows without a layout too

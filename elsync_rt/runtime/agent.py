@@ -150,8 +150,9 @@ class Agent:
 
     def __init__(self, scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
                  status_stream=None, start_timeout_s: float = 60.0, cpu: int | None = None,
-                 phase_ns: int = 0):
+                 phase_ns: int = 0, live: str | None = None):
         self.scen = scen
+        self.live = live  # the live aggregator's socket name: the log writer forwards to it (elsync_rt.live)
         self.id = agent_id
         self.me = scen.agents[scen.agent_index(agent_id)]
         if self.me.address is None:
@@ -465,7 +466,7 @@ class Agent:
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id))
+        self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id), live=self.live)
         self.ep = None
         try:
             self.ch_config = register_topic(self.log, CONFIG_TOPIC)
@@ -934,9 +935,11 @@ class Agent:
 
 
 def run_agent(scen: Scenario, agent_id: int, out_path: str, *, realtime: bool = True,
-              duration: float | None = None, cpu: int | None = None, phase_ns: int = 0) -> int:
+              duration: float | None = None, cpu: int | None = None, phase_ns: int = 0,
+              live: str | None = None) -> int:
     status = sys.stderr if sys.stderr.isatty() else None
-    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status, cpu=cpu, phase_ns=phase_ns)
+    agent = Agent(scen, agent_id, out_path, realtime=realtime, status_stream=status, cpu=cpu, phase_ns=phase_ns,
+                  live=live)
     code = agent.run(duration)
     if agent.faulted:
         print(f"elsync agent {agent_id}: stopped: {agent.faulted}", file=sys.stderr)

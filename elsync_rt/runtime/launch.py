@@ -25,8 +25,11 @@ def agent_log_path(out_dir: Path, scen: Scenario, agent_id: int, sync: bool) -> 
 
 
 def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = True, quiet: bool = False,
-           extra_env: dict | None = None) -> tuple[list[Path], list[int]]:
-    """Start one ``elsync agent`` per configured agent, wait for all; returns (log paths, exit codes)."""
+           extra_env: dict | None = None, live_forward: str | None = None) -> tuple[list[Path], list[int]]:
+    """Start one ``elsync agent`` per configured agent, wait for all; returns (log paths, exit codes).
+
+    ``live_forward``: the socket name of a running live aggregator (``elsync_rt.live.server``) that every
+    agent's log writer forwards to, so that one Foxglove server shows them all."""
     for a in scen.agents:
         if a.address is None or not is_loopback(a.address[0]):
             raise LaunchError(f"{scen.source}: agents[{scen.agent_index(a.id)}].address: launch runs every agent "
@@ -52,6 +55,8 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
             cmd.append("--no-sync")
         if not realtime:
             cmd.append("--no-realtime")
+        if live_forward:
+            cmd += ["--live-forward", live_forward]
         # the agents share this machine's CPUs: stagger their wake-ups over the tick instead of all
         # waking at once and queueing for two cores
         cmd += ["--phase-us", f"{n * scen.dt * 1e6 / len(scen.agents):.1f}"]
