@@ -27,6 +27,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import deque
@@ -34,6 +35,8 @@ from collections import deque
 from .forward import RECORD, abstract_address
 
 RECV_BYTES = 1 << 20
+DRAIN_S = 3.0  # after SIGTERM: at most this long to serve what is still queued
+STOP_S = 2.0  # then at most this long for the SDK to close its clients' connections
 
 
 class _OutboxCounter(logging.Handler):
@@ -144,35 +147,10 @@ class Aggregator:
 
     def run(self) -> None:
         parent = os.getppid()
-        buf = bytearray(RECV_BYTES)  # one receive buffer for every packet (no allocation per receive)
-        view = memoryview(buf)
+        self._buf = bytearray(RECV_BYTES)  # one receive buffer for every packet (no allocation per receive)
+        self._view = memoryview(self._buf)
         while not self.stop:
-            for key, _ev in self.sel.select(timeout=0.2):
-                if key.data is None:
-                    try:
-                        s, _ = self.listen.accept()
-                    except BlockingIOError:
-                        continue
-                    s.setblocking(False)
-                    self.sel.register(s, selectors.EVENT_READ, _Source(s))
-                    self.sources += 1
-                    continue
-                src = key.data
-                for _ in range(64):  # bounded: one busy writer must not starve the others
-                    try:
-                        n = src.sock.recv_into(buf)
-                    except BlockingIOError:
-                        break
-                    except OSError:
-                        n = 0
-                    if not n:
-                        self.sel.unregister(src.sock)
-                        src.sock.close()
-                        break
-                    try:
-                        self._packet(src, view[:n])
-                    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-                        src.unknown += 1  # a malformed packet: skip it, keep serving
+            self._poll(0.2)
             while self.resend:
                 cid = self.resend.popleft()
                 for ch in self.channels.values():
@@ -181,16 +159,60 @@ class Aggregator:
                             ch.base.log(data, t)
             if os.getppid() != parent:  # whoever started us is gone: nobody will stop us
                 break
+        # stopped (the run is over): serve what the writers sent before they closed, for a bounded time
+        t_end = time.monotonic() + DRAIN_S
+        while self._poll(0.05) and time.monotonic() < t_end:
+            pass
         self.close()
 
+    def _poll(self, timeout: float) -> bool:
+        """Accept writers and apply the packets waiting on their sockets; True if there were any."""
+        got = False
+        buf, view = self._buf, self._view
+        for key, _ev in self.sel.select(timeout=timeout):
+            got = True
+            if key.data is None:
+                try:
+                    s, _ = self.listen.accept()
+                except BlockingIOError:
+                    continue
+                s.setblocking(False)
+                self.sel.register(s, selectors.EVENT_READ, _Source(s))
+                self.sources += 1
+                continue
+            src = key.data
+            for _ in range(64):  # bounded: one busy writer must not starve the others
+                try:
+                    n = src.sock.recv_into(buf)
+                except BlockingIOError:
+                    break
+                except OSError:
+                    n = 0
+                if not n:
+                    self.sel.unregister(src.sock)
+                    src.sock.close()
+                    break
+                try:
+                    self._packet(src, view[:n])
+                except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+                    src.unknown += 1  # a malformed packet: skip it, keep serving
+        return got
+
     def close(self) -> None:
+        print(f"elsync live: served {self.messages} messages from {self.sources} log writers on port "
+              f"{self.port}; client outbox overflows (the SDK dropped that client's oldest messages): "
+              f"{self.outbox.count}", file=sys.stderr, flush=True)
+        # the SDK's stop waits for every client's connection to close, which a client that does not
+        # read never does: give it STOP_S, then the process exits anyway (main: os._exit)
+        t = threading.Thread(target=self._stop_server, daemon=True)
+        t.start()
+        t.join(STOP_S)
+
+    def _stop_server(self) -> None:
         try:
             self.server.stop()
         except Exception:  # noqa: BLE001
             pass
-        print(f"elsync live: served {self.messages} messages from {self.sources} log writers on port "
-              f"{self.port}; client outbox overflows (the SDK dropped that client's oldest messages): "
-              f"{self.outbox.count}", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:
@@ -218,7 +240,9 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _term)
     print(f"ready {agg.port}", flush=True)
     agg.run()
-    return 0
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # not the interpreter's exit: the SDK's atexit shutdown can wait on a stalled client too
 
 
 class AggregatorProcess:
