@@ -265,6 +265,33 @@ def test_writer_with_a_live_server_that_never_reads_loses_nothing_in_the_file(tm
     assert live["sent"] + live["dropped"] == n + len(ups)  # every message accounted for
 
 
+def test_writer_outlives_a_live_server_that_dies_mid_run(tmp_path):
+    import threading
+
+    name = f"elsync-dies-{time.monotonic_ns()}"
+    lst = _listener(name)
+    got = []
+
+    def serve_a_little():  # read some packets, then vanish (as a crashed aggregator would)
+        conn, _ = lst.accept()
+        while len(got) < 20:
+            got.append(conn.recv(1 << 20))
+        conn.close()
+        lst.close()
+
+    th = threading.Thread(target=serve_a_little, daemon=True)
+    th.start()
+    n = _write_log(tmp_path / "c.mcap", name)
+    th.join(10)
+    lg = read_log(str(tmp_path / "c.mcap"))
+    assert len(lg["/agent/1/timing"]) == n and not lg.truncated  # the log is whole
+    evs = lg["/agent/1/events"].messages
+    states = [e["detail"]["state"] for e in evs if e["kind"] == "live"]
+    assert states[:2] == ["up", "down"]  # noted as an event; the writer carried on
+    live = next(e["detail"] for e in evs if e["kind"] == "live_dropped")
+    assert live["sent"] > 0 and live["dropped"] > 0 and not live["connected"]
+
+
 def test_writer_without_a_live_server_logs_as_before(tmp_path):
     n = _write_log(tmp_path / "b.mcap", f"elsync-nobody-{time.monotonic_ns()}", n_ticks=300)
     lg = read_log(str(tmp_path / "b.mcap"))
