@@ -209,7 +209,8 @@ def cmd_demo(args) -> int:
     out_dir = Path(args.out)
     print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
           f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
-    code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run")
+    live = _start_live(args, f"elsync demo ({scen.name})")
+    code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run", live=live)
     logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
     print(f"\nlogs: {', '.join(str(p) for p in logs)}")
     print(f"summary again:  elsync replay {out_dir}/{scen.name}-agent*.mcap")
@@ -265,6 +266,7 @@ def cmd_view(args) -> int:
     if warning:
         print(f"elsync view: {warning}", file=sys.stderr)
     from .live.view import serve
+    from .log.reader import LogReadError
 
     def ready(port, tl):
         print(f"serving {len(tl)} messages of {len(tl.topics)} topics from {len(args.logs)} logs "
@@ -273,7 +275,7 @@ def cmd_view(args) -> int:
 
     try:
         n = serve(args.logs, args.host, args.port, speed=args.speed, on_ready=ready)
-    except ValueError as exc:
+    except (ValueError, LogReadError) as exc:
         raise UsageError(str(exc)) from None
     except RuntimeError as exc:  # the SDK's bind failure (port in use, address not local)
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {' '.join(str(exc).split())}") from None
@@ -428,6 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "processes for about 20 s, then say where the logs are.")
     d.add_argument("--duration", type=_duration, default=20.0, metavar="S")
     d.add_argument("--out", metavar="DIR", default="runs/demo")
+    _live_options(d)
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("replay", help="summarize logs; export CSV; recover a cut log; re-run the law bit for bit",

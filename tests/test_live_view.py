@@ -322,6 +322,9 @@ def test_bad_live_addresses_exit_2_before_anything_runs(tmp_path):
         _one_error_line(cli("launch", cfg, "--duration", 1, "--live", f"127.0.0.1:{port}"),
                         "cannot start the live server")
         _one_error_line(cli("view", ROOT / "nope.mcap", "--port", port), "no such log file")
+        (tmp_path / "bad.mcap").write_text("not a log")
+        _one_error_line(cli("view", tmp_path / "bad.mcap", "--port", 0), "not an MCAP file")
+        _one_error_line(cli("view", ROOT / "docs" / "foxglove" / "ch3_exp.json", "--port", 70000), "--port")
 
 
 def test_live_without_the_sdk_names_the_extra(tmp_path):
