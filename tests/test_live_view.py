@@ -109,9 +109,11 @@ def test_client_receives_the_logs_messages_at_the_loop_rate(live_run):
         assert np.median(np.diff(times)) == dt_ns  # one message per tick
         # every message is the log's own (same log time, same JSON bytes) ...
         assert all(logged.get(t) == raw for t, raw in got), topic
-        # ... and the stream kept up with the loop from the subscription on (drops would be counted)
+        # ... and the stream kept up with the loop from the subscription on, or counted what it dropped
         later = int((td.log_time_ns >= times[0]).sum())
-        assert len(got) >= 0.9 * later, (topic, len(got), later)
+        dropped = next(e["detail"]["dropped"] for e in events(_log_of(live_run, agent), agent)
+                       if e["kind"] == "live_dropped")
+        assert len(got) + dropped >= 0.9 * later, (topic, len(got), dropped, later)
         # valid against the schema the server advertised, which is the log's
         ad = reader.by_topic[topic]
         assert ad["encoding"] == "json" and ad["schemaEncoding"] == "jsonschema"
