@@ -57,7 +57,7 @@ class _Source:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.schemas: dict[int, tuple[str, str, str]] = {}
-        self.channels: dict[int, object] = {}
+        self.channels: dict[int, tuple] = {}  # its channel id -> (SDK channel base, latched deque or None)
         self.unknown = 0
 
 
@@ -126,15 +126,14 @@ class Aggregator:
             while q + RECORD.size <= n:
                 cid, t, ln = unpack(p, q)
                 q += RECORD.size
-                ch = chans.get(cid)
-                if ch is None:
+                target = chans.get(cid)
+                if target is None:
                     src.unknown += 1
                 else:
                     data = bytes(mv[q:q + ln])
-                    ch.base.log(data, t)
-                    lat = self.latched.get(ch.id())
-                    if lat is not None:
-                        lat.append((data, t))
+                    target[0].log(data, t)
+                    if target[1] is not None:
+                        target[1].append((data, t))
                     self.messages += 1
                 q += ln
         elif kind == b"S":
@@ -143,7 +142,8 @@ class Aggregator:
         elif kind == b"C":
             cid, topic, sid, menc = json.loads(bytes(mv[1:]))
             schema = src.schemas.get(int(sid), ("", "", ""))
-            src.channels[int(cid)] = self._channel(topic, schema, menc)
+            ch = self._channel(topic, schema, menc)
+            src.channels[int(cid)] = (ch.base, self.latched.get(ch.id()))
 
     def run(self) -> None:
         parent = os.getppid()
