@@ -206,3 +206,26 @@ def test_the_trajectory_once_per_tick_gives_the_bits_of_once_per_agent(name, vel
     for field in ("q", "e", "ef", "rf", "tau", "peer"):
         assert np.array_equal(getattr(shared, field), getattr(own, field)), field
     assert np.abs(shared.e).max() > 0
+
+
+@pytest.mark.parametrize("name", ["ch3_sim", "ch4_sim", "ch4_exp", "ch5_sim"])
+def test_blocks_of_ticks_give_the_bits_of_tick_by_tick(name):
+    """Each agent runs a block of ticks (up to the shortest delay) before the next agent: every recorded
+    array equals the tick-by-tick loop's, and so does a run that diverges inside a block."""
+    from elsync_rt.sim.engine import _block_ticks, pack, simulate_batch, _spec_of
+
+    scen = _variant(name, 1.0)
+    assert _block_ticks(pack(scen, _spec_of(scen, False))[1], scen.dt) > 1
+    blocks, ticks = (simulate_batch([scen], record_all=True, block_ticks=b)[0] for b in (None, 1))
+    for field in ("q", "e", "ef", "rf", "tau", "peer", "delay_requested", "delay_realized", "late"):
+        assert np.array_equal(getattr(blocks, field), getattr(ticks, field)), field
+    assert blocks.diverged_at is None
+
+
+def test_a_diverging_run_stops_at_the_same_tick_in_blocks():
+    from elsync_rt.sim.engine import simulate_batch
+
+    scen = _variant("ch3_sim", 3.0, k3=[6000.0, 6000.0])  # far past the theorem's bound: the loop blows up
+    blocks, ticks = (simulate_batch([scen], record_all=True, block_ticks=b)[0] for b in (None, 1))
+    assert blocks.diverged_at is not None and blocks.diverged_at == ticks.diverged_at
+    assert np.array_equal(blocks.e, ticks.e, equal_nan=True) and np.array_equal(blocks.q, ticks.q, equal_nan=True)

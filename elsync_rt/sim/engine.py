@@ -153,6 +153,8 @@ class Record(NamedTuple):
 MEASURE_Q, MEASURE_X, MEASURE_Q_QDOT = 0, 1, 2
 #: |e| (rad or m) past which a run counts as diverged and stops (any non-finite e or command does too)
 DIVERGENCE_BOUND = 1e3
+#: the most ticks an agent runs before the next agent's turn (``_run_variant``)
+MAX_BLOCK_TICKS = 32
 #: rows between two threads' states and scratch (``_simulate_group``): enough bytes that no cache line holds both
 ROWS_APART = 16
 #: ring slots of the sent-sample history beyond the longest delay (ticks): the reads of a tick stay inside it
@@ -190,6 +192,10 @@ class Scratch(NamedTuple):
     fd_mats : (V, 2, n, n) float
     fd_vecs : (V, 3, n) float
         ``models.forward_dynamics_into``'s scratch.
+    des_table : (V, B, 4, m) float
+    reg_table : (V, B, 2, n, P) float
+        The desired trajectory's part of each tick of a block (``LawState.des`` and ``reg``), shared by
+        the agents (``_run_variant``).
     """
 
     q: np.ndarray
@@ -211,9 +217,12 @@ class Scratch(NamedTuple):
     heun: np.ndarray
     fd_mats: np.ndarray
     fd_vecs: np.ndarray
+    des_table: np.ndarray
+    reg_table: np.ndarray
 
 
-def _scratch(n_variants: int, q0: np.ndarray, m: int, max_in: int, ring: int, ny: int) -> Scratch:
+def _scratch(n_variants: int, q0: np.ndarray, m: int, max_in: int, ring: int, ny: int, block: int,
+             n_par: int) -> Scratch:
     v, n_agents, n = q0.shape
     hist_ticks = np.full((v, ring), -1, dtype=np.int64)
     hist_ticks[:, 0] = 0  # the initial samples, exchanged before t = 0
@@ -221,7 +230,7 @@ def _scratch(n_variants: int, q0: np.ndarray, m: int, max_in: int, ring: int, ny
     return Scratch(q0.copy(), z((v, n_agents, n)), z((v, n_agents, ring, 2 * m)), hist_ticks, z((v, ny)),
                    z((v, n_agents, n)), z((v, max_in, m)), z((v, max_in, m)), z((v, max_in)), z((v, max_in, m)),
                    z((v, max_in, m)), z((v, 2 * m)), z((v, m)), z((v, n)), z((v, n)), z((v, m, n)),
-                   z((v, 4, n)), z((v, 2, n, n)), z((v, 3, n)))
+                   z((v, 4, n)), z((v, 2, n, n)), z((v, 3, n)), z((v, block, 4, m)), z((v, block, 2, n, n_par)))
 
 
 @kernel(inline=True)
@@ -349,20 +358,16 @@ def _advance_plant(i, t, dt, substeps, task, kind, plant, dist, w):
 
 
 @njit(cache=True, inline='always')
-def _law_records(params, states, outs, v, row, i, share):
+def _law_records(params, states, outs, v, row, i):
     """Agent ``i``'s ``LawParams`` in variant ``v``, and its ``LawState`` and ``LawOutput`` in the thread's
-    ``row`` (views of the batch).
-
-    ``share`` (``LawSpec.shared_desired``): 1, the state's ``des`` is agent 0's; 2, its ``reg`` too (the
-    trajectory's part of the tick, evaluated once per variant-tick into agent 0's state).
-    """
+    ``row`` (views of the batch)."""
     b, s, o = params, states, outs
     p = LawParams(b.kind[v, i], b.geometry[v, i], b.des_offset[v, i], b.des_terms[v, i], b.gains[v, i],
                   b.gamma_theta[v, i], b.alpha[v, i], b.subtask[v, i], b.theta_hat0[v, i], b.b_hat0[v, i],
                   b.phi[v, i], b.gam[v, i])
     u = row
-    st = LawState(s.xf[u, i], s.e0[u, i], s.ye0[u, i], s.acc_th[u, i], s.acc_s[u, i],
-                  s.des[u, 0 if share >= 1 else i], s.reg[u, 0 if share >= 2 else i], s.vec[u, i], s.mat[u, i])
+    st = LawState(s.xf[u, i], s.e0[u, i], s.ye0[u, i], s.acc_th[u, i], s.acc_s[u, i], s.des[u, i], s.reg[u, i],
+                  s.vec[u, i], s.mat[u, i])
     out = LawOutput(o.e[u, i], o.ef[u, i], o.rf[u, i], o.x[u, i], o.theta_hat[u, i], o.b_hat[u, i],
                     o.force[u, i], o.tau[u, i])
     return p, st, out
@@ -380,17 +385,32 @@ def _variant(plant, net, dist, rec, scratch, v, row):
     w, u = scratch, row
     sc = Scratch(w.q[u], w.qd[u], w.hist[u], w.hist_ticks[u], w.y[u], w.tau[u], w.peer_e[u], w.peer_ef[u],
                  w.peer_delta[u], w.peer_k3[u], w.peer_k4[u], w.sample[u], w.force[u], w.applied[u], w.jtf[u],
-                 w.jac[u], w.heun[u], w.fd_mats[u], w.fd_vecs[u])
+                 w.jac[u], w.heun[u], w.fd_mats[u], w.fd_vecs[u], w.des_table[u], w.reg_table[u])
     return pl, nt, ds, rc, sc
+
+
+@njit(cache=True, inline='always')
+def _tabled(s, w, b, share):
+    """The state ``s`` with ``des`` (``share`` >= 1) and ``reg`` (``share`` >= 2) row ``b`` of the block's
+    trajectory tables."""
+    return LawState(s.xf, s.e0, s.ye0, s.acc_th, s.acc_s, w.des_table[b] if share >= 1 else s.des,
+                    w.reg_table[b] if share >= 2 else s.reg, s.vec, s.mat)
 
 
 @kernel
 def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
                  dist, params, states, outs, rec, scratch, v, row):
-    """Variant ``v`` of the batch (in the state and scratch ``row``) from start to end (or to its diverged tick); returns the ticks it ran.
+    """Variant ``v`` of the batch (in the state and scratch ``row``) from start to end (or to its diverged
+    tick); returns the ticks it ran.
 
+    The ticks go in blocks of ``block``: each agent runs a whole block, then the next agent. A sample
+    sent at tick k is read at ``k + T_ij/dt`` or later, so with ``block`` at most the shortest delay
+    (``_block_ticks``) a block reads only what earlier blocks sent, and every number is the one a tick
+    by tick loop gives (a test runs both); an agent's records and state stay at hand through its block.
     With ``share`` > 0 (its agents share the desired trajectory, and the law has a ``desired``), the
-    trajectory's part of a tick runs once per tick, for agent 0, and every agent's step reads it there.
+    trajectory's part of each tick of the block runs once, into ``des_table``/``reg_table``, and every
+    agent's step reads it there. A variant stops after the first tick at which any agent's error or
+    command went non-finite or past ``DIVERGENCE_BOUND`` (every agent recorded up to it).
 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
@@ -399,42 +419,47 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     n_agents = w.q.shape[0]
     m = w.peer_e.shape[1]
     ring = w.hist_ticks.shape[0]
-    diverged = False
+    block = w.des_table.shape[0]
 
     # t = 0: initial states, and the initial samples agents exchange before the start
     for i in range(n_agents):
-        p, s, o = _law_records(params, states, outs, v, row, i, 0)
+        p, s, o = _law_records(params, states, outs, v, row, i)
         _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
         yy = w.q[i] if measure == MEASURE_Q else w.y
         law_init(law_id, 0.0, yy, dt, p, s)
         for a in range(m):
             w.hist[i, 0, a] = s.e0[a]  # e_f(0) = 0
 
-    for k in range(n_ticks):
-        t = k * dt
-        newest = k - 1 if k > 0 else 0
-        slot = k % ring
+    stop = n_ticks  # the first tick at which an agent diverged (n_ticks: none yet)
+    for k0 in range(0, n_ticks, block):
+        k1 = min(k0 + block, n_ticks)
         if share > 0:
-            p, s, o = _law_records(params, states, outs, v, row, 0, 0)
-            law_desired(law_id, t, p, s)
+            p, s, o = _law_records(params, states, outs, v, row, 0)
+            for k in range(k0, k1):
+                law_desired(law_id, k * dt, p, _tabled(s, w, k - k0, 2))
         for i in range(n_agents):
-            nl = _read_peers(i, k, t, dt, record_all, nt, w, newest, rc)
-            peers = PeerInputs(w.peer_e[:nl], w.peer_ef[:nl], w.peer_delta[:nl], w.peer_k3[:nl], w.peer_k4[:nl])
-            _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
-            yy = w.q[i] if measure == MEASURE_Q else w.y
-            p, s, o = _law_records(params, states, outs, v, row, i, share)
-            if share > 0:
-                law_step_given_desired(law_id, t, yy, dt, peers, p, s, o)
-            else:
-                law_step(law_id, t, yy, dt, peers, p, s, o)
-            _apply_output(i, k, slot, force_command, task, record_all, kind, w.q[i], yy, o, pl, w, rc)
-            if _diverged(o):
-                diverged = True
-        w.hist_ticks[slot] = k  # readers of this tick read up to tick k - 1 only
-        if diverged:
-            return k + 1
-        for i in range(n_agents):
-            _advance_plant(i, t, dt, substeps, task, kind, pl, ds, w)
+            p, s, o = _law_records(params, states, outs, v, row, i)
+            for k in range(k0, min(k1, stop + 1)):
+                t = k * dt
+                newest = k - 1 if k > 0 else 0
+                nl = _read_peers(i, k, t, dt, record_all, nt, w, newest, rc)
+                peers = PeerInputs(w.peer_e[:nl], w.peer_ef[:nl], w.peer_delta[:nl], w.peer_k3[:nl],
+                                   w.peer_k4[:nl])
+                _measure(measure, kind, w.q[i], w.qd[i], pl.geometry[i], w.y)
+                yy = w.q[i] if measure == MEASURE_Q else w.y
+                if share > 0:
+                    law_step_given_desired(law_id, t, yy, dt, peers, p, _tabled(s, w, k - k0, share), o)
+                else:
+                    law_step(law_id, t, yy, dt, peers, p, s, o)
+                _apply_output(i, k, k % ring, force_command, task, record_all, kind, w.q[i], yy, o, pl, w, rc)
+                if _diverged(o):
+                    stop = k
+                    break
+                _advance_plant(i, t, dt, substeps, task, kind, pl, ds, w)
+        for k in range(k0, k1):
+            w.hist_ticks[k % ring] = k  # readers of tick k read up to tick k - 1 only
+        if stop < n_ticks:
+            return stop + 1
     return n_ticks
 
 
@@ -620,14 +645,16 @@ def _batch_key(scen: Scenario, packed) -> tuple:
 
 
 def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_form: bool = False,
-                   threads: int | None = None, share_desired: bool = True) -> list[SimResult]:
+                   threads: int | None = None, share_desired: bool = True,
+                   block_ticks: int | None = None) -> list[SimResult]:
     """Run many scenarios on the compiled loop, in parallel over variants; one ``SimResult`` each, in order.
 
     Scenarios of the same law, model, grid and shapes share one batch (a variant axis in every array).
     With ``record_all`` false only ``q``, ``x``, ``e`` and ``tau`` are recorded (enough for
     ``analysis.metrics``; the other arrays of the results have no ticks). ``threads``: at most this many
     cores (default: all numba may use). ``share_desired`` false evaluates the desired trajectory per agent
-    (the same numbers, slower: for the tests that show it).
+    (the same numbers, slower: for the tests that show it). ``block_ticks``: ticks per block of the loop
+    (default: as many as the shortest delay allows, ``_block_ticks``; 1 is tick by tick, the same numbers).
     """
     packed = [pack(s, _spec_of(s, velocity_form)) for s in scens]
     groups: dict[tuple, list[int]] = {}
@@ -636,7 +663,8 @@ def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_
     results: list = [None] * len(scens)
     for members in groups.values():
         for k, res in zip(members, _simulate_group([scens[k] for k in members], [packed[k] for k in members],
-                                                   record_all, velocity_form, threads, share_desired)):
+                                                   record_all, velocity_form, threads, share_desired,
+                                                   block_ticks)):
             results[k] = res
     return results
 
@@ -649,7 +677,18 @@ def _shares_desired(params) -> bool:
                 and np.all(params.des_terms == params.des_terms[:, :1]))
 
 
-def _simulate_group(scens, packed, record_all, velocity_form, threads, share_desired) -> list[SimResult]:
+def _block_ticks(net: Network, dt: float) -> int:
+    """Ticks per block of ``_run_variant``: two fewer than the shortest delay any link of any variant can
+    have (its mean less its terms' amplitudes), so a block reads no sample sent in it; 1 to
+    ``MAX_BLOCK_TICKS``."""
+    if net.delay_offset.size == 0:
+        return MAX_BLOCK_TICKS
+    low = net.delay_offset - np.abs(net.delay_terms[..., TERM_AMP]).sum(axis=-1)
+    return int(min(MAX_BLOCK_TICKS, max(1, np.floor(float(low.min()) / dt) - 2)))
+
+
+def _simulate_group(scens, packed, record_all, velocity_form, threads, share_desired,
+                    block_ticks) -> list[SimResult]:
     scen0 = scens[0]
     spec = _spec_of(scen0, velocity_form)
     info = scen0.model_info
@@ -674,8 +713,11 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
                  z((n_var, n_links, full)), z((n_var, n_links, full), dtype=np.bool_))
     measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
     ny = 2 * n if measure == MEASURE_Q_QDOT else m
-    ring = min(n_ticks, max(_longest_delay_ticks(pk[1], scen0.dt) for pk in packed) + HISTORY_MARGIN_TICKS)
-    scratch = _scratch(rows, np.zeros((rows, *plant.q0.shape[1:])), m, net.in_links.shape[2], max(ring, 1), ny)
+    block = block_ticks or _block_ticks(net, scen0.dt)
+    # the ring also holds the samples of a block sent before peers read them
+    ring = min(n_ticks, max(_longest_delay_ticks(pk[1], scen0.dt) for pk in packed) + HISTORY_MARGIN_TICKS + block)
+    scratch = _scratch(rows, np.zeros((rows, *plant.q0.shape[1:])), m, net.in_links.shape[2], max(ring, 1), ny,
+                       block, n_par)
     ran = np.zeros(n_var, dtype=np.int64)
     loop = _loop_for(spec)
     share = spec.shared_desired if share_desired and spec.law_id >= 0 and _shares_desired(params) else 0
