@@ -4,6 +4,7 @@ from __future__ import annotations
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -54,3 +55,30 @@ def start_agent(config: Path, agent_id: int, out: Path, duration: float, *extra:
 
 def events(log, agent_id: int) -> list[dict]:
     return list(log.topics[f"/agent/{agent_id}/events"].messages)
+
+
+def wait_started(paths, timeout_s: float = 90.0) -> None:
+    """Wait until each agent's log (being written) holds its ``start`` event: the run has begun.
+
+    A fixed sleep raced the agents' start-up (imports, the compiled kernels' cache, the barrier): 4-7 s
+    on a 2-core machine, more when it is loaded, so a signal meant for a running agent could come before
+    its first tick.
+    """
+    from elsync_rt.log.reader import read_log
+
+    deadline = time.monotonic() + timeout_s
+    pending = [Path(p) for p in paths]
+    while pending:
+        assert time.monotonic() < deadline, f"not started within {timeout_s:g} s: {[str(p) for p in pending]}"
+        time.sleep(0.2)
+        left = []
+        for path in pending:
+            try:
+                log = read_log(path)
+                started = any(m.get("kind") == "start" for name, td in log.topics.items()
+                              if name.endswith("/events") for m in td.messages)
+            except (OSError, ValueError, KeyError):  # not there yet, or its first chunk not yet written
+                started = False
+            if not started:
+                left.append(path)
+        pending = left

@@ -13,7 +13,7 @@ from elsync_rt import config
 from elsync_rt.analysis import livesummary
 from elsync_rt.log.reader import read_log
 from elsync_rt.sim.engine import simulate
-from livehelpers import events, scenario_file, start_agent
+from livehelpers import events, scenario_file, start_agent, wait_started
 
 DURATION = 12.0
 
@@ -98,7 +98,8 @@ def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
     cfg = scenario_file(tmp_path)
     dur = 14.0
     procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", dur) for i in (1, 2, 3)}
-    time.sleep(6.0)
+    wait_started([tmp_path / f"a{i}.mcap" for i in (1, 2, 3)])
+    time.sleep(2.0)  # ~2000 ticks in sync, then agent 3 dies
     procs[3].send_signal(signal.SIGKILL)
     procs[3].wait(timeout=10)
     time.sleep(1.5)
@@ -136,7 +137,8 @@ def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
 def test_sigterm_zeroes_output_and_closes_the_log(tmp_path):
     cfg = scenario_file(tmp_path)
     procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 30.0) for i in (1, 2, 3)}
-    time.sleep(6.0)
+    wait_started([tmp_path / f"a{i}.mcap" for i in (1, 2, 3)])
+    time.sleep(1.0)
     for p in procs.values():
         p.send_signal(signal.SIGTERM)
     for i, p in procs.items():
