@@ -137,25 +137,23 @@ class LiveForwarder:
         self._ctl = list(self._announce)  # a new aggregator knows nothing of us yet
         self.changes.append(("up", f"connected to the live server ({self.connects})"))
 
-    def _down(self, reason: str) -> None:
-        if self.sock is not None:
-            try:
-                self.sock.close()
-            except OSError:
-                pass
-        self.sock = None
-        self.reason = reason
-        self._next_try = time.monotonic() + RECONNECT_S
-        self.changes.append(("down", reason))
-
-    def close(self) -> None:
-        self.pump()
+    def _close_socket(self) -> None:
         if self.sock is not None:
             try:
                 self.sock.close()
             except OSError:
                 pass
             self.sock = None
+
+    def _down(self, reason: str) -> None:
+        self._close_socket()
+        self.reason = reason
+        self._next_try = time.monotonic() + RECONNECT_S
+        self.changes.append(("down", reason))
+
+    def close(self) -> None:
+        self.pump()
+        self._close_socket()
 
     def stats(self) -> dict:
         return {"dropped": self.dropped, "sent": self.sent, "dropped_packets": self.dropped_packets,
