@@ -11,7 +11,9 @@ tests until the cache files were deleted).
 ``elsync_rt`` package tree whose freshness stamp is the file's own stamp
 *plus* a digest of the numba-using ``*.py`` files it may depend on: those
 of ``elsync_rt/models`` for a function defined in ``models`` (a leaf
-package), those of the whole ``elsync_rt`` tree for any other function.
+package), those of ``elsync_rt/log`` for one in ``log`` (the simulator's
+log encoder: it calls no other compiled code and none calls it), those of
+the rest of the ``elsync_rt`` tree for any other function.
 Editing compiled code therefore invalidates the caches that may have
 inlined it (a recompile costs seconds), and nothing stale is loaded; edits
 to files without numba (CLI, config, logging) invalidate nothing. Cache
@@ -34,6 +36,9 @@ _installed = False
 
 
 _MODELS_DIR = os.path.join(_ROOT, "models")
+# compiled code that calls no compiled code of the package outside its folder, and that no compiled
+# code outside calls: edits there invalidate its own folder's caches only (the simulator's log encoder)
+_SELF_CONTAINED = (os.path.join(_ROOT, "log"),)
 _files = {}     # path -> (mtime_ns, size, content sha256 or None if no numba)
 _digests = {}   # tuple of per-file entries -> tree digest
 
@@ -57,22 +62,23 @@ def _file_entry(path):
     return digest
 
 
-def _tree_digest(root):
-    """sha256 over (relative path, content) of the *.py files under root that use numba.
+def _tree_digest(root, skip=()):
+    """sha256 over (relative path, content) of the *.py files under root that use numba, outside ``skip``.
 
     Compiled code can only inline other compiled code, so files without
     numba (CLI, config, logging) do not invalidate anything.
     """
     entries = []
     for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not d.startswith("."))
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not d.startswith(".")
+                             and os.path.join(dirpath, d) not in skip)
         for fn in sorted(filenames):
             if fn.endswith(".py"):
                 path = os.path.join(dirpath, fn)
                 digest = _file_entry(path)
                 if digest is not None:
                     entries.append((os.path.relpath(path, root), digest))
-    key = tuple(entries)
+    key = (root, tuple(entries))
     tree = _digests.get(key)
     if tree is None:
         h = hashlib.sha256()
@@ -86,15 +92,18 @@ def _tree_digest(root):
 
 
 def _scope(path, root):
-    """The tree a function's compiled code can depend on.
+    """(tree, folders to skip in it): what a function's compiled code can depend on.
 
     ``models`` is a leaf (it imports nothing else of the package), so its
     functions depend on ``models`` only and are not invalidated by edits
-    elsewhere; any other function may call into the whole package.
+    elsewhere; a ``_SELF_CONTAINED`` folder's functions depend on that folder
+    only and nothing else depends on them; any other function may call into
+    the rest of the package.
     """
-    if path.startswith(_MODELS_DIR + os.sep):
-        return _MODELS_DIR
-    return root
+    for leaf in (_MODELS_DIR, *_SELF_CONTAINED):
+        if path.startswith(leaf + os.sep):
+            return leaf, ()
+    return root, _SELF_CONTAINED
 
 
 def install(root=_ROOT):
@@ -124,7 +133,7 @@ def install(root=_ROOT):
             return self._inner.get_cache_path()
 
         def get_source_stamp(self):
-            return (self._inner.get_source_stamp(), _tree_digest(self._scope))
+            return (self._inner.get_source_stamp(), _tree_digest(*self._scope))
 
         def get_disambiguator(self):
             return self._inner.get_disambiguator()

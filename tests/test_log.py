@@ -800,7 +800,16 @@ def _ops_for(seed: int):
     return kw, ops
 
 
-def _write_ops(path, kw, ops, batch: bool) -> int:
+def _gapped(datas) -> tuple[np.ndarray, bytes]:
+    """write_gapped's layout of ``datas``, the gaps filled with junk (the writer must overwrite it)."""
+    from elsync_rt.log.writer import RECORD_GAP
+
+    return (np.array([len(d) for d in datas], np.int64),
+            b"".join(b"\xa5" * RECORD_GAP + d for d in datas) + b"tail junk past the last message")
+
+
+def _write_ops(path, kw, ops, batch) -> int:
+    """batch: False (a write per message), True (write_batch) or "gapped" (write_gapped)."""
     w = McapLogWriter(path, **kw)
     for i in range(5):
         w.add_channel(f"/c{i}", 0)
@@ -809,6 +818,8 @@ def _write_ops(path, kw, ops, batch: bool) -> int:
             w.write(*op[1:])
         elif op[0] == "flush":
             w.flush()
+        elif batch == "gapped":
+            w.write_gapped(op[1], op[2], *_gapped(op[3]))
         elif batch:
             w.write_batch(*op[1:])
         else:
@@ -829,6 +840,26 @@ def test_write_batch_writes_the_bytes_of_one_write_per_message(tmp_path, seed):
     with open(tmp_path / "b.mcap", "rb") as f:
         r = make_reader(f)
         assert sum(1 for _ in r.iter_messages()) == r.get_summary().statistics.message_count == b
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_write_gapped_writes_the_bytes_of_write_batch(tmp_path, seed):
+    """The compiled log encoder's layout (each message after a junk-filled gap) gives write_batch's file."""
+    kw, ops = _ops_for(seed)
+    a = _write_ops(tmp_path / "a.mcap", kw, ops, batch=True)
+    b = _write_ops(tmp_path / "b.mcap", kw, ops, batch="gapped")
+    assert a == b and (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+
+
+def test_write_gapped_rejects_a_buffer_shorter_than_its_messages(tmp_path):
+    w = McapLogWriter(tmp_path / "g.mcap")
+    c = w.add_channel("/x", 0)
+    lens, buf = _gapped([b"{}", b"[1]"])
+    with pytest.raises(ValueError, match="shorter"):
+        w.write_gapped(c, 0, lens + 100, buf)
+    w.write_gapped(c, [0, 1], lens, buf)
+    w.close()
+    assert [m.data for _, _, m in make_reader(open(tmp_path / "g.mcap", "rb")).iter_messages()] == [b"{}", b"[1]"]
 
 
 def test_write_batch_rejects_what_write_rejects(tmp_path):

@@ -96,6 +96,7 @@ _MSG_DTYPE = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("se
 assert _MSG_DTYPE.itemsize == _MSG_HDR
 _MSG_VOID = np.dtype(f"V{_MSG_HDR}")
 _HDR_GAP = bytes(_MSG_HDR)  # room for a header between two messages' data, filled in afterwards
+RECORD_GAP = _MSG_HDR  # bytes before each message in write_gapped's layout
 
 if sys.byteorder != "little":  # pragma: no cover - MCAP is little-endian
     raise ImportError("elsync_rt.log.writer assumes a little-endian host")
@@ -365,8 +366,27 @@ class McapLogWriter:
         """
         self._check_open()
         count = len(datas)
-        if count == 0:
-            return
+        if count:
+            self._batch(channel_ids, log_times_ns, np.fromiter(map(len, datas), np.int64, count), datas, None)
+
+    def write_gapped(self, channel_ids, log_times_ns, lengths, gapped) -> None:
+        """:meth:`write_batch` of messages laid out back to back in ``gapped``, each after a gap of
+        ``RECORD_GAP`` bytes (its record header goes there): message k is
+        ``gapped[g_k + RECORD_GAP : g_k + RECORD_GAP + lengths[k]]`` with ``g_k`` the sum over
+        earlier messages of ``RECORD_GAP + lengths``. Same bytes as :meth:`write_batch`; a chunk's
+        records are one slice copy of ``gapped`` (the gap bytes are overwritten), no per-message
+        object. The simulator's compiled log encoder (``log.jsonfill``) writes this layout.
+        """
+        self._check_open()
+        lens = np.asarray(lengths, dtype=np.int64)
+        if len(lens):
+            if (lens < 0).any() or int(lens.sum()) + _MSG_HDR * len(lens) > len(gapped):
+                raise ValueError("gapped buffer shorter than its messages")
+            self._batch(channel_ids, log_times_ns, lens, None, memoryview(gapped).cast("B"))
+
+    def _batch(self, channel_ids, log_times_ns, lens, datas, gapped) -> None:
+        """Frame messages of ``lens`` bytes, from ``datas`` (a sequence of bytes) or ``gapped``, into chunks."""
+        count = len(lens)
         chans = np.broadcast_to(np.asarray(channel_ids), (count,))
         times = np.broadcast_to(np.asarray(log_times_ns), (count,))
         if chans.dtype.kind not in "iu" or times.dtype.kind not in "iu":
@@ -376,7 +396,6 @@ class McapLogWriter:
         if times.dtype.kind == "i" and (times < 0).any():
             raise struct.error("log_time_ns must be >= 0 (unsigned 64-bit ns)")
         times = times.astype(np.uint64)
-        lens = np.fromiter(map(len, datas), np.int64, count)
         ends = np.cumsum(lens + _MSG_HDR)  # end of record k, counted from the first record of the batch
         i = 0
         while i < count:
@@ -392,14 +411,17 @@ class McapLogWriter:
             if j == i:
                 self._close_chunk()
                 continue
-            self._frame(chans[i:j], times[i:j], lens[i:j], datas[i:j], (ends[i:j] - lens[i:j] - _MSG_HDR) - base)
+            rel = (ends[i:j] - lens[i:j] - _MSG_HDR) - base
+            body = _HDR_GAP.join(datas[i:j]) if gapped is None else gapped[base + _MSG_HDR:int(ends[j - 1])]
+            self._frame(chans[i:j], times[i:j], lens[i:j], body, rel)
             i = j
 
-    def _frame(self, chans, times, lens, datas, rel) -> None:
-        """Put records into the open chunk; ``rel`` are their offsets from the chunk's current end."""
+    def _frame(self, chans, times, lens, body, rel) -> None:
+        """Put records into the open chunk; ``body`` is their data with a gap for each header but the
+        first, ``rel`` their offsets from the chunk's current end."""
         off = self._pos
         end = off + int(rel[-1] + _MSG_HDR + lens[-1])
-        self._buf[off + _MSG_HDR:end] = _HDR_GAP.join(datas)
+        self._buf[off + _MSG_HDR:end] = body
         offsets = rel + off
         hdr = np.empty(len(lens), _MSG_DTYPE)
         hdr["op"] = OP_MESSAGE

@@ -4,8 +4,9 @@ Topics: ``/config``, ``/agent/<id>/state`` and ``/agent/<id>/peer/<j>`` every
 tick, ``/agent/<id>/events`` (start, stop). A simulation has no wall clock,
 so it writes no ``/timing`` topic. Messages go out tick by tick in log-time
 order, encoded and framed a block of ticks at a time: one orjson call per
-field column and block, one bytes %-format per message, one
-:meth:`~elsync_rt.log.McapLogWriter.write_batch` per block.
+block (a matrix of every logged value), the messages put together in
+compiled code (:mod:`elsync_rt.log.jsonfill`), one
+:meth:`~elsync_rt.log.McapLogWriter.write_gapped` per block.
 
 A run that diverged (a NaN or inf in any logged array: the state arrays, the
 peer samples, the delays) is written up to the last tick at which everything
@@ -18,14 +19,14 @@ exactly as before.
 """
 from __future__ import annotations
 
-from itertools import chain
 from pathlib import Path
 
 import numpy as np
 import orjson
 
 from ..control import registry
-from ..log import McapLogWriter, encode
+from ..log import McapLogWriter, encode, jsonfill
+from ..log.writer import RECORD_GAP
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
 from .engine import DIVERGENCE_BOUND, SimResult
 
@@ -55,36 +56,55 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
             w.write(c, 0, encode(event(0.0, "start", {"mode": "simulation", "sync": scen.sync})))
         count += 1 + len(event_ch)
 
-        # The ticks go out in blocks of _BLOCK. Per block, each field column is encoded with one
-        # orjson call and split into per-tick rows; a message is one bytes %-format of its
-        # channel's template (about 10x cheaper than building a dict per message); the block's
-        # messages, in write order (tick by tick, each tick's channels in order), are framed by one
-        # write_batch (the bytes of a write per message, several times cheaper). A diverged run is
-        # cut before its first non-finite tick.
+        # The ticks go out in blocks of _BLOCK. Per block, one float matrix holds every logged value
+        # (a row per tick: t, each agent's fields, each link's e, ef and delays); orjson writes it in
+        # one call, and log.jsonfill puts each message together from its template and that text in
+        # compiled code (the same bytes as orjson.dumps of the message's dict), laid out for one
+        # write_gapped per block. A diverged run is cut before its first non-finite tick.
         times = result.t.tolist()
         diverged = _divergence(result, ids, has_rf)
         n = diverged["tick"] if diverged else len(times)
         fields = [("q", result.q), ("e", result.e), ("ef", result.ef)] + ([("rf", result.rf)] if has_rf else [])
         fields += [(nm, a) for nm, a in (("tau", result.tau), ("x", result.x), ("force", result.force),
                                          ("theta_hat", result.theta_hat), ("b_hat", result.b_hat)) if a is not None]
-        template = ('{"t":%s,' + ",".join(f'"{nm}":[%s]' for nm, _ in fields) + "}").encode()
-        peer_template = b'{"t":%s,"e":[%s],"ef":[%s],"delay_requested":%s,"delay_realized":%s,"late":%s}'
+        columns = _Columns(result.t)
+        templates = jsonfill.Templates()
+        for i in range(len(ids)):
+            parts = [b'{"t":', columns.time]
+            for nm, a in fields:
+                parts += [f',"{nm}":['.encode(), columns.add(a[i]), b"]"]
+            templates.add(parts + [b"}"])
+        for l in range(len(scen.links)):
+            templates.add([b'{"t":', columns.time, b',"e":[', columns.add(result.peer[l, :, :m]),
+                           b'],"ef":[', columns.add(result.peer[l, :, m:]),
+                           b'],"delay_requested":', columns.add(result.delay_requested[l]),
+                           b',"delay_realized":', columns.add(result.delay_realized[l]),
+                           b',"late":', ("flag", b"false", b"true", l), b"}"])
+        literals, lit_start, lit_end, segs, n_segs = templates.arrays()
         chans = np.array(state_ch + peer_ch, dtype=np.int64)  # one tick's messages, in write order
         dt_ns = int(round(scen.dt * 1e9))
+        rows = min(n, _BLOCK)
+        matrix = np.empty((rows, columns.width))
+        text = np.empty(0, np.uint8)
+        seps = np.empty(rows * (columns.width + 1), np.int64)
+        out = np.empty(templates.max_bytes(rows, RECORD_GAP), np.uint8)
+        lens = np.empty(rows * len(chans), np.int64)
+        late = result.late.astype(np.int64)
         for lo in range(0, n, _BLOCK):
             hi = min(n, lo + _BLOCK)
-            t_rows = _values(result.t[lo:hi])
-            columns = []  # per channel: [message bytes per tick]
-            for i in range(len(ids)):
-                cols = [t_rows] + [_rows(a[i, lo:hi]) for _, a in fields]
-                columns.append([template % row for row in zip(*cols)])
-            for l in range(len(scen.links)):
-                late = [b"true" if v else b"false" for v in result.late[l, lo:hi].tolist()]
-                cols = [t_rows, _rows(result.peer[l, lo:hi, :m]), _rows(result.peer[l, lo:hi, m:]),
-                        _values(result.delay_requested[l, lo:hi]), _values(result.delay_realized[l, lo:hi]), late]
-                columns.append([peer_template % row for row in zip(*cols)])
+            k = hi - lo
+            block = columns.fill(matrix[:k], lo, hi)
+            js = orjson.dumps(block, option=orjson.OPT_SERIALIZE_NUMPY)
+            if len(text) < len(js) + jsonfill.SLACK:
+                text = np.empty(len(js) + len(js) // 8 + jsonfill.SLACK, np.uint8)
+            text[:len(js)] = np.frombuffer(js, np.uint8)
+            n_seps = jsonfill.separators(text, len(js), seps)
+            used = jsonfill.fill(text, seps[:max(n_seps, 0)], k, columns.width, literals, lit_start, lit_end,
+                                 segs, n_segs, late[:, lo:hi], RECORD_GAP, out, lens)
+            if n_seps < 0 or used < 0:  # orjson's text of a float matrix always fits: a bug if not
+                raise RuntimeError(f"log encoding: orjson text of ticks {lo}..{hi} does not fit its matrix")
             t_ns = np.repeat(np.arange(lo, hi, dtype=np.int64) * dt_ns, len(chans))
-            w.write_batch(np.tile(chans, hi - lo), t_ns, list(chain.from_iterable(zip(*columns))))
+            w.write_gapped(np.tile(chans, k), t_ns, lens[:k * len(chans)], out[:used])
         count += n * len(chans)
         if diverged:
             t_stop, reason = times[n], "diverged"
@@ -152,14 +172,25 @@ def _divergence(result: SimResult, ids: list, has_rf: bool) -> dict | None:
             "paths": sorted(f[3] for f in first)}
 
 
-def _rows(a: np.ndarray) -> list[bytes]:
-    """Per-row JSON of a non-empty 2-D float array, without the brackets: [b"1.0,2.0", ...]."""
-    text = orjson.dumps(np.ascontiguousarray(a, dtype=np.float64), option=orjson.OPT_SERIALIZE_NUMPY)
-    return text[2:-2].split(b"],[")
+class _Columns:
+    """The logged arrays as columns of one float matrix (a row per tick); ``add`` returns the
+    template part that names an array's columns."""
 
+    def __init__(self, t: np.ndarray) -> None:
+        self.sources = [t.reshape(-1, 1)]  # each [tick, column]
+        self.width = 1
+        self.time = ("values", 0, 0)
 
-def _values(a: np.ndarray) -> list[bytes]:
-    """JSON of each value of a non-empty 1-D float array: [b"1.0", ...]. Same text as a row of
-    :func:`_rows`; orjson writes a 1-D array ~2x faster than the same values as a column."""
-    text = orjson.dumps(np.ascontiguousarray(a, dtype=np.float64), option=orjson.OPT_SERIALIZE_NUMPY)
-    return text[1:-1].split(b",")
+    def add(self, a: np.ndarray) -> tuple:
+        a = a.reshape(a.shape[0], -1)
+        self.sources.append(a)
+        first = self.width
+        self.width += a.shape[1]
+        return ("values", first, self.width - 1)
+
+    def fill(self, matrix: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        col = 0
+        for a in self.sources:
+            matrix[:, col:col + a.shape[1]] = a[lo:hi]
+            col += a.shape[1]
+        return matrix
