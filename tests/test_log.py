@@ -876,14 +876,15 @@ def test_write_batch_rejects_what_write_rejects(tmp_path):
         w.write_batch(c, 0, [b"{}"])
 
 
+@pytest.mark.parametrize("threads", [True, 3])
 @pytest.mark.parametrize("seed", range(12))
-def test_background_compression_writes_the_same_bytes(tmp_path, seed):
-    """Chunks compressed on the worker thread (several in flight, flushes and oversized messages between)
+def test_background_compression_writes_the_same_bytes(tmp_path, seed, threads):
+    """Chunks compressed on worker threads (several in flight, flushes and oversized messages between)
     give the file of the writer that compresses each chunk as it closes."""
     kw, ops = _ops_for(seed)
     kw = dict(kw, compression="zstd")
     a = _write_ops(tmp_path / "a.mcap", kw, ops, batch=True)
-    b = _write_ops(tmp_path / "b.mcap", dict(kw, background=True), ops, batch=True)
+    b = _write_ops(tmp_path / "b.mcap", dict(kw, background=threads), ops, batch=True)
     assert a == b and (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
 
 

@@ -20,32 +20,33 @@ from numba.cpython.unsafe.numbers import trailing_zeros
 
 __all__ = ["Templates", "SLACK", "fill", "separators"]
 
-SLACK = 16  # bytes past the end that fill may read (text, literals) or write (out)
+SLACK = 32  # bytes past the end that fill may read (text, literals) or write (out)
 FLOAT_TEXT_MAX = 24  # the longest float64 orjson writes: "-2.2250738585072014e-308"
 COMMA, CLOSE = 44, 93  # ord(","), ord("]")
 LITERAL, VALUES, FLAG = 0, 1, 2  # segment kinds
 
 
 @intrinsic
-def _copy16(typingctx, dst, dst_at, src, src_at):
-    """Copy 16 bytes src[src_at:src_at+16] -> dst[dst_at:dst_at+16]: two vector moves, no call, no checks."""
+def _copy32(typingctx, dst, dst_at, src, src_at):
+    """Copy 32 bytes src[src_at:src_at+32] -> dst[dst_at:dst_at+32]: vector moves, no call, no checks."""
     sig = types.void(dst, types.intp, src, types.intp)
 
     def codegen(context, builder, signature, args):
         d = context.make_array(signature.args[0])(context, builder, args[0])
         s = context.make_array(signature.args[2])(context, builder, args[2])
         cgutils.raw_memcpy(builder, builder.gep(d.data, [args[1]]), builder.gep(s.data, [args[3]]),
-                           context.get_constant(types.intp, 16), 1)
+                           context.get_constant(types.intp, 32), 1)
     return sig, codegen
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _put(out, at, src, lo, hi):
-    # 16 bytes at a time, past hi up to 15 bytes (SLACK): the next segment overwrites them
+    # 32 bytes at a time (one copy for most values and keys), past hi up to 31 bytes (SLACK): the
+    # next segment overwrites them
     i = lo
     while i < hi:
-        _copy16(out, at + i - lo, src, i)
-        i += 16
+        _copy32(out, at + i - lo, src, i)
+        i += 32
     return at + hi - lo
 
 

@@ -194,12 +194,13 @@ class McapLogWriter:
         which the spec defines as "not computed").
     fsync : bool
         fsync the file after every chunk (power-loss safety; slow).
-    background : bool
-        Compress (and CRC) each closed chunk on a worker thread while the caller fills the next one
-        (zstd and zlib release the GIL, so a second core does it): the file is the same, byte for byte,
-        and a closed chunk reaches the OS when the next one closes (or on ``flush``/``close``) instead
-        of at once. For a writer that produces far faster than real time (the simulator's log, where
-        compression was 40 % of the time); off by default.
+    background : bool | int
+        Compress (and CRC) each closed chunk on worker threads while the caller fills the next one
+        (zstd and zlib release the GIL, so other cores do it): ``True`` is one thread, an int that
+        many, each with its own compressor. The file is the same, byte for byte (chunks are written
+        in order), and a closed chunk reaches the OS when a later one closes (or on
+        ``flush``/``close``) instead of at once. For a writer that produces far faster than real
+        time (the simulator's log, where compression is half the time); off by default.
 
     Hot path: :meth:`write` (and :meth:`write_many`, :meth:`write_batch`). Not thread-safe.
     """
@@ -224,6 +225,7 @@ class McapLogWriter:
             raise ValueError("chunk_span_ns must be > 0")
         self.path = os.fspath(path)
         self._compressor = _make_compressor(compression, compression_level)
+        self._compression = (compression, compression_level)
         self.compression = self._compressor.name or "none"
         self._chunk_size = int(chunk_size)
         self._span = int(chunk_span_ns)
@@ -237,13 +239,18 @@ class McapLogWriter:
 
         # chunk state
         self._buf = memoryview(bytearray(self._chunk_size + 64 * 1024))  # slice-assign via a view: ~2x faster
-        self._pool = None  # background: one worker thread, the chunks in flight (in order) and free buffers
+        self._pool = None  # background: the worker threads, the chunks in flight (in order) and free buffers
         self._pending: list = []
         self._spare: list = []
         if background:
+            import threading
             from concurrent.futures import ThreadPoolExecutor
 
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunk")
+            workers = 1 if background is True else int(background)
+            if workers < 1:
+                raise ValueError("background must be True or a number of threads >= 1")
+            self._pool = ThreadPoolExecutor(workers, thread_name_prefix="mcap-chunk")
+            self._local = threading.local()  # a compressor per worker: a zstd compressor is not thread-safe
         self._limit = self._chunk_size
         self._pos = 0
         self._t_close = -1  # < 0: no message in the open chunk yet
@@ -478,7 +485,12 @@ class McapLogWriter:
     def _squeeze(self, raw):
         """(uncompressed CRC, compressed bytes) of a chunk's records; on the worker thread when ``background``."""
         ucrc = zlib.crc32(raw) if self._crc else 0
-        data = self._compressor.compress(raw)
+        compressor = self._compressor
+        if self._pool is not None:
+            compressor = getattr(self._local, "compressor", None)
+            if compressor is None:
+                compressor = self._local.compressor = _make_compressor(*self._compression)
+        data = compressor.compress(raw)
         raw.release()
         return ucrc, data
 

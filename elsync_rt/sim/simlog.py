@@ -19,6 +19,7 @@ exactly as before.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +40,9 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
     ids = [a.id for a in scen.agents]
     m = scen.error_dim
     has_rf = registry.get(scen.law).has_rf
-    # zstd level 1: ~2x faster than 3, ~15 % larger; compressed on a second thread while the next chunk fills
-    w = McapLogWriter(str(path), compression_level=1, background=True)
+    # zstd level 1: ~2x faster than 3, ~15 % larger; compressed on the other cores while the next chunk fills
+    # (compressing is about half the log's work: a thread per core lets it catch up once encoding ends)
+    w = McapLogWriter(str(path), compression_level=1, background=min(4, os.cpu_count() or 1))
     count = 0
     try:
         cfg = dict(scen.raw)
