@@ -144,9 +144,14 @@ class _NullCompressor:
         return bytes(data)
 
 
-def _make_compressor(compression: str, level: Optional[int]):
+def _make_compressor(compression: str, level: Optional[int], zstd_params: Optional[Mapping] = None):
     if compression == "zstd" and _zstd is not None:
-        c = _zstd.ZstdCompressor(level=1 if level is None else level, write_content_size=True)
+        lvl = 1 if level is None else level
+        if zstd_params:
+            params = _zstd.ZstdCompressionParameters.from_level(lvl, write_content_size=True, **zstd_params)
+            c = _zstd.ZstdCompressor(compression_params=params)
+        else:
+            c = _zstd.ZstdCompressor(level=lvl, write_content_size=True)
         return _Named(c.compress, "zstd")
     if compression == "lz4" and _lz4 is not None:
         lvl = 0 if level is None else level
@@ -187,6 +192,9 @@ class McapLogWriter:
         zstd level (default 1: on these logs it compresses better than 3,
         to ~1/3, at ~440 MB/s = ~0.5 us per 200-byte message, vs ~190 MB/s
         for level 3) or lz4 frame level (default 0: ~580 MB/s, to ~2/3).
+    zstd_params : Mapping | None
+        zstd parameters over the level's (``zstandard.ZstdCompressionParameters``
+        names, e.g. ``{"hash_log": 12}``).
     profile : str
         MCAP header profile string.
     crc : bool
@@ -217,15 +225,16 @@ class McapLogWriter:
         library: str = LIBRARY,
         crc: bool = True,
         fsync: bool = False,
-        background: bool = False,
+        background: bool | int = False,
+        zstd_params: Optional[Mapping] = None,
     ) -> None:
         if chunk_size < 1024:
             raise ValueError("chunk_size must be >= 1024 bytes")
         if chunk_span_ns <= 0:
             raise ValueError("chunk_span_ns must be > 0")
         self.path = os.fspath(path)
-        self._compressor = _make_compressor(compression, compression_level)
-        self._compression = (compression, compression_level)
+        self._compressor = _make_compressor(compression, compression_level, zstd_params)
+        self._compression = (compression, compression_level, zstd_params)
         self.compression = self._compressor.name or "none"
         self._chunk_size = int(chunk_size)
         self._span = int(chunk_span_ns)

@@ -31,6 +31,7 @@ from ..log.writer import RECORD_GAP
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic
 from .engine import DIVERGENCE_BOUND, SimResult
 
+_ZSTD_PARAMS = {"hash_log": 12, "min_match": 7}
 _BLOCK = 1000  # ticks encoded and framed at a time: bounds the memory of the per-message bytes
 
 
@@ -40,9 +41,11 @@ def write(result: SimResult, path: str | Path, *, extra_config: dict | None = No
     ids = [a.id for a in scen.agents]
     m = scen.error_dim
     has_rf = registry.get(scen.law).has_rf
-    # zstd level 1: ~2x faster than 3, ~15 % larger; compressed on the other cores while the next chunk fills
-    # (compressing is about half the log's work: a thread per core lets it catch up once encoding ends)
-    w = McapLogWriter(str(path), compression_level=1, background=min(4, os.cpu_count() or 1))
+    # zstd level 1: ~2x faster than 3, ~15 % larger; with a smaller hash table and longer matches, ~15 %
+    # faster again at the same size (these logs are float text: short matches buy little). Compressed on
+    # the other cores while the next chunk fills (about half the log's work: a thread per core lets it
+    # catch up once encoding ends).
+    w = McapLogWriter(str(path), compression_level=1, zstd_params=_ZSTD_PARAMS, background=min(4, os.cpu_count() or 1))
     count = 0
     try:
         cfg = dict(scen.raw)
