@@ -36,8 +36,9 @@ def _live_address(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _start_live(args, name: str):
-    """The live aggregator for ``--live`` (None without it); UsageError (exit 2) if it cannot serve there."""
+def _start_live(args, name: str, scen):
+    """The live aggregator for ``--live`` (None without it); UsageError (exit 2) if it cannot serve there.
+    It offers the scenario's ``live.tunable`` keys as parameters (read-only without them)."""
     if args.live is None:
         return None
     from .live import LiveUsageError, check_bind, require_sdk
@@ -52,11 +53,15 @@ def _start_live(args, name: str):
     if warning:
         print(f"elsync {args.verb}: {warning}", file=sys.stderr)
     try:
-        srv = start_aggregator(host, port, name=name)
+        srv = start_aggregator(host, port, name=name, tunable=scen.tunable)
     except AggregatorError as exc:
         raise UsageError(f"--live {host}:{port}: cannot start the live server: {exc}") from None
     print(f"live view: {srv.url} (Foxglove: Open connection > Foxglove WebSocket; layout: docs/foxglove/)",
           file=sys.stderr, flush=True)
+    if scen.tunable:
+        print("live tuning (Foxglove's Parameters panel): " + ", ".join(f"{t.key} in [{t.lo:g}, {t.hi:g}]"
+                                                                         for t in scen.tunable),
+              file=sys.stderr, flush=True)
     return srv
 
 
@@ -150,7 +155,7 @@ def cmd_agent(args) -> int:
                          f"({scen.dt * 1e6:g} us)")
     if args.live is not None and args.live_forward:
         raise UsageError("--live and --live-forward contradict each other")
-    live = _start_live(args, f"elsync agent {args.id} ({scen.name})")
+    live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen)
     try:
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,
                          phase_ns=int(args.phase_us * 1000),
@@ -199,7 +204,7 @@ def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realti
 def cmd_launch(args) -> int:
     scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
-    live = _start_live(args, f"elsync launch ({scen.name})")
+    live = _start_live(args, f"elsync launch ({scen.name})", scen)
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
                               realtime=not args.no_realtime, live=live)
@@ -213,7 +218,7 @@ def cmd_demo(args) -> int:
     out_dir = Path(args.out)
     print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
           f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
-    live = _start_live(args, f"elsync demo ({scen.name})")
+    live = _start_live(args, f"elsync demo ({scen.name})", scen)
     code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run", live=live)
     logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
     print(f"\nlogs: {', '.join(str(p) for p in logs)}")
@@ -353,7 +358,8 @@ def _live_options(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--live", nargs="?", type=_live_address, const=(DEFAULT_HOST, DEFAULT_PORT),
                    metavar="[HOST:]PORT", help="serve the log's topics live on a Foxglove WebSocket (default "
-                   f"{DEFAULT_HOST}:{DEFAULT_PORT}; extra 'live'); read-only, outside the loop")
+                   f"{DEFAULT_HOST}:{DEFAULT_PORT}; extra 'live'), outside the loop; read-only unless the "
+                   "config lists live.tunable keys (then they are parameters a client may set within bounds)")
     p.add_argument("--live-public", action="store_true", help="allow --live on a non-loopback address (the "
                    "stream is not authenticated)")
 

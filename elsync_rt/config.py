@@ -6,12 +6,13 @@ code: signals are data (offset + sine terms, see ``signals.py``).
 
 Top-level keys (README "Configuration" has the full reference):
   name, law, model, dt, duration, alpha, sync, units, integration, desired,
-  gains, subtask, agents, links, disturbances, network, start
+  gains, subtask, agents, links, disturbances, network, live
 """
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,32 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class TuneTarget:
+    """One number a live change of a tunable key writes: ``array`` of agent ``agent`` at ``index``.
+
+    ``array`` is ``gains`` (index: gain row of ``control.gains``, axis), ``gamma_theta`` (index: parameter)
+    or ``k3`` / ``k4`` (index: the link's index in ``Scenario.links``, axis; the agent is its receiver)."""
+
+    agent: int
+    array: str
+    index: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """A key of ``live.tunable``: its bounds, the config's value and the numbers a change writes."""
+
+    key: str
+    lo: float
+    hi: float
+    value: float
+    targets: tuple[TuneTarget, ...]
+
+    def targets_of(self, agent_id: int) -> tuple[TuneTarget, ...]:
+        return tuple(t for t in self.targets if t.agent == agent_id)
+
+
+@dataclass(frozen=True)
 class Scenario:
     source: str
     name: str
@@ -99,6 +126,10 @@ class Scenario:
     subtask: np.ndarray  # (2, n): weights, direction*gain
     network: dict = field(default_factory=dict)
     raw: dict = field(default_factory=dict)  # the resolved YAML, for the /config log topic
+    tunable: tuple[Tunable, ...] = ()  # live.tunable: what a live client may change, within bounds
+
+    def tunable_key(self, key: str) -> Tunable | None:
+        return next((tk for tk in self.tunable if tk.key == key), None)
 
     @property
     def spec(self) -> LawSpec:
@@ -286,7 +317,7 @@ def _delay_signal(ctx: _Ctx, node: Any, key: str) -> tuple[Signal, float]:
 
 # ---------------------------------------------------------------- loading
 TOP_KEYS = ("name", "law", "model", "dt", "duration", "alpha", "sync", "units", "integration", "desired",
-            "gains", "subtask", "device", "agents", "links", "disturbances", "network", "notes")
+            "gains", "subtask", "device", "agents", "links", "disturbances", "network", "live", "notes")
 AGENT_KEYS = ("id", "q0", "params", "geometry", "theta_hat0", "params_hat", "params_hat_scale", "b_hat0",
               "gains", "address", "device", "notes")
 LINK_KEYS = ("from", "to", "delay", "k3", "k4", "notes")
@@ -328,9 +359,17 @@ def parse(data: Any, source: str = "<config>") -> Scenario:
     """Validate a scenario mapping (a YAML document's content) into a :class:`Scenario`.
 
     The sections are checked in a fixed order (top level, law and model, run settings, units,
-    integration, desired, gains, subtask, agents, links, disturbances, network, name, reach), so the
-    first error reported for an input is always the same one.
+    integration, desired, gains, subtask, agents, links, disturbances, network, name, reach, live), so
+    the first error reported for an input is always the same one.
     """
+    scen = _parse_scenario(data, source)
+    if isinstance(data, dict) and data.get("live") is not None:
+        scen = replace(scen, tunable=_live(_Ctx(source), data, scen))
+    return scen
+
+
+def _parse_scenario(data: Any, source: str) -> Scenario:
+    """Everything of :func:`parse` but the ``live`` section."""
     ctx = _Ctx(source)
     ctx.mapping(data, "", TOP_KEYS, ("law", "model", "desired", "gains", "agents"))
     law, spec, model, info = _law_and_model(ctx, data)
@@ -697,6 +736,142 @@ def _network(ctx: _Ctx, node: Any) -> dict:
                          for k in ("loss", "duplicate", "reorder")}
         out["inject"]["seed"] = ctx.integer(inj.get("seed", 0), "network.inject.seed")
     return out
+
+
+# ---------------------------------------------------------------- live tuning
+#: gain rows a live change may write: the law reads them every tick, and nothing is derived from them
+#: (k1, k2 and k_f are not: the filter's zero-order hold over dt and its state e_f = p + k1 e come from them
+#: once, at the start)
+FILTER_GAIN_KEYS = ("k1", "k2", "kf")
+
+
+def _live(ctx: _Ctx, data: dict, scen: Scenario) -> tuple[Tunable, ...]:
+    """``live.tunable``: KEY -> [lo, hi] for each key a live client may change (nothing without it).
+
+    A KEY is a path into the config as ``elsync sweep --set`` reads it (``gains.k3``, ``gains.k3[1]``,
+    ``links[0].k4``, ``gains.gamma_theta[2]``). What it means is found the way a sweep finds it: the
+    config with the key set to each bound, parsed, against the config itself. The key is tunable if what
+    changes are only gains the law reads every tick (gain rows but the filter's, gamma_theta, the links'
+    k3 and k4), each set to exactly the value given; those numbers are its targets. The config's value
+    (every target's) must lie within the bounds."""
+    node = ctx.mapping(data["live"], "live", ("tunable", "notes"))
+    table = node.get("tunable")
+    if table is None:
+        return ()
+    if not isinstance(table, dict):
+        ctx.fail("live.tunable", f"expected a mapping of config keys to [lo, hi], got {_kind(table)}")
+    out = []
+    for key, bounds in table.items():
+        if not isinstance(key, str) or not key:
+            ctx.fail("live.tunable", f"expected config keys such as gains.k3, got {key!r}")
+        k = f"live.tunable.{key}"
+        if not isinstance(bounds, list) or len(bounds) != 2:
+            ctx.fail(k, f"expected bounds [lo, hi], got {_kind(bounds)}")
+        lo = ctx.number(bounds[0], f"{k}[0]")
+        hi = ctx.number(bounds[1], f"{k}[1]")
+        if not lo < hi:
+            ctx.fail(k, f"expected lo < hi, got [{bounds[0]}, {bounds[1]}]")
+        out.append(_tunable(ctx, data, scen, key, k, lo, hi))
+    return tuple(out)
+
+
+def _tunable(ctx: _Ctx, data: dict, scen: Scenario, key: str, k: str, lo: float, hi: float) -> Tunable:
+    from .sim.sweep import SweepError, apply, parse_key  # the sweep's key syntax, one reading of it
+
+    prefix = f"--set {key}: "
+    try:
+        path = parse_key(key)
+    except SweepError as exc:
+        ctx.fail(k, str(exc).removeprefix(prefix))
+    base = {kk: vv for kk, vv in data.items() if kk != "live"}
+    targets: dict[TuneTarget, dict] = {}
+    for which, v in (("lower", lo), ("upper", hi)):
+        raw = copy.deepcopy(base)
+        try:
+            apply(raw, key, path, v)
+        except SweepError as exc:
+            ctx.fail(k, str(exc).removeprefix(prefix))
+        try:
+            probe = _parse_scenario(raw, scen.source)
+        except ConfigError as exc:
+            ctx.fail(k, f"the {which} bound {v:g} is not a valid value: {exc.key}: {exc.message}")
+        entries, other = _tuned_entries(scen, probe)
+        if other:
+            ctx.fail(k, f"not tunable live: it changes {other[0]}")
+        for target, got in entries:
+            if got != v:
+                ctx.fail(k, f"not tunable live: {v:g} becomes {got:g} in the law, not the value itself")
+            targets.setdefault(target, {})[which] = got
+    if not targets:
+        ctx.fail(k, f"changes nothing law {scen.law} reads (it uses {', '.join(scen.spec.gains + scen.spec.param_gains)})")
+    ordered = tuple(sorted(targets, key=lambda t: (t.agent, t.array, t.index)))
+    values = sorted({_target_value(scen, t) for t in ordered})
+    if len(values) != 1:
+        ctx.fail(k, f"the config gives it {len(values)} different values ({', '.join(f'{x:g}' for x in values)}); "
+                    f"make one of them tunable (e.g. {key}[0])")
+    value = values[0]
+    if not lo <= value <= hi:
+        ctx.fail(k, f"the config's value {value:g} is outside the bounds [{lo:g}, {hi:g}]")
+    return Tunable(key, lo, hi, value, ordered)
+
+
+def _target_value(scen: Scenario, t: TuneTarget) -> float:
+    if t.array in ("k3", "k4"):
+        return float(getattr(scen.links[t.index[0]], t.array)[t.index[1]])
+    return float(getattr(scen.agents[scen.agent_index(t.agent)], t.array)[t.index])
+
+
+def _tuned_entries(base: Scenario, probe: Scenario) -> tuple[list, list[str]]:
+    """What differs between two scenarios: [(TuneTarget, new value)] of the numbers a live change may write,
+    and a description of everything else that differs (nothing, for a tunable key)."""
+    from .control.gains import ROW_OF_KEY
+
+    key_of_row = {r: kk for kk, r in ROW_OF_KEY.items()}
+    entries, other = [], []
+    for f in fields(Scenario):
+        if f.name not in ("source", "raw", "tunable", "agents", "links"):
+            other += _differences(getattr(base, f.name), getattr(probe, f.name), f.name)
+    for i, (a, b) in enumerate(zip(base.agents, probe.agents)):
+        for f in fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if f.name in ("gains", "gamma_theta"):
+                for idx in zip(*np.nonzero(x != y)):
+                    idx = tuple(int(j) for j in idx)
+                    name = key_of_row[idx[0]] if f.name == "gains" else "gamma_theta"
+                    if name in FILTER_GAIN_KEYS:
+                        other.append(f"gains.{name} of agent {a.id}, from which the filter's discretization and "
+                                     f"state are derived at the start")
+                    else:
+                        entries.append((TuneTarget(a.id, f.name, idx), float(y[idx])))
+            else:
+                other += _differences(x, y, f"agents[{i}].{f.name}")
+    for l, (a, b) in enumerate(zip(base.links, probe.links)):
+        for f in fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if f.name in ("k3", "k4"):
+                entries += [(TuneTarget(a.receiver, f.name, (l, int(j))), float(y[j])) for j in np.nonzero(x != y)[0]]
+            else:
+                other += _differences(x, y, f"links[{l}].{f.name}")
+    return entries, other
+
+
+def _differences(a: Any, b: Any, where: str) -> list[str]:
+    """Where two parsed values differ (dataclasses, arrays, sequences, mappings, scalars)."""
+    if hasattr(a, "__dataclass_fields__"):
+        return [d for f in fields(a) for d in _differences(getattr(a, f.name), getattr(b, f.name),
+                                                             f"{where}.{f.name}")]
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        same = np.shape(a) == np.shape(b) and np.array_equal(a, b, equal_nan=True)
+        return [] if same else [where]
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [where]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{where}[{i}]")]
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return [where]
+        return [d for kk in a for d in _differences(a[kk], b[kk], f"{where}.{kk}")]
+    return [] if a == b else [where]
 
 
 def _param_vector(ctx: _Ctx, node: Any, key: str, info) -> np.ndarray:

@@ -9,6 +9,10 @@ agent and the simulator use, initializes it at the first logged tick and
 steps it through every logged tick, comparing each command with the logged
 one with ``==`` on float64 (JSON carries floats exactly: shortest round-trip
 representation).
+
+Gains tuned live are inputs too: each ``param_set`` event of the agent (``runtime.tuning``) is written
+into the controller through the same ``ParamWriter`` the loop used, before the step of the tick whose
+state message has the event's ``t_ns`` as log time, as the loop did.
 """
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ import numpy as np
 
 from .. import config
 from ..runtime.controller import AgentController
+from ..runtime.tuning import ParamWriter
 from ..log.reader import read_log
 
 
@@ -63,6 +68,8 @@ def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
     sync = 1.0 if scen.sync else 0.0
     key_in = "x" if ctl.spec.measures == "x" else "q"  # what the law measured, and what it commanded
     key_out = "force" if ctl.spec.commands_force else "tau"
+    changes = tuned_changes(log, agent_id)
+    writer = ParamWriter(ctl, scen, agent_id) if changes else None
     n_cmd = None
     for k, (t_ns, msg) in enumerate(zip(times, msgs)):
         y = np.array(msg[key_in], dtype=np.float64)
@@ -76,6 +83,8 @@ def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
             pe[s] = pm["e"]
             pef[s] = pm["ef"]
             delta[s] = (1.0 if pm["in_sync"] else 0.0) * sync if "in_sync" in pm else sync
+        for key, value in changes.get(int(t_ns), ()):
+            writer.write(key, value)
         cmd = ctl.step(msg["t"], y, pe, pef, delta)
         logged = msg[key_out]
         n_cmd = len(logged) if n_cmd is None else n_cmd
@@ -83,6 +92,17 @@ def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
             tick = int(round(int(t_ns) / (scen.dt * 1e9)))
             return RerunResult(agent_id, k + 1, tick, list(logged), cmd[:n_cmd].tolist())
     return RerunResult(agent_id, len(msgs))
+
+
+def tuned_changes(log, agent_id: int) -> dict[int, list[tuple[str, float]]]:
+    """The agent's ``param_set`` events: state log time (ns) -> [(key, value)] in the order applied."""
+    topic = log.topics.get(f"/agent/{agent_id}/events")
+    out: dict[int, list] = {}
+    for msg in (topic.messages if topic is not None else ()):
+        if msg.get("kind") == "param_set":
+            d = msg["detail"]
+            out.setdefault(int(d["t_ns"]), []).append((d["key"], float(d["value"])))
+    return out
 
 
 def report(results: list[RerunResult]) -> tuple[str, bool]:

@@ -8,7 +8,9 @@ log's own JSON schema (two writers announcing the same topic and schema share it
 every message with its log time. It runs at a low priority (nice 10) beside the loops: under load it
 falls behind, its socket fills and the writers drop (and count) batches, which slows nobody.
 
-The server is read-only: no client publishing, parameters or services are advertised. A client that
+The server is read-only (no client publishing, parameters or services advertised) unless it is given the
+config's ``live.tunable`` keys (``--tunable JSON``): then it advertises Foxglove's parameters capability,
+one parameter per key, and sends accepted changes to the agents' loops (``live.tune``). A client that
 reads too slowly loses the oldest data messages of its own outbox (the SDK's ``message_backlog_size``);
 the aggregator counts the SDK's "outbox full" notices and prints them, with its message counts, when it
 stops (SIGTERM / SIGINT, or its parent process gone).
@@ -32,6 +34,7 @@ import time
 import uuid
 from collections import deque
 
+from . import tune
 from .forward import RECORD, abstract_address
 
 RECV_BYTES = 1 << 20
@@ -64,9 +67,10 @@ class _Source:
 class Aggregator:
     """Serve what writers send to ``listen`` on a Foxglove WebSocket server at ``host:port``."""
 
-    def __init__(self, listen: str, host: str, port: int, name: str = "elsync live") -> None:
+    def __init__(self, listen: str, host: str, port: int, name: str = "elsync live",
+                 tunable: list[dict] | None = None) -> None:
         import foxglove
-        from foxglove.websocket import ServerListener
+        from foxglove.websocket import Capability, ServerListener
 
         self.fox = foxglove
         self.listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -86,6 +90,7 @@ class Aggregator:
         self.channels: dict[tuple, object] = {}  # (topic, schema name, data, encoding) -> Channel
         self.latched: dict[int, deque] = {}  # channel id -> its last messages, re-sent on a subscription
         self.resend: deque = deque()
+        self.tuner = _Tuner(listen, tunable) if tunable else None
         agg = self
 
         class _Listener(ServerListener):
@@ -93,11 +98,22 @@ class Aggregator:
                 if channel.id in agg.latched:
                     agg.resend.append(channel.id)
 
+            def on_get_parameters(self, client, param_names, request_id=None):
+                return agg.tuner.get(param_names) if agg.tuner is not None else []
+
+            def on_set_parameters(self, client, parameters, request_id=None):
+                return agg.tuner.set(client, parameters) if agg.tuner is not None else []
+
+        caps = [Capability.Parameters] if self.tuner is not None else []  # read-only unless the config says
         self.server = foxglove.start_server(name=name, host=host, port=port, server_listener=_Listener(),
-                                            capabilities=[], session_id=uuid.uuid4().hex)
+                                            capabilities=caps, session_id=uuid.uuid4().hex)
+        if self.tuner is not None:
+            self.tuner.server = self.server
         self.port = self.server.port
         self.sel = selectors.DefaultSelector()
         self.sel.register(self.listen, selectors.EVENT_READ, None)
+        if self.tuner is not None:
+            self.sel.register(self.tuner.sock, selectors.EVENT_READ, self.tuner)
         self.sources = 0
         self.messages = 0
         self.stop = False
@@ -171,6 +187,9 @@ class Aggregator:
         buf, view = self._buf, self._view
         for key, _ev in self.sel.select(timeout=timeout):
             got = True
+            if key.data is self.tuner:
+                self.tuner.receive()
+                continue
             if key.data is None:
                 try:
                     s, _ = self.listen.accept()
@@ -215,6 +234,148 @@ class Aggregator:
             pass
 
 
+class _Tuner:
+    """The parameters of a tunable run: the client's side (SDK thread) and the agents' (the main loop).
+
+    ``set`` checks each change (a known key, a finite number within its bounds) and refuses anything else
+    with an error status the client sees; an accepted change goes to every agent that has said hello in
+    the last ``HELLO_STALE_NS``, stamped with one apply tick (``tune.apply_tick`` of the latest experiment
+    time among them), and the agents' answers become status messages."""
+
+    def __init__(self, listen: str, tunable: list[dict]) -> None:
+        from foxglove import Parameter, ParameterType, StatusLevel
+
+        self.Parameter, self.Float64, self.Level = Parameter, ParameterType.Float64, StatusLevel
+        self.listen = listen
+        self.keys = {t["key"]: dict(t) for t in tunable}
+        self.server = None
+        self.lock = threading.Lock()
+        self.agents: dict[int, dict] = {}  # agent id -> its last hello, and when it came
+        self.requests: dict[int, dict] = {}
+        self.next_id = 1
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(tune.server_address(listen))
+        self.sock.setblocking(False)
+        self.buf = bytearray(tune.MAX_DATAGRAM + 1)
+
+    def _param(self, key: str):
+        return self.Parameter(key, value=float(self.keys[key]["value"]), type=self.Float64)
+
+    def get(self, names):
+        with self.lock:
+            return [self._param(k) for k in (names or self.keys) if k in self.keys]
+
+    def set(self, client, parameters):
+        out = []
+        for p in parameters:
+            name = p.name
+            tk = self.keys.get(name)
+            if tk is None:
+                self._status(f"{name}: refused, not tunable (this run's live.tunable: {', '.join(self.keys)})",
+                             error=True)
+                out.append(self.Parameter(name))  # unset: published to nobody
+                continue
+            value, why = tune.check_value(tk, p.get_value())
+            if why is None:
+                why = self._send(name, value, f"foxglove client {client.id}")
+            if why is not None:
+                self._status(f"{name} = {p.get_value()!r} refused: {why}", error=True)
+            with self.lock:
+                out.append(self._param(name))
+        return out
+
+    def _send(self, key: str, value: float, source: str) -> str | None:
+        """Send an accepted change to the running agents; the reason if it went to none."""
+        now = time.monotonic_ns()
+        with self.lock:
+            running = {a: h for a, h in self.agents.items() if now - h["heard"] <= tune.HELLO_STALE_NS}
+            if not running:
+                return "no agent is running (none has said hello in the last 3 s)"
+            dt_ns = min(h["dt_ns"] for h in running.values())
+            tick = tune.apply_tick(max(now - h["t0_ns"] for h in running.values()), dt_ns)
+            last = min(h["last_tick"] for h in running.values())
+            if tick > last:
+                return f"the run ends at tick {last}, before tick {tick}"
+            rid = self.next_id
+            self.next_id += 1
+            msg = tune.encode({"op": "set", "id": rid, "key": key, "value": value, "tick": tick, "source": source})
+            sent, failed = [], []
+            for a in sorted(running):
+                try:
+                    self.sock.sendto(msg, socket.MSG_DONTWAIT, tune.agent_address(self.listen, a))
+                    sent.append(a)
+                except OSError as exc:
+                    failed.append(f"agent {a}: {exc.strerror or exc}")
+            if not sent:
+                return "no agent took it (" + "; ".join(failed) + ")"
+            self.keys[key]["value"] = value
+            self.requests[rid] = {"key": key, "value": value, "tick": tick, "dt_ns": dt_ns, "sent": sent,
+                                  "applied": {}, "refused": {}}
+        note = f"; NOT sent to {'; '.join(failed)}" if failed else ""
+        self._status(f"{key} = {value:g} at tick {tick} (t = {tick * dt_ns / 1e9:.3f} s) on agents "
+                     f"{', '.join(map(str, sent))}{note}", error=bool(failed), sid=f"tune-{rid}")
+        return None
+
+    def receive(self) -> None:
+        """The agents' hellos and answers (main loop), a bounded number per call."""
+        for _ in range(256):
+            try:
+                n, _addr = self.sock.recvfrom_into(self.buf)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            msg = tune.decode(memoryview(self.buf)[:n]) if n <= tune.MAX_DATAGRAM else None
+            if msg is None:
+                continue
+            try:
+                self._answer(msg)
+            except (KeyError, TypeError, ValueError):
+                continue  # a malformed answer: skip it
+
+    def _answer(self, msg: dict) -> None:
+        op, agent = msg.get("op"), int(msg["agent"])
+        with self.lock:
+            if op == "hello":
+                self.agents[agent] = {"t0_ns": int(msg["t0_ns"]), "dt_ns": int(msg["dt_ns"]),
+                                      "last_tick": int(msg["last_tick"]), "heard": time.monotonic_ns()}
+                return
+            if op == "bye":
+                self.agents.pop(agent, None)
+                return
+            req = self.requests.get(int(msg["id"]))
+            if req is None or op not in ("applied", "refused"):
+                return
+            if op == "applied":
+                req["applied"][agent] = int(msg["tick"])
+            else:
+                req["refused"][agent] = str(msg.get("reason", "?"))
+            done = len(req["applied"]) + len(req["refused"]) >= len(req["sent"])
+            if done:
+                self.requests.pop(int(msg["id"]), None)
+        if not done:
+            return
+        key, value, tick = req["key"], req["value"], req["tick"]
+        ticks = set(req["applied"].values())
+        if not req["refused"] and ticks == {tick}:
+            self._status(f"{key} = {value:g} applied at tick {tick} by agents "
+                         f"{', '.join(map(str, sorted(req['applied'])))}", sid=f"tune-{msg['id']}")
+        else:
+            parts = [f"agent {a} at tick {k}" for a, k in sorted(req["applied"].items())]
+            parts += [f"agent {a} refused: {why}" for a, why in sorted(req["refused"].items())]
+            self._status(f"{key} = {value:g} (planned for tick {tick}): " + "; ".join(parts), error=True,
+                         sid=f"tune-{msg['id']}")
+
+    def _status(self, text: str, *, error: bool = False, sid: str | None = None) -> None:
+        if self.server is None:
+            return
+        try:
+            self.server.publish_status(text, self.Level.Error if error else self.Level.Info,
+                                       id=sid or f"tune-{uuid.uuid4().hex[:8]}")
+        except Exception:  # noqa: BLE001 - a status that cannot go out changes nothing in the run
+            pass
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m elsync_rt.live.server")
     ap.add_argument("--listen", required=True, help="abstract Unix socket name the log writers connect to")
@@ -222,6 +383,7 @@ def main(argv=None) -> int:
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--name", default="elsync live")
     ap.add_argument("--nice", type=int, default=10)
+    ap.add_argument("--tunable", default="", help="JSON list of {key, lo, hi, value}: the config's live.tunable")
     a = ap.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group: the CLI stops us when done
     try:
@@ -229,7 +391,7 @@ def main(argv=None) -> int:
     except OSError:
         pass
     try:
-        agg = Aggregator(a.listen, a.host, a.port, a.name)
+        agg = Aggregator(a.listen, a.host, a.port, a.name, tunable=json.loads(a.tunable) if a.tunable else None)
     except Exception as exc:  # noqa: BLE001 - one line for the CLI, which exits 2
         print(f"error: {' '.join(str(exc).split())}", flush=True)
         return 2
@@ -272,11 +434,15 @@ class AggregatorError(RuntimeError):
 
 
 def start_aggregator(host: str, port: int, *, name: str = "elsync live", timeout_s: float = 30.0,
-                     stderr=None) -> AggregatorProcess:
-    """Start an aggregator process and wait until it serves; AggregatorError with its reason if it cannot."""
+                     stderr=None, tunable=()) -> AggregatorProcess:
+    """Start an aggregator process and wait until it serves; AggregatorError with its reason if it cannot.
+
+    ``tunable``: the scenario's ``config.Tunable`` keys (none: the server is read-only)."""
     listen = f"elsync-live-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     cmd = [sys.executable, "-m", "elsync_rt.live.server", "--listen", listen, "--host", host, "--port", str(port),
            "--name", name]
+    if tunable:
+        cmd += ["--tunable", json.dumps([{"key": t.key, "lo": t.lo, "hi": t.hi, "value": t.value} for t in tunable])]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)

@@ -180,7 +180,7 @@ TIMING = TopicSpec(
 EVENT_KINDS = (
     "start", "stop", "diverged", "peer_up", "peer_down", "rejected", "fault", "overrun",
     "watchdog", "log_dropped", "link", "info", "command_stale", "warm_motors", "force_error", "device_fault",
-    "device_error",
+    "device_error", "param_set", "param_refused",
 )
 
 EVENTS = TopicSpec(

@@ -54,6 +54,7 @@ from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
+from .tuning import ParamWriter, TuneInbox
 from ..models.signals import eval_scalar, eval_signal
 from ..models.smallmat import copy_head, lerp_into
 
@@ -153,6 +154,7 @@ class Agent:
                  phase_ns: int = 0, live: str | None = None):
         self.scen = scen
         self.live = live  # the live aggregator's socket name: the log writer forwards to it (elsync_rt.live)
+        self.tune: TuneInbox | None = None  # live tuning (config live.tunable, with a live aggregator)
         self.id = agent_id
         self.me = scen.agents[scen.agent_index(agent_id)]
         if self.me.address is None:
@@ -562,6 +564,9 @@ class Agent:
             stats["device"] = self.device_stats
         t_end = self.counters.ticks * self.scen.dt
         t_last = self.last_t if self.last_t is not None else t_end
+        if self.tune is not None:
+            self.tune.close(t_last)
+            stats["tuning"] = self.tune.stats()
         rejects = self.codec.take_rejects()  # the drops of the last second before the stop
         if rejects:
             self._log_event(t_last, "rejected", {"counts": rejects})
@@ -615,6 +620,7 @@ class Agent:
         self._overrun_window = []
         self._next_ping = 0
         self._next_reject_report = 0
+        tune_in = self.tune = self._tune_inbox(first_tick * dt, last_tick)
         # first measurement and controller init, at the first tick we run
         rt_info = self.rt_info
         # under SCHED_FIFO with 1 ns timer slack the wake-up itself is accurate to ~10 us: spin little,
@@ -681,6 +687,8 @@ class Agent:
                 initialized = True
             now_local = time.monotonic_ns()
             self._drain(now_local - self.start_local_ns)
+            if tune_in is not None and k >= tune_in.due_tick:  # a tuned change due: in place, before the law
+                tune_in.apply_due(k, t, t_ns)
             # peer reads, law, command, log rows and (on the timer) the samples to send (runtime.tick)
             flags = run_core(t, t_ns, now_local, encode_at)
             if flags & ALIVE_CHANGED:
@@ -717,6 +725,8 @@ class Agent:
             if poll_device:
                 self._device_events(t)
             self._housekeeping(t, now_local)
+            if tune_in is not None:
+                tune_in.poll(k, t, now_local)
             n_rows = core.n_rows()  # the state and peer rows the core wrote; the timing row goes after them
             period = (wake - prev_wake) / NS if prev_wake is not None else dt
             prev_wake = wake
@@ -769,6 +779,18 @@ class Agent:
         tick.t = t_ns / NS
         tick.k = t_ns // self.dt_ns
         return FRAME_RUN
+
+    def _tune_inbox(self, t: float, last_tick: int) -> TuneInbox | None:
+        """The loop's tuning socket (``runtime.tuning``) if the config lists ``live.tunable`` and a live
+        aggregator serves this agent; without one the run goes on untunable, and says so in the log."""
+        if not (self.live and self.scen.tunable):
+            return None
+        try:
+            return TuneInbox(self.live, self.id, self.scen, ParamWriter(self.ctl, self.scen, self.id), self._log_event,
+                             t0_local_ns=self.start_local_ns, dt_ns=self.dt_ns, last_tick=last_tick)
+        except OSError as exc:
+            self._log_event(t, "info", {"text": f"live tuning unavailable: {exc.strerror or exc}"})
+            return None
 
     def _peer_events(self, t: float, links, alive, before: list) -> None:
         """The in-links whose liveness the tick's core found changed: their up/down events."""
