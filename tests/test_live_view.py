@@ -69,6 +69,10 @@ def live_run(tmp_path_factory):
         reader = FoxClient(url, timeout_s=120)
         assert reader.wait_for(lambda: all(t in reader.by_topic for t in WANT), 180), sorted(reader.by_topic)
         reader.subscribe(WANT)
+        # the config lists no live.tunable: nothing may be set (the SDK refuses without the capability)
+        reader.ws.send(json.dumps({"op": "setParameters", "id": "set",
+                                   "parameters": [{"name": "gains.k3", "value": 0.5}]}))
+        reader.ws.send(json.dumps({"op": "getParameters", "id": "get", "parameterNames": []}))
         stalled = FoxClient(url, sock=stalled_socket(port), max_queue=1)
         stalled.wait_for(lambda: all(t in stalled.by_topic for t in WANT), 30)
         stalled.subscribe(sorted(stalled.by_topic))  # and never reads again
@@ -94,6 +98,11 @@ def test_launch_with_live_ends_cleanly_and_serves_every_agent_on_one_server(live
         for t in (f"/agent/{i}/state", f"/agent/{i}/timing", f"/agent/{i}/events"):
             assert t in reader.by_topic
     assert reader.server_info["capabilities"] == []  # read-only: no publishing, parameters, services
+    refusals = [o["message"] for o in reader.json_ops if o.get("op") == "status" and o.get("level") == 2]
+    assert refusals.count("Server does not support parameters capability") == 2, reader.json_ops  # set and get
+    assert not any(o.get("op") == "parameterValues" for o in reader.json_ops)
+    for i in (1, 2, 3):  # and no agent logged anything of it
+        assert not any(e["kind"].startswith("param") for e in events(_log_of(live_run, i), i))
     assert re.search(r"elsync live: served \d+ messages from 3 log writers", live_run["stderr"])
 
 

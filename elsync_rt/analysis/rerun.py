@@ -46,7 +46,9 @@ def rerun_file(path: str) -> list[RerunResult]:
     return [rerun_agent(log, scen, aid) for aid in ids]
 
 
-def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
+def rerun_agent(log, scen: config.Scenario, agent_id: int, *, apply_tuning: bool = True) -> RerunResult:
+    """Re-run one agent's law from its log; ``apply_tuning=False`` ignores its ``param_set`` events (to
+    show where they mattered)."""
     ctl = AgentController(scen, agent_id)
     states = log.topics[f"/agent/{agent_id}/state"]
     times = states.log_time_ns
@@ -68,8 +70,12 @@ def rerun_agent(log, scen: config.Scenario, agent_id: int) -> RerunResult:
     sync = 1.0 if scen.sync else 0.0
     key_in = "x" if ctl.spec.measures == "x" else "q"  # what the law measured, and what it commanded
     key_out = "force" if ctl.spec.commands_force else "tau"
-    changes = tuned_changes(log, agent_id)
+    changes = tuned_changes(log, agent_id) if apply_tuning else {}
     writer = ParamWriter(ctl, scen, agent_id) if changes else None
+    unknown = {key for todo in changes.values() for key, _ in todo} - set(writer.cells if writer else ())
+    if unknown:
+        raise config.ConfigError(scen.source, "live.tunable", f"the log sets {', '.join(sorted(unknown))}, which "
+                                 f"its configuration does not make tunable")
     n_cmd = None
     for k, (t_ns, msg) in enumerate(zip(times, msgs)):
         y = np.array(msg[key_in], dtype=np.float64)

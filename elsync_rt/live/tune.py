@@ -32,8 +32,9 @@ import math
 from .forward import abstract_address
 
 #: a change applies this far ahead of the aggregator's estimate of the experiment's now: enough for a busy
-#: machine to deliver it to every loop first (they read their socket every tick), little to a human
-LEAD_NS = 50_000_000
+#: machine to deliver it to every loop first (they read their socket every tick; a loaded 2-core machine
+#: delays a tick by up to ~10 ms, rarely more), and little to a human at a slider
+LEAD_NS = 100_000_000
 MAX_DATAGRAM = 2048  # bytes; a longer datagram is malformed
 READS_PER_TICK = 4  # datagrams a loop reads at most per tick
 HELLO_PERIOD_NS = 1_000_000_000
