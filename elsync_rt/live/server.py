@@ -187,7 +187,7 @@ class Aggregator:
         buf, view = self._buf, self._view
         for key, _ev in self.sel.select(timeout=timeout):
             got = True
-            if key.data is self.tuner:
+            if self.tuner is not None and key.data is self.tuner:
                 self.tuner.receive()
                 continue
             if key.data is None:
