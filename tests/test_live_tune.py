@@ -73,8 +73,10 @@ def set_when_running(client, key: str, value: float, timeout_s: float = 180.0) -
 
 
 def applied_status(client, value: float, timeout_s: float = 60.0) -> dict:
-    pred = lambda: [s for s in statuses(client) if f"= {value:g} applied at tick" in s["message"]]  # noqa: E731
-    assert client.wait_for(pred, timeout_s), statuses(client)
+    """The server's status once every agent has answered: applied from the tick it was stamped with."""
+    pred = lambda: [s for s in statuses(client) if f"= {value:g} applied from tick" in s["message"]  # noqa: E731
+                    or f"= {value:g} (for tick" in s["message"]]
+    assert client.wait_for(pred, timeout_s), [s for s in statuses(client) if "no agent" not in s["message"]]
     return pred()[0]
 
 
@@ -134,22 +136,30 @@ def test_the_run_ends_cleanly_and_advertises_the_tunable_keys(tuned_run):
     assert "live tuning (Foxglove's Parameters panel): gains.k3 in [0.1, 2]" in tuned_run["stderr"]
 
 
-def test_every_agent_applies_a_change_at_the_same_tick_and_logs_it(tuned_run):
-    applied_ticks = [int(s["message"].split("applied at tick ")[1].split()[0]) for s in tuned_run["applied"]]
-    assert all(s["level"] == 0 and s["message"].endswith("by agents 1, 2, 3") for s in tuned_run["applied"])
-    for accepted, tick in zip(tuned_run["accepted"], applied_ticks):
-        assert any(f"at tick {tick} " in s["message"] for s in accepted), accepted  # the planned tick
-    assert applied_ticks[0] < applied_ticks[1]
+def test_every_agent_applies_a_change_from_the_same_tick_and_logs_it(tuned_run):
+    """Every agent's log has each change at one planned tick, applied at that tick, or where a loaded
+    machine made a loop skip it (an overrun), at the first tick that loop ran after it: the value holds
+    from the same experiment time on every agent."""
+    applied = tuned_run["applied"]
+    assert all(s["level"] == 0 and " by agents 1, 2, 3" in s["message"] for s in applied), applied
+    planned = [int(s["message"].split("applied from tick ")[1].split()[0]) for s in applied]
+    for accepted, tick in zip(tuned_run["accepted"], planned):
+        assert any(f"at tick {tick} " in s["message"] for s in accepted), accepted  # the stamp the client saw
+    assert planned[0] < planned[1]
     dt_ns = int(round(config.load(tuned_run["cfg"]).dt * 1e9))
     for i, path in enumerate(tuned_run["logs"], start=1):
+        log = read_log(str(path))
+        state_ns = log.topics[f"/agent/{i}/state"].log_time_ns
         evs = _param_events(path, i)
         assert [e["kind"] for e in evs] == ["param_set", "param_set"], evs
-        for e, tick, (old, new) in zip(evs, applied_ticks, ((0.3, FIRST), (FIRST, SECOND))):
+        for e, tick, (old, new) in zip(evs, planned, ((0.3, FIRST), (FIRST, SECOND))):
             d = e["detail"]
             assert (d["key"], d["old"], d["value"]) == ("gains.k3", old, new)
-            assert d["tick"] == d["planned_tick"] == tick and d["t_ns"] == tick * dt_ns
+            assert d["planned_tick"] == tick
+            first_run = int(state_ns[np.searchsorted(state_ns, tick * dt_ns)])  # the first tick run at or after it
+            assert d["t_ns"] == first_run == d["tick"] * dt_ns, (i, d, first_run)
             assert d["source"].startswith("foxglove client ")
-        stop = next(e["detail"] for e in events(read_log(str(path)), i) if e["kind"] == "stop")
+        stop = next(e["detail"] for e in events(log, i) if e["kind"] == "stop")
         assert stop["tuning"] == {"applied": 2, "refused": 0, "malformed": 0, "foreign": 0}
 
 
@@ -161,7 +171,7 @@ def test_replay_rerun_applies_the_logged_changes_bit_for_bit(tuned_run):
     # and the change mattered from its tick on: without it the re-run departs exactly there
     path = tuned_run["logs"][0]
     log = read_log(str(path))
-    first_tick = _param_events(path, 1)[0]["detail"]["tick"]
+    first_tick = _param_events(path, 1)[0]["detail"]["tick"]  # where agent 1 applied the first change
     scen = config.parse_logged(log.config, str(path))
     res = rerun.rerun_agent(log, scen, 1, apply_tuning=False)
     assert not res.ok and res.mismatch_tick == first_tick

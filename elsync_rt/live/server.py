@@ -40,6 +40,7 @@ from .forward import RECORD, abstract_address
 RECV_BYTES = 1 << 20
 DRAIN_S = 3.0  # after SIGTERM: at most this long to serve what is still queued
 STOP_S = 2.0  # then at most this long for the SDK to close its clients' connections
+ANSWER_S = 3.0  # a tuned change's answers from the agents: after this long, the status says who is missing
 
 
 class _OutboxCounter(logging.Handler):
@@ -167,6 +168,8 @@ class Aggregator:
         self._view = memoryview(self._buf)
         while not self.stop:
             self._poll(0.2)
+            if self.tuner is not None:
+                self.tuner.expire()
             while self.resend:
                 cid = self.resend.popleft()
                 for ch in self.channels.values():
@@ -240,7 +243,8 @@ class _Tuner:
     ``set`` checks each change (a known key, a finite number within its bounds) and refuses anything else
     with an error status the client sees; an accepted change goes to every agent that has said hello in
     the last ``HELLO_STALE_NS``, stamped with one apply tick (``tune.apply_tick`` of the latest experiment
-    time among them), and the agents' answers become status messages."""
+    time among them), and the agents' answers become status messages: applied from that tick by all, or
+    who refused and why, or who did not answer within ``ANSWER_S``."""
 
     def __init__(self, listen: str, tunable: list[dict]) -> None:
         from foxglove import Parameter, ParameterType, StatusLevel
@@ -310,7 +314,7 @@ class _Tuner:
                 return "no agent took it (" + "; ".join(failed) + ")"
             self.keys[key]["value"] = value
             self.requests[rid] = {"key": key, "value": value, "tick": tick, "dt_ns": dt_ns, "sent": sent,
-                                  "applied": {}, "refused": {}}
+                                  "applied": {}, "refused": {}, "sent_at": time.monotonic()}
         note = f"; NOT sent to {'; '.join(failed)}" if failed else ""
         self._status(f"{key} = {value:g} at tick {tick} (t = {tick * dt_ns / 1e9:.3f} s) on agents "
                      f"{', '.join(map(str, sent))}{note}", error=bool(failed), sid=f"tune-{rid}")
@@ -355,16 +359,34 @@ class _Tuner:
                 self.requests.pop(int(msg["id"]), None)
         if not done:
             return
+        self._report(int(msg["id"]), req)
+
+    def _report(self, rid: int, req: dict, unanswered=()) -> None:
+        """The status of a change every agent has answered (or that timed out): applied from its tick by
+        all, or what each did."""
         key, value, tick = req["key"], req["value"], req["tick"]
-        ticks = set(req["applied"].values())
-        if not req["refused"] and ticks == {tick}:
-            self._status(f"{key} = {value:g} applied at tick {tick} by agents "
-                         f"{', '.join(map(str, sorted(req['applied'])))}", sid=f"tune-{msg['id']}")
-        else:
-            parts = [f"agent {a} at tick {k}" for a, k in sorted(req["applied"].items())]
-            parts += [f"agent {a} refused: {why}" for a, why in sorted(req["refused"].items())]
-            self._status(f"{key} = {value:g} (planned for tick {tick}): " + "; ".join(parts), error=True,
-                         sid=f"tune-{msg['id']}")
+        applied = sorted(req["applied"])
+        if not req["refused"] and not unanswered:
+            late = {a: k for a, k in req["applied"].items() if k != tick}
+            note = ("; " + ", ".join(f"agent {a} at its next tick {k}" for a, k in sorted(late.items())) +
+                    f" (its loop skipped tick {tick})") if late else ""
+            self._status(f"{key} = {value:g} applied from tick {tick} (t = {tick * req['dt_ns'] / 1e9:.3f} s) by "
+                         f"agents {', '.join(map(str, applied))}{note}", sid=f"tune-{rid}")
+            return
+        parts = [f"agent {a} applied it at tick {k}" for a, k in sorted(req["applied"].items())]
+        parts += [f"agent {a} refused: {why}" for a, why in sorted(req["refused"].items())]
+        parts += [f"agent {a} did not answer (its log says what it did)" for a in unanswered]
+        self._status(f"{key} = {value:g} (for tick {tick}): " + "; ".join(parts), error=True, sid=f"tune-{rid}")
+
+    def expire(self) -> None:
+        """Changes some agent has not answered within ANSWER_S: say so (main loop)."""
+        now = time.monotonic()
+        with self.lock:
+            old = [(rid, req) for rid, req in self.requests.items() if now - req["sent_at"] > ANSWER_S]
+            for rid, _ in old:
+                self.requests.pop(rid)
+        for rid, req in old:
+            self._report(rid, req, [a for a in req["sent"] if a not in req["applied"] and a not in req["refused"]])
 
     def _status(self, text: str, *, error: bool = False, sid: str | None = None) -> None:
         if self.server is None:

@@ -7,7 +7,9 @@ message the client sees, so a refused change reaches no agent and no log. An acc
 running agent the server serves, stamped with the grid tick it applies at: the aggregator's estimate of
 the experiment's current tick plus ``LEAD_NS``, so every agent applies it at the same experiment time
 (``runtime.tuning``: at that tick, before the law's step, written in place, logged as a ``param_set``
-event; a change that arrives after its tick is refused and logged, never applied late).
+event; a loop that skipped that tick applies it at the next one it runs, so the value holds from the
+same experiment time on every agent; a change that arrives after its tick is refused and logged, never
+applied late).
 
 The aggregator learns the experiment's time from the agents: each running loop says ``hello`` once a
 second with ``t = 0`` on its CLOCK_MONOTONIC (the common start, which agents of one machine share), its

@@ -16,6 +16,11 @@ are logged as ``param_refused`` events (at most ``REFUSALS_LOGGED_PER_S`` a seco
 malformed datagrams and foreign senders are counted and logged once a second. Applied changes are logged
 as ``param_set`` events at the tick they took effect, with the tick's ``t_ns`` (the log time of that tick's
 state message), which is what the re-run keys on.
+
+What "at tick K" means: the new value holds for every tick the loop runs at or after experiment time
+``K dt``, and for none before, on every agent. A loop that skipped tick K (an overrun: the timer loop
+skips ticks it is too late for) applies it at the first tick it runs after K; its event says both
+(``tick`` and ``planned_tick``).
 """
 from __future__ import annotations
 
