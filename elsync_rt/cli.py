@@ -36,9 +36,9 @@ def _live_address(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _start_live(args, name: str, scen):
+def _start_live(args, name: str, scen, agents):
     """The live aggregator for ``--live`` (None without it); UsageError (exit 2) if it cannot serve there.
-    It offers the scenario's ``live.tunable`` keys as parameters (read-only without them)."""
+    It offers the scenario's ``live.tunable`` keys as parameters to ``agents`` (read-only without them)."""
     if args.live is None:
         return None
     from .live import LiveUsageError, check_bind, require_sdk
@@ -53,7 +53,7 @@ def _start_live(args, name: str, scen):
     if warning:
         print(f"elsync {args.verb}: {warning}", file=sys.stderr)
     try:
-        srv = start_aggregator(host, port, name=name, tunable=scen.tunable)
+        srv = start_aggregator(host, port, name=name, tunable=scen.tunable, agents=agents)
     except AggregatorError as exc:
         raise UsageError(f"--live {host}:{port}: cannot start the live server: {exc}") from None
     print(f"live view: {srv.url} (Foxglove: Open connection > Foxglove WebSocket; layout: docs/foxglove/)",
@@ -155,7 +155,7 @@ def cmd_agent(args) -> int:
                          f"({scen.dt * 1e6:g} us)")
     if args.live is not None and args.live_forward:
         raise UsageError("--live and --live-forward contradict each other")
-    live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen)
+    live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen, [args.id])
     try:
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,
                          phase_ns=int(args.phase_us * 1000),
@@ -204,7 +204,7 @@ def _launch_and_report(config_path: str, scen, out_dir: Path, title: str, realti
 def cmd_launch(args) -> int:
     scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
-    live = _start_live(args, f"elsync launch ({scen.name})", scen)
+    live = _start_live(args, f"elsync launch ({scen.name})", scen, [a.id for a in scen.agents])
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
                               realtime=not args.no_realtime, live=live)
@@ -218,7 +218,7 @@ def cmd_demo(args) -> int:
     out_dir = Path(args.out)
     print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
           f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
-    live = _start_live(args, f"elsync demo ({scen.name})", scen)
+    live = _start_live(args, f"elsync demo ({scen.name})", scen, [a.id for a in scen.agents])
     code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run", live=live)
     logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
     print(f"\nlogs: {', '.join(str(p) for p in logs)}")

@@ -67,7 +67,7 @@ def set_when_running(client, key: str, value: float, timeout_s: float = 180.0) -
         if not any(s["level"] == 2 for s in got):
             assert params == [{"name": key, "type": "float64", "value": value}]
             return got
-        assert all("no agent is running" in s["message"] for s in got), got
+        assert all("no agent is running" in s["message"] or "not running" in s["message"] for s in got), got
         assert time.monotonic() < t_end, "the agents never ran"
         time.sleep(0.2)
 
@@ -76,7 +76,7 @@ def applied_status(client, value: float, timeout_s: float = 60.0) -> dict:
     """The server's status once every agent has answered: applied from the tick it was stamped with."""
     pred = lambda: [s for s in statuses(client) if f"= {value:g} applied from tick" in s["message"]  # noqa: E731
                     or f"= {value:g} (for tick" in s["message"]]
-    assert client.wait_for(pred, timeout_s), [s for s in statuses(client) if "no agent" not in s["message"]]
+    assert client.wait_for(pred, timeout_s), [s for s in statuses(client) if "running" not in s["message"]]
     return pred()[0]
 
 
@@ -280,3 +280,14 @@ def test_a_flood_from_anyone_else_is_counted_and_never_holds_a_tick(tmp_path):
         rogue.close()
         server.close()
     assert logged[-1][1] == "param_refused" and "stopped before its tick 900" in logged[-1][2]["reason"]
+
+
+def test_the_layout_of_a_tunable_config_has_a_parameters_panel():
+    from elsync_rt.live import layout
+
+    data = yaml.safe_load((CONFIGS / "ch3_exp.yaml").read_text())
+    data["live"] = {"tunable": {"gains.k4": [0.0, 1.0]}}
+    lay = layout.build(config.parse(data, "t.yaml"))
+    assert "Parameters!tuning" in layout.panel_ids(lay["layout"])
+    assert sorted(layout.panel_ids(lay["layout"])) == sorted(lay["configById"])
+    assert "Parameters!tuning" not in layout.build(config.load(CONFIGS / "ch3_exp.yaml"))["configById"]

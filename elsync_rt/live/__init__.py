@@ -14,6 +14,11 @@ aggregator serves every agent that connects to it on one WebSocket server (``els
 agents of the machine). A slow WebSocket client is the SDK's business: each client has a bounded
 outbox from which the oldest data messages are dropped (``message_backlog_size``).
 
+Gains tuned live (a config's ``live.tunable``; ``tune.py``): the aggregator offers those keys as
+Foxglove parameters, checks a client's change and sends it, stamped with the tick it applies at, to each
+agent's loop over a Unix datagram socket that the loop polls once per tick (``runtime.tuning``). Without
+``live.tunable`` the server is read-only.
+
 ``view.py`` serves recorded MCAP logs with the SDK's playback control (play, pause, seek, speed);
 ``layout.py`` builds the Foxglove layout shipped in docs/foxglove/.
 

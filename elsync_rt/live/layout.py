@@ -9,7 +9,8 @@ WebSocket or MCAP source); ``series_paths`` lists them, and the tests check each
 
 One column per agent: a plot of e and e_f, a plot of tau, one plot of the requested and realized delay
 per in-link, and a table of the agent's events; under the columns one plot of every agent's tick
-lateness. Pure: a scenario in, a dict out.
+lateness, and beside it, for a config with ``live.tunable``, a Parameters panel (the gains tuned live).
+Pure: a scenario in, a dict out.
 """
 from __future__ import annotations
 
@@ -75,9 +76,13 @@ def build(scen) -> dict:
         columns.append(_mosaic(ids, "column"))
     lid = "Plot!lateness"
     config[lid] = _plot("tick lateness (s)", [(f"{timing_topic(a.id)}.lateness", f"agent {a.id}") for a in scen.agents])
+    bottom = lid
+    if scen.tunable:  # the app's Parameters panel lists the server's parameters: the tunable keys
+        config["Parameters!tuning"] = {"foxglovePanelTitle": "live tuning: " + ", ".join(t.key for t in scen.tunable)}
+        bottom = {"first": lid, "second": "Parameters!tuning", "direction": "row", "splitPercentage": 70}
     top = _mosaic(columns, "row")
     return {"configById": config, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1},
-            "layout": {"first": top, "second": lid, "direction": "column", "splitPercentage": 80}}
+            "layout": {"first": top, "second": bottom, "direction": "column", "splitPercentage": 80}}
 
 
 _PATH = re.compile(r"^(?P<topic>(/[A-Za-z0-9_]+)+)\.(?P<field>[A-Za-z_][A-Za-z0-9_]*)(\[(?P<index>\d+)\])?$")

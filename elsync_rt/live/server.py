@@ -69,7 +69,7 @@ class Aggregator:
     """Serve what writers send to ``listen`` on a Foxglove WebSocket server at ``host:port``."""
 
     def __init__(self, listen: str, host: str, port: int, name: str = "elsync live",
-                 tunable: list[dict] | None = None) -> None:
+                 tunable: list[dict] | None = None, agents: list[int] | None = None) -> None:
         import foxglove
         from foxglove.websocket import Capability, ServerListener
 
@@ -91,7 +91,7 @@ class Aggregator:
         self.channels: dict[tuple, object] = {}  # (topic, schema name, data, encoding) -> Channel
         self.latched: dict[int, deque] = {}  # channel id -> its last messages, re-sent on a subscription
         self.resend: deque = deque()
-        self.tuner = _Tuner(listen, tunable) if tunable else None
+        self.tuner = _Tuner(listen, tunable, agents) if tunable else None
         agg = self
 
         class _Listener(ServerListener):
@@ -240,13 +240,14 @@ class Aggregator:
 class _Tuner:
     """The parameters of a tunable run: the client's side (SDK thread) and the agents' (the main loop).
 
-    ``set`` checks each change (a known key, a finite number within its bounds) and refuses anything else
-    with an error status the client sees; an accepted change goes to every agent that has said hello in
-    the last ``HELLO_STALE_NS``, stamped with one apply tick (``tune.apply_tick`` of the latest experiment
+    ``set`` checks each change (a known key, a finite number within its bounds, every agent the server
+    serves running) and refuses anything else with an error status the client sees: a change that could
+    reach only some of the agents would leave them with different gains. An accepted change goes to every
+    agent (each has said hello in the last ``HELLO_STALE_NS``), stamped with one apply tick (``tune.apply_tick`` of the latest experiment
     time among them), and the agents' answers become status messages: applied from that tick by all, or
     who refused and why, or who did not answer within ``ANSWER_S``."""
 
-    def __init__(self, listen: str, tunable: list[dict]) -> None:
+    def __init__(self, listen: str, tunable: list[dict], agents: list[int] | None = None) -> None:
         from foxglove import Parameter, ParameterType, StatusLevel
 
         self.Parameter, self.Float64, self.Level = Parameter, ParameterType.Float64, StatusLevel
@@ -254,6 +255,7 @@ class _Tuner:
         self.keys = {t["key"]: dict(t) for t in tunable}
         self.server = None
         self.lock = threading.Lock()
+        self.expected = set(agents or ())  # the agents this server serves (none given: whoever says hello)
         self.agents: dict[int, dict] = {}  # agent id -> its last hello, and when it came
         self.requests: dict[int, dict] = {}
         self.next_id = 1
@@ -295,6 +297,10 @@ class _Tuner:
             running = {a: h for a, h in self.agents.items() if now - h["heard"] <= tune.HELLO_STALE_NS}
             if not running:
                 return "no agent is running (none has said hello in the last 3 s)"
+            missing = sorted(self.expected - set(running))
+            if missing:
+                return (f"agent{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} not running (no "
+                        f"hello in the last 3 s): the agents would no longer share their gains")
             dt_ns = min(h["dt_ns"] for h in running.values())
             tick = tune.apply_tick(max(now - h["t0_ns"] for h in running.values()), dt_ns)
             last = min(h["last_tick"] for h in running.values())
@@ -406,6 +412,7 @@ def main(argv=None) -> int:
     ap.add_argument("--name", default="elsync live")
     ap.add_argument("--nice", type=int, default=10)
     ap.add_argument("--tunable", default="", help="JSON list of {key, lo, hi, value}: the config's live.tunable")
+    ap.add_argument("--agents", default="", help="comma list of the agent ids this server serves (tuning)")
     a = ap.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group: the CLI stops us when done
     try:
@@ -413,7 +420,8 @@ def main(argv=None) -> int:
     except OSError:
         pass
     try:
-        agg = Aggregator(a.listen, a.host, a.port, a.name, tunable=json.loads(a.tunable) if a.tunable else None)
+        agg = Aggregator(a.listen, a.host, a.port, a.name, tunable=json.loads(a.tunable) if a.tunable else None,
+                         agents=[int(x) for x in a.agents.split(",") if x])
     except Exception as exc:  # noqa: BLE001 - one line for the CLI, which exits 2
         print(f"error: {' '.join(str(exc).split())}", flush=True)
         return 2
@@ -456,15 +464,17 @@ class AggregatorError(RuntimeError):
 
 
 def start_aggregator(host: str, port: int, *, name: str = "elsync live", timeout_s: float = 30.0,
-                     stderr=None, tunable=()) -> AggregatorProcess:
+                     stderr=None, tunable=(), agents=()) -> AggregatorProcess:
     """Start an aggregator process and wait until it serves; AggregatorError with its reason if it cannot.
 
-    ``tunable``: the scenario's ``config.Tunable`` keys (none: the server is read-only)."""
+    ``tunable``: the scenario's ``config.Tunable`` keys (none: the server is read-only); ``agents``: the ids
+    of the agents it serves, each of which must run for a change to be accepted."""
     listen = f"elsync-live-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     cmd = [sys.executable, "-m", "elsync_rt.live.server", "--listen", listen, "--host", host, "--port", str(port),
            "--name", name]
     if tunable:
-        cmd += ["--tunable", json.dumps([{"key": t.key, "lo": t.lo, "hi": t.hi, "value": t.value} for t in tunable])]
+        cmd += ["--tunable", json.dumps([{"key": t.key, "lo": t.lo, "hi": t.hi, "value": t.value} for t in tunable]),
+                "--agents", ",".join(str(int(a)) for a in agents)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
