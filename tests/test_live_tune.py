@@ -291,3 +291,67 @@ def test_the_layout_of_a_tunable_config_has_a_parameters_panel():
     assert "Parameters!tuning" in layout.panel_ids(lay["layout"])
     assert sorted(layout.panel_ids(lay["layout"])) == sorted(lay["configById"])
     assert "Parameters!tuning" not in layout.build(config.load(CONFIGS / "ch3_exp.yaml"))["configById"]
+
+
+# ---------------------------------------------------------------------- the aggregator, with stand-in agents
+
+class _StandIn:
+    """An agent's end of the tuning socket, played by the test: hellos and answers by hand."""
+
+    def __init__(self, listen: str, agent_id: int, pid: int) -> None:
+        self.listen, self.id, self.pid = listen, agent_id, pid
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(tune.agent_address(listen, agent_id))
+        self.sock.settimeout(20)
+        self.t0_ns = time.monotonic_ns()
+
+    def say(self, **msg) -> None:
+        self.sock.sendto(tune.encode({"agent": self.id, **msg}), tune.server_address(self.listen))
+
+    def hello(self) -> None:
+        self.say(op="hello", pid=self.pid, t0_ns=self.t0_ns, dt_ns=1_000_000, last_tick=10**7, tick=0)
+
+    def request(self) -> dict:
+        return tune.decode(self.sock.recv(4096))
+
+
+def test_the_server_tunes_only_when_all_its_agents_run_and_brings_a_restarted_one_up_to_date():
+    from elsync_rt.live.server import start_aggregator
+
+    tk = config.Tunable("gains.k3", 0.1, 2.0, 0.3, ())
+    srv = start_aggregator("127.0.0.1", 0, tunable=[tk], agents=[1, 2])
+    a1 = a2 = None
+    try:
+        c = FoxClient(srv.url)
+        assert c.wait_for(lambda: c.server_info is not None, 30)
+        a1 = _StandIn(srv.listen, 1, pid=100)
+        a1.hello()
+        for n in range(300):  # until the aggregator has read the hello (a hello has no answer to wait for)
+            (st,), _ = set_params(c, {"gains.k3": 0.8}, f"one-missing-{n}")
+            if "no agent is running" not in st["message"]:
+                break
+            time.sleep(0.1)
+        assert st["level"] == 2 and "agent 2 not running" in st["message"], st
+        a2 = _StandIn(srv.listen, 2, pid=200)
+        a2.hello()
+        set_when_running(c, "gains.k3", 0.8, timeout_s=60)
+        reqs = [a1.request(), a2.request()]
+        assert {r["tick"] for r in reqs} == {reqs[0]["tick"]} and reqs[0]["value"] == 0.8
+        # the stamp: LEAD_NS ahead of the experiment's now (t = 0 is the stand-ins' start), on the grid
+        now_tick = (time.monotonic_ns() - a1.t0_ns) // 1_000_000
+        assert now_tick < reqs[0]["tick"] <= now_tick + tune.LEAD_NS // 1_000_000 + 1
+        for a, r in ((a1, reqs[0]), (a2, reqs[1])):
+            a.say(op="applied", id=r["id"], key=r["key"], value=r["value"], tick=r["tick"], planned_tick=r["tick"],
+                  old=0.3)
+        applied_status(c, 0.8)
+        # agent 2 restarts (a new process): it gets the value in force, for a tick ahead of its own clock
+        a2.pid = 201
+        a2.hello()
+        r = a2.request()
+        assert (r["key"], r["value"], r["source"]) == ("gains.k3", 0.8, "rejoin of agent 2")
+        assert c.wait_for(lambda: any("agent 2 (re)joined: gains.k3 = 0.8" in s["message"] for s in statuses(c)), 20)
+    finally:
+        for a in (a1, a2):
+            if a is not None:
+                a.sock.close()
+        srv.stop()

@@ -252,12 +252,13 @@ class _Tuner:
 
         self.Parameter, self.Float64, self.Level = Parameter, ParameterType.Float64, StatusLevel
         self.listen = listen
-        self.keys = {t["key"]: dict(t) for t in tunable}
+        self.keys = {t["key"]: dict(t, initial=t["value"]) for t in tunable}
         self.server = None
         self.lock = threading.Lock()
         self.expected = set(agents or ())  # the agents this server serves (none given: whoever says hello)
         self.agents: dict[int, dict] = {}  # agent id -> its last hello, and when it came
         self.requests: dict[int, dict] = {}
+        self._pending_status: list[tuple] = []  # statuses decided under the lock, published after it
         self.next_id = 1
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(tune.server_address(listen))
@@ -306,25 +307,43 @@ class _Tuner:
             last = min(h["last_tick"] for h in running.values())
             if tick > last:
                 return f"the run ends at tick {last}, before tick {tick}"
-            rid = self.next_id
-            self.next_id += 1
-            msg = tune.encode({"op": "set", "id": rid, "key": key, "value": value, "tick": tick, "source": source})
-            sent, failed = [], []
-            for a in sorted(running):
-                try:
-                    self.sock.sendto(msg, socket.MSG_DONTWAIT, tune.agent_address(self.listen, a))
-                    sent.append(a)
-                except OSError as exc:
-                    failed.append(f"agent {a}: {exc.strerror or exc}")
+            rid, sent, failed = self._post(key, value, tick, dt_ns, source, sorted(running))
             if not sent:
                 return "no agent took it (" + "; ".join(failed) + ")"
             self.keys[key]["value"] = value
-            self.requests[rid] = {"key": key, "value": value, "tick": tick, "dt_ns": dt_ns, "sent": sent,
-                                  "applied": {}, "refused": {}, "sent_at": time.monotonic()}
         note = f"; NOT sent to {'; '.join(failed)}" if failed else ""
         self._status(f"{key} = {value:g} at tick {tick} (t = {tick * dt_ns / 1e9:.3f} s) on agents "
                      f"{', '.join(map(str, sent))}{note}", error=bool(failed), sid=f"tune-{rid}")
         return None
+
+    def _post(self, key: str, value: float, tick: int, dt_ns: int, source: str, agents) -> tuple:
+        """Send one change to ``agents`` and record it (under the lock); (request id, sent to, failures)."""
+        rid = self.next_id
+        self.next_id += 1
+        msg = tune.encode({"op": "set", "id": rid, "key": key, "value": value, "tick": tick, "source": source})
+        sent, failed = [], []
+        for a in agents:
+            try:
+                self.sock.sendto(msg, socket.MSG_DONTWAIT, tune.agent_address(self.listen, a))
+                sent.append(a)
+            except OSError as exc:
+                failed.append(f"agent {a}: {exc.strerror or exc}")
+        if sent:
+            self.requests[rid] = {"key": key, "value": value, "tick": tick, "dt_ns": dt_ns, "sent": sent,
+                                  "applied": {}, "refused": {}, "sent_at": time.monotonic()}
+        return rid, sent, failed
+
+    def _rejoined(self, agent: int, hello: dict) -> None:
+        """An agent process that is new to us (a restart rejoining the run) starts from the config's gains:
+        send it every value tuned since, for a tick ahead on its clock (under the lock)."""
+        tuned = [(k, t["value"]) for k, t in self.keys.items() if t["value"] != t["initial"]]
+        if not tuned:
+            return
+        tick = tune.apply_tick(time.monotonic_ns() - hello["t0_ns"], hello["dt_ns"])
+        for key, value in tuned:
+            rid, sent, failed = self._post(key, value, tick, hello["dt_ns"], f"rejoin of agent {agent}", [agent])
+            self._pending_status.append((f"agent {agent} (re)joined: {key} = {value:g} sent to it for tick {tick}"
+                                         + (f"; NOT sent: {failed[0]}" if failed else ""), bool(failed), rid))
 
     def receive(self) -> None:
         """The agents' hellos and answers (main loop), a bounded number per call."""
@@ -347,12 +366,20 @@ class _Tuner:
         op, agent = msg.get("op"), int(msg["agent"])
         with self.lock:
             if op == "hello":
-                self.agents[agent] = {"t0_ns": int(msg["t0_ns"]), "dt_ns": int(msg["dt_ns"]),
-                                      "last_tick": int(msg["last_tick"]), "heard": time.monotonic_ns()}
-                return
-            if op == "bye":
+                hello = {"t0_ns": int(msg["t0_ns"]), "dt_ns": int(msg["dt_ns"]), "last_tick": int(msg["last_tick"]),
+                         "pid": int(msg.get("pid", 0)), "heard": time.monotonic_ns()}
+                before = self.agents.get(agent)
+                self.agents[agent] = hello
+                if before is None or before["pid"] != hello["pid"]:
+                    self._rejoined(agent, hello)
+            elif op == "bye":
                 self.agents.pop(agent, None)
-                return
+        if op in ("hello", "bye"):
+            while self._pending_status:
+                text, error, rid = self._pending_status.pop(0)
+                self._status(text, error=error, sid=f"tune-{rid}")
+            return
+        with self.lock:
             req = self.requests.get(int(msg["id"]))
             if req is None or op not in ("applied", "refused"):
                 return

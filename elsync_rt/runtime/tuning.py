@@ -24,6 +24,7 @@ skips ticks it is too late for) applies it at the first tick it runs after K; it
 """
 from __future__ import annotations
 
+import os
 import select
 import socket
 
@@ -72,6 +73,7 @@ class TuneInbox:
         self.log_event = log_event
         self.server = tune.server_address(listen)
         self.t0_local_ns, self.dt_ns, self.last_tick = int(t0_local_ns), int(dt_ns), int(last_tick)
+        self.pid = os.getpid()  # a restarted agent is a new process: the aggregator sends it the values in force
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(tune.agent_address(listen, agent_id))  # OSError: the caller logs it and runs without
         self.sock.setblocking(False)
@@ -171,8 +173,8 @@ class TuneInbox:
             for w in left:
                 self._unlogged[w] = 0
         self._refusals_logged = 0
-        self._reply({"op": "hello", "agent": self.agent, "t0_ns": self.t0_local_ns, "dt_ns": self.dt_ns,
-                     "last_tick": self.last_tick, "tick": int(k)})
+        self._reply({"op": "hello", "agent": self.agent, "pid": self.pid, "t0_ns": self.t0_local_ns,
+                     "dt_ns": self.dt_ns, "last_tick": self.last_tick, "tick": int(k)})
 
     # ------------------------------------------------------------ replies
     def _reply(self, msg: dict) -> None:
