@@ -177,6 +177,15 @@ def test_replay_rerun_applies_the_logged_changes_bit_for_bit(tuned_run):
     assert not res.ok and res.mismatch_tick == first_tick
 
 
+def test_replay_summarizes_the_changes(tuned_run):
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", *map(str, tuned_run["logs"])],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = r.stdout.split("gains tuned live (param_set events)\n")[1].splitlines()
+    assert sum(f"gains.k3: 0.3 -> {FIRST}  from foxglove client" in x for x in rows) == 3
+    assert sum(f"gains.k3: {FIRST} -> {SECOND}  from foxglove client" in x for x in rows) == 3
+
+
 def test_out_of_bounds_and_unknown_keys_are_refused_with_a_reason_and_reach_no_log(tuned_run):
     ref = tuned_run["refused"]
     words = {"out_of_bounds": "5 is out of bounds [0.1, 2]", "below": "0.05 is out of bounds [0.1, 2]",

@@ -56,7 +56,28 @@ def describe(paths: list[str]) -> str:
              "links (requested vs realized delay)", delay_table(logs)]
     if any(lg.timing for lg in logs):
         parts += [""] + livesummary.timing_and_network(logs)
+    tuned = tuning_table(logs)
+    if tuned:
+        parts += ["", "gains tuned live (param_set events)", tuned]
     return "\n".join(parts)
+
+
+def tuning_table(logs: list[livesummary.AgentLog]) -> str:
+    """One row per applied change (``param_set``) and a count of refusals (``param_refused``), per agent."""
+    rows = []
+    for lg in logs:
+        refused = 0
+        for ev in lg.events:
+            kind, d = ev.get("kind"), ev.get("detail") or {}
+            if kind == "param_set":
+                skipped = "" if d.get("tick") == d.get("planned_tick") else f" (planned tick {d.get('planned_tick')})"
+                rows.append(f"agent {lg.id}  tick {d.get('tick'):>7}  t {ev.get('t', 0.0):8.3f} s  {d.get('key')}: "
+                            f"{d.get('old')} -> {d.get('value')}  from {d.get('source')}{skipped}")
+            elif kind == "param_refused":
+                refused += sum(d["counts"].values()) if isinstance(d.get("counts"), dict) else 1
+        if refused:
+            rows.append(f"agent {lg.id}  refused or malformed requests: {refused}")
+    return "\n".join(rows)
 
 
 def _flatten(msg: dict, prefix: str = "") -> dict:
