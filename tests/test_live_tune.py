@@ -223,6 +223,10 @@ def _inbox(tmp_path):
     return inbox, ctl, server, listen, logged
 
 
+def reasons_of(logged) -> list[str]:
+    return [d["reason"] for _, kind, d in logged if kind == "param_refused"]
+
+
 def _send(sock, listen, data: bytes) -> bool:
     try:
         sock.sendto(data, socket.MSG_DONTWAIT, tune.agent_address(listen, 1))
@@ -253,17 +257,23 @@ def test_the_agent_applies_at_the_tick_refuses_late_and_survives_garbage(tmp_pat
             got = inbox.counts["refused"] + inbox.counts["malformed"] + len(inbox.pending) - seen
             assert got <= tune.READS_PER_TICK
         assert inbox.counts == {"applied": 0, "refused": 4, "malformed": 4, "foreign": 0}
-        reasons = [d["reason"] for _, kind, d in logged if kind == "param_refused"]
+        reasons = reasons_of(logged)
         assert any(r.startswith("late: it arrived at tick 5, after its tick 3") for r in reasons)
         assert any("5 is out of bounds" in r for r in reasons) and any("not tunable" in r for r in reasons)
         assert any("expected a finite number" in r for r in reasons)
         assert inbox.due_tick == 10 and np.array_equal(ctl.k3, k3_before)  # nothing written before its tick
+        # a change the server withdraws (another agent could not take it) is dropped and logged
+        assert _send(server, listen, _set(6, 0.6, 12))
+        assert _send(server, listen, json.dumps({"op": "cancel", "id": 6, "reason": "test"}).encode())
+        inbox.poll(9, 0.009, 2)
+        assert [p[0] for p in inbox.pending] == [10]
+        assert reasons_of(logged)[-1] == "cancelled by the live server: test"
         inbox.apply_due(10, 0.01, 10_000_000)
         assert np.all(ctl.k3 == 0.8) and inbox.due_tick == TuneInbox.NEVER
         (t, kind, d), = [x for x in logged if x[1] == "param_set"]
         assert (t, d["key"], d["value"], d["old"], d["tick"], d["t_ns"]) == (0.01, "gains.k3", 0.8, 0.3, 10, 10_000_000)
-        answers = [tune.decode(server.recv(4096)) for _ in range(5)]
-        assert [a["op"] for a in answers] == ["refused"] * 4 + ["applied"]
+        answers = [tune.decode(server.recv(4096)) for _ in range(6)]
+        assert [a["op"] for a in answers] == ["refused"] * 5 + ["applied"]
     finally:
         inbox.close(1.0)
         server.close()
@@ -353,6 +363,14 @@ def test_the_server_tunes_only_when_all_its_agents_run_and_brings_a_restarted_on
             a.say(op="applied", id=r["id"], key=r["key"], value=r["value"], tick=r["tick"], planned_tick=r["tick"],
                   old=0.3)
         applied_status(c, 0.8)
+        # a change that cannot reach agent 2 (its socket gone, its hello still fresh) is withdrawn from agent 1
+        a2.sock.close()
+        (st,), params = set_params(c, {"gains.k3": 1.2}, "agent-2-gone")
+        assert st["level"] == 2 and "not every agent could take it (agent 2:" in st["message"], st
+        assert params[0]["value"] == 0.8  # the value in force
+        r, cancel = a1.request(), a1.request()
+        assert (r["op"], r["value"]) == ("set", 1.2) and (cancel["op"], cancel["id"]) == ("cancel", r["id"])
+        a2 = _StandIn(srv.listen, 2, pid=200)
         # agent 2 restarts (a new process): it gets the value in force, for a tick ahead of its own clock
         a2.pid = 201
         a2.hello()

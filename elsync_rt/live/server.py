@@ -308,12 +308,19 @@ class _Tuner:
             if tick > last:
                 return f"the run ends at tick {last}, before tick {tick}"
             rid, sent, failed = self._post(key, value, tick, dt_ns, source, sorted(running))
-            if not sent:
-                return "no agent took it (" + "; ".join(failed) + ")"
+            if failed:  # all or none: withdraw it from those that took it, long before its tick
+                why = "; ".join(failed)
+                self.requests.pop(rid, None)
+                cancel = tune.encode({"op": "cancel", "id": rid, "reason": f"not every agent could take it ({why})"})
+                for a in sent:
+                    try:
+                        self.sock.sendto(cancel, socket.MSG_DONTWAIT, tune.agent_address(self.listen, a))
+                    except OSError as exc:
+                        why += f"; and the withdrawal did not reach agent {a} ({exc.strerror or exc}): its log says"
+                return f"not every agent could take it ({why})"
             self.keys[key]["value"] = value
-        note = f"; NOT sent to {'; '.join(failed)}" if failed else ""
         self._status(f"{key} = {value:g} at tick {tick} (t = {tick * dt_ns / 1e9:.3f} s) on agents "
-                     f"{', '.join(map(str, sent))}{note}", error=bool(failed), sid=f"tune-{rid}")
+                     f"{', '.join(map(str, sent))}", sid=f"tune-{rid}")
         return None
 
     def _post(self, key: str, value: float, tick: int, dt_ns: int, source: str, agents) -> tuple:

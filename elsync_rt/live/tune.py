@@ -22,7 +22,8 @@ Sockets: Unix datagram sockets in Linux's abstract namespace, named after the ag
 takes requests only from the aggregator's address, which only the aggregator can hold while it runs.
 
 Datagrams are small JSON objects with an ``op``:
-  aggregator -> agent: ``set`` {id, key, value, tick, source}
+  aggregator -> agent: ``set`` {id, key, value, tick, source}, ``cancel`` {id, reason} (a set that did not reach
+  every agent is withdrawn from those it reached: all agents or none)
   agent -> aggregator: ``hello`` {agent, t0_ns, dt_ns, tick, last_tick}, ``applied`` {id, agent, key, value,
   tick, planned_tick, old}, ``refused`` {id, agent, key, reason}, ``bye`` {agent}
 """

@@ -124,6 +124,8 @@ class TuneInbox:
             self._count("foreign")
             return
         msg = tune.decode(memoryview(buf)[:n]) if n <= tune.MAX_DATAGRAM else None
+        if msg is not None and msg.get("op") == "cancel":
+            return self._cancel(t, msg)
         if msg is None or msg.get("op") != "set":
             self._count("malformed")
             return
@@ -150,6 +152,16 @@ class TuneInbox:
         self.pending.append((tick, self.arrivals, req))
         self.pending.sort(key=lambda p: (p[0], p[1]))
         self.due_tick = self.pending[0][0]
+
+    def _cancel(self, t: float, msg: dict) -> None:
+        """The server withdraws a pending change (another agent could not take it): drop it, say so."""
+        for p in self.pending:
+            if p[2]["id"] == msg.get("id"):
+                self.pending.remove(p)
+                self.due_tick = self.pending[0][0] if self.pending else self.NEVER
+                reason = msg.get("reason")
+                return self._refuse(t, p[2], f"cancelled by the live server: {reason if isinstance(reason, str) else '?'}")
+        self._count("malformed")  # nothing pending by that id (applied already, or never taken)
 
     def _refuse(self, t: float, req: dict, reason: str) -> None:
         self.counts["refused"] += 1
