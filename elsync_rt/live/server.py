@@ -103,7 +103,14 @@ class Aggregator:
                 return agg.tuner.get(param_names) if agg.tuner is not None else []
 
             def on_set_parameters(self, client, parameters, request_id=None):
-                return agg.tuner.set(client, parameters) if agg.tuner is not None else []
+                if agg.tuner is None:
+                    return []
+                try:
+                    return agg.tuner.set(client, parameters)
+                except Exception as exc:  # noqa: BLE001 - the SDK's thread: a fault here must not end the server
+                    agg.tuner._status(f"refused: the live server failed on it ({type(exc).__name__}: {exc})",
+                                      error=True)
+                    return []
 
         caps = [Capability.Parameters] if self.tuner is not None else []  # read-only unless the config says
         self.server = foxglove.start_server(name=name, host=host, port=port, server_listener=_Listener(),

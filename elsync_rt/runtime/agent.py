@@ -18,7 +18,8 @@ Life of an agent (``run_agent``):
    the law steps over the measured period; samples for peers are still sent
    for every grid tick, interpolated between frames): read the device; drain every pending datagram; per in-link read the peer at
    ``t - T_ij(t)`` (``net.delay``, the simulator's function) and decide
-   whether it is alive; run the law; clamp and write; send ``(e, e_f[, r_f])``
+   whether it is alive; write a gain tuned live whose tick has come (``runtime.tuning``); run the law;
+   clamp and write; send ``(e, e_f[, r_f])``
    to every out-neighbour; hand the tick's log messages to the writer
    process; watchdog.
 4. stop (end of run, SIGINT/SIGTERM, fault): zero the output, say BYE,
@@ -565,7 +566,10 @@ class Agent:
         t_end = self.counters.ticks * self.scen.dt
         t_last = self.last_t if self.last_t is not None else t_end
         if self.tune is not None:
-            self.tune.close(t_last)
+            try:  # pending changes refused and logged; bye to the live server
+                self.tune.close(t_last)
+            except Exception:  # noqa: BLE001 - stopping must go on
+                pass
             stats["tuning"] = self.tune.stats()
         rejects = self.codec.take_rejects()  # the drops of the last second before the stop
         if rejects:
