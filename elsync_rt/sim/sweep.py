@@ -237,15 +237,50 @@ def run_chunk(base: dict, source: str, axes: list[Axis], chunk: list[Variant], d
     variants on ``threads`` cores (default: all)."""
     from .engine import simulate_batch
 
-    scens = [config.parse(variant_raw(base, axes, v, duration), source) for v in chunk]
+    return chunk_rows(axes, chunk, simulate_batch(chunk_scenarios(base, source, axes, chunk, duration),
+                                                  threads=threads))
+
+
+def chunk_scenarios(base: dict, source: str, axes: list[Axis], chunk: list[Variant],
+                    duration: float | None) -> list:
+    """The parsed scenario of each variant of a chunk."""
+    return [config.parse(variant_raw(base, axes, v, duration), source) for v in chunk]
+
+
+def chunk_rows(axes: list[Axis], chunk: list[Variant], results) -> list[dict]:
+    """The results.csv rows of a chunk's results."""
     rows = []
-    for v, result in zip(chunk, simulate_batch(scens, threads=threads)):
+    for v, result in zip(chunk, results):
         row = {a.key: _fmt(val) for a, val in zip(axes, v.values)}
         row["seed"] = "" if v.seed is None else v.seed
         row.update(metric_row(result))
         row["_agent_ticks"] = result.n_agent_ticks
         rows.append(row)
     return rows
+
+
+def _run_local(pending, base: dict, source: str, axes: list[Axis], duration: float | None, done) -> None:
+    """The chunks one after another on every core, pipelined: while the engine runs a chunk and its
+    metrics (its threads and the metrics kernel release the GIL), this thread parses the next chunk's
+    configs, which left the cores idle before. A chunk's rows are written before the next chunk starts, so
+    a killed sweep still loses at most the chunk that was running."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .engine import simulate_batch
+
+    def run(c, scens):
+        return chunk_rows(axes, c, simulate_batch(scens))
+
+    if not pending:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="sweep-engine") as engine:
+        running = engine.submit(run, pending[0][1], chunk_scenarios(base, source, axes, pending[0][1], duration))
+        for i, (n, c) in enumerate(pending):
+            upcoming = (chunk_scenarios(base, source, axes, pending[i + 1][1], duration)
+                        if i + 1 < len(pending) else None)
+            done(n, running.result())
+            if upcoming is not None:
+                running = engine.submit(run, pending[i + 1][1], upcoming)
 
 
 def metric_row(result) -> dict:
@@ -369,8 +404,7 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
     if scheduler or workers:
         _run_on_dask(pending, base, source, axes, duration, scheduler, workers, done)
     else:
-        for n, c in pending:
-            done(n, run_chunk(base, source, axes, c, duration))
+        _run_local(pending, base, source, axes, duration, done)
     wall = time.perf_counter() - start
     parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
     _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
