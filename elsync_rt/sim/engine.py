@@ -473,9 +473,9 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
     (``control.dispatch.law_step``) and records (``_apply_output``); then every plant advances
     (``_advance_plant``). A variant whose error or command goes non-finite or past
     ``DIVERGENCE_BOUND`` stops after recording that tick (``k + 1`` ticks run); the others go on.
-    Nothing is allocated in the loop: every buffer is in ``scratch``. The GIL is released: threads
-    that run disjoint ranges of one batch use as many cores (``simulate_batch``; numba's own
-    ``parallel=True`` compiled the whole tick a second time, for two minutes on a cold cache).
+    Nothing is allocated in the loop: every buffer is in ``scratch``. The GIL is released: threads,
+    each taking the next variant not yet run into its own row, use as many cores (``simulate_batch``;
+    numba's own ``parallel=True`` compiled the whole tick a second time, for two minutes on a cold cache).
 
     Parameters
     ----------
