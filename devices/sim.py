@@ -443,6 +443,25 @@ class SimDevice(Device, SimulatedPlant):
         with self._lock:
             return self._cmd.copy()
 
+    def loop_kernels(self, running: bool = True):
+        """``(read, write, args)`` for a caller that runs the loop in compiled code and calls the kernels
+        itself (``elsync_rt.runtime.fastloop``): ``read(t_now, out, *args)`` and ``write(t_now, cmd,
+        *args)``, with ``t_now = time.monotonic()``'s clock in s, and every nonzero result handed to
+        :meth:`kernel_result`. None unless that is exactly what ``read``/``write`` do here: kernels
+        given, joint mode (Cartesian mode computes ``J' F`` in numpy first), the default clock, and (with
+        ``running``) started and not faulted. The caller holds no lock: nothing else may use the device
+        meanwhile."""
+        with self._lock:
+            if self._kread is None or self._cart or self._clock is not time.monotonic or \
+                    (running and (not self._started or self._fault)):
+                return None
+            return self._kread, self._kwrite, self._kargs
+
+    def kernel_result(self, r: int, t_now: float) -> int:
+        """The status ``read``/``write`` return for a kernel's nonzero result ``r`` at ``t_now`` (latched)."""
+        with self._lock:
+            return self._kernel_fault(r, t_now)
+
     # -------------------------------------------------------------- private
     def _latch(self, code: int, text: str) -> int:
         self._fault = code

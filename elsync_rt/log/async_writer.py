@@ -529,7 +529,10 @@ class AsyncLogWriter:
         n = self._pos
         if n == 0:
             return True
-        k = self._try_write(self._view[:n])
+        return self._written(n, self._try_write(self._view[:n]), report)
+
+    def _written(self, n: int, k: int, report) -> bool:
+        """The batch's first ``k`` of ``n`` bytes went into the pipe: count it sent, or dropped if none did."""
         ok = True
         if k == 0:
             self.dropped += self._count
@@ -544,6 +547,31 @@ class AsyncLogWriter:
         self._pos = 0
         self._count = 0
         return ok
+
+    # ------------------------------------------------- a loop in compiled code
+    def loop_buffer(self):
+        """``(pipe fd, batch buffer as uint8, capacity)`` for a loop in compiled code that writes each tick's
+        ``K_ROWS`` frame into the buffer from offset 0 and the pipe itself (``runtime.fastloop``), or None
+        while anything is left for ``end_tick``: a batch begun, a partial write, a drop not yet reported,
+        the writer process gone. Its successful batches are counted with ``loop_sent``, any other with
+        ``loop_finish``."""
+        if self._closed or not self.alive or self._pos or self._count or self._pending \
+                or self.dropped != self._reported_drops:
+            return None
+        return self._fd, np.frombuffer(self._buf, dtype=np.uint8), self._cap
+
+    def loop_sent(self, messages: int) -> None:
+        """Messages the compiled loop's whole writes carried."""
+        self.sent += int(messages)
+
+    def loop_finish(self, n: int, messages: int, written: int) -> bool:
+        """A batch of ``messages`` in the buffer's first ``n`` bytes, of which the compiled loop's write took
+        ``written`` (-1: an error): what ``end_tick`` does after its write; on an error ``end_tick`` itself,
+        which writes again and tells a full pipe (dropped) from a gone reader."""
+        self._pos, self._count = int(n), int(messages)
+        if written < 0:
+            return self.end_tick()
+        return self._written(self._pos, int(written), None)
 
     def _try_write(self, data) -> int:
         if not self.alive:

@@ -29,9 +29,15 @@ _recvmmsg = types.ExternalFunction("recvmmsg", types.intc(types.intc, types.intp
 _sendto = types.ExternalFunction("sendto", types.intp(types.intc, types.intp, types.uintp, types.intc, types.intp,
                                                       types.uintc))
 _clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.intp))
+_clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.intc(types.intc, types.intc, types.intp,
+                                                                        types.intp))
+_write = types.ExternalFunction("write", types.intp(types.intc, types.intp, types.uintp))
+_recv = types.ExternalFunction("recv", types.intp(types.intc, types.intp, types.uintp, types.intc))
 
 MSG_DONTWAIT = 0x40
+MSG_PEEK = 0x2
 CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
 SOL_SOCKET = socket.SOL_SOCKET
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 
@@ -106,6 +112,28 @@ def now_ns(timespec):
     """CLOCK_MONOTONIC in ns (``time.monotonic_ns``'s clock)."""
     _clock_gettime(CLOCK_MONOTONIC, timespec.ctypes.data)
     return timespec[0] * 1_000_000_000 + timespec[1]
+
+
+@njit(cache=True)
+def sleep_until_ns(timespec, deadline_ns):
+    """Sleep until CLOCK_MONOTONIC reads ``deadline_ns`` (``clock_nanosleep`` with ``TIMER_ABSTIME``); a signal
+    cuts the sleep short (the caller spins or waits again)."""
+    timespec[0] = deadline_ns // 1_000_000_000
+    timespec[1] = deadline_ns % 1_000_000_000
+    _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, timespec.ctypes.data, 0)
+
+
+@njit(cache=True)
+def write_nowait(fd, buf, n):
+    """``write(fd, buf[:n])`` without waiting (a non-blocking pipe): the bytes written, or -1 (``EAGAIN``, or the
+    reader gone: the caller's Python path tells which)."""
+    return _write(fd, buf.ctypes.data, n)
+
+
+@njit(cache=True)
+def readable(fd, scratch):
+    """Whether a datagram waits on ``fd`` (``recv`` with ``MSG_PEEK | MSG_DONTWAIT`` into one byte)."""
+    return _recv(fd, scratch.ctypes.data, 1, MSG_PEEK | MSG_DONTWAIT) >= 0
 
 
 @njit(cache=True)

@@ -54,6 +54,10 @@ from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
+from .fastloop import (DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_DUE, DL_TUNE_REPORT, IO_ALIVE, IO_BYTES, IO_DEFERRED,
+                       IO_FLAGS, IO_LAST_K, IO_LAST_NOW, IO_LATE, IO_MESSAGES, IO_NOW, IO_PREV_WAKE,
+                       IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_WAKE, IO_WRITTEN, IO_DRAIN_LEFT, N_DL, NEVER,
+                       P_WAIT, X_BETWEEN, X_CORE, X_END, X_POST, X_READ, X_TUNE, X_WRITE, FastLoop, compile_loop)
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from .tuning import ParamWriter, TuneInbox
 from ..models.signals import eval_scalar, eval_signal
@@ -65,6 +69,8 @@ PING_PERIOD_NS = 20_000_000
 PING_PERIOD_RUNNING_NS = 100_000_000
 STATUS_PERIOD_NS = 500_000_000
 REJECT_EVENT_PERIOD_NS = 1_000_000_000
+#: the most ticks the compiled loop runs before it returns to Python (which then sees a stop signal)
+FAST_MAX_TICKS = 100
 MIN_CLOCK_SAMPLES = 8  # clock exchanges with the reference before an agent says it is ready
 MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between device frames (receivers bridge the rest)
 #: device events of the native servo callback that go to the log, by the kind they are logged as
@@ -288,14 +294,15 @@ class Agent:
             self.pings.pop(next(iter(self.pings)))
         self._send(self.codec.encode_ping(peer, now), peer)
 
-    def _drain(self, now_exp_ns: int | None) -> None:
+    def _drain(self, now_exp_ns: int | None, code: int | None = None) -> None:
         """The pending datagrams, within the tick's drain budget (``network.drain_max`` datagrams and
         ``network.drain_budget_us``): what is left waits for the next tick, or the kernel drops it
         when its buffer fills, so a flood cannot decide how long a tick takes. Compiled, socket calls
         included (runtime.drain), but for the datagrams it leaves to ``_take`` (control messages,
         restarts, anything unusual)."""
         fd = self.fast_drain
-        code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns)
+        if code is None:  # else: the compiled loop's drain of this tick stopped with ``code`` (runtime.fastloop)
+            code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns)
         while code != DONE:
             for data, addr, recv_ns in fd.junk_rows():  # stateless rejects: the reason is all that is left
                 self._take(data, addr, recv_ns, now_exp_ns)
@@ -412,6 +419,9 @@ class Agent:
         spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, self.m), 0)
         spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, self.m), 0)
         spare.sample(0, 0.0, np.zeros(spare.width))
+        loop = FastLoop.for_agent(self, self.timing_layout)
+        if loop is not None:  # the compiled loop (runtime.fastloop), a run of no tick
+            compile_loop(self.core, self.fast_drain, loop.dev_args, self.device.n, self.m)
         # the loop's first tick initializes the law again; nothing of this run stays
         self.core.f[:] = arena
         self.inbox_store[3][:] = inbox_state
@@ -633,10 +643,14 @@ class Agent:
         # phase: agents sharing a machine wake at staggered instants instead of all at once (tick k is
         # still t = k dt for the law and the delays; only the wall-clock instant of the read moves)
         ticker = Ticker(dt_ns, self.start_local_ns + self.phase_ns, first_tick=first_tick, spin_ns=spin)
+        # whole ticks in compiled code where the agent allows it (runtime.fastloop); Python finishes a tick
+        # the compiled loop hands over, from the phase it stopped at, and does the work between ticks
+        fast = FastLoop.for_agent(self, tl)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
                                                    "clock_offset_ns": self.offset_used_ns,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,
-                                                   "realtime": rt_info})
+                                                   "realtime": rt_info,
+                                                   "loop": "compiled" if fast is not None else "python"})
         prev_wake = None
         initialized = False
         device_clock = self.device_clock
@@ -650,112 +664,189 @@ class Agent:
         sent_prev, sent_now, sent_val = np.zeros(w * m), np.zeros(w * m), np.zeros(w * m)
         stall = self.test_stall
         status = 0
+        flags = 0
+        now_local = 0
+        t0 = 0
+        deadlines = np.full(N_DL, NEVER, dtype=np.int64)
+        phase = P_WAIT
         for _ in iter(int, 1):
-            if device_clock:  # the device's servo frame is the tick
-                got = self._next_frame(tick, y, first_ns, end_ns)
-                if got == FRAME_BEFORE_START:
-                    continue
-                if got == FRAME_STOP:
-                    break
-            else:
-                tick.k, tick.lateness, tick.skipped = ticker.wait()
-                tick.wake = ticker.last_wake_ns
-                if tick.k > last_tick or self.stop.reason:
-                    break
-                tick.t = tick.k * dt
-                tick.t_ns = tick.k * dt_ns
+            if fast is not None and initialized and not self.stop.reason:
+                x = self._fast_ticks(fast, ticker, last_tick, prev_wake, deadlines, tune_in, status_next)
+                if x is not None:
+                    io = fast.io
+                    prev_wake = None if io[IO_PREV_WAKE] < 0 else int(io[IO_PREV_WAKE])
+                    if io[IO_DRAIN_LEFT] != DONE:  # the datagram the compiled drain stopped at, and the rest
+                        self._drain(int(io[IO_NOW]) - self.start_local_ns, int(io[IO_DRAIN_LEFT]))
+                    if io[IO_ALIVE]:
+                        self._peer_events(self.last_t, links, alive, alive_before)
+                    if x == X_BETWEEN:
+                        if io[IO_TICKS]:
+                            self._between_ticks(int(io[IO_LAST_NOW]), tune_in)
+                        if self.status_stream is not None and int(io[IO_LAST_NOW]) >= status_next:
+                            status_next = int(io[IO_LAST_NOW]) + STATUS_PERIOD_NS
+                            self._status(self.last_t, alive, peer_e, delta)
+                        if ticker.tick >= last_tick or self.stop.reason:
+                            break
+                        continue
+                    # finish the stopped tick on the Python path, from where the compiled one stopped
+                    phase = x
+                    tick.k, tick.lateness, tick.skipped = int(io[IO_TICK]), int(io[IO_LATE]), int(io[IO_SKIP])
+                    tick.wake = int(io[IO_WAKE])
+                    tick.t, tick.t_ns = tick.k * dt, tick.k * dt_ns
+                    t0, now_local, flags = int(io[IO_T0]), int(io[IO_NOW]), int(io[IO_FLAGS])
+                    if x in (X_READ, X_WRITE):
+                        status = fast.device_status()
+            if phase == P_WAIT:
+                if device_clock:  # the device's servo frame is the tick
+                    got = self._next_frame(tick, y, first_ns, end_ns)
+                    if got == FRAME_BEFORE_START:
+                        continue
+                    if got == FRAME_STOP:
+                        break
+                else:
+                    tick.k, tick.lateness, tick.skipped = ticker.wait()
+                    tick.wake = ticker.last_wake_ns
+                    if tick.k > last_tick or self.stop.reason:
+                        break
+                    tick.t = tick.k * dt
+                    tick.t_ns = tick.k * dt_ns
             k, t, t_ns, lateness, skipped, wake = tick.k, tick.t, tick.t_ns, tick.lateness, tick.skipped, tick.wake
             encode_at = -1 if device_clock else t_ns  # on the timer t_ns = k dt_ns; the device clock: _send_grid
-            t0 = time.perf_counter_ns()
             self.last_t = t
-            c.ticks += 1
-            if skipped:
-                c.skipped_ticks += skipped
-            if not initialized and sim_dev:
-                # a simulated plant has been falling under gravity with zero torque since start():
-                # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
-                dev.set_state(self.me.q0)
-            if not device_clock:
-                status = self._read(y)
-            if status == 0 and not all_finite(y):  # a device that let a NaN through
-                status = devices.DEV_NONFINITE_STATE
-                self._write(zeros_cmd)
-            if status:
-                self._device_fault(t, status)
-                break
-            if not initialized:
-                ctl.init(t, law_in)
-                core.started()
-                if self.servo_driven:  # the stop event's servo periods: those of the run itself
-                    dev.servo_periods(reset=True)
-                initialized = True
-            now_local = time.monotonic_ns()
-            self._drain(now_local - self.start_local_ns)
-            if tune_in is not None and k >= tune_in.due_tick:  # a tuned change due: in place, before the law
-                tune_in.apply_due(k, t, t_ns)
-            # peer reads, law, command, log rows and (on the timer) the samples to send (runtime.tick)
-            flags = run_core(t, t_ns, now_local, encode_at)
-            if flags & ALIVE_CHANGED:
-                self._peer_events(t, links, alive, alive_before)
+            if phase == P_WAIT:
+                t0 = time.perf_counter_ns()
+                c.ticks += 1
+                if skipped:
+                    c.skipped_ticks += skipped
+                if not initialized and sim_dev:
+                    # a simulated plant has been falling under gravity with zero torque since start():
+                    # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
+                    dev.set_state(self.me.q0)
+                if not device_clock:
+                    status = self._read(y)
+            if phase <= X_READ:
+                if status == 0 and not all_finite(y):  # a device that let a NaN through
+                    status = devices.DEV_NONFINITE_STATE
+                    self._write(zeros_cmd)
+                if status:
+                    self._device_fault(t, status)
+                    break
+                if not initialized:
+                    ctl.init(t, law_in)
+                    core.started()
+                    if self.servo_driven:  # the stop event's servo periods: those of the run itself
+                        dev.servo_periods(reset=True)
+                    initialized = True
+                now_local = time.monotonic_ns()
+            if phase < X_TUNE:
+                self._drain(now_local - self.start_local_ns)
+            if phase <= X_TUNE:
+                if tune_in is not None and k >= tune_in.due_tick:  # a tuned change due: in place, before the law
+                    tune_in.apply_due(k, t, t_ns)
+                # peer reads, law, command, log rows and (on the timer) the samples to send (runtime.tick)
+                flags = run_core(t, t_ns, now_local, encode_at)
+                if flags & ALIVE_CHANGED:
+                    self._peer_events(t, links, alive, alive_before)
             c.late = core.late_count()
-            out = core.out
-            if flags & NONFINITE:
-                self._write(zeros_cmd)
-                self.faulted = "non-finite command"
-                self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
-                break
-            if self._dists:
-                out = self._disturb(t, out, joint_map, sim_dev)
-                if out is not core.out:  # the command a real device got (the state row logged core.out)
-                    rows[0, tau_slot] = out
-            status = self._write(out, k)
-            if status:
-                if python_sends:
-                    core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
-                self._device_fault(t, status)
-                break
-            if stall is not None and t >= stall[0]:
-                time.sleep(stall[1])  # the test hook: the loop stalls, the device's watchdog must zero the output
-                stall = None
-            e, ef = ctl.e, ctl.ef
-            rf = ctl.rf if self.has_rf else None
-            if device_clock:
-                self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
-                next_grid = int(k) + 1
-                prev_t = t
-            elif python_sends:
-                for i, addr in enumerate(out_addrs):
-                    send_sample(tx_views[i][:tx_len[i]], addr)
-            if poll_device:
-                self._device_events(t)
-            self._housekeeping(t, now_local)
-            if tune_in is not None:
-                tune_in.poll(k, t, now_local)
-            n_rows = core.n_rows()  # the state and peer rows the core wrote; the timing row goes after them
-            period = (wake - prev_wake) / NS if prev_wake is not None else dt
-            prev_wake = wake
-            overrun = lateness >= dt_ns or skipped > 0
-            if overrun and self._watchdog_trips(k, t, zeros_cmd):
-                put_rows(row_ch, row_t, rows, n_rows)
-                break
-            timing = rows[n_rows]
-            timing[t_t] = t
-            timing[t_period] = period
-            timing[t_late] = lateness / NS
-            timing[t_overrun] = overrun
-            if t_devp >= 0:
-                timing[t_devp] = tick.device_period
-            row_ch[n_rows] = ch_timing
-            row_t[n_rows] = t_ns
-            timing[t_compute] = (time.perf_counter_ns() - t0) / NS
-            put_rows(row_ch, row_t, rows, n_rows + 1)
-            end_tick()
+            if phase <= X_CORE:
+                out = core.out
+                if flags & NONFINITE:
+                    self._write(zeros_cmd)
+                    self.faulted = "non-finite command"
+                    self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
+                    break
+                if self._dists:
+                    out = self._disturb(t, out, joint_map, sim_dev)
+                    if out is not core.out:  # the command a real device got (the state row logged core.out)
+                        rows[0, tau_slot] = out
+                status = self._write(out, k)
+            if phase <= X_WRITE:
+                if status:
+                    if python_sends:
+                        core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
+                    self._device_fault(t, status)
+                    break
+                if stall is not None and t >= stall[0]:
+                    time.sleep(stall[1])  # the test hook: the loop stalls, the device's watchdog must zero the output
+                    stall = None
+                e, ef = ctl.e, ctl.ef
+                rf = ctl.rf if self.has_rf else None
+                if device_clock:
+                    self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
+                    next_grid = int(k) + 1
+                    prev_t = t
+                elif python_sends:
+                    for i, addr in enumerate(out_addrs):
+                        send_sample(tx_views[i][:tx_len[i]], addr)
+            if phase <= X_POST:
+                if poll_device:
+                    self._device_events(t)
+                self._housekeeping(t, now_local)
+                if tune_in is not None:
+                    tune_in.poll(k, t, now_local)
+                n_rows = core.n_rows()  # the state and peer rows the core wrote; the timing row goes after them
+                period = (wake - prev_wake) / NS if prev_wake is not None else dt
+                prev_wake = wake
+                overrun = lateness >= dt_ns or skipped > 0
+                if overrun and self._watchdog_trips(k, t, zeros_cmd):
+                    put_rows(row_ch, row_t, rows, n_rows)
+                    break
+                timing = rows[n_rows]
+                timing[t_t] = t
+                timing[t_period] = period
+                timing[t_late] = lateness / NS
+                timing[t_overrun] = overrun
+                if t_devp >= 0:
+                    timing[t_devp] = tick.device_period
+                row_ch[n_rows] = ch_timing
+                row_t[n_rows] = t_ns
+                timing[t_compute] = (time.perf_counter_ns() - t0) / NS
+                put_rows(row_ch, row_t, rows, n_rows + 1)
+                end_tick()
+            else:  # X_END: the compiled loop's frame is in the writer's buffer, its pipe write cut short
+                self.log.loop_finish(int(fast.io[IO_BYTES]), int(fast.io[IO_MESSAGES]), int(fast.io[IO_WRITTEN]))
+                self._between_ticks(now_local, tune_in)
+            phase = P_WAIT
             if self.status_stream is not None and now_local >= status_next:
                 status_next = now_local + STATUS_PERIOD_NS
                 self._status(t, alive, peer_e, delta)
+        if fast is not None:
+            fast.save_profile()
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
+
+    def _fast_ticks(self, fast: FastLoop, ticker: Ticker, last_tick: int, prev_wake, deadlines, tune_in,
+                    status_next: int):
+        """Ticks in compiled code until Python is needed (``runtime.fastloop``); their counts into the agent's.
+        Returns the loop's ``X_*``, or None if the Python loop must run the next tick."""
+        deadlines[DL_PING] = self._next_ping if self.id != self.ref_id else NEVER
+        deadlines[DL_REPORT] = self._next_reject_report
+        deadlines[DL_STATUS] = status_next if self.status_stream is not None else NEVER
+        deadlines[DL_TUNE_REPORT] = tune_in.next_report if tune_in is not None else NEVER
+        deadlines[DL_TUNE_DUE] = tune_in.due_tick if tune_in is not None else NEVER
+        x = fast.run(ticker, last_tick, FAST_MAX_TICKS, prev_wake, deadlines,
+                     tune_in.sock.fileno() if tune_in is not None else -1)
+        if x is None:
+            return None
+        io, c = fast.io, self.counters
+        c.ticks += int(io[IO_TICKS])
+        c.skipped_ticks += int(io[IO_SKIPPED])
+        c.drain_deferred += int(io[IO_DEFERRED])
+        if io[IO_TICKS]:
+            self.last_t = int(io[IO_TICK if x != X_BETWEEN else IO_LAST_K]) * self.scen.dt
+        self.fast_drain.settle(c, self.ep)
+        c.late = self.core.late_count()
+        return x
+
+    def _between_ticks(self, now_local: int, tune_in) -> None:
+        """What the Python loop does after its tick's rows, for a tick the compiled loop ran: the clock pings, the
+        reports, the tuning socket; and the events they log go to the writer."""
+        t = self.last_t
+        self._housekeeping(t, now_local)
+        if tune_in is not None:
+            tune_in.poll(int(round(t / self.scen.dt)), t, now_local)
+        self.log.end_tick()
 
     def _next_frame(self, tick: _Tick, y: np.ndarray, first_ns: int, end_ns: int) -> int:
         """Device clock: wait for the servo's next frame, read it into ``y`` and fill ``tick`` from its time

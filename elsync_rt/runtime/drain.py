@@ -176,16 +176,24 @@ class FastDrain:
         self._guard = guard
 
     def tick(self, now_ns: int | None, max_n: int, budget_ns: int, resume: bool = False) -> int:
-        c, g, r = self.codec, self._guard, self.ring
-        vals, ticks, seqs, st = self.store
+        return drain_tick(resume, *self.args_head(max_n, budget_ns), now_ns is not None,
+                          now_ns if now_ns is not None else 0, *self.args_tail())
+
+    def args_head(self, max_n: int, budget_ns: int) -> tuple:
+        """``drain_tick``'s arguments after ``resume`` and before ``has_now`` (``runtime.fastloop`` calls it too)."""
+        c, r = self.codec, self.ring
         epoch = c.epoch
-        return drain_tick(resume, r.fd, r.mm, r.names, r.control, r.rows, r.lens, self.srcs, self.ovfl, r.timespec,
-                          self.state, self.slice_len, max_n, budget_ns, self.addr_keys, self.mac, c.self_id,
-                          self.senders, self.sender_addr, c.check_addr, c.dim, self.n_blobs, c.max_datagram, c.dt_ns,
-                          c.max_abs, c.past_ns, c.future_ns, epoch is not None,
-                          fastwire.as_i64(epoch) if epoch is not None else 0, now_ns is not None,
-                          now_ns if now_ns is not None else 0, self.hdr, self.vals, g.bound_ids, g.bound,
-                          g.bound_mask, g.window, vals, ticks, seqs, st, self.stats, self.rejects, self.junk)
+        return (r.fd, r.mm, r.names, r.control, r.rows, r.lens, self.srcs, self.ovfl, r.timespec, self.state,
+                self.slice_len, max_n, budget_ns, self.addr_keys, self.mac, c.self_id, self.senders, self.sender_addr,
+                c.check_addr, c.dim, self.n_blobs, c.max_datagram, c.dt_ns, c.max_abs, c.past_ns, c.future_ns,
+                epoch is not None, fastwire.as_i64(epoch) if epoch is not None else 0)
+
+    def args_tail(self) -> tuple:
+        """``drain_tick``'s arguments after ``now_ns``."""
+        g = self._guard
+        vals, ticks, seqs, st = self.store
+        return (self.hdr, self.vals, g.bound_ids, g.bound, g.bound_mask, g.window, vals, ticks, seqs, st, self.stats,
+                self.rejects, self.junk)
 
     def junk_rows(self):
         """The stateless rejects of the current slice: ``[(datagram bytes, (ip, port), receive time ns)]``."""

@@ -15,12 +15,13 @@ from ..net import wire
 from ..net.peers import PeerInbox, new_store
 from .controller import AgentController
 from .drain import FastDrain
+from .fastloop import compile_loop
 from .tick import TickCore
 
 
 def compile_kernels(scen: Scenario) -> None:
     """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
-    the compiled drain, the inbox kernels, and the simulated device's read and write."""
+    the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop."""
     a = scen.agents[0]
     ctl = AgentController(scen, a.id)
     spec = ctl.spec
@@ -43,7 +44,8 @@ def compile_kernels(scen: Scenario) -> None:
     core.started()
     core.run(scen.dt, 1_000_000, 0, 1_000_000)
     core.run(1.3 * scen.dt, 1_300_000, 0)  # the off-nominal period's path
-    FastDrain(codec, b"", [a.id + 1], store, 1).tick(None, 0, 0)  # max 0: reads nothing
+    drain = FastDrain(codec, b"", [a.id + 1], store, 1)
+    drain.tick(None, 0, 0)  # max 0: reads nothing
     spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
     vals = np.zeros(width)
     vals.flags.writeable = False  # as a decoded sample's (a view of its datagram)
@@ -54,6 +56,9 @@ def compile_kernels(scen: Scenario) -> None:
         from .devicefactory import build_device
 
         dev = build_device(scen, a)
+        kernels = dev.loop_kernels(running=False) if hasattr(dev, "loop_kernels") else None
+        if kernels is not None:  # the agents' loop in compiled code (runtime.fastloop)
+            compile_loop(core, drain, kernels[2], dev.n, m)
         dev.start()
         dev.read(np.zeros(dev.n))
         dev.write(np.zeros(dev.n))

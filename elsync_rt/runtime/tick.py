@@ -241,13 +241,22 @@ def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, ma
     if rows.shape[0] > 0:
         _rows(f, lay, rows, row_ch, row_t, rowinfo, measures_x, t, t_ns)
     if encode_at_ns >= 0 and not flags & NONFINITE:
-        _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, encode_at_ns, n_blobs)
-        if sock_fd >= 0:  # step 6: send them (else the caller does, e.g. through a fault injector)
-            n = dests.shape[0]
-            sent = send_rows(sock_fd, tx, tx_len, tx_addrs, n, send_stats[2:])
-            send_stats[0] += sent
-            send_stats[1] += n - sent
+        tick_send(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
+                  send_stats, encode_at_ns)
     return flags
+
+
+@njit(cache=True)
+def tick_send(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
+              encode_at_ns):
+    """Steps 5 and 6: the tick's samples encoded, and sent if there is a socket (else the caller sends them,
+    e.g. through a fault injector). ``tick_run``'s arguments ``f .. lay`` and ``mac .. send_stats``."""
+    _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, encode_at_ns, n_blobs)
+    if sock_fd >= 0:
+        n = dests.shape[0]
+        sent = send_rows(sock_fd, tx, tx_len, tx_addrs, n, send_stats[2:])
+        send_stats[0] += sent
+        send_stats[1] += n - sent
 
 
 class TickCore:
@@ -401,13 +410,17 @@ class TickCore:
     def run(self, t: float, t_ns: int, now_local_ns: int, encode_at_ns: int = -1) -> int:
         """One tick (the module docstring); with ``encode_at_ns >= 0`` (the sender time ``tick * dt_ns``) also
         step 5, the samples for the out-neighbours (``send_samples``)."""
+        return self._run(*self.args(), t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns, encode_at_ns)
+
+    def args(self) -> tuple:
+        """``tick_run``'s arguments before ``t`` (``runtime.fastloop`` calls it too)."""
         vals, ticks, _seqs, st = self.store
         c = self.codec
         session, epoch, self_id = (as_i64(c.session), as_i64(c.epoch or 0), c.self_id) if c is not None else (0, 0, 0)
-        return self._run(self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t,
-                         self.rowinfo, self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch,
-                         self.n_blobs, self.sock_fd, self.tx_addrs, self.send_stats, self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
-                         self.joint_map, t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns, encode_at_ns)
+        return (self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t, self.rowinfo,
+                self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch, self.n_blobs,
+                self.sock_fd, self.tx_addrs, self.send_stats, self.law_id, self.kind, self.law_reads_q,
+                self.measures_x, self.command_force, self.joint_map)
 
     def late_count(self) -> int:
         return int(self.scalars[S_LATE_COUNT])

@@ -1,0 +1,370 @@
+"""The agent's 1 kHz loop in compiled code: whole ticks with no Python between them.
+
+After a 1 ms sleep every step the Python loop takes costs about as much as
+the compiled work it calls (one call from Python into compiled code takes
+0.6 us in a tight loop but 13-17 us after the sleep, cold caches; the README's
+figures), so a tick of six Python-level steps took 130-230 us of which the
+work was a small part. ``loop_run`` runs the ticks themselves:
+
+1. wait for the tick as ``rt.Ticker.wait`` does (``clock_nanosleep`` to the
+   deadline less the spin, then spin; whole periods missed are skipped);
+2. read the simulated device (``simkernel.sim_read``, the kernel
+   ``SimDevice.read`` runs) and map it to the law's input as ``Agent._read``;
+3. drain the socket (``drain.drain_tick``);
+4. the tick's core (``tick.tick_run``): peer reads, law, command, log rows,
+   the samples encoded and sent;
+5. write the device (``simkernel.sim_write``);
+6. the timing row, and the tick's rows as one ``K_ROWS`` frame written into
+   the log writer's pipe (``AsyncLogWriter.loop_buffer``: the bytes
+   ``put_rows`` and ``end_tick`` send).
+
+It returns to Python (``Agent._loop``) when something needs it, with the
+place in the tick it stopped at, and Python finishes that tick on its own
+path: a device fault or a non-finite reading (``X_READ``), a tuned change due
+(``X_TUNE``), a non-finite command (``X_CORE``), a write fault (``X_WRITE``),
+an overrun, which the watchdog counts (``X_POST``), a pipe write that did not
+take the whole frame (``X_END``). It also returns between two ticks
+(``X_BETWEEN``) when the clock pings, the reject and link reports, the status
+line or the tuning socket are due, when a link's liveness changed (its event),
+after ``max_ticks`` ticks (so a signal's stop is seen within them), and
+before a tick past the run's last. That work then runs after the tick's
+compute was measured and before the next tick's wake.
+
+A datagram the compiled drain cannot decide (a control message: the clock's
+pings and pongs, 10-20 a second; a restart; junk, whose reason Python names)
+ends the tick's drain: the tick goes on with the samples taken so far, and
+Python takes that datagram and goes on with the drain right after the tick
+(the rows stay in the ring until then). Those samples reach the inboxes one
+tick later than on the Python loop, with their arrival stamps; a pong's
+reply time is stamped when it is sent, so the clock estimate does not move.
+
+``FastLoop.for_agent`` decides whether an agent can use it: the simulated
+device with its kernels in joint mode, the timer's clock, the samples sent
+from compiled code (no fault injector), no stall hook, a
+built-in law, ``AsyncLogWriter``'s pipe, and no disturbance on a task-space
+law (its torque ``J(q)' d`` changes every tick); otherwise (and with
+``ELSYNC_PYTHON_LOOP=1``) the Python loop runs every tick, as before.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from numba import njit
+
+from .. import models
+from ..models.smallmat import copy_head
+from ..net.fastsock import now_ns, readable, sleep_until_ns, write_nowait
+from .drain import DONE, S_DEFERRED, drain_tick
+from .simkernel import sim_read, sim_write
+from .tick import ALIVE_CHANGED, NONFINITE, S_ROWS, tick_run, tick_send
+
+#: ``loop_run``'s results: where in a tick it stopped (Python goes on from there) or ``X_BETWEEN``
+X_BETWEEN, X_READ, X_TUNE, X_CORE, X_WRITE, X_POST, X_END = range(7)
+#: the Python loop's phase for a tick it runs from its wait (below every ``X_*`` it may finish from)
+P_WAIT = 0
+#: ``io`` slots: the ticker's last tick, the previous tick's wake (-1: none), then the stopped tick's wake,
+#: lateness, skipped ticks, start of its compute (ns), ``now_local``, core flags, the kernel's result or the
+#: drain's code, the device's clock at the kernel call (ns); counts since the call: ticks begun, ticks
+#: skipped, ticker overruns, drains cut by their budget, messages written, links' liveness changed (0/1),
+#: the last whole tick and its ``now_local``; the frame ``X_END`` left: bytes, messages, bytes written; the
+#: ticks written to ``prof``; the code of a drain left to Python (``drain.DONE``: none); whether a
+#: disturbance acts (``Agent._disturbing``)
+(IO_TICK, IO_PREV_WAKE, IO_WAKE, IO_LATE, IO_SKIP, IO_T0, IO_NOW, IO_FLAGS, IO_RESULT, IO_TNOW,
+ IO_TICKS, IO_SKIPPED, IO_OVERRUNS, IO_DEFERRED, IO_SENT, IO_ALIVE, IO_LAST_K, IO_LAST_NOW,
+ IO_BYTES, IO_MESSAGES, IO_WRITTEN, IO_PROF, IO_DRAIN_LEFT, IO_DISTURBING, N_IO) = range(25)
+#: ``prof`` columns (``ELSYNC_LOOP_PROFILE``): a whole tick's end of each step, ns after its compute began
+PROF_STEPS = ("read", "drain", "core", "send", "write", "rows", "log write")
+#: ``deadlines`` slots (monotonic ns, or ``NEVER``): clock ping, reject/link report, status line, tuning
+#: report; then the tick a tuned change is due at
+DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_REPORT, DL_TUNE_DUE, N_DL = range(6)
+NEVER = 1 << 62
+PROFILE_TICKS = 600_000
+_FRAME_HDR = 13  # log.async_writer._FROWS: u32 length, u8 kind, u32 rows, u32 width
+_K_ROWS = 7      # log.async_writer.K_ROWS
+
+
+@njit(cache=True, inline="always")
+def _finite(x):
+    """``devices.base.all_finite``, repeated: numba's cache tracks this package only (``elsync_rt.jit``)."""
+    for v in x:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _u32(buf, at, v):
+    buf[at] = v & 0xFF
+    buf[at + 1] = (v >> 8) & 0xFF
+    buf[at + 2] = (v >> 16) & 0xFF
+    buf[at + 3] = (v >> 24) & 0xFF
+
+
+@njit(cache=True)
+def _frame(lbuf, rows_b, ch_b, tn_b, k, width):
+    """Rows ``0..k-1`` as one ``K_ROWS`` frame at the buffer's start (``AsyncLogWriter.put_rows`` with the
+    block's full width); returns its bytes."""
+    end = _FRAME_HDR + 16 * k + 8 * k * width
+    _u32(lbuf, 0, end - 4)
+    lbuf[4] = _K_ROWS
+    _u32(lbuf, 5, k)
+    _u32(lbuf, 9, width)
+    p = _FRAME_HDR
+    for i in range(8 * k):
+        lbuf[p + i] = ch_b[i]
+    p += 8 * k
+    for i in range(8 * k):
+        lbuf[p + i] = tn_b[i]
+    p += 8 * k
+    for i in range(8 * k * width):
+        lbuf[p + i] = rows_b[i]
+    return end
+
+
+@njit(cache=True)
+def loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_ns, spin_ns, dt, dt_ns, start_local_ns,
+             dev_in, dev_out, dev_args, q_buf, y, joint_map, kind, geometry, fk_buf, dhead, dtail, drain_state,
+             cargs, timeout_ns, scalars, out, log_fd, lbuf, cap, rows, row_ch, row_t, rows_b, ch_b, tn_b, timing,
+             ch_timing, prof, dist_start, dist_stop):
+    """Ticks until Python is needed (the module docstring); returns ``X_*``, the tick's state in ``io``.
+
+    ``timing``: the timing row's offsets (t, period, lateness, compute, overrun). ``prof``: rows of
+    ``PROF_STEPS`` times for whole ticks, a ring (``io[IO_PROF]`` ticks written; no rows: none kept).
+    ``dist_start``/``dist_stop``: the agent's disturbance windows (s); the tick one starts or ends at
+    stops at ``X_CORE`` for Python to set it on the device (``Agent._disturb``)."""
+    width = rows.shape[1]
+    for _ in range(max_ticks):
+        nxt = io[IO_TICK] + 1
+        if nxt > last_tick:
+            return X_BETWEEN
+        # 1. the wait (rt.Ticker.wait)
+        now = now_ns(ts)
+        skipped = 0
+        due = start_ns + nxt * period_ns
+        if now - due >= period_ns:  # missed whole ticks: go to the current one
+            current = (now - start_ns) // period_ns
+            skipped = current - nxt
+            nxt = current
+            due = start_ns + nxt * period_ns
+        else:
+            if due - now - spin_ns > 0:
+                sleep_until_ns(ts, due - spin_ns)
+            while now_ns(ts) < due:
+                pass
+        wake = now_ns(ts)
+        lateness = wake - due
+        if lateness >= period_ns or skipped:
+            io[IO_OVERRUNS] += 1
+        io[IO_TICK] = nxt
+        io[IO_WAKE] = wake
+        io[IO_LATE] = lateness
+        io[IO_SKIP] = skipped
+        if nxt > last_tick:
+            return X_BETWEEN
+        k = nxt
+        t = k * dt
+        t_ns = k * dt_ns
+        t0 = now_ns(ts)
+        io[IO_T0] = t0
+        io[IO_TICKS] += 1
+        io[IO_SKIPPED] += skipped
+        # 2. the device (Agent._read)
+        t_dev = now_ns(ts)
+        io[IO_TNOW] = t_dev
+        r = sim_read(t_dev / 1e9, dev_in, *dev_args)
+        if r:
+            io[IO_RESULT] = r
+            return X_READ
+        p_read = now_ns(ts)
+        copy_head(dev_in, q_buf)
+        if joint_map:
+            models.fk_into(kind, q_buf, geometry, fk_buf)
+            copy_head(fk_buf, y)
+        else:
+            copy_head(dev_in, y)
+        io[IO_RESULT] = 0
+        if not _finite(y):
+            return X_READ
+        # 3. the drain
+        now_local = now_ns(ts)
+        io[IO_NOW] = now_local
+        code = drain_tick(False, *dhead, True, now_local - start_local_ns, *dtail)
+        p_drain = now_ns(ts)
+        if code != DONE:  # Python takes the row and goes on with the drain after the tick (the module docstring)
+            io[IO_DRAIN_LEFT] = code
+        elif drain_state[S_DEFERRED]:
+            io[IO_DEFERRED] += 1
+        if k >= dl[DL_TUNE_DUE]:
+            return X_TUNE
+        # 4. the core, then its samples encoded and sent (tick_run does both when given t_ns to encode at)
+        flags = tick_run(*cargs, t, t_ns, now_local, timeout_ns, dt_ns, -1)
+        p_core = now_ns(ts)
+        if not flags & NONFINITE:
+            tick_send(cargs[0], cargs[1], *cargs[10:22], t_ns)
+        io[IO_FLAGS] = flags
+        if flags & ALIVE_CHANGED:
+            io[IO_ALIVE] = 1
+        if flags & NONFINITE:
+            return X_CORE
+        disturbing = 0
+        for d in range(dist_start.shape[0]):
+            if dist_start[d] <= t < dist_stop[d]:
+                disturbing = 1
+        if disturbing != io[IO_DISTURBING]:
+            return X_CORE
+        # 5. the device's command (Agent._write)
+        copy_head(out, dev_out)
+        t_dev = now_ns(ts)
+        p_send = t_dev
+        io[IO_TNOW] = t_dev
+        r = sim_write(t_dev / 1e9, dev_out, *dev_args)
+        p_write = now_ns(ts)
+        if r:
+            io[IO_RESULT] = r
+            return X_WRITE
+        if lateness >= dt_ns or skipped > 0:  # an overrun: the watchdog's count is Python's
+            return X_POST
+        # 6. the timing row and the log frame
+        n = int(scalars[S_ROWS])
+        row = rows[n]
+        row[timing[0]] = t
+        row[timing[1]] = (wake - io[IO_PREV_WAKE]) / 1e9 if io[IO_PREV_WAKE] >= 0 else dt
+        row[timing[2]] = lateness / 1e9
+        row[timing[4]] = 0.0
+        row_ch[n] = ch_timing
+        row_t[n] = t_ns
+        io[IO_PREV_WAKE] = wake
+        p_rows = now_ns(ts)
+        row[timing[3]] = (p_rows - t0) / 1e9
+        n += 1
+        nbytes = _FRAME_HDR + 16 * n + 8 * n * width
+        if nbytes > cap:  # never with the layouts an agent has (FastLoop checks); as end_tick would: dropped
+            io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = 0, n, 0
+            return X_END
+        nbytes = _frame(lbuf, rows_b, ch_b, tn_b, n, width)
+        w = write_nowait(log_fd, lbuf, nbytes)
+        if prof.shape[0] > 0:
+            pr = prof[io[IO_PROF] % prof.shape[0]]
+            pr[0], pr[1], pr[2], pr[3] = p_read - t0, p_drain - t0, p_core - t0, p_send - t0
+            pr[4], pr[5], pr[6] = p_write - t0, p_rows - t0, now_ns(ts) - t0
+            io[IO_PROF] += 1
+        io[IO_LAST_K] = k
+        io[IO_LAST_NOW] = now_local
+        if w != nbytes:
+            io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = nbytes, n, w
+            return X_END
+        io[IO_SENT] += n
+        if io[IO_ALIVE] or io[IO_DRAIN_LEFT] != DONE or now_local >= dl[DL_PING] or now_local >= dl[DL_REPORT] or now_local >= dl[DL_STATUS] \
+                or now_local >= dl[DL_TUNE_REPORT] or (tune_fd >= 0 and readable(tune_fd, peek)):
+            return X_BETWEEN
+    return X_BETWEEN
+
+
+class FastLoop:
+    """One agent's compiled loop: the arguments of ``loop_run`` gathered from the agent's parts (the module
+    docstring). ``for_agent`` returns None when the agent cannot use it."""
+
+    def __init__(self, agent, dev_kernels, timing_layout):
+        self.agent = agent
+        core, fd = agent.core, agent.fast_drain
+        self.core, self.drain = core, fd
+        self.dev_args = dev_kernels[2]
+        self.io = np.zeros(N_IO, dtype=np.int64)
+        self.dl = np.full(N_DL, NEVER, dtype=np.int64)
+        self.peek = np.zeros(1, dtype=np.uint8)
+        self.ts = np.zeros(2, dtype=np.int64)
+        self.fk_buf = np.zeros(agent.m)
+        self.geometry = np.asarray(agent.me.geometry, dtype=np.float64)
+        self.timing = np.array([timing_layout.offset(x) for x in ("t", "period", "lateness", "compute", "overrun")],
+                               dtype=np.int64)
+        self.rows_b = core.rows.reshape(-1).view(np.uint8)
+        self.ch_b = core.row_ch.view(np.uint8)
+        self.tn_b = core.row_t.view(np.uint8)
+        dists = [d for d in agent.scen.disturbances if d.agent == agent.id]
+        self.dist_start = np.array([d.start for d in dists], dtype=np.float64)
+        self.dist_stop = np.array([d.stop for d in dists], dtype=np.float64)
+        # ELSYNC_LOOP_PROFILE=DIR: each whole tick's step times, saved to DIR/agent-<id>.npy (save_profile)
+        self.profile_dir = os.environ.get("ELSYNC_LOOP_PROFILE")
+        self.prof = np.zeros((PROFILE_TICKS if self.profile_dir else 0, len(PROF_STEPS)), dtype=np.int64)
+
+    @staticmethod
+    def for_agent(agent, timing_layout):
+        """The agent's compiled loop, or None if it runs the Python loop (the module docstring)."""
+        if os.environ.get("ELSYNC_PYTHON_LOOP") == "1":
+            return None
+        from devices.sim import SimDevice
+
+        from ..log.async_writer import AsyncLogWriter
+
+        dev = agent.device
+        if agent.device_clock or agent.servo_driven or type(dev) is not SimDevice or agent.injector is not None \
+                or agent.test_stall is not None or agent.core.law_id < 0 or agent.core.sock_fd < 0 \
+                or type(agent.log) is not AsyncLogWriter \
+                or (agent.scen.task_space and any(d.agent == agent.id for d in agent.scen.disturbances)):
+            return None
+        kernels = dev.loop_kernels(running=False)
+        if kernels is None or kernels[0] is not sim_read or kernels[1] is not sim_write:
+            return None
+        n_rows, width = agent.core.rows.shape
+        if _FRAME_HDR + 16 * n_rows + 8 * n_rows * width > agent.log._cap:
+            return None
+        return FastLoop(agent, kernels, timing_layout)
+
+    def run(self, ticker, last_tick: int, max_ticks: int, prev_wake, deadlines, tune_fd: int) -> int:
+        """Ticks from ``ticker.tick + 1`` until Python is needed; returns ``X_*`` (the state in ``self.io``).
+        None when the log writer has something left for ``end_tick`` (run the tick in Python)."""
+        a, core, fd = self.agent, self.core, self.drain
+        dev = a.device
+        kernels = dev.loop_kernels()
+        lb = a.log.loop_buffer()
+        if kernels is None or lb is None:
+            return None
+        io = self.io
+        kept = io[IO_PROF]
+        io[:] = 0
+        io[IO_PROF] = kept
+        io[IO_DRAIN_LEFT] = DONE
+        io[IO_DISTURBING] = 1 if a._disturbing else 0
+        io[IO_TICK] = ticker.tick
+        io[IO_PREV_WAKE] = -1 if prev_wake is None else prev_wake
+        self.dl[:] = deadlines
+        x = loop_run(io, self.dl, tune_fd, self.peek, self.ts, last_tick, max_ticks, ticker.start_ns,
+                     ticker.period_ns, ticker.spin_ns, a.scen.dt, a.dt_ns, a.start_local_ns, a.dev_in, a.dev_out,
+                     kernels[2], core.q, core.y, core.joint_map, core.kind, self.geometry, self.fk_buf,
+                     fd.args_head(a.drain_max, a.drain_budget_ns), fd.args_tail(), fd.state, core.args(),
+                     core.timeout_ns, core.scalars, core.out, lb[0], lb[1], lb[2], core.rows, core.row_ch,
+                     core.row_t, self.rows_b, self.ch_b, self.tn_b, self.timing, a.ch_timing, self.prof,
+                     self.dist_start, self.dist_stop)
+        ticker.tick = int(io[IO_TICK])
+        ticker.skipped += int(io[IO_SKIPPED])
+        ticker.overruns += int(io[IO_OVERRUNS])
+        if io[IO_TICKS]:
+            ticker.last_wake_ns = int(io[IO_WAKE])
+        a.log.loop_sent(int(io[IO_SENT]))
+        return x
+
+    def save_profile(self) -> None:
+        """The kept step times (ns after each tick's compute began, columns ``PROF_STEPS``), if asked for."""
+        if self.profile_dir:
+            n = min(int(self.io[IO_PROF]), self.prof.shape[0])
+            os.makedirs(self.profile_dir, exist_ok=True)
+            np.save(os.path.join(self.profile_dir, f"agent-{self.agent.id}.npy"), self.prof[:n])
+
+    def device_status(self) -> int:
+        """The status a device read or write returned for the kernel's result of the stopped tick."""
+        r = int(self.io[IO_RESULT])
+        return self.agent.device.kernel_result(r, int(self.io[IO_TNOW]) / 1e9) if r else 0
+
+
+def compile_loop(core, drain, dev_args, n_dev: int, m: int) -> None:
+    """Compile (or load) ``loop_run`` for these parts: a run of 0 ticks, before any device starts (the agent's
+    warm-up, and ``precompile.compile_kernels`` before ``elsync launch`` starts its agents)."""
+    ts = np.zeros(2, dtype=np.int64)
+    u8 = np.zeros(1, dtype=np.uint8)
+    loop_run(np.zeros(N_IO, dtype=np.int64), np.full(N_DL, NEVER, dtype=np.int64), -1, u8, ts, -1, 0, 0, 1, 0, 1e-3,
+             1_000_000, 0, np.zeros(n_dev), np.zeros(n_dev), dev_args, core.q, core.y, core.joint_map, core.kind,
+             np.zeros(3), np.zeros(m), drain.args_head(0, 0), drain.args_tail(), drain.state, core.args(),
+             core.timeout_ns, core.scalars, core.out, -1, u8, 0, core.rows, core.row_ch, core.row_t,
+             core.rows.reshape(-1).view(np.uint8), core.row_ch.view(np.uint8), core.row_t.view(np.uint8),
+             np.zeros(5, dtype=np.int64), 0, np.zeros((0, len(PROF_STEPS)), dtype=np.int64), np.zeros(0), np.zeros(0))

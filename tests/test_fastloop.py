@@ -1,0 +1,117 @@
+"""The agent's loop in compiled code (runtime.fastloop) against the Python loop and the simulator.
+
+Real agent processes on loopback, as in test_live. The compiled loop runs whole ticks and hands a tick to
+Python where Python is needed; here the disturbance's start and end (the ``X_CORE`` hand-over), the clock's
+pings and pongs (a drain left to Python after the tick) and the reports between ticks all happen in a
+short run, and the closed loop must still follow the simulator as the Python loop's does.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from elsync_rt import config
+from elsync_rt.analysis import livesummary
+from elsync_rt.log.async_writer import AsyncLogWriter
+from elsync_rt.log.reader import read_log
+from elsync_rt.log.rows import register_row_topic, timing_layout
+from elsync_rt.runtime.fastloop import _frame
+from elsync_rt.sim.engine import simulate
+from livehelpers import events, scenario_file
+
+DURATION = 4.0
+# agent 2 pushed on its second joint (axes count from 1) from 1 s to 2.5 s, as ch3_exp is at 15-17 s, past this run
+DISTURBANCE = [{"agent": 2, "axis": 2, "start": 1.0, "stop": 2.5, "amplitude": 0.1}]
+
+
+def _launch(tmp, name: str, python_loop: bool):
+    cfg = scenario_file(tmp, disturbances=DISTURBANCE)
+    out = tmp / name
+    env = dict(os.environ)
+    env.pop("ELSYNC_PYTHON_LOOP", None)
+    if python_loop:
+        env["ELSYNC_PYTHON_LOOP"] = "1"
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "launch", str(cfg), "--duration", str(DURATION),
+                        "--out", str(out), "--no-realtime"], capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr
+    return cfg, sorted(out.glob("*.mcap"))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fastloop")
+    return {loop: _launch(tmp, loop, loop == "python") for loop in ("compiled", "python")}
+
+
+@pytest.mark.parametrize("loop", ["compiled", "python"])
+def test_the_start_event_names_the_loop(runs, loop):
+    _, logs = runs[loop]
+    assert len(logs) == 3
+    for path in logs:
+        lg = read_log(path)
+        aid = int(path.stem.rsplit("agent", 1)[1])
+        start = [m for m in events(lg, aid) if m["kind"] == "start"]
+        assert start and start[0]["detail"]["loop"] == loop
+
+
+@pytest.mark.parametrize("loop", ["compiled", "python"])
+def test_both_loops_follow_the_simulator_through_a_disturbance(runs, loop):
+    cfg, logs = runs[loop]
+    scen = config.load(cfg).with_overrides(duration=DURATION)
+    sim = simulate(scen)
+    for path in logs:
+        lg = livesummary.load_agent_log(str(path))
+        i = scen.agent_index(lg.id)
+        ticks = lg.tick[(lg.tick >= 0) & (lg.tick < len(sim.t))]
+        assert len(ticks) >= 0.98 * DURATION / scen.dt  # every tick logged (a handful skipped at most)
+        rows = np.searchsorted(lg.tick, ticks)
+        diff = np.degrees(np.abs(lg.q[rows] - sim.q[i, ticks]))
+        # test_live's bound for a loaded 2-core machine (its comment has the figures)
+        assert np.median(diff) < 0.25, (lg.id, float(np.median(diff)))
+        if lg.id == 2:  # the disturbance acted on the live plant as on the simulated one
+            on = (ticks >= 1500) & (ticks < 2500)
+            calm = simulate(dataclasses.replace(scen, disturbances=()))
+            push = np.degrees(np.abs(sim.q[i, ticks[on]] - calm.q[i, ticks[on]])).max()
+            assert push > 1.0  # deg: the push moves the joint far more than the live-sim bound
+            assert diff[on].max() < push / 3
+
+
+def test_both_loops_log_the_same_topics_and_counts(runs):
+    counts = {}
+    for loop in ("compiled", "python"):
+        _, logs = runs[loop]
+        for path in logs:
+            lg = read_log(path)
+            counts.setdefault(path.name, {})[loop] = {t: len(td.messages) for t, td in lg.topics.items()
+                                                      if not t.endswith("/events")}
+    for name, c in counts.items():
+        assert set(c["compiled"]) == set(c["python"]), name
+        for topic, n in c["compiled"].items():
+            assert abs(n - c["python"][topic]) <= 0.02 * DURATION * 1000, (name, topic, n, c["python"][topic])
+
+
+def test_the_compiled_frame_is_the_bytes_put_rows_queues(tmp_path):
+    """``_frame`` writes the ``K_ROWS`` frame ``AsyncLogWriter.put_rows`` queues for the same block."""
+    w = AsyncLogWriter(str(tmp_path / "x.mcap"))
+    try:
+        layout = timing_layout()
+        ch = register_row_topic(w, "/agent/1/timing", layout)
+        rng = np.random.default_rng(3)
+        for k in (1, 2, 4):
+            rows = np.ascontiguousarray(rng.normal(size=(k, layout.width)))
+            row_ch = np.full(k, ch, dtype=np.int64)
+            row_t = np.arange(k, dtype=np.int64) * 1_000_000 + 7
+            w.end_tick()
+            assert w.put_rows(row_ch, row_t, rows, k) == k
+            queued = bytes(w._buf[:w._pos])
+            buf = np.zeros(len(queued) + 64, dtype=np.uint8)
+            n = _frame(buf, rows.reshape(-1).view(np.uint8), row_ch.view(np.uint8), row_t.view(np.uint8), k,
+                       layout.width)
+            assert bytes(buf[:n]) == queued
+    finally:
+        w.close()
