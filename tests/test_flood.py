@@ -6,49 +6,37 @@ A flooder process fires datagrams at agent 2's port as fast as one Python proces
 stay in its sync sums on >= 99 % of ticks, and the rejected datagrams must be counted, with the
 drain's deferred ticks and the kernel's drops, in the stop event.
 
-The watchdog is the tests' lenient one (livehelpers): the flooder takes one of the two cores, and
-three agents whose ticks cost 150-400 us of Python each on the other starve (agent 1, not the
-victim, tripped the default 10 % watchdog here). The default watchdog under a flood needs the
-tick in compiled code (issue 11, item 1).
+The watchdog is the tests' lenient one (livehelpers): the flooder takes one of the two cores and the
+suite may run beside other work. ``tools/flood.py`` runs the same flood with the config's own
+watchdog and prints the victim's timing.
 """
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
-import textwrap
 import time
 
 import pytest
 import yaml
 
 from elsync_rt.log.reader import read_log
+from conftest import ROOT
 from livehelpers import events, scenario_file, start_agent
 
 DURATION = 8.0
 VICTIM = 2
 
-FLOODER = textwrap.dedent("""
-    import socket, sys, time
-    import numpy as np
-    from elsync_rt.net import wire
-    host, port, kind, seconds = sys.argv[1], int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    if kind == "junk":
-        payloads = [bytes([i % 251]) * (1 + i % 97) for i in range(64)]
-    else:  # a sample of a real sender's layout under the wrong key: only the tag is wrong
-        c = wire.Codec(b"wrong key, wrong key, wrong key!", 2, False, {1: (host, port)}, self_id=1)
-        payloads = [c.encode_sample(2, k, np.zeros(2), np.zeros(2)) for k in range(64)]
-    end = time.monotonic() + seconds
-    n = 0
-    while time.monotonic() < end:
-        for p in payloads:
-            try:
-                s.sendto(p, (host, port))
-            except OSError:
-                pass
-        n += len(payloads)
-    print(n)
-""")
+
+def _load_tool():
+    spec = importlib.util.spec_from_file_location("flood", ROOT / "tools" / "flood.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["flood"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+FLOODER = _load_tool().FLOODER  # tools/flood.py's flooder (the benchmark of the same run)
 
 
 @pytest.mark.parametrize("kind", ["junk", "wrong-tag"])

@@ -57,7 +57,7 @@ from .drain import DONE, FALLBACK_ROW, FastDrain
 from .fastloop import (DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_DUE, DL_TUNE_REPORT, IO_ALIVE, IO_BYTES, IO_DEFERRED,
                        IO_FLAGS, IO_LAST_K, IO_LAST_NOW, IO_LATE, IO_MESSAGES, IO_NOW, IO_PREV_WAKE,
                        IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_WAKE, IO_WRITTEN, IO_DRAIN_LEFT, N_DL, NEVER,
-                       P_WAIT, X_BETWEEN, X_CORE, X_END, X_POST, X_READ, X_TUNE, X_WRITE, FastLoop, compile_loop)
+                       P_WAIT, X_BETWEEN, X_CORE, X_POST, X_READ, X_TUNE, X_WRITE, FastLoop, compile_loop)
 from .tick import ALIVE_CHANGED, NONFINITE, TickCore
 from .tuning import ParamWriter, TuneInbox
 from ..models.signals import eval_scalar, eval_signal
