@@ -1,6 +1,7 @@
 """Helpers for tests that run real agent processes on loopback."""
 from __future__ import annotations
 
+import importlib.util
 import socket
 import subprocess
 import sys
@@ -9,7 +10,16 @@ from pathlib import Path
 
 import yaml
 
-from conftest import CONFIGS
+from conftest import CONFIGS, ROOT
+
+
+def load_tool(name: str):
+    """``tools/<name>.py`` as the module ``name``."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def free_ports(n: int) -> list[int]:

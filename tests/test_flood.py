@@ -12,7 +12,6 @@ watchdog and prints the victim's timing.
 """
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 import time
@@ -21,22 +20,13 @@ import pytest
 import yaml
 
 from elsync_rt.log.reader import read_log
-from conftest import ROOT
-from livehelpers import events, scenario_file, start_agent
+from livehelpers import events, load_tool, scenario_file, start_agent
 
 DURATION = 8.0
 VICTIM = 2
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("flood", ROOT / "tools" / "flood.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["flood"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-FLOODER = _load_tool().FLOODER  # tools/flood.py's flooder (the benchmark of the same run)
+FLOODER = load_tool("flood").FLOODER  # tools/flood.py's flooder (the benchmark of the same run)
 
 
 @pytest.mark.parametrize("kind", ["junk", "wrong-tag"])

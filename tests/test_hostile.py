@@ -18,10 +18,8 @@ skipped without, the pure-logic negative control of the accounting runs anyway.
 """
 from __future__ import annotations
 
-import importlib.util
 import math
 import socket
-import sys
 
 import numpy as np
 import pytest
@@ -29,20 +27,12 @@ import pytest
 from conftest import ROOT
 from elsync_rt.cli import main as elsync_main
 from elsync_rt.log.reader import read_log
-from livehelpers import events
+from livehelpers import events, load_tool
 
 VICTIM = 2
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("hostile", ROOT / "tools" / "hostile.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["hostile"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-hostile = _load_tool()
+hostile = load_tool("hostile")
 
 
 def _raw_sockets_allowed() -> str | None:

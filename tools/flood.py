@@ -15,7 +15,6 @@ Exit 0 when every agent ended normally.
 from __future__ import annotations
 
 import argparse
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hostile import write_config  # noqa: E402  (the same experiment set-up as the hostile datagrams')
 
 FLOODER = textwrap.dedent("""
     import socket, sys, time
@@ -51,25 +53,12 @@ FLOODER = textwrap.dedent("""
 KINDS = ("junk", "wrong-tag")
 
 
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def run(out: Path, config: Path, kind: str, duration: float, victim: int, realtime: bool) -> dict:
     """One flooded run; returns the figures ``main`` prints."""
     from elsync_rt.analysis import livesummary
 
-    data = yaml.safe_load(Path(config).read_text())
-    for a, port in zip(data["agents"], free_ports(len(data["agents"]))):
-        a["address"] = f"127.0.0.1:{port}"
-    cfg = out / "flood.yaml"
-    cfg.write_text(yaml.safe_dump(data))
+    cfg = write_config(config, out, key=False, duration=duration)  # free loopback ports, simulated devices
+    data = yaml.safe_load(cfg.read_text())
     host, port = next(a["address"] for a in data["agents"] if a["id"] == victim).split(":")
     ids = [a["id"] for a in data["agents"]]
     procs = {i: subprocess.Popen([sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(cfg), "--id",
