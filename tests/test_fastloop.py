@@ -8,21 +8,24 @@ short run, and the closed loop must still follow the simulator as the Python loo
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import yaml
 
 from elsync_rt import config
 from elsync_rt.analysis import livesummary
 from elsync_rt.log.async_writer import AsyncLogWriter
 from elsync_rt.log.reader import read_log
 from elsync_rt.log.rows import register_row_topic, timing_layout
+from elsync_rt.models.signals import eval_signal
 from elsync_rt.runtime.fastloop import _frame
 from elsync_rt.sim.engine import simulate
-from livehelpers import events, scenario_file
+from livehelpers import events, scenario_file, start_agent
 
 DURATION = 4.0
 # agent 2 pushed on its second joint (axes count from 1) from 1 s to 2.5 s, as ch3_exp is at 15-17 s, past this run
@@ -115,3 +118,36 @@ def test_the_compiled_frame_is_the_bytes_put_rows_queues(tmp_path):
             assert bytes(buf[:n]) == queued
     finally:
         w.close()
+
+
+def test_a_non_finite_command_on_the_compiled_loop_stops_the_agent_at_its_tick(tmp_path):
+    """The compiled loop hands the tick whose command is not finite to Python (``X_CORE``), which zeroes the
+    output, logs the fault and stops: at exactly the tick the trajectory predicts (test_faults' blow-up:
+    theta_hat(p2) = 1e308 and b_hat = 1.7e308 held, tau_1 overflows where q_d1'' < -0.097 rad/s^2)."""
+    victim = 3
+    cfg = scenario_file(tmp_path)
+    data = yaml.safe_load(cfg.read_text())
+    for a in data["agents"]:
+        if a["id"] == victim:
+            a.update({"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
+                      "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}})
+    cfg.write_text(yaml.safe_dump(data))
+    scen = config.load(cfg)
+    des = np.empty((4, 2))
+    k_pred = None
+    for k in range(int(DURATION * 1000)):
+        eval_signal(k * scen.dt, scen.desired.offset, scen.desired.terms, des)
+        if not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308):
+            k_pred = k
+            break
+    assert k_pred is not None and 0.5 < k_pred * scen.dt < DURATION - 1.0
+    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", DURATION) for i in (1, 2, 3)}
+    out = {i: p.communicate(timeout=180) for i, p in procs.items()}
+    assert procs[victim].returncode == 1, out[victim][1]
+    assert "non-finite command" in out[victim][1]
+    ev = events(read_log(tmp_path / f"a{victim}.mcap"), victim)
+    assert next(e for e in ev if e["kind"] == "start")["detail"]["loop"] == "compiled"
+    fault = [e for e in ev if e["kind"] == "fault"]
+    assert len(fault) == 1 and fault[0]["detail"]["source"] == "law"
+    assert fault[0]["t"] == pytest.approx(k_pred * scen.dt, abs=1e-9)
+    assert ev[-1]["kind"] == "stop" and "non-finite command" in ev[-1]["detail"]["reason"]
