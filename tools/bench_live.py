@@ -163,7 +163,7 @@ def main() -> int:
             settled = (p["t"] > p["delay_requested"] + 0.005) & ~p["late"] & p["in_sync"]
             dev.append(np.abs(p["delay_realized"] - p["delay_requested"])[settled])
             n_late += int(p["late"].sum())
-        d = np.concatenate(dev) * 1e3 if dev else np.zeros(1)  # an agent without in-links (one alone): none
+        d = np.concatenate(dev) * 1e3 if dev else np.full(1, np.nan)  # no in-links (one agent alone): no delays
         ok = lg.tick < len(sim.t)
         ticks = lg.tick[ok]
         y_live = lg.y[ok]
