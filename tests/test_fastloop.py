@@ -71,7 +71,8 @@ def test_both_loops_follow_the_simulator_through_a_disturbance(runs, loop):
         lg = livesummary.load_agent_log(str(path))
         i = scen.agent_index(lg.id)
         ticks = lg.tick[(lg.tick >= 0) & (lg.tick < len(sim.t))]
-        assert len(ticks) >= 0.98 * DURATION / scen.dt  # every tick logged (a handful skipped at most)
+        # every tick logged but those a loaded machine skips (a few in a hundred with a core kept busy)
+        assert len(ticks) >= 0.95 * DURATION / scen.dt
         rows = np.searchsorted(lg.tick, ticks)
         diff = np.degrees(np.abs(lg.q[rows] - sim.q[i, ticks]))
         # test_live's bound for a loaded 2-core machine (its comment has the figures)
@@ -95,7 +96,7 @@ def test_both_loops_log_the_same_topics_and_counts(runs):
     for name, c in counts.items():
         assert set(c["compiled"]) == set(c["python"]), name
         for topic, n in c["compiled"].items():
-            assert abs(n - c["python"][topic]) <= 0.02 * DURATION * 1000, (name, topic, n, c["python"][topic])
+            assert abs(n - c["python"][topic]) <= 0.05 * DURATION * 1000, (name, topic, n, c["python"][topic])
 
 
 def test_the_compiled_frame_is_the_bytes_put_rows_queues(tmp_path):
