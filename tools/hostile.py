@@ -507,8 +507,13 @@ class Attack:
                 if rng.random() < 0.5:
                     d[len(d) - 1 - rng.randrange(TAG_LEN)] ^= 1 << rng.randrange(8)
                 else:  # a byte of the e blob (structure intact, content changed)
-                    blob = d.rfind(b"\xc4" + bytes([8 * m]))
-                    d[blob + 2 + rng.randrange(8 * m)] ^= 1 << rng.randrange(8)
+                    # the blobs end at the tag's bin header: counted from the end, not searched for (a
+                    # search for c4 <8m> found it inside the random tag or session bytes now and then)
+                    blob = len(d) - (TAG_LEN + 2) - (3 if self.has_rf else 2) * (2 + 8 * m)
+                    if blob >= 0 and d[blob] == 0xC4 and d[blob + 1] == 8 * m:
+                        d[blob + 2 + rng.randrange(8 * m)] ^= 1 << rng.randrange(8)
+                    else:  # not a sample of this layout (a captured control message): flip a tag byte
+                        d[len(d) - 1 - rng.randrange(TAG_LEN)] ^= 1 << rng.randrange(8)
                 self.send_spoofed("bad tag", bytes(d))
         if want("wrong key"):
             for _ in range(per):
