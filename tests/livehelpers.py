@@ -22,6 +22,30 @@ def load_tool(name: str):
     return mod
 
 
+#: an agent's overrides under which its law's command overflows (test_faults, test_fastloop): theta_hat(p2) =
+#: 1e308 and b_hat = 1.7e308 held (no adaptation), so tau_1 = 1e308 q_d1'' - 1.7e308 overflows to -inf at the
+#: first tick where q_d1'' < -0.097 rad/s^2 (``overflow_tick``)
+BLOWUP = {"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
+          "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}}
+
+
+def overflow_tick(scen, n_ticks: int):
+    """The first grid tick below ``n_ticks`` at which ``BLOWUP``'s command overflows, from the trajectory alone
+    (the other terms are far below one ulp); None if none."""
+    import math
+
+    import numpy as np
+
+    from elsync_rt.models.signals import eval_signal
+
+    des = np.empty((4, 2))
+    for k in range(n_ticks):
+        eval_signal(k * scen.dt, scen.desired.offset, scen.desired.terms, des)
+        if not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308):
+            return k
+    return None
+
+
 def free_ports(n: int) -> list[int]:
     socks, ports = [], []
     for _ in range(n):

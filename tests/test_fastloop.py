@@ -8,7 +8,6 @@ short run, and the closed loop must still follow the simulator as the Python loo
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import subprocess
 import sys
@@ -22,10 +21,9 @@ from elsync_rt.analysis import livesummary
 from elsync_rt.log.async_writer import AsyncLogWriter
 from elsync_rt.log.reader import read_log
 from elsync_rt.log.rows import register_row_topic, timing_layout
-from elsync_rt.models.signals import eval_signal
 from elsync_rt.runtime.fastloop import _frame
 from elsync_rt.sim.engine import simulate
-from livehelpers import events, scenario_file, start_agent
+from livehelpers import BLOWUP, events, overflow_tick, scenario_file, start_agent
 
 DURATION = 4.0
 # agent 2 pushed on its second joint (axes count from 1) from 1 s to 2.5 s, as ch3_exp is at 15-17 s, past this run
@@ -130,17 +128,10 @@ def test_a_non_finite_command_on_the_compiled_loop_stops_the_agent_at_its_tick(t
     data = yaml.safe_load(cfg.read_text())
     for a in data["agents"]:
         if a["id"] == victim:
-            a.update({"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
-                      "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}})
+            a.update(BLOWUP)
     cfg.write_text(yaml.safe_dump(data))
     scen = config.load(cfg)
-    des = np.empty((4, 2))
-    k_pred = None
-    for k in range(int(DURATION * 1000)):
-        eval_signal(k * scen.dt, scen.desired.offset, scen.desired.terms, des)
-        if not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308):
-            k_pred = k
-            break
+    k_pred = overflow_tick(scen, int(DURATION * 1000))
     assert k_pred is not None and 0.5 < k_pred * scen.dt < DURATION - 1.0
     procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", DURATION) for i in (1, 2, 3)}
     out = {i: p.communicate(timeout=180) for i, p in procs.items()}

@@ -26,7 +26,7 @@ from devices import DEV_NONFINITE_STATE, HD_COMM_ERROR, HD_DEVICE_FAULT, HD_EXCE
 from elsync_rt import config as cfgmod
 from elsync_rt.log.reader import read_log
 from elsync_rt.models.signals import eval_signal
-from livehelpers import agent_cmd, events, scenario_file
+from livehelpers import BLOWUP, agent_cmd, events, overflow_tick, scenario_file
 
 DURATION = 3.5       # s of experiment per run
 INJECT_TICK = 2500   # servo ticks after hdInitDevice; t = 0 comes ~1 s after it, so the fault is at t ~ 1.5 s
@@ -176,8 +176,7 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     gains at zero both stay put, and tau_1 = 1e308 q_d1''(t) - 1.7e308 overflows to -inf at the first tick
     where q_d1'' < -0.097 rad/s^2 (t ~ 1.8 s). Before that tau_1 is huge but finite: the device clamps it."""
     victim = 3
-    over = {"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
-            "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}}
+    over = BLOWUP
     # the clamped torque swings the light simulated arm past the device's velocity limit before the law
     # overflows: here those recoverable errors must not latch (64 within 1 ms never happen)
     cfg, out, logs, rep = run_group(tmp_path, standin, victim, None, over,
@@ -185,12 +184,7 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     # the tick where it must happen, from the trajectory alone (the other terms are far below one ulp)
     scen = cfgmod.load(cfg)
     des = np.empty((4, 2))
-    k_pred = None
-    for k in range(int(DURATION * 1000)):
-        eval_signal(k * scen.dt, scen.desired.offset, scen.desired.terms, des)
-        if not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308):
-            k_pred = k
-            break
+    k_pred = overflow_tick(scen, int(DURATION * 1000))
     assert k_pred is not None and k_pred * scen.dt > 0.5
     fault, stop, err = check_victim_stopped(victim, out, logs, "law")
     assert "non-finite command" in stop["detail"]["reason"] and "non-finite command" in err
