@@ -270,6 +270,20 @@ def test_forward_dynamics_inverts_dynamics(name):
         assert_close(qdd2, np.linalg.solve(M, rhs), 1e-9)
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-10.0, 10.0), min_size=6, max_size=6), st.integers(0, len(planar2.TABLE_3_1) - 1))
+def test_planar2_closed_form_forward_dynamics_is_the_general_path_bit_for_bit(x, robot):
+    """The simulator's plant uses planar2's closed form; it must give exactly the general path's numbers
+    (M, C, F_d, G, 2x2 solve), so that no simulated or live figure moves with it."""
+    q, qd, tau = np.array(x[:2]), np.array(x[2:4]), np.array(x[4:])
+    th = np.array(planar2.TABLE_3_1[robot])
+    kind = models.KIND["planar2"]
+    closed, general = np.empty(2), np.empty(2)
+    models.forward_dynamics_into(kind, q, qd, tau, th, np.empty((2, 2, 2)), np.empty((3, 2)), closed)
+    models.forward_dynamics_general_into(kind, q, qd, tau, th, np.empty((2, 2, 2)), np.empty((3, 2)), general)
+    assert closed.tobytes() == general.tobytes()
+
+
 def test_generic_solver_for_larger_systems():
     rng = np.random.default_rng(9)
     for n in (1, 4, 6):

@@ -444,6 +444,16 @@ def forward_dynamics(kind, q, qd, tau, th):
 @kernel
 def forward_dynamics_into(kind, q, qd, tau, th, mats, vecs, out):
     """``forward_dynamics`` into ``out`` (n,), with scratch ``mats`` (2, n, n) and ``vecs`` (3, n): no allocation."""
+    if kind == 0:  # closed form, the same numbers (planar2.forward_dynamics_into)
+        planar2.forward_dynamics_into(q, qd, tau, th, out)
+    else:
+        forward_dynamics_general_into(kind, q, qd, tau, th, mats, vecs, out)
+
+
+@kernel
+def forward_dynamics_general_into(kind, q, qd, tau, th, mats, vecs, out):
+    """``forward_dynamics_into`` through ``M``, ``C``, ``F_d`` and ``G`` for any model (a model's closed form is
+    checked against it)."""
     M, C = mats[0], mats[1]
     fd, G, rhs = vecs[0], vecs[1], vecs[2]
     mass_into(kind, q, th, M)

@@ -178,3 +178,28 @@ def regressor_dot_into(q, qd, qdd, qddd, Yd):
     Yd[1, 1] = j1 + j2
     Yd[1, 2] = -s2 * v2 * a1 + c2 * j1 + c2 * v2 * v1 * v1 + 2.0 * s2 * v1 * a1
     Yd[1, 4] = a2
+
+
+@kernel(inline=True)
+def forward_dynamics_into(q, qd, tau, th, out):
+    """q'' = M^-1 (tau - C q' - F_d q') into ``out`` (2,), in scalars: the same operations in the same order
+    as ``models.forward_dynamics_into``'s general path (bit for bit), with one sin and one cos of q2 and no
+    scratch arrays (the simulator's plant: twice per Heun step)."""
+    c2 = np.cos(q[1])
+    s2 = np.sin(q[1])
+    p1, p2, p3 = th[0], th[1], th[2]
+    v1, v2 = qd[0], qd[1]
+    m00 = p1 + 2.0 * p3 * c2
+    m01 = p2 + p3 * c2
+    m11 = p2
+    a = p3 * s2
+    # C = [[-a v2, -a (v1 + v2)], [a v1, 0]], F_d = diag(fd1, fd2), G = 0
+    r0 = tau[0] - th[3] * v1 - 0.0
+    r0 -= (-a * v2) * v1
+    r0 -= (-a * (v1 + v2)) * v2
+    r1 = tau[1] - th[4] * v2 - 0.0
+    r1 -= (a * v1) * v1
+    r1 -= 0.0 * v2
+    det = m00 * m11 - m01 * m01
+    out[0] = (m11 * r0 - m01 * r1) / det
+    out[1] = (m00 * r1 - m01 * r0) / det

@@ -19,7 +19,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -374,14 +374,16 @@ def _law_records(params, states, outs, v, row, i):
 
 
 @njit(cache=True, inline='always')
-def _variant(plant, net, dist, rec, scratch, v, row):
-    """The records of variant ``v``, and the scratch of the thread's ``row`` (views of the batch)."""
+def _variant(plant, net, dist, rec, scratch, v, row, slot):
+    """The records of variant ``v`` (in record ``slot``), and the scratch of the thread's ``row`` (views of the
+    batch)."""
     pl = Plant(plant.params[v], plant.geometry[v], plant.q0[v], plant.torque_limit[v], plant.force_limit[v])
     nt = Network(net.sender[v], net.delay_offset[v], net.delay_terms[v], net.delta[v], net.k3[v], net.k4[v],
                  net.in_links[v])
     ds = Disturbances(dist.agent[v], dist.axis[v], dist.start[v], dist.stop[v], dist.amplitude[v])
-    rc = Record(rec.q[v], rec.x[v], rec.e[v], rec.ef[v], rec.rf[v], rec.tau[v], rec.force[v], rec.theta_hat[v],
-                rec.b_hat[v], rec.peer[v], rec.delay_requested[v], rec.delay_realized[v], rec.late[v])
+    r = slot
+    rc = Record(rec.q[r], rec.x[r], rec.e[r], rec.ef[r], rec.rf[r], rec.tau[r], rec.force[r], rec.theta_hat[r],
+                rec.b_hat[r], rec.peer[r], rec.delay_requested[r], rec.delay_realized[r], rec.late[r])
     w, u = scratch, row
     sc = Scratch(w.q[u], w.qd[u], w.hist[u], w.hist_ticks[u], w.y[u], w.tau[u], w.peer_e[u], w.peer_ef[u],
                  w.peer_delta[u], w.peer_k3[u], w.peer_k4[u], w.sample[u], w.force[u], w.applied[u], w.jtf[u],
@@ -399,8 +401,8 @@ def _tabled(s, w, b, share):
 
 @kernel
 def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
-                 dist, params, states, outs, rec, scratch, v, row):
-    """Variant ``v`` of the batch (in the state and scratch ``row``) from start to end (or to its diverged
+                 dist, params, states, outs, rec, scratch, v, row, slot):
+    """Variant ``v`` of the batch (in the state and scratch ``row``, recorded in ``slot``) from start to end (or to its diverged
     tick); returns the ticks it ran.
 
     The ticks go in blocks of ``block``: each agent runs a whole block, then the next agent. A sample
@@ -415,7 +417,7 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
     """
-    pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v, row)
+    pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v, row, slot)
     n_agents = w.q.shape[0]
     m = w.peer_e.shape[1]
     ring = w.hist_ticks.shape[0]
@@ -465,8 +467,8 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
 
 @njit(cache=True, nogil=True)
 def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
-              dist, params, states, outs, rec, scratch, ran, v, row):
-    """Variant ``v`` of a batch, in place on ``rec``, in the state and scratch ``row`` (set up by
+              dist, params, states, outs, rec, scratch, ran, v, row, slot):
+    """Variant ``v`` of a batch, in place on ``rec[slot]``, in the state and scratch ``row`` (set up by
     ``_fresh_row``); ``ran[v]``: the ticks it ran.
 
     Per tick, every agent reads its peers (``_read_peers``), measures, runs its law
@@ -511,7 +513,7 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
     outs : LawOutput
         Every field with two leading axes ``[row, agent]``: a thread's state, ``ROWS_APART`` rows apart.
     rec : Record
-        Filled in place, index ``[variant, agent, tick, axis]`` and ``[variant, link, tick]``.
+        Filled in place, index ``[slot, agent, tick, axis]`` and ``[slot, link, tick]``.
     scratch : Scratch
         Index ``[row, ...]``.
     ran : (V,) int
@@ -520,11 +522,13 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
         The variant.
     row : int
         The row of ``states``, ``outs`` and ``scratch`` it runs in (a thread's own).
+    slot : int
+        The record it fills: ``v``, or the thread's own when the batch reduces each variant as it ends.
 
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
     ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
-                          plant, net, dist, params, states, outs, rec, scratch, v, row)
+                          plant, net, dist, params, states, outs, rec, scratch, v, row, slot)
 
 
 def _loop_for(spec: LawSpec):
@@ -646,7 +650,7 @@ def _batch_key(scen: Scenario, packed) -> tuple:
 
 def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_form: bool = False,
                    threads: int | None = None, share_desired: bool = True,
-                   block_ticks: int | None = None) -> list[SimResult]:
+                   block_ticks: int | None = None, reduce: Callable[[SimResult], Any] | None = None) -> list:
     """Run many scenarios on the compiled loop, in parallel over variants; one ``SimResult`` each, in order.
 
     Scenarios of the same law, model, grid and shapes share one batch (a variant axis in every array).
@@ -655,6 +659,10 @@ def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_
     cores (default: all numba may use). ``share_desired`` false evaluates the desired trajectory per agent
     (the same numbers, slower: for the tests that show it). ``block_ticks``: ticks per block of the loop
     (default: as many as the shortest delay allows, ``_block_ticks``; 1 is tick by tick, the same numbers).
+
+    ``reduce``: return ``reduce(result)`` per scenario instead, called on the engine's thread as each
+    variant ends (a sweep's metrics, in parallel); its arrays are reused by the thread's next variant, so
+    ``reduce`` must keep none of them. A batch then holds one record per thread, not per variant.
     """
     packed = [pack(s, _spec_of(s, velocity_form)) for s in scens]
     groups: dict[tuple, list[int]] = {}
@@ -664,7 +672,7 @@ def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_
     for members in groups.values():
         for k, res in zip(members, _simulate_group([scens[k] for k in members], [packed[k] for k in members],
                                                    record_all, velocity_form, threads, share_desired,
-                                                   block_ticks)):
+                                                   block_ticks, reduce)):
             results[k] = res
     return results
 
@@ -688,7 +696,7 @@ def _block_ticks(net: Network, dt: float) -> int:
 
 
 def _simulate_group(scens, packed, record_all, velocity_form, threads, share_desired,
-                    block_ticks) -> list[SimResult]:
+                    block_ticks, reduce) -> list:
     scen0 = scens[0]
     spec = _spec_of(scen0, velocity_form)
     info = scen0.model_info
@@ -706,11 +714,12 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     task = spec.task_space
     z = np.zeros
     full = n_ticks if record_all else 0
-    rec = Record(z((n_var, n_agents, n_ticks, n)), z((n_var, n_agents, n_ticks if task else 0, m)),
-                 z((n_var, n_agents, n_ticks, m)), z((n_var, n_agents, full, m)), z((n_var, n_agents, full, m)),
-                 z((n_var, n_agents, n_ticks, n)), z((n_var, n_agents, full, m)), z((n_var, n_agents, full, n_par)),
-                 z((n_var, n_agents, full, m)), z((n_var, n_links, full, 2 * m)), z((n_var, n_links, full)),
-                 z((n_var, n_links, full)), z((n_var, n_links, full), dtype=np.bool_))
+    n_rec = cores if reduce is not None else n_var  # records: one per thread, or one per variant
+    rec = Record(z((n_rec, n_agents, n_ticks, n)), z((n_rec, n_agents, n_ticks if task else 0, m)),
+                 z((n_rec, n_agents, n_ticks, m)), z((n_rec, n_agents, full, m)), z((n_rec, n_agents, full, m)),
+                 z((n_rec, n_agents, n_ticks, n)), z((n_rec, n_agents, full, m)), z((n_rec, n_agents, full, n_par)),
+                 z((n_rec, n_agents, full, m)), z((n_rec, n_links, full, 2 * m)), z((n_rec, n_links, full)),
+                 z((n_rec, n_links, full)), z((n_rec, n_links, full), dtype=np.bool_))
     measure = MEASURE_Q_QDOT if velocity_form else (MEASURE_X if spec.measures == "x" else MEASURE_Q)
     ny = 2 * n if measure == MEASURE_Q_QDOT else m
     block = block_ticks or _block_ticks(net, scen0.dt)
@@ -724,8 +733,9 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     args = (spec.law_id, share, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
     # compile (or load the cache) outside the timing: a variant of 0 ticks
-    loop(*args[:8], 0, *args[9:], 0, 0)
+    loop(*args[:8], 0, *args[9:], 0, 0, 0)
     order = itertools.count()
+    reduced: list = [None] * n_var
 
     def work(row):
         """Variants one at a time, the next one free (a variant that stops early, diverged, frees its core),
@@ -735,7 +745,14 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
             if v >= n_var:
                 return
             _fresh_row(plant, params, states, outs, scratch, v, row)
-            loop(*args, v, row)
+            if reduce is None:
+                loop(*args, v, row, v)
+                continue
+            slot = row // ROWS_APART
+            t0 = time.perf_counter()
+            loop(*args, v, row, slot)
+            reduced[v] = reduce(_result(scens[v], spec, Record(*(f[slot] for f in rec)), int(ran[v]), n_ticks,
+                                        time.perf_counter() - t0))
 
     start = time.perf_counter()
     if cores == 1:
@@ -745,6 +762,8 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
             for f in [pool.submit(work, j * ROWS_APART) for j in range(cores)]:
                 f.result()
     wall = time.perf_counter() - start
+    if reduce is not None:
+        return reduced
     return [_result(scen, spec, Record(*(f[v] for f in rec)), int(ran[v]), n_ticks, wall / n_var)
             for v, scen in enumerate(scens)]
 

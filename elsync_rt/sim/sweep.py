@@ -238,7 +238,7 @@ def run_chunk(base: dict, source: str, axes: list[Axis], chunk: list[Variant], d
     from .engine import simulate_batch
 
     return chunk_rows(axes, chunk, simulate_batch(chunk_scenarios(base, source, axes, chunk, duration),
-                                                  threads=threads))
+                                                  threads=threads, reduce=metric_row))
 
 
 def chunk_scenarios(base: dict, source: str, axes: list[Axis], chunk: list[Variant],
@@ -247,14 +247,13 @@ def chunk_scenarios(base: dict, source: str, axes: list[Axis], chunk: list[Varia
     return [config.parse(variant_raw(base, axes, v, duration), source) for v in chunk]
 
 
-def chunk_rows(axes: list[Axis], chunk: list[Variant], results) -> list[dict]:
-    """The results.csv rows of a chunk's results."""
+def chunk_rows(axes: list[Axis], chunk: list[Variant], metric_rows: list[dict]) -> list[dict]:
+    """The results.csv rows of a chunk, from its variants' ``metric_row``s."""
     rows = []
-    for v, result in zip(chunk, results):
+    for v, metric in zip(chunk, metric_rows):
         row = {a.key: _fmt(val) for a, val in zip(axes, v.values)}
         row["seed"] = "" if v.seed is None else v.seed
-        row.update(metric_row(result))
-        row["_agent_ticks"] = result.n_agent_ticks
+        row.update(metric)
         rows.append(row)
     return rows
 
@@ -269,7 +268,7 @@ def _run_local(pending, base: dict, source: str, axes: list[Axis], duration: flo
     from .engine import simulate_batch
 
     def run(c, scens):
-        return chunk_rows(axes, c, simulate_batch(scens))
+        return chunk_rows(axes, c, simulate_batch(scens, reduce=metric_row))
 
     if not pending:
         return
@@ -284,12 +283,14 @@ def _run_local(pending, base: dict, source: str, axes: list[Axis], duration: flo
 
 
 def metric_row(result) -> dict:
+    """A variant's metric columns (and its agent-ticks, ``_agent_ticks``) from its result."""
     m = metrics.of_result(result)
     sync = [a.sync_mean for a in m.agents if not math.isnan(a.sync_mean)]
     return {"rms_e_last5s": max(a.rms_tail for a in m.agents), "max_e_last5s": max(a.max_tail for a in m.agents),
             "mean_sync_err": float(np.mean(sync)) if sync else math.nan, "early_spread": m.early_spread,
             "peak_tau": max(a.peak_torque for a in m.agents), "diverged": result.diverged_at is not None,
-            "diverged_at": "" if result.diverged_at is None else result.diverged_at}
+            "diverged_at": "" if result.diverged_at is None else result.diverged_at,
+            "_agent_ticks": result.n_agent_ticks}
 
 
 def _fmt(value) -> str:
