@@ -8,8 +8,9 @@ skips ahead to the current tick instead of running a burst of catch-up ticks,
 and reports how many it skipped: overruns are counted, never absorbed.
 
 ``enter_realtime`` asks for what helps (SCHED_FIFO, CPU affinity, mlockall,
-1 ns timer slack, the garbage collector frozen and off) and quietly falls back
-when the OS refuses; it returns what it got, for the log.
+1 ns timer slack, idle states that wake at once, the garbage collector frozen
+and off) and quietly falls back when the OS refuses; it returns what it got,
+for the log.
 """
 from __future__ import annotations
 
@@ -17,11 +18,15 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 import time
 
 NS = 1_000_000_000
 _PR_SET_TIMERSLACK = 29
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+#: the kernel's PM QoS request for the CPUs' wake-up latency (Documentation/power/pm_qos_interface.rst)
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+_latency_fd: int | None = None  # held open: the request lasts while the file is open
 
 
 class Ticker:
@@ -92,6 +97,7 @@ def enter_realtime(*, priority: int = 20, cpu: int | None = None, fifo: bool = T
             got["sched_fifo"] = priority
         except (AttributeError, OSError, PermissionError):
             got["sched_fifo"] = None
+    got["cpu_dma_latency_us"] = 0 if hold_cpu_latency(0) else None
     gc.collect()
     gc.freeze()
     gc.disable()
@@ -99,8 +105,42 @@ def enter_realtime(*, priority: int = 20, cpu: int | None = None, fifo: bool = T
     return got
 
 
+def hold_cpu_latency(us: int) -> bool:
+    """Ask the kernel to keep every CPU in idle states that wake within ``us`` µs (0: the shallowest) until
+    ``release_cpu_latency`` or the process ends; False if refused (not root, no such file).
+
+    On hardware a deep C-state adds tens to hundreds of µs to a timer's wake-up, the 1 kHz loop's
+    lateness; cyclictest (rt-tests) holds this request for the same reason. A VM without a cpuidle
+    driver (these machines: ``/sys/devices/system/cpu/cpuidle/current_driver`` is ``none``) only halts,
+    so the request changes nothing measurable here.
+    """
+    global _latency_fd
+    if _latency_fd is not None:
+        return True
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    except OSError:
+        return False
+    try:
+        os.write(fd, struct.pack("=i", int(us)))
+    except OSError:
+        os.close(fd)
+        return False
+    _latency_fd = fd
+    return True
+
+
+def release_cpu_latency() -> None:
+    """Drop ``hold_cpu_latency``'s request (closing the file ends it)."""
+    global _latency_fd
+    if _latency_fd is not None:
+        os.close(_latency_fd)
+        _latency_fd = None
+
+
 def leave_realtime() -> None:
     """Back to normal scheduling (before teardown, which may block)."""
+    release_cpu_latency()
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError, PermissionError):
