@@ -14,13 +14,20 @@ from conftest import CONFIGS, ROOT
 
 
 def load_tool(name: str):
-    """``tools/<name>.py`` as the module ``name``."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    """``tools/<name>.py`` as the module ``name`` (loaded once)."""
+    path = ROOT / "tools" / f"{name}.py"
+    known = sys.modules.get(name)
+    if known is not None and Path(getattr(known, "__file__", "")) == path:
+        return known
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 
+
+#: the watchdog of every live test's agents, which run without real-time priority (tools/hostile.py's)
+NO_REALTIME_WATCHDOG_OVERRUNS = load_tool("hostile").NO_REALTIME_WATCHDOG_OVERRUNS
 
 #: an agent's overrides under which its law's command overflows (test_faults, test_fastloop): theta_hat(p2) =
 #: 1e308 and b_hat = 1.7e308 held (no adaptation), so tau_1 = 1e308 q_d1'' - 1.7e308 overflows to -inf at the
@@ -66,7 +73,7 @@ def scenario_file(tmp_path: Path, name: str = "ch3_exp", **over) -> Path:
     # the tests run agents without real-time priority on shared 2-core machines: a busy neighbour
     # can make many ticks late; keep the watchdog for truly stuck loops (50 % of ticks) so a loaded
     # machine does not stop a test run (the default, 10 %, is for real experiments)
-    data.setdefault("network", {})["watchdog_overruns"] = 500
+    data.setdefault("network", {})["watchdog_overruns"] = NO_REALTIME_WATCHDOG_OVERRUNS
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(data.get(k), dict):
             data[k] = {**data[k], **v}

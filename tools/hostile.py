@@ -624,8 +624,17 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def write_config(src: str | Path, out_dir: Path, *, key: bool, duration: float) -> Path:
-    """A copy of ``src`` on free loopback ports (simulated devices), with ``network.key_env`` if ``key``."""
+#: the watchdog of an experiment whose agents run without real-time priority (``run_experiment``): the live
+#: tests' (``tests/livehelpers.py``), 50 % of ticks, which a stuck loop still trips; a loaded 2-core machine
+#: makes 10 % of ticks late without anything being wrong (a busy-core suite run stopped all three agents
+#: of this experiment within 1.1 s, before any hostile datagram, on the default 100 per 1000 ticks)
+NO_REALTIME_WATCHDOG_OVERRUNS = 500
+
+
+def write_config(src: str | Path, out_dir: Path, *, key: bool, duration: float,
+                 watchdog_overruns: int | None = None) -> Path:
+    """A copy of ``src`` on free loopback ports (simulated devices), with ``network.key_env`` if ``key``,
+    and ``network.watchdog_overruns`` if given (else the config's own)."""
     data = yaml.safe_load(Path(src).read_text())
     for a, port in zip(data["agents"], _free_ports(len(data["agents"]))):
         a["address"] = f"127.0.0.1:{port}"
@@ -641,6 +650,8 @@ def write_config(src: str | Path, out_dir: Path, *, key: bool, duration: float) 
     net.pop("key_env", None)
     if key:
         net["key_env"] = KEY_ENV
+    if watchdog_overruns is not None:
+        net["watchdog_overruns"] = int(watchdog_overruns)
     data["network"] = net
     path = out_dir / f"hostile-{Path(src).stem}.yaml"
     path.write_text(yaml.safe_dump(data))
@@ -670,7 +681,8 @@ def run_experiment(out_dir: str | Path, *, config: str | Path = "configs/ch3_exp
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = write_config(config, out_dir, key=key, duration=duration)
+    cfg = write_config(config, out_dir, key=key, duration=duration,
+                       watchdog_overruns=NO_REALTIME_WATCHDOG_OVERRUNS)  # the agents run --no-realtime
     scen = cfgmod.load(cfg)
     env = dict(os.environ)
     secret = os.urandom(24).hex()
