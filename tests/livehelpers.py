@@ -36,9 +36,9 @@ BLOWUP = {"theta_hat0": [0.0, 1e308, 0.0, 0.0], "b_hat0": [1.7e308, 0.0],
           "gains": {"gamma_theta": [0.0, 0.0, 0.0, 0.0], "gamma_b": [0.0, 0.0]}}
 
 
-def overflow_tick(scen, n_ticks: int):
-    """The first grid tick below ``n_ticks`` at which ``BLOWUP``'s command overflows, from the trajectory alone
-    (the other terms are far below one ulp); None if none."""
+def overflows(scen, t: float) -> bool:
+    """``BLOWUP``'s command at time ``t`` (s) is -inf, from the trajectory alone (the other terms are far below
+    one ulp)."""
     import math
 
     import numpy as np
@@ -46,9 +46,14 @@ def overflow_tick(scen, n_ticks: int):
     from elsync_rt.models.signals import eval_signal
 
     des = np.empty((4, 2))
+    eval_signal(t, scen.desired.offset, scen.desired.terms, des)
+    return not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308)
+
+
+def overflow_tick(scen, n_ticks: int):
+    """The first grid tick below ``n_ticks`` at which ``BLOWUP``'s command overflows; None if none."""
     for k in range(n_ticks):
-        eval_signal(k * scen.dt, scen.desired.offset, scen.desired.terms, des)
-        if not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308):
+        if overflows(scen, k * scen.dt):
             return k
     return None
 

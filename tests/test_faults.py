@@ -25,8 +25,7 @@ import devices
 from devices import DEV_NONFINITE_STATE, HD_COMM_ERROR, HD_DEVICE_FAULT, HD_EXCEEDED_MAX_FORCE, HD_INVALID_VALUE
 from elsync_rt import config as cfgmod
 from elsync_rt.log.reader import read_log
-from elsync_rt.models.signals import eval_signal
-from livehelpers import BLOWUP, agent_cmd, events, overflow_tick, scenario_file
+from livehelpers import BLOWUP, agent_cmd, events, overflow_tick, overflows, scenario_file
 
 DURATION = 3.5       # s of experiment per run
 INJECT_TICK = 2500   # servo ticks after hdInitDevice; t = 0 comes ~1 s after it, so the fault is at t ~ 1.5 s
@@ -183,20 +182,16 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
                                     device_over={"force_error_limit": 64, "force_error_window": 0.001})
     # the tick where it must happen, from the trajectory alone (the other terms are far below one ulp)
     scen = cfgmod.load(cfg)
-    des = np.empty((4, 2))
     k_pred = overflow_tick(scen, int(DURATION * 1000))
     assert k_pred is not None and k_pred * scen.dt > 0.5
     fault, stop, err = check_victim_stopped(victim, out, logs, "law")
     assert "non-finite command" in stop["detail"]["reason"] and "non-finite command" in err
     # the victim's loop runs on its Touch's servo frames, at their own times (off the 1 ms grid): the fault
     # is at the first frame past the overflow, which lies between grid ticks k_pred - 1 and k_pred
-    def overflows(t):
-        eval_signal(t, scen.desired.offset, scen.desired.terms, des)
-        return not math.isfinite(float(des[2, 0]) * 1e308 - 1.7e308)
     t_pred = k_pred * scen.dt
     t_state = logs[victim].topics[f"/agent/{victim}/state"].field("t")[1]
     assert t_pred - scen.dt - 1e-9 <= fault["t"] < t_pred + 0.1, (fault["t"], t_pred)
-    assert overflows(fault["t"]) and not overflows(t_state.max())  # every tick before gave a finite command
+    assert overflows(scen, fault["t"]) and not overflows(scen, t_state.max())  # every tick before gave a finite command
     assert t_state.max() < fault["t"]
     assert fault["detail"]["command"][0] is None  # -inf, written as null
     check_zero_output(rep, event=False)

@@ -402,8 +402,8 @@ def _tabled(s, w, b, share):
 @kernel
 def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
                  dist, params, states, outs, rec, scratch, v, row, slot):
-    """Variant ``v`` of the batch (in the state and scratch ``row``, recorded in ``slot``) from start to end (or to its diverged
-    tick); returns the ticks it ran.
+    """Variant ``v`` of the batch (in the state and scratch ``row``, recorded in ``slot``) from start to end
+    (or to its diverged tick); returns the ticks it ran.
 
     The ticks go in blocks of ``block``: each agent runs a whole block, then the next agent. A sample
     sent at tick k is read at ``k + T_ij/dt`` or later, so with ``block`` at most the shortest delay
