@@ -550,6 +550,12 @@ int elsync_servo_pop_event(Servo *s, Event *out)
     return 1;
 }
 
+/* Whether an event waits (the compiled loop asks every tick and hands the events to Python). */
+int elsync_servo_events_pending(Servo *s)
+{
+    return s->ev_tail != __atomic_load_n(&s->ev_head, __ATOMIC_ACQUIRE);
+}
+
 /* counters: frames, stale, warm, force-zero, device-fault-zero, fault-zero, events dropped */
 void elsync_servo_counters(Servo *s, uint64_t *out7)
 {

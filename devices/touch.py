@@ -296,6 +296,10 @@ class First(Structure):
 
 
 _SERVO_LIB: dict[str, ctypes.CDLL] = {}
+#: the loop state a compiled loop shares (``loop_state()``; ``elsync_rt.runtime.touchkernel`` has the same
+#: slots): the last frame read, its CLOCK_MONOTONIC time (ns), when a frozen frame count was first seen (0:
+#: not suspected), commands clamped, commands the sustained limit scaled
+LS_FRAME, LS_FRAME_T_NS, LS_STALL_SUSPECT_NS, LS_CLAMPED, LS_SUSTAINED, N_LS = range(6)
 
 
 def load_servo_library(path: str | None = None) -> ctypes.CDLL:
@@ -333,6 +337,8 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
     lib.elsync_servo_wait.restype = c_uint64
     lib.elsync_servo_wait.argtypes = [c_void_p, c_uint64, c_int64]
     lib.elsync_servo_pop_event.restype = c_int
+    lib.elsync_servo_events_pending.restype = c_int
+    lib.elsync_servo_events_pending.argtypes = [c_void_p]
     lib.elsync_servo_pop_event.argtypes = [c_void_p, POINTER(Event)]
     lib.elsync_servo_counters.argtypes = [c_void_p, POINTER(c_uint64)]
     lib.elsync_servo_periods.restype = c_int
@@ -458,12 +464,10 @@ class TouchDevice(Device, ServoDriven):
         self.calibrate = bool(calibrate)
         self.servo_library = servo_library
         self.last_error = None
-        self.clamped = 0
-        self.sustained_limited = 0
+        # frame, frame time, stall suspicion and the clamp counts: one array a compiled loop shares
+        self._ls = np.zeros(N_LS, dtype=np.int64)
         self.calibration: dict = {}
         self.model = None
-        self.frame = 0
-        self.frame_t_ns = 0
         self.sched_ts = -1.0
 
         self._hd: _HD | None = None
@@ -475,11 +479,11 @@ class TouchDevice(Device, ServoDriven):
         self._force_enabled = False
         self._running = False
         self._fault = 0
-        self._stall_suspect_ns = 0
         self._keep = []                # ctypes objects the C side points into
 
         # preallocated buffers
         self._sample = Sample()
+        self._sample_words = np.frombuffer(self._sample, dtype=np.float64)  # the same bytes, for compiled code
         self._q_view = np.ctypeslib.as_array(self._sample.q)
         self._pos_view = np.ctypeslib.as_array(self._sample.pos)
         self._cmd = np.zeros(3)                    # clamped command, SI
@@ -488,11 +492,43 @@ class TouchDevice(Device, ServoDriven):
         self._raw_one = (c_double * 1)()
         self._clamp = Clamp(3)
         self._ms = np.zeros(1)                     # mean |F|^2 (Cartesian sustained limit)
+        self._wr = np.zeros(7)                     # loop_state's write constants
         self._event = Event()
         self._out_scale = JOINT_TORQUE_HD_PER_NM if mode == "joint" else 1.0
         self._cmd_enum = HD_CURRENT_JOINT_TORQUE if mode == "joint" else HD_CURRENT_FORCE
         self._servo_cb = None
         self._final_counters: dict = {}   # counters() of the last run, kept after stop()
+
+    # ------------------------------------------------------------- loop state
+    def _slot(i: int, doc: str):  # noqa: N805 - a property factory used in the class body
+        return property(lambda self: int(self._ls[i]), lambda self, v: self._ls.__setitem__(i, v), doc=doc)
+
+    frame = _slot(LS_FRAME, "The frame count of the last read.")
+    frame_t_ns = _slot(LS_FRAME_T_NS, "CLOCK_MONOTONIC ns of the last read's frame.")
+    clamped = _slot(LS_CLAMPED, "Commands clamped to the limits.")
+    sustained_limited = _slot(LS_SUSTAINED, "Cartesian commands the sustained-force limit scaled.")
+    _stall_suspect_ns = _slot(LS_STALL_SUSPECT_NS, "When a frozen frame count was first seen (0: none).")
+    del _slot
+
+    def loop_state(self, running: bool = True):
+        """What a compiled loop that calls the servo library itself needs (``elsync_rt.runtime.touchkernel``):
+        ``(servo, sample, state, ms, cmd, raw_out, wr, path)``: the native ``Servo*``; the sample buffer as
+        13 float64 words (the kernels read it as int64 too); the ``LS_*`` array; the sustained limit's mean
+        |F|^2; the clamped command (SI) and the one sent (device units), as :meth:`write` keeps them; the
+        write's constants now (limits, output scale, force norm limit, the sustained limit's weight per frame
+        and its bound on the mean |F|^2); the servo library's path (the kernels' symbols). None unless
+        running and not faulted (with ``running`` False: the buffers, ``servo`` 0, for compiling). The caller
+        holds no lock: it runs the loop's ticks, nothing else uses the device meanwhile."""
+        if running and (not self._running or self._fault or not self._servo):
+            return None
+        wr = self._wr
+        wr[:3] = self.limits
+        wr[3] = self._out_scale
+        wr[4] = self.max_force_norm
+        wr[5] = 1.0 / self.scheduler_rate_hz
+        wr[6] = self.continuous_force_N ** 2
+        return (self._servo or 0, self._sample_words, self._ls, self._ms, self._cmd, self._raw_out_np, wr,
+                self._sv._name if self._sv is not None else None)
 
     # ------------------------------------------------------------- helpers
     def _device_limits(self) -> np.ndarray:
@@ -739,17 +775,18 @@ class TouchDevice(Device, ServoDriven):
         np.copyto(out, self._q_view if self.mode == "joint" else self._pos_view)
         return 0
 
-    def wait_frame(self) -> int:
+    def wait_frame(self, resumed: bool = False) -> int:
         """Sleep (GIL released) until the servo publishes a frame newer than the last :meth:`read`; return
         0, or ``DEV_STALLED`` if none comes within ``stall_timeout_s`` (and once more within a period), or
-        the latched fault.  Then :meth:`read` returns that frame."""
+        the latched fault.  Then :meth:`read` returns that frame.  ``resumed``: the first wait was done
+        (a compiled loop's, ``elsync_rt.runtime.touchkernel.touch_wait``); go on from the second."""
         if not self._running:
             return DEV_NOT_STARTED
         if self._fault:
             return self._fault
         sv, servo, last = self._sv, self._servo, self.frame
         # the second wait: a pause of the whole machine freezes both threads, give the servo one more period
-        for timeout_ns in (self.stall_timeout_ns, 2_000_000):
+        for timeout_ns in ((2_000_000,) if resumed else (self.stall_timeout_ns, 2_000_000)):
             if sv.elsync_servo_wait(servo, last, timeout_ns) > last:
                 return 0
             sv.elsync_servo_read(servo, byref(self._sample))
@@ -792,6 +829,10 @@ class TouchDevice(Device, ServoDriven):
         self._cmd.fill(0.0)
         if self._servo:
             self._sv.elsync_servo_clear(self._servo)
+
+    def events_pending(self) -> bool:
+        """Whether :meth:`poll_events` has something to return."""
+        return bool(self._servo) and bool(self._sv.elsync_servo_events_pending(self._servo))
 
     def poll_events(self) -> list[dict]:
         """What the servo callback reported since the last call: ``{"kind", "code", "error", "frame", "t_ns"}``

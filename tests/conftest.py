@@ -30,8 +30,8 @@ def compiled_kernels():
     from elsync_rt import config
     from elsync_rt.runtime.precompile import compile_kernels
 
-    for name in SCENARIOS:
-        compile_kernels(config.load(CONFIGS / f"{name}.yaml"))
+    for name in SCENARIOS:  # and the Touch's compiled loop for the scenarios test_live_touch runs on a Touch
+        compile_kernels(config.load(CONFIGS / f"{name}.yaml"), touch=name in ("ch3_exp", "ch4_exp"))
 
 
 @pytest.fixture

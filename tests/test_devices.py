@@ -1161,3 +1161,141 @@ def test_sustained_force_is_limited_to_the_continuous_force():
     assert abs(mags[-1] - cont) < 1e-3                              # sustained: the continuous force
     f = np.array([0.5, 0.0, 0.0])                                   # below it: untouched
     assert limit_sustained(f, ms, alpha, cont * cont) == 0 and f[0] == 0.5
+
+
+# ============================================================== the compiled loop's kernels (runtime.touchkernel)
+def _kernels_on(d):
+    """The started Touch's loop state, with the kernels' symbols bound to its servo library."""
+    from elsync_rt.runtime import touchkernel as tk
+
+    state = d.loop_state()
+    assert state is not None and tk.load_servo_symbols(state[7])
+    return tk, state
+
+
+def test_the_kernels_share_the_touchs_layouts():
+    from devices import touch as touch_mod
+    from elsync_rt.runtime import touchkernel as tk
+
+    names = ("LS_FRAME", "LS_FRAME_T_NS", "LS_STALL_SUSPECT_NS", "LS_CLAMPED", "LS_SUSTAINED", "N_LS")
+    assert [getattr(tk, n) for n in names] == [getattr(touch_mod, n) for n in names]
+    for field, word in (("frame", tk.W_FRAME), ("t_ns", tk.W_T_NS), ("sched_ts", tk.W_SCHED_TS), ("q", tk.W_Q),
+                        ("gimbal", tk.W_GIMBAL), ("pos", tk.W_POS), ("fault_code", tk.W_FAULT)):
+        assert getattr(touch_mod.Sample, field).offset == 8 * word, field
+    assert ctypes.sizeof(touch_mod.Sample) == 8 * tk.N_SAMPLE_WORDS
+
+
+@pytest.mark.parametrize("mode", ["joint", "cartesian"])
+def test_the_compiled_wait_and_read_give_the_frame_read_gives(standin, mode):
+    d = standin.touch(mode=mode)
+    d.start()
+    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
+    words = sample.view(np.int64)
+    got, again = np.zeros(3), np.zeros(3)
+    same = 0
+    for _ in range(30):
+        before = d.frame
+        assert tk.touch_wait(servo, ls, 50_000_000) == tk.T_OK
+        assert tk.touch_read(time.monotonic_ns(), got, servo, sample, words, ls, mode == "cartesian",
+                             d.stall_timeout_ns) == tk.T_OK
+        frame, frame_ns = d.frame, d.frame_t_ns  # the device's own state moved with the kernel's read
+        assert frame > before and frame == words[tk.W_FRAME] and frame_ns == words[tk.W_T_NS]
+        assert d.read(again) == 0  # the Python path, right after: the same frame unless the servo ticked
+        if d.frame == frame:
+            same += 1
+            assert got.tobytes() == again.tobytes()
+    assert same >= 10
+    if mode == "cartesian":  # m (from the HD API's mm): the forward kinematics of the same frame's joint angles
+        assert np.abs(got).max() < 0.3
+        np.testing.assert_allclose(got, touch_fk(sample[tk.W_Q:tk.W_Q + 3]), atol=1e-9)
+
+
+def test_the_compiled_read_hands_a_frozen_servo_to_the_python_path(standin):
+    d = standin.touch(mode="joint", stall_timeout_s=0.005)
+    d.start()
+    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
+    words, out = sample.view(np.int64), np.zeros(3)
+    assert tk.touch_wait(servo, ls, 50_000_000) == tk.T_OK
+    d._hd.hdStopScheduler()                              # the servo loop stops ticking
+    time.sleep(0.002)
+    tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False, d.stall_timeout_ns)  # the last frame
+    assert tk.touch_wait(servo, ls, 10_000_000) == tk.T_PYTHON  # no frame within the timeout
+    time.sleep(0.006)
+    state = ls.copy()
+    assert tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False, d.stall_timeout_ns) == tk.T_PYTHON
+    assert (ls == state).all()                           # nothing changed: the Python path decides
+    assert d.read(out) == 0                              # suspected, confirmed a period later
+    time.sleep(0.0015)
+    assert d.read(out) == DEV_STALLED
+    assert d.loop_state() is None                        # latched: no compiled loop runs it any more
+
+
+def test_the_compiled_read_hands_a_latched_fault_to_the_python_path(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
+    words, out = sample.view(np.int64), np.zeros(3)
+    standin.inject(HD_COMM_ERROR, after_ticks=2)         # a scheduler-class error: the servo latches it
+    assert wait_until(lambda: tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False,
+                                            d.stall_timeout_ns) == tk.T_PYTHON, timeout=1.0)
+    assert d.read(out) == HD_COMM_ERROR                  # named and latched by the Python path
+    assert d.last_error[1] == "HD_COMM_ERROR"
+
+
+@pytest.mark.parametrize("mode", ["joint", "cartesian"])
+def test_the_compiled_write_stores_what_write_stores(standin, mode):
+    """The same commands through ``TouchDevice.write`` and ``touch_write``: the same clamped command, the same
+    bytes to the servo, the same counts; Cartesian forces held above the continuous limit long enough for the
+    sustained limit to act."""
+    d = standin.touch(mode=mode)
+    d.start()
+    tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
+    rng = np.random.default_rng(7)
+    scale = d.limits * 1.5
+    cmds = rng.normal(size=(400, 3)) * scale
+    if mode == "cartesian":
+        cmds[:300] = [0.0, 2.5, 0.0]                     # above HD_NOMINAL_MAX_CONTINUOUS_FORCE for 0.3 s
+    cmds[::7] *= 4.0                                     # some far beyond the limits
+
+    def through(write):
+        d._ms[0] = 0.0
+        d.clamped = d.sustained_limited = 0
+        seen = []
+        for k, c in enumerate(cmds):
+            assert write(np.ascontiguousarray(c), k) == 0
+            seen.append((d.command.tobytes(), raw_out.tobytes(), d.clamped, d.sustained_limited, float(d._ms[0])))
+        return seen
+
+    python = through(d.write)
+    compiled = through(lambda c, k: tk.touch_write(c, k, servo, wr, cmd_si, raw_out, ls, ms, mode == "cartesian"))
+    assert compiled == python
+    assert python[-1][2] > 50 and (mode == "joint" or python[-1][3] > 10)  # the limits acted
+    if mode == "joint":  # what the stand-in's motors hold: the command, in N m (written again: it goes stale)
+        last = np.ascontiguousarray(cmds[-1])
+        assert wait_until(lambda: (tk.touch_write(last, 0, servo, wr, cmd_si, raw_out, ls, ms, False),
+                                   np.allclose(standin.output(), d.command))[1])
+
+
+def test_the_compiled_write_hands_a_non_finite_command_to_the_python_path(standin):
+    d = standin.touch(mode="joint")
+    d.start()
+    tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
+    assert tk.touch_write(np.array([0.01, 0.0, 0.0]), 1, servo, wr, cmd_si, raw_out, ls, ms, False) == tk.T_OK
+    stored, state = raw_out.copy(), ls.copy()
+    bad = np.array([0.0, np.inf, 0.0])
+    assert tk.touch_write(bad, 2, servo, wr, cmd_si, raw_out, ls, ms, False) == tk.T_PYTHON
+    assert (raw_out == stored).all() and (ls == state).all()
+    assert d.write(bad, 2) == HD_INVALID_VALUE
+
+
+def test_the_servo_callbacks_events_are_seen_pending(standin):
+    d = standin.touch(mode="joint", command_timeout_s=0.002)
+    d.start()
+    tk, (servo, *_rest) = _kernels_on(d)
+    d.poll_events()
+    assert not tk.touch_events_pending(servo) and not d.events_pending()
+    d.write(np.array([0.01, 0.0, 0.0]))                  # once, then no more: the command goes stale
+    assert wait_until(lambda: tk.touch_events_pending(servo), timeout=1.0)
+    assert d.events_pending()
+    assert [e["kind"] for e in d.poll_events()][0] == "command_stale_begin"
+    assert not tk.touch_events_pending(servo)

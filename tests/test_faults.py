@@ -10,6 +10,7 @@ Peers run simulated devices (less CPU: four Python 1 kHz loops on a small machin
 """
 from __future__ import annotations
 
+import csv
 import ctypes
 import json
 import math
@@ -58,6 +59,7 @@ def run_group(tmp_path, standin, victim: int, inject: str | None, victim_over: d
         env.pop("HD_STANDIN_INJECT", None)
         if i == victim:
             env["HD_STANDIN_REPORT"] = str(report)
+            env["HD_STANDIN_TRACE"] = str(tmp_path / f"trace-{victim}.csv")  # what it was commanded, frame by frame
             if inject:
                 env["HD_STANDIN_INJECT"] = inject
         procs[i] = subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", duration), stdout=subprocess.PIPE,
@@ -195,7 +197,14 @@ def test_law_nonfinite_command_zeroes_output_and_stops(tmp_path, standin):
     assert t_state.max() < fault["t"]
     assert fault["detail"]["command"][0] is None  # -inf, written as null
     check_zero_output(rep, event=False)
-    assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(350.0, rel=1e-9)  # clamped: the shoulder limit
+    # clamped: tau_1 (~1e308) reached the waist exactly at its limit, and no joint got more than its own
+    # (the shoulder's torque swings with the arm, which the clamped push throws around: it may or may not
+    # reach its 350 mN m limit before the overflow)
+    with open(tmp_path / f"trace-{victim}.csv") as f:
+        tau = np.array([[float(r[f"req_tau{j}_mNm"]) for j in (1, 2, 3)] for r in csv.DictReader(f)])
+    assert np.abs(tau[:, 0]).max() == pytest.approx(200.0, rel=1e-12)
+    assert np.all(np.abs(tau).max(axis=0) <= np.array([200.0, 350.0, 350.0]) * (1 + 1e-12))
+    assert rep["before"]["max_abs_torque_mNm"] <= 350.0 * (1 + 1e-12)
     check_peers_go_on(victim, out, logs, fault["t"])
 
 

@@ -15,9 +15,13 @@ from livehelpers import agent_cmd, events, scenario_file
 
 
 
-@pytest.mark.parametrize("name,mode,clock", [("ch3_exp", "joint", "device"), ("ch4_exp", "cartesian", "device"),
-                                             ("ch3_exp", "joint", "timer")])
-def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
+@pytest.mark.parametrize("name,mode,clock,loop", [("ch3_exp", "joint", "device", "compiled"),
+                                                  ("ch4_exp", "cartesian", "device", "compiled"),
+                                                  ("ch3_exp", "joint", "timer", "compiled"),
+                                                  ("ch3_exp", "joint", "device", "python")])
+def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, loop):
+    """Agent 1 on the stand-in Touch through the HD API, its loop compiled (runtime.fastloop.touch_loop_run) or
+    the Python one (``ELSYNC_PYTHON_LOOP=1``), on the device's clock or the timer."""
     dur = 6.0
     device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode, "clock": clock,
               "stall_timeout": 0.1}  # shared CI machines: a starved (non-real-time) stand-in thread is not a stall
@@ -28,9 +32,12 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
         device["force_limit"] = [3.3, 1.2, 3.3]
     cfg = scenario_file(tmp_path, name, device=device)
     # each stand-in writes what it was commanded, frame by frame (HD_STANDIN_TRACE), to check the limits
+    env = {k: v for k, v in os.environ.items() if k != "ELSYNC_PYTHON_LOOP"}
+    if loop == "python":
+        env["ELSYNC_PYTHON_LOOP"] = "1"
     procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True,
-                                 env={**os.environ, "HD_STANDIN_TRACE": str(tmp_path / f"trace{i}.csv")})
+                                 env={**env, "HD_STANDIN_TRACE": str(tmp_path / f"trace{i}.csv")})
              for i in (1, 2, 3)}
     for i, p in procs.items():
         out, err = p.communicate(timeout=120)
@@ -39,6 +46,7 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
         log = read_log(tmp_path / f"a{i}.mcap")
         kinds = [e["kind"] for e in events(log, i)]
         assert "fault" not in kinds and kinds[-1] == "stop"
+        assert next(e for e in events(log, i) if e["kind"] == "start")["detail"]["loop"] == loop
         lg = livesummary.load_agent_log(str(tmp_path / f"a{i}.mcap"))
         assert len(lg.tick) > 0.9 * dur * 1000
         err = np.linalg.norm(lg.e, axis=1)

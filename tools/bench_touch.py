@@ -2,13 +2,14 @@
 (native servo callback, the loop driven by the device's frames) and agents 2-3 simulated, on loopback.
 
     python tools/bench_touch.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-touch]
-                                [--no-realtime] [--rate 700-1000]
+                                [--no-realtime] [--rate 700-1000] [--clock device|timer]
 
 Prints, for agent 1: the servo period p50 / p99 / max as the native callback measured it (its own
 histogram, every frame), the frames it output as zero because the loop's command was stale
-(and the stale episodes from the log), the loop's device_period and lateness, and the HD error
-codes seen.  The issue's target: servo period p99 <= 1.05 ms and max <= 2 ms (with the old Python
-callback: p99 5.8 ms, max 16 ms).  Agents share the machine, one process each, their ticks staggered as
+(and the stale episodes from the log), the loop's device_period, lateness and compute (which loop
+ran: the start event's; ``ELSYNC_PYTHON_LOOP=1`` forces the Python one), and the HD error codes seen.
+The issue's target: servo period p99 <= 1.05 ms and max <= 2 ms (with the old Python callback: p99
+5.8 ms, max 16 ms).  Agents share the machine, one process each, their ticks staggered as
 `elsync launch` staggers them.
 """
 from __future__ import annotations
@@ -33,6 +34,7 @@ def main() -> int:
     ap.add_argument("--out", default="runs/bench-touch")
     ap.add_argument("--no-realtime", action="store_true")
     ap.add_argument("--rate", default=None, help="stand-in rate jitter, e.g. 700-1000 (HD_STANDIN_RATE)")
+    ap.add_argument("--clock", choices=("device", "timer"), default="device", help="what drives agent 1's loop")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -41,7 +43,8 @@ def main() -> int:
     lib = devices.build_standin(out / "hd")
     data = yaml.safe_load(Path(a.config).read_text())
     first = data["agents"][0]
-    first["device"] = {**(data.get("device") or {}), **first.get("device", {}), "type": "touch", "library": str(lib)}
+    first["device"] = {**(data.get("device") or {}), **first.get("device", {}), "type": "touch", "library": str(lib),
+                       "clock": a.clock}
     first["device"].pop("encoder_resolution", None)
     cfg = out / "bench_touch.yaml"
     cfg.write_text(yaml.safe_dump(data))
@@ -75,7 +78,10 @@ def main() -> int:
     timing = read_log(str(out / f"agent{aid}.mcap")).topics[f"/agent/{aid}/timing"].messages
     dp = np.array([m.get("device_period", np.nan) for m in timing])
     late = np.array([m["lateness"] for m in timing]) * 1e3
-    print(f"{data.get('name', cfg.stem)}: agent {aid} on the stand-in Touch (native servo callback, device clock), "
+    compute = np.array([m["compute"] for m in timing]) * 1e6
+    start = next((e["detail"] for e in lg.events if e["kind"] == "start"), {})
+    print(f"{data.get('name', cfg.stem)}: agent {aid} on the stand-in Touch (native servo callback, {a.clock} clock, "
+          f"{start.get('loop', '?')} loop), "
           f"{a.duration:g} s, realtime {'off' if a.no_realtime else 'on'}" + (f", rate {a.rate} Hz" if a.rate else ""))
     if sp:
         print(f"servo period (t >= 0) p50 {sp['p50'] * 1e3:.3f} ms, p99 {sp['p99'] * 1e3:.3f} ms, max {sp['max'] * 1e3:.3f} ms "
@@ -92,6 +98,7 @@ def main() -> int:
               f"max {dp.max():.3f} ms; lateness after the frame p50 {np.median(late):.3f} ms, "
               f"p99 {np.percentile(late, 99):.3f} ms; ticks {len(lg.tick)}, overruns {stop.get('overruns')}, "
               f"skipped frames {stop.get('skipped_ticks')}")
+    print(f"loop: compute p50 {np.median(compute):.1f} us, p99 {np.percentile(compute, 99):.1f} us")
     print(f"HD codes seen: {dev.get('codes', {}) or 'none'}; warm/force-error/device-fault zero frames: "
           f"{dev.get('warm_frames')}/{dev.get('force_error_frames')}/{dev.get('device_fault_frames')}")
     return 0

@@ -55,10 +55,12 @@ from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
 from .fastloop import (DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_DUE, DL_TUNE_REPORT, IO_ALIVE, IO_BYTES, IO_DEFERRED,
-                       IO_FLAGS, IO_LAST_K, IO_LAST_NOW, IO_LATE, IO_MESSAGES, IO_NOW, IO_PREV_WAKE,
-                       IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_WAKE, IO_WRITTEN, IO_DRAIN_LEFT, N_DL, NEVER,
-                       P_WAIT, X_BETWEEN, X_CORE, X_POST, X_READ, X_TUNE, X_WRITE, FastLoop, compile_loop)
-from .tick import ALIVE_CHANGED, NONFINITE, TickCore
+                       IO_DEVP, IO_ENDED, IO_FLAGS, IO_LAST_K, IO_LAST_NOW, IO_LAST_TNS, IO_LATE, IO_MESSAGES, IO_NOW,
+                       IO_PREV_WAKE, IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_TNS, IO_WAKE, IO_WRITTEN,
+                       IO_DRAIN_LEFT, N_DL, NEVER, P_WAIT, X_BETWEEN, X_CORE, X_POST, X_READ, X_TUNE, X_WAIT, X_WRITE,
+                       FastLoop)
+from .tick import (ALIVE_CHANGED, G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, MAX_CATCHUP_TICKS, N_GRID, NONFINITE,
+                   TickCore)
 from .tuning import ParamWriter, TuneInbox
 from ..models.signals import eval_scalar, eval_signal
 from ..models.smallmat import copy_head, lerp_into
@@ -72,7 +74,6 @@ REJECT_EVENT_PERIOD_NS = 1_000_000_000
 #: the most ticks the compiled loop runs before it returns to Python (which then sees a stop signal)
 FAST_MAX_TICKS = 100
 MIN_CLOCK_SAMPLES = 8  # clock exchanges with the reference before an agent says it is ready
-MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between device frames (receivers bridge the rest)
 #: device events of the native servo callback that go to the log, by the kind they are logged as
 DEVICE_EVENT_KINDS = {"command_stale": "command_stale", "warm_motors_begin": "warm_motors",
                       "warm_motors_end": "warm_motors", "force_error": "force_error",
@@ -145,8 +146,6 @@ class _Tick:
     skipped: int = 0
     wake: int = 0  # CLOCK_MONOTONIC ns of the wake-up
     device_period: float | None = None  # s between this servo frame and the previous one
-    prev_frame: int | None = None
-    prev_frame_ns: int | None = None
 
 
 # what the wait for the next servo frame says
@@ -421,7 +420,7 @@ class Agent:
         spare.sample(0, 0.0, np.zeros(spare.width))
         loop = FastLoop.for_agent(self, self.timing_layout)
         if loop is not None:  # the compiled loop (runtime.fastloop), a run of no tick
-            compile_loop(self.core, self.fast_drain, loop.dev_args, self.device.n, self.m)
+            loop.compile()
         # the loop's first tick initializes the law again; nothing of this run stays
         self.core.f[:] = arena
         self.inbox_store[3][:] = inbox_state
@@ -478,6 +477,14 @@ class Agent:
         self.core.send_samples(self.codec, self.key, self.out_dests)  # the socket once it exists (run)
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
+        # the device clock's state, shared with the compiled loop: the grid's next tick and the previous
+        # frame (runtime.tick.G_*), that frame's t (NaN: none) and sample, the interpolation's buffer
+        self.grid = np.array([0, -1, -1], dtype=np.int64)
+        assert self.grid.shape[0] == N_GRID
+        self.grid_t = np.full(1, np.nan)
+        self.grid_prev = np.zeros((3 if self.has_rf else 2) * self.m)
+        self.grid_val, self.grid_now = np.zeros_like(self.grid_prev), np.zeros_like(self.grid_prev)
+        self.end_ns = int(round(duration * NS))
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id), live=self.live)
         self.ep = None
@@ -601,7 +608,7 @@ class Agent:
 
     def _loop(self, first_tick: int, duration: float) -> int:
         scen, ctl, dev, c = self.scen, self.ctl, self.device, self.counters
-        m, dt, dt_ns = self.m, scen.dt, self.dt_ns
+        dt, dt_ns = scen.dt, self.dt_ns
         n_in = len(self.in_links)
         core = self.core
         links = [scen.links[l] for l in self.in_links]
@@ -654,14 +661,12 @@ class Agent:
         prev_wake = None
         initialized = False
         device_clock = self.device_clock
-        end_ns = int(round(duration * NS))
+        end_ns = self.end_ns
         first_ns = first_tick * dt_ns
         tick = _Tick()
-        prev_t = None
         poll_device = self.servo_driven
-        next_grid = first_tick  # the next grid tick whose sample goes to the peers (device clock)
-        w = 3 if self.has_rf else 2
-        sent_prev, sent_now, sent_val = np.zeros(w * m), np.zeros(w * m), np.zeros(w * m)
+        self.grid[G_NEXT] = first_tick  # the next grid tick whose sample goes to the peers (device clock)
+        resumed = False  # the compiled loop's wait for this frame timed out (device clock)
         stall = self.test_stall
         status = 0
         flags = 0
@@ -685,20 +690,27 @@ class Agent:
                         if self.status_stream is not None and int(io[IO_LAST_NOW]) >= status_next:
                             status_next = int(io[IO_LAST_NOW]) + STATUS_PERIOD_NS
                             self._status(self.last_t, alive, peer_e, delta)
-                        if ticker.tick >= last_tick or self.stop.reason:
+                        if ticker.tick >= last_tick or io[IO_ENDED] or self.stop.reason:
                             break
                         continue
-                    # finish the stopped tick on the Python path, from where the compiled one stopped
-                    phase = x
-                    tick.k, tick.lateness, tick.skipped = int(io[IO_TICK]), int(io[IO_LATE]), int(io[IO_SKIP])
-                    tick.wake = int(io[IO_WAKE])
-                    tick.t, tick.t_ns = tick.k * dt, tick.k * dt_ns
-                    t0, now_local, flags = int(io[IO_T0]), int(io[IO_NOW]), int(io[IO_FLAGS])
-                    if x in (X_READ, X_WRITE):
-                        status = fast.device_status()
+                    if x == X_WAIT:  # the device clock's frame, from its wait on the Python path
+                        resumed = True
+                    else:  # finish the stopped tick on the Python path, from where the compiled one stopped
+                        phase = x
+                        tick.k, tick.lateness, tick.skipped = int(io[IO_TICK]), int(io[IO_LATE]), int(io[IO_SKIP])
+                        tick.wake = int(io[IO_WAKE])
+                        if device_clock:
+                            tick.t_ns = int(io[IO_TNS])
+                            tick.t, tick.device_period = tick.t_ns / NS, int(io[IO_DEVP]) / NS
+                        else:
+                            tick.t, tick.t_ns = tick.k * dt, tick.k * dt_ns
+                        t0, now_local, flags = int(io[IO_T0]), int(io[IO_NOW]), int(io[IO_FLAGS])
+                        if x in (X_READ, X_WRITE):
+                            status = fast.device_status(x)
             if phase == P_WAIT:
                 if device_clock:  # the device's servo frame is the tick
-                    got = self._next_frame(tick, y, first_ns, end_ns)
+                    got = self._next_frame(tick, y, first_ns, end_ns, resumed)
+                    resumed = False
                     if got == FRAME_BEFORE_START:
                         continue
                     if got == FRAME_STOP:
@@ -772,9 +784,7 @@ class Agent:
                 e, ef = ctl.e, ctl.ef
                 rf = ctl.rf if self.has_rf else None
                 if device_clock:
-                    self._send_grid(t, prev_t, next_grid, int(k), e, ef, rf, sent_prev, sent_now, sent_val, outs)
-                    next_grid = int(k) + 1
-                    prev_t = t
+                    self._send_grid(t, int(k), e, ef, rf, outs)
                 elif python_sends:
                     for i, addr in enumerate(out_addrs):
                         send_sample(tx_views[i][:tx_len[i]], addr)
@@ -834,7 +844,10 @@ class Agent:
         c.skipped_ticks += int(io[IO_SKIPPED])
         c.drain_deferred += int(io[IO_DEFERRED])
         if io[IO_TICKS]:
-            self.last_t = int(io[IO_TICK if x != X_BETWEEN else IO_LAST_K]) * self.scen.dt
+            if self.device_clock:  # t is the frame's
+                self.last_t = int(io[IO_TNS if x != X_BETWEEN else IO_LAST_TNS]) / NS
+            else:
+                self.last_t = int(io[IO_TICK if x != X_BETWEEN else IO_LAST_K]) * self.scen.dt
         self.fast_drain.settle(c, self.ep)
         c.late = self.core.late_count()
         return x
@@ -843,16 +856,19 @@ class Agent:
         """What the Python loop does after its tick's rows, for a tick the compiled loop ran: the clock pings, the
         reports, the tuning socket; and the events they log go to the writer."""
         t = self.last_t
+        if self.servo_driven:
+            self._device_events(t)
         self._housekeeping(t, now_local)
         if tune_in is not None:
             tune_in.poll(int(round(t / self.scen.dt)), t, now_local)
         self.log.end_tick()
 
-    def _next_frame(self, tick: _Tick, y: np.ndarray, first_ns: int, end_ns: int) -> int:
-        """Device clock: wait for the servo's next frame, read it into ``y`` and fill ``tick`` from its time
-        stamp. FRAME_RUN, FRAME_BEFORE_START (a frame before our start) or FRAME_STOP (end, stop, fault)."""
+    def _next_frame(self, tick: _Tick, y: np.ndarray, first_ns: int, end_ns: int, resumed: bool = False) -> int:
+        """Device clock: wait for the servo's next frame (``resumed``: the compiled loop's first wait timed
+        out), read it into ``y`` and fill ``tick`` from its time stamp. FRAME_RUN, FRAME_BEFORE_START (a frame
+        before our start) or FRAME_STOP (end, stop, fault)."""
         dev = self.device
-        status = dev.wait_frame()
+        status = dev.wait_frame(resumed)
         tick.wake = time.monotonic_ns()
         if status == 0:
             status = self._read(y)
@@ -865,11 +881,12 @@ class Agent:
             return FRAME_BEFORE_START
         if t_ns > end_ns or self.stop.reason:
             return FRAME_STOP
-        first = tick.prev_frame is None
+        grid = self.grid  # the previous frame (runtime.fastloop.touch_loop_run keeps it too)
+        first = grid[G_PREV_FRAME] < 0
         tick.lateness = tick.wake - dev.frame_t_ns
-        tick.skipped = 0 if first else dev.frame - tick.prev_frame - 1
-        tick.device_period = self.scen.dt if first else (dev.frame_t_ns - tick.prev_frame_ns) / NS
-        tick.prev_frame, tick.prev_frame_ns = dev.frame, dev.frame_t_ns
+        tick.skipped = 0 if first else dev.frame - int(grid[G_PREV_FRAME]) - 1
+        tick.device_period = self.scen.dt if first else (dev.frame_t_ns - int(grid[G_PREV_FRAME_NS])) / NS
+        grid[G_PREV_FRAME], grid[G_PREV_FRAME_NS] = dev.frame, dev.frame_t_ns
         tick.t_ns = t_ns
         tick.t = t_ns / NS
         tick.k = t_ns // self.dt_ns
@@ -961,20 +978,26 @@ class Agent:
         self._log_event(t, "watchdog", {"overruns_last_second": len(window)})
         return True
 
-    def _send_grid(self, t, prev_t, first, last, e, ef, rf, prev, now, val, outs) -> None:
-        """Device clock: send a sample for every grid tick in ``first..last`` (those passed since the previous
-        frame), each the value at ``tick * dt`` interpolated between the previous frame (``prev``, at
-        ``prev_t``) and this one (``now``, at ``t``), so peers read the grid they expect."""
-        m = self.m
+    def _send_grid(self, t, last, e, ef, rf, outs) -> None:
+        """Device clock: send a sample for every grid tick from ``self.grid[G_NEXT]`` to ``last`` (those passed
+        since the previous frame), each the value at ``tick * dt`` interpolated between the previous frame
+        (``grid_prev``, at ``grid_t``) and this one (at ``t``), so peers read the grid they expect. Without a
+        fault injector the compiled form does it (``runtime.tick.tick_send_grid``, the compiled loop's)."""
+        core = self.core
+        if core.sock_fd >= 0:
+            core.send_grid(t, last, self.scen.dt, self.grid, self.grid_t, self.grid_prev, self.grid_val)
+            return
+        m, prev, now, val = self.m, self.grid_prev, self.grid_now, self.grid_val
         now[:m] = e
         now[m:2 * m] = ef
         if rf is not None:
             now[2 * m:] = rf
-        if prev_t is None:  # the first frame: hold its value back to the first grid tick
+        prev_t = float(self.grid_t[0])
+        if math.isnan(prev_t):  # the first frame: hold its value back to the first grid tick
             prev[:] = now
             prev_t = t
         codec, dt = self.codec, self.scen.dt
-        first = max(first, last - MAX_CATCHUP_TICKS + 1)
+        first = max(int(self.grid[G_NEXT]), last - MAX_CATCHUP_TICKS + 1)
         span = t - prev_t
         for g in range(first, last + 1):
             frac = (g * dt - prev_t) / span if span > 0 else 1.0
@@ -984,6 +1007,8 @@ class Agent:
             for dest, addr in outs:
                 self._send_sample(codec.encode_sample(dest, g, ge, gef, grf), addr)
         prev[:] = now
+        self.grid[G_NEXT] = last + 1
+        self.grid_t[0] = t
 
     def _device_events(self, t: float) -> None:
         """Log what the device's servo callback reported (stale commands, warm motors, errors)."""

@@ -38,16 +38,28 @@ Python takes that datagram and goes on with the drain right after the tick
 tick later than on the Python loop, with their arrival stamps; a pong's
 reply time is stamped when it is sent, so the clock estimate does not move.
 
+A Touch runs ``touch_loop_run``: the same steps, its device read and write
+the compiled calls into its servo library (``runtime.touchkernel``), on the
+timer or on the device's clock (each servo frame a tick, the samples for the
+peers sent for every grid tick passed, interpolated: ``tick.tick_send_grid``).
+What the kernels hand back (a latched fault, a frozen frame count, a wait that
+timed out, a non-finite command) Python runs from that step on the device's own
+Python path (``X_READ``, ``X_WRITE``, or ``X_WAIT``: the frame from its wait),
+as it does a disturbance window's ticks (``X_CORE``: ``Agent._disturb`` adds the
+push to the command) and the servo callback's events (after the tick).
+
 ``FastLoop.for_agent`` decides whether an agent can use it: the simulated
-device with its kernels in joint mode, the timer's clock, the samples sent
-from compiled code (no fault injector), no stall hook, a
+device with its kernels in joint mode on the timer's clock, or a Touch; the
+samples sent from compiled code (no fault injector), no stall hook, a
 built-in law, ``AsyncLogWriter``'s pipe, and no disturbance on a task-space
-law (its torque ``J(q)' d`` changes every tick); otherwise (and with
-``ELSYNC_PYTHON_LOOP=1``) the Python loop runs every tick, as before.
+law on a simulated device (its torque ``J(q)' d`` changes every tick);
+otherwise (and with ``ELSYNC_PYTHON_LOOP=1``) the Python loop runs every tick,
+as before.
 """
 from __future__ import annotations
 
 import os
+from types import SimpleNamespace
 
 import numpy as np
 from numba import njit
@@ -57,10 +69,14 @@ from ..models.smallmat import copy_head
 from ..net.fastsock import now_ns, readable, sleep_until_ns, write_nowait
 from .drain import DONE, S_DEFERRED, drain_tick
 from .simkernel import sim_read, sim_write
-from .tick import ALIVE_CHANGED, NONFINITE, S_ROWS, tick_run, tick_send
+from .tick import (ALIVE_CHANGED, G_PREV_FRAME, G_PREV_FRAME_NS, MAX_CATCHUP_TICKS, N_GRID, NONFINITE, S_ROWS, tick_run,
+                   tick_send, tick_send_grid)
+from .touchkernel import LS_FRAME, LS_FRAME_T_NS, T_OK, T_PYTHON, touch_events_pending, touch_read, touch_wait, \
+    touch_write
 
-#: ``loop_run``'s results: where in a tick it stopped (Python goes on from there) or ``X_BETWEEN``
-X_BETWEEN, X_READ, X_TUNE, X_CORE, X_WRITE, X_POST, X_END = range(7)
+#: ``loop_run``'s results: where in a tick it stopped (Python goes on from there) or ``X_BETWEEN``; the Touch's
+#: loop on the device clock also ``X_WAIT``: Python runs the frame from its wait
+X_BETWEEN, X_READ, X_TUNE, X_CORE, X_WRITE, X_POST, X_END, X_WAIT = range(8)
 #: the Python loop's phase for a tick it runs from its wait (below every ``X_*`` it may finish from)
 P_WAIT = 0
 #: ``io`` slots: the ticker's last tick, the previous tick's wake (-1: none), then the stopped tick's wake,
@@ -69,10 +85,13 @@ P_WAIT = 0
 #: skipped, ticker overruns, drains cut by their budget, messages written, links' liveness changed (0/1),
 #: the last whole tick and its ``now_local``; the frame ``X_END`` left: bytes, messages, bytes written; the
 #: ticks written to ``prof``; the code of a drain left to Python (``drain.DONE``: none); whether a
-#: disturbance acts (``Agent._disturbing``)
+#: disturbance acts (``Agent._disturbing``); the stopped tick's ``t_ns`` and the last whole tick's (the device
+#: clock's ``t`` is its frame's, not ``k dt``); the stopped tick's device period (ns); a frame past the run's end
+#: came (the device clock's end)
 (IO_TICK, IO_PREV_WAKE, IO_WAKE, IO_LATE, IO_SKIP, IO_T0, IO_NOW, IO_FLAGS, IO_RESULT, IO_TNOW,
  IO_TICKS, IO_SKIPPED, IO_OVERRUNS, IO_DEFERRED, IO_SENT, IO_ALIVE, IO_LAST_K, IO_LAST_NOW,
- IO_BYTES, IO_MESSAGES, IO_WRITTEN, IO_PROF, IO_DRAIN_LEFT, IO_DISTURBING, N_IO) = range(25)
+ IO_BYTES, IO_MESSAGES, IO_WRITTEN, IO_PROF, IO_DRAIN_LEFT, IO_DISTURBING, IO_TNS, IO_LAST_TNS, IO_DEVP,
+ IO_ENDED, N_IO) = range(29)
 #: ``prof`` columns (``ELSYNC_LOOP_PROFILE``): a whole tick's end of each step, ns after its compute began
 PROF_STEPS = ("read", "drain", "core", "send", "write", "rows", "log write")
 #: ``deadlines`` slots (monotonic ns, or ``NEVER``): clock ping, reject/link report, status line, tuning
@@ -123,52 +142,164 @@ def _frame(lbuf, rows_b, ch_b, tn_b, k, width):
 
 
 @njit(cache=True)
+def _wait_timer(io, ts, start_ns, period_ns, spin_ns):
+    """Step 1 on the timer (``rt.Ticker.wait``): sleep to the next tick's deadline less the spin, then spin;
+    whole periods missed are skipped. The tick, its wake, lateness and skipped ticks into ``io``; returns
+    the tick."""
+    nxt = io[IO_TICK] + 1
+    now = now_ns(ts)
+    skipped = 0
+    due = start_ns + nxt * period_ns
+    if now - due >= period_ns:  # missed whole ticks: go to the current one
+        current = (now - start_ns) // period_ns
+        skipped = current - nxt
+        nxt = current
+        due = start_ns + nxt * period_ns
+    else:
+        if due - now - spin_ns > 0:
+            sleep_until_ns(ts, due - spin_ns)
+        while now_ns(ts) < due:
+            pass
+    wake = now_ns(ts)
+    lateness = wake - due
+    if lateness >= period_ns or skipped:
+        io[IO_OVERRUNS] += 1
+    io[IO_TICK] = nxt
+    io[IO_WAKE] = wake
+    io[IO_LATE] = lateness
+    io[IO_SKIP] = skipped
+    return nxt
+
+
+@njit(cache=True, inline="always")
+def _begin(io, t0, t_ns):
+    """A tick begins: its compute's start, its ``t_ns``, and the counts."""
+    io[IO_T0] = t0
+    io[IO_TNS] = t_ns
+    io[IO_TICKS] += 1
+    io[IO_SKIPPED] += io[IO_SKIP]
+
+
+@njit(cache=True)
+def _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
+    """Step 2's mapping (``Agent._read``): the device's reading into ``q_buf``, and the law's input ``y`` (the
+    reading, or its forward kinematics for a task-space law on joint angles); whether ``y`` is finite."""
+    copy_head(dev_in, q_buf)
+    if joint_map:
+        models.fk_into(kind, q_buf, geometry, fk_buf)
+        copy_head(fk_buf, y)
+    else:
+        copy_head(dev_in, y)
+    return _finite(y)
+
+
+@njit(cache=True)
+def _compute(io, dl, ts, k, t, t_ns, send, start_local_ns, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns,
+             marks):
+    """Steps 3-4: the drain; the core (and with ``send`` its samples encoded at ``t_ns`` and sent). ``X_TUNE``
+    (a tuned change due, before the core) or ``X_CORE`` (a non-finite command) hand the tick to Python;
+    else -1."""
+    now_local = now_ns(ts)
+    io[IO_NOW] = now_local
+    code = drain_tick(False, *dhead, True, now_local - start_local_ns, *dtail)
+    marks[1] = now_ns(ts)
+    if code != DONE:  # Python takes the row and goes on with the drain after the tick (the module docstring)
+        io[IO_DRAIN_LEFT] = code
+    elif drain_state[S_DEFERRED]:
+        io[IO_DEFERRED] += 1
+    if k >= dl[DL_TUNE_DUE]:
+        return X_TUNE
+    flags = tick_run(*cargs, t, t_ns, now_local, timeout_ns, dt_ns, -1)
+    marks[2] = now_ns(ts)
+    if send and not flags & NONFINITE:
+        tick_send(cargs[0], cargs[1], *cargs[10:22], t_ns)
+    io[IO_FLAGS] = flags
+    if flags & ALIVE_CHANGED:
+        io[IO_ALIVE] = 1
+    return X_CORE if flags & NONFINITE else -1
+
+
+@njit(cache=True, inline="always")
+def _disturbing(t, dist_start, dist_stop):
+    """1 if one of the agent's disturbance windows holds ``t``."""
+    on = 0
+    for d in range(dist_start.shape[0]):
+        if dist_start[d] <= t < dist_stop[d]:
+            on = 1
+    return on
+
+
+@njit(cache=True)
+def _finish(io, dl, ts, tune_fd, peek, k, t, t_ns, dt, device_period, scalars, rows, row_ch, row_t, timing,
+            ch_timing, log_fd, lbuf, cap, rows_b, ch_b, tn_b, marks, prof):
+    """Step 6: the timing row (``device_period`` in s where the layout has it), the tick's rows as one frame
+    into the log's pipe, the profile. ``X_END`` (the pipe took part of it), ``X_BETWEEN`` (Python's work
+    between ticks is due), else -1."""
+    width = rows.shape[1]
+    wake = io[IO_WAKE]
+    n = int(scalars[S_ROWS])
+    row = rows[n]
+    row[timing[0]] = t
+    row[timing[1]] = (wake - io[IO_PREV_WAKE]) / 1e9 if io[IO_PREV_WAKE] >= 0 else dt
+    row[timing[2]] = io[IO_LATE] / 1e9
+    row[timing[4]] = 0.0
+    if timing[5] >= 0:
+        row[timing[5]] = device_period
+    row_ch[n] = ch_timing
+    row_t[n] = t_ns
+    io[IO_PREV_WAKE] = wake
+    marks[5] = now_ns(ts)
+    row[timing[3]] = (marks[5] - io[IO_T0]) / 1e9
+    n += 1
+    nbytes = _FRAME_HDR + 16 * n + 8 * n * width
+    if nbytes > cap:  # never with the layouts an agent has (FastLoop checks); as end_tick would: dropped
+        io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = 0, n, 0
+        return X_END
+    nbytes = _frame(lbuf, rows_b, ch_b, tn_b, n, width)
+    w = write_nowait(log_fd, lbuf, nbytes)
+    if prof.shape[0] > 0:
+        pr = prof[io[IO_PROF] % prof.shape[0]]
+        marks[6] = now_ns(ts)
+        for i in range(len(PROF_STEPS)):
+            pr[i] = marks[i] - io[IO_T0]
+        io[IO_PROF] += 1
+    io[IO_LAST_K] = k
+    io[IO_LAST_NOW] = io[IO_NOW]
+    io[IO_LAST_TNS] = t_ns
+    if w != nbytes:
+        io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = nbytes, n, w
+        return X_END
+    io[IO_SENT] += n
+    now_local = io[IO_NOW]
+    if io[IO_ALIVE] or io[IO_DRAIN_LEFT] != DONE or now_local >= dl[DL_PING] or now_local >= dl[DL_REPORT] \
+            or now_local >= dl[DL_STATUS] or now_local >= dl[DL_TUNE_REPORT] \
+            or (tune_fd >= 0 and readable(tune_fd, peek)):
+        return X_BETWEEN
+    return -1
+
+
+@njit(cache=True)
 def loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_ns, spin_ns, dt, dt_ns, start_local_ns,
              dev_in, dev_out, dev_args, q_buf, y, joint_map, kind, geometry, fk_buf, dhead, dtail, drain_state,
              cargs, timeout_ns, scalars, out, log_fd, lbuf, cap, rows, row_ch, row_t, rows_b, ch_b, tn_b, timing,
-             ch_timing, prof, dist_start, dist_stop):
-    """Ticks until Python is needed (the module docstring); returns ``X_*``, the tick's state in ``io``.
+             ch_timing, marks, prof, dist_start, dist_stop):
+    """The simulated device's ticks until Python is needed (the module docstring); returns ``X_*``, the tick's
+    state in ``io``.
 
-    ``timing``: the timing row's offsets (t, period, lateness, compute, overrun). ``prof``: rows of
-    ``PROF_STEPS`` times for whole ticks, a ring (``io[IO_PROF]`` ticks written; no rows: none kept).
-    ``dist_start``/``dist_stop``: the agent's disturbance windows (s); the tick one starts or ends at
-    stops at ``X_CORE`` for Python to set it on the device (``Agent._disturb``)."""
-    width = rows.shape[1]
+    ``timing``: the timing row's offsets (t, period, lateness, compute, overrun, device_period or -1).
+    ``marks``: the current tick's step ends (ns, ``PROF_STEPS``); ``prof``: rows of them for whole ticks, a
+    ring (``io[IO_PROF]`` ticks written; no rows: none kept). ``dist_start``/``dist_stop``: the agent's
+    disturbance windows (s); the tick one starts or ends at stops at ``X_CORE`` for Python to set it on the
+    device (``Agent._disturb``)."""
     for _ in range(max_ticks):
-        nxt = io[IO_TICK] + 1
-        if nxt > last_tick:
+        if io[IO_TICK] + 1 > last_tick:
             return X_BETWEEN
-        # 1. the wait (rt.Ticker.wait)
-        now = now_ns(ts)
-        skipped = 0
-        due = start_ns + nxt * period_ns
-        if now - due >= period_ns:  # missed whole ticks: go to the current one
-            current = (now - start_ns) // period_ns
-            skipped = current - nxt
-            nxt = current
-            due = start_ns + nxt * period_ns
-        else:
-            if due - now - spin_ns > 0:
-                sleep_until_ns(ts, due - spin_ns)
-            while now_ns(ts) < due:
-                pass
-        wake = now_ns(ts)
-        lateness = wake - due
-        if lateness >= period_ns or skipped:
-            io[IO_OVERRUNS] += 1
-        io[IO_TICK] = nxt
-        io[IO_WAKE] = wake
-        io[IO_LATE] = lateness
-        io[IO_SKIP] = skipped
-        if nxt > last_tick:
+        k = _wait_timer(io, ts, start_ns, period_ns, spin_ns)
+        if k > last_tick:
             return X_BETWEEN
-        k = nxt
         t = k * dt
         t_ns = k * dt_ns
-        t0 = now_ns(ts)
-        io[IO_T0] = t0
-        io[IO_TICKS] += 1
-        io[IO_SKIPPED] += skipped
+        _begin(io, now_ns(ts), t_ns)
         # 2. the device (Agent._read)
         t_dev = now_ns(ts)
         io[IO_TNOW] = t_dev
@@ -176,107 +307,145 @@ def loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_n
         if r:
             io[IO_RESULT] = r
             return X_READ
-        p_read = now_ns(ts)
-        copy_head(dev_in, q_buf)
-        if joint_map:
-            models.fk_into(kind, q_buf, geometry, fk_buf)
-            copy_head(fk_buf, y)
-        else:
-            copy_head(dev_in, y)
+        marks[0] = now_ns(ts)
         io[IO_RESULT] = 0
-        if not _finite(y):
+        if not _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
             return X_READ
-        # 3. the drain
-        now_local = now_ns(ts)
-        io[IO_NOW] = now_local
-        code = drain_tick(False, *dhead, True, now_local - start_local_ns, *dtail)
-        p_drain = now_ns(ts)
-        if code != DONE:  # Python takes the row and goes on with the drain after the tick (the module docstring)
-            io[IO_DRAIN_LEFT] = code
-        elif drain_state[S_DEFERRED]:
-            io[IO_DEFERRED] += 1
-        if k >= dl[DL_TUNE_DUE]:
-            return X_TUNE
-        # 4. the core, then its samples encoded and sent (tick_run does both when given t_ns to encode at)
-        flags = tick_run(*cargs, t, t_ns, now_local, timeout_ns, dt_ns, -1)
-        p_core = now_ns(ts)
-        if not flags & NONFINITE:
-            tick_send(cargs[0], cargs[1], *cargs[10:22], t_ns)
-        io[IO_FLAGS] = flags
-        if flags & ALIVE_CHANGED:
-            io[IO_ALIVE] = 1
-        if flags & NONFINITE:
-            return X_CORE
-        disturbing = 0
-        for d in range(dist_start.shape[0]):
-            if dist_start[d] <= t < dist_stop[d]:
-                disturbing = 1
-        if disturbing != io[IO_DISTURBING]:
+        # 3-4. the drain, the core, its samples encoded and sent
+        x = _compute(io, dl, ts, k, t, t_ns, True, start_local_ns, dhead, dtail, drain_state, cargs, timeout_ns,
+                     dt_ns, marks)
+        if x >= 0:
+            return x
+        if _disturbing(t, dist_start, dist_stop) != io[IO_DISTURBING]:
             return X_CORE
         # 5. the device's command (Agent._write)
         copy_head(out, dev_out)
         t_dev = now_ns(ts)
-        p_send = t_dev
+        marks[3] = t_dev
         io[IO_TNOW] = t_dev
         r = sim_write(t_dev / 1e9, dev_out, *dev_args)
-        p_write = now_ns(ts)
+        marks[4] = now_ns(ts)
         if r:
             io[IO_RESULT] = r
             return X_WRITE
-        if lateness >= dt_ns or skipped > 0:  # an overrun: the watchdog's count is Python's
+        if io[IO_LATE] >= dt_ns or io[IO_SKIP] > 0:  # an overrun: the watchdog's count is Python's
             return X_POST
         # 6. the timing row and the log frame
-        n = int(scalars[S_ROWS])
-        row = rows[n]
-        row[timing[0]] = t
-        row[timing[1]] = (wake - io[IO_PREV_WAKE]) / 1e9 if io[IO_PREV_WAKE] >= 0 else dt
-        row[timing[2]] = lateness / 1e9
-        row[timing[4]] = 0.0
-        row_ch[n] = ch_timing
-        row_t[n] = t_ns
-        io[IO_PREV_WAKE] = wake
-        p_rows = now_ns(ts)
-        row[timing[3]] = (p_rows - t0) / 1e9
-        n += 1
-        nbytes = _FRAME_HDR + 16 * n + 8 * n * width
-        if nbytes > cap:  # never with the layouts an agent has (FastLoop checks); as end_tick would: dropped
-            io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = 0, n, 0
-            return X_END
-        nbytes = _frame(lbuf, rows_b, ch_b, tn_b, n, width)
-        w = write_nowait(log_fd, lbuf, nbytes)
-        if prof.shape[0] > 0:
-            pr = prof[io[IO_PROF] % prof.shape[0]]
-            pr[0], pr[1], pr[2], pr[3] = p_read - t0, p_drain - t0, p_core - t0, p_send - t0
-            pr[4], pr[5], pr[6] = p_write - t0, p_rows - t0, now_ns(ts) - t0
-            io[IO_PROF] += 1
-        io[IO_LAST_K] = k
-        io[IO_LAST_NOW] = now_local
-        if w != nbytes:
-            io[IO_BYTES], io[IO_MESSAGES], io[IO_WRITTEN] = nbytes, n, w
-            return X_END
-        io[IO_SENT] += n
-        if io[IO_ALIVE] or io[IO_DRAIN_LEFT] != DONE or now_local >= dl[DL_PING] or now_local >= dl[DL_REPORT] or now_local >= dl[DL_STATUS] \
-                or now_local >= dl[DL_TUNE_REPORT] or (tune_fd >= 0 and readable(tune_fd, peek)):
+        x = _finish(io, dl, ts, tune_fd, peek, k, t, t_ns, dt, -1.0, scalars, rows, row_ch, row_t, timing,
+                    ch_timing, log_fd, lbuf, cap, rows_b, ch_b, tn_b, marks, prof)
+        if x >= 0:
+            return x
+    return X_BETWEEN
+
+
+@njit(cache=True)
+def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_ns, spin_ns, dt, dt_ns,
+                   start_local_ns, device_clock, end_ns, grid, grid_t, grid_prev, grid_val, max_catchup, servo, sample,
+                   ls, ms, cmd_si, raw_out, wr, stall_ns, cartesian, dev_in, dev_out, q_buf, y, joint_map, kind,
+                   geometry, fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, scalars, out, log_fd, lbuf, cap,
+                   rows, row_ch, row_t, rows_b, ch_b, tn_b, timing, ch_timing, marks, prof, dist_start, dist_stop):
+    """A Touch's ticks (``runtime.touchkernel``) until Python is needed; returns ``X_*`` as ``loop_run``.
+
+    On the timer (``device_clock`` 0) the ticks are ``loop_run``'s. On the device clock each servo frame is
+    a tick: ``t`` is the frame's time stamp on the common clock, lateness the wake after it, skipped the
+    frames missed since the last, the law steps over the frame's period (``device_period``, in the timing
+    row), and the samples for the peers go out for every grid tick passed (``tick.tick_send_grid``, with
+    ``grid``, ``grid_t``, ``grid_prev``: ``Agent``'s). A frame past ``end_ns`` ends the run
+    (``io[IO_ENDED]``). A wait or read the kernels hand back ends at ``X_WAIT`` (the device clock: Python
+    runs that frame from its wait, ``wait_frame(resumed=True)``) or ``X_READ`` (the timer); a disturbance
+    window's ticks end at ``X_CORE`` (``Agent._disturb`` adds the push to a real device's command); an
+    event of the servo callback waiting returns after the tick (``X_BETWEEN``), for Python to log it."""
+    sample_i = sample.view(np.int64)
+    for _ in range(max_ticks):
+        devp = -1.0
+        if device_clock:
+            if touch_wait(servo, ls, stall_ns) != T_OK:
+                return X_WAIT
+            wake = now_ns(ts)
+            if touch_read(wake, dev_in, servo, sample, sample_i, ls, cartesian, stall_ns) != T_OK:
+                return X_WAIT  # nothing changed: Python's wait returns this frame, its read says why
+            frame_ns = ls[LS_FRAME_T_NS]
+            t_ns = frame_ns - start_local_ns
+            if t_ns > end_ns:
+                io[IO_ENDED] = 1
+                return X_BETWEEN
+            k = t_ns // dt_ns
+            t = t_ns / 1e9
+            if grid[G_PREV_FRAME] < 0:  # as Agent._next_frame: the first frame has the nominal period
+                skipped, devp_ns = 0, dt_ns
+            else:
+                skipped, devp_ns = ls[LS_FRAME] - grid[G_PREV_FRAME] - 1, frame_ns - grid[G_PREV_FRAME_NS]
+            devp = devp_ns / 1e9
+            grid[G_PREV_FRAME] = ls[LS_FRAME]
+            grid[G_PREV_FRAME_NS] = frame_ns
+            io[IO_TICK] = k
+            io[IO_WAKE] = wake
+            io[IO_LATE] = wake - frame_ns
+            io[IO_SKIP] = skipped
+            io[IO_DEVP] = devp_ns
+            _begin(io, wake, t_ns)
+        else:
+            if io[IO_TICK] + 1 > last_tick:
+                return X_BETWEEN
+            k = _wait_timer(io, ts, start_ns, period_ns, spin_ns)
+            if k > last_tick:
+                return X_BETWEEN
+            t = k * dt
+            t_ns = k * dt_ns
+            t0 = now_ns(ts)
+            _begin(io, t0, t_ns)
+            if touch_read(t0, dev_in, servo, sample, sample_i, ls, cartesian, stall_ns) != T_OK:
+                io[IO_RESULT] = T_PYTHON
+                return X_READ
+        marks[0] = now_ns(ts)
+        io[IO_RESULT] = 0
+        if not _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
+            return X_READ
+        x = _compute(io, dl, ts, k, t, t_ns, not device_clock, start_local_ns, dhead, dtail, drain_state, cargs,
+                     timeout_ns, dt_ns, marks)
+        if x >= 0:
+            return x
+        if _disturbing(t, dist_start, dist_stop):
+            return X_CORE
+        copy_head(out, dev_out)
+        marks[3] = now_ns(ts)
+        if touch_write(dev_out, k if device_clock else 0, servo, wr, cmd_si, raw_out, ls, ms, cartesian) != T_OK:
+            io[IO_RESULT] = T_PYTHON
+            return X_WRITE
+        if device_clock:
+            tick_send_grid(cargs[0], cargs[1], *cargs[10:22], t, k, dt, dt_ns, grid, grid_t, grid_prev, grid_val,
+                           max_catchup)
+        marks[4] = now_ns(ts)
+        if io[IO_LATE] >= dt_ns or io[IO_SKIP] > 0:
+            return X_POST
+        x = _finish(io, dl, ts, tune_fd, peek, k, t, t_ns, dt, devp, scalars, rows, row_ch, row_t, timing,
+                    ch_timing, log_fd, lbuf, cap, rows_b, ch_b, tn_b, marks, prof)
+        if x >= 0:
+            return x
+        if touch_events_pending(servo):
             return X_BETWEEN
     return X_BETWEEN
 
 
 class FastLoop:
-    """One agent's compiled loop: the arguments of ``loop_run`` gathered from the agent's parts (the module
-    docstring). ``for_agent`` returns None when the agent cannot use it."""
+    """One agent's compiled loop: the arguments of ``loop_run`` (a simulated device) or ``touch_loop_run`` (a
+    Touch) gathered from the agent's parts (the module docstring). ``for_agent`` returns None when the agent
+    cannot use it."""
 
     def __init__(self, agent, dev_kernels, timing_layout):
         self.agent = agent
         core, fd = agent.core, agent.fast_drain
         self.core, self.drain = core, fd
-        self.dev_args = dev_kernels[2]
+        self.touch = dev_kernels is None
+        self.dev_args = None if self.touch else dev_kernels[2]
         self.io = np.zeros(N_IO, dtype=np.int64)
         self.dl = np.full(N_DL, NEVER, dtype=np.int64)
         self.peek = np.zeros(1, dtype=np.uint8)
         self.ts = np.zeros(2, dtype=np.int64)
         self.fk_buf = np.zeros(agent.m)
         self.geometry = np.asarray(agent.me.geometry, dtype=np.float64)
-        self.timing = np.array([timing_layout.offset(x) for x in ("t", "period", "lateness", "compute", "overrun")],
+        self.timing = np.array([timing_layout.offset(x) if x in timing_layout.names else -1
+                                for x in ("t", "period", "lateness", "compute", "overrun", "device_period")],
                                dtype=np.int64)
         self.rows_b = core.rows.reshape(-1).view(np.uint8)
         self.ch_b = core.row_ch.view(np.uint8)
@@ -284,6 +453,7 @@ class FastLoop:
         dists = [d for d in agent.scen.disturbances if d.agent == agent.id]
         self.dist_start = np.array([d.start for d in dists], dtype=np.float64)
         self.dist_stop = np.array([d.stop for d in dists], dtype=np.float64)
+        self.marks = np.zeros(len(PROF_STEPS), dtype=np.int64)
         # ELSYNC_LOOP_PROFILE=DIR: each whole tick's step times, saved to DIR/agent-<id>.npy (save_profile)
         self.profile_dir = os.environ.get("ELSYNC_LOOP_PROFILE")
         self.prof = np.zeros((PROFILE_TICKS if self.profile_dir else 0, len(PROF_STEPS)), dtype=np.int64)
@@ -294,31 +464,35 @@ class FastLoop:
         if os.environ.get("ELSYNC_PYTHON_LOOP") == "1":
             return None
         from devices.sim import SimDevice
+        from devices.touch import TouchDevice
 
         from ..log.async_writer import AsyncLogWriter
 
         dev = agent.device
-        if agent.device_clock or agent.servo_driven or type(dev) is not SimDevice or agent.injector is not None \
-                or agent.test_stall is not None or agent.core.law_id < 0 or agent.core.sock_fd < 0 \
-                or type(agent.log) is not AsyncLogWriter \
+        if agent.injector is not None or agent.test_stall is not None or agent.core.law_id < 0 \
+                or agent.core.sock_fd < 0 or type(agent.log) is not AsyncLogWriter:
+            return None
+        n_rows, width = agent.core.rows.shape
+        if _FRAME_HDR + 16 * n_rows + 8 * n_rows * width > agent.log._cap:
+            return None
+        if type(dev) is TouchDevice:
+            return FastLoop(agent, None, timing_layout) if _touch_symbols(dev) else None
+        if agent.device_clock or agent.servo_driven or type(dev) is not SimDevice \
                 or (agent.scen.task_space and any(d.agent == agent.id for d in agent.scen.disturbances)):
             return None
         kernels = dev.loop_kernels(running=False)
         if kernels is None or kernels[0] is not sim_read or kernels[1] is not sim_write:
             return None
-        n_rows, width = agent.core.rows.shape
-        if _FRAME_HDR + 16 * n_rows + 8 * n_rows * width > agent.log._cap:
-            return None
         return FastLoop(agent, kernels, timing_layout)
 
     def run(self, ticker, last_tick: int, max_ticks: int, prev_wake, deadlines, tune_fd: int) -> int:
-        """Ticks from ``ticker.tick + 1`` until Python is needed; returns ``X_*`` (the state in ``self.io``).
-        None when the log writer has something left for ``end_tick`` (run the tick in Python)."""
-        a, core, fd = self.agent, self.core, self.drain
-        dev = a.device
-        kernels = dev.loop_kernels()
+        """Ticks from ``ticker.tick + 1`` (on the device clock: from the next servo frame) until Python is
+        needed; returns ``X_*`` (the state in ``self.io``). None when the log writer has something left for
+        ``end_tick``, or the device is not running its kernels (run the tick in Python)."""
+        a = self.agent
         lb = a.log.loop_buffer()
-        if kernels is None or lb is None:
+        dev_state = a.device.loop_state() if self.touch else a.device.loop_kernels()
+        if dev_state is None or lb is None:
             return None
         io = self.io
         kept = io[IO_PROF]
@@ -329,20 +503,43 @@ class FastLoop:
         io[IO_TICK] = ticker.tick
         io[IO_PREV_WAKE] = -1 if prev_wake is None else prev_wake
         self.dl[:] = deadlines
-        x = loop_run(io, self.dl, tune_fd, self.peek, self.ts, last_tick, max_ticks, ticker.start_ns,
-                     ticker.period_ns, ticker.spin_ns, a.scen.dt, a.dt_ns, a.start_local_ns, a.dev_in, a.dev_out,
-                     kernels[2], core.q, core.y, core.joint_map, core.kind, self.geometry, self.fk_buf,
-                     fd.args_head(a.drain_max, a.drain_budget_ns), fd.args_tail(), fd.state, core.args(),
-                     core.timeout_ns, core.scalars, core.out, lb[0], lb[1], lb[2], core.rows, core.row_ch,
-                     core.row_t, self.rows_b, self.ch_b, self.tn_b, self.timing, a.ch_timing, self.prof,
-                     self.dist_start, self.dist_stop)
-        ticker.tick = int(io[IO_TICK])
-        ticker.skipped += int(io[IO_SKIPPED])
-        ticker.overruns += int(io[IO_OVERRUNS])
-        if io[IO_TICKS]:
-            ticker.last_wake_ns = int(io[IO_WAKE])
+        x = self._call(ticker, last_tick, max_ticks, tune_fd, dev_state, lb, a.start_local_ns)
+        if not (self.touch and a.device_clock):
+            ticker.tick = int(io[IO_TICK])
+            ticker.skipped += int(io[IO_SKIPPED])
+            ticker.overruns += int(io[IO_OVERRUNS])
+            if io[IO_TICKS]:
+                ticker.last_wake_ns = int(io[IO_WAKE])
         a.log.loop_sent(int(io[IO_SENT]))
         return x
+
+    def _call(self, ticker, last_tick, max_ticks, tune_fd, dev_state, lb, start_local_ns):
+        a, core, fd = self.agent, self.core, self.drain
+        head = (self.io, self.dl, tune_fd, self.peek, self.ts, last_tick, max_ticks, ticker.start_ns,
+                ticker.period_ns, ticker.spin_ns, a.scen.dt, a.dt_ns, start_local_ns)
+        parts = (core.q, core.y, core.joint_map, core.kind, self.geometry, self.fk_buf,
+                 fd.args_head(a.drain_max, a.drain_budget_ns), fd.args_tail(), fd.state, core.args(), core.timeout_ns,
+                 core.scalars, core.out, lb[0], lb[1], lb[2], core.rows, core.row_ch, core.row_t, self.rows_b,
+                 self.ch_b, self.tn_b, self.timing, a.ch_timing, self.marks, self.prof, self.dist_start,
+                 self.dist_stop)
+        if not self.touch:
+            return loop_run(*head, a.dev_in, a.dev_out, dev_state[2], *parts)
+        dev = a.device
+        servo, sample, ls, ms, cmd_si, raw_out, wr, _ = dev_state
+        return touch_loop_run(*head, bool(a.device_clock), a.end_ns, a.grid, a.grid_t, a.grid_prev, a.grid_val,
+                              MAX_CATCHUP_TICKS, int(servo), sample, ls, ms, cmd_si, raw_out, wr,
+                              int(dev.stall_timeout_ns), dev.mode == "cartesian", a.dev_in, a.dev_out, *parts)
+
+    def compile(self) -> None:
+        """Compile (or load) this agent's loop: a run of 0 ticks, before its device starts
+        (``Agent._warm_up_compute``); a Touch's with the agent's own arguments (the types the run has)."""
+        if not self.touch:
+            compile_loop(self.core, self.drain, self.dev_args, self.agent.device.n, self.agent.m)
+            return
+        lb = self.agent.log.loop_buffer()
+        if lb is not None:
+            no_ticker = SimpleNamespace(start_ns=0, period_ns=1, spin_ns=0)
+            self._call(no_ticker, -1, 0, -1, self.agent.device.loop_state(running=False), lb, 0)
 
     def save_profile(self) -> None:
         """The kept step times (ns after each tick's compute began, columns ``PROF_STEPS``), if asked for."""
@@ -351,10 +548,32 @@ class FastLoop:
             os.makedirs(self.profile_dir, exist_ok=True)
             np.save(os.path.join(self.profile_dir, f"agent-{self.agent.id}.npy"), self.prof[:n])
 
-    def device_status(self) -> int:
-        """The status a device read or write returned for the kernel's result of the stopped tick."""
+    def device_status(self, x: int) -> int:
+        """The status of the stopped tick's device read (``x`` = ``X_READ``) or write (``X_WRITE``): the
+        simulated device's for the kernel's result; a Touch's kernels changed nothing when they handed the
+        step back, so the Python path runs it (``Agent._read`` / ``_write``)."""
         r = int(self.io[IO_RESULT])
-        return self.agent.device.kernel_result(r, int(self.io[IO_TNOW]) / 1e9) if r else 0
+        if not r:
+            return 0
+        a = self.agent
+        if self.touch:
+            if x == X_READ:
+                return a._read(self.core.y)
+            return a._write(self.core.out, int(self.io[IO_TICK]) if a.device_clock else 0)
+        return a.device.kernel_result(r, int(self.io[IO_TNOW]) / 1e9)
+
+
+def _touch_symbols(dev) -> bool:
+    """Whether the Touch's servo library (built now if need be) is the one the kernels' symbols resolve to."""
+    from devices.base import DeviceError
+    from devices.touch import load_servo_library
+
+    from .touchkernel import load_servo_symbols
+
+    try:
+        return load_servo_symbols(load_servo_library(dev.servo_library)._name)
+    except DeviceError:  # no compiler for hd_servo.c: the device's start says so
+        return False
 
 
 def compile_loop(core, drain, dev_args, n_dev: int, m: int) -> None:
@@ -367,4 +586,28 @@ def compile_loop(core, drain, dev_args, n_dev: int, m: int) -> None:
              np.zeros(3), np.zeros(m), drain.args_head(0, 0), drain.args_tail(), drain.state, core.args(),
              core.timeout_ns, core.scalars, core.out, -1, u8, 0, core.rows, core.row_ch, core.row_t,
              core.rows.reshape(-1).view(np.uint8), core.row_ch.view(np.uint8), core.row_t.view(np.uint8),
-             np.zeros(5, dtype=np.int64), 0, np.zeros((0, len(PROF_STEPS)), dtype=np.int64), np.zeros(0), np.zeros(0))
+             np.full(6, -1, dtype=np.int64), 0, np.zeros(len(PROF_STEPS), dtype=np.int64),
+             np.zeros((0, len(PROF_STEPS)), dtype=np.int64), np.zeros(0), np.zeros(0))
+
+
+def compile_touch_loop(core, drain, dev, m: int) -> bool:
+    """Compile (or load) ``touch_loop_run`` for these parts and a Touch ``dev`` (not started): a run of 0 ticks
+    with the types an agent's run has (``precompile.compile_kernels``); False if the servo library cannot be
+    built or is not the one the kernels' symbols resolve to."""
+    if not _touch_symbols(dev):
+        return False
+    ts = np.zeros(2, dtype=np.int64)
+    u8 = np.zeros(1, dtype=np.uint8)
+    servo, sample, ls, ms, cmd_si, raw_out, wr, _ = dev.loop_state(running=False)
+    w = core.n_blobs * m
+    touch_loop_run(np.zeros(N_IO, dtype=np.int64), np.full(N_DL, NEVER, dtype=np.int64), -1, u8, ts, -1, 0, 0, 1, 0,
+                   1e-3, 1_000_000, 0, True, 0, np.zeros(N_GRID, dtype=np.int64), np.zeros(1), np.zeros(w), np.zeros(w),
+                   MAX_CATCHUP_TICKS, int(servo), sample, ls, ms, cmd_si, raw_out, wr, 1, False, np.zeros(dev.n),
+                   np.zeros(dev.n), core.q, core.y, core.joint_map, core.kind, np.zeros(3), np.zeros(m),
+                   drain.args_head(0, 0), drain.args_tail(), drain.state, core.args(), core.timeout_ns, core.scalars,
+                   core.out, -1, u8, 0, core.rows, core.row_ch, core.row_t, core.rows.reshape(-1).view(np.uint8),
+                   core.row_ch.view(np.uint8), core.row_t.view(np.uint8), np.full(6, -1, dtype=np.int64), 0,
+                   np.zeros(len(PROF_STEPS), dtype=np.int64), np.zeros((0, len(PROF_STEPS)), dtype=np.int64),
+                   np.zeros(0), np.zeros(0))
+    return True
+

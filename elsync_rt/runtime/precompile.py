@@ -15,13 +15,14 @@ from ..net import wire
 from ..net.peers import PeerInbox, new_store
 from .controller import AgentController
 from .drain import FastDrain
-from .fastloop import compile_loop
+from .fastloop import compile_loop, compile_touch_loop
 from .tick import TickCore
 
 
-def compile_kernels(scen: Scenario) -> None:
+def compile_kernels(scen: Scenario, touch: bool | None = None) -> None:
     """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
-    the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop."""
+    the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop; with
+    ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``fastloop.compile_touch_loop``)."""
     a = scen.agents[0]
     ctl = AgentController(scen, a.id)
     spec = ctl.spec
@@ -66,3 +67,7 @@ def compile_kernels(scen: Scenario) -> None:
         dev.set_disturbance(np.zeros(n))
         dev.set_disturbance(None)
         dev.stop()
+    if touch if touch is not None else any(x.device.get("type") == "touch" for x in scen.agents):
+        from devices.touch import TouchDevice
+
+        compile_touch_loop(core, drain, TouchDevice(), m)  # the Touch's loop (not started: nothing is opened)

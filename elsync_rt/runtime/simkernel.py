@@ -7,7 +7,7 @@ what its stepper path does in a dozen Python and numpy calls: the time model (su
 longer than ``max_gap`` dropped and counted), the held torque (command + disturbance in joint
 mode), the simulator's Heun (``plant_heun_into``, as the stepper did), the finite check, then the
 encoder quantization and the copy into ``out`` (``read``) or the clamp of the new command
-(``write``). The arithmetic is that of the generic path, operation for operation, so the numbers
+(``write``, ``clamp_into``). The arithmetic is that of the generic path, operation for operation, so the numbers
 are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two paths).
 
 The kernels' arguments and return codes are the contract in ``devices/sim.py`` (``SimKernels``,
@@ -117,9 +117,20 @@ def sim_write(t_now, cmd_in, buf, c, kind, n_th, n_geo, p):
         return status
     nq, n = c[_NQ], c[_N]
     cmd, limits = buf[5 * nq:5 * nq + n], buf[5 * nq + n:5 * nq + 2 * n]
-    for i in range(cmd_in.shape[0]):   # devices.base._clamp
+    clamped = clamp_into(cmd_in, limits, cmd)
+    if clamped < 0:
+        return _INVALID_COMMAND
+    c[_CLAMPED] += clamped
+    return _OK
+
+
+@kernel(inline=True)
+def clamp_into(cmd_in, limits, out):
+    """``devices.base._clamp``: ``out <- clip(cmd_in, -limits, limits)``; -1 (``out`` untouched) if ``cmd_in`` has
+    a non-finite entry, 1 if an axis was clamped, else 0 (the Touch's compiled write uses it too)."""
+    for i in range(cmd_in.shape[0]):
         if not np.isfinite(cmd_in[i]):
-            return _INVALID_COMMAND
+            return -1
     clamped = 0
     for i in range(cmd_in.shape[0]):
         v = cmd_in[i]
@@ -129,9 +140,8 @@ def sim_write(t_now, cmd_in, buf, c, kind, n_th, n_geo, p):
         elif v < -limits[i]:
             v = -limits[i]
             clamped = 1
-        cmd[i] = v
-    c[_CLAMPED] += clamped
-    return _OK
+        out[i] = v
+    return clamped
 
 
 @kernel

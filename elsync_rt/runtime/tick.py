@@ -37,7 +37,7 @@ from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
 from ..models.signals import eval_scalar
-from ..models.smallmat import tmatvec_into
+from ..models.smallmat import lerp_into, tmatvec_into
 from ..net.fastsock import send_rows, sockaddr
 from ..net.fastwire import as_i64, encode_sample_into, mac_state
 from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
@@ -204,13 +204,18 @@ def _rows(f, lay, rows, row_ch, row_t, ri, measures_x, t, t_ns):
     _v1(f, lay, SCALARS)[S_ROWS] = n
 
 
-@njit(cache=True)
-def _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs):
-    """Step 5: the sample ``[e, ef(, rf)]`` of this tick for each out-neighbour into ``tx`` (``tx_len``: its
-    bytes), each with the next seq of its destination (``Codec.bind_seq``'s array)."""
+@njit(cache=True, inline="always")
+def _samples(f, lay, n_blobs):
+    """The tick's sample ``[e, ef(, rf)]`` (E, EF, RF are consecutive blocks) and its dimension."""
     o = lay[E, 0]
     m = lay[E, 1]
-    vals = f[o:o + n_blobs * m]  # E, EF, RF are consecutive blocks
+    return f[o:o + n_blobs * m], m
+
+
+@njit(cache=True)
+def _encode(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs):
+    """Step 5: the sample ``vals`` (``[e, ef(, rf)]``) for each out-neighbour into ``tx`` (``tx_len``: its
+    bytes), each with the next seq of its destination (``Codec.bind_seq``'s array)."""
     for i in range(dests.shape[0]):
         tx_len[i] = encode_sample_into(mac, tx[i], self_id, dests[i], session, seqs[i], epoch, t_ns, vals, m,
                                        n_blobs)
@@ -251,12 +256,52 @@ def tick_send(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_b
               encode_at_ns):
     """Steps 5 and 6: the tick's samples encoded, and sent if there is a socket (else the caller sends them,
     e.g. through a fault injector). ``tick_run``'s arguments ``f .. lay`` and ``mac .. send_stats``."""
-    _encode(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, encode_at_ns, n_blobs)
+    vals, m = _samples(f, lay, n_blobs)
+    _send_vals(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
+               encode_at_ns)
+
+
+@njit(cache=True)
+def _send_vals(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
+               t_ns):
+    _encode(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs)
     if sock_fd >= 0:
         n = dests.shape[0]
         sent = send_rows(sock_fd, tx, tx_len, tx_addrs, n, send_stats[2:])
         send_stats[0] += sent
         send_stats[1] += n - sent
+
+
+#: ``grid`` slots of the device clock's sends (``tick_send_grid``, ``Agent._send_grid``): the next grid tick to
+#: send, then the previous servo frame's count and CLOCK_MONOTONIC time (ns; -1: none yet)
+G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, N_GRID = range(4)
+MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between device frames (receivers bridge the rest)
+
+
+@njit(cache=True)
+def tick_send_grid(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
+                   send_stats, t, k, dt, dt_ns, grid, grid_t, prev, val, max_catchup):
+    """Device clock (``Agent._send_grid``, the Python loop's form): the sample of every grid tick from
+    ``grid[G_NEXT]`` to ``k`` (the last ``max_catchup`` of them), each the value at ``tick * dt`` interpolated
+    between the previous frame's (``prev``, at ``grid_t[0]``; NaN: none, hold this one) and this tick's, encoded
+    and sent as ``tick_send`` does; then this tick's becomes the previous."""
+    now, m = _samples(f, lay, n_blobs)
+    prev_t = grid_t[0]
+    if not prev_t == prev_t:  # the first frame: hold its value back to the first grid tick
+        for i in range(now.shape[0]):
+            prev[i] = now[i]
+        prev_t = t
+    span = t - prev_t
+    for g in range(max(grid[G_NEXT], k - max_catchup + 1), k + 1):
+        frac = (g * dt - prev_t) / span if span > 0 else 1.0
+        frac = min(max(frac, 0.0), 1.0)
+        lerp_into(prev, now, frac, val)
+        _send_vals(val, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
+                   send_stats, g * dt_ns)
+    for i in range(now.shape[0]):
+        prev[i] = now[i]
+    grid[G_NEXT] = k + 1
+    grid_t[0] = t
 
 
 class TickCore:
@@ -403,6 +448,12 @@ class TickCore:
         self.tx_addrs = np.array([sockaddr(*a) for a in addresses], dtype=np.uint8).reshape(len(dests), 16) \
             if addresses is not None else np.zeros((len(dests), 16), dtype=np.uint8)
         self.send_stats = np.zeros(2 + len(dests), dtype=np.int64)
+
+    def send_grid(self, t: float, k: int, dt: float, grid, grid_t, prev, val) -> None:
+        """Device clock: the samples of the grid ticks passed up to ``k`` (``tick_send_grid``), through this
+        core's encoding and socket (``send_samples``)."""
+        a = self.args()
+        tick_send_grid(a[0], a[1], *a[10:22], t, k, dt, self.dt_ns, grid, grid_t, prev, val, MAX_CATCHUP_TICKS)
 
     def n_rows(self) -> int:
         return int(self.scalars[S_ROWS])
