@@ -76,9 +76,9 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, lo
             assert np.abs(tau).max() > 1e-3
 
 
-def run_with_touch_agent1(tmp_path, standin, duration, **env1):
+def run_with_touch_agent1(tmp_path, standin, duration, network=None, **env1):
     """ch3_exp on loopback: agent 1 on the stand-in Touch (device clock) with ``env1`` in its environment,
-    agents 2-3 simulated; every agent must exit 0."""
+    agents 2-3 simulated, ``network`` merged into the config's; every agent must exit 0."""
     import os
     import subprocess
 
@@ -90,6 +90,7 @@ def run_with_touch_agent1(tmp_path, standin, duration, **env1):
     data = yaml.safe_load(cfg.read_text())
     # a stall timeout for shared CI machines: a starved stand-in thread is not a stalled servo
     data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
+    data["network"] = {**data.get("network", {}), **(network or {})}
     cfg.write_text(yaml.safe_dump(data))
     procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", duration), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True, env={**os.environ, **(env1 if i == 1 else {})})
@@ -138,16 +139,21 @@ def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin)
     assert np.all(np.any(after != 0.0, axis=1)[:50]) and len(np.unique(after[:, 1])) > 20
 
 
-def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_path, standin):
+@pytest.mark.parametrize("sender", ["compiled", "injector"])
+def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_path, standin, sender):
     """The real scheduler's rate varies (700-1000 Hz here): agent 1's law runs once per servo frame at the
     frame's own time (device_period follows the device), it still tracks, and its out-neighbour still reads
-    it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames)."""
+    it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames): from
+    the compiled loop, or from the Python loop through a fault injector that passes everything."""
     import subprocess
     import sys
 
     dur = 5.0
-    run_with_touch_agent1(tmp_path, standin, dur, HD_STANDIN_RATE="700-1000:7")
+    network = {"inject": {"loss": 0.0}} if sender == "injector" else None
+    run_with_touch_agent1(tmp_path, standin, dur, network, HD_STANDIN_RATE="700-1000:7")
     log1 = read_log(tmp_path / "a1.mcap")
+    start = next(e for e in events(log1, 1) if e["kind"] == "start")
+    assert start["detail"]["loop"] == ("compiled" if sender == "compiled" else "python")
     period = np.array([m["device_period"] for m in log1.topics["/agent/1/timing"].messages])
     assert 1.05e-3 < np.median(period) < 1.43e-3            # the device's rate, not an assumed 1 ms
     lg = livesummary.load_agent_log(str(tmp_path / "a1.mcap"))

@@ -59,11 +59,10 @@ from .fastloop import (DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_DUE, DL_TUNE_REPOR
                        IO_PREV_WAKE, IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_TNS, IO_WAKE, IO_WRITTEN,
                        IO_DRAIN_LEFT, N_DL, NEVER, P_WAIT, X_BETWEEN, X_CORE, X_POST, X_READ, X_TUNE, X_WAIT, X_WRITE,
                        FastLoop)
-from .tick import (ALIVE_CHANGED, G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, MAX_CATCHUP_TICKS, N_GRID, NONFINITE,
-                   TickCore)
+from .tick import ALIVE_CHANGED, G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, N_GRID, NONFINITE, TickCore
 from .tuning import ParamWriter, TuneInbox
 from ..models.signals import eval_scalar, eval_signal
-from ..models.smallmat import copy_head, lerp_into
+from ..models.smallmat import copy_head
 
 NS = 1_000_000_000
 HELLO_PERIOD_NS = 50_000_000
@@ -398,7 +397,6 @@ class Agent:
         yy = self._law_input(y)
         arena, inbox_state = self.core.f.copy(), self.inbox_store[3].copy()
         self.ctl.init(0.0, yy)
-        lerp_into(np.zeros(2), np.zeros(2), 0.5, np.zeros(2))
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
         for link in self.scen.links:
@@ -408,6 +406,9 @@ class Agent:
         self.core.started()
         self.core.run(0.0, 0, 0, 0)
         self.core.run(1.3 * self.scen.dt, int(1.3 * self.dt_ns), 0)  # the off-nominal period's path
+        if self.device_clock:  # the grid's sends (runtime.tick.tick_send_grid), on copies of their state
+            self.core.send_grid(0.0, 0, self.scen.dt, self.grid.copy(), self.grid_t.copy(), self.grid_prev.copy(),
+                                self.grid_val.copy())
         self.core.seqs[:] = seqs
         self.core.sock_fd = sock
         self.fast_drain.tick(None, 0, 0)  # max 0: reads nothing
@@ -483,7 +484,7 @@ class Agent:
         assert self.grid.shape[0] == N_GRID
         self.grid_t = np.full(1, np.nan)
         self.grid_prev = np.zeros((3 if self.has_rf else 2) * self.m)
-        self.grid_val, self.grid_now = np.zeros_like(self.grid_prev), np.zeros_like(self.grid_prev)
+        self.grid_val = np.zeros_like(self.grid_prev)
         self.end_ns = int(round(duration * NS))
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id), live=self.live)
@@ -634,7 +635,6 @@ class Agent:
         self._disturbing = False
         end_tick = self.log.end_tick
         ch_timing = self.ch_timing
-        outs = [(l.receiver, self.addresses[l.receiver]) for l in self.out_links]
         send_sample = self._send_sample
         law_in = self._law_input(y)
         status_next = 0
@@ -781,10 +781,8 @@ class Agent:
                 if stall is not None and t >= stall[0]:
                     time.sleep(stall[1])  # the test hook: the loop stalls, the device's watchdog must zero the output
                     stall = None
-                e, ef = ctl.e, ctl.ef
-                rf = ctl.rf if self.has_rf else None
                 if device_clock:
-                    self._send_grid(t, int(k), e, ef, rf, outs)
+                    self._send_grid(t, int(k), out_addrs)
                 elif python_sends:
                     for i, addr in enumerate(out_addrs):
                         send_sample(tx_views[i][:tx_len[i]], addr)
@@ -978,37 +976,18 @@ class Agent:
         self._log_event(t, "watchdog", {"overruns_last_second": len(window)})
         return True
 
-    def _send_grid(self, t, last, e, ef, rf, outs) -> None:
+    def _send_grid(self, t, last, addrs) -> None:
         """Device clock: send a sample for every grid tick from ``self.grid[G_NEXT]`` to ``last`` (those passed
         since the previous frame), each the value at ``tick * dt`` interpolated between the previous frame
-        (``grid_prev``, at ``grid_t``) and this one (at ``t``), so peers read the grid they expect. Without a
-        fault injector the compiled form does it (``runtime.tick.tick_send_grid``, the compiled loop's)."""
+        (``grid_prev``, at ``grid_t``) and this one (at ``t``), so peers read the grid they expect
+        (``runtime.tick.tick_send_grid``, as the compiled loop does; here through a fault injector if any)."""
         core = self.core
-        if core.sock_fd >= 0:
-            core.send_grid(t, last, self.scen.dt, self.grid, self.grid_t, self.grid_prev, self.grid_val)
-            return
-        m, prev, now, val = self.m, self.grid_prev, self.grid_now, self.grid_val
-        now[:m] = e
-        now[m:2 * m] = ef
-        if rf is not None:
-            now[2 * m:] = rf
-        prev_t = float(self.grid_t[0])
-        if math.isnan(prev_t):  # the first frame: hold its value back to the first grid tick
-            prev[:] = now
-            prev_t = t
-        codec, dt = self.codec, self.scen.dt
-        first = max(int(self.grid[G_NEXT]), last - MAX_CATCHUP_TICKS + 1)
-        span = t - prev_t
-        for g in range(first, last + 1):
-            frac = (g * dt - prev_t) / span if span > 0 else 1.0
-            lerp_into(prev, now, min(max(frac, 0.0), 1.0), val)
-            ge, gef = val[:m], val[m:2 * m]
-            grf = val[2 * m:] if rf is not None else None
-            for dest, addr in outs:
-                self._send_sample(codec.encode_sample(dest, g, ge, gef, grf), addr)
-        prev[:] = now
-        self.grid[G_NEXT] = last + 1
-        self.grid_t[0] = t
+        n_grid = core.send_grid(t, last, self.scen.dt, self.grid, self.grid_t, self.grid_prev, self.grid_val)
+        if core.sock_fd < 0:  # encoded, not sent: rows j n + i, grid tick j, destination i (``addrs``' order)
+            views, lens, n = core.grid_tx_views, core.grid_tx_len, len(addrs)
+            for j in range(n_grid):
+                for i, addr in enumerate(addrs):
+                    self._send_sample(views[j * n + i][:lens[j * n + i]], addr)
 
     def _device_events(self, t: float) -> None:
         """Log what the device's servo callback reported (stale commands, warm motors, errors)."""

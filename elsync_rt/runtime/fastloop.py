@@ -142,11 +142,13 @@ def _frame(lbuf, rows_b, ch_b, tn_b, k, width):
 
 
 @njit(cache=True)
-def _wait_timer(io, ts, start_ns, period_ns, spin_ns):
+def _wait_timer(io, ts, start_ns, period_ns, spin_ns, last_tick):
     """Step 1 on the timer (``rt.Ticker.wait``): sleep to the next tick's deadline less the spin, then spin;
     whole periods missed are skipped. The tick, its wake, lateness and skipped ticks into ``io``; returns
-    the tick."""
+    the tick, or -1 past ``last_tick`` (before the wait, or after it skipped there)."""
     nxt = io[IO_TICK] + 1
+    if nxt > last_tick:
+        return -1
     now = now_ns(ts)
     skipped = 0
     due = start_ns + nxt * period_ns
@@ -168,7 +170,7 @@ def _wait_timer(io, ts, start_ns, period_ns, spin_ns):
     io[IO_WAKE] = wake
     io[IO_LATE] = lateness
     io[IO_SKIP] = skipped
-    return nxt
+    return nxt if nxt <= last_tick else -1
 
 
 @njit(cache=True, inline="always")
@@ -292,10 +294,8 @@ def loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_n
     disturbance windows (s); the tick one starts or ends at stops at ``X_CORE`` for Python to set it on the
     device (``Agent._disturb``)."""
     for _ in range(max_ticks):
-        if io[IO_TICK] + 1 > last_tick:
-            return X_BETWEEN
-        k = _wait_timer(io, ts, start_ns, period_ns, spin_ns)
-        if k > last_tick:
+        k = _wait_timer(io, ts, start_ns, period_ns, spin_ns, last_tick)
+        if k < 0:
             return X_BETWEEN
         t = k * dt
         t_ns = k * dt_ns
@@ -385,10 +385,8 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
             io[IO_DEVP] = devp_ns
             _begin(io, wake, t_ns)
         else:
-            if io[IO_TICK] + 1 > last_tick:
-                return X_BETWEEN
-            k = _wait_timer(io, ts, start_ns, period_ns, spin_ns)
-            if k > last_tick:
+            k = _wait_timer(io, ts, start_ns, period_ns, spin_ns, last_tick)
+            if k < 0:
                 return X_BETWEEN
             t = k * dt
             t_ns = k * dt_ns

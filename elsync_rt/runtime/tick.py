@@ -281,11 +281,15 @@ MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between devic
 @njit(cache=True)
 def tick_send_grid(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
                    send_stats, t, k, dt, dt_ns, grid, grid_t, prev, val, max_catchup):
-    """Device clock (``Agent._send_grid``, the Python loop's form): the sample of every grid tick from
-    ``grid[G_NEXT]`` to ``k`` (the last ``max_catchup`` of them), each the value at ``tick * dt`` interpolated
-    between the previous frame's (``prev``, at ``grid_t[0]``; NaN: none, hold this one) and this tick's, encoded
-    and sent as ``tick_send`` does; then this tick's becomes the previous."""
+    """Device clock (``Agent._send_grid``): the sample of every grid tick from ``grid[G_NEXT]`` to ``k`` (the
+    last ``max_catchup`` of them), each the value at ``tick * dt`` interpolated between the previous frame's
+    (``prev``, at ``grid_t[0]``; NaN: none, hold this one) and this tick's, encoded and sent as ``tick_send``
+    does; then this tick's becomes the previous. Returns how many grid ticks. Without a socket (``sock_fd``
+    < 0: a fault injector sends them) grid tick ``j``'s datagrams go to rows ``j n .. j n + n - 1`` of ``tx``
+    (``n`` destinations; ``max_catchup n`` rows), for the caller to send in that order."""
     now, m = _samples(f, lay, n_blobs)
+    n = dests.shape[0]
+    j = 0
     prev_t = grid_t[0]
     if not prev_t == prev_t:  # the first frame: hold its value back to the first grid tick
         for i in range(now.shape[0]):
@@ -296,12 +300,18 @@ def tick_send_grid(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch
         frac = (g * dt - prev_t) / span if span > 0 else 1.0
         frac = min(max(frac, 0.0), 1.0)
         lerp_into(prev, now, frac, val)
-        _send_vals(val, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
-                   send_stats, g * dt_ns)
+        if sock_fd >= 0:
+            _send_vals(val, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
+                       send_stats, g * dt_ns)
+        else:
+            _encode(val, m, mac, tx[j * n:j * n + n], tx_len[j * n:j * n + n], seqs, dests, self_id, session, epoch,
+                    g * dt_ns, n_blobs)
+        j += 1
     for i in range(now.shape[0]):
         prev[i] = now[i]
     grid[G_NEXT] = k + 1
     grid_t[0] = t
+    return j
 
 
 class TickCore:
@@ -441,6 +451,10 @@ class TickCore:
         self.tx = np.zeros((len(dests), codec.sample_size()), dtype=np.uint8)
         self.tx_len = np.zeros(len(dests), dtype=np.int64)
         self.tx_views = [memoryview(row) for row in self.tx]
+        # the device clock's grid ticks when a fault injector sends (send_grid)
+        self.grid_tx = np.zeros((MAX_CATCHUP_TICKS * len(dests), codec.sample_size()), dtype=np.uint8)
+        self.grid_tx_len = np.zeros(MAX_CATCHUP_TICKS * len(dests), dtype=np.int64)
+        self.grid_tx_views = [memoryview(row) for row in self.grid_tx]
         self.seqs = codec._seq_arr
         self.dests = np.array(dests, dtype=np.int64)
         self.n_blobs = 3 if codec.has_rf else 2
@@ -449,11 +463,15 @@ class TickCore:
             if addresses is not None else np.zeros((len(dests), 16), dtype=np.uint8)
         self.send_stats = np.zeros(2 + len(dests), dtype=np.int64)
 
-    def send_grid(self, t: float, k: int, dt: float, grid, grid_t, prev, val) -> None:
+    def send_grid(self, t: float, k: int, dt: float, grid, grid_t, prev, val) -> int:
         """Device clock: the samples of the grid ticks passed up to ``k`` (``tick_send_grid``), through this
-        core's encoding and socket (``send_samples``)."""
+        core's encoding and socket (``send_samples``); without a socket into ``grid_tx`` (rows ``j n + i``:
+        grid tick ``j``, destination ``i``; ``grid_tx_len`` their bytes) for the caller to send. Returns how
+        many grid ticks."""
         a = self.args()
-        tick_send_grid(a[0], a[1], *a[10:22], t, k, dt, self.dt_ns, grid, grid_t, prev, val, MAX_CATCHUP_TICKS)
+        tx, tx_len = (a[11], a[12]) if self.sock_fd >= 0 else (self.grid_tx, self.grid_tx_len)
+        return tick_send_grid(a[0], a[1], a[10], tx, tx_len, *a[13:22], t, k, dt, self.dt_ns, grid, grid_t, prev, val,
+                              MAX_CATCHUP_TICKS)
 
     def n_rows(self) -> int:
         return int(self.scalars[S_ROWS])
