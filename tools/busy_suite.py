@@ -61,6 +61,7 @@ def main(argv=None) -> int:
         ap.error("--runs must be >= 1 and --core one of this machine's cores")
     ref = subprocess.run(["git", "-C", REPO, "rev-parse", "--short", args.ref], check=True,
                          capture_output=True, text=True).stdout.strip()
+    os.makedirs(args.workdir, exist_ok=True)
     results = []
     for r in range(args.runs):
         log_path = os.path.join(args.workdir, f"busy-suite-{ref}-{r + 1}.log")
