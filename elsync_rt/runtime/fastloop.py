@@ -196,6 +196,19 @@ def _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
 
 
 @njit(cache=True)
+def _measure_compute(io, dl, ts, k, t, t_ns, send, start_local_ns, dev_in, q_buf, y, joint_map, kind, geometry,
+                     fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns, marks):
+    """After a device read that succeeded: its end marked, ``_measure``, then ``_compute``; ``X_READ`` (a
+    non-finite reading, for Python's read to name) or ``_compute``'s result."""
+    marks[0] = now_ns(ts)
+    io[IO_RESULT] = 0
+    if not _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
+        return X_READ
+    return _compute(io, dl, ts, k, t, t_ns, send, start_local_ns, dhead, dtail, drain_state, cargs, timeout_ns,
+                    dt_ns, marks)
+
+
+@njit(cache=True)
 def _compute(io, dl, ts, k, t, t_ns, send, start_local_ns, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns,
              marks):
     """Steps 3-4: the drain; the core (and with ``send`` its samples encoded at ``t_ns`` and sent). ``X_TUNE``
@@ -307,13 +320,9 @@ def loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, period_n
         if r:
             io[IO_RESULT] = r
             return X_READ
-        marks[0] = now_ns(ts)
-        io[IO_RESULT] = 0
-        if not _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
-            return X_READ
-        # 3-4. the drain, the core, its samples encoded and sent
-        x = _compute(io, dl, ts, k, t, t_ns, True, start_local_ns, dhead, dtail, drain_state, cargs, timeout_ns,
-                     dt_ns, marks)
+        # 2's mapping; 3-4. the drain, the core, its samples encoded and sent
+        x = _measure_compute(io, dl, ts, k, t, t_ns, True, start_local_ns, dev_in, q_buf, y, joint_map, kind,
+                             geometry, fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns, marks)
         if x >= 0:
             return x
         if _disturbing(t, dist_start, dist_stop) != io[IO_DISTURBING]:
@@ -395,12 +404,8 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
             if touch_read(t0, dev_in, servo, sample, sample_i, ls, cartesian, stall_ns) != T_OK:
                 io[IO_RESULT] = T_PYTHON
                 return X_READ
-        marks[0] = now_ns(ts)
-        io[IO_RESULT] = 0
-        if not _measure(dev_in, q_buf, y, joint_map, kind, geometry, fk_buf):
-            return X_READ
-        x = _compute(io, dl, ts, k, t, t_ns, not device_clock, start_local_ns, dhead, dtail, drain_state, cargs,
-                     timeout_ns, dt_ns, marks)
+        x = _measure_compute(io, dl, ts, k, t, t_ns, not device_clock, start_local_ns, dev_in, q_buf, y, joint_map,
+                             kind, geometry, fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns, marks)
         if x >= 0:
             return x
         if _disturbing(t, dist_start, dist_stop):
