@@ -143,3 +143,34 @@ def test_a_non_finite_command_on_the_compiled_loop_stops_the_agent_at_its_tick(t
     assert len(fault) == 1 and fault[0]["detail"]["source"] == "law"
     assert fault[0]["t"] == pytest.approx(k_pred * scen.dt, abs=1e-9)
     assert ev[-1]["kind"] == "stop" and "non-finite command" in ev[-1]["detail"]["reason"]
+
+
+@pytest.mark.parametrize("kind,joint_map", [(0, False), (3, True)])
+def test_the_compiled_push_is_the_one_agent_disturb_adds(kind, joint_map):
+    """``_push_into`` (a disturbance window's push on a real device's command, in the Touch's compiled loop)
+    against ``Agent._disturb``'s formula: overlapping windows summed per axis, only those holding ``t``, through
+    ``J(q)'`` for a task-space law on joint angles (kind 3: the 3-joint Touch, 3 task axes)."""
+    from elsync_rt import models
+    from elsync_rt.runtime.fastloop import _push_into
+
+    start = np.array([1.0, 1.5, 3.0])
+    stop = np.array([2.0, 2.5, 4.0])
+    axis = np.array([0, 0, 1], dtype=np.int64)
+    amp = np.array([0.05, -0.02, 0.3])
+    m = 3 if joint_map else 2
+    q = np.array([0.3, -0.2, 0.4])
+    from elsync_rt.models import touch3
+    geo = np.array(touch3.DEFAULT_GEOMETRY)
+    for t, want_d in [(0.5, [0.0, 0.0]), (1.2, [0.05, 0.0]), (1.7, [0.03, 0.0]), (2.0, [-0.02, 0.0]),
+                      (3.5, [0.0, 0.3])]:
+        d_want = np.zeros(m)
+        d_want[:2] = want_d
+        n = 3 if joint_map else m
+        cmd = np.linspace(0.1, 0.2, n)
+        before = cmd.copy()
+        _push_into(t, start, stop, axis, amp, np.zeros(m), joint_map, kind, q, geo, np.zeros((m, n)), np.zeros(n),
+                   cmd)
+        push = models.jacobian(kind, q, geo).T @ d_want if joint_map else d_want
+        np.testing.assert_allclose(cmd - before, push, rtol=0, atol=1e-15)
+        if joint_map and t == 3.5:
+            assert np.abs(push).max() > 0.01  # the Jacobian mapped a push: not a vacuous comparison

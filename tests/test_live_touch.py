@@ -76,9 +76,10 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, lo
             assert np.abs(tau).max() > 1e-3
 
 
-def run_with_touch_agent1(tmp_path, standin, duration, network=None, **env1):
+def run_with_touch_agent1(tmp_path, standin, duration, network=None, disturbances=None, **env1):
     """ch3_exp on loopback: agent 1 on the stand-in Touch (device clock) with ``env1`` in its environment,
-    agents 2-3 simulated, ``network`` merged into the config's; every agent must exit 0."""
+    agents 2-3 simulated, ``network`` merged into the config's, ``disturbances`` (if given) the config's;
+    every agent must exit 0."""
     import os
     import subprocess
 
@@ -91,6 +92,8 @@ def run_with_touch_agent1(tmp_path, standin, duration, network=None, **env1):
     # a stall timeout for shared CI machines: a starved stand-in thread is not a stalled servo
     data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
     data["network"] = {**data.get("network", {}), **(network or {})}
+    if disturbances is not None:
+        data["disturbances"] = disturbances
     cfg.write_text(yaml.safe_dump(data))
     procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", duration), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True, env={**os.environ, **(env1 if i == 1 else {})})
@@ -98,6 +101,45 @@ def run_with_touch_agent1(tmp_path, standin, duration, network=None, **env1):
     for i, p in procs.items():
         _, err = p.communicate(timeout=120)
         assert p.returncode == 0, f"agent {i}: {err}"
+
+
+@pytest.mark.parametrize("loop", ["compiled", "python"])
+def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin, loop):
+    """A push of 50 mN m on agent 1's waist (a stand-in Touch, device clock) from 2.0 to 2.6 s: the command the
+    device got (its trace) and the logged tau step by the push at the window's edges, on the compiled loop
+    (``fastloop._push_into``) and the Python one (``Agent._disturb``)."""
+    amp, start, stop = 0.05, 2.0, 2.6
+    trace = tmp_path / "trace.csv"
+    env = {"HD_STANDIN_TRACE": str(trace)}
+    if loop == "python":
+        env["ELSYNC_PYTHON_LOOP"] = "1"
+    # config axes count from 1: the waist
+    run_with_touch_agent1(tmp_path, standin, 3.5, disturbances=[{"agent": 1, "axis": 1, "start": start,
+                                                               "stop": stop, "amplitude": amp}], **env)
+    log = read_log(tmp_path / "a1.mcap")
+    assert next(e for e in events(log, 1) if e["kind"] == "start")["detail"]["loop"] == loop
+    state = log.topics["/agent/1/state"]
+    t = np.array([m["t"] for m in state.messages])
+    tau = np.array([m["tau"] for m in state.messages])
+    dtau = np.diff(tau[:, 0])
+    inside = (t >= start) & (t < stop)
+    k_on, k_off = int(np.argmax(inside)), int(np.argmax(t >= stop))
+    assert t[k_on - 1] < start and t[k_off - 1] < stop
+    # the law's own command changes by far less per frame after 1 s: the steps are the push
+    calm = (t[1:] > 1.0) & (np.abs(t[1:] - start) > 0.01) & (np.abs(t[1:] - stop) > 0.01)
+    assert np.abs(dtau[calm]).max() < 0.1 * amp
+    assert dtau[k_on - 1] == pytest.approx(amp, abs=0.1 * amp)
+    assert dtau[k_off - 1] == pytest.approx(-amp, abs=0.1 * amp)
+    # the device got it: its per-frame trace steps by the push (mN m) at the same edges
+    rows = list(csv.DictReader(trace.open()))
+    tt = np.array([float(r["t_s"]) for r in rows])
+    req = np.array([float(r["req_tau1_mNm"]) for r in rows]) * 1e-3
+    end = int(np.nonzero(req)[0][-1]) + 1  # the frames the agent commanded (not the zero output after its stop)
+    tt, req = tt[:end], req[:end]
+    dreq = np.diff(req)
+    late = tt[1:] > tt[0] + 1.0
+    assert np.abs(dreq[late]).max() == pytest.approx(amp, abs=0.1 * amp)
+    assert np.sum(np.abs(dreq[late]) > 0.5 * amp) == 2  # one step up, one down
 
 
 def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin):

@@ -45,8 +45,9 @@ peers sent for every grid tick passed, interpolated: ``tick.tick_send_grid``).
 What the kernels hand back (a latched fault, a frozen frame count, a wait that
 timed out, a non-finite command) Python runs from that step on the device's own
 Python path (``X_READ``, ``X_WRITE``, or ``X_WAIT``: the frame from its wait),
-as it does a disturbance window's ticks (``X_CORE``: ``Agent._disturb`` adds the
-push to the command) and the servo callback's events (after the tick).
+and the servo callback's events (after the tick). A disturbance window's push
+is added to the Touch's command in compiled code (``_push_into``, as
+``Agent._disturb`` does for a real device).
 
 ``FastLoop.for_agent`` decides whether an agent can use it: the simulated
 device with its kernels in joint mode on the timer's clock, or a Touch; the
@@ -65,7 +66,7 @@ import numpy as np
 from numba import njit
 
 from .. import models
-from ..models.smallmat import copy_head
+from ..models.smallmat import copy_head, tmatvec_into
 from ..net.fastsock import now_ns, readable, sleep_until_ns, write_nowait
 from .drain import DONE, S_DEFERRED, drain_tick
 from .simkernel import sim_read, sim_write
@@ -245,6 +246,24 @@ def _disturbing(t, dist_start, dist_stop):
 
 
 @njit(cache=True)
+def _push_into(t, dist_start, dist_stop, dist_axis, dist_amp, d, joint_map, kind, q, geometry, jac, push, cmd):
+    """``Agent._disturb`` for a real device: the windows holding ``t`` summed per axis of the law's error space
+    into ``d``, and added to the command ``cmd`` (through ``J(q)'`` for a task-space law on joint angles)."""
+    d[:] = 0.0
+    for w in range(dist_start.shape[0]):
+        if dist_start[w] <= t < dist_stop[w]:
+            d[dist_axis[w]] += dist_amp[w]
+    if joint_map:
+        models.jacobian_into(kind, q, geometry, jac)
+        tmatvec_into(jac, d, push)
+        for j in range(push.shape[0]):
+            cmd[j] += push[j]
+    else:
+        for j in range(d.shape[0]):
+            cmd[j] += d[j]
+
+
+@njit(cache=True)
 def _finish(io, dl, ts, tune_fd, peek, k, t, t_ns, dt, device_period, scalars, rows, row_ch, row_t, timing,
             ch_timing, log_fd, lbuf, cap, rows_b, ch_b, tn_b, marks, prof):
     """Step 6: the timing row (``device_period`` in s where the layout has it), the tick's rows as one frame
@@ -352,7 +371,8 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
                    start_local_ns, device_clock, end_ns, grid, grid_t, grid_prev, grid_val, max_catchup, servo, sample,
                    ls, ms, cmd_si, raw_out, wr, stall_ns, cartesian, dev_in, dev_out, q_buf, y, joint_map, kind,
                    geometry, fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, scalars, out, log_fd, lbuf, cap,
-                   rows, row_ch, row_t, rows_b, ch_b, tn_b, timing, ch_timing, marks, prof, dist_start, dist_stop):
+                   rows, row_ch, row_t, rows_b, ch_b, tn_b, timing, ch_timing, marks, prof, dist_start, dist_stop,
+                   dist_axis, dist_amp, dist_d, dist_jac, dist_push, tau_at):
     """A Touch's ticks (``runtime.touchkernel``) until Python is needed; returns ``X_*`` as ``loop_run``.
 
     On the timer (``device_clock`` 0) the ticks are ``loop_run``'s. On the device clock each servo frame is
@@ -361,8 +381,9 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
     row), and the samples for the peers go out for every grid tick passed (``tick.tick_send_grid``, with
     ``grid``, ``grid_t``, ``grid_prev``: ``Agent``'s). A frame past ``end_ns`` ends the run
     (``io[IO_ENDED]``). A wait or read the kernels hand back ends at ``X_WAIT`` (the device clock: Python
-    runs that frame from its wait, ``wait_frame(resumed=True)``) or ``X_READ`` (the timer); a disturbance
-    window's ticks end at ``X_CORE`` (``Agent._disturb`` adds the push to a real device's command); an
+    runs that frame from its wait, ``wait_frame(resumed=True)``) or ``X_READ`` (the timer); in a disturbance
+    window the push (``dist_axis``, ``dist_amp``; scratch ``dist_d``, ``dist_jac``, ``dist_push``) is added
+    to the command, which the state row's ``tau`` (at ``tau_at``) then logs, as the Python loop does; an
     event of the servo callback waiting returns after the tick (``X_BETWEEN``), for Python to log it."""
     sample_i = sample.view(np.int64)
     for _ in range(max_ticks):
@@ -408,9 +429,12 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
                              kind, geometry, fk_buf, dhead, dtail, drain_state, cargs, timeout_ns, dt_ns, marks)
         if x >= 0:
             return x
-        if _disturbing(t, dist_start, dist_stop):
-            return X_CORE
         copy_head(out, dev_out)
+        if _disturbing(t, dist_start, dist_stop):
+            _push_into(t, dist_start, dist_stop, dist_axis, dist_amp, dist_d, joint_map, kind, q_buf, geometry,
+                       dist_jac, dist_push, dev_out)
+            for j in range(out.shape[0]):
+                rows[0, tau_at + j] = dev_out[j]
         marks[3] = now_ns(ts)
         if touch_write(dev_out, k if device_clock else 0, servo, wr, cmd_si, raw_out, ls, ms, cartesian) != T_OK:
             io[IO_RESULT] = T_PYTHON
@@ -456,6 +480,12 @@ class FastLoop:
         dists = [d for d in agent.scen.disturbances if d.agent == agent.id]
         self.dist_start = np.array([d.start for d in dists], dtype=np.float64)
         self.dist_stop = np.array([d.stop for d in dists], dtype=np.float64)
+        self.dist_axis = np.array([d.axis for d in dists], dtype=np.int64)
+        self.dist_amp = np.array([d.amplitude for d in dists], dtype=np.float64)
+        self.dist_d = np.zeros(agent.m)
+        self.dist_push = np.zeros(core.out.shape[0])
+        self.dist_jac = np.zeros((agent.m, core.out.shape[0]))
+        self.tau_at = agent.state_layout.offset("tau")
         self.marks = np.zeros(len(PROF_STEPS), dtype=np.int64)
         # ELSYNC_LOOP_PROFILE=DIR: each whole tick's step times, saved to DIR/agent-<id>.npy (save_profile)
         self.profile_dir = os.environ.get("ELSYNC_LOOP_PROFILE")
@@ -531,7 +561,8 @@ class FastLoop:
         servo, sample, ls, ms, cmd_si, raw_out, wr, _ = dev_state
         return touch_loop_run(*head, bool(a.device_clock), a.end_ns, a.grid, a.grid_t, a.grid_prev, a.grid_val,
                               MAX_CATCHUP_TICKS, int(servo), sample, ls, ms, cmd_si, raw_out, wr,
-                              int(dev.stall_timeout_ns), dev.mode == "cartesian", a.dev_in, a.dev_out, *parts)
+                              int(dev.stall_timeout_ns), dev.mode == "cartesian", a.dev_in, a.dev_out, *parts,
+                              self.dist_axis, self.dist_amp, self.dist_d, self.dist_jac, self.dist_push, self.tau_at)
 
     def compile(self) -> None:
         """Compile (or load) this agent's loop: a run of 0 ticks, before its device starts
@@ -611,6 +642,7 @@ def compile_touch_loop(core, drain, dev, m: int) -> bool:
                    core.out, -1, u8, 0, core.rows, core.row_ch, core.row_t, core.rows.reshape(-1).view(np.uint8),
                    core.row_ch.view(np.uint8), core.row_t.view(np.uint8), np.full(6, -1, dtype=np.int64), 0,
                    np.zeros(len(PROF_STEPS), dtype=np.int64), np.zeros((0, len(PROF_STEPS)), dtype=np.int64),
-                   np.zeros(0), np.zeros(0))
+                   np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(m),
+                   np.zeros((m, core.out.shape[0])), np.zeros(core.out.shape[0]), 0)
     return True
 
