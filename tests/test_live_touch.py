@@ -137,7 +137,9 @@ def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin, loop)
     end = int(np.nonzero(req)[0][-1]) + 1  # the frames the agent commanded (not the zero output after its stop)
     tt, req = tt[:end], req[:end]
     dreq = np.diff(req)
-    late = tt[1:] > tt[0] + 1.0
+    # past the start, between frames the loop commanded: a frame the device zeroed for a stale command (a busy
+    # machine can hold a non-real-time loop for over the 3 ms command_timeout) is a step of the whole command
+    late = (tt[1:] > tt[0] + 1.0) & (req[:-1] != 0.0) & (req[1:] != 0.0)
     assert np.abs(dreq[late]).max() == pytest.approx(amp, abs=0.1 * amp)
     assert np.sum(np.abs(dreq[late]) > 0.5 * amp) == 2  # one step up, one down
 
@@ -176,9 +178,12 @@ def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin)
     # (measured over the frames that output it: the VM can hold the servo thread itself for tens of ms --
     # a CI run saw a 21 ms gap between the last repeat and the first zero frame, which then came at once)
     assert t[a - 1] - t[k] <= 0.003 + 0.0015, (t[a - 1] - t[k])
-    # and after it, normal (changing, non-zero) output again
+    # and after it, normal (changing, non-zero) output again: at once, and on nearly every frame after (a busy
+    # machine can hold the non-real-time loop past the 3 ms timeout again, for a frame or two, as a busy-core
+    # suite run saw 42 frames after the stall; an agent whose output did not come back fails either way)
     after = req[b:b + 200]
-    assert np.all(np.any(after != 0.0, axis=1)[:50]) and len(np.unique(after[:, 1])) > 20
+    live = np.any(after != 0.0, axis=1)
+    assert live[0] and live[:50].mean() >= 0.9 and len(np.unique(after[:, 1])) > 20, np.flatnonzero(~live[:50])
 
 
 @pytest.mark.parametrize("sender", ["compiled", "injector"])
