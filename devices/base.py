@@ -139,6 +139,7 @@ DEV_TIMEOUT = 0x1007              # the device's servo loop did not tick in time
 DEV_STALLED = 0x1008              # the servo loop stopped ticking while running (frame count frozen)
 DEV_NOT_CALIBRATED = 0x1009       # the device needs manual calibration (stylus in the inkwell)
 DEV_SERVO_UNAVAILABLE = 0x100A    # the native servo callback could not be built or loaded
+DEV_SCHEDULER_BUSY = 0x100B       # the process's HD scheduler already serves another device of this driver
 
 DEV_ERROR_NAMES: dict[int, str] = {
     DEV_NOT_STARTED: "DEV_NOT_STARTED",
@@ -151,6 +152,7 @@ DEV_ERROR_NAMES: dict[int, str] = {
     DEV_STALLED: "DEV_STALLED",
     DEV_NOT_CALIBRATED: "DEV_NOT_CALIBRATED",
     DEV_SERVO_UNAVAILABLE: "DEV_SERVO_UNAVAILABLE",
+    DEV_SCHEDULER_BUSY: "DEV_SCHEDULER_BUSY",
 }
 
 #: Every status code a device in this package can return, with its name.

@@ -48,6 +48,7 @@
 #define _GNU_SOURCE
 #include <linux/futex.h>
 #include <math.h>
+#include <signal.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -108,6 +109,7 @@ typedef struct {
 } Event;
 
 #define N_EVENTS 1024
+#define N_APP_ERRORS 64
 #define N_CODES 32
 #define MAX_FORCE_ERRORS 64
 #define N_PERIOD_BINS 2001
@@ -124,6 +126,7 @@ typedef struct {
     int64_t command_timeout_ns, warm_clear_ns, device_fault_hold_ns, device_fault_clear_ns;
     int64_t force_error_window_ns;
     int force_error_limit;
+    int64_t force_error_ramp_ns;   /* after a force/velocity error, the output ramps back over this */
 
     /* sample (servo -> loop) */
     uint32_t seq;
@@ -145,13 +148,15 @@ typedef struct {
     uint64_t stale_since_frame, warm_since_frame, dfault_since_frame;
     int64_t stale_since_ns, warm_last_ns, warm_since_ns, dfault_first_ns, dfault_last_ns;
     int zero_next;
+    int64_t ramp_since_ns;         /* < 0: no ramp; else the time of the first frame output after the error */
+    int ramp_pending;              /* an error zeroed a frame: the next output frame starts a ramp */
     int64_t force_err_ns[MAX_FORCE_ERRORS];
     int force_err_head;
     double last_sched_ts;
     double out[3];
 
     /* counters (servo writes, loop reads; 64-bit aligned loads are atomic on x86-64/aarch64) */
-    uint64_t n_stale, n_warm, n_force_zero, n_dfault_zero, n_fault_zero, n_events_dropped;
+    uint64_t n_stale, n_warm, n_force_zero, n_dfault_zero, n_fault_zero, n_events_dropped, n_ramp;
     uint32_t code_seen[N_CODES];
     uint64_t code_count[N_CODES];
     uint32_t fault_code;           /* latched fault, 0 = none */
@@ -169,6 +174,15 @@ typedef struct {
     /* events ring */
     uint32_t ev_head, ev_tail;     /* head: servo writes; tail: loop reads */
     Event ev[N_EVENTS];
+
+    /* errors the callback popped that its own calls did not cause (found on the stack before its frame):
+     * the application thread's, handed back to it (TouchDevice._check) instead of latching the servo */
+    uint32_t app_head, app_tail;
+    HDErrorInfo app_err[N_APP_ERRORS];
+    uint64_t n_app_dropped;
+    /* ... and the other way: device-class errors the application thread popped, handled here */
+    uint32_t hand_head, hand_tail;
+    HDErrorInfo hand_err[N_APP_ERRORS];
 } Servo;
 
 static int64_t mono_ns(void)
@@ -234,6 +248,25 @@ static int is_force_error(uint32_t c)
            c == HD_EXCEEDED_MAX_VELOCITY || c == HD_FORCE_ERROR;
 }
 
+/* The errors the device and the scheduler raise by themselves (hduIsForceError, hduIsSchedulerError, warm motors,
+ * device fault): handled here whoever pops them.  The rest (function, frame, licence errors) are caused by a call. */
+static int is_device_class(uint32_t c)
+{
+    return c == HD_WARM_MOTORS || is_force_error(c) || c == HD_DEVICE_FAULT || is_scheduler_error(c);
+}
+
+/* an error the application thread's call caused, popped here: hand it back (single producer: this thread) */
+static void push_app_error(Servo *s, HDErrorInfo e)
+{
+    uint32_t head = s->app_head;
+    if (head - __atomic_load_n(&s->app_tail, __ATOMIC_ACQUIRE) >= N_APP_ERRORS) {
+        s->n_app_dropped++;
+        return;
+    }
+    s->app_err[head % N_APP_ERRORS] = e;
+    __atomic_store_n(&s->app_head, head + 1, __ATOMIC_RELEASE);
+}
+
 static void on_error(Servo *s, HDErrorInfo e, int64_t now)
 {
     uint32_t c = e.errorCode;
@@ -247,7 +280,7 @@ static void on_error(Servo *s, HDErrorInfo e, int64_t now)
         }
         s->warm_last_ns = now;
     } else if (is_force_error(c)) {
-        s->zero_next = 1;
+        s->zero_next = 1;   /* and the output ramps back from that frame (force_error_ramp_ns) */
         push_event(s, EV_FORCE_ERROR, c, now, 0, 0);
         if (__atomic_load_n(&s->c_ns, __ATOMIC_RELAXED) < 0)
             return;   /* no command yet (the loop has not started): the user moved it, nothing to stop */
@@ -314,6 +347,31 @@ unsigned int elsync_servo_callback(void *data)
     }
     s->prev_frame_ns = now;
 
+    /* One error stack for all threads (OpenHaptics_ProgGuide.pdf, "Error Handling": "There is only one error
+     * stack, so errors that occur in the scheduler thread will appear when queried by the application").
+     * What is on it before this callback's first call was not caused by this callback: the device's and the
+     * scheduler's errors are handled here by class; an application-thread call's error goes back to the
+     * application (elsync_servo_pop_app_error), where it is reported, and never latches the servo. */
+    for (;;) {
+        uint32_t t = s->hand_tail;
+        if (t == __atomic_load_n(&s->hand_head, __ATOMIC_ACQUIRE))
+            break;
+        HDErrorInfo e = s->hand_err[t % N_APP_ERRORS];
+        __atomic_store_n(&s->hand_tail, t + 1, __ATOMIC_RELEASE);
+        on_error(s, e, now);
+    }
+    for (int i = 0; i < 16; i++) {
+        HDErrorInfo e = hd->get_error();
+        if (e.errorCode == 0)
+            break;
+        if (is_device_class(e.errorCode)) {
+            on_error(s, e, now);
+        } else {
+            count_code(s, e.errorCode);
+            push_app_error(s, e);
+        }
+    }
+
     hd->begin_frame(s->handle);
     hd->get_doublev(HD_CURRENT_JOINT_ANGLES, q);
     if (s->read_gimbal)
@@ -356,6 +414,8 @@ unsigned int elsync_servo_callback(void *data)
         push_event(s, EV_DEVICE_FAULT_END, HD_DEVICE_FAULT, now,
                    (int64_t)(s->frames - s->dfault_since_frame), now - s->dfault_first_ns);
     }
+    if (s->zero_next && s->force_error_ramp_ns > 0)
+        s->ramp_since_ns = now;   /* this frame is zeroed; the output comes back from 0 to 1 from here */
     int zero = 1;
     if (__atomic_load_n(&s->fault_code, __ATOMIC_ACQUIRE) || __atomic_load_n(&s->stop_req, __ATOMIC_ACQUIRE)) {
         s->n_fault_zero++;
@@ -385,8 +445,21 @@ unsigned int elsync_servo_callback(void *data)
             zero = 0;
     }
     s->zero_next = 0;
+    /* After HD_EXCEEDED_* the amplifiers "toggle and then ramp" (OpenHaptics_ProgGuide.pdf, "Troubleshooting",
+     * force kicking): the command ramps back linearly over force_error_ramp_ns instead of stepping to full
+     * force, which could raise the same error again (a buzz) and latch after force_error_limit of them. */
+    double gain = 1.0;
+    if (!zero && s->ramp_since_ns >= 0) {
+        gain = (double)(now - s->ramp_since_ns) / (double)s->force_error_ramp_ns;
+        if (gain >= 1.0) {
+            gain = 1.0;
+            s->ramp_since_ns = -1;
+        } else {
+            s->n_ramp++;
+        }
+    }
     for (int j = 0; j < 3; j++)
-        s->out[j] = zero ? 0.0 : cmd[j];
+        s->out[j] = zero ? 0.0 : gain * cmd[j];
     hd->set_doublev(s->cmd_enum, s->out);
     if (hd->scheduler_time_stamp) {
         double d = hd->scheduler_time_stamp();
@@ -420,6 +493,8 @@ Servo *elsync_servo_create(void)
     s->device_fault_clear_ns = 500000000;
     s->force_error_window_ns = 1000000000;
     s->force_error_limit = 10;
+    s->force_error_ramp_ns = 50000000;
+    s->ramp_since_ns = -1;
     s->in_scale_pos = 1e-3;
     s->read_gimbal = 1;
     return s;
@@ -433,12 +508,16 @@ void elsync_servo_destroy(Servo *s)
 /* api: 8 function addresses in HdApi order (NULL allowed for the last three) */
 int elsync_servo_configure(Servo *s, void **api, unsigned int handle, unsigned int cmd_enum, int read_gimbal,
                            double command_timeout_s, double warm_clear_s, double device_fault_hold_s,
-                           double device_fault_clear_s, int force_error_limit, double force_error_window_s)
+                           double device_fault_clear_s, int force_error_limit, double force_error_window_s,
+                           double force_error_ramp_s)
 {
     if (!s || !api || !api[0] || !api[1] || !api[2] || !api[3] || !api[4])
         return 0;
     if (force_error_limit < 1 || force_error_limit > MAX_FORCE_ERRORS)
         return 0;
+    if (!(force_error_ramp_s >= 0.0 && force_error_ramp_s <= 10.0))
+        return 0;
+    s->force_error_ramp_ns = (int64_t)(force_error_ramp_s * 1e9);
     memcpy(&s->api, api, sizeof(HdApi));
     s->handle = handle;
     s->cmd_enum = cmd_enum;
@@ -556,9 +635,35 @@ int elsync_servo_events_pending(Servo *s)
     return s->ev_tail != __atomic_load_n(&s->ev_head, __ATOMIC_ACQUIRE);
 }
 
-/* counters: frames, stale, warm, force-zero, device-fault-zero, fault-zero, events dropped */
-void elsync_servo_counters(Servo *s, uint64_t *out7)
+/* An error the servo callback popped that an application-thread call caused; 1 if there was one. */
+int elsync_servo_pop_app_error(Servo *s, HDErrorInfo *out)
 {
+    uint32_t tail = s->app_tail;
+    if (tail == __atomic_load_n(&s->app_head, __ATOMIC_ACQUIRE))
+        return 0;
+    *out = s->app_err[tail % N_APP_ERRORS];
+    __atomic_store_n(&s->app_tail, tail + 1, __ATOMIC_RELEASE);
+    return 1;
+}
+
+/* A device-class error (warm motors, force, device fault, scheduler) the application thread popped: the
+ * callback handles it at its next frame as if it had popped it.  0 if the hand-over ring is full. */
+int elsync_servo_hand_error(Servo *s, unsigned int code, int internal)
+{
+    uint32_t head = s->hand_head;
+    if (head - __atomic_load_n(&s->hand_tail, __ATOMIC_ACQUIRE) >= N_APP_ERRORS)
+        return 0;
+    HDErrorInfo e = {code, internal, s->handle};
+    s->hand_err[head % N_APP_ERRORS] = e;
+    __atomic_store_n(&s->hand_head, head + 1, __ATOMIC_RELEASE);
+    return 1;
+}
+
+/* counters: frames, stale, warm, force-zero, device-fault-zero, fault-zero, events dropped, ramp frames,
+ * application errors dropped */
+void elsync_servo_counters(Servo *s, uint64_t *out9)
+{
+    uint64_t *out7 = out9;
     out7[0] = __atomic_load_n(&s->frames, __ATOMIC_RELAXED);
     out7[1] = __atomic_load_n(&s->n_stale, __ATOMIC_RELAXED);
     out7[2] = __atomic_load_n(&s->n_warm, __ATOMIC_RELAXED);
@@ -566,6 +671,8 @@ void elsync_servo_counters(Servo *s, uint64_t *out7)
     out7[4] = __atomic_load_n(&s->n_dfault_zero, __ATOMIC_RELAXED);
     out7[5] = __atomic_load_n(&s->n_fault_zero, __ATOMIC_RELAXED);
     out7[6] = __atomic_load_n(&s->n_events_dropped, __ATOMIC_RELAXED);
+    out9[7] = __atomic_load_n(&s->n_ramp, __ATOMIC_RELAXED);
+    out9[8] = __atomic_load_n(&s->n_app_dropped, __ATOMIC_RELAXED);
 }
 
 /* the frame-period histogram (bins of 10 us; copies min(max, N) bins), the longest period in *max_ns;
@@ -610,13 +717,91 @@ int elsync_servo_codes(Servo *s, uint32_t *codes, uint64_t *counts, int max)
     return n;
 }
 
+/* ------------------------------------------------ zero force from the first SIGINT / SIGTERM */
+/* Python runs a signal's handler only between bytecodes of the main thread; a compiled loop can run ~100
+ * ticks before it looks, writing fresh commands all the while.  This handler, installed in front of Python's
+ * (and calling it), sets stop_req on every armed servo at once, so the next frame outputs zero whatever the
+ * loop is doing. */
+#define MAX_ARMED 4
+static Servo *armed[MAX_ARMED];
+static struct sigaction prev_action[2];
+static const int armed_signals[2] = {SIGINT, SIGTERM};
+static int handlers_installed;
+
+static void on_stop_signal(int sig, siginfo_t *info, void *ctx)
+{
+    for (int i = 0; i < MAX_ARMED; i++) {
+        Servo *s = __atomic_load_n(&armed[i], __ATOMIC_ACQUIRE);
+        if (s)
+            __atomic_store_n(&s->stop_req, 1, __ATOMIC_RELEASE);
+    }
+    const struct sigaction *p = &prev_action[sig == SIGTERM];
+    if (p->sa_flags & SA_SIGINFO) {
+        if (p->sa_sigaction)
+            p->sa_sigaction(sig, info, ctx);
+    } else if (p->sa_handler == SIG_DFL) {
+        sigaction(sig, p, NULL);   /* the default action (terminate), once this handler returns */
+        raise(sig);
+    } else if (p->sa_handler != SIG_IGN) {
+        p->sa_handler(sig);
+    }
+}
+
+/* Arm `s`: SIGINT and SIGTERM set its stop request, then reach the handler installed before.  1 ok. */
+int elsync_servo_arm_signals(Servo *s)
+{
+    int slot = -1;
+    for (int i = 0; i < MAX_ARMED; i++) {
+        Servo *a = __atomic_load_n(&armed[i], __ATOMIC_ACQUIRE);
+        if (a == s)
+            return 1;
+        if (!a && slot < 0)
+            slot = i;
+    }
+    if (slot < 0)
+        return 0;
+    if (!handlers_installed) {
+        struct sigaction act;
+        memset(&act, 0, sizeof act);
+        act.sa_sigaction = on_stop_signal;
+        act.sa_flags = SA_SIGINFO | SA_ONSTACK;
+        sigemptyset(&act.sa_mask);
+        for (int k = 0; k < 2; k++)
+            if (sigaction(armed_signals[k], &act, &prev_action[k]) != 0)
+                return 0;
+        handlers_installed = 1;
+    }
+    __atomic_store_n(&armed[slot], s, __ATOMIC_RELEASE);
+    return 1;
+}
+
+/* Disarm `s`; with none left armed, put back the handlers found at arming (unless someone replaced ours). */
+void elsync_servo_disarm_signals(Servo *s)
+{
+    int left = 0;
+    for (int i = 0; i < MAX_ARMED; i++) {
+        if (__atomic_load_n(&armed[i], __ATOMIC_ACQUIRE) == s)
+            __atomic_store_n(&armed[i], NULL, __ATOMIC_RELEASE);
+        else if (__atomic_load_n(&armed[i], __ATOMIC_ACQUIRE))
+            left = 1;
+    }
+    if (left || !handlers_installed)
+        return;
+    for (int k = 0; k < 2; k++) {
+        struct sigaction cur;
+        if (sigaction(armed_signals[k], NULL, &cur) == 0 && (cur.sa_flags & SA_SIGINFO) &&
+            cur.sa_sigaction == on_stop_signal)
+            sigaction(armed_signals[k], &prev_action[k], NULL);
+    }
+    handlers_installed = 0;
+}
+
 /* ------------------------------------------------ one-shot synchronous callbacks (start-up) */
 typedef struct {
     HdApi api;
     HHD handle;
-    int do_update;          /* call hdUpdateCalibration(style) when NEEDS_UPDATE */
-    HDenum style;
-    HDenum before, after;   /* hdCheckCalibration before and after */
+    HDenum style;           /* for hdUpdateCalibration */
+    HDenum state;           /* hdCheckCalibration */
     uint32_t error_code;    /* first HD error seen, 0 = none */
 } Calib;
 
@@ -631,25 +816,31 @@ static void first_error(const HdApi *hd, uint32_t *code)
     }
 }
 
-/* hdScheduleSynchronous callback: the vendor's Calibration.c checks the state inside a frame
- * (CalibrationStatusCallback) and updates it from a callback (UpdateCalibrationCallback). */
-unsigned int elsync_calibration_callback(void *data)
+/* As the vendor's Calibration.c (danepowell/openhaptics usr/share/3DTouch/examples/HD/console/Calibration/
+ * Calibration.c) does it, in separate synchronous callbacks, so no tick holds more than one frame
+ * (OpenHaptics_Ref.pdf, hdBeginFrame: "Only one frame is allowed per device per scheduler tick"):
+ * CalibrationStatusCallback reads the state inside one frame; UpdateCalibrationCallback, without a frame,
+ * calls hdUpdateCalibration if the state is NEEDS_UPDATE; the application then reads the state again with
+ * the first callback, in a later tick. */
+unsigned int elsync_calibration_status_callback(void *data)
 {
     Calib *c = (Calib *)data;
     const HdApi *hd = &c->api;
     hd->begin_frame(c->handle);
-    c->before = hd->check_calibration();
+    c->state = hd->check_calibration();
     hd->end_frame(c->handle);
     first_error(hd, &c->error_code);
-    c->after = c->before;
-    if (c->do_update && c->before == HD_CALIBRATION_NEEDS_UPDATE && hd->update_calibration) {
+    return HD_CALLBACK_DONE;
+}
+
+unsigned int elsync_calibration_update_callback(void *data)
+{
+    Calib *c = (Calib *)data;
+    const HdApi *hd = &c->api;
+    c->state = hd->check_calibration();
+    if (c->state == HD_CALIBRATION_NEEDS_UPDATE && hd->update_calibration)
         hd->update_calibration(c->style);
-        first_error(hd, &c->error_code);
-        hd->begin_frame(c->handle);
-        c->after = hd->check_calibration();
-        hd->end_frame(c->handle);
-        first_error(hd, &c->error_code);
-    }
+    first_error(hd, &c->error_code);
     return HD_CALLBACK_DONE;
 }
 

@@ -73,8 +73,11 @@ Registered as device type ``touch`` (:mod:`devices.registry`), a
 from __future__ import annotations
 
 import atexit
+import contextlib
 import ctypes
 import math
+import signal
+import threading
 import time
 import weakref
 from ctypes import (CFUNCTYPE, POINTER, Structure, byref, c_char_p, c_double, c_int, c_int32, c_int64,
@@ -88,11 +91,22 @@ from .base import (
     DEV_LIBRARY_NOT_FOUND,
     DEV_NOT_CALIBRATED,
     DEV_NOT_STARTED,
+    DEV_SCHEDULER_BUSY,
     DEV_SERVO_UNAVAILABLE,
     DEV_STALLED,
     DEV_TIMEOUT,
+    HD_COMM_CONFIG_ERROR,
+    HD_COMM_ERROR,
     HD_DEVICE_FAULT,
+    HD_EXCEEDED_MAX_FORCE,
+    HD_EXCEEDED_MAX_FORCE_IMPULSE,
+    HD_EXCEEDED_MAX_VELOCITY,
+    HD_FORCE_ERROR,
+    HD_INVALID_PRIORITY,
     HD_INVALID_VALUE,
+    HD_SCHEDULER_FULL,
+    HD_TIMER_ERROR,
+    HD_WARM_MOTORS,
     HD_SUCCESS,
     Clamp,
     Device,
@@ -285,8 +299,7 @@ class _Api(Structure):
 
 
 class Calib(Structure):
-    _fields_ = [("api", _Api), ("handle", c_uint), ("do_update", c_int), ("style", c_uint), ("before", c_uint),
-                ("after", c_uint), ("error_code", c_uint32)]
+    _fields_ = [("api", _Api), ("handle", c_uint), ("style", c_uint), ("state", c_uint), ("error_code", c_uint32)]
 
 
 class First(Structure):
@@ -327,7 +340,7 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
     lib.elsync_servo_destroy.argtypes = [c_void_p]
     lib.elsync_servo_configure.restype = c_int
     lib.elsync_servo_configure.argtypes = [c_void_p, POINTER(c_void_p), c_uint, c_uint, c_int, c_double, c_double,
-                                           c_double, c_double, c_int, c_double]
+                                           c_double, c_double, c_int, c_double, c_double]
     lib.elsync_servo_read.restype = c_int
     lib.elsync_servo_read.argtypes = [c_void_p, POINTER(Sample)]
     lib.elsync_servo_write.argtypes = [c_void_p, POINTER(c_double), c_int64]
@@ -341,6 +354,13 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
     lib.elsync_servo_events_pending.argtypes = [c_void_p]
     lib.elsync_servo_pop_event.argtypes = [c_void_p, POINTER(Event)]
     lib.elsync_servo_counters.argtypes = [c_void_p, POINTER(c_uint64)]
+    lib.elsync_servo_pop_app_error.restype = c_int
+    lib.elsync_servo_pop_app_error.argtypes = [c_void_p, POINTER(HDErrorInfo)]
+    lib.elsync_servo_hand_error.restype = c_int
+    lib.elsync_servo_hand_error.argtypes = [c_void_p, c_uint, c_int]
+    lib.elsync_servo_arm_signals.restype = c_int
+    lib.elsync_servo_arm_signals.argtypes = [c_void_p]
+    lib.elsync_servo_disarm_signals.argtypes = [c_void_p]
     lib.elsync_servo_periods.restype = c_int
     lib.elsync_servo_periods.argtypes = [c_void_p, POINTER(c_uint64), c_int, POINTER(c_int64), c_int]
     lib.elsync_servo_duty.restype = c_int
@@ -372,6 +392,40 @@ def limit_sustained(cmd, ms, alpha, cont2):
 
 
 _LIVE: "weakref.WeakSet[TouchDevice]" = weakref.WeakSet()
+#: the TouchDevice that holds this process's HD scheduler (from start() to the end of stop())
+_PROCESS_TOUCH: "weakref.WeakSet[TouchDevice]" = weakref.WeakSet()
+#: elsync_servo_counters' slots
+N_SERVO_COUNTERS = 9
+#: errors the device raises by itself, which recover by themselves: handled by the servo callback by class
+TRANSIENT_CODES = frozenset((HD_WARM_MOTORS, HD_EXCEEDED_MAX_FORCE, HD_EXCEEDED_MAX_FORCE_IMPULSE,
+                             HD_EXCEEDED_MAX_VELOCITY, HD_FORCE_ERROR, HD_DEVICE_FAULT))
+#: ... and with the scheduler-class errors (hduIsSchedulerError, which latch), what the servo callback handles
+#: whoever pops it from the one error stack (hd_servo.c is_device_class)
+DEVICE_CLASS_CODES = TRANSIENT_CODES | {HD_COMM_ERROR, HD_COMM_CONFIG_ERROR, HD_TIMER_ERROR, HD_INVALID_PRIORITY,
+                                        HD_SCHEDULER_FULL}
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold SIGINT and SIGTERM (on the main thread, where Python runs handlers) until the block is done, then
+    deliver each one that came, once: a second Ctrl-C must not cut a teardown in half."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    old = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[sig] = signal.signal(sig, lambda signum, _frame: came.append(signum))
+            except (ValueError, OSError):   # pragma: no cover - not the main interpreter
+                pass
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for sig in dict.fromkeys(came):
+            signal.raise_signal(sig)
 
 
 @atexit.register
@@ -414,6 +468,9 @@ class TouchDevice(Device, ServoDriven):
     device_fault_hold_s, device_fault_clear_s : float
         After a device fault the output stays zero for ``hold``; faults that
         keep coming for longer than ``clear`` latch.
+    force_error_ramp_s : float
+        After a force or velocity error (one zeroed frame) the output ramps
+        back from zero to the command over this long; 0 steps back at once.
     calibrate : bool
         Check (and where possible update) the calibration at start.
     servo_library : str | None
@@ -431,7 +488,8 @@ class TouchDevice(Device, ServoDriven):
                  priority: int = HD_MAX_SCHEDULER_PRIORITY, start_timeout: float = 1.0,
                  command_timeout_s: float = 0.003, stall_timeout_s: float = 0.005, force_error_limit: int = 10,
                  force_error_window_s: float = 1.0, warm_clear_s: float = 0.1, device_fault_hold_s: float = 0.1,
-                 device_fault_clear_s: float = 0.5, calibrate: bool = True, servo_library: str | None = None):
+                 device_fault_clear_s: float = 0.5, force_error_ramp_s: float = 0.05, calibrate: bool = True,
+                 servo_library: str | None = None):
         if mode not in ("joint", "cartesian"):
             raise ValueError(f"mode: expected 'joint' or 'cartesian', got {mode!r}")
         if not (0 <= int(priority) <= HD_MAX_SCHEDULER_PRIORITY):
@@ -443,6 +501,8 @@ class TouchDevice(Device, ServoDriven):
                 raise ValueError(f"{name}: expected 0 < s < 3600, got {v}")
         if not (1 <= int(force_error_limit) <= 64):
             raise ValueError(f"force_error_limit: expected 1..64, got {force_error_limit}")
+        if not (0.0 <= float(force_error_ramp_s) <= 1.0):
+            raise ValueError(f"force_error_ramp_s: expected 0 <= s <= 1, got {force_error_ramp_s}")
         self.library_path = str(library_path)
         self.device_name = device_name
         self.mode = mode
@@ -461,7 +521,9 @@ class TouchDevice(Device, ServoDriven):
         self.warm_clear_s = float(warm_clear_s)
         self.device_fault_hold_s = float(device_fault_hold_s)
         self.device_fault_clear_s = float(device_fault_clear_s)
+        self.force_error_ramp_s = float(force_error_ramp_s)
         self.calibrate = bool(calibrate)
+        self.stop_errors: list[str] = []
         self.servo_library = servo_library
         self.last_error = None
         # frame, frame time, stall suspicion and the clamp counts: one array a compiled loop shares
@@ -535,9 +597,33 @@ class TouchDevice(Device, ServoDriven):
         lim = np.full(3, self.max_force_N) if self.mode == "cartesian" else np.array(TOUCH_BASE_TORQUE_LIMIT_NM)
         return lim if self._user_limits is None else np.minimum(self._user_limits, lim)
 
-    def _check(self, what: str, tolerate: tuple[int, ...] = ()) -> None:
-        """Raise DeviceError if the HD error stack holds an error (other than those in ``tolerate``)."""
-        errs = [e for e in self._hd.drain() if e[0] not in tolerate]
+    def _errors(self) -> list[tuple[int, int]]:
+        """The whole error stack, and the errors the servo callback popped that an application-thread call
+        caused (handed back to us), newest first.  There is one error stack for all threads
+        (OpenHaptics_ProgGuide.pdf, "Error Handling"): a device-class error popped here while the servo callback
+        runs is handed to it (``elsync_servo_hand_error``), which handles it by class, as if it had popped it."""
+        errs = self._hd.drain()
+        servo = self._servo
+        if servo:
+            e = HDErrorInfo()
+            back = []
+            while self._sv.elsync_servo_pop_app_error(servo, byref(e)):
+                back.append((int(e.errorCode), int(e.internalErrorCode)))
+            errs.extend(reversed(back))              # popped by the callback before anything left on the stack
+            if self._sched_handle:
+                for code, internal in errs:
+                    if code in DEVICE_CLASS_CODES:
+                        self._sv.elsync_servo_hand_error(servo, code, internal)
+        return errs
+
+    def _check(self, what: str) -> None:
+        """Raise DeviceError if ``what`` left an error.  Once the scheduler runs, the device's own transients
+        (warm motors, force and velocity errors, a device fault: the hardware watchdog cutting forces for a
+        moment, which the device recovers from by itself, ErrorHandling.c) are the servo callback's to handle,
+        not a failure of ``what``."""
+        errs = self._errors()
+        if self._scheduler_started:
+            errs = [e for e in errs if e[0] not in TRANSIENT_CODES]
         if errs:
             code, internal = errs[-1]              # oldest = root cause
             more = ", ".join(error_name(c) for c, _ in errs[:-1])
@@ -564,36 +650,45 @@ class TouchDevice(Device, ServoDriven):
 
     def _sync(self, cb_name: str, data, what: str) -> None:
         """Run one of hd_servo.c's one-shot callbacks synchronously in the servo thread; raise on an HD error
-        (a device fault there is the hardware watchdog's, recovered by the device: not a failure)."""
+        (the device's transients there, e.g. a device fault from the hardware watchdog, are not a failure)."""
         cb = HDCallback(ctypes.cast(getattr(self._sv, cb_name), c_void_p).value)
         self._keep.append(cb)
+        data.error_code = 0
         self._hd.hdScheduleSynchronous(cb, ctypes.cast(byref(data), c_void_p), HD_DEFAULT_SCHEDULER_PRIORITY)
-        self._check(what, (HD_DEVICE_FAULT,))
-        if data.error_code not in (0, HD_DEVICE_FAULT):
+        self._check(what)
+        if data.error_code and data.error_code not in TRANSIENT_CODES:
             raise DeviceError(data.error_code, f"{what} failed", text=self._hd.error_string(data.error_code))
 
-    def _calibrate(self) -> None:
-        """hdCheckCalibration (and hdUpdateCalibration where the device can do it by itself)."""
+    def _calibrate(self, styles: int | None) -> None:
+        """hdCheckCalibration, and hdUpdateCalibration where the device can do it by itself, as the vendor's
+        Calibration.c does: the state read in one frame (one synchronous callback), the update in a callback of
+        its own (no frame), the state read again in a later tick.  ``styles``: HD_CALIBRATION_STYLE, read before
+        the scheduler started (state queries are safe "only when the scheduler is not running")."""
         hd = self._hd
-        styles = self._get_int(HD_CALIBRATION_STYLE)
         info = {"styles": calibration_style_names(styles) if styles is not None else None}
         self.calibration = info
         if hd.hdCheckCalibration is None:
             info["state"] = "unknown (the library has no hdCheckCalibration)"
             return
         style = next((bit for bit, _ in _STYLE_NAMES if styles and styles & bit), 0)
-        c = Calib(self._api(), self._handle, 1 if style in (HD_CALIBRATION_AUTO, HD_CALIBRATION_INKWELL) else 0,
-                  style, 0, 0, 0)
-        self._sync("elsync_calibration_callback", c, "hdCheckCalibration / hdUpdateCalibration")
-        info.update(style=dict(_STYLE_NAMES).get(style), before=CALIBRATION_STATE_NAMES.get(c.before, hex(c.before)),
-                    state=CALIBRATION_STATE_NAMES.get(c.after, hex(c.after)), updated=c.after != c.before)
-        if c.after == HD_CALIBRATION_NEEDS_MANUAL_INPUT or (c.after == HD_CALIBRATION_NEEDS_UPDATE
-                                                            and style == HD_CALIBRATION_ENCODER_RESET):
+        c = Calib(self._api(), self._handle, style, 0, 0)
+        self._sync("elsync_calibration_status_callback", c, "hdCheckCalibration")
+        before = after = int(c.state)
+        if before == HD_CALIBRATION_NEEDS_UPDATE and style in (HD_CALIBRATION_AUTO, HD_CALIBRATION_INKWELL):
+            self._sync("elsync_calibration_update_callback", c, "hdUpdateCalibration")
+            # the state read again in a later tick: a tick holds one frame (hdBeginFrame, OpenHaptics_Ref.pdf)
+            time.sleep(2.0 / self.scheduler_rate_hz)
+            self._sync("elsync_calibration_status_callback", c, "hdCheckCalibration after hdUpdateCalibration")
+            after = int(c.state)
+        info.update(style=dict(_STYLE_NAMES).get(style), before=CALIBRATION_STATE_NAMES.get(before, hex(before)),
+                    state=CALIBRATION_STATE_NAMES.get(after, hex(after)), updated=after != before)
+        if after == HD_CALIBRATION_NEEDS_MANUAL_INPUT or (after == HD_CALIBRATION_NEEDS_UPDATE
+                                                          and style == HD_CALIBRATION_ENCODER_RESET):
             what = ("put the stylus in the inkwell" if styles is None or styles & HD_CALIBRATION_INKWELL
                     else "place the device at its reset position (all links orthogonal)")
             raise DeviceError(DEV_NOT_CALIBRATED, f"the device is not calibrated: {what}, then start again",
                               text=f"hdCheckCalibration: {info['state']}")
-        if c.after != HD_CALIBRATION_OK:
+        if after != HD_CALIBRATION_OK:
             raise DeviceError(DEV_NOT_CALIBRATED, "the device's calibration did not become OK",
                               text=f"hdCheckCalibration: {info['state']} after hdUpdateCalibration")
 
@@ -604,11 +699,19 @@ class TouchDevice(Device, ServoDriven):
             return
         if self._hd is not None or self._handle != HD_INVALID_HANDLE:
             self.stop()                              # leftovers of a failed run
+        other = next((d for d in _PROCESS_TOUCH if d is not self), None)
+        if other is not None:
+            # OpenHaptics has one scheduler per process, and this driver's servo callback serves one device on
+            # it; two devices would need one callback framing both (unverified without two units)
+            raise DeviceError(DEV_SCHEDULER_BUSY, f"another Touch ({other.device_name or 'HD_DEFAULT_DEVICE'!s}) "
+                              "already runs in this process: one Touch per process, run one agent per device")
         self._sv = load_servo_library(self.servo_library)
         hd = load_hd_library(self.library_path)
         self._hd = hd
+        _PROCESS_TOUCH.add(self)
         self._fault = 0
         self.last_error = None
+        self.stop_errors = []
         self.clamped = self.sustained_limited = 0
         self._cmd.fill(0.0)
         self._ms[0] = 0.0
@@ -628,12 +731,15 @@ class TouchDevice(Device, ServoDriven):
             self._handle = handle
             hd.hdMakeCurrentDevice(handle)
             self._check("hdMakeCurrentDevice")
+            # every state query before hdStartScheduler: from the application thread they are safe "only when
+            # the scheduler is not running" (OpenHaptics_ProgGuide.pdf)
             if hd.hdGetString is not None:
                 s = hd.hdGetString(HD_DEVICE_MODEL_TYPE)
                 self.model = s.decode(errors="replace") if s and not hd.drain() else None
             self.max_force_N = self._get_double(HD_NOMINAL_MAX_FORCE) or TOUCH_PEAK_FORCE_N
             self.continuous_force_N = min(self._get_double(HD_NOMINAL_MAX_CONTINUOUS_FORCE)
                                           or TOUCH_CONTINUOUS_FORCE_N, self.max_force_N)
+            styles = self._get_int(HD_CALIBRATION_STYLE) if self.calibrate else None
             self.limits = self._device_limits()
             self.max_force_norm = self.max_force_N
 
@@ -644,11 +750,9 @@ class TouchDevice(Device, ServoDriven):
             self._check(f"hdSetSchedulerRate({self.scheduler_rate_hz})")
             hd.hdStartScheduler()
             self._scheduler_started = True
-            # from here on a device fault is the hardware watchdog cutting forces for a moment (a slow first
-            # servo tick); the device recovers by itself (ErrorHandling.c): not a reason to refuse the start
-            self._check("hdStartScheduler", (HD_DEVICE_FAULT,))
+            self._check("hdStartScheduler")
             if self.calibrate:
-                self._calibrate()
+                self._calibrate(styles)
 
             first = First(self._api(), self._handle, 1)
             self._sync("elsync_first_sample_callback", first, "reading the first sample")
@@ -663,14 +767,17 @@ class TouchDevice(Device, ServoDriven):
             ok = sv.elsync_servo_configure(self._servo, ctypes.cast(byref(api), POINTER(c_void_p)), self._handle,
                                            self._cmd_enum, read_gimbal, self.command_timeout_s, self.warm_clear_s,
                                            self.device_fault_hold_s, self.device_fault_clear_s,
-                                           self.force_error_limit, self.force_error_window_s)
+                                           self.force_error_limit, self.force_error_window_s,
+                                           self.force_error_ramp_s)
             if not ok:
                 raise DeviceError(DEV_SERVO_UNAVAILABLE, "elsync_servo_configure refused the configuration")
             self._servo_cb = HDCallback(ctypes.cast(sv.elsync_servo_callback, c_void_p).value)
             self._sched_handle = int(hd.hdScheduleAsynchronous(self._servo_cb, self._servo, self.priority))
-            self._check("hdScheduleAsynchronous(servo)", (HD_DEVICE_FAULT,))
+            self._check("hdScheduleAsynchronous(servo)")
             if self._sched_handle == 0:
                 raise DeviceError(HD_INVALID_VALUE, "hdScheduleAsynchronous returned handle 0")
+            # from here the first SIGINT/SIGTERM zeroes the output at the next frame, before Python sees it
+            sv.elsync_servo_arm_signals(self._servo)
             deadline = time.monotonic() + self.start_timeout
             while True:
                 frame = sv.elsync_servo_wait(self._servo, 1, 20_000_000)
@@ -692,34 +799,46 @@ class TouchDevice(Device, ServoDriven):
         _LIVE.add(self)
 
     def stop(self) -> None:
-        """Zero the output, then unschedule, stop the scheduler, disable the device.  Idempotent."""
+        """Zero the output, then tear down in the vendor's order (every OpenHaptics example: hdStopScheduler,
+        hdUnschedule, hdDisableDevice), with this device made current for hdDisable(HD_FORCE_OUTPUT).
+
+        Idempotent, safe after errors and after a failed start, and whole under repeated SIGINT/SIGTERM: the
+        output is zero from the first signal (the servo's own handler), and a signal that comes during the
+        teardown is held until it is done, then delivered.  HD errors of the teardown go to ``stop_errors``."""
         self._running = False
+        with _signals_held():
+            self._teardown()
+
+    def _teardown(self) -> None:
         hd, sv, servo = self._hd, self._sv, self._servo
+        if servo:
+            sv.elsync_servo_request_stop(servo)
+            sv.elsync_servo_disarm_signals(servo)
         try:
-            if servo:
-                sv.elsync_servo_request_stop(servo)
             if hd is None:
                 return
-            if self._sched_handle:
+            if self._sched_handle and self._scheduler_started:
                 # two servo frames after the stop request, so a frame that outputs zero went out
-                c = (c_uint64 * 7)()
+                c = (c_uint64 * N_SERVO_COUNTERS)()
                 sv.elsync_servo_counters(servo, c)
                 f0, deadline = c[0], time.monotonic() + 0.1
                 while c[0] < f0 + 2 and time.monotonic() < deadline:
                     time.sleep(0.0005)
                     sv.elsync_servo_counters(servo, c)
-                hd.hdUnschedule(self._sched_handle)
-                self._sched_handle = 0
             if self._scheduler_started:
                 hd.hdStopScheduler()
                 self._scheduler_started = False
+            if self._sched_handle:
+                hd.hdUnschedule(self._sched_handle)
+                self._sched_handle = 0
             if self._handle != HD_INVALID_HANDLE:
+                hd.hdMakeCurrentDevice(self._handle)
                 if self._force_enabled:
                     hd.hdDisable(HD_FORCE_OUTPUT)
                     self._force_enabled = False
                 hd.hdDisableDevice(self._handle)
                 self._handle = HD_INVALID_HANDLE
-            hd.drain()
+            self.stop_errors = [error_name(c) for c, _ in reversed(self._errors())]
         except Exception:  # noqa: BLE001 -- stop must not raise
             pass
         finally:
@@ -730,6 +849,7 @@ class TouchDevice(Device, ServoDriven):
             self._hd = None
             self._keep.clear()
             _LIVE.discard(self)
+            _PROCESS_TOUCH.discard(self)
 
     # ------------------------------------------------------------- loop API
     def _latch(self, code: int, text: str) -> int:
@@ -856,13 +976,15 @@ class TouchDevice(Device, ServoDriven):
         """Frames, frames output as zero by cause, and every HD code seen with its count."""
         if not self._servo:
             return dict(self._final_counters)
-        c = (c_uint64 * 7)()
+        c = (c_uint64 * N_SERVO_COUNTERS)()
         self._sv.elsync_servo_counters(self._servo, c)
         codes, counts = (c_uint32 * 32)(), (c_uint64 * 32)()
         n = self._sv.elsync_servo_codes(self._servo, codes, counts, 32)
         return {"frames": int(c[0]), "stale_frames": int(c[1]), "warm_frames": int(c[2]),
                 "force_error_frames": int(c[3]), "device_fault_frames": int(c[4]), "fault_frames": int(c[5]),
-                "events_dropped": int(c[6]), "clamped": self.clamped, "sustained_limited": self.sustained_limited,
+                "events_dropped": int(c[6]), "ramp_frames": int(c[7]), "app_errors_dropped": int(c[8]),
+                "stop_errors": list(self.stop_errors), "clamped": self.clamped,
+                "sustained_limited": self.sustained_limited,
                 "codes": {error_name(codes[i]): int(counts[i]) for i in range(n)}}
 
     def servo_periods(self, reset: bool = False) -> dict | None:
@@ -922,6 +1044,7 @@ TOUCH_SETTINGS = {
     "warm_clear": Setting("number", 0.001, 600.0, keyword="warm_clear_s"),
     "device_fault_hold": Setting("number", 0.001, 60.0, keyword="device_fault_hold_s"),
     "device_fault_clear": Setting("number", 0.001, 600.0, keyword="device_fault_clear_s"),
+    "force_error_ramp": Setting("number", 0.0, 1.0, keyword="force_error_ramp_s"),
     "calibrate": Setting("flag", keyword="calibrate"),
 }
 #: what the vendor allows a Touch (devices.touchspec); a config asking more is refused, also for a simulated Touch

@@ -904,8 +904,9 @@ def test_touch_injected_errors_latch_and_zero_output(standin, mode, code, name):
 
 
 def test_touch_stand_in_raises_exceeded_force_by_itself(standin):
-    """The stand-in enforces HD_NOMINAL_MAX_FORCE; the driver reports it."""
-    d = standin.touch(mode="cartesian")
+    """The stand-in enforces HD_NOMINAL_MAX_FORCE; the driver reports it.  Without the ramp back after an error
+    (with it, the ramped force passes below the limit and the tip speeds up: a velocity error may latch first)."""
+    d = standin.touch(mode="cartesian", force_error_ramp_s=0.0)
     d.start()
     standin.lib.hdStandinSetMaxForce(1.0, 0.5)           # device limit drops below ours
     out = np.zeros(3)
@@ -1246,8 +1247,9 @@ def test_the_compiled_read_hands_a_latched_fault_to_the_python_path(standin):
 def test_the_compiled_write_stores_what_write_stores(standin, mode):
     """The same commands through ``TouchDevice.write`` and ``touch_write``: the same clamped command, the same
     bytes to the servo, the same counts; Cartesian forces held above the continuous limit long enough for the
-    sustained limit to act."""
-    d = standin.touch(mode=mode)
+    sustained limit to act.  No ramp after force errors: these commands make the stand-in's tip fast, and the
+    last check wants the motors to hold the command itself."""
+    d = standin.touch(mode=mode, force_error_ramp_s=0.0)
     d.start()
     tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
     rng = np.random.default_rng(7)
