@@ -218,3 +218,52 @@ def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_pa
     r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(tmp_path / "a1.mcap"), "--rerun"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout + r.stderr
+
+
+def test_signals_zero_the_touch_at_once_and_the_teardown_completes(tmp_path, standin):
+    """SIGINT to agent 1 (stand-in Touch, compiled loop), then three more signals 1 ms apart while it stops: the
+    device outputs zero from the frame after the first signal (the servo's own handler: the compiled loop runs
+    up to 100 ticks before Python sees the signal), and the teardown runs whole despite the others (the
+    stand-in writes its trace and report at hdDisableDevice)."""
+    import json
+    import signal
+    import time
+
+    import yaml
+
+    from livehelpers import wait_started
+
+    cfg = scenario_file(tmp_path, "ch3_exp")
+    data = yaml.safe_load(cfg.read_text())
+    data["agents"][0]["device"] = {"type": "touch", "library": str(standin), "stall_timeout": 0.1}
+    cfg.write_text(yaml.safe_dump(data))
+    trace, report = tmp_path / "trace.csv", tmp_path / "report.json"
+    env = {"HD_STANDIN_TRACE": str(trace), "HD_STANDIN_REPORT": str(report)}
+    procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", 30.0), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env={**os.environ, **(env if i == 1 else {})})
+             for i in (1, 2, 3)}
+    try:
+        wait_started([tmp_path / f"a{i}.mcap" for i in (1, 2, 3)])
+        time.sleep(1.5)
+        t_signal = time.monotonic()
+        for sig in (signal.SIGINT, signal.SIGINT, signal.SIGTERM, signal.SIGINT):
+            procs[1].send_signal(sig)
+            time.sleep(0.001)
+        _, err = procs[1].communicate(timeout=60)
+        assert procs[1].returncode == 0, err
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            p.communicate(timeout=60)
+    assert json.loads(report.read_text())                    # hdDisableDevice ran
+    rows = list(csv.DictReader(trace.open()))
+    t = np.array([float(r["t_s"]) for r in rows])
+    req = np.array([[float(r[f"req_tau{j}_mNm"]) for j in (1, 2, 3)] for r in rows])
+    before = (t > t_signal - 0.5) & (t < t_signal - 0.01)
+    assert np.any(req[before] != 0.0)                        # the law was commanding the device
+    after = t > t_signal + 0.003                              # a frame under way when the signal came, and one
+    assert after.sum() >= 2 and np.all(req[after] == 0.0), t[after][np.any(req[after] != 0.0, axis=1)] - t_signal
+    log = read_log(tmp_path / "a1.mcap")
+    assert events(log, 1)[-1]["kind"] == "stop"

@@ -1,0 +1,145 @@
+"""The Touch driver follows the HD API's rules (the vendor's reference, programmer's guide and examples), against the
+C stand-in: calibration in the vendor's callbacks, one error stack shared by the threads, the vendor's teardown,
+signals during it, one Touch per process, and the ramp back after a force error."""
+from __future__ import annotations
+
+import csv
+import signal
+import time
+from ctypes import c_double
+
+import numpy as np
+import pytest
+
+from conftest import wait_until
+from devices.base import DEV_SCHEDULER_BUSY, HD_FRAME_ERROR, HD_INVALID_OPERATION, DeviceError
+from devices.touch import _signals_held
+from test_devices import Standin, standin, standin_lib, standin_path  # noqa: F401 -- fixtures
+
+HD_CURRENT_FORCE = 0x2700
+
+
+def test_calibration_that_needs_an_update_is_updated(standin, monkeypatch):
+    """A Touch whose stylus went into the inkwell reports NEEDS_UPDATE: start() updates it (the state read in
+    one frame, the update in a callback of its own, the state read again later) and runs."""
+    monkeypatch.setenv("HD_STANDIN_CALIBRATION", "needs_update")
+    d = standin.touch(mode="joint")
+    d.start()
+    assert d.calibration["before"] == "NEEDS_UPDATE" and d.calibration["state"] == "OK"
+    assert d.calibration["updated"] is True and d.calibration["styles"] == ["INKWELL"]
+    out = np.zeros(3)
+    assert d.read(out) == 0 and d.last_error is None
+
+
+def test_an_application_thread_error_is_handed_back_not_latched(standin):
+    """One error stack for all threads: an error an application-thread call caused, popped by the servo
+    callback, does not latch the servo; it comes back to the application, which reports it."""
+    d = standin.touch(mode="joint")
+    d.start()
+    force = (c_double * 3)(0.0, 0.0, 0.0)
+    d._hd.hdSetDoublev(HD_CURRENT_FORCE, force)              # outside a frame: an error of this thread's call
+    # the servo callback pops it first (it drains the stack before its frame every tick)
+    assert wait_until(lambda: any(c in d.counters()["codes"] for c in ("HD_FRAME_ERROR", "HD_INVALID_OPERATION")))
+    time.sleep(0.01)
+    out = np.zeros(3)
+    assert d.read(out) == 0 and d.last_error is None         # the servo goes on
+    assert d.write(np.array([0.01, 0.0, 0.0])) == 0
+    with pytest.raises(DeviceError) as exc:
+        d._check("hdSetDoublev(HD_CURRENT_FORCE) outside a frame")
+    assert exc.value.code in (HD_FRAME_ERROR, HD_INVALID_OPERATION)
+    d._check("nothing")                                      # reported once
+
+
+def test_the_devices_transients_during_start_do_not_fail_it(standin, monkeypatch):
+    """Force, velocity and device-fault errors the device raises in the first servo ticks (while start() runs
+    its synchronous callbacks) are the device's to recover from, not a failed start."""
+    monkeypatch.setenv("HD_STANDIN_INJECT", "HD_EXCEEDED_MAX_VELOCITY@1,HD_DEVICE_FAULT@2,"
+                                            "HD_EXCEEDED_MAX_FORCE_IMPULSE@3,HD_EXCEEDED_MAX_VELOCITY@6")
+    d = standin.touch(mode="joint")
+    d.start()
+    out = np.zeros(3)
+    assert d.read(out) == 0 and d.last_error is None
+
+
+def test_the_teardown_is_the_vendors_order(standin):
+    """hdStopScheduler, hdUnschedule, then hdMakeCurrentDevice, hdDisable(HD_FORCE_OUTPUT), hdDisableDevice;
+    a second stop() does nothing."""
+    d = standin.touch(mode="joint")
+    d.start()
+    calls = []
+    hd = d._hd
+    for name in ("hdStopScheduler", "hdUnschedule", "hdMakeCurrentDevice", "hdDisable", "hdDisableDevice"):
+        fn = getattr(hd, name)
+        setattr(hd, name, lambda *a, _fn=fn, _name=name: (calls.append(_name), _fn(*a))[1])
+    d.stop()
+    assert calls == ["hdStopScheduler", "hdUnschedule", "hdMakeCurrentDevice", "hdDisable", "hdDisableDevice"]
+    assert not standin.lib.hdStandinSchedulerRunning() and not standin.lib.hdStandinIsInitialized()
+    assert d.stop_errors == []
+    d.stop()
+    assert len(calls) == 5
+
+
+def test_a_signal_during_the_teardown_waits_for_its_end():
+    """A second Ctrl-C while the device is being torn down is held, then delivered once it is done."""
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with _signals_held():
+            signal.raise_signal(signal.SIGINT)
+            signal.raise_signal(signal.SIGINT)
+            done.append(True)
+    assert done == [True]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_second_touch_in_one_process_is_refused(standin):
+    d1 = standin.touch(mode="joint")
+    d1.start()
+    d2 = standin.touch(mode="joint", device_name="Second Device")
+    with pytest.raises(DeviceError, match="one Touch per process") as exc:
+        d2.start()
+    assert exc.value.code == DEV_SCHEDULER_BUSY
+    out = np.zeros(3)
+    assert d1.read(out) == 0 and d1.write(np.array([0.01, 0.0, 0.0])) == 0   # the first one is untouched
+    d1.stop()
+    d2.start()                                               # once the first is stopped, the second may run
+    assert d2.read(out) == 0
+
+
+@pytest.mark.parametrize("ramp_s", [0.05, 0.0])
+def test_the_output_ramps_back_after_a_force_error(standin, monkeypatch, tmp_path, ramp_s):
+    """After a force error the servo zeroes one frame, then the command comes back linearly over
+    force_error_ramp (the amplifiers' ramp), or at once with 0."""
+    trace = tmp_path / "trace.csv"
+    monkeypatch.setenv("HD_STANDIN_TRACE", str(trace))
+    standin.no_gravity()
+    d = standin.touch(mode="joint", force_error_ramp_s=ramp_s)
+    d.start()
+    cmd = np.array([0.004, 0.0, 0.0])                         # small: the waist barely moves in 0.6 s
+    standin.inject(0x202, after_ticks=300)                   # HD_EXCEEDED_MAX_FORCE_IMPULSE
+    end = time.monotonic() + 0.6
+    while time.monotonic() < end:
+        assert d.write(cmd) == 0
+        time.sleep(0.0005)
+    ramp_frames = d.counters()["ramp_frames"]
+    d.stop()
+    rows = list(csv.DictReader(trace.open()))
+    t = np.array([float(r["t_s"]) for r in rows])
+    req = np.array([float(r["req_tau1_mNm"]) for r in rows]) * 1e-3
+    on = np.flatnonzero(req > 0)
+    first = on[0]
+    # the zeroed frame: the first zero after the command began, while the loop was writing (not a stale frame:
+    # those are followed by the full command at once, the error's by the ramp)
+    zeros = [k for k in range(first, on[-1]) if req[k] == 0.0 and req[k - 1] > 0.0]
+    assert zeros, "no zeroed frame"
+    k0 = next(k for k in zeros if req[k + 1] < 0.5 * cmd[0]) if ramp_s else zeros[0]
+    after = slice(k0 + 1, k0 + 200)
+    ta, ra = t[after] - t[k0], req[after]
+    if ramp_s == 0.0:
+        assert ra[0] == pytest.approx(cmd[0]) and ramp_frames == 0
+        return
+    live = ra > 0.0                                          # (a stale frame on a busy machine is zero)
+    expect = np.minimum(ta / ramp_s, 1.0) * cmd[0]
+    np.testing.assert_allclose(ra[live], expect[live], atol=0.06 * cmd[0])
+    assert ra[live][0] < 0.1 * cmd[0]                        # it starts near zero ...
+    assert np.all(ra[live & (ta > ramp_s + 0.002)] == pytest.approx(cmd[0]))   # ... and is whole after the ramp
+    assert 30 <= ramp_frames <= 60
