@@ -331,8 +331,10 @@ def cmd_device_check(args) -> int:
         else:
             if args.id is not None:
                 raise UsageError("--id needs --config")
-            target = devicecheck.Target(args.library or "libHD.so", args.name or "Default Device")
-        return devicecheck.run(target, seconds=args.seconds, readout=args.readout, torque_test=args.torque_test)
+            name = "Default Device" if args.name is None else devicecheck.device_name_arg(args.name)
+            target = devicecheck.Target(args.library or "libHD.so", name)
+        return devicecheck.run(target, seconds=args.seconds, readout=args.readout, torque_test=args.torque_test,
+                               report=args.report)
     except devicecheck.CheckUsageError as exc:
         raise UsageError(str(exc)) from None
     except (UsageError, KeyboardInterrupt):
@@ -491,14 +493,23 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Check a 3D Systems Touch through the OpenHaptics HD library: one row per check (ok, WARN\n"
         "or FAILED with what to do), stopping at the first failure that makes the rest impossible:\n"
-        "  1. the library loads             4. servo rate (period p50 / p99 / max over --seconds)\n"
-        "  2. the device initializes        5. live readout: joint angles, then position\n"
-        "  3. calibration style and state   6. with --torque-test: a small pulse per joint, sign of the motion",
+        "  1. the library loads\n"
+        "  2. environment: GTDD_HOME and its config/<name>.config (sudo drops GTDD_HOME)\n"
+        "  3. device node: /dev/ttyACM* or /dev/hidraw* of the Touch, readable and writable by you\n"
+        "  4. the device initializes\n"
+        "  5. calibration style and state\n"
+        "  6. servo rate: period p50 / p99 / max and rate (Hz) over --seconds; a steady 700-900 Hz\n"
+        "     (a USB Touch) passes: an agent's loop follows the device clock\n"
+        "  7. live readout: joint angles, then position\n"
+        "  8. with --torque-test: a small pulse per joint, sign of the motion",
         epilog="exit codes: 0 all ok (warnings allowed), 1 a check failed (a device problem),\n"
         "            2 bad usage or a library that cannot be loaded\n\n"
+        "device name: some Linux setups need the name configured with Touch_Setup (\"Default Device\"),\n"
+        "some (the 2022 drivers with a custom name) need HD_DEFAULT_DEVICE: --name default.\n\n"
         "examples:\n"
         "  elsync device check --library /usr/lib/libHD.so --name \"Default Device\"\n"
-        "  elsync device check --config lab.yaml --id 2 --torque-test")
+        "  elsync device check --library /usr/lib/libHD.so --name default\n"
+        "  elsync device check --config lab.yaml --id 2 --torque-test --report r.json")
     src = dc.add_mutually_exclusive_group()
     src.add_argument("--library", metavar="L", help="the HD library (default libHD.so, found by the loader: "
                      "LD_LIBRARY_PATH, /usr/lib)")
@@ -506,13 +517,18 @@ def build_parser() -> argparse.ArgumentParser:
                      "(type touch) of this scenario")
     dc.add_argument("--id", type=int, metavar="I", help="the agent of --config")
     dc.add_argument("--name", metavar="N", help="device name configured with Touch_Setup (default \"Default "
-                    "Device\", or the config's)")
+                    "Device\", or the config's); the word default passes HD_DEFAULT_DEVICE (NULL) to hdInitDevice: "
+                    "some Linux setups need the configured name, some (the 2022 drivers with custom names) "
+                    "need HD_DEFAULT_DEVICE")
     dc.add_argument("--seconds", type=_duration, default=5.0, metavar="S",
                     help="servo-rate measurement (default 5 s)")
     dc.add_argument("--readout", type=_duration, default=3.0, metavar="S",
                     help="live readout per phase, joint angles then position (default 3 s)")
     dc.add_argument("--torque-test", action="store_true", help="pulse each joint with at most 0.05 N m for up "
                     "to 0.3 s and report the sign of the motion (the arm moves: keep it clear)")
+    dc.add_argument("--report", metavar="FILE", help="write every check and measured value (device, servo "
+                    "periods and rate, readouts, torque signs, the machine, user, groups, GTDD_HOME, device nodes) "
+                    "as JSON to FILE, also when a check fails: attach it to a bug report")
     dc.set_defaults(func=cmd_device_check)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
