@@ -133,7 +133,8 @@ def test_the_report_of_a_passing_run(plain, plain_report):
     for k in ("p50_s", "p99_s", "max_s", "rate_hz", "rate_median_hz", "rate_range_hz", "frames", "verdict"):
         assert k in servo, k
     assert set(rep["readout"]) == {"joint", "cartesian"}
-    assert rep["readout"]["joint"]["axes"] == ["waist", "shoulder", "elbow"] and len(rep["readout"]["joint"]["samples"]) == 3
+    joint = rep["readout"]["joint"]
+    assert joint["axes"] == ["waist", "shoulder", "elbow"] and len(joint["samples"]) == 3
     assert len(rep["readout"]["cartesian"]["range"]) == 3
     assert MACHINE_KEYS <= set(rep["machine"]) and rep["machine"]["elsync_rt"]
 
