@@ -1036,7 +1036,7 @@ class TouchDevice(Device, ServoDriven):
 #: each becomes (times in seconds)
 TOUCH_SETTINGS = {
     "library": Setting("text", keyword="library_path"),
-    "name": Setting("text", keyword="device_name"),
+    "name": Setting("text", keyword="device_name"),   # "default": HD_DEFAULT_DEVICE
     "command_timeout": Setting("number", 0.0005, 1.0, keyword="command_timeout_s"),
     "stall_timeout": Setting("number", 0.002, 10.0, keyword="stall_timeout_s"),
     "force_error_limit": Setting("integer", 1, 64, keyword="force_error_limit"),
@@ -1051,12 +1051,28 @@ TOUCH_SETTINGS = {
 TOUCH_LIMITS = VendorLimits("Touch", TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N)
 
 
+#: the device name that stands for HD_DEFAULT_DEVICE (NULL to hdInitDevice), in a config and on the command line
+DEFAULT_DEVICE_WORD = "default"
+
+
+def device_name_from_setting(text: str | None) -> str | None:
+    """A configured device name as hdInitDevice takes it: the word ``default`` is HD_DEFAULT_DEVICE (None).
+    Some Linux set-ups need the name configured with Touch_Setup, some (custom names with the 2022 drivers) the
+    default device."""
+    if text is None or text.strip().lower() == DEFAULT_DEVICE_WORD:
+        return None
+    return text
+
+
 def _build(setup: DeviceSetup) -> TouchDevice:
     """A TouchDevice with the agent's limits (TouchDevice caps them at the vendor's) and its settings."""
     limits = setup.limits
     if len(limits) < 3:  # the Touch has 3 actuated joints; the model may use the first ones only
         limits = np.concatenate([limits, np.full(3 - len(limits), limits.max())])
-    return TouchDevice(mode=setup.mode, limits=np.minimum(limits, 1e3), **TOUCH.keywords(setup.settings))
+    kw = TOUCH.keywords(setup.settings)
+    if "device_name" in kw:
+        kw["device_name"] = device_name_from_setting(kw["device_name"])
+    return TouchDevice(mode=setup.mode, limits=np.minimum(limits, 1e3), **kw)
 
 
 #: device type ``touch``

@@ -143,3 +143,14 @@ def test_the_output_ramps_back_after_a_force_error(standin, monkeypatch, tmp_pat
     assert ra[live][0] < 0.1 * cmd[0]                        # it starts near zero ...
     assert np.all(ra[live & (ta > ramp_s + 0.002)] == pytest.approx(cmd[0]))   # ... and is whole after the ramp
     assert 30 <= ramp_frames <= 60
+
+
+@pytest.mark.parametrize("name,expect", [("default", None), ("Default", None), ("Default Device", "Default Device"),
+                                         ("Lab Touch 2", "Lab Touch 2")])
+def test_a_configs_name_default_is_hd_default_device(name, expect):
+    """``device.name: default`` passes HD_DEFAULT_DEVICE (NULL) to hdInitDevice, as ``--name default`` does."""
+    from devices.registry import DeviceSetup, get
+
+    setup = DeviceSetup(settings={"type": "touch", "library": "x.so", "name": name}, mode="joint",
+                        limits=np.array([0.2, 0.35, 0.2]), q0=np.zeros(3), plant=lambda: None)
+    assert get("touch").make(setup).device_name == expect

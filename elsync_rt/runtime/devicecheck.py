@@ -110,8 +110,6 @@ __all__ = ["Target", "CheckUsageError", "target_from_config", "run", "load_failu
            "classify_motion", "servo_verdict", "servo_assess", "device_name_arg", "check_report_path",
            "machine_info"]
 
-#: the word ``--name`` takes for HD_DEFAULT_DEVICE (NULL)
-DEFAULT_NAME_WORD = "default"
 #: servo-rate criteria: the scheduler is asked for 1 kHz; a USB Touch runs at 700-900 Hz, which an
 #: agent's device-clocked loop follows.  ok between SLOW_OK_HZ and FAST_OK_HZ with steady periods.
 NOMINAL_HZ = 1000.0
@@ -162,8 +160,11 @@ class Target:
 
 
 def device_name_arg(text: str) -> str | None:
-    """A ``--name`` value as TouchDevice takes it: the word ``default`` is HD_DEFAULT_DEVICE (None)."""
-    return None if text.strip().lower() == DEFAULT_NAME_WORD else text
+    """A ``--name`` value (or a config's ``name``) as TouchDevice takes it: the word ``default`` is
+    HD_DEFAULT_DEVICE (None), as for an agent."""
+    from devices.touch import device_name_from_setting
+
+    return device_name_from_setting(text)
 
 
 def name_text(name: str | None) -> str:
@@ -191,8 +192,8 @@ def target_from_config(path: str, agent_id: int, name: str | None = None) -> Tar
                               f"device check tests a Touch (device: {{type: touch, library: ..., name: ...}})")
     # the watchdog and error settings (library and name are fields of their own; the check calibrates itself)
     kw = {k: v for k, v in TOUCH.keywords(dev).items() if k not in ("library_path", "device_name", "calibrate")}
-    # the config's name goes to hdInitDevice as it is written (as the agent passes it)
-    dname = device_name_arg(name) if name is not None else str(dev.get("name", "Default Device"))
+    # the config's name goes to hdInitDevice as the agent passes it
+    dname = device_name_arg(name if name is not None else str(dev.get("name", "Default Device")))
     return Target(str(dev.get("library", "libHD.so")), dname, kw, f"{path}, agent {agent_id}",
                   str(dev.get("clock", "device")))
 
