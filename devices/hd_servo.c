@@ -23,9 +23,13 @@
  *   frame32  a futex word bumped every frame, so the loop can sleep until the next frame.
  *   events   a ring of what happened (stale commands, warm motors, errors), read by the loop.
  *
- * Per frame: hdBeginFrame -> get joint angles, gimbal angles, position -> publish the sample and
- * wake the loop -> choose the output -> hdSetDoublev(command) -> hdEndFrame -> drain hdGetError and
- * act on each error by class.  The output is zero whenever
+ * Per frame: drain hdGetError (what is on the stack before this callback's first call was not caused by it:
+ * the device's and the scheduler's errors are handled by class, an application-thread call's error is handed
+ * back to the application -- there is one error stack for all threads) -> hdBeginFrame -> get joint angles,
+ * gimbal angles, position -> publish the sample and wake the loop -> choose the output -> hdSetDoublev(command)
+ * -> hdEndFrame -> drain hdGetError and act on each error by class.  One frame per tick: the vendor allows one
+ * per device per scheduler tick (OpenHaptics_Ref.pdf, hdBeginFrame), so nothing else of ours opens a frame
+ * while this callback is scheduled.  The output is zero whenever
  *   - the loop's command is older than command_timeout (the device-side watchdog: the loop
  *     stalled; counted as stale frames, resumes by itself on a fresh command),
  *   - the motors are warm (HD_WARM_MOTORS: forces off until the device stops reporting it for
@@ -37,6 +41,10 @@
  *   - a device fault was reported within device_fault_hold (the hardware watchdog cut the forces;
  *     ErrorHandling.c: "Forces should stop momentarily then reappear"),
  *   - a fault is latched.
+ * After a force or velocity error the output comes back from zero to the command linearly over
+ * force_error_ramp_ns (50 ms by default), as the amplifiers "toggle and then ramp" (OpenHaptics_ProgGuide.pdf).
+ * The first SIGINT or SIGTERM sets stop_req (elsync_servo_arm_signals), so the output is zero from the next
+ * frame whatever the Python loop is doing.
  * A fault latches on a scheduler-class error (hduIsSchedulerError: "a communication, timing or
  * general scheduler error that would prevent proper operation of the servo loop"; ErrorHandling.c
  * quits on it), on device faults reported for longer than device_fault_clear, on

@@ -22,7 +22,8 @@ Device-side watchdog and errors by class (see ``hd_servo.c`` for the vendor
 sources): the callback outputs zero whenever the command is older than
 ``command_timeout_s`` (default 3 ms) and resumes by itself on a fresh one;
 HD_WARM_MOTORS turns forces off until the device stops reporting it; force
-and velocity errors zero the next frame and latch only after
+and velocity errors zero the next frame, then the output ramps back over
+``force_error_ramp_s`` (50 ms), and they latch only after
 ``force_error_limit`` of them within ``force_error_window_s``; a device fault
 (the hardware watchdog cutting forces) zeroes the output until it clears and
 latches if it does not clear within ``device_fault_clear_s``; scheduler-class
@@ -34,23 +35,40 @@ more than ``stall_timeout_s`` (confirmed once more a period later, so a pause
 of the whole machine is not taken for a stalled servo) latches
 ``DEV_STALLED``.
 
-Lifecycle (vendor order: Calibration.c, ErrorHandling.c in the OpenHaptics examples)
------------------------------------------------------------------------------------
-``start()``: ``hdInitDevice(name)`` -> ``hdMakeCurrentDevice`` -> nominal max
-and continuous force -> ``hdGetIntegerv(HD_CALIBRATION_STYLE)`` ->
-``hdEnable(HD_FORCE_OUTPUT)`` -> ``hdSetSchedulerRate`` -> ``hdStartScheduler``
--> calibration (``hdCheckCalibration`` in a synchronous callback;
-NEEDS_UPDATE: ``hdUpdateCalibration`` with the preferred supported style, as
-Calibration.c prefers auto over inkwell over encoder reset; NEEDS_MANUAL_INPUT:
-refuse with ``DEV_NOT_CALIBRATED`` -- put the stylus in the inkwell) -> the
-first sample (synchronous) -> schedule the native servo callback -> wait for
-its first frames.  Every step is checked with ``hdGetError``; a failure tears
-down what was set up and raises :class:`~devices.base.DeviceError` with the HD
-code and name.
+Lifecycle (the vendor's order: Calibration.c, ErrorHandling.c in the OpenHaptics examples)
+--------------------------------------------------------------------------------------
+``start()``: ``hdInitDevice(name)`` -> ``hdMakeCurrentDevice`` -> every state
+query (model, nominal max and continuous force, ``HD_CALIBRATION_STYLE``):
+from the application thread they are safe only while the scheduler is not
+running -> ``hdEnable(HD_FORCE_OUTPUT)`` -> ``hdSetSchedulerRate`` ->
+``hdStartScheduler`` -> calibration as Calibration.c does it, one frame per
+tick: ``hdCheckCalibration`` inside a frame in one synchronous callback; on
+NEEDS_UPDATE ``hdUpdateCalibration`` (the preferred supported style: auto over
+inkwell over encoder reset) in a callback of its own, without a frame, and the
+state read again in a later tick; NEEDS_MANUAL_INPUT: refuse with
+``DEV_NOT_CALIBRATED`` (put the stylus in the inkwell) -> the first sample
+(synchronous) -> schedule the native servo callback -> arm its SIGINT/SIGTERM
+handler -> wait for its first frames.  Every step is checked with
+``hdGetError``; a failure tears down what was set up and raises
+:class:`~devices.base.DeviceError` with the HD code and name.
+
+One error stack (OpenHaptics_ProgGuide.pdf, "Error Handling"): errors the
+servo callback finds on the stack before its own first call of a tick are not
+its own; an application-thread call's error is handed back and reported by the
+call's check (never latching the servo), and a device-class error the
+application pops is handed to the servo callback.  The device's transients
+(warm motors, force and velocity errors, a device fault) never fail start().
+
+One Touch per process: OpenHaptics has one scheduler per process and this
+driver's servo callback serves one device; a second ``start()`` in the process
+is refused with ``DEV_SCHEDULER_BUSY``.  Run one agent process per device.
 
 ``stop()``: zero the output and wait for a frame that sends it ->
-``hdUnschedule`` -> ``hdStopScheduler`` -> ``hdDisable(HD_FORCE_OUTPUT)`` ->
-``hdDisableDevice``.  Idempotent; safe after errors and after a failed start.
+``hdStopScheduler`` -> ``hdUnschedule`` -> ``hdMakeCurrentDevice`` ->
+``hdDisable(HD_FORCE_OUTPUT)`` -> ``hdDisableDevice``.  Idempotent; safe after
+errors and after a failed start; SIGINT/SIGTERM during it are held until it is
+done.  The first SIGINT or SIGTERM after start() already zeroes the output at
+the next servo frame (a native handler in front of Python's).
 
 Units, frame, limits
 --------------------
