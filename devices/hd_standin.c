@@ -394,6 +394,16 @@ typedef struct {
     double wd_cut_t;                  /* while tripped: when the motors were cut */
     int wd_tripped;
     int sched_running;                /* the scheduler runs (mirror, under dev_mu) */
+    /* one frame per device per scheduler tick (HD_ONE_FRAME_LIMIT) */
+    int one_frame_limit;              /* the capability, on after hdInitDevice */
+    unsigned long long tick_id;       /* number of the scheduler tick under way (run_tick) */
+    unsigned long long done_tick;     /* tick in which the last outermost frame was completed */
+    int done_valid;                   /* done_tick is of this scheduler run */
+    /* state queries from a thread other than the scheduler's while it runs */
+    pthread_t servo_tid;              /* the scheduler thread, once it has started */
+    int servo_tid_set;
+    unsigned long long app_queries;
+    HDenum app_first_query;           /* parameter of the first one (0: none) */
     /* motor temperature (persists across sessions) */
     double temp[3];
     double th_peak, th_cool, th_clear;
@@ -470,6 +480,10 @@ static void set_defaults_locked(void)
     dev.wd_recover = WD_RECOVER_S;
     dev.wd_last_feed = dev.wd_ok_since = dev.wd_cut_t = -1.0;
     dev.wd_tripped = 0;
+    dev.one_frame_limit = 1;
+    dev.done_valid = 0;
+    dev.app_queries = 0;
+    dev.app_first_query = 0;
     dev.temp[0] = dev.temp[1] = dev.temp[2] = 0.0;
     dev.th_peak = TH_PEAK_S;
     dev.th_cool = TH_COOL_S;
@@ -1362,6 +1376,11 @@ static int write_report_locked(const char *path, const char *when)
         fprintf(f, "  \"rate_jitter_hz\": [%.17g, %.17g],\n", jmin, jmax);
     else
         fprintf(f, "  \"rate_jitter_hz\": null,\n");
+    fprintf(f, "  \"app_thread_queries\": %llu,\n", dev.app_queries);
+    if (dev.app_queries)
+        fprintf(f, "  \"first_app_thread_query\": \"0x%04x\",\n", dev.app_first_query);
+    else
+        fprintf(f, "  \"first_app_thread_query\": null,\n");
     fprintf(f, "  \"trace_rows\": %llu,\n  \"trace_dropped\": %llu,\n",
             (unsigned long long)dev.trace_n, dev.trace_dropped);
     const char *fn = dev.fault ? error_name(dev.fault) : NULL;
@@ -1413,6 +1432,20 @@ static int check_handle_locked(HHD h)
         return 0;
     }
     return 1;
+}
+
+/* A state query made from a thread other than the scheduler's while the scheduler runs (see
+ * "Thread rules" in the header comment): counted, no HD error -- the vendor documents the call
+ * as unsafe, not as an error.  `what` is the parameter (HD_STANDIN_QUERY_CHECK_CALIBRATION for
+ * hdCheckCalibration). */
+static void note_query_locked(HDenum what)
+{
+    if (!dev.sched_running)
+        return;
+    if (dev.servo_tid_set && pthread_equal(pthread_self(), dev.servo_tid))
+        return;
+    if (dev.app_queries++ == 0)
+        dev.app_first_query = what;
 }
 
 HHD hdInitDevice(const char *name)
@@ -1491,6 +1524,10 @@ HHD hdInitDevice(const char *name)
     dev.force_enabled = 0;
     dev.fault = 0;
     dev.frame_depth = 0;
+    dev.one_frame_limit = 1;
+    dev.done_valid = 0;
+    dev.app_queries = 0;
+    dev.app_first_query = 0;
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
     dev.wd_last_feed = now_s();
@@ -1560,6 +1597,22 @@ void hdBeginFrame(HHD h)
 {
     pthread_mutex_lock(&dev_mu);
     if (check_handle_locked(h)) {
+        dev.current = 1;                     /* "automatically makes the supplied device current" */
+        /* One frame per device per scheduler tick (OpenHaptics_Ref.pdf, hdBeginFrame): "Only one
+         * frame is allowed per device per scheduler tick unless HD_ONE_FRAME_LIMIT is disabled.
+         * However, frames for the same device can be nested within a scheduler tick."  Errors:
+         * "HD_ILLEGAL_BEGIN if a frame was already completed for the current device within the
+         * current scheduler tick."  Only an outermost begin is checked (a nested one is
+         * allowed), and only while the scheduler runs: without it there is no scheduler tick
+         * (see "Frames" in the header comment).  The rejected begin opens no frame and takes no
+         * snapshot: a set before the matching hdEndFrame is HD_FRAME_ERROR and that hdEndFrame
+         * is HD_ILLEGAL_END ("called without a matching hdBeginFrame()", Ref Table A-15). */
+        if (dev.frame_depth == 0 && dev.one_frame_limit && dev.sched_running && dev.done_valid &&
+            dev.done_tick == dev.tick_id) {
+            push_error(HD_ILLEGAL_BEGIN, 0, h);
+            pthread_mutex_unlock(&dev_mu);
+            return;
+        }
         if (dev.frame_depth++ == 0) {
             if (!dev.sched_running)
                 __atomic_store_n(&ts_ref_ns, now_ns(), __ATOMIC_RELEASE);
@@ -1581,13 +1634,14 @@ static double norm3(const double *v)
     return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
 }
 
-/* the frame's request changes from the previous frame's by more than the impulse limit:
- * max(|dF|, |dtau| / 0.135 m) per nominal servo period, N/ms */
-static int impulse_exceeded_locked(void)
+/* the frame's request (`force`: the Cartesian force it sends, zero when the joint torque
+ * overrides it) changes from the previous frame's by more than the impulse limit:
+ * max(|dF|, |dtau| / TORQUE_ARM) per nominal servo period, N/ms */
+static int impulse_exceeded_locked(const double *force)
 {
     double df[3], dt[3];
     for (int j = 0; j < 3; j++) {
-        df[j] = dev.pend_force[j] - dev.prev_req_force[j];
+        df[j] = force[j] - dev.prev_req_force[j];
         dt[j] = 1e-3 * (dev.pend_torque_mNm[j] - dev.prev_req_torque_mNm[j]) / TORQUE_ARM;
     }
     unsigned long hz = __atomic_load_n(&rate_hz, __ATOMIC_RELAXED);
@@ -1615,13 +1669,24 @@ void hdEndFrame(HHD h)
             push_error(HD_ILLEGAL_END, 0, h);
         } else if (--dev.frame_depth == 0) {
             double t_commit = now_s();
+            dev.done_tick = dev.tick_id;     /* a frame completed in this tick (HD_ILLEGAL_BEGIN) */
+            dev.done_valid = dev.sched_running;
             wd_check_locked(t_commit, 1);    /* a commit updates the device */
             account_frame_locked();
+            /* Joint torque overrides force (OpenHaptics_ProgGuide.pdf, "Force/Torque Control"):
+             * "setting the value of HD_CURRENT_JOINT_TORQUE will override the HD_CURRENT_FORCE
+             * value".  The text gives no order, so a frame that set the joint torque (any value,
+             * before or after the force) sends no Cartesian force: the force is neither output
+             * nor checked against the limits.  hdGetDoublev(HD_CURRENT_FORCE) in the frame still
+             * returns what was set ("will return whatever value the user set"). */
+            double eff_force[3];
+            for (int j = 0; j < 3; j++)
+                eff_force[j] = dev.pend_torque_set ? 0.0 : dev.pend_force[j];
             if (dev.fault) {
                 zero_command_locked();
                 push_error(dev.fault, -(int)dev.fault, h);
             } else {
-                double fn = norm3(dev.pend_force);
+                double fn = norm3(eff_force);
                 double tmax_mNm = 1e3 * dev.max_force * TORQUE_ARM;
                 int over = fn > dev.max_force * (1.0 + FORCE_TOL);
                 for (int j = 0; j < 3; j++)
@@ -1629,7 +1694,7 @@ void hdEndFrame(HHD h)
                 if (over) {
                     zero_command_locked();
                     push_error(HD_EXCEEDED_MAX_FORCE, 0, h);
-                } else if (dev.impulse_check && impulse_exceeded_locked()) {
+                } else if (dev.impulse_check && impulse_exceeded_locked(eff_force)) {
                     zero_command_locked();
                     dev.st.impulse_errors++;
                     push_error(HD_EXCEEDED_MAX_FORCE_IMPULSE, 0, h);
@@ -1638,7 +1703,7 @@ void hdEndFrame(HHD h)
                     dev.st.velocity_errors++;
                     push_error(HD_EXCEEDED_MAX_VELOCITY, 0, h);
                 } else {
-                    memcpy(dev.force, dev.pend_force, sizeof dev.force);
+                    memcpy(dev.force, eff_force, sizeof dev.force);
                     memcpy(dev.torque_mNm, dev.pend_torque_mNm, sizeof dev.torque_mNm);
                 }
                 if (dev.warm) {              /* every frame while warm, output on or off */
@@ -1646,7 +1711,7 @@ void hdEndFrame(HHD h)
                     push_error(HD_WARM_MOTORS, 0, h);
                 }
             }
-            memcpy(dev.prev_req_force, dev.pend_force, sizeof dev.prev_req_force);
+            memcpy(dev.prev_req_force, eff_force, sizeof dev.prev_req_force);
             memcpy(dev.prev_req_torque_mNm, dev.pend_torque_mNm, sizeof dev.prev_req_torque_mNm);
             commit_motor_torque_locked();
             memcpy(dev.last_force, dev.force, sizeof dev.force);
@@ -1674,6 +1739,8 @@ static void set_cap_locked(HDenum cap, int on)
         dev.vel_check = on;
     } else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT) {
         dev.impulse_check = on;
+    } else if (cap == HD_ONE_FRAME_LIMIT) {
+        dev.one_frame_limit = on;
     }
 }
 
@@ -1712,6 +1779,8 @@ HDboolean hdIsEnabled(HDenum cap)
             on = dev.vel_check;
         else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT)
             on = dev.impulse_check;
+        else if (cap == HD_ONE_FRAME_LIMIT)
+            on = dev.one_frame_limit;
     }
     pthread_mutex_unlock(&dev_mu);
     return (HDboolean)on;
@@ -1753,14 +1822,12 @@ static int double_param(HDenum p)
     }
 }
 
-void hdGetDoublev(HDenum pname, HDdouble *p)
+/* hdGetDoublev's answer; 1, or 0 with the error pushed */
+static int get_doublev_locked(HDenum pname, HDdouble *p)
 {
-    pthread_mutex_lock(&dev_mu);
-    ensure_defaults_locked();
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
-        pthread_mutex_unlock(&dev_mu);
-        return;
+        return 0;
     }
     /* inside a frame: the frame's snapshot; outside: the live state; as the device believes
      * it (calibration error), then an injected non-finite reading */
@@ -1801,11 +1868,15 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
     case HD_NOMINAL_MAX_CONTINUOUS_FORCE:
         p[0] = dev.max_cont_force;
         break;
+    /* outside a frame: "HD_CURRENT_FORCE will return the force that was set in the previous
+     * frame" (OpenHaptics_ProgGuide.pdf, "State"), i.e. the request, not what the stand-in
+     * committed after zeroing or the joint torque override */
     case HD_CURRENT_FORCE:
-        memcpy(p, dev.frame_depth > 0 ? dev.pend_force : dev.force, 3 * sizeof(double));
+        memcpy(p, dev.frame_depth > 0 ? dev.pend_force : dev.st.last_req_force, 3 * sizeof(double));
         break;
     case HD_CURRENT_JOINT_TORQUE:
-        memcpy(p, dev.frame_depth > 0 ? dev.pend_torque_mNm : dev.torque_mNm, 3 * sizeof(double));
+        memcpy(p, dev.frame_depth > 0 ? dev.pend_torque_mNm : dev.st.last_req_torque_mNm,
+               3 * sizeof(double));
         break;
     case HD_MOTOR_TEMPERATURE:
         for (int j = 0; j < 3; j++)
@@ -1825,6 +1896,45 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
         break;
     default:
         push_error(integer_param(pname) ? HD_INVALID_INPUT_TYPE : HD_INVALID_ENUM, 0, DEV_HANDLE);
+        return 0;
+    }
+    return 1;
+}
+
+/* values hdGetDoublev writes for a parameter (1 or 3) */
+static int double_param_count(HDenum p)
+{
+    switch (p) {
+    case HD_CURRENT_JOINT_ANGLES: case HD_CURRENT_GIMBAL_ANGLES: case HD_CURRENT_POSITION:
+    case HD_CURRENT_VELOCITY: case HD_CURRENT_FORCE: case HD_CURRENT_JOINT_TORQUE:
+    case HD_MOTOR_TEMPERATURE:
+        return 3;
+    default:
+        return 1;
+    }
+}
+
+void hdGetDoublev(HDenum pname, HDdouble *p)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
+    get_doublev_locked(pname, p);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+/* the same parameters as hdGetDoublev, as floats (OpenHaptics_Ref.pdf, hdGet: "void
+ * hdGetFloatv(HDenum pname, HDfloat *params)"; the vendor's examples read e.g.
+ * HD_NOMINAL_MAX_FORCE this way) */
+void hdGetFloatv(HDenum pname, HDfloat *p)
+{
+    HDdouble d[3];
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
+    if (get_doublev_locked(pname, d)) {
+        for (int i = 0; i < double_param_count(pname); i++)
+            p[i] = (HDfloat)d[i];
     }
     pthread_mutex_unlock(&dev_mu);
 }
@@ -1833,6 +1943,7 @@ void hdGetIntegerv(HDenum pname, HDint *p)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(pname);
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
         pthread_mutex_unlock(&dev_mu);
@@ -1870,6 +1981,7 @@ void hdGetBooleanv(HDenum pname, HDboolean *p)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(pname);
     if (!dev.initialized)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     else if (pname == HD_CURRENT_INKWELL_SWITCH)
@@ -1883,6 +1995,8 @@ void hdGetBooleanv(HDenum pname, HDboolean *p)
 HDstring hdGetString(HDenum pname)
 {
     pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
     const char *r = "";
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
@@ -1917,7 +2031,11 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
     } else if (pname != HD_CURRENT_FORCE && pname != HD_CURRENT_JOINT_TORQUE) {
         push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
     } else if (dev.frame_depth <= 0) {
-        push_error(HD_INVALID_OPERATION, 0, DEV_HANDLE);
+        /* the force outputs are restricted to a frame: "Setting state for a device, outside a
+         * frame for that device" is a frame error (OpenHaptics_ProgGuide.pdf, "Frames");
+         * HD_FRAME_ERROR: "A function that is restricted to being called within a frame was
+         * called outside of one" (OpenHaptics_Ref.pdf, Table A-15) */
+        push_error(HD_FRAME_ERROR, 0, DEV_HANDLE);
     } else if (!(isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]))) {
         dev.st.nonfinite_rejected++;
         push_error(HD_INVALID_VALUE, 0, DEV_HANDLE);
@@ -1932,10 +2050,14 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
 }
 
 /* ------------------------------------------------------------ calibration */
+/* Not restricted to a frame: the vendor's Calibration.c calls it outside one
+ * (UpdateCalibrationCallback), but always through the scheduler once it runs, so it counts as a
+ * state query (note_query_locked). */
 HDenum hdCheckCalibration(void)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(HD_STANDIN_QUERY_CHECK_CALIBRATION);
     if (!dev.initialized)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     HDenum c = dev.cal_state;
@@ -1943,6 +2065,7 @@ HDenum hdCheckCalibration(void)
     return c;
 }
 
+/* not restricted to a frame either (Calibration.c, UpdateCalibrationCallback) */
 void hdUpdateCalibration(HDenum style)
 {
     pthread_mutex_lock(&dev_mu);
@@ -2009,6 +2132,7 @@ static void run_tick(void)
             dev.win_ticks = 0;
         }
     }
+    dev.tick_id++;                           /* a new scheduler tick: a new frame is allowed */
     apply_injections_locked();
     integrate_locked(t);
     wd_check_locked(t, 0);                   /* a stall between ticks */
@@ -2106,6 +2230,10 @@ int hdStandinSchedulerPriority(void)
 static void *scheduler_main(void *arg)
 {
     (void)arg;
+    pthread_mutex_lock(&dev_mu);
+    dev.servo_tid = pthread_self();          /* queries from here are the servo loop's */
+    dev.servo_tid_set = 1;
+    pthread_mutex_unlock(&dev_mu);
     servo_thread_priority();
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
@@ -2141,7 +2269,13 @@ void hdStartScheduler(void)
 {
     pthread_mutex_lock(&sch_mu);
     if (sch_running) {
+        /* "There is only one scheduler, so it needs to be started once" (OpenHaptics_Ref.pdf,
+         * hdStartScheduler; OpenHaptics_ProgGuide.pdf, "Haptic Device Operations": "there is only
+         * one scheduler so it just needs to be started once").  The Ref names no error for a
+         * second start; HD_INVALID_OPERATION ("The operation could not be performed", Table
+         * A-15) is an ASSUMPTION.  The running scheduler is not disturbed. */
         pthread_mutex_unlock(&sch_mu);
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
         return;
     }
     __atomic_store_n(&sch_stop, 0, __ATOMIC_RELEASE);
@@ -2149,6 +2283,8 @@ void hdStartScheduler(void)
     ensure_defaults_locked();
     dev.t_phys = -1.0;                       /* the plant starts now */
     dev.sched_running = 1;
+    dev.done_valid = 0;                      /* no frame completed in this run's ticks yet */
+    dev.servo_tid_set = 0;
     dev.wd_last_feed = now_s();              /* the watchdog counts from now */
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
@@ -2188,6 +2324,8 @@ void hdStopScheduler(void)
     sch_running = 0;
     pthread_mutex_lock(&dev_mu);
     dev.sched_running = 0;                   /* no servo loop: the watchdog is not armed */
+    dev.servo_tid_set = 0;
+    dev.done_valid = 0;
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
     pthread_mutex_unlock(&dev_mu);
@@ -2530,6 +2668,22 @@ int hdStandinSchedulerRunning(void)
     int r = sch_running;
     pthread_mutex_unlock(&sch_mu);
     return r;
+}
+
+unsigned long long hdStandinAppThreadQueries(void)
+{
+    pthread_mutex_lock(&dev_mu);
+    unsigned long long n = dev.app_queries;
+    pthread_mutex_unlock(&dev_mu);
+    return n;
+}
+
+unsigned int hdStandinFirstAppThreadQuery(void)
+{
+    pthread_mutex_lock(&dev_mu);
+    unsigned int w = dev.app_first_query;
+    pthread_mutex_unlock(&dev_mu);
+    return w;
 }
 
 int hdStandinIsInitialized(void)

@@ -24,6 +24,7 @@ typedef unsigned long HDSchedulerHandle;
 typedef unsigned short HDushort;
 typedef unsigned char HDboolean;
 typedef double HDdouble;
+typedef float HDfloat;
 typedef int HDint;
 typedef const char *HDstring;
 typedef unsigned int HDWaitCode;
@@ -125,6 +126,7 @@ void hdEnable(HDenum cap);
 void hdDisable(HDenum cap);
 HDboolean hdIsEnabled(HDenum cap);
 void hdGetDoublev(HDenum pname, HDdouble *params);
+void hdGetFloatv(HDenum pname, HDfloat *params);
 void hdGetIntegerv(HDenum pname, HDint *params);
 void hdGetBooleanv(HDenum pname, HDboolean *params);
 HDstring hdGetString(HDenum pname);
@@ -335,6 +337,17 @@ int hdStandinSchedulerRunning(void);
  * hdStartScheduler starts it, and runs at normal priority where the OS refuses. */
 int hdStandinSchedulerPriority(void);
 int hdStandinIsInitialized(void);
+/* State queries (hdGetDoublev, hdGetFloatv, hdGetIntegerv, hdGetBooleanv, hdGetString,
+ * hdCheckCalibration) made from a thread other than the scheduler thread while the scheduler
+ * runs, which the vendor documents as unsafe ("These calls can be made safely in the
+ * application, but only when the scheduler is not running", OpenHaptics_ProgGuide.pdf, "Haptic
+ * Device Operations").  Counted, never an HD error.  Reset by hdInitDevice and hdStandinReset;
+ * also in the HD_STANDIN_REPORT JSON ("app_thread_queries", "first_app_thread_query").
+ * hdStandinFirstAppThreadQuery: the parameter of the first one (HD_STANDIN_QUERY_CHECK_CALIBRATION
+ * for hdCheckCalibration), 0 if none. */
+#define HD_STANDIN_QUERY_CHECK_CALIBRATION 0x10000u
+unsigned long long hdStandinAppThreadQueries(void);
+unsigned int hdStandinFirstAppThreadQuery(void);
 /* ---- stand-in controls for the modelled device behaviours (NOT part of the HD API) ----
  * Environment variables (all read at every hdInitDevice; a malformed value makes hdInitDevice
  * print the reason on stderr, push HD_INVALID_VALUE (internal -2) and return HD_INVALID_HANDLE,
