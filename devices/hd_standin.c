@@ -24,19 +24,23 @@
  *   from a callback), so the caller may free the callback afterwards.
  * - Frames: hdBeginFrame (outermost) snapshots the state and clears the
  *   pending command; hdSetDoublev(HD_CURRENT_FORCE / HD_CURRENT_JOINT_TORQUE)
- *   is only legal inside a frame (else HD_INVALID_OPERATION); hdEndFrame
+ *   is only legal inside a frame (else HD_FRAME_ERROR); hdEndFrame
  *   (outermost) commits the command to the motors.  A frame that sets
- *   nothing commits zero.  Force and joint torque add: at the commit the
- *   motor torque tau = J(q)^T F + tau_joint is computed at the joint angles
- *   of that moment (those the frame read) and held until the next commit
- *   (zero-order hold, as the project's simulator holds tau over a tick).
+ *   nothing commits zero.  Joint torque overrides force: a frame that set
+ *   HD_CURRENT_JOINT_TORQUE sends no Cartesian force.  At the commit the
+ *   motor torque tau = J(q)^T F + tau_joint (F = 0 when overridden) is
+ *   computed at the joint angles of that moment (those the frame read) and
+ *   held until the next commit (zero-order hold, as the project's simulator
+ *   holds tau over a tick).  One outermost frame per device per scheduler
+ *   tick (HD_ILLEGAL_BEGIN).  See "Frames and threads" below.
  *   The motors output only if hdEnable(HD_FORCE_OUTPUT) was called (off
  *   after hdInitDevice).
  * - Force limit: at commit, |F| > HD_NOMINAL_MAX_FORCE, or any
- *   |tau_joint| > HD_NOMINAL_MAX_FORCE * 0.135 m (fixed, whatever the
- *   geometry), raises
+ *   |tau_joint| > HD_NOMINAL_MAX_FORCE * TORQUE_ARM (0.135 m, fixed, whatever
+ *   the geometry; an ASSUMPTION), raises
  *   HD_EXCEEDED_MAX_FORCE and that frame outputs zero (relative tolerance
- *   1e-6).  Then, in this order, the force-impulse and the velocity limits
+ *   1e-6; the zero frame is an ASSUMPTION, see the table below).  Then, in
+ *   this order, the force-impulse and the velocity limits
  *   (HD_EXCEEDED_MAX_FORCE_IMPULSE / _VELOCITY, that frame outputs zero; one
  *   error per frame), and HD_WARM_MOTORS every frame while the motors are
  *   warm; see "Device safety" below.
@@ -95,7 +99,83 @@
  * github.com/danepowell/openhaptics (headers usr/include/HD/, examples
  * usr/share/3DTouch/examples/HD/console/, manuals usr/share/3DTouch/doc/
  * OpenHaptics_Ref.pdf and OpenHaptics_ProgGuide.pdf).  Every figure that
- * no public source gives is marked ASSUMPTION and is settable.
+ * no public source gives is marked ASSUMPTION and listed in the table at the
+ * end of this comment (also docs/standin.md).
+ *
+ * Frames and threads (the rules the vendor's library enforces).
+ *   1. One frame per device per scheduler tick.  OpenHaptics_Ref.pdf,
+ *   hdBeginFrame: "Only one frame is allowed per device per scheduler tick
+ *   unless HD_ONE_FRAME_LIMIT is disabled. However, frames for the same device
+ *   can be nested within a scheduler tick."  Errors: "HD_ILLEGAL_BEGIN if a
+ *   frame was already completed for the current device within the current
+ *   scheduler tick."  OpenHaptics_ProgGuide.pdf, "Frames" (troubleshooting):
+ *   frame errors include "Having more than one frame for a particular device
+ *   within a single scheduler tick, if HD_ONE_FRAME_LIMIT is enabled"; its
+ *   example schedules a begin at HD_MAX_SCHEDULER_PRIORITY and an end at
+ *   HD_MIN_SCHEDULER_PRIORITY, so other callbacks' frames nest inside.  (The
+ *   Ref's Table A-15 also says HD_ILLEGAL_BEGIN is for a begin "when already in
+ *   that device's frame"; that contradicts the nesting the hdBeginFrame page
+ *   and the ProgGuide example allow, so nesting is allowed here.)  Model: an
+ *   outermost hdBeginFrame while the scheduler runs, in a tick in which an
+ *   outermost frame of the device was already completed (hdEndFrame), raises
+ *   HD_ILLEGAL_BEGIN -- whichever thread calls it (the tick is the scheduler's
+ *   tick under way: the limit is per device, not per thread).  The rejected
+ *   begin does nothing (no snapshot, no frame opened): sets before the
+ *   matching end are HD_FRAME_ERROR and the end is HD_ILLEGAL_END ("hdEndFrame()
+ *   for a device was called without a matching hdBeginFrame()", Table A-15).
+ *   While the scheduler is stopped there is no scheduler tick, so frames the
+ *   application makes then (allowed: "These calls can be made safely in the
+ *   application, but only when the scheduler is not running", ProgGuide
+ *   "Haptic Device Operations") are not limited.  hdDisable(HD_ONE_FRAME_LIMIT)
+ *   (0x4004, OH hdDefines.h; on after hdInitDevice: "Most are turned on by
+ *   default", Ref hdEnable) lifts the limit.
+ *   2. Setting force outputs outside a frame: HD_FRAME_ERROR, "A function that
+ *   is restricted to being called within a frame was called outside of one"
+ *   (Ref Table A-15); ProgGuide "Haptic Frames": "Setting state outside a frame
+ *   typically results in an error"; "Frames": "Setting state for a device,
+ *   outside a frame for that device".  Restricted: HD_CURRENT_FORCE and
+ *   HD_CURRENT_JOINT_TORQUE.  The software limits (HD_SOFTWARE_VELOCITY_LIMIT,
+ *   HD_SOFTWARE_FORCE_IMPULSE_LIMIT) stay settable anywhere (the manuals say
+ *   "typically"; a reading, in the table).  Getting state outside a frame is
+ *   legal: it "typically returns the state from the last frame" (ProgGuide
+ *   "Haptic Frames").  hdCheckCalibration / hdUpdateCalibration are not
+ *   restricted: OH Calibration/Calibration.c calls them outside a frame
+ *   (UpdateCalibrationCallback).
+ *   3. Joint torque overrides force.  ProgGuide "Force/Torque Control"
+ *   (Caution): "setting the value of HD_CURRENT_JOINT_TORQUE will override the
+ *   HD_CURRENT_FORCE value, although setting HD_CURRENT_GIMBAL_TORQUE will not
+ *   affect the value of HD_CURRENT_FORCE."  No order is given, so a frame that
+ *   set the joint torque (any value, before or after the force) commits the
+ *   joint torque alone; the force is neither output nor checked.
+ *   4. One error stack.  ProgGuide "Error Handling" (troubleshooting): "There
+ *   is only one error stack, so errors that occur in the scheduler thread will
+ *   appear when queried by the application."  One process-wide stack here.
+ *   5. One scheduler.  Ref hdStartScheduler: "There is only one scheduler, so
+ *   it needs to be started once, no matter how many devices one is using."  A
+ *   second hdStartScheduler while it runs raises HD_INVALID_OPERATION (no code
+ *   is documented: an ASSUMPTION) and leaves it running.  hdInitDevice of an
+ *   open device: "HD_DEVICE_ALREADY_INITIATED if the device was already
+ *   initiated" (Ref hdInitDevice).
+ *   6. State queries from the application while the scheduler runs.
+ *   ProgGuide "Haptic Device Operations": "Directly making calls to getting
+ *   state, starting and ending frames, enabling and disabling capabilities,
+ *   etc. within the application is not thread safe and will typically result
+ *   in an error. These calls can be made safely in the application, but only
+ *   when the scheduler is not running."  The vendor names no error code, so
+ *   none is raised: hdGetDoublev / hdGetFloatv / hdGetIntegerv /
+ *   hdGetBooleanv / hdGetString / hdCheckCalibration (a query of the device:
+ *   Calibration.c makes it through the scheduler once that runs) from a thread
+ *   other than the scheduler's while it runs are counted
+ *   (hdStandinAppThreadQueries, the report's "app_thread_queries").
+ *   hdGetError, hdGetErrorString, hdGetCurrentDevice, hdIsEnabled and
+ *   hdGetSchedulerTimeStamp are not counted (not device state queries).
+ *   Not modelled: the amplifiers' recovery after an HD_EXCEEDED_* error,
+ *   "Whenever an HD_EXCEEDED error occurs, the device amplifiers will toggle and
+ *   then ramp to normal output" (ProgGuide "No Forces"; HD_FORCE_RAMPING_RATE,
+ *   Ref Table A-9, N/s, "the rate that the device ramps up forces when the
+ *   scheduler is started or after an error"): here the errored frame outputs
+ *   zero and the next one is output in full.  Nor does a query outside a frame
+ *   return the last frame's snapshot: it reads the live plant.
  *
  * Servo watchdog.  OH ErrorHandling/ErrorHandling.c, SimulateTimeoutCallback:
  *   "Performs a sleep in the servo loop thread, which will cause the hardware
@@ -162,13 +242,11 @@
  *   torque| / (continuous force x 0.135 m)): heating only above the
  *   continuous rating, dT/dt = max(r^2-1,0)/(((peak/cont)^2-1) t_peak) -
  *   T/tau_cool; warm at T >= 1 (motors output zero), clear when all T <
- *   clear.  t_peak 20 s, tau_cool 60 s, clear 0.5 are ASSUMPTIONS
- *   (hdStandinSetThermal, HD_STANDIN_THERMAL).  Heating only above the
- *   continuous rating agrees with one public measurement on a real Touch:
- *   HD_MOTOR_TEMPERATURE "flat at ~1e-10 through 12 s of sustained 0.5 N"
- *   (below the 0.88 N continuous force; a findings note in a public
- *   HIL-teleoperation repository found by the code index, its name not
- *   shown).
+ *   clear.  The model itself (its form, heating only above the continuous
+ *   rating, the warm threshold T >= 1 cutting the output, the hysteresis) and
+ *   t_peak 20 s, tau_cool 60 s, clear 0.5 are ASSUMPTIONS (hdStandinSetThermal,
+ *   HD_STANDIN_THERMAL): no public source describes how a Touch's motors heat
+ *   or what the library does at the warm threshold beyond raising the error.
  *
  * Device safety -- force impulse and velocity.  OH_Ref Table A-9 (set) / A-5 (get):
  *   HD_SOFTWARE_VELOCITY_LIMIT in mm/s; HD_SOFTWARE_FORCE_IMPULSE_LIMIT in
@@ -177,17 +255,15 @@
  *   both are also hdEnable/hdDisable capabilities; Table A-15:
  *   HD_EXCEEDED_MAX_FORCE_IMPULSE / HD_EXCEEDED_MAX_VELOCITY are "Device
  *   warning"s.  OH ErrorHandling.c SimulateKick: "The HDAPI should detect the
- *   kick using either its velocity or force impulse detection."  Defaults
- *   1200 mm/s and 4 N: the comments "// Default 1200 mm/s" and "// Default
- *   4 N" beside hdGetFloatv(HD_SOFTWARE_VELOCITY_LIMIT / _FORCE_IMPULSE_LIMIT)
- *   in a public OpenHaptics application (Haptics.cpp of "GlutGLSL", M. Jones
- *   2009, found by the code index; its repository name is not shown; the
- *   device model is not stated).  Model, at each outermost hdEndFrame: the
- *   impulse is max(|F - F_prev|, |tau - tau_prev| / 0.135 m) over the nominal
- *   servo period in ms (prev = the previous frame's request); the velocity is
- *   |HD_CURRENT_VELOCITY| now, checked only while force output is on.  An
- *   exceeded limit zeroes that frame's output and raises the error.  The
- *   amplifiers' ramp back after an error (OH_ProgGuide 10-11) is not modelled.
+ *   kick using either its velocity or force impulse detection."  The defaults
+ *   1200 mm/s and 4 N/ms are ASSUMPTIONS: no verifiable public source gives the
+ *   Touch's values.  Model, at each outermost hdEndFrame: the impulse is
+ *   max(|F - F_prev|, |tau - tau_prev| / TORQUE_ARM) over the nominal servo
+ *   period in ms (prev = the previous frame's request as sent: F = 0 when the
+ *   joint torque overrode it); the velocity is |HD_CURRENT_VELOCITY| now,
+ *   checked only while force output is on.  An exceeded limit zeroes that
+ *   frame's output and raises the error.  The amplifiers' ramp back after an
+ *   error (ProgGuide "No Forces") is not modelled.
  *
  * Servo rate.  OH_Ref Table A-6: HD_UPDATE_RATE "the average update rate of
  *   the device, i.e. the number of updates that the scheduler performs per
@@ -204,6 +280,45 @@
  *   3-1).  hdWaitForCompletion(HD_WAIT_CHECK_STATUS) "returns whether the
  *   scheduler operation for the given handle is still scheduled" (OH
  *   hdScheduler.h); the examples poll it to see that the servo callback ended.
+ *
+ * ASSUMPTIONS -- figures and behaviours no public source gives (the same table in docs/standin.md)
+ * ------------------------------------------------------------------------------------------------
+ *  what                                   value                    settable
+ *  TORQUE_ARM: joint torque limit =       0.135 m (link length)    no (#define TORQUE_ARM)
+ *    HD_NOMINAL_MAX_FORCE x arm; joint
+ *    torque -> force for the impulse
+ *  a frame over the force limit outputs   zero for that frame      no
+ *    zero (the Ref documents the error and
+ *    HD_MAX_FORCE_CLAMPING "clamp the
+ *    overall force output magnitude to the
+ *    maximum achievable", Table A-10; the
+ *    ProgGuide says the amplifiers "toggle
+ *    and then ramp"); no clamping modelled
+ *  no ramp back after HD_EXCEEDED_*        next frame in full       no
+ *  HD_SOFTWARE_VELOCITY_LIMIT default     1200 mm/s                hdSetDoublev, per session
+ *  HD_SOFTWARE_FORCE_IMPULSE_LIMIT        4 N/ms (per nominal      hdSetDoublev, per session
+ *    default, and its reading per ms        servo period)
+ *  servo watchdog budget / recovery       10 ms / 100 ms           hdStandinSetWatchdog,
+ *                                                                  HD_STANDIN_WATCHDOG
+ *  thermal model (I^2 above the           t_peak 20 s, tau_cool    hdStandinSetThermal,
+ *    continuous rating, first order)        60 s, clear 0.5        HD_STANDIN_THERMAL
+ *  warm motors (T >= 1) cut the output    output zero until every  no
+ *    and raise HD_WARM_MOTORS every frame   T < clear
+ *  calibration error while not OK         HD_STANDIN_CAL_OFFSET_   no (#define)
+ *                                           RAD (0.15,-0.12,0.10) rad
+ *  inkwell switch polarity                1 = stylus in            hdStandinSetInkwell
+ *  servo thread priority                  SCHED_FIFO 80            HD_STANDIN_SCHED_PRIORITY
+ *  second hdStartScheduler while running  HD_INVALID_OPERATION     no
+ *  frames while the scheduler is stopped  no one-frame limit       no
+ *  a rejected (HD_ILLEGAL_BEGIN) begin    opens no frame: sets     no
+ *                                           HD_FRAME_ERROR, its end
+ *                                           HD_ILLEGAL_END
+ *  joint torque override, order           either order overrides   no
+ *  frame-restricted sets                  HD_CURRENT_FORCE,        no
+ *                                           HD_CURRENT_JOINT_TORQUE
+ *                                           only (not the limits)
+ *  app-thread state queries while the     counted, no HD error     no
+ *    scheduler runs
  */
 #define _GNU_SOURCE
 #include "hd_standin.h"
@@ -222,7 +337,7 @@
 #include <time.h>
 #include <unistd.h>
 
-#define TORQUE_ARM 0.135      /* m: joint torque limit = max force * this */
+#define TORQUE_ARM 0.135      /* m, ASSUMPTION: joint torque limit = max force * this */
 #define DEV_HANDLE 1u
 #define MAX_CB 32
 #define ERR_STACK 64
@@ -235,8 +350,8 @@
 #define TH_PEAK_S 20.0             /* ASSUMPTION: time to overheat at peak force, no cooling */
 #define TH_COOL_S 60.0             /* ASSUMPTION: cooling time constant */
 #define TH_CLEAR 0.5               /* ASSUMPTION: warm clears when every motor is below this */
-#define VEL_LIMIT_MM_S 1200.0      /* "Default 1200 mm/s" (public application comment) */
-#define IMPULSE_LIMIT_N_MS 4.0     /* "Default 4 N" (same comment; per ms at 1 kHz) */
+#define VEL_LIMIT_MM_S 1200.0      /* ASSUMPTION: no verifiable public figure */
+#define IMPULSE_LIMIT_N_MS 4.0     /* ASSUMPTION: N per ms (per nominal servo period) */
 #define TRACE_CAP_ROWS 1200000u    /* 20 minutes at 1 kHz */
 static const double CAL_OFFSET[3] = HD_STANDIN_CAL_OFFSET_RAD;
 #define CAL_STYLES HD_CALIBRATION_INKWELL
@@ -600,7 +715,8 @@ static void believed_q_locked(const double *q, double *qb)
 }
 
 /* at a commit: tau = J(q)^T F + tau_joint at the joint angles the device believes now (the
- * device maps a Cartesian force with its own kinematics and encoder readings) */
+ * device maps a Cartesian force with its own kinematics and encoder readings); F is already zero
+ * when the frame's joint torque overrode it (hdEndFrame) */
 static void commit_motor_torque_locked(void)
 {
     double J[3][3], qb[3];

@@ -157,9 +157,19 @@ HDdouble hdGetSchedulerTimeStamp(void);
  *                  HD_INSTANTANEOUS_UPDATE_RATE (1/T of the last tick, Hz: the vendor's
  *                  ServoLoopRate example reads it with hdGetDoublev), HD_CURRENT_GIMBAL_ANGLES
  *                  (rad, settable with hdStandinSetGimbal; default 0).
- * hdSetDoublev     also HD_SOFTWARE_VELOCITY_LIMIT / HD_SOFTWARE_FORCE_IMPULSE_LIMIT (in or out of
- *                  a frame; finite and > 0, else HD_INVALID_VALUE).  Reset to the defaults (1200
- *                  mm/s, 4 N/ms) at every hdInitDevice.
+ * hdSetDoublev     HD_CURRENT_FORCE / HD_CURRENT_JOINT_TORQUE only inside a frame (else
+ *                  HD_FRAME_ERROR); a frame that sets the joint torque sends no force (it
+ *                  "will override the HD_CURRENT_FORCE value", OH ProgGuide "Force/Torque
+ *                  Control").  Also HD_SOFTWARE_VELOCITY_LIMIT / HD_SOFTWARE_FORCE_IMPULSE_LIMIT
+ *                  (in or out of a frame; finite and > 0, else HD_INVALID_VALUE).  Reset to the
+ *                  defaults (1200 mm/s, 4 N/ms: assumptions) at every hdInitDevice.
+ * hdBeginFrame     one outermost frame per device per scheduler tick while the scheduler runs
+ *                  (else HD_ILLEGAL_BEGIN, no frame opened); nesting allowed;
+ *                  hdDisable(HD_ONE_FRAME_LIMIT) lifts it (OH Ref hdBeginFrame).
+ * hdStartScheduler a second call while it runs: HD_INVALID_OPERATION (an assumption).
+ * hdGetFloatv      the parameters of hdGetDoublev, as floats.
+ * The rules, their sources, and the table of assumptions: the header comment of hd_standin.c
+ * ("Frames and threads", "ASSUMPTIONS") and docs/standin.md.
  * hdEnable/hdDisable/hdIsEnabled  also HD_SOFTWARE_VELOCITY_LIMIT and
  *                  HD_SOFTWARE_FORCE_IMPULSE_LIMIT: the checks (on after hdInitDevice).
  * hdGetString      HD_DEVICE_MODEL_TYPE "Touch" (the string CHAI3D's chai3d/chai3d
@@ -270,7 +280,11 @@ const char *hdStandinSpecError(void);
  *   impulse_errors, velocity_errors  frames zeroed for HD_EXCEEDED_MAX_FORCE_IMPULSE /
  *                                 HD_EXCEEDED_MAX_VELOCITY
  *   motor_temperature [3], calibration ("ok", "needs_update", "needs_manual_input"),
- *   rate_jitter_hz ([min, max] or null), trace_rows, trace_dropped
+ *   rate_jitter_hz ([min, max] or null)
+ *   app_thread_queries, first_app_thread_query   state queries from a thread other than the
+ *                                 scheduler's while it ran (hdStandinAppThreadQueries), and the
+ *                                 first one's parameter ("0x2050") or null
+ *   trace_rows, trace_dropped
  *   force_output_enabled, nonfinite_reading, fault (name or null)  now
  *
  * HD_STANDIN_TRACE=PATH (read at every hdInitDevice, which then allocates room for 20 minutes
@@ -289,7 +303,7 @@ int hdStandinWriteReport(const char *path);
 void hdStandinSetJoints(const double *q3);
 void hdStandinGetJoints(double *q3);
 /* Total joint torque the simulated motors apply now (N m): tau = J(q)^T F +
- * tau_joint computed at the last hdEndFrame at that moment's joint angles (as
+ * tau_joint (F = 0 in a frame that set the joint torque) computed at the last hdEndFrame at that moment's joint angles (as
  * the device believes them: with the calibration error while uncalibrated) and
  * held until the next; zero when output is off or faulted, while the motors are
  * warm, and while the servo watchdog has cut them (also when the gap since the
@@ -302,6 +316,7 @@ void hdStandinGetOutput(double *tau3_Nm);
  * hdStandinGetOutput).  Either pointer may be NULL. */
 void hdStandinGetOutputState(double *q3, double *tau3_Nm);
 /* Command committed by the last hdEndFrame (what the motors were last told,
+ * the force zero when the frame's joint torque overrode it,
  * zeroed by faults and by force errors -- exceeded force, impulse or velocity;
  * kept after hdDisableDevice).  Warm motors and the watchdog do not change it:
  * they cut the output (hdStandinGetOutput) instead.  Returns the number of
