@@ -24,19 +24,23 @@
  *   from a callback), so the caller may free the callback afterwards.
  * - Frames: hdBeginFrame (outermost) snapshots the state and clears the
  *   pending command; hdSetDoublev(HD_CURRENT_FORCE / HD_CURRENT_JOINT_TORQUE)
- *   is only legal inside a frame (else HD_INVALID_OPERATION); hdEndFrame
+ *   is only legal inside a frame (else HD_FRAME_ERROR); hdEndFrame
  *   (outermost) commits the command to the motors.  A frame that sets
- *   nothing commits zero.  Force and joint torque add: at the commit the
- *   motor torque tau = J(q)^T F + tau_joint is computed at the joint angles
- *   of that moment (those the frame read) and held until the next commit
- *   (zero-order hold, as the project's simulator holds tau over a tick).
+ *   nothing commits zero.  Joint torque overrides force: a frame that set
+ *   HD_CURRENT_JOINT_TORQUE sends no Cartesian force.  At the commit the
+ *   motor torque tau = J(q)^T F + tau_joint (F = 0 when overridden) is
+ *   computed at the joint angles of that moment (those the frame read) and
+ *   held until the next commit (zero-order hold, as the project's simulator
+ *   holds tau over a tick).  One outermost frame per device per scheduler
+ *   tick (HD_ILLEGAL_BEGIN).  See "Frames and threads" below.
  *   The motors output only if hdEnable(HD_FORCE_OUTPUT) was called (off
  *   after hdInitDevice).
  * - Force limit: at commit, |F| > HD_NOMINAL_MAX_FORCE, or any
- *   |tau_joint| > HD_NOMINAL_MAX_FORCE * 0.135 m (fixed, whatever the
- *   geometry), raises
+ *   |tau_joint| > HD_NOMINAL_MAX_FORCE * TORQUE_ARM (0.135 m, fixed, whatever
+ *   the geometry; an ASSUMPTION), raises
  *   HD_EXCEEDED_MAX_FORCE and that frame outputs zero (relative tolerance
- *   1e-6).  Then, in this order, the force-impulse and the velocity limits
+ *   1e-6; the zero frame is an ASSUMPTION, see the table below).  Then, in
+ *   this order, the force-impulse and the velocity limits
  *   (HD_EXCEEDED_MAX_FORCE_IMPULSE / _VELOCITY, that frame outputs zero; one
  *   error per frame), and HD_WARM_MOTORS every frame while the motors are
  *   warm; see "Device safety" below.
@@ -95,7 +99,83 @@
  * github.com/danepowell/openhaptics (headers usr/include/HD/, examples
  * usr/share/3DTouch/examples/HD/console/, manuals usr/share/3DTouch/doc/
  * OpenHaptics_Ref.pdf and OpenHaptics_ProgGuide.pdf).  Every figure that
- * no public source gives is marked ASSUMPTION and is settable.
+ * no public source gives is marked ASSUMPTION and listed in the table at the
+ * end of this comment (also docs/standin.md).
+ *
+ * Frames and threads (the rules the vendor's library enforces).
+ *   1. One frame per device per scheduler tick.  OpenHaptics_Ref.pdf,
+ *   hdBeginFrame: "Only one frame is allowed per device per scheduler tick
+ *   unless HD_ONE_FRAME_LIMIT is disabled. However, frames for the same device
+ *   can be nested within a scheduler tick."  Errors: "HD_ILLEGAL_BEGIN if a
+ *   frame was already completed for the current device within the current
+ *   scheduler tick."  OpenHaptics_ProgGuide.pdf, "Frames" (troubleshooting):
+ *   frame errors include "Having more than one frame for a particular device
+ *   within a single scheduler tick, if HD_ONE_FRAME_LIMIT is enabled"; its
+ *   example schedules a begin at HD_MAX_SCHEDULER_PRIORITY and an end at
+ *   HD_MIN_SCHEDULER_PRIORITY, so other callbacks' frames nest inside.  (The
+ *   Ref's Table A-15 also says HD_ILLEGAL_BEGIN is for a begin "when already in
+ *   that device's frame"; that contradicts the nesting the hdBeginFrame page
+ *   and the ProgGuide example allow, so nesting is allowed here.)  Model: an
+ *   outermost hdBeginFrame while the scheduler runs, in a tick in which an
+ *   outermost frame of the device was already completed (hdEndFrame), raises
+ *   HD_ILLEGAL_BEGIN -- whichever thread calls it (the tick is the scheduler's
+ *   tick under way: the limit is per device, not per thread).  The rejected
+ *   begin does nothing (no snapshot, no frame opened): sets before the
+ *   matching end are HD_FRAME_ERROR and the end is HD_ILLEGAL_END ("hdEndFrame()
+ *   for a device was called without a matching hdBeginFrame()", Table A-15).
+ *   While the scheduler is stopped there is no scheduler tick, so frames the
+ *   application makes then (allowed: "These calls can be made safely in the
+ *   application, but only when the scheduler is not running", ProgGuide
+ *   "Haptic Device Operations") are not limited.  hdDisable(HD_ONE_FRAME_LIMIT)
+ *   (0x4004, OH hdDefines.h; on after hdInitDevice: "Most are turned on by
+ *   default", Ref hdEnable) lifts the limit.
+ *   2. Setting force outputs outside a frame: HD_FRAME_ERROR, "A function that
+ *   is restricted to being called within a frame was called outside of one"
+ *   (Ref Table A-15); ProgGuide "Haptic Frames": "Setting state outside a frame
+ *   typically results in an error"; "Frames": "Setting state for a device,
+ *   outside a frame for that device".  Restricted: HD_CURRENT_FORCE and
+ *   HD_CURRENT_JOINT_TORQUE.  The software limits (HD_SOFTWARE_VELOCITY_LIMIT,
+ *   HD_SOFTWARE_FORCE_IMPULSE_LIMIT) stay settable anywhere (the manuals say
+ *   "typically"; a reading, in the table).  Getting state outside a frame is
+ *   legal: it "typically returns the state from the last frame" (ProgGuide
+ *   "Haptic Frames").  hdCheckCalibration / hdUpdateCalibration are not
+ *   restricted: OH Calibration/Calibration.c calls them outside a frame
+ *   (UpdateCalibrationCallback).
+ *   3. Joint torque overrides force.  ProgGuide "Force/Torque Control"
+ *   (Caution): "setting the value of HD_CURRENT_JOINT_TORQUE will override the
+ *   HD_CURRENT_FORCE value, although setting HD_CURRENT_GIMBAL_TORQUE will not
+ *   affect the value of HD_CURRENT_FORCE."  No order is given, so a frame that
+ *   set the joint torque (any value, before or after the force) commits the
+ *   joint torque alone; the force is neither output nor checked.
+ *   4. One error stack.  ProgGuide "Error Handling" (troubleshooting): "There
+ *   is only one error stack, so errors that occur in the scheduler thread will
+ *   appear when queried by the application."  One process-wide stack here.
+ *   5. One scheduler.  Ref hdStartScheduler: "There is only one scheduler, so
+ *   it needs to be started once, no matter how many devices one is using."  A
+ *   second hdStartScheduler while it runs raises HD_INVALID_OPERATION (no code
+ *   is documented: an ASSUMPTION) and leaves it running.  hdInitDevice of an
+ *   open device: "HD_DEVICE_ALREADY_INITIATED if the device was already
+ *   initiated" (Ref hdInitDevice).
+ *   6. State queries from the application while the scheduler runs.
+ *   ProgGuide "Haptic Device Operations": "Directly making calls to getting
+ *   state, starting and ending frames, enabling and disabling capabilities,
+ *   etc. within the application is not thread safe and will typically result
+ *   in an error. These calls can be made safely in the application, but only
+ *   when the scheduler is not running."  The vendor names no error code, so
+ *   none is raised: hdGetDoublev / hdGetFloatv / hdGetIntegerv /
+ *   hdGetBooleanv / hdGetString / hdCheckCalibration (a query of the device:
+ *   Calibration.c makes it through the scheduler once that runs) from a thread
+ *   other than the scheduler's while it runs are counted
+ *   (hdStandinAppThreadQueries, the report's "app_thread_queries").
+ *   hdGetError, hdGetErrorString, hdGetCurrentDevice, hdIsEnabled and
+ *   hdGetSchedulerTimeStamp are not counted (not device state queries).
+ *   Not modelled: the amplifiers' recovery after an HD_EXCEEDED_* error,
+ *   "Whenever an HD_EXCEEDED error occurs, the device amplifiers will toggle and
+ *   then ramp to normal output" (ProgGuide "No Forces"; HD_FORCE_RAMPING_RATE,
+ *   Ref Table A-9, N/s, "the rate that the device ramps up forces when the
+ *   scheduler is started or after an error"): here the errored frame outputs
+ *   zero and the next one is output in full.  Nor does a query outside a frame
+ *   return the last frame's snapshot: it reads the live plant.
  *
  * Servo watchdog.  OH ErrorHandling/ErrorHandling.c, SimulateTimeoutCallback:
  *   "Performs a sleep in the servo loop thread, which will cause the hardware
@@ -162,13 +242,11 @@
  *   torque| / (continuous force x 0.135 m)): heating only above the
  *   continuous rating, dT/dt = max(r^2-1,0)/(((peak/cont)^2-1) t_peak) -
  *   T/tau_cool; warm at T >= 1 (motors output zero), clear when all T <
- *   clear.  t_peak 20 s, tau_cool 60 s, clear 0.5 are ASSUMPTIONS
- *   (hdStandinSetThermal, HD_STANDIN_THERMAL).  Heating only above the
- *   continuous rating agrees with one public measurement on a real Touch:
- *   HD_MOTOR_TEMPERATURE "flat at ~1e-10 through 12 s of sustained 0.5 N"
- *   (below the 0.88 N continuous force; a findings note in a public
- *   HIL-teleoperation repository found by the code index, its name not
- *   shown).
+ *   clear.  The model itself (its form, heating only above the continuous
+ *   rating, the warm threshold T >= 1 cutting the output, the hysteresis) and
+ *   t_peak 20 s, tau_cool 60 s, clear 0.5 are ASSUMPTIONS (hdStandinSetThermal,
+ *   HD_STANDIN_THERMAL): no public source describes how a Touch's motors heat
+ *   or what the library does at the warm threshold beyond raising the error.
  *
  * Device safety -- force impulse and velocity.  OH_Ref Table A-9 (set) / A-5 (get):
  *   HD_SOFTWARE_VELOCITY_LIMIT in mm/s; HD_SOFTWARE_FORCE_IMPULSE_LIMIT in
@@ -177,17 +255,15 @@
  *   both are also hdEnable/hdDisable capabilities; Table A-15:
  *   HD_EXCEEDED_MAX_FORCE_IMPULSE / HD_EXCEEDED_MAX_VELOCITY are "Device
  *   warning"s.  OH ErrorHandling.c SimulateKick: "The HDAPI should detect the
- *   kick using either its velocity or force impulse detection."  Defaults
- *   1200 mm/s and 4 N: the comments "// Default 1200 mm/s" and "// Default
- *   4 N" beside hdGetFloatv(HD_SOFTWARE_VELOCITY_LIMIT / _FORCE_IMPULSE_LIMIT)
- *   in a public OpenHaptics application (Haptics.cpp of "GlutGLSL", M. Jones
- *   2009, found by the code index; its repository name is not shown; the
- *   device model is not stated).  Model, at each outermost hdEndFrame: the
- *   impulse is max(|F - F_prev|, |tau - tau_prev| / 0.135 m) over the nominal
- *   servo period in ms (prev = the previous frame's request); the velocity is
- *   |HD_CURRENT_VELOCITY| now, checked only while force output is on.  An
- *   exceeded limit zeroes that frame's output and raises the error.  The
- *   amplifiers' ramp back after an error (OH_ProgGuide 10-11) is not modelled.
+ *   kick using either its velocity or force impulse detection."  The defaults
+ *   1200 mm/s and 4 N/ms are ASSUMPTIONS: no verifiable public source gives the
+ *   Touch's values.  Model, at each outermost hdEndFrame: the impulse is
+ *   max(|F - F_prev|, |tau - tau_prev| / TORQUE_ARM) over the nominal servo
+ *   period in ms (prev = the previous frame's request as sent: F = 0 when the
+ *   joint torque overrode it); the velocity is |HD_CURRENT_VELOCITY| now,
+ *   checked only while force output is on.  An exceeded limit zeroes that
+ *   frame's output and raises the error.  The amplifiers' ramp back after an
+ *   error (ProgGuide "No Forces") is not modelled.
  *
  * Servo rate.  OH_Ref Table A-6: HD_UPDATE_RATE "the average update rate of
  *   the device, i.e. the number of updates that the scheduler performs per
@@ -204,6 +280,45 @@
  *   3-1).  hdWaitForCompletion(HD_WAIT_CHECK_STATUS) "returns whether the
  *   scheduler operation for the given handle is still scheduled" (OH
  *   hdScheduler.h); the examples poll it to see that the servo callback ended.
+ *
+ * ASSUMPTIONS -- figures and behaviours no public source gives (the same table in docs/standin.md)
+ * ------------------------------------------------------------------------------------------------
+ *  what                                   value                    settable
+ *  TORQUE_ARM: joint torque limit =       0.135 m (link length)    no (#define TORQUE_ARM)
+ *    HD_NOMINAL_MAX_FORCE x arm; joint
+ *    torque -> force for the impulse
+ *  a frame over the force limit outputs   zero for that frame      no
+ *    zero (the Ref documents the error and
+ *    HD_MAX_FORCE_CLAMPING "clamp the
+ *    overall force output magnitude to the
+ *    maximum achievable", Table A-10; the
+ *    ProgGuide says the amplifiers "toggle
+ *    and then ramp"); no clamping modelled
+ *  no ramp back after HD_EXCEEDED_*        next frame in full       no
+ *  HD_SOFTWARE_VELOCITY_LIMIT default     1200 mm/s                hdSetDoublev, per session
+ *  HD_SOFTWARE_FORCE_IMPULSE_LIMIT        4 N/ms (per nominal      hdSetDoublev, per session
+ *    default, and its reading per ms        servo period)
+ *  servo watchdog budget / recovery       10 ms / 100 ms           hdStandinSetWatchdog,
+ *                                                                  HD_STANDIN_WATCHDOG
+ *  thermal model (I^2 above the           t_peak 20 s, tau_cool    hdStandinSetThermal,
+ *    continuous rating, first order)        60 s, clear 0.5        HD_STANDIN_THERMAL
+ *  warm motors (T >= 1) cut the output    output zero until every  no
+ *    and raise HD_WARM_MOTORS every frame   T < clear
+ *  calibration error while not OK         HD_STANDIN_CAL_OFFSET_   no (#define)
+ *                                           RAD (0.15,-0.12,0.10) rad
+ *  inkwell switch polarity                1 = stylus in            hdStandinSetInkwell
+ *  servo thread priority                  SCHED_FIFO 80            HD_STANDIN_SCHED_PRIORITY
+ *  second hdStartScheduler while running  HD_INVALID_OPERATION     no
+ *  frames while the scheduler is stopped  no one-frame limit       no
+ *  a rejected (HD_ILLEGAL_BEGIN) begin    opens no frame: sets     no
+ *                                           HD_FRAME_ERROR, its end
+ *                                           HD_ILLEGAL_END
+ *  joint torque override, order           either order overrides   no
+ *  frame-restricted sets                  HD_CURRENT_FORCE,        no
+ *                                           HD_CURRENT_JOINT_TORQUE
+ *                                           only (not the limits)
+ *  app-thread state queries while the     counted, no HD error     no
+ *    scheduler runs
  */
 #define _GNU_SOURCE
 #include "hd_standin.h"
@@ -222,7 +337,7 @@
 #include <time.h>
 #include <unistd.h>
 
-#define TORQUE_ARM 0.135      /* m: joint torque limit = max force * this */
+#define TORQUE_ARM 0.135      /* m, ASSUMPTION: joint torque limit = max force * this */
 #define DEV_HANDLE 1u
 #define MAX_CB 32
 #define ERR_STACK 64
@@ -235,8 +350,8 @@
 #define TH_PEAK_S 20.0             /* ASSUMPTION: time to overheat at peak force, no cooling */
 #define TH_COOL_S 60.0             /* ASSUMPTION: cooling time constant */
 #define TH_CLEAR 0.5               /* ASSUMPTION: warm clears when every motor is below this */
-#define VEL_LIMIT_MM_S 1200.0      /* "Default 1200 mm/s" (public application comment) */
-#define IMPULSE_LIMIT_N_MS 4.0     /* "Default 4 N" (same comment; per ms at 1 kHz) */
+#define VEL_LIMIT_MM_S 1200.0      /* ASSUMPTION: no verifiable public figure */
+#define IMPULSE_LIMIT_N_MS 4.0     /* ASSUMPTION: N per ms (per nominal servo period) */
 #define TRACE_CAP_ROWS 1200000u    /* 20 minutes at 1 kHz */
 static const double CAL_OFFSET[3] = HD_STANDIN_CAL_OFFSET_RAD;
 #define CAL_STYLES HD_CALIBRATION_INKWELL
@@ -394,6 +509,16 @@ typedef struct {
     double wd_cut_t;                  /* while tripped: when the motors were cut */
     int wd_tripped;
     int sched_running;                /* the scheduler runs (mirror, under dev_mu) */
+    /* one frame per device per scheduler tick (HD_ONE_FRAME_LIMIT) */
+    int one_frame_limit;              /* the capability, on after hdInitDevice */
+    unsigned long long tick_id;       /* number of the scheduler tick under way (run_tick) */
+    unsigned long long done_tick;     /* tick in which the last outermost frame was completed */
+    int done_valid;                   /* done_tick is of this scheduler run */
+    /* state queries from a thread other than the scheduler's while it runs */
+    pthread_t servo_tid;              /* the scheduler thread, once it has started */
+    int servo_tid_set;
+    unsigned long long app_queries;
+    HDenum app_first_query;           /* parameter of the first one (0: none) */
     /* motor temperature (persists across sessions) */
     double temp[3];
     double th_peak, th_cool, th_clear;
@@ -470,6 +595,10 @@ static void set_defaults_locked(void)
     dev.wd_recover = WD_RECOVER_S;
     dev.wd_last_feed = dev.wd_ok_since = dev.wd_cut_t = -1.0;
     dev.wd_tripped = 0;
+    dev.one_frame_limit = 1;
+    dev.done_valid = 0;
+    dev.app_queries = 0;
+    dev.app_first_query = 0;
     dev.temp[0] = dev.temp[1] = dev.temp[2] = 0.0;
     dev.th_peak = TH_PEAK_S;
     dev.th_cool = TH_COOL_S;
@@ -586,7 +715,8 @@ static void believed_q_locked(const double *q, double *qb)
 }
 
 /* at a commit: tau = J(q)^T F + tau_joint at the joint angles the device believes now (the
- * device maps a Cartesian force with its own kinematics and encoder readings) */
+ * device maps a Cartesian force with its own kinematics and encoder readings); F is already zero
+ * when the frame's joint torque overrode it (hdEndFrame) */
 static void commit_motor_torque_locked(void)
 {
     double J[3][3], qb[3];
@@ -1362,6 +1492,11 @@ static int write_report_locked(const char *path, const char *when)
         fprintf(f, "  \"rate_jitter_hz\": [%.17g, %.17g],\n", jmin, jmax);
     else
         fprintf(f, "  \"rate_jitter_hz\": null,\n");
+    fprintf(f, "  \"app_thread_queries\": %llu,\n", dev.app_queries);
+    if (dev.app_queries)
+        fprintf(f, "  \"first_app_thread_query\": \"0x%04x\",\n", dev.app_first_query);
+    else
+        fprintf(f, "  \"first_app_thread_query\": null,\n");
     fprintf(f, "  \"trace_rows\": %llu,\n  \"trace_dropped\": %llu,\n",
             (unsigned long long)dev.trace_n, dev.trace_dropped);
     const char *fn = dev.fault ? error_name(dev.fault) : NULL;
@@ -1413,6 +1548,20 @@ static int check_handle_locked(HHD h)
         return 0;
     }
     return 1;
+}
+
+/* A state query made from a thread other than the scheduler's while the scheduler runs (see
+ * "Thread rules" in the header comment): counted, no HD error -- the vendor documents the call
+ * as unsafe, not as an error.  `what` is the parameter (HD_STANDIN_QUERY_CHECK_CALIBRATION for
+ * hdCheckCalibration). */
+static void note_query_locked(HDenum what)
+{
+    if (!dev.sched_running)
+        return;
+    if (dev.servo_tid_set && pthread_equal(pthread_self(), dev.servo_tid))
+        return;
+    if (dev.app_queries++ == 0)
+        dev.app_first_query = what;
 }
 
 HHD hdInitDevice(const char *name)
@@ -1491,6 +1640,10 @@ HHD hdInitDevice(const char *name)
     dev.force_enabled = 0;
     dev.fault = 0;
     dev.frame_depth = 0;
+    dev.one_frame_limit = 1;
+    dev.done_valid = 0;
+    dev.app_queries = 0;
+    dev.app_first_query = 0;
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
     dev.wd_last_feed = now_s();
@@ -1560,6 +1713,22 @@ void hdBeginFrame(HHD h)
 {
     pthread_mutex_lock(&dev_mu);
     if (check_handle_locked(h)) {
+        dev.current = 1;                     /* "automatically makes the supplied device current" */
+        /* One frame per device per scheduler tick (OpenHaptics_Ref.pdf, hdBeginFrame): "Only one
+         * frame is allowed per device per scheduler tick unless HD_ONE_FRAME_LIMIT is disabled.
+         * However, frames for the same device can be nested within a scheduler tick."  Errors:
+         * "HD_ILLEGAL_BEGIN if a frame was already completed for the current device within the
+         * current scheduler tick."  Only an outermost begin is checked (a nested one is
+         * allowed), and only while the scheduler runs: without it there is no scheduler tick
+         * (see "Frames" in the header comment).  The rejected begin opens no frame and takes no
+         * snapshot: a set before the matching hdEndFrame is HD_FRAME_ERROR and that hdEndFrame
+         * is HD_ILLEGAL_END ("called without a matching hdBeginFrame()", Ref Table A-15). */
+        if (dev.frame_depth == 0 && dev.one_frame_limit && dev.sched_running && dev.done_valid &&
+            dev.done_tick == dev.tick_id) {
+            push_error(HD_ILLEGAL_BEGIN, 0, h);
+            pthread_mutex_unlock(&dev_mu);
+            return;
+        }
         if (dev.frame_depth++ == 0) {
             if (!dev.sched_running)
                 __atomic_store_n(&ts_ref_ns, now_ns(), __ATOMIC_RELEASE);
@@ -1581,13 +1750,14 @@ static double norm3(const double *v)
     return sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
 }
 
-/* the frame's request changes from the previous frame's by more than the impulse limit:
- * max(|dF|, |dtau| / 0.135 m) per nominal servo period, N/ms */
-static int impulse_exceeded_locked(void)
+/* the frame's request (`force`: the Cartesian force it sends, zero when the joint torque
+ * overrides it) changes from the previous frame's by more than the impulse limit:
+ * max(|dF|, |dtau| / TORQUE_ARM) per nominal servo period, N/ms */
+static int impulse_exceeded_locked(const double *force)
 {
     double df[3], dt[3];
     for (int j = 0; j < 3; j++) {
-        df[j] = dev.pend_force[j] - dev.prev_req_force[j];
+        df[j] = force[j] - dev.prev_req_force[j];
         dt[j] = 1e-3 * (dev.pend_torque_mNm[j] - dev.prev_req_torque_mNm[j]) / TORQUE_ARM;
     }
     unsigned long hz = __atomic_load_n(&rate_hz, __ATOMIC_RELAXED);
@@ -1615,13 +1785,24 @@ void hdEndFrame(HHD h)
             push_error(HD_ILLEGAL_END, 0, h);
         } else if (--dev.frame_depth == 0) {
             double t_commit = now_s();
+            dev.done_tick = dev.tick_id;     /* a frame completed in this tick (HD_ILLEGAL_BEGIN) */
+            dev.done_valid = dev.sched_running;
             wd_check_locked(t_commit, 1);    /* a commit updates the device */
             account_frame_locked();
+            /* Joint torque overrides force (OpenHaptics_ProgGuide.pdf, "Force/Torque Control"):
+             * "setting the value of HD_CURRENT_JOINT_TORQUE will override the HD_CURRENT_FORCE
+             * value".  The text gives no order, so a frame that set the joint torque (any value,
+             * before or after the force) sends no Cartesian force: the force is neither output
+             * nor checked against the limits.  hdGetDoublev(HD_CURRENT_FORCE) in the frame still
+             * returns what was set ("will return whatever value the user set"). */
+            double eff_force[3];
+            for (int j = 0; j < 3; j++)
+                eff_force[j] = dev.pend_torque_set ? 0.0 : dev.pend_force[j];
             if (dev.fault) {
                 zero_command_locked();
                 push_error(dev.fault, -(int)dev.fault, h);
             } else {
-                double fn = norm3(dev.pend_force);
+                double fn = norm3(eff_force);
                 double tmax_mNm = 1e3 * dev.max_force * TORQUE_ARM;
                 int over = fn > dev.max_force * (1.0 + FORCE_TOL);
                 for (int j = 0; j < 3; j++)
@@ -1629,7 +1810,7 @@ void hdEndFrame(HHD h)
                 if (over) {
                     zero_command_locked();
                     push_error(HD_EXCEEDED_MAX_FORCE, 0, h);
-                } else if (dev.impulse_check && impulse_exceeded_locked()) {
+                } else if (dev.impulse_check && impulse_exceeded_locked(eff_force)) {
                     zero_command_locked();
                     dev.st.impulse_errors++;
                     push_error(HD_EXCEEDED_MAX_FORCE_IMPULSE, 0, h);
@@ -1638,7 +1819,7 @@ void hdEndFrame(HHD h)
                     dev.st.velocity_errors++;
                     push_error(HD_EXCEEDED_MAX_VELOCITY, 0, h);
                 } else {
-                    memcpy(dev.force, dev.pend_force, sizeof dev.force);
+                    memcpy(dev.force, eff_force, sizeof dev.force);
                     memcpy(dev.torque_mNm, dev.pend_torque_mNm, sizeof dev.torque_mNm);
                 }
                 if (dev.warm) {              /* every frame while warm, output on or off */
@@ -1646,7 +1827,7 @@ void hdEndFrame(HHD h)
                     push_error(HD_WARM_MOTORS, 0, h);
                 }
             }
-            memcpy(dev.prev_req_force, dev.pend_force, sizeof dev.prev_req_force);
+            memcpy(dev.prev_req_force, eff_force, sizeof dev.prev_req_force);
             memcpy(dev.prev_req_torque_mNm, dev.pend_torque_mNm, sizeof dev.prev_req_torque_mNm);
             commit_motor_torque_locked();
             memcpy(dev.last_force, dev.force, sizeof dev.force);
@@ -1674,6 +1855,8 @@ static void set_cap_locked(HDenum cap, int on)
         dev.vel_check = on;
     } else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT) {
         dev.impulse_check = on;
+    } else if (cap == HD_ONE_FRAME_LIMIT) {
+        dev.one_frame_limit = on;
     }
 }
 
@@ -1712,6 +1895,8 @@ HDboolean hdIsEnabled(HDenum cap)
             on = dev.vel_check;
         else if (cap == HD_SOFTWARE_FORCE_IMPULSE_LIMIT)
             on = dev.impulse_check;
+        else if (cap == HD_ONE_FRAME_LIMIT)
+            on = dev.one_frame_limit;
     }
     pthread_mutex_unlock(&dev_mu);
     return (HDboolean)on;
@@ -1753,14 +1938,12 @@ static int double_param(HDenum p)
     }
 }
 
-void hdGetDoublev(HDenum pname, HDdouble *p)
+/* hdGetDoublev's answer; 1, or 0 with the error pushed */
+static int get_doublev_locked(HDenum pname, HDdouble *p)
 {
-    pthread_mutex_lock(&dev_mu);
-    ensure_defaults_locked();
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
-        pthread_mutex_unlock(&dev_mu);
-        return;
+        return 0;
     }
     /* inside a frame: the frame's snapshot; outside: the live state; as the device believes
      * it (calibration error), then an injected non-finite reading */
@@ -1801,11 +1984,15 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
     case HD_NOMINAL_MAX_CONTINUOUS_FORCE:
         p[0] = dev.max_cont_force;
         break;
+    /* outside a frame: "HD_CURRENT_FORCE will return the force that was set in the previous
+     * frame" (OpenHaptics_ProgGuide.pdf, "State"), i.e. the request, not what the stand-in
+     * committed after zeroing or the joint torque override */
     case HD_CURRENT_FORCE:
-        memcpy(p, dev.frame_depth > 0 ? dev.pend_force : dev.force, 3 * sizeof(double));
+        memcpy(p, dev.frame_depth > 0 ? dev.pend_force : dev.st.last_req_force, 3 * sizeof(double));
         break;
     case HD_CURRENT_JOINT_TORQUE:
-        memcpy(p, dev.frame_depth > 0 ? dev.pend_torque_mNm : dev.torque_mNm, 3 * sizeof(double));
+        memcpy(p, dev.frame_depth > 0 ? dev.pend_torque_mNm : dev.st.last_req_torque_mNm,
+               3 * sizeof(double));
         break;
     case HD_MOTOR_TEMPERATURE:
         for (int j = 0; j < 3; j++)
@@ -1825,6 +2012,45 @@ void hdGetDoublev(HDenum pname, HDdouble *p)
         break;
     default:
         push_error(integer_param(pname) ? HD_INVALID_INPUT_TYPE : HD_INVALID_ENUM, 0, DEV_HANDLE);
+        return 0;
+    }
+    return 1;
+}
+
+/* values hdGetDoublev writes for a parameter (1 or 3) */
+static int double_param_count(HDenum p)
+{
+    switch (p) {
+    case HD_CURRENT_JOINT_ANGLES: case HD_CURRENT_GIMBAL_ANGLES: case HD_CURRENT_POSITION:
+    case HD_CURRENT_VELOCITY: case HD_CURRENT_FORCE: case HD_CURRENT_JOINT_TORQUE:
+    case HD_MOTOR_TEMPERATURE:
+        return 3;
+    default:
+        return 1;
+    }
+}
+
+void hdGetDoublev(HDenum pname, HDdouble *p)
+{
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
+    get_doublev_locked(pname, p);
+    pthread_mutex_unlock(&dev_mu);
+}
+
+/* the same parameters as hdGetDoublev, as floats (OpenHaptics_Ref.pdf, hdGet: "void
+ * hdGetFloatv(HDenum pname, HDfloat *params)"; the vendor's examples read e.g.
+ * HD_NOMINAL_MAX_FORCE this way) */
+void hdGetFloatv(HDenum pname, HDfloat *p)
+{
+    HDdouble d[3];
+    pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
+    if (get_doublev_locked(pname, d)) {
+        for (int i = 0; i < double_param_count(pname); i++)
+            p[i] = (HDfloat)d[i];
     }
     pthread_mutex_unlock(&dev_mu);
 }
@@ -1833,6 +2059,7 @@ void hdGetIntegerv(HDenum pname, HDint *p)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(pname);
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
         pthread_mutex_unlock(&dev_mu);
@@ -1870,6 +2097,7 @@ void hdGetBooleanv(HDenum pname, HDboolean *p)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(pname);
     if (!dev.initialized)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     else if (pname == HD_CURRENT_INKWELL_SWITCH)
@@ -1883,6 +2111,8 @@ void hdGetBooleanv(HDenum pname, HDboolean *p)
 HDstring hdGetString(HDenum pname)
 {
     pthread_mutex_lock(&dev_mu);
+    ensure_defaults_locked();
+    note_query_locked(pname);
     const char *r = "";
     if (!dev.initialized) {
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
@@ -1917,7 +2147,11 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
     } else if (pname != HD_CURRENT_FORCE && pname != HD_CURRENT_JOINT_TORQUE) {
         push_error(HD_INVALID_ENUM, 0, DEV_HANDLE);
     } else if (dev.frame_depth <= 0) {
-        push_error(HD_INVALID_OPERATION, 0, DEV_HANDLE);
+        /* the force outputs are restricted to a frame: "Setting state for a device, outside a
+         * frame for that device" is a frame error (OpenHaptics_ProgGuide.pdf, "Frames");
+         * HD_FRAME_ERROR: "A function that is restricted to being called within a frame was
+         * called outside of one" (OpenHaptics_Ref.pdf, Table A-15) */
+        push_error(HD_FRAME_ERROR, 0, DEV_HANDLE);
     } else if (!(isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]))) {
         dev.st.nonfinite_rejected++;
         push_error(HD_INVALID_VALUE, 0, DEV_HANDLE);
@@ -1932,10 +2166,14 @@ void hdSetDoublev(HDenum pname, const HDdouble *p)
 }
 
 /* ------------------------------------------------------------ calibration */
+/* Not restricted to a frame: the vendor's Calibration.c calls it outside one
+ * (UpdateCalibrationCallback), but always through the scheduler once it runs, so it counts as a
+ * state query (note_query_locked). */
 HDenum hdCheckCalibration(void)
 {
     pthread_mutex_lock(&dev_mu);
     ensure_defaults_locked();
+    note_query_locked(HD_STANDIN_QUERY_CHECK_CALIBRATION);
     if (!dev.initialized)
         push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
     HDenum c = dev.cal_state;
@@ -1943,6 +2181,7 @@ HDenum hdCheckCalibration(void)
     return c;
 }
 
+/* not restricted to a frame either (Calibration.c, UpdateCalibrationCallback) */
 void hdUpdateCalibration(HDenum style)
 {
     pthread_mutex_lock(&dev_mu);
@@ -2009,6 +2248,7 @@ static void run_tick(void)
             dev.win_ticks = 0;
         }
     }
+    dev.tick_id++;                           /* a new scheduler tick: a new frame is allowed */
     apply_injections_locked();
     integrate_locked(t);
     wd_check_locked(t, 0);                   /* a stall between ticks */
@@ -2106,6 +2346,10 @@ int hdStandinSchedulerPriority(void)
 static void *scheduler_main(void *arg)
 {
     (void)arg;
+    pthread_mutex_lock(&dev_mu);
+    dev.servo_tid = pthread_self();          /* queries from here are the servo loop's */
+    dev.servo_tid_set = 1;
+    pthread_mutex_unlock(&dev_mu);
     servo_thread_priority();
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
@@ -2141,7 +2385,13 @@ void hdStartScheduler(void)
 {
     pthread_mutex_lock(&sch_mu);
     if (sch_running) {
+        /* "There is only one scheduler, so it needs to be started once" (OpenHaptics_Ref.pdf,
+         * hdStartScheduler; OpenHaptics_ProgGuide.pdf, "Haptic Device Operations": "there is only
+         * one scheduler so it just needs to be started once").  The Ref names no error for a
+         * second start; HD_INVALID_OPERATION ("The operation could not be performed", Table
+         * A-15) is an ASSUMPTION.  The running scheduler is not disturbed. */
         pthread_mutex_unlock(&sch_mu);
+        push_error(HD_INVALID_OPERATION, 0, HD_INVALID_HANDLE);
         return;
     }
     __atomic_store_n(&sch_stop, 0, __ATOMIC_RELEASE);
@@ -2149,6 +2399,8 @@ void hdStartScheduler(void)
     ensure_defaults_locked();
     dev.t_phys = -1.0;                       /* the plant starts now */
     dev.sched_running = 1;
+    dev.done_valid = 0;                      /* no frame completed in this run's ticks yet */
+    dev.servo_tid_set = 0;
     dev.wd_last_feed = now_s();              /* the watchdog counts from now */
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
@@ -2188,6 +2440,8 @@ void hdStopScheduler(void)
     sch_running = 0;
     pthread_mutex_lock(&dev_mu);
     dev.sched_running = 0;                   /* no servo loop: the watchdog is not armed */
+    dev.servo_tid_set = 0;
+    dev.done_valid = 0;
     dev.wd_tripped = 0;
     dev.wd_ok_since = -1.0;
     pthread_mutex_unlock(&dev_mu);
@@ -2530,6 +2784,22 @@ int hdStandinSchedulerRunning(void)
     int r = sch_running;
     pthread_mutex_unlock(&sch_mu);
     return r;
+}
+
+unsigned long long hdStandinAppThreadQueries(void)
+{
+    pthread_mutex_lock(&dev_mu);
+    unsigned long long n = dev.app_queries;
+    pthread_mutex_unlock(&dev_mu);
+    return n;
+}
+
+unsigned int hdStandinFirstAppThreadQuery(void)
+{
+    pthread_mutex_lock(&dev_mu);
+    unsigned int w = dev.app_first_query;
+    pthread_mutex_unlock(&dev_mu);
+    return w;
 }
 
 int hdStandinIsInitialized(void)
