@@ -71,6 +71,8 @@ def standin_lib(standin_path):
         "hdStandinSchedulerRunning": (c_int, []),
         "hdStandinIsInitialized": (c_int, []),
         "hdStandinReset": (c_int, []),
+        "hdStandinAppThreadQueries": (c_ulonglong, []),
+        "hdStandinFirstAppThreadQuery": (c_uint, []),
     }
     for name, (res, args) in protos.items():
         fn = getattr(lib, name)
@@ -145,6 +147,10 @@ def standin(standin_lib, standin_path):
         d.stop()
     assert not standin_lib.hdStandinSchedulerRunning()
     assert not standin_lib.hdStandinIsInitialized()
+    # the driver queries no device state from the application thread while the scheduler runs (the vendor: safe
+    # "only when the scheduler is not running"); a test that does so on purpose resets the count
+    if made:
+        assert standin_lib.hdStandinAppThreadQueries() == 0, hex(standin_lib.hdStandinFirstAppThreadQuery())
 
 
 GEO = np.array(touch3.DEFAULT_GEOMETRY)
@@ -597,15 +603,20 @@ def test_bad_device_name_raises_with_code_and_name(standin):
     assert (ei.value.code, ei.value.name) == (HD_COMM_ERROR, "HD_COMM_ERROR")
 
 
-def test_second_device_gets_already_initiated(standin):
-    a = standin.touch()
-    a.start()
-    b = standin.touch()
-    with pytest.raises(DeviceError) as ei:
-        b.start()
-    assert ei.value.code == HD_DEVICE_ALREADY_INITIATED
-    out = np.zeros(3)
-    assert a.read(out) == 0                   # the first one is unaffected
+def test_a_device_another_client_holds_gets_already_initiated(standin):
+    """The device opened by other code in the process (not a TouchDevice): hdInitDevice's own error, named.
+    (A second TouchDevice is refused before it calls the library: tests/test_touch_runtime.py.)"""
+    hd = load_hd_library(standin.path)
+    h = hd.hdInitDevice(b"Default Device")
+    assert h != 0xFFFFFFFF
+    try:
+        b = standin.touch()
+        with pytest.raises(DeviceError) as ei:
+            b.start()
+        assert ei.value.code == HD_DEVICE_ALREADY_INITIATED and "hdInitDevice" in ei.value.message
+        assert hd.hdGetError().errorCode == 0     # the failed start left nothing on the stack
+    finally:
+        hd.hdDisableDevice(h)
 
 
 def test_touch_joint_start_and_read_plausible(standin):
@@ -929,7 +940,7 @@ def test_standin_c_api_directly(standin):
         hd.hdEnable(0x4000)
         big = Vec3(10.0, 0.0, 0.0)
         hd.hdSetDoublev(0x2700, big)                     # outside a frame
-        assert hd.hdGetError().errorCode == 0x102        # HD_INVALID_OPERATION
+        assert hd.hdGetError().errorCode == 0x402        # HD_FRAME_ERROR: force is set inside a frame only
         hd.hdBeginFrame(h)
         hd.hdSetDoublev(0x2700, big)
         hd.hdEndFrame(h)

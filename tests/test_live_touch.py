@@ -257,7 +257,8 @@ def test_signals_zero_the_touch_at_once_and_the_teardown_completes(tmp_path, sta
                 p.send_signal(signal.SIGINT)
         for p in procs.values():
             p.communicate(timeout=60)
-    assert json.loads(report.read_text())                    # hdDisableDevice ran
+    rep = json.loads(report.read_text())                     # hdDisableDevice ran
+    assert rep["app_thread_queries"] == 0, rep.get("first_app_thread_query")
     rows = list(csv.DictReader(trace.open()))
     t = np.array([float(r["t_s"]) for r in rows])
     req = np.array([[float(r[f"req_tau{j}_mNm"]) for j in (1, 2, 3)] for r in rows])
