@@ -351,11 +351,82 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
     return lib
 
 
+# the joint-mode sustained limit's constants and the torque clamp's name (devices.touchspec)
+from .touchspec import (TOUCH_EXAMPLE_TORQUE_CLAMP_NM, TOUCH_LINK_LENGTHS_M,  # noqa: E402
+                        TOUCH_TIP_FORCE_DAMPING_M)
+
+
+@njit(cache=True)
+def joint_tip_force(q, tau, l1, l2, damp2):
+    """The tip force (N, device frame) equivalent to joint torques ``tau`` (N m) at joint angles ``q``
+    (rad; the elbow absolute, as OpenHaptics reports it), as a tuple: ``F = (J J^T + damp2 I)^-1 J tau``,
+    J = elsync_rt.models.touch3's Jacobian with links ``l1``, ``l2`` (m), ``damp2`` = lambda^2 (m^2).
+    lambda = 0 would be ``J^-T tau`` exactly; a small lambda (devices.touchspec.TOUCH_TIP_FORCE_DAMPING_M,
+    1 mm) changes it by under 0.11 % inside the joint ranges (smallest singular value >= 30 mm) and keeps it
+    finite at a singular posture, where J^-T blows up.  Closed form (3x3 adjugate), no allocation;
+    elsync_rt.runtime.touchkernel repeats it, the same operations in the same order."""
+    s1 = math.sin(q[0])
+    c1 = math.cos(q[0])
+    s2 = math.sin(q[1])
+    c2 = math.cos(q[1])
+    s3 = math.sin(q[2])
+    c3 = math.cos(q[2])
+    rho = l1 * c2 + l2 * s3
+    j00 = -c1 * rho
+    j01 = s1 * l1 * s2
+    j02 = -s1 * l2 * c3
+    j11 = l1 * c2
+    j12 = l2 * s3
+    j20 = -s1 * rho
+    j21 = -c1 * l1 * s2
+    j22 = c1 * l2 * c3
+    # v = J tau (J[1, 0] = 0)
+    v0 = j00 * tau[0] + j01 * tau[1] + j02 * tau[2]
+    v1 = j11 * tau[1] + j12 * tau[2]
+    v2 = j20 * tau[0] + j21 * tau[1] + j22 * tau[2]
+    # M = J J^T + damp2 I (symmetric), solved by its adjugate
+    m00 = j00 * j00 + j01 * j01 + j02 * j02 + damp2
+    m01 = j01 * j11 + j02 * j12
+    m02 = j00 * j20 + j01 * j21 + j02 * j22
+    m11 = j11 * j11 + j12 * j12 + damp2
+    m12 = j11 * j21 + j12 * j22
+    m22 = j20 * j20 + j21 * j21 + j22 * j22 + damp2
+    a00 = m11 * m22 - m12 * m12
+    a01 = m02 * m12 - m01 * m22
+    a02 = m01 * m12 - m02 * m11
+    a11 = m00 * m22 - m02 * m02
+    a12 = m01 * m02 - m00 * m12
+    a22 = m00 * m11 - m01 * m01
+    det = m00 * a00 + m01 * a01 + m02 * a02
+    return ((a00 * v0 + a01 * v1 + a02 * v2) / det, (a01 * v0 + a11 * v1 + a12 * v2) / det,
+            (a02 * v0 + a12 * v1 + a22 * v2) / det)
+
+
+@njit(cache=True)
+def limit_sustained_joint(tau, q, ms, alpha, cont2, l1, l2, damp2):
+    """:func:`limit_sustained` for a joint command: scale ``tau`` in place so the exponential mean of
+    ``|F|^2``, F = :func:`joint_tip_force` of ``tau`` at joint angles ``q``, stays at most ``cont2``; F is
+    linear in tau, so scaling tau by s scales F by s.  Updates ``ms``; 1 if it scaled."""
+    f0, f1, f2 = joint_tip_force(q, tau, l1, l2, damp2)
+    ff = f0 * f0 + f1 * f1 + f2 * f2
+    room = (cont2 - (1.0 - alpha) * ms[0]) / alpha
+    scaled = 0
+    if ff > room:
+        s = math.sqrt(room / ff) if room > 0.0 else 0.0
+        for i in range(tau.shape[0]):
+            tau[i] *= s
+        ff = ff * s * s
+        scaled = 1
+    ms[0] = (1.0 - alpha) * ms[0] + alpha * ff
+    return scaled
+
+
 @njit(cache=True)
 def limit_sustained(cmd, ms, alpha, cont2):
     """Scale ``cmd`` in place so the exponential mean of ``|cmd|^2`` (state ``ms[0]``, weight ``alpha``
     per call) stays at most ``cont2``; updates ``ms``; 1 if it scaled.  Peaks above the continuous
-    limit pass while the mean is low, a sustained force settles at ``sqrt(cont2)``."""
+    limit pass while the mean is low, a sustained force settles at ``sqrt(cont2)``.  Cartesian mode's;
+    joint mode's is :func:`limit_sustained_joint` (the same on the equivalent tip force)."""
     f2 = 0.0
     for v in cmd:
         f2 += v * v
@@ -491,8 +562,11 @@ class TouchDevice(Device, ServoDriven):
         self._raw_out_np = np.ctypeslib.as_array(self._raw_out)
         self._raw_one = (c_double * 1)()
         self._clamp = Clamp(3)
-        self._ms = np.zeros(1)                     # mean |F|^2 (Cartesian sustained limit)
-        self._wr = np.zeros(7)                     # loop_state's write constants
+        self._ms = np.zeros(1)                     # mean |F|^2 (the sustained limit; joint mode: tip force)
+        self._wr = np.zeros(10)                    # loop_state's write constants
+        # joint mode's equivalent tip force: link lengths (m), lambda^2 of its damped inverse (m^2)
+        self._tip_l1, self._tip_l2 = (float(v) for v in TOUCH_LINK_LENGTHS_M)
+        self._tip_damp2 = TOUCH_TIP_FORCE_DAMPING_M ** 2
         self._event = Event()
         self._out_scale = JOINT_TORQUE_HD_PER_NM if mode == "joint" else 1.0
         self._cmd_enum = HD_CURRENT_JOINT_TORQUE if mode == "joint" else HD_CURRENT_FORCE
@@ -506,7 +580,7 @@ class TouchDevice(Device, ServoDriven):
     frame = _slot(LS_FRAME, "The frame count of the last read.")
     frame_t_ns = _slot(LS_FRAME_T_NS, "CLOCK_MONOTONIC ns of the last read's frame.")
     clamped = _slot(LS_CLAMPED, "Commands clamped to the limits.")
-    sustained_limited = _slot(LS_SUSTAINED, "Cartesian commands the sustained-force limit scaled.")
+    sustained_limited = _slot(LS_SUSTAINED, "Commands the sustained-force limit scaled (both modes).")
     _stall_suspect_ns = _slot(LS_STALL_SUSPECT_NS, "When a frozen frame count was first seen (0: none).")
     del _slot
 
@@ -516,7 +590,8 @@ class TouchDevice(Device, ServoDriven):
         13 float64 words (the kernels read it as int64 too); the ``LS_*`` array; the sustained limit's mean
         |F|^2; the clamped command (SI) and the one sent (device units), as :meth:`write` keeps them; the
         write's constants now (limits, output scale, force norm limit, the sustained limit's weight per frame
-        and its bound on the mean |F|^2); the servo library's path (the kernels' symbols). None unless
+        and its bound on the mean |F|^2, then joint mode's link lengths l1, l2 and lambda^2 of its tip force,
+        :func:`joint_tip_force`); the servo library's path (the kernels' symbols). None unless
         running and not faulted (with ``running`` False: the buffers, ``servo`` 0, for compiling). The caller
         holds no lock: it runs the loop's ticks, nothing else uses the device meanwhile."""
         if running and (not self._running or self._fault or not self._servo):
@@ -527,12 +602,17 @@ class TouchDevice(Device, ServoDriven):
         wr[4] = self.max_force_norm
         wr[5] = 1.0 / self.scheduler_rate_hz
         wr[6] = self.continuous_force_N ** 2
+        wr[7] = self._tip_l1
+        wr[8] = self._tip_l2
+        wr[9] = self._tip_damp2
         return (self._servo or 0, self._sample_words, self._ls, self._ms, self._cmd, self._raw_out_np, wr,
                 self._sv._name if self._sv is not None else None)
 
     # ------------------------------------------------------------- helpers
     def _device_limits(self) -> np.ndarray:
-        lim = np.full(3, self.max_force_N) if self.mode == "cartesian" else np.array(TOUCH_BASE_TORQUE_LIMIT_NM)
+        """Per-axis bounds: Cartesian HD_NOMINAL_MAX_FORCE; joint the vendor example's torque clamp (not a
+        rating: the tip-force ratings bound a joint command through the sustained limit in :meth:`write`)."""
+        lim = np.full(3, self.max_force_N) if self.mode == "cartesian" else np.array(TOUCH_EXAMPLE_TORQUE_CLAMP_NM)
         return lim if self._user_limits is None else np.minimum(self._user_limits, lim)
 
     def _check(self, what: str, tolerate: tuple[int, ...] = ()) -> None:
@@ -799,8 +879,14 @@ class TouchDevice(Device, ServoDriven):
                            f"(frame count stopped at {self._sample.frame})")
 
     def write(self, cmd: np.ndarray, tick: int = 0) -> int:
-        """Store ``cmd`` (N m, or N) clamped to ``limits`` (Cartesian: also ``|F| <= max_force_norm`` and the
-        sustained limit) for the next servo frame, stamped with ``tick``; return status."""
+        """Store ``cmd`` (N m, or N) clamped to ``limits`` for the next servo frame, stamped with ``tick``;
+        return status.  Then the sustained limit: the 1 s exponential RMS of the tip force is held at
+        ``continuous_force_N`` (HD_NOMINAL_MAX_CONTINUOUS_FORCE, the Touch's only continuous rating, a tip
+        force).  Cartesian: ``|F| <= max_force_norm`` first, then the limit on F.  Joint: the per-joint
+        clamp is the vendor example's (devices.touchspec.TOUCH_EXAMPLE_TORQUE_CLAMP_NM), not a rating; the
+        limit acts on the equivalent tip force ``J(q)^-T tau`` (damped near singular postures,
+        :func:`joint_tip_force`) at the joint angles of the newest sample (the last :meth:`read`'s), and
+        scales tau by the factor it scales that force by."""
         if not self._running:
             return DEV_NOT_STARTED
         if self._fault:
@@ -818,6 +904,10 @@ class TouchDevice(Device, ServoDriven):
             # 1 s exponential mean at the nominal servo rate
             self.sustained_limited += limit_sustained(c, self._ms, 1.0 / self.scheduler_rate_hz,
                                                       self.continuous_force_N ** 2)
+        else:  # the same on the equivalent tip force, at the newest sample's joint angles
+            self.sustained_limited += limit_sustained_joint(self._cmd, self._q_view, self._ms,
+                                                            1.0 / self.scheduler_rate_hz, self.continuous_force_N ** 2,
+                                                            self._tip_l1, self._tip_l2, self._tip_damp2)
         np.multiply(self._cmd, self._out_scale, out=self._raw_out_np)
         self._sv.elsync_servo_write(self._servo, self._raw_out, tick)
         self.clamped += r

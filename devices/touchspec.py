@@ -17,8 +17,12 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "TOUCH_EXAMPLE_TORQUE_CLAMP_NM",
     "TOUCH_BASE_TORQUE_LIMIT_NM",
+    "TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM",
     "TOUCH_GIMBAL_TORQUE_LIMIT_NM",
+    "TOUCH_LINK_LENGTHS_M",
+    "TOUCH_TIP_FORCE_DAMPING_M",
     "TOUCH_PEAK_FORCE_N",
     "TOUCH_CONTINUOUS_FORCE_N",
     "JOINT_TORQUE_HD_PER_NM",
@@ -27,16 +31,49 @@ __all__ = [
     "moving_rms",
     "exponential_rms",
     "sustained_force_n",
+    "equivalent_tip_force",
 ]
 
-#: Base joint torque limits (waist, shoulder, elbow), N m.  CommandJointTorque.cpp
-#: clamps HD_CURRENT_JOINT_TORQUE to (200, 350, 200) mN m, its "nominal base
-#: torque" (danepowell/openhaptics, usr/share/3DTouch/examples/HD/console/
-#: CommandJointTorque/CommandJointTorque.cpp).
-TOUCH_BASE_TORQUE_LIMIT_NM = (0.200, 0.350, 0.200)
-#: Gimbal torque limits, N m (same example: (188, 188, 48) mN m).  The gimbal is
-#: not actuated on a Touch; kept for completeness.
-TOUCH_GIMBAL_TORQUE_LIMIT_NM = (0.188, 0.188, 0.048)
+#: Per-joint torque clamp (waist, shoulder, elbow), N m: the clamp of the vendor's
+#: CommandJointTorque example, not a device rating.  The example clamps
+#: HD_CURRENT_JOINT_TORQUE to its ``nominalBaseTorque(200.0,350.0,200.0); //mNm``
+#: ("// Clamp the base torques to the nominal values."), and its help text calls the
+#: figures "Max Base Torque Commanded by this Demo = {200.0,350.0,200.0}mNm"
+#: (danepowell/openhaptics, usr/share/3DTouch/examples/HD/console/CommandJointTorque/
+#: CommandJointTorque.cpp).  No public vendor document rates the Touch's joint torques:
+#: its force ratings are HD_NOMINAL_MAX_FORCE (peak) and HD_NOMINAL_MAX_CONTINUOUS_FORCE
+#: (continuous), both at the tip; the Touch driver holds the equivalent tip force of a
+#: joint command, J(q)^-T tau, to the continuous one (devices.touch.limit_sustained_joint).
+#: The project clamps joint commands to these figures as a conservative per-joint bound.
+TOUCH_EXAMPLE_TORQUE_CLAMP_NM = (0.200, 0.350, 0.200)
+#: The former name of :data:`TOUCH_EXAMPLE_TORQUE_CLAMP_NM` (it is not a limit of the device);
+#: kept while devices/touch.py's module-level uses (its import, ``TOUCH_LIMITS``) still name it.
+TOUCH_BASE_TORQUE_LIMIT_NM = TOUCH_EXAMPLE_TORQUE_CLAMP_NM
+#: Gimbal torque clamp of the same example, N m: ``maxGimbalTorque(188.0,188.0,48.0); //mNm``,
+#: "Max Gimbal Torque Commanded by this Demo".  The gimbal is not actuated on a Touch; kept
+#: for completeness.
+TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM = (0.188, 0.188, 0.048)
+#: The former name of :data:`TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM`.
+TOUCH_GIMBAL_TORQUE_LIMIT_NM = TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM
+#: Link lengths l1, l2 (m) of the Jacobian the joint-mode sustained limit uses: the published
+#: 0.135 m of elsync_rt/models/touch3.py (``DEFAULT_GEOMETRY[:2]``; devices/ does not import
+#: elsync_rt, tests/test_touch_sustained.py checks they agree).
+TOUCH_LINK_LENGTHS_M = (0.135, 0.135)
+#: Damping lambda (m) of the equivalent tip force of a joint torque,
+#: ``F = (J J^T + lambda^2 I)^-1 J tau`` (damped least squares; lambda = 0 is J^-T tau).
+#: 1 mm, small against the Jacobian's singular values: with J = U S V^T the damped force is
+#: the exact one with each component scaled by s^2 / (s^2 + lambda^2), so it is within
+#: 0.11 % of J^-T tau wherever the smallest singular value is >= 30 mm (the whole joint range
+#: except the arm raised over the waist axis, reach rho < 30 mm; the thesis's postures have
+#: >= 90 mm: 0.012 %).  Near a singular posture (rho -> 0, or the elbow at +-90 deg from
+#: link 1, outside its range) J^-T tau blows up; the damped force stays finite, at most
+#: |tau| / (2 lambda) = 500 N per N m (a distance lambda from it), so the limiter there scales
+#: the command down hard (the safe side), and it is continuous in q (no switch between two
+#: formulas).  Exactly at the singular posture the damped force has no part along the singular
+#: direction (no tip force balances a waist torque with the wrist on the waist axis): a 0.2 N m
+#: waist torque reads under 0.88 N only within 4.4 um of the axis, far below the Touch's 55 um
+#: resolution at the tip; the per-joint clamp bounds it there as everywhere.
+TOUCH_TIP_FORCE_DAMPING_M = 1e-3
 #: Peak force (N), used when the library does not report HD_NOMINAL_MAX_FORCE.
 TOUCH_PEAK_FORCE_N = 3.3
 #: Continuous force (N), used when the library does not report
@@ -95,3 +132,38 @@ def sustained_force_n(force, dt: float, window_s: float = TOUCH_SUSTAINED_WINDOW
     exponential RMS with that time constant, whichever is larger -- the figure to compare
     with :data:`TOUCH_CONTINUOUS_FORCE_N`.  ``force``: (T, 3) Cartesian force samples (N)."""
     return float(max(moving_rms(force, dt, window_s).max(), exponential_rms(force, dt, window_s).max()))
+
+
+def equivalent_tip_force(q, tau, links=TOUCH_LINK_LENGTHS_M,
+                         damping_m: float = TOUCH_TIP_FORCE_DAMPING_M) -> np.ndarray:
+    """The tip force (N) equivalent to joint torques ``tau`` (N m) at joint angles ``q`` (rad,
+    OpenHaptics' HD_CURRENT_JOINT_ANGLES: waist, shoulder, absolute elbow), in the device frame:
+    ``F = (J J^T + lambda^2 I)^-1 J tau`` with J = elsync_rt.models.touch3's Jacobian and lambda =
+    ``damping_m`` (:data:`TOUCH_TIP_FORCE_DAMPING_M`; 0 gives J^-T tau).  The figure the Touch
+    driver's joint-mode sustained limit holds at HD_NOMINAL_MAX_CONTINUOUS_FORCE, for analysis:
+    ``q``, ``tau`` of shape (3,) or (T, 3) (a shorter ``tau``, e.g. a two-joint model's, is
+    padded with zero torque).  numpy; the driver's compiled twin is
+    devices.touch.joint_tip_force."""
+    q = np.asarray(q, dtype=float)
+    tau = np.asarray(tau, dtype=float)
+    one = q.ndim == 1
+    q, tau = np.atleast_2d(q), np.atleast_2d(tau)
+    if tau.shape[1] < 3:
+        tau = np.concatenate([tau, np.zeros((tau.shape[0], 3 - tau.shape[1]))], axis=1)
+    l1, l2 = links
+    s1, c1 = np.sin(q[:, 0]), np.cos(q[:, 0])
+    s2, c2 = np.sin(q[:, 1]), np.cos(q[:, 1])
+    s3, c3 = np.sin(q[:, 2]), np.cos(q[:, 2])
+    rho = l1 * c2 + l2 * s3
+    J = np.zeros((q.shape[0], 3, 3))
+    J[:, 0, 0] = -c1 * rho
+    J[:, 0, 1] = s1 * l1 * s2
+    J[:, 0, 2] = -s1 * l2 * c3
+    J[:, 1, 1] = l1 * c2
+    J[:, 1, 2] = l2 * s3
+    J[:, 2, 0] = -s1 * rho
+    J[:, 2, 1] = -c1 * l1 * s2
+    J[:, 2, 2] = c1 * l2 * c3
+    M = J @ J.transpose(0, 2, 1) + damping_m * damping_m * np.eye(3)
+    F = np.linalg.solve(M, (J @ tau[:, :, None]))[:, :, 0]
+    return F[0] if one else F

@@ -34,7 +34,7 @@ from devices import (
 )
 from devices.base import DEV_STALLED, HD_DEVICE_ALREADY_INITIATED, Clamp, error_name
 from conftest import wait_until
-from devices.touchspec import TOUCH_BASE_TORQUE_LIMIT_NM
+from devices.touchspec import TOUCH_EXAMPLE_TORQUE_CLAMP_NM
 from devices.touch import HDErrorInfo, load_hd_library
 from elsync_rt.models import touch3
 
@@ -617,7 +617,7 @@ def test_touch_joint_start_and_read_plausible(standin):
     assert d.read(out) == 0
     assert np.all(np.isfinite(out))
     np.testing.assert_allclose(out, [0.1, 0.9, 0.3], atol=0.05)
-    np.testing.assert_allclose(d.limits, TOUCH_BASE_TORQUE_LIMIT_NM)   # the vendor's base torque clamp
+    np.testing.assert_allclose(d.limits, TOUCH_EXAMPLE_TORQUE_CLAMP_NM)   # the vendor example's torque clamp
     assert d.max_force_N == pytest.approx(3.3)
     t0 = d.frame
     time.sleep(0.2)
@@ -653,7 +653,7 @@ def test_touch_joint_torque_moves_joints_the_right_way(standin):
 def test_touch_joint_clamps_above_limits(standin):
     d = standin.touch(mode="joint", limits=[0.1, 0.1, 5.0])
     d.start()
-    np.testing.assert_allclose(d.limits, [0.1, 0.1, 0.2])   # capped to the vendor's base torque clamp
+    np.testing.assert_allclose(d.limits, [0.1, 0.1, 0.2])   # capped to the vendor example's torque clamp
     assert d.write(np.array([10.0, -10.0, 0.05])) == 0
     np.testing.assert_allclose(d.command, [0.1, -0.1, 0.05])
     assert d.clamped == 1
@@ -662,7 +662,7 @@ def test_touch_joint_clamps_above_limits(standin):
     time.sleep(0.03)
     out = np.zeros(3)
     assert d.read(out) == 0 and d.last_error is None   # never above the device max
-    assert np.all(np.abs(standin.output()) <= np.array(TOUCH_BASE_TORQUE_LIMIT_NM) + 1e-12)
+    assert np.all(np.abs(standin.output()) <= np.array(TOUCH_EXAMPLE_TORQUE_CLAMP_NM) + 1e-12)
 
 
 def test_touch_stop_zeroes_output_and_releases(standin):
@@ -1245,8 +1245,10 @@ def test_the_compiled_read_hands_a_latched_fault_to_the_python_path(standin):
 @pytest.mark.parametrize("mode", ["joint", "cartesian"])
 def test_the_compiled_write_stores_what_write_stores(standin, mode):
     """The same commands through ``TouchDevice.write`` and ``touch_write``: the same clamped command, the same
-    bytes to the servo, the same counts; Cartesian forces held above the continuous limit long enough for the
-    sustained limit to act."""
+    bytes to the servo, the same counts; forces held above the continuous limit long enough for the
+    sustained limit to act (joint mode: on the equivalent tip force, at the sample's joint angles)."""
+    standin.no_gravity()
+    standin.set_joints(touch3.CENTER_POSTURE)
     d = standin.touch(mode=mode)
     d.start()
     tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
@@ -1255,7 +1257,10 @@ def test_the_compiled_write_stores_what_write_stores(standin, mode):
     cmds = rng.normal(size=(400, 3)) * scale
     if mode == "cartesian":
         cmds[:300] = [0.0, 2.5, 0.0]                     # above HD_NOMINAL_MAX_CONTINUOUS_FORCE for 0.3 s
+    else:
+        cmds[:300] = [0.0, 0.35, 0.0]                    # ~2.9 N at the tip at the centre posture, for 0.3 s
     cmds[::7] *= 4.0                                     # some far beyond the limits
+    cartesian = mode == "cartesian"
 
     def through(write):
         d._ms[0] = 0.0
@@ -1267,12 +1272,12 @@ def test_the_compiled_write_stores_what_write_stores(standin, mode):
         return seen
 
     python = through(d.write)
-    compiled = through(lambda c, k: tk.touch_write(c, k, servo, wr, cmd_si, raw_out, ls, ms, mode == "cartesian"))
+    compiled = through(lambda c, k: tk.touch_write(c, k, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample))
     assert compiled == python
-    assert python[-1][2] > 50 and (mode == "joint" or python[-1][3] > 10)  # the limits acted
+    assert python[-1][2] > 50 and python[-1][3] > 10  # the limits acted: the clamp, and the sustained limit
     if mode == "joint":  # what the stand-in's motors hold: the command, in N m (written again: it goes stale)
         last = np.ascontiguousarray(cmds[-1])
-        assert wait_until(lambda: (tk.touch_write(last, 0, servo, wr, cmd_si, raw_out, ls, ms, False),
+        assert wait_until(lambda: (tk.touch_write(last, 0, servo, wr, cmd_si, raw_out, ls, ms, False, sample),
                                    np.allclose(standin.output(), d.command))[1])
 
 
@@ -1280,10 +1285,11 @@ def test_the_compiled_write_hands_a_non_finite_command_to_the_python_path(standi
     d = standin.touch(mode="joint")
     d.start()
     tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
-    assert tk.touch_write(np.array([0.01, 0.0, 0.0]), 1, servo, wr, cmd_si, raw_out, ls, ms, False) == tk.T_OK
+    assert tk.touch_write(np.array([0.01, 0.0, 0.0]), 1, servo, wr, cmd_si, raw_out, ls, ms, False,
+                          sample) == tk.T_OK
     stored, state = raw_out.copy(), ls.copy()
     bad = np.array([0.0, np.inf, 0.0])
-    assert tk.touch_write(bad, 2, servo, wr, cmd_si, raw_out, ls, ms, False) == tk.T_PYTHON
+    assert tk.touch_write(bad, 2, servo, wr, cmd_si, raw_out, ls, ms, False, sample) == tk.T_PYTHON
     assert (raw_out == stored).all() and (ls == state).all()
     assert d.write(bad, 2) == HD_INVALID_VALUE
 

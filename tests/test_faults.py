@@ -36,7 +36,7 @@ OBSERVER = {1: 3, 2: 1, 3: 2}  # who listens to whom in the ring: the victim's o
 
 
 
-# the vendor's base torque limits; a stall timeout for shared CI machines, where the stand-in's servo thread
+# the vendor example's torque clamp; a stall timeout for shared CI machines, where the stand-in's servo thread
 # runs without real-time priority (a starved thread is not a stalled servo)
 TOUCH = {"type": "touch", "name": "Default Device", "mode": "joint", "torque_limit": [0.2, 0.35], "stall_timeout": 0.1}
 DEVICE_FAULT_CLEAR_TICKS = 500  # device.device_fault_clear (0.5 s): a device fault that does not clear latches

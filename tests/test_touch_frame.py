@@ -195,17 +195,17 @@ def test_sustained_force_definition():
 
 @pytest.mark.parametrize("sync", [True, False])
 def test_touch_scenarios_stay_within_the_vendor_limits(sync):
-    """ch3_exp and ch4_exp command (before any clamp) less than the base joint torque limits,
+    """ch3_exp and ch4_exp command (before any clamp) less than the per-joint torque clamp,
     and ch4_exp's force stays under the peak force and its sustained value under the
     continuous force; ch4_exp's postures stay inside the joint ranges (elbow on q3 - q2)."""
     from conftest import simulated
-    from devices.touchspec import (TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_CONTINUOUS_FORCE_N,
+    from devices.touchspec import (TOUCH_EXAMPLE_TORQUE_CLAMP_NM, TOUCH_CONTINUOUS_FORCE_N,
                                    TOUCH_PEAK_FORCE_N, sustained_force_n)
 
     r3 = simulated("ch3_exp", sync)
-    assert np.all(np.abs(r3.tau).max(axis=(0, 1)) < 0.9 * np.array(TOUCH_BASE_TORQUE_LIMIT_NM[:2]))
+    assert np.all(np.abs(r3.tau).max(axis=(0, 1)) < 0.9 * np.array(TOUCH_EXAMPLE_TORQUE_CLAMP_NM[:2]))
     r4 = simulated("ch4_exp", sync)
-    assert np.all(np.abs(r4.tau).max(axis=(0, 1)) < 0.6 * np.array(TOUCH_BASE_TORQUE_LIMIT_NM))
+    assert np.all(np.abs(r4.tau).max(axis=(0, 1)) < 0.6 * np.array(TOUCH_EXAMPLE_TORQUE_CLAMP_NM))
     assert np.linalg.norm(r4.force, axis=2).max() < 0.5 * TOUCH_PEAK_FORCE_N
     sustained = max(sustained_force_n(r4.force[i], r4.scenario.dt) for i in range(r4.force.shape[0]))
     assert sustained < 0.9 * TOUCH_CONTINUOUS_FORCE_N, sustained

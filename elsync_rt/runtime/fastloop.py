@@ -436,7 +436,8 @@ def touch_loop_run(io, dl, tune_fd, peek, ts, last_tick, max_ticks, start_ns, pe
             for j in range(out.shape[0]):
                 rows[0, tau_at + j] = dev_out[j]
         marks[3] = now_ns(ts)
-        if touch_write(dev_out, k if device_clock else 0, servo, wr, cmd_si, raw_out, ls, ms, cartesian) != T_OK:
+        if touch_write(dev_out, k if device_clock else 0, servo, wr, cmd_si, raw_out, ls, ms, cartesian,
+                       sample) != T_OK:
             io[IO_RESULT] = T_PYTHON
             return X_WRITE
         if device_clock:

@@ -12,9 +12,12 @@ count that has not moved for longer than the stall timeout, a wait that timed ou
 The caller then runs that tick's device step on the Python path (``TouchDevice.read`` / ``wait_frame`` /
 ``write``), which latches the fault, names it, and counts it, as before.
 
-The clamp is ``runtime.simkernel.clamp_into`` (``devices.base._clamp``'s rule); the Cartesian force limits
-(the norm, then ``devices.touch.limit_sustained``) are repeated here: numba's cache tracks this package
-only (``elsync_rt.jit``), and ``tests/test_touch_kernel.py`` checks both paths give the same bytes.
+The clamp is ``runtime.simkernel.clamp_into`` (``devices.base._clamp``'s rule); the force limits (Cartesian:
+the norm, then ``devices.touch.limit_sustained``; joint: ``devices.touch.limit_sustained_joint`` on the
+equivalent tip force ``devices.touch.joint_tip_force``, at the joint angles of the sample the last read
+left in the sample buffer) are repeated here: numba's cache tracks this package only (``elsync_rt.jit``),
+and ``tests/test_devices.py`` (``test_the_compiled_write_stores_what_write_stores``) checks both paths
+give the same bytes.
 """
 from __future__ import annotations
 
@@ -41,8 +44,9 @@ LS_FRAME, LS_FRAME_T_NS, LS_STALL_SUSPECT_NS, LS_CLAMPED, LS_SUSTAINED, N_LS = r
 #: fault_code (u32) and fault_internal (i32) in the last word
 W_FRAME, W_T_NS, W_SCHED_TS, W_Q, W_GIMBAL, W_POS, W_FAULT, N_SAMPLE_WORDS = 0, 1, 2, 3, 6, 9, 12, 13
 #: ``wr`` (the write's constants, float64): limits (3), the output scale (SI -> device units), the Cartesian
-#: force norm limit, the sustained limit's weight per call and its bound on the mean |F|^2
-WR_LIMITS, WR_SCALE, WR_MAX_NORM, WR_ALPHA, WR_CONT2, N_WR = 0, 3, 4, 5, 6, 7
+#: force norm limit, the sustained limit's weight per call and its bound on the mean |F|^2, the link lengths
+#: l1, l2 (m) and lambda^2 (m^2) of joint mode's equivalent tip force
+WR_LIMITS, WR_SCALE, WR_MAX_NORM, WR_ALPHA, WR_CONT2, WR_L1, WR_L2, WR_DAMP2, N_WR = 0, 3, 4, 5, 6, 7, 8, 9, 10
 
 _loaded: list[str] = []
 
@@ -89,13 +93,56 @@ def touch_wait(servo, ls, timeout_ns):
 
 
 @njit(cache=True)
-def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian):
-    """``TouchDevice.write``'s common case: ``cmd`` (N m, or N) clamped to the limits (Cartesian: also the
-    force norm and the sustained limit) into ``cmd_si``, in device units into ``raw_out`` and stored for the
-    next servo frame, stamped with ``tick``. ``T_PYTHON`` (nothing stored) for a non-finite command."""
+def joint_tip_force(q0, q1, q2, tau, l1, l2, damp2):
+    """``devices.touch.joint_tip_force`` (the same operations in the same order; joint angles as scalars): the
+    tip force ``(J J^T + damp2 I)^-1 J tau`` equivalent to the joint torques ``tau``, J =
+    ``models.touch3.jacobian``'s formula with links ``l1``, ``l2``, as a tuple; no allocation."""
+    s1 = math.sin(q0)
+    c1 = math.cos(q0)
+    s2 = math.sin(q1)
+    c2 = math.cos(q1)
+    s3 = math.sin(q2)
+    c3 = math.cos(q2)
+    rho = l1 * c2 + l2 * s3
+    j00 = -c1 * rho
+    j01 = s1 * l1 * s2
+    j02 = -s1 * l2 * c3
+    j11 = l1 * c2
+    j12 = l2 * s3
+    j20 = -s1 * rho
+    j21 = -c1 * l1 * s2
+    j22 = c1 * l2 * c3
+    v0 = j00 * tau[0] + j01 * tau[1] + j02 * tau[2]
+    v1 = j11 * tau[1] + j12 * tau[2]
+    v2 = j20 * tau[0] + j21 * tau[1] + j22 * tau[2]
+    m00 = j00 * j00 + j01 * j01 + j02 * j02 + damp2
+    m01 = j01 * j11 + j02 * j12
+    m02 = j00 * j20 + j01 * j21 + j02 * j22
+    m11 = j11 * j11 + j12 * j12 + damp2
+    m12 = j11 * j21 + j12 * j22
+    m22 = j20 * j20 + j21 * j21 + j22 * j22 + damp2
+    a00 = m11 * m22 - m12 * m12
+    a01 = m02 * m12 - m01 * m22
+    a02 = m01 * m12 - m02 * m11
+    a11 = m00 * m22 - m02 * m02
+    a12 = m01 * m02 - m00 * m12
+    a22 = m00 * m11 - m01 * m01
+    det = m00 * a00 + m01 * a01 + m02 * a02
+    return ((a00 * v0 + a01 * v1 + a02 * v2) / det, (a01 * v0 + a11 * v1 + a12 * v2) / det,
+            (a02 * v0 + a12 * v1 + a22 * v2) / det)
+
+
+@njit(cache=True)
+def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample_f):
+    """``TouchDevice.write``'s common case: ``cmd`` (N m, or N) clamped to the limits, then (Cartesian) the
+    force norm, and the sustained limit on the tip force (Cartesian: the command; joint: its equivalent tip
+    force at the joint angles of the sample in ``sample_f``, the words the last read filled), into
+    ``cmd_si``, in device units into ``raw_out`` and stored for the next servo frame, stamped with ``tick``.
+    ``T_PYTHON`` (nothing stored) for a non-finite command."""
     r = clamp_into(cmd, wr[WR_LIMITS:WR_LIMITS + 3], cmd_si)
     if r < 0:
         return T_PYTHON
+    alpha = wr[WR_ALPHA]
     if cartesian:
         nrm = math.sqrt(cmd_si[0] * cmd_si[0] + cmd_si[1] * cmd_si[1] + cmd_si[2] * cmd_si[2])
         if nrm > wr[WR_MAX_NORM]:
@@ -104,18 +151,22 @@ def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian):
                 cmd_si[i] *= s
             r = 1
         # devices.touch.limit_sustained
-        alpha = wr[WR_ALPHA]
         f2 = 0.0
         for i in range(3):
             f2 += cmd_si[i] * cmd_si[i]
-        room = (wr[WR_CONT2] - (1.0 - alpha) * ms[0]) / alpha
-        if f2 > room:
-            s = math.sqrt(room / f2) if room > 0.0 else 0.0
-            for i in range(3):
-                cmd_si[i] *= s
-            f2 = f2 * s * s
-            ls[LS_SUSTAINED] += 1
-        ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
+    else:
+        # devices.touch.limit_sustained_joint: the same on J(q)^-T tau (damped)
+        f0, f1, fz = joint_tip_force(sample_f[W_Q], sample_f[W_Q + 1], sample_f[W_Q + 2], cmd_si, wr[WR_L1],
+                                     wr[WR_L2], wr[WR_DAMP2])
+        f2 = f0 * f0 + f1 * f1 + fz * fz
+    room = (wr[WR_CONT2] - (1.0 - alpha) * ms[0]) / alpha
+    if f2 > room:
+        s = math.sqrt(room / f2) if room > 0.0 else 0.0
+        for i in range(3):
+            cmd_si[i] *= s
+        f2 = f2 * s * s
+        ls[LS_SUSTAINED] += 1
+    ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
     for i in range(3):
         raw_out[i] = cmd_si[i] * wr[WR_SCALE]
     _servo_write(servo, raw_out.ctypes.data, tick)
