@@ -20,7 +20,7 @@ desired:
 # gravity 0.1 N m, almost no friction) they do NOT work within the Touch's limits under either
 # unit convention (`python tools/tune_exp_gains.py configs/ch3_exp.yaml --thesis`): read as N m,
 # they command 3.9 / 6.1 N m (waist / shoulder) with sync on and 2.1 / 4.3 N m with sync off,
-# 10-20x the vendor's limits below; with sync on the clamped shoulder still chatters at the
+# 10-20x the per-joint clamp below; with sync on the clamped shoulder still chatters at the
 # limit in 12 % of the last 5 s (0.62 N m asked) and the error stalls at 1.2 deg. Read as mN m
 # (what HD_CURRENT_JOINT_TORQUE takes) both diverge (gravity is not held).
 # Their local loop has a damping ratio of ~0.06 once scaled to the Touch's torque range, and
@@ -28,9 +28,12 @@ desired:
 # structure, raise k1 for filter damping (derivative gain ~ gamma (k1+1)^2 / (k1+1+alpha)),
 # and scale the torque gains to the device.
 #
-# Limits: the vendor's base joint torques, 0.200 (waist) and 0.350 (shoulder) N m
-# (devices/touchspec.py TOUCH_BASE_TORQUE_LIMIT_NM, from OpenHaptics' CommandJointTorque
-# example). The largest command of a run is the sync term at t = 0, k3 times the agents'
+# Limits: the per-joint torque clamp, 0.200 (waist) and 0.350 (shoulder) N m
+# (devices/touchspec.py TOUCH_EXAMPLE_TORQUE_CLAMP_NM: the clamp of OpenHaptics' CommandJointTorque
+# example, not a device rating), and the Touch's one continuous rating, 0.88 N at the tip, which
+# the Touch driver applies in joint mode to the equivalent tip force J(q)^-T tau (its sustained
+# value, touchspec.sustained_force_n: the larger of the 1 s moving and exponential RMS).
+# The largest command of a run is the sync term at t = 0, k3 times the agents'
 # initial error differences (35 deg on the waist, 40 deg on the shoulder between neighbours),
 # so k3 is set per joint from it: k3 = [0.2, 0.4] (was 0.4 on both, which asked 0.288 N m of
 # the waist). k4 stays 0.03: the delayed e_f coupling destabilizes the shoulder from ~0.12 on.
@@ -40,6 +43,15 @@ desired:
 #             = 83 % / 85 % of the limits (33 / 51 mN m to spare), both at t <= 2 ms;
 #   sync off: max |e| last 5 s 0.438 deg, peak |tau| 0.046 / 0.112 N m (23 % / 32 %);
 #   early spread (mean range over the first 10 s) 3.33 deg on vs 3.61 deg off: 8 % smaller.
+#   Sustained equivalent tip force of each agent's joint torques (2026-12-23, the same tool:
+#   J^-T tau by touchspec.equivalent_tip_force, the driver's damped inverse, sigma_min(J) >= 73 mm;
+#   touch2 has no elbow angle: the uncommanded elbow hangs, q3 = max(0, q2 - 0.81) rad):
+#   sync on 0.822 / 0.774 / 0.802 N (agents 1 / 2 / 3; 93 % of 0.88 N), sync off 0.762 /
+#   0.755 / 0.767 N (87 %), so the limiter would not act; adding the disturbance to the command,
+#   as a live Touch run does, moves only agent 2's without sync, to 0.759 N. Holding the arm
+#   against gravity alone takes 0.736 N (g1 / l1, whatever q2) and no gain changes that: the
+#   margin rests on the hanging elbow (with the elbow held at +0.5 rad instead the largest is
+#   0.876 N, at -0.3 rad 0.951 N: there the limiter would act).
 # A random search over k1, k2, gamma, Gamma_2 (--search 250 --seed 3 --per-joint --factor 2.5
 # --use 0.9, with k3 = [0.22, 0.42], k4 = [0.03, 0.1]) found at best 10 % (at 86 % of the
 # limits) by changing all four per joint; the t = 0 sync term binds, so the simpler set here.
@@ -56,8 +68,9 @@ gains:
   gamma_b: [0.2, 0.2]                        # Gamma_2
 
 # Simulated Touch devices (devices/sim.py) integrating the touch2 model with its documented
-# default parameters (elsync_rt/models/touch2.py). Joint torque limits: the vendor's base joint
-# torques for waist and shoulder (0.200, 0.350 N m; devices/touchspec.py); device and simulator
+# default parameters (elsync_rt/models/touch2.py). Joint torque limits: the per-joint clamp of the
+# vendor's CommandJointTorque example for waist and shoulder (0.200, 0.350 N m; devices/touchspec.py),
+# not a rating; device and simulator
 # clamp to them (the gains above never reach them).
 device: {type: sim, mode: joint, torque_limit: [0.200, 0.350]}
 

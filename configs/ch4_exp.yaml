@@ -43,8 +43,8 @@ desired:
 # spread. Lengths in m, forces in N.
 #
 # Limits (devices/touchspec.py, vendor material): the force per axis at most the peak 3.3 N; the
-# joint torques J'F at most the base joint limits 0.200 / 0.350 / 0.200 N m (the vendor's
-# CommandJointTorque clamp); the SUSTAINED force -- the larger of the 1 s moving RMS of |F| and
+# joint torques J'F at most the per-joint clamp 0.200 / 0.350 / 0.200 N m (the vendor's
+# CommandJointTorque example's, not a device rating); the SUSTAINED force -- the larger of the 1 s moving RMS of |F| and
 # the 1 s exponential RMS (the Touch driver's limiter), touchspec.sustained_force_n -- at most
 # the continuous 0.88 N. Holding the arm against gravity alone takes 0.46-0.69 N along the path
 # (0.59 N RMS), so the sustained margin is the tight one.
@@ -56,6 +56,12 @@ desired:
 #   sync off: max |e| last 5 s 1.82 mm, peak J'F 0.089 / 0.144 / 0.062 N m (44 / 41 / 31 %),
 #             peak |F| 1.21 N (37 %), sustained |F| 0.75 N (85 %), margin >= 0.168 rad;
 #   early spread (mean range over the first 10 s) 2.63 mm on vs 2.83 mm off: 7 % smaller.
+#   Per agent (2026-12-23, the same tool), the sustained equivalent tip force of the joint torques,
+#   J^-T (J'F) by touchspec.equivalent_tip_force (the Touch driver's damped inverse, which its
+#   joint mode limits; here F again, sigma_min(J) >= 85 mm): sync on 0.701 / 0.730 / 0.698 N
+#   (agents 1 / 2 / 3), sync off 0.739 / 0.751 / 0.752 N, as the sustained |F| above; adding the
+#   disturbance to the command, as a live Touch run does, changes none of them (agent 2's window
+#   peaks at 0.721 / 0.747 N).
 # Per-axis random searches (--search 200 --seed 4 --per-joint --use 0.9) found larger relative
 # reductions only by slowing the sync-off run (e.g. 42 % with a 3.2 mm spread on, worse than
 # 2.63 mm here), so the uniform gains stay. `elsync check-gains`: Theorem 4.2's sufficient
@@ -73,7 +79,7 @@ gains:
 
 # Simulated Touch devices driven by Cartesian force (HD_CURRENT_FORCE), like the thesis's
 # experiment. force_limit: the Touch's nominal peak force 3.3 N per axis (the device clamps the
-# force); torque_limit: the vendor's base joint torques, which the simulator applies to J'F
+# force); torque_limit: the per-joint clamp (the vendor example's), which the simulator applies to J'F
 # (devices/sim.py's simulated device clamps the force only; the gains above reach neither).
 device: {type: sim, mode: cartesian, force_limit: [3.3, 3.3, 3.3], torque_limit: [0.200, 0.350, 0.200]}
 

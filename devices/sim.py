@@ -44,13 +44,14 @@ Limits of a simulated Touch
 ---------------------------
 ``limits`` is the only clamp: per joint (N m) in joint mode, per axis (N) in
 Cartesian mode.  The Touch's vendor limits live in :mod:`devices.touchspec`
-(base joint torques 0.200 / 0.350 / 0.200 N m, peak force 3.3 N, continuous
-force 0.88 N); the configuration refuses limits above them for the Touch
-models, and the shipped Touch scenarios pass them (``ch3_exp``: 0.200 / 0.350
-N m; ``ch4_exp``: 3.3 N per axis).  Unlike :class:`devices.TouchDevice`, a
-simulated device in Cartesian mode clamps neither the joint torques ``J' F``
-nor the sustained (1 s RMS) force; the offline simulator clamps ``J' F`` to
-the config's ``torque_limit``.  The shipped gains keep every command inside
+(the per-joint torque clamp 0.200 / 0.350 / 0.200 N m of the vendor's
+CommandJointTorque example, peak force 3.3 N, continuous force 0.88 N); the
+configuration refuses limits above them for the Touch models, and the shipped
+Touch scenarios pass them (``ch3_exp``: 0.200 / 0.350 N m; ``ch4_exp``: 3.3 N
+per axis).  Unlike :class:`devices.TouchDevice`, a simulated device clamps
+neither the joint torques ``J' F`` in Cartesian mode nor, in either mode, the
+sustained (1 s RMS) tip force (``F``, or ``J^-T tau`` in joint mode); the
+offline simulator clamps ``J' F`` to the config's ``torque_limit``.  The shipped gains keep every command inside
 all of these, so none of the clamps acts (the configs give the margins).
 
 Fast path

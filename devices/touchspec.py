@@ -64,8 +64,8 @@ TOUCH_LINK_LENGTHS_M = (0.135, 0.135)
 #: 1 mm, small against the Jacobian's singular values: with J = U S V^T the damped force is
 #: the exact one with each component scaled by s^2 / (s^2 + lambda^2), so it is within
 #: 0.11 % of J^-T tau wherever the smallest singular value is >= 30 mm (the whole joint range
-#: except the arm raised over the waist axis, reach rho < 30 mm; the thesis's postures have
-#: >= 90 mm: 0.012 %).  Near a singular posture (rho -> 0, or the elbow at +-90 deg from
+#: except the arm raised over the waist axis, reach rho < 30 mm; the postures of ch3_exp and
+#: ch4_exp have >= 73 mm: under 0.02 %).  Near a singular posture (rho -> 0, or the elbow at +-90 deg from
 #: link 1, outside its range) J^-T tau blows up; the damped force stays finite, at most
 #: |tau| / (2 lambda) = 500 N per N m (a distance lambda from it), so the limiter there scales
 #: the command down hard (the safe side), and it is continuous in q (no switch between two

@@ -228,3 +228,29 @@ def test_a_touch_holds_a_constant_shoulder_torque_at_the_continuous_force(standi
     mr = touchspec.moving_rms(per_frame, 1e-3)
     assert mr.max() > 1.0                                               # the first peak, in the first window
     assert mr[1500:].max() <= CONT * 1.01, mr[1500:].max()              # 1 s RMS at the bound from 1.5 s on
+
+
+# ---------------------------------------------------------------- the Touch scenarios stay below it
+
+@pytest.mark.parametrize("sync", [True, False])
+def test_the_touch_scenarios_joint_torques_stay_below_the_sustained_limit(sync):
+    """The sustained equivalent tip force J^-T tau of every agent's commands (before any clamp) in ch3_exp
+    (touch2: the uncommanded elbow hanging, q3 = max(0, q2 - 0.81)) and ch4_exp (J'F: F again) stays under the
+    continuous 0.88 N, with 5 % to spare: the limiter would not act in a live run. 2026-12-23: ch3_exp
+    0.822 / 0.774 / 0.802 N with sync, 0.762 / 0.755 / 0.767 N without; ch4_exp 0.701 / 0.730 / 0.698 N and
+    0.739 / 0.751 / 0.752 N."""
+    import sys
+    from pathlib import Path
+
+    from conftest import simulated
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    from tune_exp_gains import touch_angles
+
+    for name in ("ch3_exp", "ch4_exp"):
+        r = simulated(name, sync)
+        for i in range(r.tau.shape[0]):
+            F = touchspec.equivalent_tip_force(touch_angles(r.q[i]), r.tau[i])
+            if name == "ch4_exp":
+                np.testing.assert_allclose(F, r.force[i], rtol=1e-3, atol=1e-6)
+            assert touchspec.sustained_force_n(F, r.scenario.dt) < 0.95 * CONT, (name, i)

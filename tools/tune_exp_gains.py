@@ -9,19 +9,26 @@ shows that, prints the evidence the configs quote, and searches for gains.
     python tools/tune_exp_gains.py configs/ch3_exp.yaml --scales 1 0.5 --k1 8 10   # a grid
     python tools/tune_exp_gains.py configs/ch4_exp.yaml --search 200 --seed 1      # random search
 
-Limits (devices/touchspec.py, vendor material): base joint torques
-TOUCH_BASE_TORQUE_LIMIT_NM = (0.200, 0.350, 0.200) N m (CommandJointTorque's clamp),
-peak force TOUCH_PEAK_FORCE_N = 3.3 N, continuous force TOUCH_CONTINUOUS_FORCE_N =
-0.88 N. "Sustained" force = the largest 1 s moving RMS of |F|
-(touchspec.sustained_force_n). Commands are taken before any clamp (the simulator's
-``tau`` is the command J'F or the joint-law output), so "within the limits" means no
-clamp ever acts.
+Limits (devices/touchspec.py, vendor material): the per-joint torque clamp
+TOUCH_EXAMPLE_TORQUE_CLAMP_NM = (0.200, 0.350, 0.200) N m (the clamp of the vendor's
+CommandJointTorque example, not a device rating), peak force TOUCH_PEAK_FORCE_N = 3.3 N,
+continuous force TOUCH_CONTINUOUS_FORCE_N = 0.88 N (the only continuous rating: a tip
+force). "Sustained" force = the larger of the 1 s moving RMS and the 1 s exponential RMS of
+|F| (touchspec.sustained_force_n); in joint space F is the equivalent tip force of the
+joint torques, J(q)^-T tau with the Touch driver's damped inverse
+(touchspec.equivalent_tip_force), which the driver's joint-mode sustained limit holds at
+0.88 N. Commands are taken before any clamp (the simulator's ``tau`` is the command J'F or
+the joint-law output; a disturbance is not in it), so "within the limits" means no clamp
+or limiter ever acts.
 
 Per run it prints: max |e| over the last 5 s (the convergence ball), max |e| over the
 first second (the start), early spread (mean over the first 10 s of the range across
-agents), peak |tau| per joint and its use of the limit, and in task space peak |F|,
-sustained |F|, and the smallest joint-range margin (touch3.range_margin, elbow on
-q3 - q2) over the run.
+agents), peak |tau| per joint and its use of the limit, in task space peak |F| and
+sustained |F|, the sustained equivalent tip force of the joint torques per agent, and
+(touch3) the smallest joint-range margin (touch3.range_margin, elbow on q3 - q2) over the
+run. A touch2 run (ch3_exp) has no elbow angle: the elbow, never commanded, is taken to
+hang under gravity (q3 = 0, link 2 straight down, or the elbow's stop q3 = q2 - 0.81 rad
+when that is higher; --elbow sets another fixed q3).
 """
 from __future__ import annotations
 
@@ -36,8 +43,8 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from devices.touchspec import (TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_CONTINUOUS_FORCE_N,  # noqa: E402
-                               TOUCH_PEAK_FORCE_N, sustained_force_n)
+from devices.touchspec import (TOUCH_CONTINUOUS_FORCE_N, TOUCH_EXAMPLE_TORQUE_CLAMP_NM,  # noqa: E402
+                               TOUCH_PEAK_FORCE_N, equivalent_tip_force, sustained_force_n)
 from elsync_rt import config  # noqa: E402
 from elsync_rt.analysis.metrics import of_result as run_metrics  # noqa: E402
 from elsync_rt.models import touch3  # noqa: E402
@@ -93,7 +100,7 @@ def evidence(res) -> dict:
     n_first = int(round(1.0 / dt))
     tau = res.tau                                                     # command before any clamp
     n = tau.shape[2]
-    lim = np.array(TOUCH_BASE_TORQUE_LIMIT_NM[:n])
+    lim = np.array(TOUCH_EXAMPLE_TORQUE_CLAMP_NM[:n])
     out = dict(
         unit=m.unit,
         tail_max=max(a.max_tail for a in m.agents),
@@ -113,12 +120,34 @@ def evidence(res) -> dict:
         if scen.model == "touch3":
             out["range_margin"] = float(min(touch3.range_margin(q).min()
                                             for i in range(res.q.shape[0]) for q in res.q[i, ::10]))
+    if scen.model in ("touch2", "touch3"):
+        out["sustained_tip"] = [sustained_force_n(equivalent_tip_force(touch_angles(res.q[i]), tau[i]), dt)
+                                for i in range(tau.shape[0])]
+        out["sustained_tip_sigma_min"] = min(float(np.linalg.svd(touch3.jacobian(q, np.array(touch3.DEFAULT_GEOMETRY)),
+                                                                 compute_uv=False)[-1])
+                                             for i in range(res.q.shape[0]) for q in touch_angles(res.q[i])[::50])
     return out
+
+
+#: ``--elbow``: a fixed elbow angle (rad) for a touch2 run, None: hanging (see the module docstring)
+ELBOW = {"q3": None}
+
+
+def touch_angles(q: np.ndarray) -> np.ndarray:
+    """The Touch's three joint angles (T, 3) of a run's (T, n) angles: touch3's as they are; touch2's with the
+    elbow hanging (q3 = max(0, q2 - 0.81), the stop on q3 - q2) or at ``--elbow``."""
+    if q.shape[1] >= 3:
+        return q[:, :3]
+    q3 = (np.maximum(0.0, q[:, 1] + touch3.JOINT_RANGES[2][0]) if ELBOW["q3"] is None
+          else np.full(q.shape[0], ELBOW["q3"]))
+    return np.column_stack([q[:, 0], q[:, 1], q3])
 
 
 def within_limits(ev: dict, use: float = 1.0) -> bool:
     """Every command at most ``use`` times its limit (1.0: no clamp ever acts)."""
     ok = ev["finite"] and ev["tau_use"] <= use
+    if "sustained_tip" in ev:
+        ok = ok and max(ev["sustained_tip"]) <= use * TOUCH_CONTINUOUS_FORCE_N
     if "peak_F" in ev:
         ok = ok and ev["peak_F"] <= use * TOUCH_PEAK_FORCE_N and ev["sustained_F"] <= use * TOUCH_CONTINUOUS_FORCE_N
     return ok
@@ -134,6 +163,10 @@ def line(ev: dict) -> str:
               f" ({100 * ev['sustained_F'] / TOUCH_CONTINUOUS_FORCE_N:.0f} % of {TOUCH_CONTINUOUS_FORCE_N} N)")
         if "range_margin" in ev:
             s += f", joint-range margin {ev['range_margin']:.3f} rad"
+    if "sustained_tip" in ev:
+        s += (f", sustained J^-T tau per agent [{', '.join(f'{v:.3f}' for v in ev['sustained_tip'])}] N"
+              f" ({100 * max(ev['sustained_tip']) / TOUCH_CONTINUOUS_FORCE_N:.0f} % of {TOUCH_CONTINUOUS_FORCE_N} N;"
+              f" sigma_min(J) >= {1e3 * ev['sustained_tip_sigma_min']:.0f} mm)")
     return s
 
 
@@ -227,7 +260,10 @@ def main() -> None:
     ap.add_argument("--factor", type=float, default=2.0, help="search: factors in [1/F, F]")
     ap.add_argument("--keys", nargs="+", default=None, help="search: the gains to vary")
     ap.add_argument("--best", type=int, default=5, help="search: how many to print at the end")
+    ap.add_argument("--elbow", type=float, default=None,
+                    help="touch2 runs: a fixed elbow angle q3 (rad) for the tip force (default: hanging)")
     a = ap.parse_args()
+    ELBOW["q3"] = a.elbow
     raw = yaml.safe_load(open(a.config))
     if a.thesis:
         thesis(raw)
