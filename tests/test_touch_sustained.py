@@ -252,5 +252,6 @@ def test_the_touch_scenarios_joint_torques_stay_below_the_sustained_limit(sync):
         for i in range(r.tau.shape[0]):
             F = touchspec.equivalent_tip_force(touch_angles(r.q[i]), r.tau[i])
             if name == "ch4_exp":
-                np.testing.assert_allclose(F, r.force[i], rtol=1e-3, atol=1e-6)
+                gap = np.linalg.norm(F - r.force[i], axis=1)   # the damping: lambda^2 / sigma_min^2 <= 1.4e-4
+                assert np.all(gap <= 3e-4 * np.linalg.norm(r.force[i], axis=1) + 1e-9)
             assert touchspec.sustained_force_n(F, r.scenario.dt) < 0.95 * CONT, (name, i)
