@@ -118,8 +118,9 @@ def test_a_constant_shoulder_torque_is_held_at_the_continuous_force():
     """0.35 N m on the shoulder at touch3's centre posture is 2.92 N at the tip (3.3x the continuous 0.88 N).
     Through limit_sustained_joint every 1 ms: the first 94 commands (0.094 s) pass whole, the 95th gets what
     room is left, then the command is scaled so the 1 s exponential mean of |F|^2 stays at 0.88^2: from then
-    on the tip force is 0.88 N, tau scaled by 0.30; the 1 s moving RMS of the tip force is 0.88 N from t = 1.095 s (one window after the
-    peak). The compiled write (touch_write) does the same, byte for byte."""
+    on the tip force is 0.88 N, tau scaled by 0.30; the 1 s moving RMS of the tip force is 0.88 N from
+    t = 1.095 s (one window after the peak; 1.23 N at most before). The compiled write (touch_write) does the
+    same, byte for byte."""
     unlimited = np.linalg.norm(exact_tip_force(CENTER, SHOULDER))
     assert unlimited == pytest.approx(2.9237, abs=1e-3)
     assert touchspec.sustained_force_n(np.tile(exact_tip_force(CENTER, SHOULDER), (3000, 1)), 1e-3) \
@@ -184,10 +185,11 @@ def _standin_controls(path):
 def test_a_touch_holds_a_constant_shoulder_torque_at_the_continuous_force(standin):
     """A TouchDevice in joint mode on the stand-in, held at the centre posture (a hand on the stylus: the
     stand-in's joints set back every frame, no gravity), commanded 0.35 N m on the shoulder every frame for
-    3 s. What it outputs (its command, and the torque of the stand-in's last frame), seen at the tip through
-    J(q)^-T at the frame's joint angles: 2.92 N at first, then held at 0.88 N; the 1 s moving RMS over
-    every servo frame (a command held until the next) is at most 0.88 N (1 %) from t = 1.5 s on, and the
-    limiter scaled most commands."""
+    3 s or more. What it outputs (its command, and the torque of the stand-in's last frame), seen at the tip
+    through J(q)^-T at the frame's joint angles: 2.92 N at first, then held at 0.88 N; the 1 s moving RMS over
+    every servo frame (a command held until the next) is at most 0.88 N (1 %) from one window after the
+    limiter first acted on (t = 1.1 s when the loop writes every frame), and the limiter scaled most
+    commands."""
     lib = _standin_controls(standin)
     assert lib.hdStandinReset() == 1
     lib.hdStandinSetParams(None, Vec3(0.3, 0.3, 0.3), 0.0, 0.0)       # no gravity; damped, should a frame slip
@@ -200,13 +202,21 @@ def test_a_touch_holds_a_constant_shoulder_torque_at_the_continuous_force(standi
     f_out, t_out = Vec3(), Vec3()
     try:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 3.0:
+        acted = None                                                   # the frame of the first scaled command
+        # 3 s, and 1.6 s of frames after the limiter first acted (a busy machine may write less often than
+        # every frame: the limiter's mean advances one servo period per write, so its start-up allowance of
+        # ~95 writes then lasts longer than 95 ms), at most 10 s
+        while time.monotonic() - t0 < 10.0:
             assert d.wait_frame() == 0
             assert d.read(q) == 0
             lib.hdStandinSetJoints(hold)
             assert d.write(SHOULDER) == 0
             lib.hdStandinGetLastFrame(f_out, t_out)
             rows.append((d.frame, q.copy(), d.command, np.array(t_out[:])))
+            if acted is None and d.sustained_limited:
+                acted = d.frame
+            if time.monotonic() - t0 > 3.0 and acted is not None and d.frame > acted + 1600:
+                break
         counters = d.counters()
     finally:
         d.stop()
@@ -227,7 +237,9 @@ def test_a_touch_holds_a_constant_shoulder_torque_at_the_continuous_force(standi
     per_frame = np.repeat(F[:-1], np.maximum(np.diff(frames), 0), axis=0)
     mr = touchspec.moving_rms(per_frame, 1e-3)
     assert mr.max() > 1.0                                               # the first peak, in the first window
-    assert mr[1500:].max() <= CONT * 1.01, mr[1500:].max()              # 1 s RMS at the bound from 1.5 s on
+    settled = acted - frames[0] + 1050                                  # a window (and a margin) after it
+    assert len(mr) > settled + 500
+    assert mr[settled:].max() <= CONT * 1.01, mr[settled:].max()        # 1 s RMS at the bound from then on
 
 
 # ---------------------------------------------------------------- the Touch scenarios stay below it
