@@ -77,9 +77,12 @@ elbow measured absolutely); commands in N m, sent as HD_CURRENT_JOINT_TORQUE
 in mN m.  Cartesian mode: HD_CURRENT_POSITION in m (from mm) in OpenHaptics'
 device frame (x right, y up, z toward the user); commands in N
 (HD_CURRENT_FORCE).  Limits (:mod:`devices.touchspec`): joint torques at most
-the vendor's base torque clamp (0.200, 0.350, 0.200) N m; Cartesian force per
-axis and in norm at most HD_NOMINAL_MAX_FORCE, and the sustained force (the
-1 s exponential RMS of ``|F|``) at most HD_NOMINAL_MAX_CONTINUOUS_FORCE.
+(0.200, 0.350, 0.200) N m per joint, the clamp of the vendor's CommandJointTorque
+example (not a rating of the device); Cartesian force per axis and in norm at
+most HD_NOMINAL_MAX_FORCE; and in both modes the sustained tip force (the 1 s
+exponential RMS of ``|F|``; in joint mode F is the command's equivalent tip
+force J(q)^-T tau) at most HD_NOMINAL_MAX_CONTINUOUS_FORCE, the device's only
+continuous rating.
 User ``limits`` may be lower, never higher (they are capped).
 
 Registered as device type ``touch`` (:mod:`devices.registry`), a
@@ -134,8 +137,9 @@ from .base import (
     error_name,
 )
 from .registry import DeviceSetup, DeviceType, Setting, VendorLimits, register
-from .touchspec import (JOINT_TORQUE_HD_PER_NM, POSITION_M_PER_HD, TOUCH_BASE_TORQUE_LIMIT_NM,
-                        TOUCH_CONTINUOUS_FORCE_N, TOUCH_PEAK_FORCE_N)
+from .touchspec import (JOINT_TORQUE_HD_PER_NM, POSITION_M_PER_HD, TOUCH_CONTINUOUS_FORCE_N,
+                        TOUCH_EXAMPLE_TORQUE_CLAMP_NM, TOUCH_LINK_LENGTHS_M, TOUCH_PEAK_FORCE_N,
+                        TOUCH_TIP_FORCE_DAMPING_M)
 
 __all__ = [
     "TouchDevice",
@@ -390,9 +394,6 @@ def load_servo_library(path: str | None = None) -> ctypes.CDLL:
 
 
 # the joint-mode sustained limit's constants and the torque clamp's name (devices.touchspec)
-from .touchspec import (TOUCH_EXAMPLE_TORQUE_CLAMP_NM, TOUCH_LINK_LENGTHS_M,  # noqa: E402
-                        TOUCH_TIP_FORCE_DAMPING_M)
-
 
 @njit(cache=True)
 def joint_tip_force(q, tau, l1, l2, damp2):
@@ -1155,8 +1156,9 @@ TOUCH_SETTINGS = {
     "force_error_ramp": Setting("number", 0.0, 1.0, keyword="force_error_ramp_s"),
     "calibrate": Setting("flag", keyword="calibrate"),
 }
-#: what the vendor allows a Touch (devices.touchspec); a config asking more is refused, also for a simulated Touch
-TOUCH_LIMITS = VendorLimits("Touch", TOUCH_BASE_TORQUE_LIMIT_NM, TOUCH_PEAK_FORCE_N)
+#: the most a config may ask of a Touch (devices.touchspec: the vendor example's joint torque clamp, the peak
+#: force); a config asking more is refused, also for a simulated Touch
+TOUCH_LIMITS = VendorLimits("Touch", TOUCH_EXAMPLE_TORQUE_CLAMP_NM, TOUCH_PEAK_FORCE_N)
 
 
 #: the device name that stands for HD_DEFAULT_DEVICE (NULL to hdInitDevice), in a config and on the command line

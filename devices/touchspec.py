@@ -18,9 +18,7 @@ import numpy as np
 
 __all__ = [
     "TOUCH_EXAMPLE_TORQUE_CLAMP_NM",
-    "TOUCH_BASE_TORQUE_LIMIT_NM",
     "TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM",
-    "TOUCH_GIMBAL_TORQUE_LIMIT_NM",
     "TOUCH_LINK_LENGTHS_M",
     "TOUCH_TIP_FORCE_DAMPING_M",
     "TOUCH_PEAK_FORCE_N",
@@ -46,15 +44,10 @@ __all__ = [
 #: joint command, J(q)^-T tau, to the continuous one (devices.touch.limit_sustained_joint).
 #: The project clamps joint commands to these figures as a conservative per-joint bound.
 TOUCH_EXAMPLE_TORQUE_CLAMP_NM = (0.200, 0.350, 0.200)
-#: The former name of :data:`TOUCH_EXAMPLE_TORQUE_CLAMP_NM` (it is not a limit of the device);
-#: kept while devices/touch.py's module-level uses (its import, ``TOUCH_LIMITS``) still name it.
-TOUCH_BASE_TORQUE_LIMIT_NM = TOUCH_EXAMPLE_TORQUE_CLAMP_NM
 #: Gimbal torque clamp of the same example, N m: ``maxGimbalTorque(188.0,188.0,48.0); //mNm``,
 #: "Max Gimbal Torque Commanded by this Demo".  The gimbal is not actuated on a Touch; kept
 #: for completeness.
 TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM = (0.188, 0.188, 0.048)
-#: The former name of :data:`TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM`.
-TOUCH_GIMBAL_TORQUE_LIMIT_NM = TOUCH_EXAMPLE_GIMBAL_TORQUE_CLAMP_NM
 #: Link lengths l1, l2 (m) of the Jacobian the joint-mode sustained limit uses: the published
 #: 0.135 m of elsync_rt/models/touch3.py (``DEFAULT_GEOMETRY[:2]``; devices/ does not import
 #: elsync_rt, tests/test_touch_sustained.py checks they agree).

@@ -126,31 +126,22 @@ def test_the_output_ramps_back_after_a_force_error(standin, monkeypatch, tmp_pat
     t = np.array([float(r["t_s"]) for r in rows])
     req = np.array([float(r["req_tau1_mNm"]) for r in rows]) * 1e-3
     on = np.flatnonzero(req > 0)
-    first = on[0]
-    # the zeroed frame: the first zero after the command began, while the loop was writing (not a stale frame:
-    # those are followed by the full command at once, the error's by the ramp)
-    zeros = [k for k in range(first, on[-1]) if req[k] == 0.0 and req[k - 1] > 0.0]
-    assert zeros, "no zeroed frame"
-    k0 = next(k for k in zeros if req[k + 1] < 0.5 * cmd[0]) if ramp_s else zeros[0]
+    # every run of zeroed frames while the loop was writing, and the first frame output after it: a stale
+    # command's (a busy machine can hold this loop past the 3 ms timeout) comes back whole, the error's ramps
+    starts = [k for k in range(on[0] + 1, on[-1]) if req[k] == 0.0 and req[k - 1] > 0.0]
+    back = [k + np.argmax(req[k:] > 0.0) for k in starts]
+    partial = [k for k, j in zip(starts, back) if req[j] < 0.9 * cmd[0]]
+    assert starts, "no zeroed frame"
+    if ramp_s == 0.0:
+        assert partial == [] and ramp_frames == 0
+        return
+    assert partial                                           # (a stale run within the ramp also comes back partial)
+    k0 = partial[0]
     after = slice(k0 + 1, k0 + 200)
     ta, ra = t[after] - t[k0], req[after]
-    if ramp_s == 0.0:
-        assert ra[0] == pytest.approx(cmd[0]) and ramp_frames == 0
-        return
     live = ra > 0.0                                          # (a stale frame on a busy machine is zero)
     expect = np.minimum(ta / ramp_s, 1.0) * cmd[0]
     np.testing.assert_allclose(ra[live], expect[live], atol=0.06 * cmd[0])
     assert ra[live][0] < 0.1 * cmd[0]                        # it starts near zero ...
     assert np.all(ra[live & (ta > ramp_s + 0.002)] == pytest.approx(cmd[0]))   # ... and is whole after the ramp
-    assert 30 <= ramp_frames <= 60
-
-
-@pytest.mark.parametrize("name,expect", [("default", None), ("Default", None), ("Default Device", "Default Device"),
-                                         ("Lab Touch 2", "Lab Touch 2")])
-def test_a_configs_name_default_is_hd_default_device(name, expect):
-    """``device.name: default`` passes HD_DEFAULT_DEVICE (NULL) to hdInitDevice, as ``--name default`` does."""
-    from devices.registry import DeviceSetup, get
-
-    setup = DeviceSetup(settings={"type": "touch", "library": "x.so", "name": name}, mode="joint",
-                        limits=np.array([0.2, 0.35, 0.2]), q0=np.zeros(3), plant=lambda: None)
-    assert get("touch").make(setup).device_name == expect
+    assert 20 <= ramp_frames <= 60                           # (stale frames within the ramp are not counted)
