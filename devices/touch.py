@@ -442,22 +442,29 @@ def joint_tip_force(q, tau, l1, l2, damp2):
 
 
 @njit(cache=True)
-def limit_sustained_joint(tau, q, ms, alpha, cont2, l1, l2, damp2):
-    """:func:`limit_sustained` for a joint command: scale ``tau`` in place so the exponential mean of
-    ``|F|^2``, F = :func:`joint_tip_force` of ``tau`` at joint angles ``q``, stays at most ``cont2``; F is
-    linear in tau, so scaling tau by s scales F by s.  Updates ``ms``; 1 if it scaled."""
-    f0, f1, f2 = joint_tip_force(q, tau, l1, l2, damp2)
-    ff = f0 * f0 + f1 * f1 + f2 * f2
+def _hold_mean_square(cmd, f2, ms, alpha, cont2):
+    """Scale ``cmd`` (whose tip force has squared norm ``f2``) in place so the exponential mean of the squared
+    tip force (state ``ms[0]``, weight ``alpha`` per call) stays at most ``cont2``; update ``ms``; 1 if it
+    scaled.  The tip force is linear in the command: scaling the command by s scales it by s."""
     room = (cont2 - (1.0 - alpha) * ms[0]) / alpha
     scaled = 0
-    if ff > room:
-        s = math.sqrt(room / ff) if room > 0.0 else 0.0
-        for i in range(tau.shape[0]):
-            tau[i] *= s
-        ff = ff * s * s
+    if f2 > room:
+        s = math.sqrt(room / f2) if room > 0.0 else 0.0
+        for i in range(cmd.shape[0]):
+            cmd[i] *= s
+        f2 = f2 * s * s
         scaled = 1
-    ms[0] = (1.0 - alpha) * ms[0] + alpha * ff
+    ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
     return scaled
+
+
+@njit(cache=True)
+def limit_sustained_joint(tau, q, ms, alpha, cont2, l1, l2, damp2):
+    """:func:`limit_sustained` for a joint command: scale ``tau`` in place so the exponential mean of
+    ``|F|^2``, F = :func:`joint_tip_force` of ``tau`` at joint angles ``q``, stays at most ``cont2``.
+    Updates ``ms``; 1 if it scaled."""
+    f0, f1, f2 = joint_tip_force(q, tau, l1, l2, damp2)
+    return _hold_mean_square(tau, f0 * f0 + f1 * f1 + f2 * f2, ms, alpha, cont2)
 
 
 @njit(cache=True)
@@ -469,16 +476,7 @@ def limit_sustained(cmd, ms, alpha, cont2):
     f2 = 0.0
     for v in cmd:
         f2 += v * v
-    room = (cont2 - (1.0 - alpha) * ms[0]) / alpha
-    scaled = 0
-    if f2 > room:
-        s = math.sqrt(room / f2) if room > 0.0 else 0.0
-        for i in range(cmd.shape[0]):
-            cmd[i] *= s
-        f2 = f2 * s * s
-        scaled = 1
-    ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
-    return scaled
+    return _hold_mean_square(cmd, f2, ms, alpha, cont2)
 
 
 _LIVE: "weakref.WeakSet[TouchDevice]" = weakref.WeakSet()

@@ -101,6 +101,10 @@ PROTOS = {
     "hdStandinSetThermal": (c_int, [c_double, c_double, c_double]),
     "hdStandinSetMotorTemperature": (None, [POINTER(c_double)]),
     "hdStandinSetRateJitter": (c_int, [c_double, c_double, c_ulonglong]),
+    "hdGetFloatv": (None, [c_uint, POINTER(ctypes.c_float)]),
+    "hdStandinInjectError": (None, [c_uint, c_int]),
+    "hdStandinAppThreadQueries": (c_ulonglong, []),
+    "hdStandinFirstAppThreadQuery": (c_uint, []),
 }
 
 

@@ -17,8 +17,7 @@ from __future__ import annotations
 import ctypes
 import json
 import threading
-from ctypes import (CFUNCTYPE, POINTER, c_char_p, c_double, c_float, c_int, c_uint, c_ulong,
-                    c_ulonglong, c_ushort, c_void_p)
+from ctypes import c_double, c_float, c_int
 
 import pytest
 
@@ -44,61 +43,8 @@ HD_CALIBRATION_OK, HD_CALIBRATION_NEEDS_UPDATE, HD_CALIBRATION_INKWELL = 0x5000,
 HD_WAIT_CHECK_STATUS = 0
 QUERY_CHECK_CALIBRATION = 0x10000          # hd_standin.h HD_STANDIN_QUERY_CHECK_CALIBRATION
 
-CALLBACK = CFUNCTYPE(c_uint, c_void_p)
-ENV_VARS = ("HD_STANDIN_WATCHDOG", "HD_STANDIN_CALIBRATION", "HD_STANDIN_THERMAL", "HD_STANDIN_RATE",
-            "HD_STANDIN_TRACE", "HD_STANDIN_INIT_ERROR", "HD_STANDIN_INJECT", "HD_STANDIN_REPORT")
-
-
-class HDErrorInfo(ctypes.Structure):
-    _fields_ = [("errorCode", c_uint), ("internalErrorCode", c_int), ("hHD", c_uint)]
-
-
-PROTOS = {
-    "hdInitDevice": (c_uint, [c_char_p]),
-    "hdDisableDevice": (None, [c_uint]),
-    "hdBeginFrame": (None, [c_uint]),
-    "hdEndFrame": (None, [c_uint]),
-    "hdGetError": (HDErrorInfo, []),
-    "hdEnable": (None, [c_uint]),
-    "hdDisable": (None, [c_uint]),
-    "hdIsEnabled": (ctypes.c_ubyte, [c_uint]),
-    "hdGetDoublev": (None, [c_uint, POINTER(c_double)]),
-    "hdGetFloatv": (None, [c_uint, POINTER(c_float)]),
-    "hdGetIntegerv": (None, [c_uint, POINTER(c_int)]),
-    "hdGetBooleanv": (None, [c_uint, POINTER(ctypes.c_ubyte)]),
-    "hdGetString": (c_char_p, [c_uint]),
-    "hdSetDoublev": (None, [c_uint, POINTER(c_double)]),
-    "hdCheckCalibration": (c_uint, []),
-    "hdUpdateCalibration": (None, [c_uint]),
-    "hdStartScheduler": (None, []),
-    "hdStopScheduler": (None, []),
-    "hdScheduleSynchronous": (None, [CALLBACK, c_void_p, c_ushort]),
-    "hdScheduleAsynchronous": (c_ulong, [CALLBACK, c_void_p, c_ushort]),
-    "hdUnschedule": (None, [c_ulong]),
-    "hdWaitForCompletion": (ctypes.c_ubyte, [c_ulong, c_uint]),
-    "hdStandinReset": (c_int, []),
-    "hdStandinIsInitialized": (c_int, []),
-    "hdStandinSchedulerRunning": (c_int, []),
-    "hdStandinTicks": (c_ulonglong, []),
-    "hdStandinSetJoints": (None, [POINTER(c_double)]),
-    "hdStandinGetOutput": (None, [POINTER(c_double)]),
-    "hdStandinGetLastFrame": (c_ulonglong, [POINTER(c_double), POINTER(c_double)]),
-    "hdStandinWriteReport": (c_int, [c_char_p]),
-    "hdStandinSetWatchdog": (c_int, [c_double, c_double]),
-    "hdStandinSetCalibration": (c_int, [c_uint]),
-    "hdStandinInjectError": (None, [c_uint, c_int]),
-    "hdStandinAppThreadQueries": (c_ulonglong, []),
-    "hdStandinFirstAppThreadQuery": (c_uint, []),
-}
-
-
-@pytest.fixture(scope="module")
-def lib(standin):
-    lib = ctypes.CDLL(str(standin))
-    for name, (res, args) in PROTOS.items():
-        fn = getattr(lib, name)
-        fn.restype, fn.argtypes = res, args
-    return lib
+# the C API's prototypes and the library fixture, shared with the stand-in's behaviour tests
+from test_standin_behaviour import CALLBACK, ENV_VARS, lib  # noqa: E402,F401 -- lib: a fixture
 
 
 @pytest.fixture
