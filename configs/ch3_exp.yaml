@@ -1,10 +1,10 @@
 # Thesis section 3.7: the adaptive law (3.12)-(3.13) on three Touch devices, first two joints
-# (model touch2, (3.39)-(3.40) with the SPEC's cos^2 fix), ring of Fig. 3.11, delays (3.42).
+# (model touch2, (3.39)-(3.40) with the cos^2 fix of docs/thesis.md), ring of Fig. 3.11, delays (3.42).
 name: ch3-exp
 law: adaptive
 model: touch2
 dt: 0.001            # the experiments' 1 kHz servo rate (sec. 2.2)
-duration: 30.0       # not stated (SPEC)
+duration: 30.0       # not stated in the thesis; our choice (docs/thesis.md)
 integration: {method: heun, substeps: 1}
 alpha: 100
 sync: true

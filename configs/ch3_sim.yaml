@@ -4,7 +4,7 @@ name: ch3-sim
 law: adaptive
 model: planar2
 dt: 0.001            # not stated for the simulations; 1 kHz as the experiments (sec. 2.2)
-duration: 40.0       # not stated; read off the thesis's figures (SPEC)
+duration: 40.0       # not stated; read off the thesis's figures (docs/thesis.md)
 integration: {method: heun, substeps: 1}   # Heun (ODE2) at 1 kHz, as the experiments; solver not stated
 alpha: 0.01
 sync: true           # delta_ij = 1 on every link; `elsync sim --no-sync` sets them to 0
@@ -41,6 +41,6 @@ links:
   - {from: 5, to: 3, delay: {mean: 0.30, amp: 0.20, freq: 0.4}}
 
 # Fig. 3.2 shows the disturbance only as a figure: a rectangular pulse of 5 N m is used
-# (SPEC), on link 2 of robot 4 for t in [25, 26) s.
+# (docs/thesis.md), on link 2 of robot 4 for t in [25, 26) s.
 disturbances:
   - {agent: 4, axis: 2, start: 25.0, stop: 26.0, amplitude: 5.0}

@@ -5,7 +5,7 @@ name: ch4-exp
 law: robust_task
 model: touch3
 dt: 0.001            # the experiments' 1 kHz servo rate (sec. 2.2)
-duration: 30.0       # not stated (SPEC)
+duration: 30.0       # not stated in the thesis; our choice (docs/thesis.md)
 integration: {method: heun, substeps: 1}
 alpha: 100
 sync: true
@@ -94,6 +94,6 @@ links:
   - {from: 3, to: 2, delay: {mean: 0.080, amp: 0.02, freq: 0.5}}
   - {from: 1, to: 3, delay: {mean: 0.095, amp: 0.03, freq: 0.25}}
 
-# Figure-only in the thesis: a 0.5 N rectangular pulse on robot 2, y axis, t in [20, 22) s (SPEC).
+# Figure-only in the thesis: a 0.5 N rectangular pulse on robot 2, y axis, t in [20, 22) s (docs/thesis.md).
 disturbances:
   - {agent: 2, axis: y, start: 20.0, stop: 22.0, amplitude: 0.5}

@@ -4,8 +4,8 @@ name: ch4-sim
 law: robust
 model: planar2
 dt: 0.001            # not stated; 1 kHz as the experiments (sec. 2.2)
-duration: 40.0       # not stated; read off the thesis's figures (SPEC)
-integration: {method: heun, substeps: 1}   # solver not stated; Heun at 1 kHz (SPEC)
+duration: 40.0       # not stated; read off the thesis's figures (docs/thesis.md)
+integration: {method: heun, substeps: 1}   # solver not stated; Heun at 1 kHz (docs/thesis.md)
 alpha: 0.01
 sync: true
 units: {angle: deg}
@@ -41,6 +41,6 @@ links:
   - {from: 2, to: 5, delay: {mean: 0.08, amp: 0.02, freq: 0.5}}
   - {from: 5, to: 3, delay: {mean: 0.30, amp: 0.20, freq: 0.4}}
 
-# Figure-only in the thesis: a 5 N m rectangular pulse on link 2 of robot 4, t in [20, 22) s (SPEC).
+# Figure-only in the thesis: a 5 N m rectangular pulse on link 2 of robot 4, t in [20, 22) s (docs/thesis.md).
 disturbances:
   - {agent: 4, axis: 2, start: 20.0, stop: 22.0, amplitude: 5.0}

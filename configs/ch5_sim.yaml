@@ -4,7 +4,7 @@ name: ch5-sim
 law: redundant
 model: planar3
 dt: 0.001            # not stated; 1 kHz as the experiments (sec. 2.2)
-duration: 30.0       # not stated (SPEC)
+duration: 30.0       # not stated in the thesis; our choice (docs/thesis.md)
 integration: {method: heun, substeps: 1}
 alpha: 15
 sync: true
@@ -13,7 +13,7 @@ units: {angle: rad, length: m}
 # The thesis's (5.28), x_d = [0.6 + 0.1 cos t, 0.9 - 0.1 sin t] m, has |x_d| >= 0.98 m, out of
 # reach of all three arms (reach 0.70 / 0.90 / 0.85 m) and is rejected by the loader. This
 # scenario keeps its shape (a circle of radius 0.05 m, same frequency and direction) at a
-# centre all three arms reach: x_d = [0.30 + 0.05 cos t, 0.40 - 0.05 sin t] m (SPEC).
+# centre all three arms reach: x_d = [0.30 + 0.05 cos t, 0.40 - 0.05 sin t] m (docs/thesis.md).
 desired:
   - {offset: 0.30, terms: [{amp: 0.05, freq: 1.0, wave: cos}]}
   - {offset: 0.40, terms: [{amp: -0.05, freq: 1.0}]}
@@ -32,7 +32,7 @@ subtask: {weights: [0.5, -1, 1], direction: [1, -1, 1], gain: 2}
 
 # Table 5.1. Link lengths known; the other parameters are best guesses off by +20 %, +30 %,
 # +15 % (robots 1, 2, 3): "estimated incorrectly by" is read as over-estimated.
-# Initial joint angles are not given in the thesis: the SPEC's choice, in rad; q'(0) = 0.
+# Initial joint angles are not given in the thesis: our choice, in rad; q'(0) = 0.
 agents:
   - id: 1
     q0: [0.3, 1.0, 0.8]

@@ -1,4 +1,4 @@
-"""Device protocol: a small lifecycle plus ``read`` / ``write`` (DESIGN rule 3).
+"""Device protocol: a small lifecycle plus ``read`` / ``write`` (docs/architecture.md, rule 3).
 
 Modelled on a ros2_control hardware interface:
 

@@ -4,7 +4,7 @@ Every error is a :class:`ConfigError` whose text is one line naming the file,
 the key and what was expected. Nothing from a config is ever evaluated as
 code: signals are data (offset + sine terms, see ``signals.py``).
 
-Top-level keys (README "Configuration" has the full reference):
+Top-level keys (docs/configuration.md has the full reference):
   name, law, model, dt, duration, alpha, sync, units, integration, desired,
   gains, subtask, agents, links, disturbances, network, live
 """

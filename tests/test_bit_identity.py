@@ -4,7 +4,7 @@ For each scenario of ``configs/`` the simulator's result arrays and its metrics
 (as ``elsync sim`` prints them, every float's repr), and for ch3_sim and ch5_sim
 the messages of the MCAP log (topic, log time, bytes; ``/config`` without the file path) are
 hashed and compared with ``tests/data/bit_identity.json``, recorded on main
-before the law-registry redesign (issue 9). Any change in arithmetic, order
+before the law-registry redesign. Any change in arithmetic, order
 of operations, logged fields or their encoding changes a digest.
 
 To re-record after an intended change of numbers (say why in the commit):

@@ -47,7 +47,7 @@ def test_check_gains_reports_each_condition(capsys):
     assert main(["check-gains", str(CONFIGS / "ch3_sim.yaml")]) == 0
     text = capsys.readouterr().out
     assert "Theorem 3.1" in text
-    # the thesis's own gains: k3 = 60 against d = 0.025 on link 1->4 fails (SPEC)
+    # the thesis's own gains: k3 = 60 against d = 0.025 on link 1->4 fails (docs/thesis.md)
     line = next(l for l in text.splitlines() if "link 1->4" in l and "lambda_min(k3)" in l)
     assert line.strip().startswith("fails") and "60 <= 391.5" in line
     line = next(l for l in text.splitlines() if "link 3->1" in l and "d_ij < 1" in l)

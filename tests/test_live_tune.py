@@ -1,4 +1,4 @@
-"""Gains tuned live (issue 12, item 6): a real 3-agent ``launch --live`` whose config lists
+"""Gains tuned live (docs/live.md): a real 3-agent ``launch --live`` whose config lists
 ``live.tunable``, a real Foxglove WebSocket client that reads and sets the parameters, the logs' param_set
 events, ``replay --rerun``; and the agent's tuning socket under garbage and floods (no processes)."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tests of elsync_rt.models: the plant properties of SPEC.md "Plant".
+"""Tests of elsync_rt.models: the plant properties of docs/thesis.md, "The plant".
 
 Finite-difference checks use central differences with h = 1e-6 and a
 tolerance of 1e-6 relative to the size of the reference quantity: tight
@@ -108,7 +108,7 @@ def test_kinds_and_tables():
                                      4.8, 1.6, 1.2), (0.25, 0.35, 0.25))
     assert planar3.DEFAULT_PARAMS == planar3.TABLE_5_1[0][0]
     assert planar3.DEFAULT_GEOMETRY == planar3.TABLE_5_1[0][1]
-    # reaches quoted by SPEC.md
+    # reaches of Table 5.1's arms (docs/thesis.md)
     assert [round(sum(geo), 2) for _, geo in planar3.TABLE_5_1] == [0.70, 0.90, 0.85]
 
 
@@ -425,7 +425,7 @@ def test_planar3_mass_positive_definite_for_table_5_1():
 
 
 # --------------------------------------------------------------------------
-# touch2: the SPEC's cos^2 fix
+# touch2: the cos^2 fix of (3.40) (docs/thesis.md)
 
 def test_touch2_ocr_mass_with_cos_breaks_skew_symmetry():
     """The OCR's m11 = p1 cos(q2) + p2 is inconsistent with the printed C."""

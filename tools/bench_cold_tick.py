@@ -1,4 +1,4 @@
-"""What a tick's socket calls cost on this machine, warm and after the loop's sleep (issue 11: where the
+"""What a tick's socket calls cost on this machine, warm and after the loop's sleep (docs/benchmarks.md: where the
 remaining time goes).
 
     python tools/bench_cold_tick.py [--ticks 3000] [--no-realtime]

@@ -1,4 +1,4 @@
-"""Measure a live run: ``elsync launch`` of a scenario, then the numbers issue 3 asks for, per agent.
+"""Measure a live run: ``elsync launch`` of a scenario, then lateness, compute, datagrams and delays, per agent.
 
     python tools/bench_live.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-live] [--no-realtime] [--live]
 

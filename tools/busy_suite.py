@@ -6,7 +6,7 @@ Each run clones the repository at ``--ref`` (default HEAD) into a fresh director
 ``.ci/run`` there (a fresh virtual environment, the README's test command, cold numba caches:
 what CI does), while a busy loop pinned to core ``C`` (default: the last core) spins for the
 whole run. Prints one line per run (passed/failed counts, the failed tests, wall time) and a
-summary; the exit code is 1 if any run failed. Issue 11 item 4: the live tests' thresholds must
+summary; the exit code is 1 if any run failed. The point: the live tests' thresholds must
 tell such a machine from a broken agent.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A flood at one agent of a 3-agent loopback run, and what the victim's loop made of it (issue 11, item 3).
+"""A flood at one agent of a 3-agent loopback run, and what the victim's loop made of it (docs/benchmarks.md).
 
     python tools/flood.py                         # ch3_exp, victim 2, junk then wrong tags, 12 s each
     python tools/flood.py --kind junk --duration 20 --realtime

@@ -2,7 +2,7 @@
 
     tau = Y_d th^ - b^ - gamma (k1+1) e_f + gamma k2 e + sync terms
 
-with the velocity-free update laws (3.13) (SPEC, initial values explicit):
+with the velocity-free update laws (3.13) (initial values made explicit, docs/thesis.md):
 
     th^(t) = th^(0) + G1 [Y_d' e - Y_d'(0) e(0) - int (dY_d/dw)' e + int Y_d' (e_f + e)]
     b^(t)  = b^(0)  - G2 [e - e(0) + int (e_f + e)]

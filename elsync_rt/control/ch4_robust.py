@@ -1,7 +1,7 @@
 """Chapter 4: robust, model-free output-feedback synchronization, law (4.13).
 
     u = -gamma (k1+1) e_f + gamma k2 e + beta tanh(e + k_f r_f) - b^ + sync terms
-    b^(t) = b^(0) - Gamma [e - e(0) + int (e_f + e)]          (4.14-4.15, SPEC fix)
+    b^(t) = b^(0) - Gamma [e - e(0) + int (e_f + e)]          (4.14-4.15, misprint fixed)
 
 The law lives in the error space: joint space (``y = q``, ``u`` a joint
 torque) or task space (4.7: ``y = x = f(q)``, ``u`` a Cartesian force that
@@ -146,7 +146,7 @@ _COMMON = dict(chapter="4", gains=("k1", "k2", "kf", "gamma", "beta", "gamma_b",
                unchecked_conditions=("k1 lower bound", "gamma equality", "k2 equality", "k_f equality",
                                      "k6, k7, k8 inequalities"))
 _LAW = (Equation("(4.13)", "robust model-free control law", f"{_ME}:robust_law"),
-        Equation("(4.14)-(4.15)", "disturbance estimate b^ (SPEC fix: initial value explicit)", f"{_ME}:robust_law"))
+        Equation("(4.14)-(4.15)", "disturbance estimate b^ (misprint fixed: integrated form, initial value explicit)", f"{_ME}:robust_law"))
 SPEC = LawSpec(name="robust", law_id=2, space=JOINT, measures="q", command=TORQUE, step=step,
                step_given_desired=step_given_desired,
                summary="robust model-free output feedback in joint space: law (4.13), update (4.14)-(4.15)",

@@ -11,7 +11,7 @@ with ``th^`` constant best-guess parameters and, by (5.15),
     a_ref = -(alpha+1) e_f + (k2-1) e - r_f + x_d''
     w = (D_v J+)(e_f + e + x_d') + (D_v N) g + N (D_v g),  v = vartheta
 
-(``W(q) vartheta = M w``, the SPEC's repair of (5.13)). That is the model's
+(``W(q) vartheta = M w``, our repair of the garbled (5.13), docs/thesis.md). That is the model's
 regressor evaluated at ``(q, vartheta, J+ a_ref + w)``, so ``Y`` comes from
 ``models.regressor`` and ``||Y||`` is its Frobenius norm.
 

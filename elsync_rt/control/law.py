@@ -97,7 +97,7 @@ class LawState(NamedTuple):
         Scratch matrices (chapter 5: ``J``, ``J+``, ``N`` and their derivatives).
 
     The scratch fields mean nothing between ticks: they are buffers allocated
-    with the state, so that a tick allocates nothing (DESIGN, rule 5).
+    with the state, so that a tick allocates nothing (docs/architecture.md, rule 5).
     """
 
     xf: np.ndarray

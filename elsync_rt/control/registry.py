@@ -116,7 +116,7 @@ def equations_markdown() -> str:
     lines = ["# Thesis equations in the code", "",
              "Generated from the law registry (`python -m elsync_rt.control.registry > docs/EQUATIONS.md`);",
              "`tests/test_law_registry.py` keeps it equal to the registry. Equation numbers are the thesis's",
-             "(`../shared/seed/thesis.txt`); SPEC.md gives each law cleaned up, with the misprints fixed.", "",
+             "(E. Çiçek, *Output Feedback Synchronization of Euler-Lagrange Systems*); [thesis.md](thesis.md): misprints fixed.", "",
              "| equation | what | law | file | function |", "|---|---|---|---|---|"]
     for eq, laws in equations():
         module, _, name = eq.function.partition(":")

@@ -3,7 +3,7 @@
 - :class:`McapLogWriter` (writer.py): fast in-process writer (simulator, writer process).
 - :class:`AsyncLogWriter` (async_writer.py): the live loop's non-blocking handle on a writer process.
 - :func:`read_log`, :func:`recover` (reader.py): read intact or truncated logs.
-- schema.py: topics, their fields and units, jsonschema dicts, README table.
+- schema.py: topics, their fields and units, jsonschema dicts, the table of docs/log.md.
 - :class:`RowLayout` (rows.py): messages as float64 rows for compiled code, JSON-encoded in the writer.
 - :func:`encode` (encode.py): orjson with numpy support; non-finite -> null.
 """

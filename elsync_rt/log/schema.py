@@ -7,7 +7,7 @@ specs come:
 * the jsonschema dicts registered with each channel (:func:`jsonschema_for`,
   :func:`schema_for_topic`), which Foxglove uses for its message-path
   autocomplete and plots;
-* the README's table of topics (:func:`schema_markdown`).
+* the table of topics in docs/log.md (:func:`schema_markdown`).
 
 Foxglove's jsonschema parser (mcap-support ``parseJsonSchema``; Lichtblick has
 the same code, lichtblick-suite/lichtblick
@@ -268,7 +268,7 @@ def event(t: float, kind: str, detail: Any = None) -> Dict[str, Any]:
 
 
 def schema_markdown() -> str:
-    """A markdown description of every topic and field (for the README)."""
+    """A markdown description of every topic and field (for docs/log.md)."""
     lines = [
         "| topic | rate | field | type | unit | meaning |",
         "|---|---|---|---|---|---|",
@@ -298,5 +298,5 @@ def schema_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
-if __name__ == "__main__":  # python -m elsync_rt.log.schema > docs snippet
+if __name__ == "__main__":  # python -m elsync_rt.log.schema: the table between docs/log.md's schema markers
     print(schema_markdown(), end="")

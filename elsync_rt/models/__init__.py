@@ -1,4 +1,4 @@
-"""Plant models ``M(q) q'' + C(q, q') q' + F_d q' + G(q) = tau`` (SPEC.md "Plant").
+"""Plant models ``M(q) q'' + C(q, q') q' + F_d q' + G(q) = tau`` (thesis eq. (2.3); docs/thesis.md).
 
 One module per model -- ``planar2``, ``touch2``, ``planar3``, ``touch3`` --
 each with the same njit-compiled, pure functions (``mass``,

@@ -13,7 +13,7 @@ with ``c2 = cos q2``, ``c23 = cos(q2 + q3)``, ``s23 = sin(q2 + q3)`` etc.:
     F_d = diag(fd1, fd2, fd3)
 
 and ``th = [p1 p2 p3 b1 b2 b3 fd1 fd2 fd3]`` (``b`` = the thesis's beta;
-kg m^2 and N m s), the layout SPEC.md fixes for chapter 5. The link lengths
+kg m^2 and N m s), the layout docs/thesis.md fixes for chapter 5. The link lengths
 are not dynamic parameters: they are the geometry ``geo = [l1 l2 l3]`` (m)
 of the task-space map
 

@@ -8,7 +8,7 @@ Used by the chapter-3 experiment; the third joint's torque is held at zero.
     G = [0, p4 cos(q2)]
 
 ``th = [p1 p2 p3 p4]``; no friction term (``friction`` returns zeros).
-The OCR of (3.40) prints ``m11 = p1 cos(q2) + p2``; SPEC.md fixes it to
+The thesis's (3.40) prints ``m11 = p1 cos(q2) + p2``; docs/thesis.md fixes it to
 ``cos^2`` -- only then is the printed C the Christoffel C of M and
 ``dM/dt - 2C`` skew symmetric (the tests check both).
 

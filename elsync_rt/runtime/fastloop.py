@@ -2,7 +2,7 @@
 
 After a 1 ms sleep every step the Python loop takes costs about as much as
 the compiled work it calls (one call from Python into compiled code takes
-0.6 us in a tight loop but 13-17 us after the sleep, cold caches; the README's
+0.6 us in a tight loop but 13-17 us after the sleep, cold caches; docs/benchmarks.md's
 figures), so a tick of six Python-level steps took 130-230 us of which the
 work was a small part. ``loop_run`` runs the ticks themselves:
 
