@@ -59,7 +59,7 @@ def test_the_two_commands_are_there():
 
 def test_the_touch_section_is_short_and_links_its_pages():
     section = README.split("## Running on a real Touch", 1)[1].split("\n## ", 1)[0]
-    assert len(section.strip().splitlines()) <= 32
+    assert len(section.strip().splitlines()) <= 30, "keep the Touch section short: detail goes in docs/touch.md"
     for needle in ("docs/touch.md", "docs/device-check.md", "elsync device check"):
         assert needle in section, needle
 
