@@ -127,6 +127,29 @@ def cmd_sweep(args) -> int:
     return EXIT_OK
 
 
+def cmd_tune(args) -> int:
+    from .tune.study import TuneError, _unit, save_json, summary_lines, tune
+
+    if args.workers is not None and args.scheduler:
+        raise UsageError("--workers and --scheduler contradict each other")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: expected 1 or more")
+    try:
+        res = tune(args.config, args.set or [], trials=args.trials, seeds=args.seeds, duration=args.duration,
+                   objective=args.objective, sampler=args.sampler, seed=args.seed, timeout=args.timeout,
+                   out_dir=args.out, resume=args.resume, workers=args.workers, scheduler=args.scheduler,
+                   model=args.model, start=args.start, holdout=args.holdout)
+    except TuneError as exc:
+        raise UsageError(str(exc)) from None
+    from .config import load
+
+    unit = _unit(load(args.config)) if args.objective != "peak_tau" else "N m"
+    for line in summary_lines(res, args.objective, unit):
+        print(line)
+    save_json(res, res.out / "tune.json")
+    return EXIT_OK if res.best is not None else EXIT_FAULT
+
+
 def cmd_check_gains(args) -> int:
     from .control.gaincheck import report
 
@@ -405,6 +428,43 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster, e.g. tcp://host:8786")
     sw.add_argument("--chunk", type=int, metavar="N", help="variants per chunk (default: ~2 M agent-ticks)")
     sw.set_defaults(func=cmd_sweep)
+
+    tu = sub.add_parser("tune", help="search gains (any numeric config keys) with Optuna within the device limits",
+                        description="Search the --set keys of CONFIG with Optuna (TPE with constraints by default): "
+                        "each trial runs the scenario over --seeds random delay variants in the links' bounds on "
+                        "the batched engine and scores the mean of --objective; trials that diverge or command "
+                        "more than the device's limits before any clamp are infeasible. Writes DIR/best.yaml, "
+                        "DIR/trials.csv, DIR/tune.png (extra 'plot') and the Optuna journal DIR/study.journal, "
+                        "then runs check-gains on best.yaml and compares it with CONFIG on held-out delay "
+                        "variants. Needs Optuna (extra 'tune'). KEY: as elsync sweep --set (gains.k3 every axis, "
+                        "gains.k3[1] one axis, links[0].k3 one link).")
+    tu.add_argument("config", help="scenario YAML")
+    tu.add_argument("--set", action="append", metavar="KEY=LO:HI[:log]", help="a searched key and its bounds "
+                    "(repeat for more keys)")
+    tu.add_argument("--trials", type=int, default=100, metavar="N", help="trials in the study (default 100; with "
+                    "--resume the study is completed to N)")
+    tu.add_argument("--timeout", type=float, metavar="S", help="stop starting trials after S seconds")
+    tu.add_argument("--seeds", type=int, default=3, metavar="S", help="random delay variants per trial (seeds "
+                    "0..S-1; default 3)")
+    tu.add_argument("--duration", type=_duration, metavar="S", help="override the run length (s)")
+    tu.add_argument("--objective", default="rms_e_last5s", metavar="NAME", help="the metric to minimize, averaged "
+                    "over the variants: rms_e_last5s (default: the worst agent's RMS error over the last 5 s), "
+                    "max_e_last5s, mean_sync_err, early_spread, peak_tau")
+    tu.add_argument("--sampler", default="tpe", metavar="NAME", help="tpe (default, with constraints), random, "
+                    "qmc, nsga2 (constraints), gp (constraints; needs scipy, torch), cmaes (needs cmaes)")
+    tu.add_argument("--seed", type=int, metavar="N", help="the sampler's random seed")
+    tu.add_argument("--start", action="append", metavar="KEY=VALUE", help="the first trial's value of a key "
+                    "(e.g. published gains)")
+    tu.add_argument("--model", metavar="FILE", help="an identified model (elsync identify): its params: replace "
+                    "the agents' plant parameters")
+    tu.add_argument("--holdout", type=int, default=8, metavar="H", help="delay variants the study never sees to "
+                    "compare best.yaml with CONFIG on (default 8; 0: none)")
+    tu.add_argument("--out", metavar="DIR", help="output directory (default runs/tune-<config name>)")
+    tu.add_argument("--resume", action="store_true", help="continue the study in DIR")
+    tu.add_argument("--workers", type=int, metavar="N", help="run trials on a local Dask cluster of N processes "
+                    "(extra 'cluster')")
+    tu.add_argument("--scheduler", metavar="ADDRESS", help="run trials on a Dask cluster, e.g. tcp://host:8786")
+    tu.set_defaults(func=cmd_tune)
 
     g = sub.add_parser("check-gains", help="evaluate the gain conditions of Theorems 3.1, 4.2, 5.1",
                        description="Report each gain condition checkable from CONFIG as holds / fails / not "
