@@ -253,6 +253,7 @@ class TuneResult:
     check_gains: str = ""
     check_gains_fails: int = 0
     holdout: dict = field(default_factory=dict)
+    closest: dict | None = None  # with no feasible trial: the one with the smallest summed violation
 
     @property
     def rate(self) -> float:
@@ -475,6 +476,7 @@ def tune(config_path: str, sets: list[str], *, trials: int = 100, seeds: int = 3
     pending: dict = {}
     asked = 0
     last_line = 0.0
+    last_csv = time.perf_counter()
     try:
         while run < todo:
             elapsed = time.perf_counter() - t_start
@@ -511,6 +513,9 @@ def tune(config_path: str, sets: list[str], *, trials: int = 100, seeds: int = 3
                 trial_s += r["wall_s"]
                 ticks += r["agent_ticks"]
                 now = time.perf_counter()
+                if now - last_csv >= 10.0:  # a killed study leaves trials.csv of what it ran
+                    last_csv = now
+                    write_trials_csv(study, out / "trials.csv", bounds, constraints)
                 if progress and (now - last_line >= 1.0 or run == todo):
                     last_line = now
                     progress(_progress_line(study, run + done_before, trials, now - t_start, run, todo, timeout,
@@ -579,6 +584,19 @@ def _finish(study, out, base, source, bounds, spec, constraints, scen0, run, wal
             figure = None  # the figure needs the 'plot' extra; trials.csv is the result
     result = TuneResult(out, len(complete), run, sum(bool(t.user_attrs.get("feasible")) for t in complete), info,
                         best_yaml, trials_csv, figure, wall, engine_s, trial_s, ticks)
+    viol = [t for t in complete if t.user_attrs.get("constraints")]
+    if best is None and viol:
+        t = min(viol, key=lambda t: sum(max(0.0, v) for v in t.user_attrs["constraints"].values()))
+        at = []
+        for b in bounds:
+            v = t.params[b.key]
+            span = (math.log(b.hi / b.lo) if b.log else b.hi - b.lo) * 0.01
+            if (math.log(v / b.lo) if b.log else v - b.lo) <= span:
+                at.append(f"{b.key} at LO {b.lo:g}")
+            elif (math.log(b.hi / v) if b.log else b.hi - v) <= span:
+                at.append(f"{b.key} at HI {b.hi:g}")
+        result.closest = {"number": t.number, "values": dict(t.params), "constraints": t.user_attrs["constraints"],
+                          "at_bound": at}
     if best_yaml is not None:
         from ..config import load
         from ..control.gaincheck import report
@@ -647,7 +665,14 @@ def summary_lines(res: TuneResult, objective: str, unit: str) -> list[str]:
     lines = [f"{res.trials} trials in the study ({res.run} run now, {res.feasible} feasible) in {res.wall_s:.1f} s: "
              f"{res.rate:.2f} trials/s, engine {res.engine_s:.1f} s of {res.trial_wall_s:.1f} s trial time"]
     if res.best is None:
-        lines.append("no feasible trial: every trial diverged or exceeded the device limits (widen the bounds?)")
+        lines.append("no feasible trial: every trial diverged or exceeded the device limits")
+        if res.closest is not None:
+            c = ", ".join(f"{k} {v:+.3g}" for k, v in res.closest["constraints"].items() if v > 0)
+            vals = ", ".join(f"{k}={v:.4g}" for k, v in res.closest["values"].items())
+            lines.append(f"the closest, trial {res.closest['number']} ({vals}), exceeds: {c} (ratio - 1)")
+            if res.closest["at_bound"]:
+                lines.append("at a bound there: " + ", ".join(res.closest["at_bound"]) + " (widen it?)")
+        lines.append(f"trials: {res.trials_csv}")
         return lines
     vals = ", ".join(f"{k}={v:.4g}" for k, v in res.best["values"].items())
     lines.append(f"best: trial {res.best['number']}, {objective} {res.best['value']:.4g} {unit}: {vals}")
