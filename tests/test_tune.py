@@ -180,6 +180,6 @@ def test_the_thesis_demonstration_short(tmp_path):
                         "--seeds", "1", "--duration", str(DURATION), "--holdout", "1", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode in (0, 1), r.stderr
-    assert "thesis gains: infeasible" in r.stdout
+    assert "thesis gains: rms_e_last5s" in r.stdout and "(infeasible; " in r.stdout.splitlines()[0]
     assert "shipped hand-tuned gains" in r.stdout
     assert (tmp_path / "ch3_exp" / "trials.csv").exists()

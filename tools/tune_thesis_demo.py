@@ -104,11 +104,14 @@ def main() -> int:
         print(line)
     print(f"budget: {res.run} trials x {a.seeds} delay variants of {a.duration or scen.duration:g} s, "
           f"search {res.wall_s:.0f} s, with held-out checks and check-gains {took:.0f} s")
+    n = a.holdout
+    held = list(range(HOLDOUT_SEED0, HOLDOUT_SEED0 + n))
     if res.best is None:
+        hc = evaluate(raw, str(cfg), [], {}, held, a.duration, objective, cons)
         print("no feasible trial within the bounds")
+        print(_line(f"shipped hand-tuned gains ({cfg.name}), {n} held-out variants", hc, objective, unit))
         return 1
     hb, hc = res.holdout["best"], res.holdout["config"]
-    n = len(res.holdout["seeds"])
     print(_line(f"tuned (best.yaml), {n} held-out variants (seeds {HOLDOUT_SEED0}..)", hb, objective, unit))
     print(_line(f"shipped hand-tuned gains ({cfg.name}), the same variants", hc, objective, unit))
     worse = [(rb, rc) for rb, rc in zip(hb["rows"], hc["rows"]) if rb[objective] > rc[objective]]

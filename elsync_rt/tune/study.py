@@ -189,7 +189,8 @@ def evaluate(base: dict, source: str, bounds: list[Bound], values: dict, seeds: 
         raw = copy.deepcopy(base)
         for b in bounds:
             K.apply(raw, b.key, b.path, values[b.key])
-        K.random_delays(raw, s)
+        if s is not None:  # None: the configured delays
+            K.random_delays(raw, s)
         if duration is not None:
             raw["duration"] = duration
         scens.append(K.parse(raw, source))
