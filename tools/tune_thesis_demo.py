@@ -43,7 +43,9 @@ TUNED = {"ch3_exp": ("k1", "k2", "k3", "k4", "gamma"), "ch4_exp": ("k1", "k2", "
 #: lower bounds widened past the decade, and why: a first study within the decade (k3 >= 0.3) found no
 #: feasible trial, its closest ones all at k3 = 0.3 with the waist 2 % over its clamp at t = 0 (k3 times
 #: the agents' 35 deg initial waist differences; the same bound as the shipped gains' comment)
-WIDER_LO = {"ch3_exp": {"k3": 0.03}}
+#: ch4_exp likewise: within the decade (k3 >= 19 N/m) none was feasible, the closest at k3 = 19.6 with a
+#: joint 3.6 % over its clamp; the shipped k3 is 1.6
+WIDER_LO = {"ch3_exp": {"k3": 0.03}, "ch4_exp": {"k3": 0.19}}
 
 
 def bounds_and_start(name: str) -> tuple[list[str], list[str]]:
