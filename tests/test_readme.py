@@ -69,7 +69,7 @@ def _commands() -> list[tuple[str, str]]:
     out = []
     for page, text in PAGES.items():
         for block in _code_blocks(text):
-            for line in block.splitlines():
+            for line in block.replace("\\\n", " ").splitlines():   # a line continued with a backslash is one
                 line = line.strip()
                 # an environment prefix (ELSYNC_LOOP_PROFILE=DIR elsync ...) is the shell's
                 line = re.sub(r"^(?:[A-Z_]+=\S+\s+)+", "", line)
