@@ -349,6 +349,60 @@ def cmd_device_check(args) -> int:
         return EXIT_FAULT
 
 
+def cmd_excite(args) -> int:
+    """``elsync excite``: run one agent's device alone along a designed excitation and log it."""
+    from .ident.excite import run_from_config
+
+    scen = _load(args.config)
+    try:
+        scen.agent_index(args.id)
+    except KeyError:
+        raise UsageError(f"--id {args.id}: no such agent in {args.config} "
+                         f"(ids: {', '.join(str(a.id) for a in scen.agents)})") from None
+    if args.periods < 1:
+        raise UsageError(f"--periods {args.periods}: expected at least 1")
+    import devices
+
+    try:
+        code, _, _ = run_from_config(args.config, args.id, duration=args.duration, periods=args.periods,
+                                     out=args.out, harmonics=args.harmonics,
+                                     say=lambda text: print(text, flush=True))
+    except ValueError as exc:   # no trajectory fits the limits
+        raise UsageError(str(exc)) from None
+    except devices.DeviceError as exc:
+        print(f"elsync excite: device: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    return code
+
+
+def cmd_identify(args) -> int:
+    """``elsync identify``: estimate the model's parameters from excitation logs."""
+    from .ident import logs as ident_logs
+    from .ident import modelfile
+    from .ident.estimate import PoorExcitation
+
+    missing = [p for p in args.logs if not Path(p).is_file()]
+    if missing:
+        raise UsageError(f"no such log file: {', '.join(missing)}")
+    if not 0.0 <= args.holdout < 1.0:
+        raise UsageError(f"--holdout {args.holdout}: expected a fraction in [0, 1)")
+    t0 = time.perf_counter()
+    try:
+        ld, fit = ident_logs.run(args.logs, model=args.model, agent_id=args.id, holdout=args.holdout,
+                                 max_cond=args.max_cond)
+    except (ident_logs.InputError, PoorExcitation) as exc:
+        raise UsageError(str(exc)) from None
+    for w in ld.warnings:
+        print(f"elsync identify: warning: {w}", file=sys.stderr)
+    print(ident_logs.table(ld, fit))
+    print(f"identified in {time.perf_counter() - t0:.2f} s")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        modelfile.write(args.out, fit, ld.logs, args.holdout)
+        print(f"model file: {args.out} (in a config: params: {args.out} or params_hat: {args.out})")
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -530,6 +584,35 @@ def build_parser() -> argparse.ArgumentParser:
                     "periods and rate, readouts, torque signs, the machine, user, groups, GTDD_HOME, device nodes) "
                     "as JSON to FILE, also when a check fails: attach it to a bug report")
     dc.set_defaults(func=cmd_device_check)
+
+    ex = sub.add_parser("excite", help="run one agent's device alone along an excitation designed for its model",
+                        description="Design a Fourier excitation (minimum condition number of the model's "
+                        "regressor within the joint ranges, speed and torque limits), run agent I's device "
+                        "along it from its current posture (position loop without velocity measurement), "
+                        "log q and the applied torque to MCAP; stops with zero output near a limit.")
+    ex.add_argument("config")
+    ex.add_argument("--id", type=int, required=True, help="the agent whose device to excite")
+    ex.add_argument("--duration", type=_duration, default=60.0, metavar="S",
+                    help="excitation time without the ramps (default 60 s)")
+    ex.add_argument("--periods", type=int, default=12, metavar="N",
+                    help="periods of the trajectory in it (default 12: a 5 s period)")
+    ex.add_argument("--harmonics", type=int, default=5, help=argparse.SUPPRESS)
+    ex.add_argument("--out", default=None, metavar="LOG", help="log file (default runs/<name>-agent<I>-excite.mcap)")
+    ex.set_defaults(func=cmd_excite)
+
+    idf = sub.add_parser("identify", help="estimate a model's parameters from excitation logs",
+                         description="Weighted least squares on zero-phase filtered derivatives, friction >= 0 "
+                         "and M(q) positive definite over the joint ranges; prints the table and writes a "
+                         "model file that configs take as params: FILE / params_hat: FILE.")
+    idf.add_argument("logs", nargs="+", metavar="LOG")
+    idf.add_argument("--model", default=None, metavar="M", help="the model (default: the logs' own)")
+    idf.add_argument("--id", type=int, default=None, help="the agent, if a log holds several")
+    idf.add_argument("--holdout", type=float, default=0.0, metavar="FRACTION",
+                     help="keep the last FRACTION of each log out of the fit and report its torque error")
+    idf.add_argument("--max-cond", type=float, default=100.0, metavar="C",
+                     help="refuse logs whose scaled regressor's condition number is above C (default 100)")
+    idf.add_argument("--out", default=None, metavar="FILE", help="write the model file (YAML)")
+    idf.set_defaults(func=cmd_identify)
 
     b = sub.add_parser("bench", help="benchmarks (simulator speed, per-tick cost)",
                        description="Measure and print benchmark numbers; not a test.")

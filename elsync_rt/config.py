@@ -500,6 +500,7 @@ def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Age
         aid = _agent_id(ctx, an, f"agents[{i}]", seen_ids)
         seen_ids.add(aid)
         key = f"agents[{i}] (id {aid})"
+        _resolve_param_files(ctx, an, key, lm)
         q0, params, geometry = _agent_plant(ctx, an, key, lm)
         theta_hat0 = _theta_hat0(ctx, an, key, lm, params)
         b_hat0 = ctx.vector(an.get("b_hat0", 0.0), _join(key, "b_hat0"), m, lm.axes)
@@ -575,6 +576,24 @@ def _agent_id(ctx: _Ctx, an: Any, key: str, seen_ids: set[int]) -> int:
     if aid in seen_ids:
         ctx.fail(_join(key, "id"), f"duplicate agent id {aid}")
     return aid
+
+
+def _resolve_param_files(ctx: _Ctx, an: dict, key: str, lm: _LawModel) -> None:
+    """``params: FILE`` / ``params_hat: FILE``: a model file of ``elsync identify`` (elsync_rt.ident.modelfile;
+    a relative path is relative to the config's folder) of the scenario's model, replaced in place by its
+    numbers (so the logged /config holds them)."""
+    from .ident.modelfile import ModelFileError, params_vector
+
+    for k in ("params", "params_hat"):
+        if isinstance(an.get(k), str):
+            path = Path(an[k])
+            if not path.is_absolute() and Path(ctx.file).parent.is_dir():
+                path = Path(ctx.file).parent / path
+            try:
+                values = params_vector(path, lm.model)
+            except ModelFileError as exc:
+                ctx.fail(_join(key, k), str(exc))
+            an[k] = dict(zip(lm.info.param_names, values))
 
 
 def _agent_plant(ctx: _Ctx, an: dict, key: str, lm: _LawModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -285,7 +285,8 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
             if code:
                 raise ExciteStop(f"device: write failed ({_err(code)})")
             applied = np.asarray(device.command, float)[:n]
-            np.maximum(max_e, np.abs(e), out=max_e)
+            if not fading:
+                np.maximum(max_e, np.abs(e), out=max_e)
             r = k if keep else 0
             if r < rows:
                 T[r], Q[r], TAU[r], TAUC[r], QD[r] = t, q, applied, u, qdes
@@ -403,3 +404,87 @@ class _NoisyDevice:
     @property
     def command(self):
         return self._cmd.copy()
+
+
+def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, periods: int = 12,
+                    out: str | None = None, harmonics: int = 5, ramp: float = 3.0, say=print) -> tuple[int, str, "Result"]:
+    """``elsync excite``: design for the agent's model, run its device alone, log. Returns (exit code, log path,
+    result); raises ``ValueError`` (a design that fits no limits) and the config's errors."""
+    from dataclasses import replace
+
+    from devices.base import ServoDriven
+
+    from .. import config as config_mod
+    from ..runtime.devicefactory import build_device
+    from .design import design, model_bounds, single_sine
+    from .logs import TORQUE_DELAY_S
+
+    scen = config_mod.load(config_path)
+    idx = scen.agent_index(agent_id)
+    agent = scen.agents[idx]
+    model = scen.model
+    info = models.MODELS[model]
+    raw_agent = scen.raw["agents"][idx] if isinstance(scen.raw.get("agents"), list) else {}
+    nominal = (np.asarray(agent.theta_hat0, float) if isinstance(raw_agent, dict) and "params_hat" in raw_agent
+               else np.asarray(info.default_params, float))
+    lim = np.asarray(agent.torque_limit, float)[:info.n_dof]
+    default_lim = model_bounds(model).tau_max
+    tau_max = np.where(np.isfinite(lim), np.minimum(lim, default_lim) if model in ("touch2", "touch3") else lim,
+                       default_lim)
+    bounds = model_bounds(model, tau_max=tau_max)
+    period = duration / periods
+    say(f"elsync excite: designing a {harmonics}-harmonic excitation of {model}, period {period:g} s ...")
+    dsg = design(model, nominal, period=period, harmonics=harmonics, bounds=bounds)
+    naive = single_sine(dsg)
+    say(f"design: condition number {dsg.cond:.3g} (a single sine of the same amplitudes: {naive.cond:.3g}); "
+        "predicted peak torque " + ", ".join(f"{p:.3f}/{m:.3f}" for p, m in zip(dsg.peak_tau, tau_max))
+        + " N m; peak speed " + ", ".join(f"{v:.2f}" for v in dsg.peak_qd) + " rad/s; offsets "
+        + ", ".join(f"{o:.3f}" for o in dsg.traj.offset) + " rad")
+    for j in range(dsg.traj.n):
+        say(f"  joint {j + 1}: a = [{', '.join(f'{v:+.3f}' for v in dsg.traj.a[j])}], "
+            f"b = [{', '.join(f'{v:+.3f}' for v in dsg.traj.b[j])}] rad/s")
+    dev_agent = replace(agent, device={**agent.device, "mode": "joint"})
+    device = build_device(scen, dev_agent)
+    servo = isinstance(device, ServoDriven)
+    delay = TORQUE_DELAY_S["touch" if servo else "sim"]
+    out = out or f"runs/{scen.name}-agent{agent_id}-excite.mcap"
+    from pathlib import Path
+
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    cfg = dict(scen.raw)
+    cfg["_source"] = {"kind": "excite", "file": scen.source, "agent": agent_id}
+    cfg["_excitation"] = {**dsg.summary(), "torque_delay": delay, "single_sine_condition_number": naive.cond}
+    device.start()
+    q_buf = np.zeros(int(getattr(device, "n", info.n_dof)))
+    if servo:
+        device.wait_frame()
+    code = device.read(q_buf)
+    if code:
+        device.stop()
+        return 1, out, None
+    q_start = q_buf[:info.n_dof].copy()
+    m = bounds.margins(q_start)
+    if m.min() < 0.05:
+        j = int(np.argmin(m))
+        device.stop()
+        say(f"elsync excite: the device's posture is outside the excitation's joint ranges "
+            f"({bounds.range_names[j]} at {bounds.coords(q_start)[j]:.3f} rad): move it towards the middle")
+        return 2, out, None
+    plan = Plan(dsg, q_start, periods, ramp)
+    log = ExciteLog(out, agent_id, {**cfg, "duration": plan.duration})
+    if servo and agent.device.get("clock", "device") == "device":
+        clock = FrameClock(device)
+    else:
+        clock = TickerClock()
+    say(f"excite: agent {agent_id} on its {type(device).__name__}, {plan.duration:g} s "
+        f"({ramp:g} s ramps, {periods} periods); Ctrl-C stops with zero output; log {out}")
+    try:
+        res = run(device, plan, clock, theta_nominal=nominal, log=log, agent_id=agent_id, started=True)
+    finally:
+        log.close()
+    if res.stopped:
+        say(f"elsync excite: stopped with zero output: {res.stopped} (log {out})")
+        return 1, out, res
+    say(f"excite: done, {res.ticks} ticks, max tracking error "
+        + ", ".join(f"{v:.3f}" for v in res.max_error) + f" rad; next: elsync identify {out}")
+    return 0, out, res
