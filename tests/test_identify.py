@@ -229,7 +229,7 @@ def test_identify_bad_input_one_line_exit_2(excite_log, tmp_path, capsys):
         s = register_topic(w, state_topic(1))
         for k in range(200):
             w.write(s, k * 1_000_000, encode({"t": k * 1e-3, "q": [0.0, 0.9, 0.5]}))
-    _one_line_exit_2(capsys, ["identify", str(bare)], "no the torque tau")
+    _one_line_exit_2(capsys, ["identify", str(bare)], "no torque tau")
     # too poor an excitation: the device held still
     still = tmp_path / "still.mcap"
     with McapLogWriter(str(still)) as w:
@@ -288,3 +288,84 @@ def test_config_params_hat_from_a_model_file(tmp_path, configs_dir):
     (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(raw))
     scen = config.load(tmp_path / "cfg.yaml")
     assert scen.agents[1].theta_hat0 == pytest.approx(values)
+
+
+# ------------------------------------------------------------------ end to end
+
+STANDIN_SCALES = (1.2, 0.85, 1.1, 0.9, 1.15, 0.8, 1.4, 0.75, 1.25)
+
+
+def _touch_config(tmp_path, configs_dir, device):
+    raw = yaml.safe_load((configs_dir / "ch4_exp.yaml").read_text())
+    raw["device"] = device
+    path = tmp_path / "touch.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, capsys):
+    """Through the HD API end to end, in this process: the C stand-in's plant set to parameters that are not
+    the defaults (hdStandinSetModel), ``elsync excite`` on it (the device's servo frames drive the loop),
+    then ``elsync identify`` against the stand-in's own parameters (hdStandinGetModel)."""
+    import ctypes
+
+    lib = ctypes.CDLL(str(standin))
+    lib.hdStandinSetModel.restype = ctypes.c_int
+    assert lib.hdStandinReset() == 1
+    th = np.array(models.MODELS["touch3"].default_params) * np.array(STANDIN_SCALES)
+    assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
+    try:
+        got, geo = (ctypes.c_double * 9)(), (ctypes.c_double * 4)()
+        lib.hdStandinGetModel(got, geo)
+        truth = np.array(got[:])
+        cfg = _touch_config(tmp_path, configs_dir, {"type": "touch", "library": str(standin), "name": "Default Device",
+                                                    "mode": "joint", "clock": "device",
+                                                    "torque_limit": [0.2, 0.35, 0.2]})
+        log = tmp_path / "standin-excite.mcap"
+        assert cli.main(["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4",
+                         "--out", str(log)]) == 0
+        out = capsys.readouterr().out
+        assert "condition number" in out and "predicted peak torque" in out and "excite: done" in out
+        model_file = tmp_path / "standin.yaml"
+        assert cli.main(["identify", str(log), "--holdout", "0.2", "--out", str(model_file)]) == 0
+    finally:
+        lib.hdStandinReset()
+    doc = modelfile.read(model_file)
+    est = np.array([doc["params"][k] for k in models.MODELS["touch3"].param_names])
+    rel = np.abs(est / truth - 1)
+    assert rel[:6].max() < 0.05, rel
+    assert rel[6:].max() < 0.15, rel
+    assert doc["fit"]["holdout"]["relative_torque_error_all"] < 0.05
+
+
+@pytest.mark.live
+def test_excite_cli_on_a_simulated_device_process(tmp_path, configs_dir):
+    """``elsync excite`` as a process on a simulated Touch (real time, a short run): exit 0, a log that
+    ``elsync replay`` and ``elsync identify`` read; SIGINT-free. Then a start posture outside the ranges:
+    one line, exit 2, no motion."""
+    import subprocess
+    import sys
+
+    raw = yaml.safe_load((configs_dir / "ch4_exp.yaml").read_text())
+    raw["device"] = {"type": "sim", "mode": "joint", "torque_limit": [0.2, 0.35, 0.2]}
+    raw["agents"][0]["params"] = [float(v) for v in true_params("touch3")]
+    raw["agents"][0]["q0"] = [0.0, 0.6, 0.2]
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    log = tmp_path / "sim-excite.mcap"
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "10",
+                        "--periods", "2", "--out", str(log)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "condition number" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(log)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "identify", str(log), "--max-cond", "1000"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    raw["agents"][0]["q0"] = [0.0, 1.74, 1.0]     # the shoulder at its stop
+    cfg.write_text(yaml.safe_dump(raw))
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "10",
+                        "--periods", "2", "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "outside the excitation's joint ranges" in r.stdout, r.stdout + r.stderr

@@ -8,6 +8,7 @@ shows that, prints the evidence the configs quote, and searches for gains.
     python tools/tune_exp_gains.py configs/ch4_exp.yaml --thesis     # the thesis's gains (N, m / N, mm)
     python tools/tune_exp_gains.py configs/ch3_exp.yaml --scales 1 0.5 --k1 8 10   # a grid
     python tools/tune_exp_gains.py configs/ch4_exp.yaml --search 200 --seed 1      # random search
+    python tools/tune_exp_gains.py configs/ch4_exp.yaml --model touch.yaml         # an identified plant
 
 Limits (devices/touchspec.py, vendor material): the per-joint torque clamp
 TOUCH_EXAMPLE_TORQUE_CLAMP_NM = (0.200, 0.350, 0.200) N m (the clamp of the vendor's
@@ -245,6 +246,29 @@ def search(raw: dict, count: int, seed: int, ch4: bool, use: float, per_joint: b
               flush=True)
 
 
+def use_model_file(raw: dict, path: str) -> None:
+    """Every agent's ``params`` (the simulated plant) from an ``elsync identify`` model file (in place)."""
+    from elsync_rt.ident.modelfile import ModelFileError, read
+    from elsync_rt.models import MODELS
+
+    try:
+        doc = read(path)
+    except ModelFileError as exc:
+        sys.exit(f"--model: {exc}")
+    model = raw.get("model")
+    p = doc["params"]
+    if doc["model"] == model:
+        values = [float(p[k]) for k in MODELS[model].param_names]
+    elif doc["model"] == "touch3" and model == "touch2":
+        values = [float(p["a2"]), float(p["a1"]), float(p["a2"]), float(p["g1"])]
+    else:
+        sys.exit(f"--model: {path} holds parameters of {doc['model']}, the scenario's model is {model}")
+    for agent in raw["agents"]:
+        agent["params"] = list(values)
+    print(f"plant of every agent from {path} ({doc['model']}): "
+          + ", ".join(f"{k} = {v:.4g}" for k, v in zip(MODELS[model].param_names, values)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
@@ -260,11 +284,17 @@ def main() -> None:
     ap.add_argument("--factor", type=float, default=2.0, help="search: factors in [1/F, F]")
     ap.add_argument("--keys", nargs="+", default=None, help="search: the gains to vary")
     ap.add_argument("--best", type=int, default=5, help="search: how many to print at the end")
+    ap.add_argument("--model", metavar="FILE", default=None,
+                    help="a model file of elsync identify: every agent's simulated plant (params) takes its "
+                         "parameters (a touch3 file for a touch2 scenario: p1 = a2, p2 = a1, p3 = a2, p4 = g1, "
+                         "as touch2's defaults are made from touch3's)")
     ap.add_argument("--elbow", type=float, default=None,
                     help="touch2 runs: a fixed elbow angle q3 (rad) for the tip force (default: hanging)")
     a = ap.parse_args()
     ELBOW["q3"] = a.elbow
     raw = yaml.safe_load(open(a.config))
+    if a.model:
+        use_model_file(raw, a.model)
     if a.thesis:
         thesis(raw)
         return

@@ -13,7 +13,9 @@ The torque goes through the same filter, so both sides of ``W theta = tau`` see 
 response (the usual "parallel filtering" of identification). The first and last ``trim`` seconds of
 each log, where the filter has no data on one side, are dropped, and the samples are decimated to
 about 20 samples per period of the cut-off (consecutive samples of a filtered signal carry little new
-information). A log whose samples are not evenly spaced (a device's servo rate varies) is first
+information). Samples within a device event that changed the torque behind the log's back (a Touch's stale command,
+warm motors, a force error's ramp, a device fault: the events ``elsync excite`` logs) are left out, with
+a margin for the filter. A log whose samples are not evenly spaced (a device's servo rate varies) is first
 interpolated onto an even grid.
 
 Torque timing
@@ -78,6 +80,7 @@ class Segment:
     tau: np.ndarray
     source: str = ""
     tau_delay: float | None = None   # s; None: identify()'s
+    exclude: tuple = ()              # (t_begin, t_end) windows in which the logged torque did not act
 
 
 @dataclass
@@ -183,7 +186,11 @@ def identify(model: str, segments, *, theta_nominal=None, tau_delay: float = 0.0
         delay = tau_delay if seg.tau_delay is None else seg.tau_delay
         t, q, qd, qdd, tau = derivatives(seg.t, seg.q, seg.tau, cutoff_hz, tau_delay=delay)
         split = t[0] + (1.0 - holdout) * (t[-1] - t[0])
-        for part, sel in ((fit_parts, t <= split), (hold_parts, t > split)):
+        valid = np.ones(t.size, bool)
+        pad = max(0.3, 3.0 / cutoff_hz)   # the filter spreads a torque step over a few of its periods
+        for b, e in seg.exclude:
+            valid &= ~((t >= b - pad) & (t <= (t[-1] if e is None else e) + pad))
+        for part, sel in ((fit_parts, (t <= split) & valid), (hold_parts, (t > split) & valid)):
             if np.any(sel):
                 W = stack_regressor(kind, np.ascontiguousarray(q[sel]), np.ascontiguousarray(qd[sel]),
                                     np.ascontiguousarray(qdd[sel]))

@@ -38,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from devices.base import SimulatedPlant
 
 from .. import models
 from .design import Design
@@ -111,17 +112,22 @@ class ExciteStop(Exception):
 
 
 class TickerClock:
-    """A 1 kHz (``dt``) loop on the runtime's Ticker; plan time is ``tick * dt``."""
+    """A 1 kHz (``dt``) loop on the runtime's Ticker; plan time is the wake-up time."""
 
     def __init__(self, dt: float = 1e-3):
         from ..runtime.rt import Ticker
 
         self.dt = dt
-        self.ticker = Ticker(int(round(dt * 1e9)), time.monotonic_ns() + 2_000_000)
+        self._make = Ticker
+        self.ticker = None
 
     def wait(self) -> float:
-        tick, _, _ = self.ticker.wait()
-        return tick * self.dt
+        """The tick's actual wake-up time since the first deadline (s): the device is read right after it, and
+        a late tick's sample is that much later. The first call starts the ticks."""
+        if self.ticker is None:
+            self.ticker = self._make(int(round(self.dt * 1e9)), time.monotonic_ns())
+        self.ticker.wait()
+        return (self.ticker.last_wake_ns - self.ticker.start_ns) / 1e9
 
 
 class FrameClock:
@@ -179,6 +185,13 @@ class Result:
     clamped_ticks: int = 0
 
 
+def warm_up(model: str, theta, d: Design) -> None:
+    """Compile (or load) the loop's kernels before a device runs."""
+    n = d.traj.n
+    models.inverse_dynamics(models.KIND[model], np.zeros(n), np.zeros(n), np.zeros(n), np.asarray(theta, float))
+    d.bounds.margins(np.zeros(n))
+
+
 def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=None, log=None,
         agent_id: int = 1, fade: float = 0.5, stop_margin: float = 0.05, max_error: float = 0.5,
         speed_factor: float = 1.6, saturation_s: float = 0.2, keep: bool = True, started: bool = False,
@@ -212,6 +225,8 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
     x_q = None
     t_prev = None
     interrupted = []
+    servo_events = frame_clock and hasattr(device, "events_pending")
+    events_seen = []
     old = signal.getsignal(signal.SIGINT)
 
     def on_sigint(signum, frame):  # noqa: ARG001
@@ -221,6 +236,11 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
         signal.signal(signal.SIGINT, on_sigint)
     except ValueError:       # not the main thread
         old = None
+    warm_up(model, th, d)
+    # the ramps may be faster than the trajectory: |s'| <= 1.875 / ramp times the distance to cover
+    q_tr, qd_tr, _ = d.traj.eval(np.linspace(0.0, d.traj.period, 400))
+    planned = np.abs(qd_tr).max(axis=0) + 1.875 / plan.ramp * np.abs(q_tr - plan.q_start).max(axis=0)
+    speed_max = speed_factor * np.maximum(bd.qd_max, planned)
     try:
         if not started:
             device.start()
@@ -228,7 +248,8 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
             log.event(0.0, "start", {"excitation": d.summary(), "q_start": plan.q_start.tolist(),
                                      "periods": plan.periods, "ramp": plan.ramp, "duration": plan.duration,
                                      "gains": {"kp": g.kp.tolist(), "kd": g.kd.tolist(), "lead_w": g.w}})
-        speed_max = speed_factor * bd.qd_max
+        if isinstance(device, SimulatedPlant):   # at rest at the plan's start, from the first tick
+            device.set_state(plan.q_start)
         while True:
             t = clock.wait()
             code = device.read(q_buf)
@@ -246,12 +267,18 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
             h = 1e-3 if t_prev is None else max(t - t_prev, 1e-5)
             t_prev = t
             if x_e is None:
-                x_e, x_q = e.copy(), q.copy()
+                x_e, x_q, e_prev, q_prev = np.zeros(n), np.zeros(n), e.copy(), q.copy()
+            # lead filters (dirty derivatives): a first-order low-pass of the finite difference over the
+            # real time step, so a late tick (frames missed) does not read as a jump in speed
             a = 1.0 - math.exp(-g.w * h)
-            ef = g.w * (e - x_e)
-            qdot = g.w * (q - x_q)
-            x_e += a * (e - x_e)
-            x_q += a * (q - x_q)
+            x_e += a * ((e - e_prev) / h - x_e)
+            x_q += a * ((q - q_prev) / h - x_q)
+            e_prev[:] = e
+            q_prev[:] = q
+            ef = x_e
+            qdot = x_q
+            if servo_events and device.events_pending():
+                _log_device_events(device, clock, log, events_seen)
             fading = fade > 0 and t > plan.duration - fade   # the output goes to zero: the arm is let go
             margin = bd.margins(q)
             j = int(np.argmin(margin))
@@ -309,11 +336,43 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
         device.stop()
         if old is not None:
             signal.signal(signal.SIGINT, old)
+    if servo_events:
+        try:
+            _log_device_events(device, clock, log, events_seen)
+        except Exception:  # noqa: BLE001 - after stop the servo's events may be gone
+            pass
     m = min(k, rows) if keep else 0
     if log is not None:
         log.event(T[m - 1] if m else 0.0, "stop", {"reason": stopped or "done", "ticks": k,
                                                    "max_error": max_e.tolist(), "clamped_ticks": clamped})
     return Result(T[:m], Q[:m], TAU[:m], TAUC[:m], QD[:m], stopped, k, max_e, clamped)
+
+
+#: the servo's events during which the torque that acted is not the logged one (the output was zeroed or ramped)
+_EVENT_KIND = {"command_stale_begin": "command_stale", "command_stale": "command_stale",
+               "warm_motors_begin": "warm_motors", "warm_motors_end": "warm_motors", "force_error": "force_error",
+               "device_fault_begin": "device_fault", "device_fault_end": "device_fault", "fault": "device_fault",
+               "hd_error": "device_error"}
+
+
+def _log_device_events(device, clock, log, seen: list) -> None:
+    """The Touch servo's events, logged with the plan-time window in which the output was not the command:
+    ``detail.t_begin`` / ``t_end`` (an episode's start without its end: ``t_end`` null until the end event);
+    ``elsync identify`` leaves those samples out."""
+    for ev in device.poll_events():
+        t_end = (ev["t_ns"] - clock.t0) / 1e9 if clock.t0 is not None else 0.0
+        kind = _EVENT_KIND.get(ev["kind"], "device_error")
+        if ev["kind"].endswith("_begin"):
+            detail = {**ev, "t_begin": t_end, "t_end": None}
+        elif "duration" in ev:
+            detail = {**ev, "t_begin": t_end - ev["duration"], "t_end": t_end}
+        elif ev["kind"] == "force_error":    # one zeroed frame, then the ramp back (50 ms by default)
+            detail = {**ev, "t_begin": t_end, "t_end": t_end + 0.1}
+        else:
+            detail = {**ev, "t_begin": t_end, "t_end": None}
+        seen.append(detail)
+        if log is not None:
+            log.event(max(t_end, 0.0), kind, detail)
 
 
 class ExciteLog:
@@ -453,25 +512,36 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     cfg = dict(scen.raw)
     cfg["_source"] = {"kind": "excite", "file": scen.source, "agent": agent_id}
-    cfg["_excitation"] = {**dsg.summary(), "torque_delay": delay, "single_sine_condition_number": naive.cond}
+    cfg["_excitation"] = {**dsg.summary(), "torque_delay": delay, "single_sine_condition_number": naive.cond,
+                          "periods": periods, "ramp": ramp}
+    cfg["duration"] = duration + 2 * ramp
+    warm_up(model, nominal, dsg)   # compile before the device runs: no pause with the arm let go
+    log = ExciteLog(out, agent_id, cfg)
     device.start()
     q_buf = np.zeros(int(getattr(device, "n", info.n_dof)))
     if servo:
         device.wait_frame()
     code = device.read(q_buf)
+    if not code and isinstance(device, SimulatedPlant):
+        # a simulated plant fell while its first read compiled: hold it at rest at q0 (as the runtime does)
+        device.set_state(agent.q0)
+        code = device.read(q_buf)
     if code:
         device.stop()
+        log.close()
+        say(f"elsync excite: device: the first reading failed ({_err(code)})")
         return 1, out, None
     q_start = q_buf[:info.n_dof].copy()
     m = bounds.margins(q_start)
     if m.min() < 0.05:
         j = int(np.argmin(m))
         device.stop()
+        log.close()
         say(f"elsync excite: the device's posture is outside the excitation's joint ranges "
             f"({bounds.range_names[j]} at {bounds.coords(q_start)[j]:.3f} rad): move it towards the middle")
         return 2, out, None
     plan = Plan(dsg, q_start, periods, ramp)
-    log = ExciteLog(out, agent_id, {**cfg, "duration": plan.duration})
+    log.event(0.0, "info", {"duration": plan.duration, "q_start": q_start.tolist()})
     if servo and agent.device.get("clock", "device") == "device":
         clock = FrameClock(device)
     else:

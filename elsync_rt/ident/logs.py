@@ -18,6 +18,10 @@ __all__ = ["InputError", "Loaded", "load", "run", "table"]
 TORQUE_DELAY_S = {"sim": 0.5e-3, "touch": 1.5e-3}
 
 
+#: the events during which the torque that acted was not the logged one: their samples are left out
+DEVICE_EVENT_KINDS = ("command_stale", "warm_motors", "force_error", "device_fault", "device_error")
+
+
 class InputError(ValueError):
     """A log or model ``elsync identify`` cannot use (one line, exit 2)."""
 
@@ -39,6 +43,26 @@ def _device_type(cfg: dict, agent_id: int) -> str:
             return str(a["device"].get("type", "sim"))
     dev = cfg.get("device")
     return str(dev.get("type", "sim")) if isinstance(dev, dict) else "sim"
+
+
+def _device_windows(events) -> list:
+    """The (t_begin, t_end) windows of the device events (t_end None: to the end of the log). An episode's
+    begin event is superseded by its end event (which carries the whole window)."""
+    closed, open_ = [], []
+    for ev in events:
+        det = ev.get("detail") if isinstance(ev, dict) else None
+        if ev.get("kind") not in DEVICE_EVENT_KINDS or not isinstance(det, dict) or det.get("t_begin") is None:
+            continue
+        b = float(det["t_begin"])
+        if det.get("t_end") is None:
+            open_.append((ev["kind"], b))
+        else:
+            closed.append((ev["kind"], b, float(det["t_end"])))
+    out = [(b, e) for _, b, e in closed]
+    for kind, b in open_:
+        if not any(k == kind and b0 - 0.05 <= b <= e0 + 0.05 for k, b0, e0 in closed):
+            out.append((b, None))
+    return out
 
 
 def load(paths, model: str | None = None, agent_id: int | None = None) -> Loaded:
@@ -70,8 +94,9 @@ def load(paths, model: str | None = None, agent_id: int | None = None) -> Loaded
         t2, tau = topic.field("tau")
         _, ts = topic.field("t")
         if q.size == 0 or tau.size == 0:
-            missing = " and ".join(k for k, v in (("the joint angles q", q), ("the torque tau", tau)) if v.size == 0)
-            raise InputError(f"{path}: the log has no {missing} of agent {aid}")
+            missing = " and no ".join(k for k, v in (("joint angles q", q), ("torque tau", tau)) if v.size == 0)
+            raise InputError(f"{path}: agent {aid}'s state has no {missing} (identification needs both: "
+                             "elsync excite logs them)")
         if q.shape != tau.shape or t.shape != t2.shape or q.ndim != 2:
             raise InputError(f"{path}: q {q.shape} and tau {tau.shape} do not pair up sample by sample")
         if ts.shape == t.shape and ts.size == t.size:
@@ -114,9 +139,11 @@ def load(paths, model: str | None = None, agent_id: int | None = None) -> Loaded
         order = np.argsort(t, kind="stable")
         t, q, tau = t[order], q[order], tau[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
-        segments.append(Segment(t[keep], q[keep], tau[keep], source=str(path), tau_delay=delay))
+        exclude = _device_windows(log.messages(f"/agent/{aid}/events"))
+        segments.append(Segment(t[keep], q[keep], tau[keep], source=str(path), tau_delay=delay,
+                                exclude=tuple(exclude)))
         logs.append({"path": str(path), "agent": int(aid), "kind": kind, "samples": int(keep.sum()),
-                     "duration": float(t[-1] - t[0])})
+                     "duration": float(t[-1] - t[0]), "device_events_left_out": len(exclude)})
     info = models.MODELS[loaded_model]
     th = theta_nominal if theta_nominal is not None and theta_nominal.size == info.n_params \
         else np.asarray(info.default_params, float)
