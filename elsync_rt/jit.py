@@ -1,4 +1,4 @@
-"""Make numba's on-disk cache (``cache=True``) notice edits to *called* code.
+"""Make numba's on-disk cache (``cache=True``) notice edits to *called* code, and only those.
 
 numba invalidates a cached function only when its own source file changes.
 A dispatcher in ``models/__init__.py`` (or a control law in ``control/``)
@@ -7,107 +7,261 @@ that calls ``planar2.regressor`` keeps running the old, inlined
 here: a flipped sign in ``planar2.regressor_dot`` went unnoticed by the
 tests until the cache files were deleted).
 
-``install()`` registers a cache locator for every source file inside the
-``elsync_rt`` package tree whose freshness stamp is the file's own stamp
-*plus* a digest of the numba-using ``*.py`` files it may depend on: those
-of ``elsync_rt/models`` for a function defined in ``models`` (a leaf
-package), those of ``elsync_rt/log`` for one in ``log`` (the simulator's
-log encoder: it calls no other compiled code and none calls it), those of
-the rest of the ``elsync_rt`` tree for any other function.
-Editing compiled code therefore invalidates the caches that may have
-inlined it (a recompile costs seconds), and nothing stale is loaded; edits
-to files without numba (CLI, config, logging) invalidate nothing. Cache
-files still live where numba puts them (``__pycache__``, or
-``NUMBA_CACHE_DIR`` when set). Functions outside the tree are untouched.
-``install()`` must run before the ``@njit(cache=True)`` decorators it
-should cover execute; ``elsync_rt/__init__.py`` calls it, so importing
-any module of the package installs it first. This is the one place that
-handles numba's cache.
+``install()`` registers a cache locator for every source file of the
+``elsync_rt`` and ``devices`` packages whose freshness stamp is
+
+* the file's own code: a digest of its tokens with their positions, comments
+  left out (an edited comment on the same lines changes no compiled code;
+  a line added or removed does, through the positions), and
+* the code it can call: the tokens (comments and positions left out) of the
+  *compiled* modules it imports, directly or through other compiled
+  modules -- a compiled module uses numba or ``jit.kernel`` -- plus the
+  module-level assignments of the other modules those import (constants
+  that compiled code freezes).
+
+So an edit to ``control/ch3_adaptive.py`` invalidates the caches of the
+modules that import it (the dispatch, the tick, the simulator, the loops),
+not those of ``models``, ``net`` or ``log``; an edit to a module without
+compiled code (CLI, config, logging) invalidates nothing unless it changes a
+module-level assignment a compiled module's file imports. The import graph
+is read from the sources (``ast``), once per process. Cache files still live
+where numba puts them (``__pycache__``, or ``NUMBA_CACHE_DIR`` when set).
+Functions outside the two packages are untouched. ``install()`` must run
+before the ``@njit(cache=True)`` decorators it should cover execute;
+``elsync_rt/__init__.py`` calls it, so importing any module of the package
+installs it first. This is the one place that handles numba's cache.
 
 This uses numba internals (``numba.core.caching``); if they are missing
 (another numba version), ``install()`` does nothing and returns False.
 """
 
+import ast
 import hashlib
+import io
 import os
+import tokenize
 
 _ROOT = os.path.dirname(os.path.abspath(__file__))
+_PACKAGES = (_ROOT, os.path.join(os.path.dirname(_ROOT), "devices"))
 _installed = False
 
-
-_MODELS_DIR = os.path.join(_ROOT, "models")
-# compiled code that calls no compiled code of the package outside its folder, and that no compiled
-# code outside calls: edits there invalidate its own folder's caches only (the simulator's log encoder)
-_SELF_CONTAINED = (os.path.join(_ROOT, "log"),)
-_files = {}     # path -> (mtime_ns, size, content sha256 or None if no numba)
-_digests = {}   # tuple of per-file entries -> tree digest
+_files: dict = {}   # path -> (mtime_ns, size, facts)
+_stamps: dict = {}  # path -> the dependency digest of a compiled module (once per process)
+_graph = None       # module name -> _Facts
 
 
-def _file_entry(path):
-    """(mtime, size, sha256) of a file that mentions numba, else None (memoised)."""
+class _Facts:
+    """What the stamp needs of one source file, read once per (mtime, size)."""
+
+    __slots__ = ("data", "_own", "_code", "consts", "imports", "compiled", "deps")
+
+    def __init__(self, data: bytes, mod: str, is_pkg: bool):
+        self.data, self._own, self._code = data, None, None
+        self.imports, consts, self.compiled = set(), hashlib.sha256(), b"numba" in data
+        try:
+            tree = ast.parse(data)
+        except SyntaxError:
+            tree = ast.Module(body=[], type_ignores=[])
+        base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                self.imports.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    full = ".".join(base[:len(base) - node.level + 1] + ([node.module] if node.module else []))
+                else:
+                    full = node.module or ""
+                self.imports.add(full)
+                self.imports.update(f"{full}.{a.name}" for a in node.names)
+                if full.endswith(".jit") or full == "elsync_rt.jit" or full.startswith("numba"):
+                    self.compiled = True
+        for node in tree.body:  # module-level assignments: constants compiled code may freeze
+            if isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+                consts.update(ast.dump(node).encode())
+        self.consts = consts.hexdigest()
+        self.deps = None
+        if self.compiled:
+            self._tokens()
+        self.data = None
+
+    def __getstate__(self):
+        return {k: getattr(self, k) for k in self.__slots__}
+
+    def __setstate__(self, state):
+        for k, v in state.items():
+            setattr(self, k, v)
+
+    def _tokens(self):
+        own, code = hashlib.sha256(), hashlib.sha256()
+        try:
+            for tok in tokenize.tokenize(io.BytesIO(self.data).readline):
+                if tok.type in (tokenize.COMMENT, tokenize.NL, tokenize.ENCODING):
+                    continue
+                own.update(f"{tok.type}:{tok.start}:{tok.string}\0".encode())
+                code.update(f"{tok.type}:{tok.string}\0".encode())
+        except (tokenize.TokenError, SyntaxError):
+            own.update(self.data)
+            code.update(self.data)
+        self._own, self._code = own.hexdigest(), code.hexdigest()
+
+    @property
+    def own(self) -> str:
+        """Its tokens with their positions, without comments."""
+        if self._own is None:
+            self._tokens()
+        return self._own
+
+    @property
+    def code(self) -> str:
+        """Its tokens without positions or comments."""
+        if self._code is None:
+            self._tokens()
+        return self._code
+
+
+def _module_files() -> dict:
+    """module name -> path, for the *.py files of the packages."""
+    out = {}
+    for pkg in _PACKAGES:
+        for dirpath, dirnames, filenames in os.walk(pkg):
+            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not d.startswith("."))
+            rel = os.path.relpath(dirpath, os.path.dirname(pkg)).split(os.sep)
+            for fn in filenames:
+                if fn.endswith(".py"):
+                    parts = rel if fn == "__init__.py" else rel + [fn[:-3]]
+                    out[".".join(parts)] = os.path.join(dirpath, fn)
+    return out
+
+
+def _facts_file():
+    """Where the facts of the sources are kept between processes (beside numba's cache)."""
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(_ROOT, "__pycache__")
+    return os.path.join(base, "elsync-jit-facts.pickle")
+
+
+def _load_facts() -> None:
+    import pickle
+
+    try:
+        with open(_facts_file(), "rb") as f:
+            known = pickle.load(f)
+        if isinstance(known, dict):
+            _files.update(known)
+    except Exception:  # noqa: BLE001 - none kept, unreadable or of another version: read the sources
+        pass
+
+
+def _save_facts() -> None:
+    import pickle
+    import tempfile
+
+    path = _facts_file()
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".facts-")
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump({p: (m, n, x) for p, (m, n, x) in _files.items()}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+    except OSError:  # a read-only tree: read the sources next time too
+        pass
+
+
+def _facts(mod: str, path: str):
     try:
         st = os.stat(path)
-    except OSError:
-        return None
-    known = _files.get(path)
-    if known is not None and known[0] == st.st_mtime_ns and known[1] == st.st_size:
-        return known[2]
-    try:
+        known = _files.get(path)
+        if known is not None and known[0] == st.st_mtime_ns and known[1] == st.st_size:
+            return known[2]
         with open(path, "rb") as f:
             data = f.read()
     except OSError:
         return None
-    digest = hashlib.sha256(data).digest() if b"numba" in data else None
-    _files[path] = (st.st_mtime_ns, st.st_size, digest)
-    return digest
+    facts = _Facts(data, mod, os.path.basename(path) == "__init__.py")
+    _files[path] = (st.st_mtime_ns, st.st_size, facts)
+    global _dirty
+    _dirty = True
+    return facts
 
 
-def _tree_digest(root, skip=()):
-    """sha256 over (relative path, content) of the *.py files under root that use numba, outside ``skip``.
+_dirty = False
 
-    Compiled code can only inline other compiled code, so files without
-    numba (CLI, config, logging) do not invalidate anything.
-    """
-    entries = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__" and not d.startswith(".")
-                             and os.path.join(dirpath, d) not in skip)
-        for fn in sorted(filenames):
-            if fn.endswith(".py"):
-                path = os.path.join(dirpath, fn)
-                digest = _file_entry(path)
-                if digest is not None:
-                    entries.append((os.path.relpath(path, root), digest))
-    key = (root, tuple(entries))
-    tree = _digests.get(key)
-    if tree is None:
+
+def _load_graph() -> dict:
+    global _graph
+    if _graph is None:
+        _load_facts()
+        graph = {}
+        for mod, path in _module_files().items():
+            facts = _facts(mod, path)
+            if facts is not None:
+                graph[mod] = facts
+        for facts in graph.values():  # the imported names that are modules of the packages (and their parents)
+            deps = set()
+            for name in facts.imports:
+                parts = name.split(".")
+                deps.update(m for m in (".".join(parts[:i]) for i in range(1, len(parts) + 1)) if m in graph)
+            facts.deps = deps
+        _graph = graph
+        if _dirty:
+            _save_facts()
+    return _graph
+
+
+_by_path = None
+
+
+def _module_of(path: str):
+    global _by_path
+    if _by_path is None:
+        _by_path = {p: m for m, p in _module_files().items()}
+    return _by_path.get(path)
+
+
+def dependencies(mod: str) -> tuple[list, list]:
+    """(compiled modules whose code ``mod``'s compiled code can include, other modules whose module-level
+    assignments it can freeze): the imports of ``mod`` followed through compiled modules."""
+    graph = _load_graph()
+    compiled, other, todo = set(), set(), [mod]
+    while todo:
+        m = todo.pop()
+        for d in graph[m].deps:
+            if d == mod or d in compiled:
+                continue
+            if graph[d].compiled:
+                compiled.add(d)
+                todo.append(d)
+            else:
+                other.add(d)
+    return sorted(compiled), sorted(other - compiled)
+
+
+def _stamp(path: str) -> str:
+    """The dependency part of a compiled module's stamp (once per process: sources do not change under a
+    running process in a way its loaded code could follow)."""
+    stamp = _stamps.get(path)
+    if stamp is None:
+        mod = _module_of(path)
         h = hashlib.sha256()
-        for rel, digest in entries:
-            h.update(rel.encode())
-            h.update(b"\0")
-            h.update(digest)
-        tree = h.hexdigest()
-        _digests[key] = tree
-    return tree
+        if mod is not None:
+            graph = _load_graph()
+            compiled, other = dependencies(mod)
+            for d in compiled:
+                h.update(f"{d}:{graph[d].code}\0".encode())
+            for d in other:
+                h.update(f"{d}=:{graph[d].consts}\0".encode())
+        stamp = _stamps[path] = h.hexdigest()
+    return stamp
 
 
-def _scope(path, root):
-    """(tree, folders to skip in it): what a function's compiled code can depend on.
-
-    ``models`` is a leaf (it imports nothing else of the package), so its
-    functions depend on ``models`` only and are not invalidated by edits
-    elsewhere; a ``_SELF_CONTAINED`` folder's functions depend on that folder
-    only and nothing else depends on them; any other function may call into
-    the rest of the package.
-    """
-    for leaf in (_MODELS_DIR, *_SELF_CONTAINED):
-        if path.startswith(leaf + os.sep):
-            return leaf, ()
-    return root, _SELF_CONTAINED
+def _own(path: str) -> str:
+    _load_graph()
+    mod = _module_of(path)
+    facts = _facts(mod or "", path)
+    return facts.own if facts is not None else ""
 
 
-def install(root=_ROOT):
-    """Register the tree-aware locator (idempotent). Returns True if active."""
+def install(root=None):
+    """Register the dependency-aware locator (idempotent). Returns True if active."""
     global _installed
     if _installed:
         return True
@@ -120,20 +274,20 @@ def install(root=_ROOT):
     if impl is None or base_cls is None or not hasattr(impl, "_locator_classes"):
         return False  # pragma: no cover
     base_locators = tuple(impl._locator_classes)
-    root = os.path.abspath(root)
+    roots = tuple(os.path.abspath(r) for r in ((root,) if root else _PACKAGES))
 
     class PackageTreeLocator(base_cls):
-        """numba's usual locator, with a stamp that covers the whole package tree."""
+        """numba's usual locator, with a stamp of the file's code and of the compiled code it imports."""
 
-        def __init__(self, inner, scope):
+        def __init__(self, inner, path):
             self._inner = inner
-            self._scope = scope
+            self._path = path
 
         def get_cache_path(self):
             return self._inner.get_cache_path()
 
         def get_source_stamp(self):
-            return (self._inner.get_source_stamp(), _tree_digest(*self._scope))
+            return (_own(self._path), _stamp(self._path))
 
         def get_disambiguator(self):
             return self._inner.get_disambiguator()
@@ -141,12 +295,12 @@ def install(root=_ROOT):
         @classmethod
         def from_function(cls, py_func, py_file):
             path = os.path.abspath(py_file)
-            if not path.startswith(root + os.sep):
+            if not any(path.startswith(r + os.sep) for r in roots):
                 return None
             for loc_cls in base_locators:
                 inner = loc_cls.from_function(py_func, py_file)
                 if inner is not None:
-                    return cls(inner, _scope(path, root))
+                    return cls(inner, path)
             return None
 
     impl._locator_classes.insert(0, PackageTreeLocator)

@@ -1,14 +1,26 @@
-"""Shared fixtures: the shipped configs and cached simulation runs."""
+"""Shared fixtures: the shipped configs and cached simulation runs; the test tiers.
+
+Tiers: a test that starts an agent process (a subprocess running ``elsync agent``, ``launch`` or ``demo``, or
+the agent module) is marked ``live``; ``python -m pytest -m "not live"`` is the fast tier, ``python -m pytest``
+runs everything. The mark is found here (``pytest_collection_modifyitems``: what a test, its fixtures and the
+helpers of tests/ they call name), or given by hand (``@pytest.mark.live`` / ``pytestmark``); a test not marked
+``live`` that starts an agent process fails (``_refuse_agent_processes``), so the fast tier cannot silently
+grow live tests.
+"""
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
 import time
+import types
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
+TESTS = Path(__file__).resolve().parent
 SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
 
 
@@ -21,12 +33,13 @@ def simulated(name: str, sync: bool = True, duration: float | None = None):
     return simulate(config.load(CONFIGS / f"{name}.yaml").with_overrides(sync=sync, duration=duration))
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="session")
 def compiled_kernels():
     """Compile (or load) the live controller's kernels for every shipped law once, in this process, before
-    any test: agent processes then load them from numba's on-disk cache instead of three of them compiling
-    the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
-    from the device's start)."""
+    the first live test: agent processes then load them from numba's on-disk cache instead of three of them
+    compiling the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
+    from the device's start). Every ``live`` test uses it (``pytest_collection_modifyitems``); the fast tier
+    does not."""
     from elsync_rt import config
     from elsync_rt.runtime.precompile import compile_kernels
 
@@ -58,3 +71,125 @@ def wait_until(pred, timeout=1.0, step=0.002):
             return True
         time.sleep(step)
     return pred()
+
+
+# ---------------------------------------------------------------------------------------------- the tiers
+
+#: the verbs of ``elsync`` that start agent processes
+AGENT_VERBS = frozenset({"agent", "launch", "demo"})
+#: functions that start agent processes: a test that calls one (or a helper of tests/ that does) is live
+_AGENT_STARTERS = {("livehelpers", "start_agent"), ("livehelpers", "agent_cmd"),
+                   ("elsync_rt.runtime.launch", "launch"), ("elsync_rt.cli", "cmd_demo"),
+                   ("elsync_rt.cli", "cmd_launch"), ("elsync_rt.cli", "cmd_agent")}
+
+
+def agent_command(args) -> str | None:
+    """The ``elsync`` verb (agent, launch, demo) or agent module a command line runs, else None.
+
+    ``elsync VERB --help`` starts nothing and is not one."""
+    if isinstance(args, (str, bytes, os.PathLike)):
+        args = [args]
+    words = [os.fsdecode(a) if isinstance(a, (bytes, os.PathLike)) else str(a) for a in args]
+    if any(w in ("--help", "-h") for w in words):
+        return None
+    for i, w in enumerate(words):
+        if w in ("elsync_rt.runtime.agent",) and i and words[i - 1] == "-m":
+            return "agent module"
+        cli = (w == "elsync_rt.cli" and i and words[i - 1] == "-m") or os.path.basename(w) == "elsync"
+        if cli:
+            verb = next((x for x in words[i + 1:] if not x.startswith("-")), None)
+            return verb if verb in AGENT_VERBS else None
+        if len(words) == 1 and " " in w:  # a shell string
+            return agent_command(w.split())
+    return None
+
+
+def _code_words(code: types.CodeType, names: set, consts: set) -> None:
+    names.update(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, str):
+            consts.add(c)
+        elif isinstance(c, types.CodeType):
+            _code_words(c, names, consts)
+
+
+def _starts_agents(funcs, module_globals_of) -> bool:
+    """Whether ``funcs`` (test functions and fixtures) start agent processes: they (or the functions of tests/
+    they name, followed through) call a known starter, or run ``elsync_rt.cli`` and name an agent verb."""
+    names, consts, seen = set(), set(), set()
+    todo = list(funcs)
+    while todo:
+        fn = todo.pop()
+        fn = getattr(fn, "__wrapped__", fn)
+        code = getattr(fn, "__code__", None)
+        if code is None or code in seen:
+            continue
+        seen.add(code)
+        if (getattr(fn, "__module__", None), getattr(fn, "__name__", None)) in _AGENT_STARTERS:
+            return True
+        local_names: set = set()
+        _code_words(code, local_names, consts)
+        names |= local_names
+        g = module_globals_of(fn)
+        for n in local_names:
+            obj = g.get(n)
+            if isinstance(obj, types.FunctionType):
+                if (obj.__module__, obj.__name__) in _AGENT_STARTERS:
+                    return True
+                src = getattr(obj.__code__, "co_filename", "")
+                if src.startswith(str(TESTS)):  # a helper of the tests: follow it
+                    todo.append(obj)
+    return "elsync_rt.cli" in consts and bool(consts & AGENT_VERBS)
+
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("live") is None:
+            fi = getattr(item, "_fixtureinfo", None)
+            funcs = [getattr(item, "function", None)]
+            if fi is not None:
+                for defs in fi.name2fixturedefs.values():
+                    funcs += [d.func for d in defs]
+            if _starts_agents([f for f in funcs if f is not None], lambda fn: getattr(fn, "__globals__", {})):
+                item.add_marker(pytest.mark.live)
+        if item.get_closest_marker("live") is not None and "compiled_kernels" not in item.fixturenames:
+            item.fixturenames.insert(0, "compiled_kernels")  # before its module's fixtures start agents
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """A test not marked ``live`` may not start an agent process, in its fixtures (of any scope) or its body:
+    the fast tier (-m 'not live') stays free of them. The refusal is an error where the process would start,
+    and the test fails (``_refused_agent_processes``) even if it caught that error."""
+    if item.get_closest_marker("live") is not None:
+        yield
+        return
+    real = subprocess.Popen._execute_child
+    refused = item.stash.setdefault(_REFUSED, [])
+
+    def guarded(self, args, *rest, **kw):
+        verb = agent_command(args)
+        if verb is not None:
+            refused.append(args)
+            raise RuntimeError(f"{item.nodeid} starts an agent process ({verb}: {args!r}) but is not marked "
+                               "live: mark it @pytest.mark.live (or name its helper in tests/conftest.py's "
+                               "_AGENT_STARTERS)")
+        return real(self, args, *rest, **kw)
+
+    subprocess.Popen._execute_child = guarded
+    try:
+        yield
+    finally:
+        subprocess.Popen._execute_child = real
+
+
+_REFUSED = pytest.StashKey[list]()
+
+
+@pytest.fixture(autouse=True)
+def _refused_agent_processes(request):
+    yield
+    refused = request.node.stash.get(_REFUSED, None)
+    if refused:
+        pytest.fail(f"started agent processes without the live mark: {refused!r}", pytrace=False)
