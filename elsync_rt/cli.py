@@ -87,6 +87,7 @@ def cmd_sim(args) -> int:
     out = None if args.no_log else Path(args.out or f"runs/{scen.name}{'-nosync' if not scen.sync else ''}.mcap")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
+    _say_if_cold_sim(scen)
     result = simulate(scen, record_all=out is not None)  # without a log, only what the metrics need
     print(metrics.table(metrics.of_result(result), f"{scen.name}: {len(scen.agents)} agents, "
                                                    f"{scen.duration:g} s, sync {'on' if scen.sync else 'off'}"))
@@ -102,6 +103,28 @@ def cmd_sim(args) -> int:
         print(f"log: {out} ({n} messages in {took:.2f} s; with the log, "
               f"{scen.duration / max(result.wall_time + took, 1e-9):.0f}x real time)")
     return EXIT_OK
+
+
+def _say_if_cold_sim(scen) -> None:
+    """A line before a first run's compile of the simulator's loop (numba's cache holds none for these
+    sources): it takes a minute or more, once."""
+    from . import jit
+    from .sim import engine
+
+    if scen.spec.law_id < 0:
+        print(f"compiling the simulator's loop for the plug-in law {scen.law} (each run: a plug-in law's loop "
+              "is not cached)...", file=sys.stderr, flush=True)
+    elif not jit.cached(engine._simulate):
+        print("compiling the simulator's loop for this machine (first run only, a minute or two on 2 cores; "
+              "later runs load it from numba's cache)...", file=sys.stderr, flush=True)
+
+
+def _precompile(scen, path) -> None:
+    """The agents' kernels compiled (or loaded) before the agents start, with progress lines on a cold cache."""
+    from .runtime.precompile import compile_kernels
+
+    if all(a.device.get("type", "sim") == "sim" for a in scen.agents):  # else launch refuses (LaunchError)
+        compile_kernels(scen, progress="auto", config_path=path)
 
 
 def cmd_sweep(args) -> int:
@@ -156,6 +179,12 @@ def cmd_agent(args) -> int:
     if args.live is not None and args.live_forward:
         raise UsageError("--live and --live-forward contradict each other")
     live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen, [args.id])
+    from .runtime.precompile import cold
+
+    if cold(scen.agents[scen.agent_index(args.id)].device.get("type") == "touch"):
+        print(f"elsync agent {args.id}: compiling the 1 kHz tick for this machine before the device starts "
+              "(first run only, a minute or two on 2 cores; later runs load it from numba's cache)...",
+              file=sys.stderr, flush=True)
     try:
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,
                          phase_ns=int(args.phase_us * 1000),
@@ -205,6 +234,7 @@ def cmd_launch(args) -> int:
     scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
     live = _start_live(args, f"elsync launch ({scen.name})", scen, [a.id for a in scen.agents])
+    _precompile(scen, args.config)
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
                               realtime=not args.no_realtime, live=live)
@@ -219,6 +249,7 @@ def cmd_demo(args) -> int:
     print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
           f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
     live = _start_live(args, f"elsync demo ({scen.name})", scen, [a.id for a in scen.agents])
+    _precompile(scen, path)
     code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run", live=live)
     logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
     print(f"\nlogs: {', '.join(str(p) for p in logs)}")

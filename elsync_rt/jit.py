@@ -330,3 +330,21 @@ def kernel(fn=None, *, inline: bool = False):
     if fn is None:
         return lambda f: numba.njit(**options)(f)
     return numba.njit(**options)(fn)
+
+
+def cached(dispatcher) -> bool:
+    """Whether numba's on-disk cache holds a current compiled version of ``dispatcher`` (a ``cache=True``
+    njit function): its index file exists and its stamp is the sources' (``install``'s locator). Cheap (one
+    small file read), for saying "compiling ..." before a first call that would compile; False if unknown."""
+    cache = getattr(dispatcher, "_cache", None)
+    index = getattr(getattr(cache, "_cache_file", None), "_load_index", None)
+    if index is None:
+        return False
+    try:
+        return bool(index())
+    except Exception:  # noqa: BLE001 - an unreadable index is a cold one
+        return False
+
+
+def all_cached(dispatchers) -> bool:
+    return all(cached(d) for d in dispatchers)

@@ -1,0 +1,55 @@
+"""A first run says what it compiles (once), and the cache checks behind it are right both ways."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from conftest import CONFIGS, ROOT, simulated
+
+_COLD_PROBE = """
+import sys
+from elsync_rt import config
+from elsync_rt.cli import _say_if_cold_sim
+from elsync_rt.runtime.precompile import cold
+_say_if_cold_sim(config.load(sys.argv[1]))
+print("tick cold:", cold(), file=sys.stderr)
+"""
+
+
+def test_an_empty_cache_is_cold_and_the_sim_says_it_compiles_once(tmp_path):
+    """With numba's cache elsewhere and empty, ``elsync sim`` announces the compile (the check compiles
+    nothing: it reads the cache's index files)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty")}
+    r = subprocess.run([sys.executable, "-c", _COLD_PROBE, str(CONFIGS / "ch3_sim.yaml")], capture_output=True,
+                       text=True, env=env, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "compiling the simulator's loop for this machine (first run only" in r.stderr
+    assert "tick cold: True" in r.stderr
+    assert not list((tmp_path / "empty").rglob("*.nbc"))  # nothing was compiled
+
+
+def test_a_cached_simulator_is_not_announced(capsys):
+    from elsync_rt import config, jit
+    from elsync_rt.cli import _say_if_cold_sim
+    from elsync_rt.sim import engine
+
+    simulated("ch3_sim")  # compiled (or loaded) and on disk
+    assert jit.cached(engine._simulate)
+    _say_if_cold_sim(config.load(CONFIGS / "ch3_sim.yaml"))
+    assert "compiling" not in capsys.readouterr().err
+
+
+def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
+    """``compile_kernels(progress=...)``: a headline, numbered steps and the end, when the cache is cold."""
+    from elsync_rt import config
+    from elsync_rt.runtime import precompile
+
+    lines = []
+    monkeypatch.setattr(precompile, "cold", lambda touch=False: True)
+    monkeypatch.setattr(precompile, "_stderr_line", lines.append)
+    precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
+    assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 4 steps; first run")
+    assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    assert "later runs load it from the cache" in lines[-1]
+    assert not precompile.cold()  # what it compiled is on disk
