@@ -50,6 +50,10 @@ _stamps: dict = {}  # path -> the dependency digest of a compiled module (once p
 _graph = None       # module name -> _Facts
 
 
+#: base classes whose definitions compiled code depends on (typed records, enums)
+_RECORD_BASES = frozenset({"NamedTuple", "namedtuple", "Enum", "IntEnum", "IntFlag", "Flag", "StructRef"})
+
+
 class _Facts:
     """What the stamp needs of one source file, read once per (mtime, size)."""
 
@@ -57,7 +61,7 @@ class _Facts:
 
     def __init__(self, data: bytes, mod: str, is_pkg: bool):
         self.data, self._own, self._code = data, None, None
-        self.imports, consts, self.compiled = set(), hashlib.sha256(), b"numba" in data
+        self.imports, consts, self.compiled = set(), hashlib.sha256(), b"import numba" in data
         try:
             tree = ast.parse(data)
         except SyntaxError:
@@ -73,10 +77,14 @@ class _Facts:
                     full = node.module or ""
                 self.imports.add(full)
                 self.imports.update(f"{full}.{a.name}" for a in node.names)
-                if full.endswith(".jit") or full == "elsync_rt.jit" or full.startswith("numba"):
-                    self.compiled = True
-        for node in tree.body:  # module-level assignments: constants compiled code may freeze
-            if isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+                if full.startswith("numba") or (full.endswith(".jit") and any(a.name == "kernel" for a in node.names)):
+                    self.compiled = True  # numba's decorators, or jit.kernel
+        for node in tree.body:  # what compiled code may freeze or type: module-level values, records, enums
+            if isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)) or (
+                    isinstance(node, ast.ClassDef) and any(_RECORD_BASES & {n.id for n in ast.walk(b)
+                                                                             if isinstance(n, ast.Name)} |
+                                                           {n.attr for n in ast.walk(b) if isinstance(n, ast.Attribute)}
+                                                           for b in node.bases)):
                 consts.update(ast.dump(node).encode())
         self.consts = consts.hexdigest()
         self.deps = None
@@ -162,7 +170,7 @@ def _save_facts() -> None:
         with os.fdopen(fd, "wb") as f:
             pickle.dump({p: (m, n, x) for p, (m, n, x) in _files.items()}, f, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(tmp, path)
-    except OSError:  # a read-only tree: read the sources next time too
+    except Exception:  # noqa: BLE001 - a read-only tree (or an unpicklable copy): read the sources next time
         pass
 
 
@@ -222,7 +230,7 @@ def dependencies(mod: str) -> tuple[list, list]:
     assignments it can freeze): the imports of ``mod`` followed through compiled modules."""
     graph = _load_graph()
     compiled, other, todo = set(), set(), [mod]
-    while todo:
+    while todo:  # compiled modules through compiled modules
         m = todo.pop()
         for d in graph[m].deps:
             if d == mod or d in compiled:
@@ -232,6 +240,13 @@ def dependencies(mod: str) -> tuple[list, list]:
                 todo.append(d)
             else:
                 other.add(d)
+    todo = list(other)
+    while todo:  # and the values of the other modules they import, through those (a constant from a constant)
+        m = todo.pop()
+        for d in graph[m].deps:
+            if d != mod and d not in compiled and d not in other:
+                other.add(d)
+                todo.append(d)
     return sorted(compiled), sorted(other - compiled)
 
 
