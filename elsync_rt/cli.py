@@ -119,12 +119,12 @@ def _say_if_cold_sim(scen) -> None:
               "later runs load it from numba's cache)...", file=sys.stderr, flush=True)
 
 
-def _precompile(scen, path) -> None:
+def _precompile(scen) -> None:
     """The agents' kernels compiled (or loaded) before the agents start, with progress lines on a cold cache."""
     from .runtime.precompile import compile_kernels
 
     if all(a.device.get("type", "sim") == "sim" for a in scen.agents):  # else launch refuses (LaunchError)
-        compile_kernels(scen, progress="auto", config_path=path)
+        compile_kernels(scen, progress="auto")
 
 
 def cmd_sweep(args) -> int:
@@ -234,7 +234,7 @@ def cmd_launch(args) -> int:
     scen = _load_run(args)
     out_dir = Path(args.out or f"runs/{scen.name}-live")
     live = _start_live(args, f"elsync launch ({scen.name})", scen, [a.id for a in scen.agents])
-    _precompile(scen, args.config)
+    _precompile(scen)
     return _launch_and_report(args.config, scen, out_dir, f"{scen.name}: {len(scen.agents)} agent processes on "
                               f"loopback, {scen.duration:g} s, sync {'on' if scen.sync else 'off'}",
                               realtime=not args.no_realtime, live=live)
@@ -249,7 +249,7 @@ def cmd_demo(args) -> int:
     print(f"demo: {scen.name} (thesis 3.7), {len(scen.agents)} agents with simulated Touch devices, "
           f"{scen.duration:g} s, one process each on 127.0.0.1 ...", flush=True)
     live = _start_live(args, f"elsync demo ({scen.name})", scen, [a.id for a in scen.agents])
-    _precompile(scen, path)
+    _precompile(scen)
     code = _launch_and_report(path, scen, out_dir, f"{scen.name}: live run", live=live)
     logs = sorted(out_dir.glob(f"{scen.name}-agent*.mcap"))
     print(f"\nlogs: {', '.join(str(p) for p in logs)}")

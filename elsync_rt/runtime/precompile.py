@@ -40,29 +40,18 @@ def cold(touch: bool = False) -> bool:
     return not all_cached(key_kernels(touch))
 
 
-def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, config_path: str | None = None) -> None:
+def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None) -> None:
     """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
     the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop; with
     ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``fastloop.compile_touch_loop``).
 
     ``progress``: a callable taking one line, called before each step ("[2/5] the compiled drain") when the
-    cache is cold (``cold``); "auto" prints to stderr then; None is silent.
-
-    ``config_path`` (``scen``'s file), on a cold cache: a second process compiles the drain, the inbox and
-    the simulated device's kernels into the on-disk cache while this one compiles the tick's core (the two
-    share no compiled code; the loop, which calls both, comes after and loads them)."""
+    cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
     want_touch = touch if touch is not None else any(x.device.get("type") == "touch" for x in scen.agents)
     sim_dev = scen.agents[0].device.get("type", "sim") == "sim"
     n_steps = 2 + 2 * int(sim_dev) + int(bool(want_touch))
-    is_cold = cold(want_touch) if progress == "auto" or config_path else False
-    side = None
-    if is_cold and config_path and sim_dev:
-        import subprocess
-
-        side = subprocess.Popen([sys.executable, "-m", "elsync_rt.runtime.precompile", "--side", str(config_path)],
-                                stdout=subprocess.DEVNULL)
     if progress == "auto":
-        progress = _stderr_line if is_cold else None
+        progress = _stderr_line if cold(want_touch) else None
         if progress is not None:
             progress(f"compiling the agents' 1 kHz tick for this machine ({scen.law}, {n_steps} steps; first run "
                      "only, a minute or two on 2 cores; later runs load it from numba's cache)...")
@@ -97,9 +86,7 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, co
     core.started()
     core.run(scen.dt, 1_000_000, 0, 1_000_000)
     core.run(1.3 * scen.dt, 1_300_000, 0)  # the off-nominal period's path
-    step("the compiled drain and the inbox" + (" (in a second process, started with the core)" if side else ""))
-    if side is not None:
-        side.wait()  # its kernels are on disk now (or it failed: this process compiles them)
+    step("the compiled drain and the inbox")
     drain = FastDrain(codec, b"", [a.id + 1], store, 1)
     drain.tick(None, 0, 0)  # max 0: reads nothing
     spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
@@ -136,40 +123,3 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, co
 def _stderr_line(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
-
-def _side(scen: Scenario) -> None:
-    """``compile_kernels``'s second process: the drain, the inbox and the simulated device's kernels."""
-    a = scen.agents[0]
-    ctl = AgentController(scen, a.id)
-    spec = ctl.spec
-    m, n = scen.error_dim, scen.model_info.n_dof
-    q0 = np.asarray(a.q0, dtype=float)
-    width = (3 if spec.has_rf else 2) * m
-    store = new_store(1, 16, width)
-    codec = wire.Codec(b"", m, spec.has_rf, [a.id + 1], self_id=a.id)
-    codec.guard.bind([a.id + 1])
-    codec.bind_seq([a.id + 1])
-    FastDrain(codec, b"", [a.id + 1], store, 1).tick(None, 0, 0)
-    spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
-    vals = np.zeros(width)
-    vals.flags.writeable = False
-    spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, m), 0)
-    spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, m), 0)
-    spare.sample(0, 0.0, np.zeros(width))
-    from .devicefactory import build_device
-
-    dev = build_device(scen, a)
-    dev.start()
-    dev.read(np.zeros(dev.n))
-    dev.write(np.zeros(dev.n))
-    dev.set_state(q0)
-    dev.set_disturbance(np.zeros(n))
-    dev.set_disturbance(None)
-    dev.stop()
-
-
-if __name__ == "__main__":  # python -m elsync_rt.runtime.precompile --side CONFIG
-    from ..config import load
-
-    if sys.argv[1:2] == ["--side"]:
-        _side(load(sys.argv[2]))
