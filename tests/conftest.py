@@ -21,6 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 TESTS = Path(__file__).resolve().parent
+_HELPER_DIRS = (str(TESTS), str(ROOT / "tools"))  # where the helpers a test calls live (followed by the tiers)
 SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
 
 
@@ -115,7 +116,8 @@ def _code_words(code: types.CodeType, names: set, consts: set) -> None:
 
 def _starts_agents(funcs, module_globals_of) -> bool:
     """Whether ``funcs`` (test functions and fixtures) start agent processes: they (or the functions of tests/
-    they name, followed through) call a known starter, or run ``elsync_rt.cli`` and name an agent verb."""
+    and tools/ they name, followed through) call a known starter, or run ``elsync_rt.cli`` and name an agent
+    verb."""
     names, consts, seen = set(), set(), set()
     todo = list(funcs)
     while todo:
@@ -133,12 +135,15 @@ def _starts_agents(funcs, module_globals_of) -> bool:
         g = module_globals_of(fn)
         for n in local_names:
             obj = g.get(n)
-            if isinstance(obj, types.FunctionType):
-                if (obj.__module__, obj.__name__) in _AGENT_STARTERS:
-                    return True
-                src = getattr(obj.__code__, "co_filename", "")
-                if src.startswith(str(TESTS)):  # a helper of the tests: follow it
-                    todo.append(obj)
+            # a module of tests/ or tools/ (``load_tool``): the functions of it this code names
+            objs = [getattr(obj, a, None) for a in local_names] if isinstance(obj, types.ModuleType) and \
+                str(getattr(obj, "__file__", "")).startswith(_HELPER_DIRS) else [obj]
+            for o in objs:
+                if isinstance(o, types.FunctionType):
+                    if (o.__module__, o.__name__) in _AGENT_STARTERS:
+                        return True
+                    if o.__code__.co_filename.startswith(_HELPER_DIRS):  # a helper of the tests: follow it
+                        todo.append(o)
     return "elsync_rt.cli" in consts and bool(consts & AGENT_VERBS)
 
 
