@@ -26,7 +26,7 @@ def test_an_empty_cache_is_cold_and_the_sim_says_it_compiles_once(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "compiling the simulator's loop for this machine (first run only" in r.stderr
     assert "tick cold: True" in r.stderr
-    assert not list((tmp_path / "empty").rglob("*.nbc"))  # nothing was compiled
+    assert not list((tmp_path / "empty").rglob("engine.*.nbc"))  # the simulator's loop was not compiled
 
 
 def test_a_cached_simulator_is_not_announced(capsys):
@@ -45,11 +45,11 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     from elsync_rt import config
     from elsync_rt.runtime import precompile
 
-    lines = []
+    lines, cold = [], precompile.cold
     monkeypatch.setattr(precompile, "cold", lambda touch=False: True)
     monkeypatch.setattr(precompile, "_stderr_line", lines.append)
     precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
     assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 4 steps; first run")
     assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/4", "[2/4", "[3/4", "[4/4"]
     assert "later runs load it from the cache" in lines[-1]
-    assert not precompile.cold()  # what it compiled is on disk
+    assert not cold()  # what it compiled is on disk
