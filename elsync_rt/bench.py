@@ -140,10 +140,10 @@ def bench_sweep(config: str, repeat: int) -> None:
     cores = os.cpu_count() or 1
     best = None
     with tempfile.TemporaryDirectory() as tmp:  # compile (or load the cache) outside the timing
-        sweep(config, ["gains.k3=30"], duration=0.1, out_dir=tmp, quiet=True, plot=False)
+        sweep(config, ["gains.k3=30"], duration=0.1, out_dir=tmp, quiet=True)
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
-            s = sweep(config, [f"gains.k3=30:120:{8 * cores}"], out_dir=tmp, quiet=True, chunk=4 * cores, plot=False)
+            s = sweep(config, [f"gains.k3=30:120:{8 * cores}"], out_dir=tmp, quiet=True, chunk=4 * cores)
         best = s if best is None or s.rate > best.rate else best
     print(f"bench sweep: {best.variants} variants of {config} on {cores} cores in {best.wall_s:.2f} s: "
           f"{best.rate / 1e6:.2f} M agent-ticks/s")

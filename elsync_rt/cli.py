@@ -77,7 +77,7 @@ def _load_run(args):
 
 
 def cmd_sim(args) -> int:
-    from .analysis import metrics
+    from . import metrics
     from .sim import simlog
     from .sim.engine import DIVERGENCE_BOUND, simulate
 
@@ -120,15 +120,18 @@ def cmd_sweep(args) -> int:
                         resume=args.resume, workers=args.workers, scheduler=args.scheduler, chunk=args.chunk)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
+    from .analysis.sweepplot import plot_summary
+
+    figures = plot_summary(summary)
     print(f"{summary.variants} variants ({summary.run} run now) in {summary.wall_s:.1f} s, "
           f"{summary.rate / 1e6:.2f} M agent-ticks/s; results: {summary.results}")
-    for fig in summary.figures:
+    for fig in figures:
         print(f"figure: {fig}")
     return EXIT_OK
 
 
 def cmd_check_gains(args) -> int:
-    from .control.gaincheck import report
+    from .analysis.gaincheck import report
 
     text, _ = report(_load(args.config))
     print(text)

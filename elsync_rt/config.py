@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -776,21 +777,18 @@ def _live(ctx: _Ctx, data: dict, scen: Scenario) -> tuple[Tunable, ...]:
 
 
 def _tunable(ctx: _Ctx, data: dict, scen: Scenario, key: str, k: str, lo: float, hi: float) -> Tunable:
-    from .sim.sweep import SweepError, apply, parse_key  # the sweep's key syntax, one reading of it
-
-    prefix = f"--set {key}: "
     try:
         path = parse_key(key)
-    except SweepError as exc:
-        ctx.fail(k, str(exc).removeprefix(prefix))
+    except ConfigKeyError as exc:
+        ctx.fail(k, str(exc))
     base = {kk: vv for kk, vv in data.items() if kk != "live"}
     targets: dict[TuneTarget, dict] = {}
     for which, v in (("lower", lo), ("upper", hi)):
         raw = copy.deepcopy(base)
         try:
-            apply(raw, key, path, v)
-        except SweepError as exc:
-            ctx.fail(k, str(exc).removeprefix(prefix))
+            set_key(raw, key, path, v)
+        except ConfigKeyError as exc:
+            ctx.fail(k, str(exc))
         try:
             probe = _parse_scenario(raw, scen.source)
         except ConfigError as exc:
@@ -920,3 +918,69 @@ def _check_reach(ctx: _Ctx, scen: Scenario) -> None:
         if dist[worst] < inner:
             ctx.fail("desired", f"the desired task-space trajectory passes inside the unreachable core of "
                                 f"agent {a.id}: |x_d - base| = {dist[worst]:.3f} m < {inner:.3f} m")
+
+
+# ---------------------------------------------------------------- config keys
+# A KEY addresses a value of a raw config (the YAML's mapping): dotted mapping keys and ``[i]`` list
+# indices (0-based), ``[*]`` for every element of a list (``gains.k3``, ``gains.k3[1]``, ``links[*].delay.amp``).
+# One reading of it for ``live.tunable`` and ``elsync sweep --set``.
+
+class ConfigKeyError(ValueError):
+    """A KEY that cannot be read, or that does not address the config (the message names the part)."""
+
+
+_KEY_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+|\*)\]|(\.)")
+
+
+def parse_key(key: str) -> tuple:
+    """``links[0].delay.amp`` -> ``("links", 0, "delay", "amp")`` (mapping keys str, indices int, ``"*"``)."""
+    path, pos, expect_name = [], 0, True
+    while pos < len(key):
+        m = _KEY_TOKEN.match(key, pos)
+        if not m or (m.group(1) and not expect_name) or (m.group(3) and expect_name):
+            raise ConfigKeyError(f"cannot read the key at {key[pos:]!r} "
+                                 f"(expected names, [i] or [*], e.g. links[0].delay.amp)")
+        if m.group(1):
+            path.append(m.group(1))
+            expect_name = False
+        elif m.group(2):
+            path.append("*" if m.group(2) == "*" else int(m.group(2)))
+        else:
+            expect_name = True
+        pos = m.end()
+    if not path or expect_name or not isinstance(path[0], str):
+        raise ConfigKeyError("expected a config key such as alpha, gains.k3 or links[0].delay.amp")
+    return tuple(path)
+
+
+def _describe_key(path: tuple) -> str:
+    return "".join(f"[{p}]" if not isinstance(p, str) else (f".{p}" if i else p) for i, p in enumerate(path))
+
+
+def set_key(raw: dict, key: str, path: tuple, value) -> None:
+    """Set ``value`` at ``path`` (``parse_key(key)``) in the raw config, in place: every element of a ``[*]``
+    list; a scalar for a list value sets every entry."""
+    def walk(node, i):
+        here = _describe_key(path[:i]) or "the config"
+        step = path[i]
+        last = i == len(path) - 1
+        if step == "*" or isinstance(step, int):
+            if not isinstance(node, list):
+                raise ConfigKeyError(f"{here} is not a list")
+            idx = range(len(node)) if step == "*" else [step]
+            if step != "*" and step >= len(node):
+                raise ConfigKeyError(f"{here} has {len(node)} entries, no [{step}]")
+        else:
+            if not isinstance(node, dict):
+                raise ConfigKeyError(f"{here} is not a mapping")
+            if not last and step not in node:
+                raise ConfigKeyError(f"{here} has no key {step!r}")
+            idx = [step]
+        for j in idx:
+            if last:
+                old = node[j] if (isinstance(node, dict) and j in node) or isinstance(node, list) else None
+                node[j] = ([value] * len(old) if isinstance(old, list) and not isinstance(value, list)
+                           else copy.deepcopy(value))
+            else:
+                walk(node[j], i + 1)
+    walk(raw, 0)

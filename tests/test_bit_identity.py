@@ -24,7 +24,7 @@ import pytest
 from mcap.reader import make_reader
 
 from elsync_rt import config
-from elsync_rt.analysis import metrics
+from elsync_rt import metrics
 from elsync_rt.sim import engine, simlog
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -817,7 +817,7 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
     sent as HD_CURRENT_FORCE, with gravity, the stand-in follows the project's
     simulator plant step (touch3, Heun, torque held over the tick) with the
     same law computed from touch3.fk/jacobian."""
-    from elsync_rt.sim.engine import _plant_step
+    from elsync_rt.models.integrate import plant_step
 
     hd = load_hd_library(standin.path)
     q0 = np.array(touch3.CENTER_POSTURE) + np.array([0.15, -0.2, 0.15])
@@ -855,7 +855,7 @@ def test_standin_dynamics_match_a_touch3_simulation(standin):
             # the simulation
             J = touch3.jacobian(q, GEO)
             F = law(touch3.fk(q, GEO), J @ qd)
-            _plant_step(3, q, qd, J.T @ F, TH, dt, 50)
+            plant_step(3, q, qd, J.T @ F, TH, dt, 50)
             q_s = standin.joints()
             err_q = max(err_q, np.abs(q_s - q).max())
             margin = min(margin, touch3.range_margin(q_s).min())

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import CONFIGS, SCENARIOS, simulated
 from elsync_rt import config
-from elsync_rt.analysis.metrics import of_result as run_metrics
+from elsync_rt.metrics import of_result as run_metrics
 
 
 def early_spread(res):

@@ -14,11 +14,11 @@ import pytest
 import yaml
 
 from elsync_rt import config
-from elsync_rt.analysis import metrics
+from elsync_rt import metrics
 from elsync_rt.models.signals import eval_scalar, rate_bound
 from elsync_rt.sim import engine
 from elsync_rt.sim.sweep import (
-    METRIC_COLUMNS, SweepError, apply, parse_key, parse_set, parse_values, random_delays, sweep, variant_raw,
+    METRIC_COLUMNS, SweepError, apply, parse_set, parse_values, random_delays, sweep, variant_raw,
     variants,
 )
 
@@ -49,8 +49,8 @@ def test_values_syntax():
 
 
 def test_key_syntax_and_apply():
-    assert parse_key("links[*].delay.amp") == ("links", "*", "delay", "amp")
-    assert parse_key("gains.k3[1]") == ("gains", "k3", 1)
+    assert config.parse_key("links[*].delay.amp") == ("links", "*", "delay", "amp")
+    assert config.parse_key("gains.k3[1]") == ("gains", "k3", 1)
     raw = yaml.safe_load(CH3.read_text())
     apply(raw, "gains.k3", ("gains", "k3"), 70)  # a scalar for a vector: every axis
     apply(raw, "gains.k4[1]", ("gains", "k4", 1), 9)
@@ -192,10 +192,12 @@ def test_seeds_multiply_the_grid():
 
 
 def test_figures_map_for_two_axes_lines_for_one(k3_sweep, tmp_path):
+    from elsync_rt.analysis.sweepplot import plot_summary
+
     out, summary = k3_sweep
-    assert summary.figures == (out / "map.png",) and (out / "map.png").stat().st_size > 10_000
+    assert plot_summary(summary) == (out / "map.png",) and (out / "map.png").stat().st_size > 10_000
     one = sweep(str(CH3), ["gains.k3=20,90"], duration=DURATION, out_dir=str(tmp_path), quiet=True)
-    assert one.figures == (tmp_path / "lines.png",) and (tmp_path / "lines.png").stat().st_size > 10_000
+    assert plot_summary(one) == (tmp_path / "lines.png",) and (tmp_path / "lines.png").stat().st_size > 10_000
 
 
 def test_the_shipped_sweep_file_is_a_k3_by_delay_grid_of_ch3_sim():

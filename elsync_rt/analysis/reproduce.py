@@ -8,7 +8,7 @@ every delta_ij = 1 and = 0, straight into arrays (no MCAP round trip unless
 (10 rows) with links to the figures. The markdown holds no timings or dates,
 so re-running on the same code gives the same file.
 
-Metrics (``elsync_rt.analysis.metrics``, as ``elsync sim`` prints them): RMS and max
+Metrics (``elsync_rt.metrics``, as ``elsync sim`` prints them): RMS and max
 of ``|e_i|`` over the last 5 s, max over agents; the mean synchronization
 error (mean over time and agents of the mean over in-neighbours of
 ``|y_i - y_j|``); the early spread (mean over the first 10 s of the range of
@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import metrics
+from .. import metrics
 
 #: (config stem, thesis section, the thesis's figures for it, what the scenario is)
 SCENARIOS = (

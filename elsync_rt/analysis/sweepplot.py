@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import config
-from ..control import gaincheck
-from .plot import _mpl
+from ..sim.sweep import read_results
+from . import gaincheck
+from .plot import PlotUnavailable, _mpl
 
 K3_CONDITION = "lambda_min(k3)"
 
@@ -38,17 +39,25 @@ def _mean(cell: list[dict], column: str) -> float:
 
 def _condition_holds(base: dict, source: str, axes, combo, duration) -> bool | None:
     """Whether check-gains' k3 condition holds on every link for this variant (None: not decidable)."""
-    from ..sim.sweep import apply
-
     raw = copy.deepcopy(base)
     for axis, value in zip(axes, combo):
-        apply(raw, axis.key, axis.path, value)
+        config.set_key(raw, axis.key, axis.path, value)
     if duration is not None:
         raw["duration"] = duration
     conds = [c for c in gaincheck.check(config.parse(raw, source)) if K3_CONDITION in c.name]
     if not conds or any(c.status == "not checkable" for c in conds):
         return None
     return all(c.status == "holds" for c in conds)
+
+
+def plot_summary(summary) -> tuple[Path, ...]:
+    """The figures of a finished sweep (a ``sim.sweep.SweepSummary``) in its directory; none without the
+    'plot' extra (results.csv is the result)."""
+    try:
+        return tuple(plot_sweep(summary.out_dir, read_results(summary.results), summary.axes, summary.base,
+                                summary.source, summary.duration))
+    except PlotUnavailable:
+        return ()
 
 
 def plot_sweep(out_dir: str | Path, rows: list[dict], axes, base: dict, source: str,

@@ -4,7 +4,7 @@ Path of a message (nothing here runs in the 1 kHz loop)::
 
     loop --pipe--> log writer process --MCAP file
                           |
-                          +--(forward.LiveForwarder: non-blocking SOCK_SEQPACKET, drops counted)-->
+                          +--(log.liveforward.LiveForwarder: non-blocking SOCK_SEQPACKET, drops counted)-->
                                 aggregator process (server.py, one per machine) --foxglove-sdk--> clients
 
 The writer process hands every message it writes to the MCAP file (same channel, schema, log time and

@@ -2,7 +2,7 @@
 
     python -m elsync_rt.live.server --listen NAME --host 127.0.0.1 --port 8765
 
-Log writer processes (``live.forward``) connect to the abstract Unix socket ``NAME`` and send their
+Log writer processes (``log.liveforward``) connect to the abstract Unix socket ``NAME`` and send their
 schemas, channels and message batches; the aggregator creates one Foxglove channel per topic with the
 log's own JSON schema (two writers announcing the same topic and schema share it: ``/config``) and logs
 every message with its log time. It runs at a low priority (nice 10) beside the loops: under load it
@@ -35,7 +35,7 @@ import uuid
 from collections import deque
 
 from . import tune
-from .forward import RECORD, abstract_address
+from ..log.liveforward import RECORD, abstract_address
 
 RECV_BYTES = 1 << 20
 DRAIN_S = 3.0  # after SIGTERM: at most this long to serve what is still queued

@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import math
 
-from .forward import abstract_address
+from ..log.liveforward import abstract_address
 
 #: a change applies this far ahead of the aggregator's estimate of the experiment's now: enough for a busy
 #: machine to deliver it to every loop first (they read their socket every tick; a loaded 2-core machine

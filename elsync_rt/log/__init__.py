@@ -6,6 +6,8 @@
 - schema.py: topics, their fields and units, jsonschema dicts, README table.
 - :class:`RowLayout` (rows.py): messages as float64 rows for compiled code, JSON-encoded in the writer.
 - :func:`encode` (encode.py): orjson with numpy support; non-finite -> null.
+- :class:`LiveTee` (liveforward.py): the writer process's copy of every message to a live
+  aggregator (``elsync_rt.live``, which reads the packets it sends).
 """
 from .async_writer import AsyncLogWriter
 from .encode import decode, encode

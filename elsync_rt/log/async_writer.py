@@ -79,7 +79,7 @@ with the loop's core.
 
 Live view (``live="name"``, :mod:`elsync_rt.live`): the writer process also hands
 every schema, channel and message it writes to the live aggregator listening on
-that abstract Unix socket, without ever waiting for it (``live.forward``): what
+that abstract Unix socket, without ever waiting for it (``log.liveforward``): what
 does not fit is dropped there and counted, the file is written exactly as without
 it, and the counts end the log in a ``live_dropped`` event.
 """
@@ -716,7 +716,7 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
     tee = None
     if live:
         try:  # the live view must never stop the log: without it, log as before
-            from ..live.forward import LiveForwarder, LiveTee
+            from .liveforward import LiveForwarder, LiveTee
 
             w = tee = LiveTee(w, LiveForwarder(live), events_topic)
         except Exception:  # noqa: BLE001

@@ -4,9 +4,10 @@ The device type (``device.type``) and how it is built come from the device regis
 (:mod:`devices.registry`: ``sim`` in ``devices/sim.py``, ``touch`` in ``devices/touch.py``). This
 module resolves what every type is built from, a :class:`devices.registry.DeviceSetup`: the
 validated ``device:`` section, the command limits of the device's mode, ``q0``, and the
-scenario's model of the plant as plain functions (``elsync_rt.models``, and the simulator's
-compiled Heun, so that a simulated device and the simulator integrate alike; with it the simulated
-device's read and write as one compiled call each, :mod:`elsync_rt.runtime.simkernel`).
+scenario's model of the plant as plain functions (``elsync_rt.models``, and its compiled Heun,
+``models.integrate``, the simulator's too, so that a simulated device and the simulator integrate
+alike; with it the simulated device's read and write as one compiled call each,
+:mod:`elsync_rt.runtime.simkernel`).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def build_device(scen: Scenario, agent: Agent):
 
 def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     """The scenario's model of ``agent``'s plant: its true parameters and geometry (copies)."""
-    from ..sim.engine import plant_heun_into
+    from ..models.integrate import plant_heun_into
     from .simkernel import sim_advance, sim_read, sim_write
 
     kind = scen.model_info.kind
@@ -56,7 +57,7 @@ def plant_model(scen: Scenario, agent: Agent) -> PlantModel:
     def jacobian(q):
         return models.jacobian(kind, q, geo)
 
-    def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun, so live and simulated plants agree
+    def stepper(q, qd, tau, h, nsub):  # the simulator's compiled Heun (models.integrate), so the plants agree
         plant_heun_into(kind, q, qd, tau, th, h, nsub, heun, fd_mats, fd_vecs)
 
     # the same Heun on the same scratch, fused with the device's own arithmetic (SimDevice's fast path)

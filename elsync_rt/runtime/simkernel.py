@@ -5,7 +5,7 @@ one of ``elsync_rt.models``, :func:`elsync_rt.runtime.devicefactory.plant_model`
 these kernels (a :class:`devices.sim.SimKernels`: read, write, advance), which do in one call
 what its stepper path does in a dozen Python and numpy calls: the time model (substep count, the gap
 longer than ``max_gap`` dropped and counted), the held torque (command + disturbance in joint
-mode), the simulator's Heun (``plant_heun_into``, as the stepper did), the finite check, then the
+mode), the simulator's Heun (``models.integrate.plant_heun_into``, as the stepper did), the finite check, then the
 encoder quantization and the copy into ``out`` (``read``) or the clamp of the new command
 (``write``, ``clamp_into``). The arithmetic is that of the generic path, operation for operation, so the numbers
 are the same bit for bit (``tests/test_sim_device_fast.py`` compares the two paths).
@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import models
 from ..jit import kernel
-from ..sim.engine import plant_heun_into
+from ..models.integrate import plant_heun_into
 
 # codes of devices.sim.KERNEL_* (repeated: numba needs them as globals here)
 _OK, _NONFINITE_STATE, _ENCODER_OVERFLOW, _INVALID_COMMAND = 0, 1, 2, 3

@@ -29,44 +29,12 @@ from ..config import Scenario
 from ..control import dispatch, registry
 from ..control.dispatch import law_desired, law_init, law_step, law_step_given_desired
 from ..control.law import LawOutput, LawParams, LawSpec, LawState, PeerInputs, new_output, new_state, params_for
+from ..models.integrate import plant_heun_into
 from ..models.signals import TERM_AMP, TERM_WIDTH, eval_scalar
 from ..models.smallmat import tmatvec_into
 from ..net.delay import GAP_SEARCH_TICKS, sample_delayed
 
 from ..jit import kernel
-
-
-@njit(cache=True)
-def _plant_step(kind, q, qd, tau, th, dt, substeps):
-    """Heun (RK2) from t to t + dt with ``tau`` held, in place."""
-    plant_heun(kind, q, qd, tau, th, dt / substeps, substeps)
-
-
-@njit(cache=True)
-def plant_heun(kind, q, qd, tau, th, h, substeps):
-    """``substeps`` Heun (RK2) steps of length ``h`` with ``tau`` held, in place on ``q``, ``qd``.
-
-    Also the simulated device's integrator (devicefactory), so a live agent's
-    simulated plant integrates exactly as the simulator's.
-    """
-    n = q.shape[0]
-    plant_heun_into(kind, q, qd, tau, th, h, substeps, np.empty((4, n)), np.empty((2, n, n)), np.empty((3, n)))
-
-
-@kernel
-def plant_heun_into(kind, q, qd, tau, th, h, substeps, vecs, mats, fd_vecs):
-    """``plant_heun`` with its scratch given: ``vecs`` (4, n), and ``mats`` (2, n, n) and ``fd_vecs`` (3, n) for
-    ``models.forward_dynamics_into``. No allocation."""
-    a0, q1, v1, a1 = vecs[0], vecs[1], vecs[2], vecs[3]
-    for _ in range(substeps):
-        models.forward_dynamics_into(kind, q, qd, tau, th, mats, fd_vecs, a0)
-        for j in range(q.shape[0]):
-            q1[j] = q[j] + h * qd[j]
-            v1[j] = qd[j] + h * a0[j]
-        models.forward_dynamics_into(kind, q1, v1, tau, th, mats, fd_vecs, a1)
-        for j in range(q.shape[0]):
-            q[j] += 0.5 * h * (qd[j] + v1[j])
-            qd[j] += 0.5 * h * (a0[j] + a1[j])
 
 
 class Plant(NamedTuple):
@@ -655,7 +623,7 @@ def simulate_batch(scens: list[Scenario], *, record_all: bool = False, velocity_
 
     Scenarios of the same law, model, grid and shapes share one batch (a variant axis in every array).
     With ``record_all`` false only ``q``, ``x``, ``e`` and ``tau`` are recorded (enough for
-    ``analysis.metrics``; the other arrays of the results have no ticks). ``threads``: at most this many
+    ``elsync_rt.metrics``; the other arrays of the results have no ticks). ``threads``: at most this many
     cores (default: all numba may use). ``share_desired`` false evaluates the desired trajectory per agent
     (the same numbers, slower: for the tests that show it). ``block_ticks``: ticks per block of the loop
     (default: as many as the shortest delay allows, ``_block_ticks``; 1 is tick by tick, the same numbers).

@@ -3,8 +3,9 @@
 A sweep is the product of ``--set KEY=VALUES`` axes over a base config, each
 variant optionally with ``--seeds N`` random realizations of its delays.
 
-KEY is a path into the config's YAML: dotted mapping keys and ``[i]`` list
-indices (0-based), ``[*]`` for every element of a list::
+KEY is a path into the config's YAML (``config.parse_key``, the one reading of a
+key): dotted mapping keys and ``[i]`` list indices (0-based), ``[*]`` for every
+element of a list::
 
     alpha   sync   gains.k3   gains.k3[1]   links[0].k3   links[*].delay.amp
     disturbances[0].amplitude   agents[2].q0   agents[0].params.p1   agents[*].params_hat_scale
@@ -36,7 +37,6 @@ import itertools
 import json
 import math
 import os
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from .. import config
-from ..analysis import metrics
+from .. import metrics
 
 #: the columns of results.csv after the swept keys and ``seed``
 METRIC_COLUMNS = ("rms_e_last5s", "max_e_last5s", "mean_sync_err", "early_spread", "peak_tau", "diverged",
@@ -65,29 +65,6 @@ class Axis:
 
 
 # ---------------------------------------------------------------- parsing
-
-_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+|\*)\]|(\.)")
-
-
-def parse_key(key: str) -> tuple:
-    path, pos, expect_name = [], 0, True
-    while pos < len(key):
-        m = _TOKEN.match(key, pos)
-        if not m or (m.group(1) and not expect_name) or (m.group(3) and expect_name):
-            raise SweepError(f"--set {key}: cannot read the key at {key[pos:]!r} "
-                             f"(expected names, [i] or [*], e.g. links[0].delay.amp)")
-        if m.group(1):
-            path.append(m.group(1))
-            expect_name = False
-        elif m.group(2):
-            path.append("*" if m.group(2) == "*" else int(m.group(2)))
-        else:
-            expect_name = True
-        pos = m.end()
-    if not path or expect_name or not isinstance(path[0], str):
-        raise SweepError(f"--set {key}: expected a config key such as alpha, gains.k3 or links[0].delay.amp")
-    return tuple(path)
-
 
 def _scalar(text: str, key: str):
     t = text.strip()
@@ -138,41 +115,21 @@ def parse_set(text: str) -> Axis:
     if not sep:
         raise SweepError(f"--set {text}: expected KEY=VALUES")
     key = key.strip()
-    return Axis(key, parse_key(key), parse_values(values, key))
+    try:
+        path = config.parse_key(key)
+    except config.ConfigKeyError as exc:
+        raise SweepError(f"--set {key}: {exc}") from None
+    return Axis(key, path, parse_values(values, key))
 
 
 # ---------------------------------------------------------------- applying
 
-def _describe(path: tuple) -> str:
-    return "".join(f"[{p}]" if not isinstance(p, str) else (f".{p}" if i else p) for i, p in enumerate(path))
-
-
 def apply(raw: dict, axis_key: str, path: tuple, value) -> None:
-    """Set ``value`` at ``path`` in the raw config, in place (every element of a ``[*]`` list)."""
-    def walk(node, i):
-        here = _describe(path[:i]) or "the config"
-        step = path[i]
-        last = i == len(path) - 1
-        if step == "*" or isinstance(step, int):
-            if not isinstance(node, list):
-                raise SweepError(f"--set {axis_key}: {here} is not a list")
-            idx = range(len(node)) if step == "*" else [step]
-            if step != "*" and step >= len(node):
-                raise SweepError(f"--set {axis_key}: {here} has {len(node)} entries, no [{step}]")
-        else:
-            if not isinstance(node, dict):
-                raise SweepError(f"--set {axis_key}: {here} is not a mapping")
-            if not last and step not in node:
-                raise SweepError(f"--set {axis_key}: {here} has no key {step!r}")
-            idx = [step]
-        for j in idx:
-            if last:
-                old = node[j] if (isinstance(node, dict) and j in node) or isinstance(node, list) else None
-                node[j] = ([value] * len(old) if isinstance(old, list) and not isinstance(value, list)
-                           else copy.deepcopy(value))
-            else:
-                walk(node[j], i + 1)
-    walk(raw, 0)
+    """Set ``value`` at ``path`` in the raw config, in place (``config.set_key``; its error as a SweepError)."""
+    try:
+        config.set_key(raw, axis_key, path, value)
+    except config.ConfigKeyError as exc:
+        raise SweepError(f"--set {axis_key}: {exc}") from None
 
 
 def random_delays(raw: dict, seed: int) -> None:
@@ -324,12 +281,17 @@ def _write_atomic(path: Path, text: str) -> None:
 
 @dataclass
 class SweepSummary:
+    """What a sweep did, and what its figures (``analysis.sweepplot.plot_summary``) are drawn from."""
     variants: int
     run: int  # run now (the rest were finished before a --resume)
     agent_ticks: int
     wall_s: float
     results: Path
-    figures: tuple = ()  # map.png / lines.png with matplotlib (extra 'plot')
+    out_dir: Path
+    axes: tuple  # of Axis
+    base: dict  # the base config (raw)
+    source: str  # where the base config came from
+    duration: float | None
 
     @property
     def rate(self) -> float:
@@ -352,9 +314,9 @@ def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float
 
 def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float | None = None,
           out_dir: str | None = None, resume: str | None = None, workers: int | None = None,
-          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False,
-          plot: bool = True) -> SweepSummary:
-    """Run (or finish) a sweep; returns where the results are and how fast it went."""
+          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False) -> SweepSummary:
+    """Run (or finish) a sweep; returns where the results are and how fast it went (its figures:
+    ``analysis.sweepplot.plot_summary``)."""
 
     if resume:
         out = Path(resume)
@@ -409,16 +371,8 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
     wall = time.perf_counter() - start
     parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
     _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
-    figures = ()
-    if plot:
-        from ..analysis.plot import PlotUnavailable
-        from ..analysis.sweepplot import plot_sweep
-
-        try:
-            figures = tuple(plot_sweep(out, read_results(out / "results.csv"), axes, base, source, duration))
-        except PlotUnavailable:
-            pass  # the figures need the 'plot' extra; results.csv is the result
-    return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv", figures)
+    return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv", out,
+                        tuple(axes), base, source, duration)
 
 
 def _read_yaml(path) -> Any:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..config import Scenario
-from .gains import K1, K2
+from ..control.gains import K1, K2
 
 @dataclass(frozen=True)
 class Condition:

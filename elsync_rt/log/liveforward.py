@@ -1,6 +1,7 @@
 """The log writer process's side of the live view: hand every written message to the aggregator, never wait.
 
-Runs inside the log writer process (``log.async_writer``), not in the loop. ``LiveTee`` wraps the
+Runs inside the log writer process (``log.async_writer``), not in the loop; the aggregator
+(``elsync_rt.live.server``) reads its packets (``RECORD``, ``abstract_address``). ``LiveTee`` wraps the
 writer's :class:`~elsync_rt.log.writer.McapLogWriter`: each schema, channel and message goes to the file
 first, then is queued for the aggregator; ``pump()`` (once per poll of the pipe, every ~20 ms) sends the
 queue as a few packets on a Unix SOCK_SEQPACKET connection with MSG_DONTWAIT.
@@ -193,7 +194,7 @@ class LiveTee:
         return cid
 
     def add_topic(self, topic: str, schema_name: str, schema, metadata=None) -> int:
-        from ..log.encode import encode
+        from .encode import encode
 
         data = schema if isinstance(schema, (bytes, bytearray)) else encode(schema)
         for sid, name, _enc, d in self._w._schemas:
@@ -222,8 +223,8 @@ class LiveTee:
 
     def event(self, kind: str, detail: dict, *, final: bool = False) -> bool:
         """Write an event at the last log time; registers the events topic only if ``final`` (at the end)."""
-        from ..log.encode import encode
-        from ..log.schema import event, schema_for_topic
+        from .encode import encode
+        from .schema import event, schema_for_topic
 
         topic = self.events_topic or "/log/events"
         cid = self._w.channels.get(topic)

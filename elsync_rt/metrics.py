@@ -6,6 +6,9 @@ instant, ``y = q`` or ``x``); early spread: the mean over the first 10 s of
 the mean per-axis range of positions across agents (smaller when the agents
 meet before they reach the trajectory, the thesis's effect of sync).
 Displayed in deg (joint space) or mm (task space).
+
+It imports nothing of the package: the sweep (``sim.sweep``, a row per variant), the
+analysis and the CLI all read it.
 """
 from __future__ import annotations
 
