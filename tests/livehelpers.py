@@ -14,8 +14,8 @@ from conftest import CONFIGS, ROOT
 
 
 def load_tool(name: str):
-    """``tools/<name>.py`` as the module ``name`` (loaded once)."""
-    path = ROOT / "tools" / f"{name}.py"
+    """The testbed harness ``tools/testbed/<name>.py`` as the module ``name`` (loaded once)."""
+    path = ROOT / "tools" / "testbed" / f"{name}.py"
     known = sys.modules.get(name)
     if known is not None and Path(getattr(known, "__file__", "")) == path:
         return known
@@ -26,7 +26,7 @@ def load_tool(name: str):
     return mod
 
 
-#: the watchdog of every live test's agents, which run without real-time priority (tools/hostile.py's)
+#: the watchdog of every live test's agents, which run without real-time priority (tools/testbed/hostile.py's)
 NO_REALTIME_WATCHDOG_OVERRUNS = load_tool("hostile").NO_REALTIME_WATCHDOG_OVERRUNS
 
 #: an agent's overrides under which its law's command overflows (test_faults, test_fastloop): theta_hat(p2) =

@@ -8,7 +8,6 @@ Codec.decode). Valid samples and wrong-tag samples must be decided by the fast p
 from __future__ import annotations
 
 import collections
-import importlib.util
 import os
 import random
 import subprocess
@@ -24,6 +23,7 @@ from hypothesis import strategies as st
 
 import test_net as net_tests
 from conftest import ROOT
+from livehelpers import load_tool
 from elsync_rt.net import fastwire as fw
 from elsync_rt.net.auth import TAG_LEN, Hmac
 from elsync_rt.net.wire import I64, MAX_ID, REASONS, SAMPLE, U64, VERSION, Codec, Reason, Sample
@@ -424,17 +424,11 @@ def test_two_senders_on_one_address():
 # ============================================================================= the hostile tool's corpus
 
 def _load_hostile():
-    if "hostile" in sys.modules:
-        return sys.modules["hostile"]
-    spec = importlib.util.spec_from_file_location("hostile", ROOT / "tools" / "hostile.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["hostile"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("hostile")
 
 
 def hostile_corpus(key: bytes, m: int, has_rf: bool, rounds: int, seed: int):
-    """tools/hostile.py's ``Attack.round`` generating offline: no sockets, an honest stream as its capture.
+    """tools/testbed/hostile.py's ``Attack.round`` generating offline: no sockets, an honest stream as its capture.
 
     Returns ``(kind, datagram, source address, receiver's now_ns)``; the victim is agent 2, its in-neighbour
     agent 1 (port 9001), agent 3's traffic is the misdirected pool.

@@ -7,7 +7,7 @@ stay in its sync sums on >= 99 % of ticks, and the rejected datagrams must be co
 drain's deferred ticks and the kernel's drops, in the stop event.
 
 The watchdog is the tests' lenient one (livehelpers): the flooder takes one of the two cores and the
-suite may run beside other work. ``tools/flood.py`` runs the same flood with the config's own
+suite may run beside other work. ``tools/testbed/flood.py`` runs the same flood with the config's own
 watchdog and prints the victim's timing.
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ DURATION = 8.0
 VICTIM = 2
 
 
-FLOODER = load_tool("flood").FLOODER  # tools/flood.py's flooder (the benchmark of the same run)
+FLOODER = load_tool("flood").FLOODER  # tools/testbed/flood.py's flooder (the benchmark of the same run)
 
 
 @pytest.mark.parametrize("kind", ["junk", "wrong-tag"])

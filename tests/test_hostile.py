@@ -1,6 +1,6 @@
 """Hostile datagrams against a running agent: every one dropped with its reason, none reaches the controller.
 
-Three ch3_exp agents run on loopback; tools/hostile.py fires datagrams of every kind in ``hostile.KINDS`` at
+Three ch3_exp agents run on loopback; tools/testbed/hostile.py fires datagrams of every kind in ``hostile.KINDS`` at
 agent 2 (random, empty, truncated, oversized, wrong types, NaN/inf, wrong dimension, absurd magnitude, bad
 tag, wrong key, unknown sender, spoofed sender id from the wrong port, misdirected, replayed, stale sequence
 number, sender time outside the window, wrong epoch, off-grid time), spoofing the honest in-neighbour's

@@ -1,6 +1,6 @@
 """Multi-host test: one agent per network namespace, real delay, jitter and loss on the wire between them.
 
-tools/netns_run.py builds the testbed (three agent namespaces, veths into a switch namespace, private
+tools/testbed/netns_run.py builds the testbed (three agent namespaces, veths into a switch namespace, private
 10.213.x.0/24 addresses, nothing in the root namespace) and runs ch3_exp in it for 10 s with the
 deployment key from ELSYNC_KEY. Every pair gets 20 +- 5 ms and 0.5 % loss except the sample link
 3 -> 2, which gets 150 +- 5 ms (no loss): more than its requested T_23(t) (60-100 ms), so agent 2
@@ -15,13 +15,11 @@ Skips (and says why) when namespaces cannot be built: not root, no iproute2, EPE
 """
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import numpy as np
 import pytest
 
 from conftest import ROOT
+from livehelpers import load_tool
 
 DURATION = 10.0
 DELAY, JITTER, LOSS = 0.020, 0.005, 0.005
@@ -29,15 +27,7 @@ SLOW = (3, 2, 0.150)  # the pair whose wire delay exceeds the requested T of the
 MS = 1e-3
 
 
-def _tool():
-    spec = importlib.util.spec_from_file_location("netns_run", ROOT / "tools" / "netns_run.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["netns_run"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-tool = _tool()
+tool = load_tool("netns_run")
 
 
 @pytest.fixture(scope="module")

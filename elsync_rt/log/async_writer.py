@@ -383,7 +383,7 @@ class AsyncLogWriter:
         Pass the same three arrays every tick: the first call binds byte views of them (kept, with a
         reference to the arrays), later calls copy from those views without any numpy call (one costs
         ~0.3-0.7 us on the 2-CPU VM here: slicing with numpy made this call ~9 us for 3 rows, the views
-        2-4 us in a tight loop; tools/bench_log_rows.py). New arrays are bound anew (~5 us); integer arrays of another dtype, non-contiguous ones
+        2-4 us in a tight loop). New arrays are bound anew (~5 us); integer arrays of another dtype, non-contiguous ones
         or lists are converted (copied) on every call.
         """
         b = self._block

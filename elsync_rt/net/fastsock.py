@@ -2,7 +2,7 @@
 
 On these machines a call from Python into compiled code costs 0.6 us in a
 tight loop but 12-14 us after the 1 ms sleep between two ticks (cold caches;
-``tools/bench_live.py`` and the README's figures), and a socket call from
+``tools/bench/bench_live.py`` and the README's figures), and a socket call from
 Python about as much. So the tick's compiled drain reads the socket itself:
 one ``recvmmsg(MSG_DONTWAIT)`` fills up to a slice of preallocated rows,
 with each datagram's source address and the kernel's running count of the

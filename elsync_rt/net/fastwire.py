@@ -62,7 +62,7 @@ The tag
 -------
 HMAC-SHA256 with the key's pads absorbed once (RFC 2104, as ``auth.Hmac``):
 a tag of a 59..71-byte body (a 2-dim sample without rf) is three SHA-256
-compressions. Two implementations were measured (``tools/bench_fastwire.py``,
+compressions. Two implementations were measured (``tools/bench/bench_fastwire.py``,
 best-of ns per tag inside a compiled loop of 10**5, on this 2-vCPU Xeon VM
 with the SHA extensions; the VM's speed varied up to 2x between runs):
 

@@ -1,8 +1,8 @@
 """Hostile datagrams against a live agent, and what became of each of them.
 
-    python tools/hostile.py                          # ch3_exp, victim 2, with a deployment key
-    python tools/hostile.py --no-key --victim 1      # loopback without a key (the empty key)
-    python tools/hostile.py --config configs/ch4_exp.yaml --duration 10 --out runs/hostile
+    python tools/testbed/hostile.py                          # ch3_exp, victim 2, with a deployment key
+    python tools/testbed/hostile.py --no-key --victim 1      # loopback without a key (the empty key)
+    python tools/testbed/hostile.py --config configs/ch4_exp.yaml --duration 10 --out runs/hostile
 
 Starts the scenario's agents as processes on free loopback ports (simulated devices), waits
 until the victim runs, then fires datagrams of every kind in ``KINDS`` at it from raw
@@ -729,7 +729,7 @@ def run_experiment(out_dir: str | Path, *, config: str | Path = "configs/ch3_exp
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default=str(Path(__file__).resolve().parent.parent / "configs" / "ch3_exp.yaml"))
+    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[2] / "configs" / "ch3_exp.yaml"))
     ap.add_argument("--victim", type=int, default=2)
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--no-key", action="store_true", help="no network key in the config (empty key, loopback)")

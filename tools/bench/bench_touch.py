@@ -1,7 +1,7 @@
 """Measure the Touch's servo path live: ch3_exp with agent 1 on the stand-in Touch through the HD API
 (native servo callback, the loop driven by the device's frames) and agents 2-3 simulated, on loopback.
 
-    python tools/bench_touch.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-touch]
+    python tools/bench/bench_touch.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-touch]
                                 [--no-realtime] [--rate 700-1000] [--clock device|timer]
 
 Prints, for agent 1: the servo period p50 / p99 / max as the native callback measured it (its own

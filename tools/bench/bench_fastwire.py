@@ -1,6 +1,6 @@
 """Measure ``elsync_rt.net.fastwire``: ns per tag, per encode, per decode in a compiled loop, against Python.
 
-    PYTHONPATH=. python tools/bench_fastwire.py [--n 100000] [--dim 2] [--rf] [--repeat 5]
+    PYTHONPATH=. python tools/bench/bench_fastwire.py [--n 100000] [--dim 2] [--rf] [--repeat 5]
 
 Each compiled number is the best of ``--repeat`` loops of ``--n`` calls inside one numba function (so no
 Python call per datagram, as in the compiled tick); each Python number the best of ``--repeat`` loops of

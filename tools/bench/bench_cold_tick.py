@@ -1,7 +1,7 @@
 """What a tick's socket calls cost on this machine, warm and after the loop's sleep (issue 11: where the
 remaining time goes).
 
-    python tools/bench_cold_tick.py [--ticks 3000] [--no-realtime]
+    python tools/bench/bench_cold_tick.py [--ticks 3000] [--no-realtime]
 
 Builds a small C program (gcc) that does, per tick, what a compiled agent tick does in the kernel: a
 ``sendto`` of a 120-byte datagram on loopback to its own second socket, a ``recvmmsg`` that takes it, an

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Run a live scenario with one agent per network namespace, real delay/jitter/loss between them.
 
-    python tools/netns_run.py                               # ch3_exp, 10 s, 20 +- 5 ms, 0.5 % loss,
+    python tools/testbed/netns_run.py                               # ch3_exp, 10 s, 20 +- 5 ms, 0.5 % loss,
                                                             # 150 ms (no loss) on the link 3 -> 2
-    python tools/netns_run.py --config configs/ch4_exp.yaml --duration 20 --delay 10 --jitter 2 \
+    python tools/testbed/netns_run.py --config configs/ch4_exp.yaml --duration 20 --delay 10 --jitter 2 \
         --loss 1 --slow 3:2:150:5:0 --out runs/netns --json runs/netns/report.json
 
 Needs root and iproute2. Prints a per-link report (netem delay, requested delay, realized
@@ -76,7 +76,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = ROOT / "configs" / "ch3_exp.yaml"
 PREFIX = "elsnt-"
 KEY_ENV = "ELSYNC_KEY"

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Benchmark of writing a simulated run's MCAP log (``elsync_rt.sim.simlog.write``) alone.
 
-    PYTHONPATH=. python tools/bench_simlog.py                 # configs/ch3_sim.yaml, best of 5
-    PYTHONPATH=. python tools/bench_simlog.py configs/ch5_sim.yaml --repeat 3
+    PYTHONPATH=. python tools/bench/bench_simlog.py                 # configs/ch3_sim.yaml, best of 5
+    PYTHONPATH=. python tools/bench/bench_simlog.py configs/ch5_sim.yaml --repeat 3
 
 ``elsync bench sim`` times simulate + write; this simulates once and times the write
 (best of ``--repeat``, pinned to one core like ``elsync bench sim``), then the part of it
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from elsync_rt.bench import _pin_one_core  # noqa: E402
 from elsync_rt.config import load  # noqa: E402

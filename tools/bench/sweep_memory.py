@@ -1,6 +1,6 @@
 """Peak memory of a large sweep: ``elsync sweep`` of N variants in a child process, its max RSS.
 
-    python tools/sweep_memory.py [--variants 100000] [--duration 0.2] [--config configs/ch3_sim.yaml]
+    python tools/bench/sweep_memory.py [--variants 100000] [--duration 0.2] [--config configs/ch3_sim.yaml]
 
 The variants sweep gains.k3 (N values) over a short run each, so the sweep's bookkeeping (variant
 lists, chunk files, results.csv) is what grows with N, while a chunk's arrays stay bounded by

@@ -1,6 +1,6 @@
 """Run the whole test suite on a busy machine: another process keeps one core at 100 %.
 
-    python tools/busy_suite.py [--runs N] [--core C] [--ref REV] [--workdir DIR]
+    python tools/bench/busy_suite.py [--runs N] [--core C] [--ref REV] [--workdir DIR]
 
 Each run clones the repository at ``--ref`` (default HEAD) into a fresh directory and runs
 ``.ci/run`` there (a fresh virtual environment, the README's test command, cold numba caches:
@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _busy(core: int) -> subprocess.Popen:

@@ -1,19 +1,18 @@
-"""Cost of SimDevice.read and .write per call (us): the base commit's device, the stepper path, the fast path.
+"""Cost of SimDevice.read and .write per call (us): the stepper path and the fast path.
 
 Usage::
 
-    PYTHONPATH=. python tools/bench_simdevice.py [--base REV] [--n 20000] [--rounds 5]
+    PYTHONPATH=. python tools/bench/bench_simdevice.py [--n 20000] [--rounds 5]
 
-Three devices on the same plant (``plant_model`` of a shipped scenario's first agent): ``base``, the
-``SimDevice`` of git revision ``--base`` (default ``b430fce``, before the fast path; its source is read with
-``git show`` and executed as a module), ``stepper`` (this tree's device without ``kernels``: the same code
-path as ``base``) and ``fast`` (with devicefactory's ``SimKernels``). Each is driven as in a 1 kHz tick, on
+Two devices on the same plant (``plant_model`` of a shipped scenario's first agent): ``stepper`` (the
+device without ``kernels``: the generic path, any plant given as Python functions) and ``fast`` (with
+devicefactory's ``SimKernels``). Each is driven as in a 1 kHz tick, on
 the real clock: ``read`` then ``write`` back to back, so each call integrates one Heun substep (the read over
 the loop's time, the write over the microseconds since the read). Every call is timed on its own
 (``perf_counter_ns``); the rounds interleave the devices so that a slow spell of the VM hits all of them.
 Reported: p50 and mean per call over all rounds.
 
-Before timing, ``--check`` (default on) drives the three with one fake clock through a random script
+Before timing, ``--check`` (default on) drives the two with one fake clock through a random script
 (commands beyond the limits, gaps beyond ``max_gap``, disturbances) and asserts that their readings and
 states agree bit for bit.
 """
@@ -21,14 +20,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import time
-import types
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
 
 from devices.sim import SimDevice  # noqa: E402
@@ -37,20 +34,6 @@ from elsync_rt.runtime.devicefactory import plant_model  # noqa: E402
 
 CASES = (("joint, touch2", "configs/ch3_exp.yaml", "joint"),
          ("cartesian, touch3", "configs/ch4_exp.yaml", "cartesian"))
-
-
-def base_device_class(rev: str):
-    """SimDevice as of git revision ``rev`` (without its registration, which this tree's module did)."""
-    src = subprocess.run(["git", "-C", ROOT, "show", f"{rev}:devices/sim.py"], check=True,
-                         capture_output=True, text=True).stdout
-    src = src.replace("from .base import", "from devices.base import")
-    src = src.replace("from .registry import", "from devices.registry import")
-    cut = src.find("\n#: device type ``sim``")
-    if cut > 0:
-        src = src[:cut]
-    mod = types.ModuleType(f"devices_sim_{rev}")
-    exec(compile(src, f"{rev}:devices/sim.py", "exec"), mod.__dict__)
-    return mod.SimDevice
 
 
 def make(cls, scen, agent, mode, clock, fast):
@@ -115,13 +98,11 @@ def bench(dev, n_calls, cmd):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--base", default="b430fce", help="git revision of the 'before' device (default b430fce)")
     ap.add_argument("--n", type=int, default=20000, help="calls per device per round")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--no-check", action="store_true", help="skip the bitwise check")
     args = ap.parse_args(argv)
-    variants = [("base " + args.base, base_device_class(args.base), False),
-                ("stepper path", SimDevice, False), ("fast path", SimDevice, True)]
+    variants = [("stepper path", SimDevice, False), ("fast path", SimDevice, True)]
     for title, path, mode in CASES:
         scen = config.load(os.path.join(ROOT, path))
         agent = scen.agents[0]
@@ -130,7 +111,7 @@ def main(argv=None):
             clk = [64.0]
             devs = [make(cls, scen, agent, mode, lambda: clk[0], fast) for _, cls, fast in variants]
             subs = check(devs, clk, n)
-            print(f"{title}: the three agree bit for bit ({subs} substeps of a random script)")
+            print(f"{title}: the two agree bit for bit ({subs} substeps of a random script)")
         devs = [make(cls, scen, agent, mode, time.monotonic, fast) for _, cls, fast in variants]
         for d in devs:
             d.start()

@@ -1,6 +1,6 @@
 """Measure a live run: ``elsync launch`` of a scenario, then the numbers issue 3 asks for, per agent.
 
-    python tools/bench_live.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-live] [--no-realtime] [--live]
+    python tools/bench/bench_live.py [configs/ch3_exp.yaml] [--duration 30] [--out runs/bench-live] [--no-realtime] [--live]
 
 Prints tick lateness p50/p99/p99.9, ticks over 200 us and over 1 ms, per-tick compute p50/p99,
 datagrams sent/received/lost, late samples, |realized - requested delay| p99, and the largest

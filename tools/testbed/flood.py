@@ -1,7 +1,7 @@
 """A flood at one agent of a 3-agent loopback run, and what the victim's loop made of it (issue 11, item 3).
 
-    python tools/flood.py                         # ch3_exp, victim 2, junk then wrong tags, 12 s each
-    python tools/flood.py --kind junk --duration 20 --realtime
+    python tools/testbed/flood.py                         # ch3_exp, victim 2, junk then wrong tags, 12 s each
+    python tools/testbed/flood.py --kind junk --duration 20 --realtime
 
 Starts the scenario's three agents on free loopback ports with the config's own watchdog (not the
 tests' lenient one), waits until the victim runs, then fires datagrams at its port from one

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Benchmark of elsync_rt.log: per-message cost of encode + write, and the live loop's put cost.
 
-    PYTHONPATH=. python tools/bench_log.py            # full (~1 min)
-    PYTHONPATH=. python tools/bench_log.py --quick    # smaller workload
+    PYTHONPATH=. python tools/bench/bench_log.py            # full (~1 min)
+    PYTHONPATH=. python tools/bench/bench_log.py --quick    # smaller workload
 
 Measures
 1. orjson encode of a realistic 2-DOF state dict (numpy arrays, random values);
@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from elsync_rt.log import McapLogWriter, available_compressions, encode  # noqa: E402
 from elsync_rt.log.async_writer import AsyncLogWriter  # noqa: E402
