@@ -97,7 +97,7 @@ class PlantModel:
 class DeviceSetup:
     """What a device type is built from, resolved by the runtime from the validated config."""
 
-    settings: Mapping[str, Any]        # the agent's ``device:`` section: type, mode, clock and the type's keys
+    settings: Mapping[str, Any]        # the keys of the agent's ``device:`` section that only its type accepts
     mode: str                          # "joint" (rad, N m) or "cartesian" (m, N)
     limits: np.ndarray                 # max |command| per axis, N m or N, finite
     q0: np.ndarray                     # the scenario's initial joint angles (rad)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,31 @@ class Signal:
 
 
 @dataclass(frozen=True)
+class DeviceConfig:
+    """An agent's ``device:`` section (the config's ``device:``, the agent's own keys on top), validated.
+
+    The keys of every device are fields; the keys only its type accepts (``devices.registry``:
+    ``DeviceType.settings``, e.g. a Touch's ``library``) are ``settings``, as the config gives them.
+    """
+
+    type: str = devices.registry.DEFAULT_TYPE  # a registered device type (devices.registry)
+    mode: str = "joint"  # "joint" (commands N m, reads rad) or "cartesian" (commands N, reads m)
+    clock: str = "timer"  # "device": a servo-driven device's frames drive the loop; "timer": the agent's timer
+    torque_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) N m per joint; inf = unlimited
+    force_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (m,) N per task axis; inf = unlimited
+    settings: Mapping[str, Any] = field(default_factory=dict)  # the type's own keys (a copy: read, never write)
+
+    @property
+    def cartesian(self) -> bool:
+        return self.mode == "cartesian"
+
+    @property
+    def limits(self) -> np.ndarray:
+        """The command limits of the device's mode (N or N m per axis; inf = unlimited)."""
+        return self.force_limit if self.cartesian else self.torque_limit
+
+
+@dataclass(frozen=True)
 class Agent:
     id: int
     q0: np.ndarray  # rad
@@ -59,9 +85,32 @@ class Agent:
     gains: np.ndarray  # (N_GAIN_ROWS, m), rows per control/gains.py
     gamma_theta: np.ndarray  # (P,)
     address: tuple[str, int] | None
-    device: dict
-    torque_limit: np.ndarray  # (n,) N m per joint; inf = unlimited. Devices clamp to it; so does the simulator.
-    force_limit: np.ndarray  # (m,) N per task axis (force-commanding laws only); inf = unlimited
+    device: DeviceConfig  # its limits: devices clamp to them; so does the simulator
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """``network.inject``: faults the live agents' sends add on purpose (probabilities per datagram)."""
+
+    loss: float = 0.0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """``network``: the live agents' settings (the simulator reads none of them), validated at load."""
+
+    peer_timeout: float = 0.25  # s without samples before a peer counts as silent
+    key_file: str | None = None  # the deployment key's file (relative: to the config's folder)
+    key_env: str | None = None  # ... or the environment variable holding it
+    start_delay: float = 0.5  # s from the start barrier to t = 0
+    watchdog_overruns: int = 100  # overruns in the last 1000 ticks that stop the agent
+    max_rtt: float = 1.0  # s: clock samples with a longer round trip are dropped
+    inject: FaultInjection | None = None  # None: no faults injected
+    drain_max: int = 64  # datagrams read per tick at most
+    drain_budget_us: float = 150.0  # us per tick for reading and checking them (200 junk ones take ~300 us)
 
 
 @dataclass(frozen=True)
@@ -125,7 +174,7 @@ class Scenario:
     links: tuple[Link, ...]
     disturbances: tuple[Disturbance, ...]
     subtask: np.ndarray  # (2, n): weights, direction*gain
-    network: dict = field(default_factory=dict)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
     raw: dict = field(default_factory=dict)  # the resolved YAML, for the /config log topic
     tunable: tuple[Tunable, ...] = ()  # live.tunable: what a live client may change, within bounds
 
@@ -390,7 +439,7 @@ def _parse_scenario(data: Any, source: str) -> Scenario:
     if not isinstance(name, str):
         ctx.fail("name", f"expected a string, got {_kind(name)}")
     scen = Scenario(source, name, law, model, dt, duration, alpha, sync, substeps, desired, agents,
-                    links, dists, subtask, dict(network), data)
+                    links, dists, subtask, network, data)
     if spec.task_space:
         _check_reach(ctx, scen)
     return scen
@@ -515,10 +564,10 @@ def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Age
             ctx.mapping(device, "device", device_types.section_keys())
         if "device" in an:
             device.update(ctx.mapping(an["device"], _join(key, "device"), device_types.section_keys()))
-        type_name = ctx.choice(device.setdefault("type", device_types.DEFAULT_TYPE), _join(key, "device.type"),
+        type_name = ctx.choice(device.setdefault("type", DeviceConfig.type), _join(key, "device.type"),
                                device_types.names())
         dtype = device_types.get(type_name)
-        ctx.choice(device.setdefault("mode", "joint"), _join(key, "device.mode"), ("joint", "cartesian"))
+        ctx.choice(device.setdefault("mode", DeviceConfig.mode), _join(key, "device.mode"), ("joint", "cartesian"))
         if device["mode"] == "cartesian" and not spec.commands_force:
             ctx.fail(_join(key, "device.mode"), f"a Cartesian (force) device needs a law that commands a force "
                                                 f"({_laws_with(lambda s: s.commands_force)}), not {law}")
@@ -564,8 +613,9 @@ def _agents(ctx: _Ctx, data: dict, lm: _LawModel, gains_node: dict) -> tuple[Age
                     if v > vendor.force_n:
                         ctx.fail(_join(key, f"device.force_limit[{j}]"),
                                  f"{v:g} N is above the {vendor.product}'s nominal maximum force {vendor.force_n:g} N")
-        agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address,
-                            device, torque_limit, force_limit))
+        settings = {k: v for k, v in device.items() if k not in device_types.COMMON_KEYS}
+        dev = DeviceConfig(type_name, device["mode"], device["clock"], torque_limit, force_limit, settings)
+        agents.append(Agent(aid, q0, params, geometry, theta_hat0, b_hat0, gains, gamma_theta, address, dev))
     return tuple(agents)
 
 
@@ -708,11 +758,10 @@ def _laws_with(pred) -> str:
     return ", ".join(s.name for s in registry.specs() if pred(s)) or "no law"
 
 
-def _network(ctx: _Ctx, node: Any) -> dict:
+def _network(ctx: _Ctx, node: Any) -> NetworkConfig:
     """``network``: live-agent settings, validated here so that an agent never starts on a bad one."""
-    ctx.mapping(node, "network", ("peer_timeout", "key_file", "key_env", "start_delay", "watchdog_overruns",
-                                  "max_rtt", "inject", "drain_max", "drain_budget_us"))
-    out = dict(node)
+    ctx.mapping(node, "network", tuple(f.name for f in fields(NetworkConfig)))
+    out: dict[str, Any] = {}
     if "peer_timeout" in node:
         out["peer_timeout"] = ctx.number(node["peer_timeout"], "network.peer_timeout", positive=True)
     if "max_rtt" in node:
@@ -727,16 +776,19 @@ def _network(ctx: _Ctx, node: Any) -> dict:
     if "watchdog_overruns" in node:
         out["watchdog_overruns"] = ctx.integer(node["watchdog_overruns"], "network.watchdog_overruns", minimum=1)
     for k in ("key_file", "key_env"):
-        if k in node and (not isinstance(node[k], str) or not node[k]):
-            ctx.fail(f"network.{k}", f"expected a non-empty string, got {_kind(node[k])}")
+        if k in node:
+            if not isinstance(node[k], str) or not node[k]:
+                ctx.fail(f"network.{k}", f"expected a non-empty string, got {_kind(node[k])}")
+            out[k] = node[k]
     if "key_file" in node and "key_env" in node:
         ctx.fail("network", "give key_file or key_env, not both")
     if "inject" in node:
-        inj = ctx.mapping(node["inject"], "network.inject", ("loss", "duplicate", "reorder", "seed"))
-        out["inject"] = {k: ctx.number(inj.get(k, 0.0), f"network.inject.{k}", minimum=0.0, below=1.0)
-                         for k in ("loss", "duplicate", "reorder")}
-        out["inject"]["seed"] = ctx.integer(inj.get("seed", 0), "network.inject.seed")
-    return out
+        inj = ctx.mapping(node["inject"], "network.inject", tuple(f.name for f in fields(FaultInjection)))
+        out["inject"] = FaultInjection(
+            **{k: ctx.number(inj.get(k, 0.0), f"network.inject.{k}", minimum=0.0, below=1.0)
+               for k in ("loss", "duplicate", "reorder")},
+            seed=ctx.integer(inj.get("seed", 0), "network.inject.seed"))
+    return NetworkConfig(**out)
 
 
 # ---------------------------------------------------------------- live tuning
@@ -855,7 +907,9 @@ def _tuned_entries(base: Scenario, probe: Scenario) -> tuple[list, list[str]]:
 
 def _differences(a: Any, b: Any, where: str) -> list[str]:
     """Where two parsed values differ (dataclasses, arrays, sequences, mappings, scalars)."""
-    if hasattr(a, "__dataclass_fields__"):
+    if hasattr(a, "__dataclass_fields__") or hasattr(b, "__dataclass_fields__"):
+        if type(a) is not type(b):
+            return [where]
         return [d for f in fields(a) for d in _differences(getattr(a, f.name), getattr(b, f.name),
                                                              f"{where}.{f.name}")]
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
@@ -865,7 +919,7 @@ def _differences(a: Any, b: Any, where: str) -> list[str]:
         if len(a) != len(b):
             return [where]
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{where}[{i}]")]
-    if isinstance(a, dict) and isinstance(b, dict):
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
         if set(a) != set(b):
             return [where]
         return [d for kk in a for d in _differences(a[kk], b[kk], f"{where}.{kk}")]

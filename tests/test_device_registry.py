@@ -155,7 +155,7 @@ def test_a_device_registered_from_a_test_runs_a_live_agent(tmp_path, toy):
 def test_the_config_checks_a_device_type_by_its_declared_settings(tmp_path, toy):
     assert "toy" in registry.names() and "damping" in registry.section_keys()
     scen = config.load(_single_agent(tmp_path, {"type": "toy", "damping": 2.0}))
-    assert scen.agents[0].device["clock"] == "timer"          # not servo-driven: the timer drives the loop
+    assert scen.agents[0].device.clock == "timer"          # not servo-driven: the timer drives the loop
     dev = build_device(scen, scen.agents[0])
     assert isinstance(dev, toy.device_class) and np.array_equal(dev.limits, [0.2, 0.35])
 

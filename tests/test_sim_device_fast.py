@@ -45,7 +45,7 @@ def _pair(model, mode, quantum, max_gap=1.0, limits=None):
     for fast in (True, False):
         plant = plant_model(scen, agent)     # each device its own scratch, as in a run
         clk = FakeClock()
-        n = len(agent.force_limit) if mode == "cartesian" else len(agent.q0)
+        n = len(agent.device.force_limit) if mode == "cartesian" else len(agent.q0)
         lim = limits if limits is not None else np.full(n, 0.3 if mode == "joint" else 2.0)
         d = SimDevice(plant.dynamics, agent.q0, limits=lim, mode=mode,
                       fk=plant.fk if mode == "cartesian" else None,

@@ -93,10 +93,7 @@ def _test_stall() -> tuple[float, float] | None:
     return at, dur
 
 
-#: the drain's default budget per tick: datagrams, and time (us) for reading and checking them
-#: (an honest tick brings one datagram per in-link; 200 junk datagrams take ~300 us to reject)
-DRAIN_MAX = 64
-DRAIN_BUDGET_US = 150.0
+#: the drain's budget per tick is the config's (network.drain_max, network.drain_budget_us)
 DRAIN_SLICE = 16  # datagrams read between two looks at the clock
 
 
@@ -127,11 +124,10 @@ class _Stop:
 
 def _key_for(scen: Scenario) -> bytes:
     """The deployment key named by the config (a relative key_file is relative to the config's folder)."""
-    net = scen.network
-    key_file = net.get("key_file")
-    if key_file is not None and not os.path.isabs(str(key_file)):
-        key_file = os.path.join(os.path.dirname(scen.source) or ".", str(key_file))
-    return auth.load_key(key_file, net.get("key_env"))
+    key_file = scen.network.key_file
+    if key_file is not None and not os.path.isabs(key_file):
+        key_file = os.path.join(os.path.dirname(scen.source) or ".", key_file)
+    return auth.load_key(key_file, scen.network.key_env)
 
 
 @dataclass(slots=True)
@@ -179,11 +175,11 @@ class Agent:
         if missing:
             raise AgentFault(f"agents {missing} have no address in {scen.source}")
         net = scen.network
-        self.peer_timeout_ns = int(float(net.get("peer_timeout", 0.25)) * NS)
-        self.drain_max = int(net.get("drain_max", DRAIN_MAX))
-        self.drain_budget_ns = int(float(net.get("drain_budget_us", DRAIN_BUDGET_US)) * 1000)
-        self.watchdog_overruns = int(net.get("watchdog_overruns", 100))  # per 1000 ticks
-        self.start_delay_ns = int(float(net.get("start_delay", 0.5)) * NS)
+        self.peer_timeout_ns = int(net.peer_timeout * NS)
+        self.drain_max = net.drain_max
+        self.drain_budget_ns = int(net.drain_budget_us * 1000)
+        self.watchdog_overruns = net.watchdog_overruns  # per 1000 ticks
+        self.start_delay_ns = int(net.start_delay * NS)
         key = self.key = _key_for(scen)
         auth.require_key_for(list(self.addresses.values()), key)
         self.in_links = scen.in_links(agent_id)
@@ -212,19 +208,20 @@ class Agent:
         # the device's optional abilities: the protocols its class declares (devices.base)
         self.simulated_plant = isinstance(self.device, devices.SimulatedPlant)
         self.servo_driven = isinstance(self.device, devices.ServoDriven)
-        self.cartesian = self.me.device.get("mode", "joint") == "cartesian"
-        self.device_clock = self.me.device.get("clock") == "device" and self.servo_driven
+        self.cartesian = self.me.device.cartesian
+        self.device_clock = self.me.device.clock == "device" and self.servo_driven
         self.test_stall = _test_stall()
         self.out_path = out_path
         # a slow path to the reference must still yield samples; the minimum-RTT choice prefers fast ones
-        self.clock = ClockSync(max_rtt_ns=int(float(net.get("max_rtt", 1.0)) * NS))
+        self.clock = ClockSync(max_rtt_ns=int(net.max_rtt * NS))
         self.counters = Counters()
         self.last_t: float | None = None  # t of the last tick run
         self.stop = _Stop()
         self.epoch = None
         self.start_local_ns = None  # t = 0 on our monotonic clock
-        inject = scen.network.get("inject")
-        self.injector = FaultInjector(**inject) if inject else None
+        inject = net.inject
+        self.injector = (FaultInjector(inject.loss, inject.duplicate, inject.reorder, inject.seed)
+                         if inject is not None else None)
         self.faulted = None
         self.pings: dict[int, int] = {}  # t1 of our outstanding pings -> peer
         self.rt_info: dict = {}

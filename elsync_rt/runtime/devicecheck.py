@@ -187,15 +187,14 @@ def target_from_config(path: str, agent_id: int, name: str | None = None) -> Tar
         raise CheckUsageError(f"--id {agent_id}: no such agent in {path} "
                               f"(ids: {', '.join(str(a.id) for a in scen.agents)})") from None
     dev = agent.device
-    if dev["type"] != TOUCH.name:
-        raise CheckUsageError(f"{path}: agent {agent_id}'s device is type {dev['type']!r}, not touch; "
+    if dev.type != TOUCH.name:
+        raise CheckUsageError(f"{path}: agent {agent_id}'s device is type {dev.type!r}, not touch; "
                               f"device check tests a Touch (device: {{type: touch, library: ..., name: ...}})")
     # the watchdog and error settings (library and name are fields of their own; the check calibrates itself)
-    kw = {k: v for k, v in TOUCH.keywords(dev).items() if k not in ("library_path", "device_name", "calibrate")}
+    kw = {k: v for k, v in TOUCH.keywords(dev.settings).items() if k not in ("library_path", "device_name", "calibrate")}
     # the config's name goes to hdInitDevice as the agent passes it
-    dname = device_name_arg(name if name is not None else str(dev.get("name", "Default Device")))
-    return Target(str(dev.get("library", "libHD.so")), dname, kw, f"{path}, agent {agent_id}",
-                  str(dev.get("clock", "device")))
+    dname = device_name_arg(name if name is not None else str(dev.settings.get("name", "Default Device")))
+    return Target(str(dev.settings.get("library", "libHD.so")), dname, kw, f"{path}, agent {agent_id}", dev.clock)
 
 
 # ------------------------------------------------------------------ hints

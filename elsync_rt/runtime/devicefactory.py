@@ -22,12 +22,10 @@ from ..config import Agent, Scenario
 
 def build_device(scen: Scenario, agent: Agent):
     """The device of ``agent`` in ``scen`` (not started)."""
-    dev_cfg = agent.device
-    mode = dev_cfg.get("mode", "joint")
-    limits = agent.force_limit if mode == "cartesian" else agent.torque_limit
-    limits = np.where(np.isfinite(limits), limits, 1e6)  # "unlimited" still needs a number
-    setup = DeviceSetup(dev_cfg, mode, limits, agent.q0, lambda: plant_model(scen, agent))
-    return registry.get(dev_cfg.get("type", registry.DEFAULT_TYPE)).make(setup)
+    dev = agent.device
+    limits = np.where(np.isfinite(dev.limits), dev.limits, 1e6)  # "unlimited" still needs a number
+    setup = DeviceSetup(dev.settings, dev.mode, limits, agent.q0, lambda: plant_model(scen, agent))
+    return registry.get(dev.type).make(setup)
 
 
 def plant_model(scen: Scenario, agent: Agent) -> PlantModel:

@@ -34,7 +34,7 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
         if a.address is None or not is_loopback(a.address[0]):
             raise LaunchError(f"{scen.source}: agents[{scen.agent_index(a.id)}].address: launch runs every agent "
                               f"on this machine and needs a loopback address, got {a.address}")
-        dtype = device_registry.get(a.device.get("type", device_registry.DEFAULT_TYPE))
+        dtype = device_registry.get(a.device.type)
         if not issubclass(dtype.device_class, SimulatedPlant):
             raise LaunchError(f"{scen.source}: agent {a.id}: launch uses simulated devices, "
                               f"got device type {dtype.name}")

@@ -53,7 +53,7 @@ def compile_kernels(scen: Scenario, touch: bool | None = None) -> None:
     spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, m), 0)
     spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, m), 0)
     spare.sample(0, 0.0, np.zeros(width))
-    if a.device.get("type", "sim") == "sim":  # the simulated device's read / write kernels
+    if a.device.type == "sim":  # the simulated device's read / write kernels
         from .devicefactory import build_device
 
         dev = build_device(scen, a)
@@ -67,7 +67,7 @@ def compile_kernels(scen: Scenario, touch: bool | None = None) -> None:
         dev.set_disturbance(np.zeros(n))
         dev.set_disturbance(None)
         dev.stop()
-    if touch if touch is not None else any(x.device.get("type") == "touch" for x in scen.agents):
+    if touch if touch is not None else any(x.device.type == "touch" for x in scen.agents):
         from devices.touch import TouchDevice
 
         compile_touch_loop(core, drain, TouchDevice(), m)  # the Touch's loop (not started: nothing is opened)

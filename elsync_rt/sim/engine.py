@@ -555,8 +555,8 @@ def pack(scen: Scenario, spec: LawSpec):
     plant = Plant(np.array([a.params for a in scen.agents]),
                   np.array([a.geometry for a in scen.agents]).reshape(len(ids), -1),
                   np.array([a.q0 for a in scen.agents]),
-                  np.array([a.torque_limit for a in scen.agents]),
-                  np.array([a.force_limit for a in scen.agents]))
+                  np.array([a.device.torque_limit for a in scen.agents]),
+                  np.array([a.device.force_limit for a in scen.agents]))
     net = Network(np.array([index[l.sender] for l in scen.links], dtype=np.int64).reshape(-1),
                   np.array([l.delay.offset[0] for l in scen.links]).reshape(-1), delay_terms,
                   np.full(n_links, 1.0 if scen.sync else 0.0),

@@ -39,7 +39,7 @@ CASES = (("joint, touch2", "configs/ch3_exp.yaml", "joint"),
 def make(cls, scen, agent, mode, clock, fast):
     plant = plant_model(scen, agent)
     kw = {"kernels": plant.sim_kernels} if fast else {}
-    lim = agent.force_limit if mode == "cartesian" else agent.torque_limit
+    lim = agent.device.force_limit if mode == "cartesian" else agent.device.torque_limit
     lim = np.where(np.isfinite(lim), lim, 1e6)
     return cls(plant.dynamics, agent.q0, limits=lim, mode=mode,
                fk=plant.fk if mode == "cartesian" else None,
@@ -106,7 +106,7 @@ def main(argv=None):
     for title, path, mode in CASES:
         scen = config.load(os.path.join(ROOT, path))
         agent = scen.agents[0]
-        n = len(agent.force_limit) if mode == "cartesian" else len(agent.q0)
+        n = len(agent.device.force_limit) if mode == "cartesian" else len(agent.q0)
         if not args.no_check:
             clk = [64.0]
             devs = [make(cls, scen, agent, mode, lambda: clk[0], fast) for _, cls, fast in variants]
