@@ -59,7 +59,8 @@ class DeviceConfig:
 
     type: str = devices.registry.DEFAULT_TYPE  # a registered device type (devices.registry)
     mode: str = "joint"  # "joint" (commands N m, reads rad) or "cartesian" (commands N, reads m)
-    clock: str = "timer"  # "device": a servo-driven device's frames drive the loop; "timer": the agent's timer
+    clock: str = "timer"  # "timer" (the agent's), or "device": a servo-driven device's frames drive the loop
+    #                       (what the config gives such a device when it names no clock)
     torque_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) N m per joint; inf = unlimited
     force_limit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (m,) N per task axis; inf = unlimited
     settings: Mapping[str, Any] = field(default_factory=dict)  # the type's own keys (a copy: read, never write)
@@ -102,15 +103,15 @@ class FaultInjection:
 class NetworkConfig:
     """``network``: the live agents' settings (the simulator reads none of them), validated at load."""
 
-    peer_timeout: float = 0.25  # s without samples before a peer counts as silent
-    key_file: str | None = None  # the deployment key's file (relative: to the config's folder)
-    key_env: str | None = None  # ... or the environment variable holding it
-    start_delay: float = 0.5  # s from the start barrier to t = 0
-    watchdog_overruns: int = 100  # overruns in the last 1000 ticks that stop the agent
-    max_rtt: float = 1.0  # s: clock samples with a longer round trip are dropped
-    inject: FaultInjection | None = None  # None: no faults injected
-    drain_max: int = 64  # datagrams read per tick at most
-    drain_budget_us: float = 150.0  # us per tick for reading and checking them (200 junk ones take ~300 us)
+    peer_timeout: float = 0.25  # s of silence before a peer leaves the sync sums (it rejoins when it returns)
+    key_file: str | None = None  # the deployment key's file (relative: to the config's folder), or
+    key_env: str | None = None  # the environment variable that holds it
+    start_delay: float = 0.5  # s between the reference's START and t = 0
+    watchdog_overruns: int = 100  # overrun ticks in the last 1000 that stop the agent (output zeroed)
+    max_rtt: float = 1.0  # s; clock exchanges slower than this are ignored
+    inject: FaultInjection | None = None  # network faults, for tests; None: none
+    drain_max: int = 64  # datagrams read per tick at most, and
+    drain_budget_us: float = 150.0  # us spent reading and checking them: the rest waits, or the kernel drops it
 
 
 @dataclass(frozen=True)
