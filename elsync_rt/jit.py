@@ -13,7 +13,9 @@ tests until the cache files were deleted).
 of ``elsync_rt/models`` for a function defined in ``models`` (a leaf
 package), those of ``elsync_rt/log`` for one in ``log`` (the simulator's
 log encoder: it calls no other compiled code and none calls it), those of
-the rest of the ``elsync_rt`` tree for any other function.
+the rest of the ``elsync_rt`` tree for any other function (``tests/test_layout.py``
+checks that ``models`` imports nothing of the package but ``models`` and this module, and
+``log`` nothing but ``log``).
 Editing compiled code therefore invalidates the caches that may have
 inlined it (a recompile costs seconds), and nothing stale is loaded; edits
 to files without numba (CLI, config, logging) invalidate nothing. Cache
