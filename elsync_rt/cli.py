@@ -77,7 +77,7 @@ def _load_run(args):
 
 
 def cmd_sim(args) -> int:
-    from .analysis import metrics
+    from . import metrics
     from .sim import simlog
     from .sim.engine import DIVERGENCE_BOUND, simulate
 
@@ -123,7 +123,7 @@ def _precompile(scen) -> None:
     """The agents' kernels compiled (or loaded) before the agents start, with progress lines on a cold cache."""
     from .runtime.precompile import compile_kernels
 
-    if all(a.device.get("type", "sim") == "sim" for a in scen.agents):  # else launch refuses (LaunchError)
+    if all(a.device.type == "sim" for a in scen.agents):  # else launch refuses (LaunchError)
         compile_kernels(scen, progress="auto")
 
 
@@ -143,9 +143,12 @@ def cmd_sweep(args) -> int:
                         resume=args.resume, workers=args.workers, scheduler=args.scheduler, chunk=args.chunk)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
+    from .analysis.sweepplot import plot_summary
+
+    figures = plot_summary(summary)
     print(f"{summary.variants} variants ({summary.run} run now) in {summary.wall_s:.1f} s, "
           f"{summary.rate / 1e6:.2f} M agent-ticks/s; results: {summary.results}")
-    for fig in summary.figures:
+    for fig in figures:
         print(f"figure: {fig}")
     return EXIT_OK
 
@@ -174,7 +177,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_check_gains(args) -> int:
-    from .control.gaincheck import report
+    from .analysis.gaincheck import report
 
     text, _ = report(_load(args.config))
     print(text)
@@ -204,7 +207,7 @@ def cmd_agent(args) -> int:
     live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen, [args.id])
     from .runtime.precompile import cold
 
-    if cold(scen.agents[scen.agent_index(args.id)].device.get("type") == "touch"):
+    if cold(scen.agents[scen.agent_index(args.id)].device.type == "touch"):
         print(f"elsync agent {args.id}: compiling the 1 kHz tick for this machine before the device starts "
               "(first run only, a minute or two on 2 cores; later runs load it from numba's cache)...",
               file=sys.stderr, flush=True)

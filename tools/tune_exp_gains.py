@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from devices.touchspec import (TOUCH_CONTINUOUS_FORCE_N, TOUCH_EXAMPLE_TORQUE_CLAMP_NM,  # noqa: E402
                                TOUCH_PEAK_FORCE_N, equivalent_tip_force, sustained_force_n)
 from elsync_rt import config  # noqa: E402
-from elsync_rt.analysis.metrics import of_result as run_metrics  # noqa: E402
+from elsync_rt.metrics import of_result as run_metrics  # noqa: E402
 from elsync_rt.models import touch3  # noqa: E402
 from elsync_rt.sim.engine import simulate  # noqa: E402
 

@@ -486,7 +486,7 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
     raw_agent = scen.raw["agents"][idx] if isinstance(scen.raw.get("agents"), list) else {}
     nominal = (np.asarray(agent.theta_hat0, float) if isinstance(raw_agent, dict) and "params_hat" in raw_agent
                else np.asarray(info.default_params, float))
-    lim = np.asarray(agent.torque_limit, float)[:info.n_dof]
+    lim = np.asarray(agent.device.torque_limit, float)[:info.n_dof]
     default_lim = model_bounds(model).tau_max
     tau_max = np.where(np.isfinite(lim), np.minimum(lim, default_lim) if model in ("touch2", "touch3") else lim,
                        default_lim)
@@ -542,7 +542,7 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
         return 2, out, None
     plan = Plan(dsg, q_start, periods, ramp)
     log.event(0.0, "info", {"duration": plan.duration, "q_start": q_start.tolist()})
-    if servo and agent.device.get("clock", "device") == "device":
+    if servo and agent.device.clock == "device":
         clock = FrameClock(device)
     else:
         clock = TickerClock()

@@ -79,7 +79,7 @@ with the loop's core.
 
 Live view (``live="name"``, :mod:`elsync_rt.live`): the writer process also hands
 every schema, channel and message it writes to the live aggregator listening on
-that abstract Unix socket, without ever waiting for it (``live.forward``): what
+that abstract Unix socket, without ever waiting for it (``log.liveforward``): what
 does not fit is dropped there and counted, the file is written exactly as without
 it, and the counts end the log in a ``live_dropped`` event.
 """
@@ -383,7 +383,7 @@ class AsyncLogWriter:
         Pass the same three arrays every tick: the first call binds byte views of them (kept, with a
         reference to the arrays), later calls copy from those views without any numpy call (one costs
         ~0.3-0.7 us on the 2-CPU VM here: slicing with numpy made this call ~9 us for 3 rows, the views
-        2-4 us in a tight loop; tools/bench_log_rows.py). New arrays are bound anew (~5 us); integer arrays of another dtype, non-contiguous ones
+        2-4 us in a tight loop). New arrays are bound anew (~5 us); integer arrays of another dtype, non-contiguous ones
         or lists are converted (copied) on every call.
         """
         b = self._block
@@ -716,7 +716,7 @@ def _writer_main(r_conn, status_conn, path, writer_kwargs, events_topic, idle_fl
     tee = None
     if live:
         try:  # the live view must never stop the log: without it, log as before
-            from ..live.forward import LiveForwarder, LiveTee
+            from .liveforward import LiveForwarder, LiveTee
 
             w = tee = LiveTee(w, LiveForwarder(live), events_topic)
         except Exception:  # noqa: BLE001

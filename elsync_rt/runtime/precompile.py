@@ -47,8 +47,8 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None) ->
 
     ``progress``: a callable taking one line, called before each step ("[2/5] the compiled drain") when the
     cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
-    want_touch = touch if touch is not None else any(x.device.get("type") == "touch" for x in scen.agents)
-    sim_dev = scen.agents[0].device.get("type", "sim") == "sim"
+    want_touch = touch if touch is not None else any(x.device.type == "touch" for x in scen.agents)
+    sim_dev = scen.agents[0].device.type == "sim"
     n_steps = 2 + 2 * int(sim_dev) + int(bool(want_touch))
     if progress == "auto":
         progress = _stderr_line if cold(want_touch) else None

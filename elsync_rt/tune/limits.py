@@ -87,9 +87,9 @@ def limit_row(result) -> dict:
     use_tau = use_force = sustained = math.nan
     tau_r, f_r = [], []
     for i, ag in enumerate(scen.agents):
-        tau_r.append(_ratio(result.tau[i], np.asarray(ag.torque_limit, dtype=float)))
+        tau_r.append(_ratio(result.tau[i], np.asarray(ag.device.torque_limit, dtype=float)))
         if result.force is not None and result.force.shape[1] == result.tau.shape[1]:
-            f_r.append(_ratio(result.force[i], np.asarray(ag.force_limit, dtype=float)))
+            f_r.append(_ratio(result.force[i], np.asarray(ag.device.force_limit, dtype=float)))
     if tau_r and not all(math.isnan(v) for v in tau_r):
         use_tau = max(v for v in tau_r if not math.isnan(v))
     if f_r and not all(math.isnan(v) for v in f_r):

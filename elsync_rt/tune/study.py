@@ -161,9 +161,9 @@ def apply_model(base: dict, model_file: str) -> dict:
 def constraint_names(scen) -> tuple[str, ...]:
     """The constraints the base scenario has: divergence always, the others where it has the limit."""
     names = ["diverged"]
-    if any(np.isfinite(a.torque_limit).any() for a in scen.agents):
+    if any(np.isfinite(a.device.torque_limit).any() for a in scen.agents):
         names.append("torque")
-    if scen.spec.commands_force and any(np.isfinite(a.force_limit).any() for a in scen.agents):
+    if scen.spec.commands_force and any(np.isfinite(a.device.force_limit).any() for a in scen.agents):
         names.append("force")
     if scen.model in ("touch2", "touch3"):
         names.append("sustained_force")
@@ -600,7 +600,7 @@ def _finish(study, out, base, source, bounds, spec, constraints, scen0, run, wal
                           "at_bound": at}
     if best_yaml is not None:
         from ..config import load
-        from ..control.gaincheck import report
+        from ..analysis.gaincheck import report
 
         result.check_gains, result.check_gains_fails = report(load(best_yaml))
         if holdout:
