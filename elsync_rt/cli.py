@@ -435,7 +435,7 @@ def cmd_excite(args) -> int:
 def cmd_identify(args) -> int:
     """``elsync identify``: estimate the model's parameters from excitation logs."""
     from .ident import logs as ident_logs
-    from .ident import modelfile
+    from . import modelfile
     from .ident.estimate import PoorExcitation
 
     missing = [p for p in args.logs if not Path(p).is_file()]

@@ -631,10 +631,10 @@ def _agent_id(ctx: _Ctx, an: Any, key: str, seen_ids: set[int]) -> int:
 
 
 def _resolve_param_files(ctx: _Ctx, an: dict, key: str, lm: _LawModel) -> None:
-    """``params: FILE`` / ``params_hat: FILE``: a model file of ``elsync identify`` (elsync_rt.ident.modelfile;
+    """``params: FILE`` / ``params_hat: FILE``: a model file of ``elsync identify`` (elsync_rt.modelfile;
     a relative path is relative to the config's folder) of the scenario's model, replaced in place by its
     numbers (so the logged /config holds them)."""
-    from .ident.modelfile import ModelFileError, params_vector
+    from .modelfile import ModelFileError, params_vector
 
     for k in ("params", "params_hat"):
         if isinstance(an.get(k), str):

@@ -14,7 +14,7 @@ from elsync_rt import cli, models
 from elsync_rt.ident import design as D
 from elsync_rt.ident import estimate as E
 from elsync_rt.ident import excite as X
-from elsync_rt.ident import modelfile
+from elsync_rt import modelfile
 
 #: the true plant: each default parameter scaled by these (inertias, gravity and friction all moved)
 SCALES = {"touch3": (1.25, 0.8, 1.15, 0.9, 1.1, 0.85, 1.3, 0.7, 1.2), "planar2": (1.25, 0.8, 1.15, 1.3, 0.7)}

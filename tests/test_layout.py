@@ -7,11 +7,14 @@ and each unit imports only the units below it (``ALLOWED``), so that from the bo
 
     jit, paths, metrics, log, models, net, devices   import nothing of the package (models, net: jit)
     control     models
-    config      control, models, devices
+    modelfile   a device's identified model file (models)
+    config      control, models, devices, modelfile
     sim         the offline simulator and its sweep, over config, control, models, net, log, metrics
     live        the live view, over config and log
     runtime     the live agent, over config, control, models, net, log, live, devices (never sim)
     analysis    figures, replays, reproduction, over all of the above but live
+    ident       excitation and identification of a device's model, over runtime and sim
+    tune        gain tuning over the simulator, and analysis's gain check
     bench, cli  at the top
 
 ``elsync_rt.jit`` relies on part of it: ``models`` is a leaf (its compiled code calls ``models`` only) and
@@ -38,14 +41,17 @@ ALLOWED: dict[str, set[str]] = {
     "net": {"jit"},
     "devices": set(),
     "control": {"models", "jit"},
-    "config": {"control", "models", "devices"},
+    "modelfile": {"models"},
+    "config": {"control", "models", "devices", "modelfile"},
     "sim": {"config", "control", "models", "net", "log", "metrics", "jit"},
     "live": {"config", "log"},
     "runtime": {"config", "control", "models", "net", "log", "live", "devices", "jit"},
     "analysis": {"config", "control", "models", "log", "metrics", "sim", "runtime", "paths"},
     "bench": {"config", "net", "runtime", "sim", "paths"},
-    "cli": {"analysis", "bench", "config", "control", "devices", "live", "log", "metrics", "models", "net",
-            "paths", "runtime", "sim"},
+    "ident": {"config", "devices", "log", "models", "modelfile", "runtime", "sim", "jit"},
+    "tune": {"analysis", "config", "devices", "models", "modelfile", "sim", "jit"},
+    "cli": {"analysis", "bench", "config", "control", "devices", "ident", "jit", "live", "log", "metrics",
+            "modelfile", "models", "net", "paths", "runtime", "sim", "tune"},
 }
 
 

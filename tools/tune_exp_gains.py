@@ -248,7 +248,7 @@ def search(raw: dict, count: int, seed: int, ch4: bool, use: float, per_joint: b
 
 def use_model_file(raw: dict, path: str) -> None:
     """Every agent's ``params`` (the simulated plant) from an ``elsync identify`` model file (in place)."""
-    from elsync_rt.ident.modelfile import ModelFileError, read
+    from elsync_rt.modelfile import ModelFileError, read
     from elsync_rt.models import MODELS
 
     try:

@@ -4,7 +4,7 @@
     estimate.py   zero-phase filtered derivatives, weighted least squares, physical consistency (pure math)
     excite.py     the device-driving loop, its safety stops and log (the edge)
     logs.py       logs -> segments -> fit, and the table
-    modelfile.py  the YAML model file, which configs take as ``params: FILE`` / ``params_hat: FILE``
+    (the YAML model file, which configs take as ``params: FILE``, is elsync_rt.modelfile)
 
 docs/identification.md explains the method and its limits.
 """

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .. import models
+from . import models
 
 __all__ = ["ModelFileError", "project_version", "write", "read", "params_vector"]
 
