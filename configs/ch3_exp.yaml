@@ -18,7 +18,7 @@ desired:
 # The thesis's gains are k1=[3 3] k2=[12 10] k3=[3 5] k4=[0.1 0.1] gamma=[0.5 0.8] alpha=100
 # Gamma_1=[70 1 1 1] Gamma_2=[0.5 3]. On the documented touch2 model (inertias ~1e-3 kg m^2,
 # gravity 0.1 N m, almost no friction) they do NOT work within the Touch's limits under either
-# unit convention (`python tools/tune_exp_gains.py configs/ch3_exp.yaml --thesis`): read as N m,
+# unit convention (`python tools/bench/tune_exp_gains.py configs/ch3_exp.yaml --thesis`): read as N m,
 # they command 3.9 / 6.1 N m (waist / shoulder) with sync on and 2.1 / 4.3 N m with sync off,
 # 10-20x the per-joint clamp below; with sync on the clamped shoulder still chatters at the
 # limit in 12 % of the last 5 s (0.62 N m asked) and the error stalls at 1.2 deg. Read as mN m
@@ -37,7 +37,7 @@ desired:
 # initial error differences (35 deg on the waist, 40 deg on the shoulder between neighbours),
 # so k3 is set per joint from it: k3 = [0.2, 0.4] (was 0.4 on both, which asked 0.288 N m of
 # the waist). k4 stays 0.03: the delayed e_f coupling destabilizes the shoulder from ~0.12 on.
-# Evidence (tools/tune_exp_gains.py configs/ch3_exp.yaml; 30 s, simulator, commands before
+# Evidence (tools/bench/tune_exp_gains.py configs/ch3_exp.yaml; 30 s, simulator, commands before
 # any clamp, so no clamp ever acts):
 #   sync on : max |e| last 5 s 0.725 deg (1st s 31.1 deg), peak |tau| 0.167 / 0.299 N m
 #             = 83 % / 85 % of the limits (33 / 51 mN m to spare), both at t <= 2 ms;

@@ -31,14 +31,14 @@ desired:
 # The thesis's gains are k1=[4 4 4] k2=[7 6 6] kf=[500]*3 k3=[190]*3 k4=[0.5 0.5 0.1]
 # gamma=[20]*3 beta=[100]*3 Gamma=[100]*3 alpha=100. On the documented touch3 model (tip
 # inertia ~0.06 kg, gravity ~0.6 N at the tip) they do NOT work within the Touch's limits under
-# either unit convention (`python tools/tune_exp_gains.py configs/ch4_exp.yaml --thesis`, limits
+# either unit convention (`python tools/bench/tune_exp_gains.py configs/ch4_exp.yaml --thesis`, limits
 # below applied): in N and m the delayed coupling k3 = 190 N/m destabilizes the network with sync
 # on (max |e| 360 mm over the last 5 s, force 194 N against the 3.3 N peak); sync off converges
 # (0.40 mm) but asks 14.6 N, a sustained 5.8 N and J'F up to 0.54 / 0.68 / 0.59 N m (2-3x the
 # joint limits). In N and mm (the linear gains acting on errors 1000x larger) forces reach
 # 8800-15800 N and the error stalls at 26 mm. Scaling the torque gains (gamma, beta, Gamma, k3,
 # k4) down by 10-1000x does not help: the local loop loses its damping. The gains below come
-# from a random search (tools/tune_exp_gains.py --search) under three constraints: the error
+# from a random search (tools/bench/tune_exp_gains.py --search) under three constraints: the error
 # settles within 3 mm, the commands stay within the device limits, and sync shrinks the early
 # spread. Lengths in m, forces in N.
 #
@@ -48,7 +48,7 @@ desired:
 # the 1 s exponential RMS (the Touch driver's limiter), touchspec.sustained_force_n -- at most
 # the continuous 0.88 N. Holding the arm against gravity alone takes 0.46-0.69 N along the path
 # (0.59 N RMS), so the sustained margin is the tight one.
-# Evidence in the corrected frame (tools/tune_exp_gains.py configs/ch4_exp.yaml; 30 s,
+# Evidence in the corrected frame (tools/bench/tune_exp_gains.py configs/ch4_exp.yaml; 30 s,
 # simulator, commands before any clamp, so no clamp ever acts); the gains did not need to change:
 #   sync on : max |e| last 5 s 1.88 mm (RMS 1.29; 1st s 62 mm), peak J'F 0.098 / 0.127 / 0.060 N m
 #             (49 / 36 / 30 % of the limits), peak |F| 1.05 N (32 % of 3.3 N), sustained |F|

@@ -251,13 +251,8 @@ def test_the_touch_scenarios_joint_torques_stay_below_the_sustained_limit(sync):
     continuous 0.88 N, with 5 % to spare: the limiter would not act in a live run. 2026-12-23: ch3_exp
     0.822 / 0.774 / 0.802 N with sync, 0.762 / 0.755 / 0.767 N without; ch4_exp 0.701 / 0.730 / 0.698 N and
     0.739 / 0.751 / 0.752 N."""
-    import sys
-    from pathlib import Path
-
     from conftest import simulated
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
-    from tune_exp_gains import touch_angles
+    from elsync_rt.tune.limits import touch_angles
 
     for name in ("ch3_exp", "ch4_exp"):
         r = simulated(name, sync)

@@ -1,6 +1,6 @@
 """elsync tune: bound syntax and bad input (one line, exit 2), the limit figures against the device module,
 infeasible trials through the constraints, the outputs (best.yaml, trials.csv, figure), --resume, an
-identified model file, Dask, and a short run of the thesis demonstration (tools/tune_thesis_demo.py)."""
+identified model file, Dask, and a short run of the thesis demonstration (tools/bench/tune_thesis_demo.py)."""
 from __future__ import annotations
 
 import csv
@@ -174,9 +174,9 @@ def test_trials_on_a_local_dask_cluster(tmp_path):
 
 
 def test_the_thesis_demonstration_short(tmp_path):
-    """tools/tune_thesis_demo.py with a tiny budget: it starts from the thesis's gains (infeasible), writes
+    """tools/bench/tune_thesis_demo.py with a tiny budget: it starts from the thesis's gains (infeasible), writes
     best.yaml, compares it with the shipped hand-tuned gains on held-out variants and prints the verdict."""
-    r = subprocess.run([sys.executable, str(ROOT / "tools" / "tune_thesis_demo.py"), "ch3_exp", "--trials", "4",
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "bench" / "tune_thesis_demo.py"), "ch3_exp", "--trials", "4",
                         "--seeds", "1", "--duration", str(DURATION), "--holdout", "1", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode in (0, 1), r.stderr

@@ -11,7 +11,7 @@ force ``F`` before the device's force clamp. From them, per variant:
   commanded force ``F`` for a force-commanding law, else of the equivalent tip force ``J(q)^-T tau``
   (``touchspec.equivalent_tip_force``, what the Touch driver holds in joint mode). touch2 has no elbow
   angle: the uncommanded elbow hangs (``q3 = max(0, q2 - 0.81)`` rad, the stop on ``q3 - q2``), as
-  tools/tune_exp_gains.py takes it.
+  tools/bench/tune_exp_gains.py takes it.
 
 A ratio above 1 is a command the device would clamp or limit: the trial is infeasible.
 """

@@ -1,8 +1,8 @@
 """Measure identification: the time to identify from a 60 s log, and the condition number the design reaches
 against a naive single sine of the same amplitudes (and peak speed).
 
-    python tools/bench_identify.py                 # touch3 and planar2
-    python tools/bench_identify.py --model touch3 --repeat 3
+    python tools/bench/bench_identify.py                 # touch3 and planar2
+    python tools/bench/bench_identify.py --model touch3 --repeat 3
 
 Per model: the design's time and condition number, the single sine's, then a 60 s excitation (12 periods of
 5 s, plus the 3 s ramps) of a simulated plant whose parameters differ from the defaults, with the Touch's
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from devices.sim import TOUCH_JOINT_QUANTUM_RAD  # noqa: E402
 from elsync_rt import models  # noqa: E402

@@ -4,11 +4,11 @@ The thesis's Touch gains do not converge on our documented touch2/touch3 models 
 either unit convention (N m, or mN m as HD_CURRENT_JOINT_TORQUE takes); this tool
 shows that, prints the evidence the configs quote, and searches for gains.
 
-    python tools/tune_exp_gains.py configs/ch3_exp.yaml              # evidence, sync on and off
-    python tools/tune_exp_gains.py configs/ch4_exp.yaml --thesis     # the thesis's gains (N, m / N, mm)
-    python tools/tune_exp_gains.py configs/ch3_exp.yaml --scales 1 0.5 --k1 8 10   # a grid
-    python tools/tune_exp_gains.py configs/ch4_exp.yaml --search 200 --seed 1      # random search
-    python tools/tune_exp_gains.py configs/ch4_exp.yaml --model touch.yaml         # an identified plant
+    python tools/bench/tune_exp_gains.py configs/ch3_exp.yaml              # evidence, sync on and off
+    python tools/bench/tune_exp_gains.py configs/ch4_exp.yaml --thesis     # the thesis's gains (N, m / N, mm)
+    python tools/bench/tune_exp_gains.py configs/ch3_exp.yaml --scales 1 0.5 --k1 8 10   # a grid
+    python tools/bench/tune_exp_gains.py configs/ch4_exp.yaml --search 200 --seed 1      # random search
+    python tools/bench/tune_exp_gains.py configs/ch4_exp.yaml --model touch.yaml         # an identified plant
 
 Limits (devices/touchspec.py, vendor material): the per-joint torque clamp
 TOUCH_EXAMPLE_TORQUE_CLAMP_NM = (0.200, 0.350, 0.200) N m (the clamp of the vendor's
@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from devices.touchspec import (TOUCH_CONTINUOUS_FORCE_N, TOUCH_EXAMPLE_TORQUE_CLAMP_NM,  # noqa: E402
                                TOUCH_PEAK_FORCE_N, equivalent_tip_force, sustained_force_n)

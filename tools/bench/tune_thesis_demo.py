@@ -6,9 +6,9 @@ comments of configs/ch3_exp.yaml and ch4_exp.yaml). This tool shows that, then t
 thesis's values, per gain: ``[min / 10, max * 10]`` over the joints), and compares the result with the
 hand-tuned gains shipped in the configs on delay variants the study never saw:
 
-    python tools/tune_thesis_demo.py ch3_exp                 # the budget of docs/tuning.md (~3 min)
-    python tools/tune_thesis_demo.py ch4_exp --timeout 170
-    python tools/tune_thesis_demo.py ch3_exp --trials 4 --seeds 1 --duration 6   # a smoke run
+    python tools/bench/tune_thesis_demo.py ch3_exp                 # the budget of docs/tuning.md (~3 min)
+    python tools/bench/tune_thesis_demo.py ch4_exp --timeout 170
+    python tools/bench/tune_thesis_demo.py ch3_exp --trials 4 --seeds 1 --duration 6   # a smoke run
 
 Exit 0 when the tuned gains are within the limits and at least as good as the shipped ones on the
 held-out variants, 1 otherwise.
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from elsync_rt.tune.study import (HOLDOUT_SEED0, _unit, constraint_names, evaluate, summary_lines,  # noqa: E402
