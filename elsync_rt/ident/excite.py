@@ -502,7 +502,7 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
     for j in range(dsg.traj.n):
         say(f"  joint {j + 1}: a = [{', '.join(f'{v:+.3f}' for v in dsg.traj.a[j])}], "
             f"b = [{', '.join(f'{v:+.3f}' for v in dsg.traj.b[j])}] rad/s")
-    dev_agent = replace(agent, device={**agent.device, "mode": "joint"})
+    dev_agent = replace(agent, device=replace(agent.device, mode="joint"))
     device = build_device(scen, dev_agent)
     servo = isinstance(device, ServoDriven)
     delay = TORQUE_DELAY_S["touch" if servo else "sim"]
