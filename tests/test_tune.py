@@ -96,7 +96,7 @@ def test_a_trial_reads_the_limits_from_the_commands_before_any_clamp():
     cons = ("diverged", "torque", "sustained_force")
     ok = evaluate(base, str(CH3), [], {}, [None], None, "rms_e_last5s", cons)
     res = simulate(scen, record_all=False)
-    use = max(float((np.abs(res.tau[i]).max(axis=0) / scen.agents[i].torque_limit).max())
+    use = max(float((np.abs(res.tau[i]).max(axis=0) / scen.agents[i].device.torque_limit).max())
               for i in range(len(scen.agents)))
     assert ok["constraints"]["torque"] == pytest.approx(use - 1.0)
     assert -0.2 < ok["constraints"]["torque"] < 0 and ok["constraints"]["sustained_force"] < 0 and ok["feasible"]
