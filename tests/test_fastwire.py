@@ -452,6 +452,9 @@ def hostile_corpus(key: bytes, m: int, has_rf: bool, rounds: int, seed: int):
             pool.append(hostile.Captured(t0 - 5_000_000 - (2060 - k) * 10_000, A1[1], port, d,
                                          hostile.unpack(d)))
     a.latest = a.pool[-1]
+    # the receiver's clock frozen at t0 (the tool reads the wall clock: a machine held for 0.5 s while the corpus
+    # is made would move "now" onto a sample re-sealed 0.5 s ahead, and that sample would then pass)
+    a.exp_time_ns = lambda: a.latest.fields[7] + (t0 - a.latest.t_ns)
     out = []
     a.capture = lambda window_s: 0
     a.send_plain = lambda kind, data, check=True: out.append((kind, data, a.plain_addr, a.exp_time_ns()))
