@@ -128,10 +128,11 @@ def _precompile(scen) -> None:
 
 
 def cmd_sweep(args) -> int:
+    from .analysis.gaincheck import condition_columns
     from .sim.sweep import SweepError, sweep
 
-    if args.resume and (args.config or args.set):
-        raise UsageError("--resume DIR takes no CONFIG or --set (they are in DIR/sweep.json)")
+    if args.resume and (args.config or args.set or args.error_bound is not None):
+        raise UsageError("--resume DIR takes no CONFIG, --set or --error-bound (they are in DIR/sweep.json)")
     if not args.resume and not args.config:
         raise UsageError("give CONFIG (or --resume DIR)")
     if args.workers is not None and args.scheduler:
@@ -140,7 +141,8 @@ def cmd_sweep(args) -> int:
         raise UsageError(f"--workers {args.workers}: expected 1 or more")
     try:
         summary = sweep(args.config, args.set or [], seeds=args.seeds, duration=args.duration, out_dir=args.out,
-                        resume=args.resume, workers=args.workers, scheduler=args.scheduler, chunk=args.chunk)
+                        resume=args.resume, workers=args.workers, scheduler=args.scheduler, chunk=args.chunk,
+                        error_bound=args.error_bound, conditions=condition_columns)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
     from .analysis.sweepplot import plot_summary
@@ -501,7 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="run a grid of variants of a scenario (and random delay realizations)",
                         description="Simulate every variant of CONFIG in the product of the --set axes (times "
                         "--seeds random delay realizations) and write DIR/results.csv (one row per variant: "
-                        "the swept keys, seed and the metrics of elsync sim) and DIR/sweep.json. KEY: a config "
+                        "the swept keys, seed, the metrics of elsync sim, the outcome against --error-bound and "
+                        "holds/fails of every gain condition check-gains decides) and DIR/sweep.json. KEY: a config "
                         "path such as alpha, gains.k3, gains.k3[1], links[0].k3, links[*].delay.amp, "
                         "agents[0].params.p1 (list indices 0-based, [*] every element). VALUES: a,b,c | a:b:n | "
                         "a:b:n:log | [v1,v2];[w1,w2] for vectors.")
@@ -514,7 +517,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=int, metavar="N", help="run on a local Dask cluster of N processes "
                     "(extra 'cluster')")
     sw.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster, e.g. tcp://host:8786")
-    sw.add_argument("--chunk", type=int, metavar="N", help="variants per chunk (default: ~2 M agent-ticks)")
+    sw.add_argument("--chunk", type=int, metavar="N", help="variants per chunk (default: ~4 M agent-ticks)")
+    sw.add_argument("--error-bound", type=float, metavar="E", help="rms_e_last5s (deg in joint space, mm in task "
+                    "space) past which a run that did not diverge is 'above bound', not 'converged' (default: the "
+                    "sweep file's error_bound, else 10)")
     sw.set_defaults(func=cmd_sweep)
 
     tu = sub.add_parser("tune", help="search gains (any numeric config keys) with Optuna within the device limits",

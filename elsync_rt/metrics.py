@@ -39,9 +39,14 @@ class RunMetrics:
     final_time: float
 
 
+def unit(task_space: bool) -> str:
+    """The unit the metrics report positions and errors in: mm in task space, deg in joint space."""
+    return "mm" if task_space else "deg"
+
+
 def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, links, task: bool) -> RunMetrics:
     """``y``, ``e``: (N, T, m); ``tau``: (N, T, n); ``links``: (sender index, receiver index) pairs."""
-    scale, unit = (1e3, "mm") if task else (180.0 / np.pi, "deg")
+    scale = 1e3 if task else 180.0 / np.pi
     n = len(ids)
     senders = np.array([s for s, _ in links], dtype=np.int64).reshape(-1)
     receivers = np.array([r for _, r in links], dtype=np.int64).reshape(-1)
@@ -50,7 +55,7 @@ def compute(t: np.ndarray, ids, y: np.ndarray, e: np.ndarray, tau: np.ndarray, l
     spread = _metrics_kernel(c(t, dtype=float), c(y, dtype=float), c(e, dtype=float), c(tau, dtype=float),
                              senders, receivers, scale, TAIL_S, EARLY_S, per_agent)
     out = tuple(AgentMetrics(aid, *(float(v) for v in per_agent[i])) for i, aid in enumerate(ids))
-    return RunMetrics(unit, out, float(spread) if n > 1 else 0.0, float(t[-1]))
+    return RunMetrics(unit(task), out, float(spread) if n > 1 else 0.0, float(t[-1]))
 
 
 @njit(cache=True, nogil=True)

@@ -11,13 +11,27 @@ the numbers on both sides. Per link ``j -> i`` with ``d = d_ij``:
   - lmax(k2j)^2 (1-d)/(4 d^2) - lmax(k4)^2 (1-d)/4``.
 The equalities for gamma, k2, k_f and the k1/k6..k8 inequalities involve the
 model bounds zeta, rho, m1, m2, which a configuration does not give.
+
+``check`` is the one evaluation: ``elsync check-gains`` prints it, and a sweep's
+results.csv (``condition_columns``, one ``cond_<kind>[<from>-><to>]`` column
+per checkable condition) and its map (``analysis.sweepplot``) tabulate it per
+variant.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..config import Scenario
 from ..control.gains import K1, K2
+
+#: the per-link conditions: kind -> the statement (its side of the comparison is ``Condition.less``)
+LINK_CONDITIONS = {
+    "d": "d_ij < 1",
+    "k3": "lambda_min(k3) > 1 + (1-d)/4 + (1-d)/(4d^2) + 1/(4(1-d))",
+    "k5": "k5 (from the alpha equality) > 1 + 1/(4(1-d))",
+}
+
 
 @dataclass(frozen=True)
 class Condition:
@@ -27,6 +41,22 @@ class Condition:
     rhs: str
     note: str = ""
     less: bool = False  # the condition reads lhs < rhs (else lhs > rhs)
+    kind: str = ""  # a key of LINK_CONDITIONS ("" for the conditions that are not checkable)
+    link: tuple[int, int] | None = None  # (sender, receiver)
+    lhs_value: float = math.nan  # the numbers of lhs and rhs (the strings are rounded for the report)
+    rhs_value: float = math.nan
+
+    @property
+    def column(self) -> str:
+        """Its results.csv column (a sweep's table of the checkable conditions)."""
+        return f"cond_{self.kind}[{self.link[0]}->{self.link[1]}]" if self.link is not None else ""
+
+
+def _link_condition(kind: str, link, holds: bool, lhs: float, rhs: float, lhs_text: str, rhs_text: str,
+                    note: str = "") -> Condition:
+    return Condition(f"link {link.sender}->{link.receiver}: {LINK_CONDITIONS[kind]}", "holds" if holds else "fails",
+                     lhs_text, rhs_text, note, less=kind == "d", kind=kind, link=(link.sender, link.receiver),
+                     lhs_value=lhs, rhs_value=rhs)
 
 
 def _k3_bound(d: float) -> float:
@@ -42,13 +72,11 @@ def check(scen: Scenario) -> list[Condition]:
         return out
     by_id = {a.id: a for a in scen.agents}
     for link in scen.links:
-        tag = f"link {link.sender}->{link.receiver}"
         d = link.rate_bound
-        out.append(Condition(f"{tag}: d_ij < 1", "holds" if d < 1 else "fails", f"d = {d:.4g}", "1", less=True))
+        out.append(_link_condition("d", link, d < 1, d, 1.0, f"d = {d:.4g}", "1"))
         k3min = float(link.k3.min())
         bound = _k3_bound(d)
-        out.append(Condition(f"{tag}: lambda_min(k3) > 1 + (1-d)/4 + (1-d)/(4d^2) + 1/(4(1-d))",
-                             "holds" if k3min > bound else "fails", f"{k3min:.4g}", f"{bound:.4g}"))
+        out.append(_link_condition("k3", link, k3min > bound, k3min, bound, f"{k3min:.4g}", f"{bound:.4g}"))
         i, j = by_id[link.receiver], by_id[link.sender]
         if d > 0:
             k5 = (float(link.k4.min()) * scen.alpha
@@ -57,15 +85,24 @@ def check(scen: Scenario) -> list[Condition]:
                   - float(j.gains[K2].max()) ** 2 * (1 - d) / (4 * d * d)
                   - float(link.k4.max()) ** 2 * (1 - d) / 4)
             need = 1 + 1 / (4 * (1 - d))
-            out.append(Condition(f"{tag}: k5 (from the alpha equality) > 1 + 1/(4(1-d))",
-                                 "holds" if k5 > need else "fails", f"k5 = {k5:.4g}", f"{need:.4g}"))
+            out.append(_link_condition("k5", link, k5 > need, k5, need, f"k5 = {k5:.4g}", f"{need:.4g}"))
         else:
-            out.append(Condition(f"{tag}: k5 (from the alpha equality) > 1 + 1/(4(1-d))", "fails",
-                                 "k5 = -inf", "finite", "d = 0 makes the alpha equality's 1/d^2 term infinite"))
+            out.append(_link_condition("k5", link, False, -math.inf, 1.25, "k5 = -inf", "finite",
+                                       "d = 0 makes the alpha equality's 1/d^2 term infinite"))
     for name in spec.unchecked_conditions:
         out.append(Condition(name, "not checkable", "-", "-",
                              "needs the model bounds zeta, rho, m1, m2, which the configuration does not give"))
     return out
+
+
+def checkable(scen: Scenario) -> list[Condition]:
+    """The conditions ``check`` decides (holds or fails) for this scenario."""
+    return [c for c in check(scen) if c.status != "not checkable"]
+
+
+def condition_columns(scen: Scenario) -> dict[str, str]:
+    """A sweep variant's results.csv columns: ``holds`` / ``fails`` per checkable condition."""
+    return {c.column: c.status for c in checkable(scen)}
 
 
 def report(scen: Scenario) -> tuple[str, int]:

@@ -27,6 +27,11 @@ core (threads on disjoint variants; the engine releases the GIL), or one
 task on one core of a Dask cluster, and its rows are written to
 ``DIR/chunks/`` atomically, so a killed sweep loses at most the chunks that
 were running, and ``--resume DIR`` skips the finished ones.
+
+results.csv adds to each variant's metrics its ``outcome`` against the sweep's
+``error_bound`` (``outcome``) and, given ``conditions`` (``elsync sweep`` gives
+check-gains' ``analysis.gaincheck.condition_columns``; sim does not import
+analysis), one holds/fails column per checkable gain condition of the variant.
 """
 from __future__ import annotations
 
@@ -40,7 +45,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -51,6 +56,12 @@ from .. import metrics
 METRIC_COLUMNS = ("rms_e_last5s", "max_e_last5s", "mean_sync_err", "early_spread", "peak_tau", "diverged",
                   "diverged_at")
 RANDOM_DELAY_TERMS = 3
+#: the column after the metrics: what the run did, against the sweep's error bound (``outcome``)
+OUTCOME_COLUMN = "outcome"
+CONVERGED, ABOVE_BOUND, DIVERGED = "converged", "above bound", "diverged"
+#: the default bound on rms_e_last5s (the metrics' unit: deg in joint space, mm in task space) past which a
+#: run that did not diverge counts as "above bound": ten times the few-deg (mm) errors of the thesis's scenarios
+DEFAULT_ERROR_BOUND = 10.0
 
 
 class SweepError(ValueError):
@@ -250,6 +261,15 @@ def metric_row(result) -> dict:
             "_agent_ticks": result.n_agent_ticks}
 
 
+def outcome(row: dict, error_bound: float) -> str:
+    """``diverged``: the engine stopped the run (its error passed ``engine.DIVERGENCE_BOUND`` or turned
+    non-finite); ``above bound``: it ran to the end but its worst agent's RMS error over the last 5 s exceeds
+    ``error_bound``; ``converged``: within it. ``row``: a metric row, or a results.csv row (strings)."""
+    if row["diverged"] in (True, "true"):
+        return DIVERGED
+    return CONVERGED if float(row["rms_e_last5s"]) <= error_bound else ABOVE_BOUND  # NaN: above
+
+
 def _fmt(value) -> str:
     if isinstance(value, list):
         return "[" + ",".join(_fmt(x) for x in value) + "]"
@@ -292,6 +312,8 @@ class SweepSummary:
     base: dict  # the base config (raw)
     source: str  # where the base config came from
     duration: float | None
+    error_bound: float  # on rms_e_last5s, in ``unit`` (``outcome``)
+    unit: str  # the metrics' unit (``metrics.unit``)
 
     @property
     def rate(self) -> float:
@@ -314,9 +336,13 @@ def chunk_size_for(base: dict, duration: float | None, target_agent_ticks: float
 
 def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float | None = None,
           out_dir: str | None = None, resume: str | None = None, workers: int | None = None,
-          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False) -> SweepSummary:
+          scheduler: str | None = None, chunk: int | None = None, quiet: bool = False,
+          error_bound: float | None = None,
+          conditions: Callable[[config.Scenario], dict[str, str]] | None = None) -> SweepSummary:
     """Run (or finish) a sweep; returns where the results are and how fast it went (its figures:
-    ``analysis.sweepplot.plot_summary``)."""
+    ``analysis.sweepplot.plot_summary``). ``error_bound`` (default: the sweep file's, else
+    ``DEFAULT_ERROR_BOUND``; with ``resume``, sweep.json's) decides ``outcome``; ``conditions`` maps a
+    variant's scenario to its condition columns of results.csv (none without it)."""
 
     if resume:
         out = Path(resume)
@@ -327,15 +353,20 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
         base, source, sets, seeds, duration = (spec["base"], spec["config"], spec["sets"], spec["seeds"],
                                                spec["duration"])
         chunk = spec["chunk"]
+        error_bound = _error_bound(spec.get("error_bound", DEFAULT_ERROR_BOUND), f"{resume}/sweep.json: error_bound")
     else:
         source = str(config_path)
         base = _read_yaml(config_path)
+        bound_from = "--error-bound"
         if isinstance(base, dict) and "set" in base and "config" in base:  # a sweep file (configs/sweeps/)
+            if error_bound is None and "error_bound" in base:
+                error_bound, bound_from = base["error_bound"], f"{config_path}: error_bound"
             base, source, sets, seeds, duration = _sweep_file(config_path, base, sets, seeds, duration)
-        config.parse(copy.deepcopy(base), source)  # the base itself must be valid (ConfigError: exit 2)
-        if not sets:
-            raise SweepError("give at least one --set KEY=VALUES")
+        error_bound = _error_bound(DEFAULT_ERROR_BOUND if error_bound is None else error_bound, bound_from)
         out = Path(out_dir or f"runs/sweep-{Path(config_path).stem}")
+    unit = metrics.unit(config.parse(copy.deepcopy(base), source).task_space)  # the base must be valid (exit 2)
+    if not sets:
+        raise SweepError("give at least one --set KEY=VALUES")
     if seeds < 0:
         raise SweepError(f"--seeds {seeds}: expected 0 or more")
     axes = [parse_set(s) for s in sets]
@@ -351,7 +382,7 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
         _write_atomic(out / "sweep.json", json.dumps({
             "config": source, "base": base, "sets": sets, "seeds": seeds, "duration": duration, "chunk": chunk,
             "grid": {a.key: [_fmt(v) for v in a.values] for a in axes}, "variants": len(todo_all),
-            "versions": _versions()}, indent=1) + "\n")
+            "error_bound": error_bound, "error_bound_unit": unit, "versions": _versions()}, indent=1) + "\n")
     columns = _columns(axes)
     pending = [(n, c) for n, c in enumerate(chunks) if not (chunk_dir / f"chunk-{n:06d}.csv").exists()]
     start = time.perf_counter()
@@ -370,9 +401,24 @@ def sweep(config_path: str, sets: list[str], *, seeds: int = 0, duration: float 
         _run_local(pending, base, source, axes, duration, done)
     wall = time.perf_counter() - start
     parts = [(chunk_dir / f"chunk-{n:06d}.csv").read_text() for n in range(len(chunks))]
-    _write_atomic(out / "results.csv", _csv([], columns, header=True) + "".join(parts))
+    rows = list(csv.DictReader(io.StringIO("".join(parts)), fieldnames=columns))
+    extra = [OUTCOME_COLUMN]
+    for v, row in zip(todo_all, rows):  # the chunks hold the variants in order
+        row[OUTCOME_COLUMN] = outcome(row, error_bound)
+        if conditions is not None:
+            cond = conditions(config.parse(variant_raw(base, axes, v, duration), source))
+            row.update(cond)
+            extra += [c for c in cond if c not in extra]
+    _write_atomic(out / "results.csv", _csv(rows, columns + extra, header=True))
     return SweepSummary(len(todo_all), sum(len(c) for _, c in pending), ticks, wall, out / "results.csv", out,
-                        tuple(axes), base, source, duration)
+                        tuple(axes), base, source, duration, error_bound, unit)
+
+
+def _error_bound(value, where: str) -> float:
+    bound = value if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    if not (math.isfinite(bound) and bound > 0):
+        raise SweepError(f"{where} {value!r}: expected a number > 0 (the metrics' unit, deg or mm)")
+    return float(bound)
 
 
 def _read_yaml(path) -> Any:
@@ -384,12 +430,13 @@ def _read_yaml(path) -> Any:
         raise SweepError(f"{path}: cannot read ({exc})") from None
 
 
-SWEEP_FILE_KEYS = ("config", "set", "fixed", "seeds", "duration", "notes")
+SWEEP_FILE_KEYS = ("config", "set", "fixed", "seeds", "duration", "error_bound", "notes")
 
 
 def _sweep_file(path, spec: dict, sets: list[str], seeds: int, duration: float | None):
     """A sweep file: ``config`` (the base scenario, relative to the file), ``fixed`` (KEY=VALUE set on the
-    base first), ``set`` (the axes; --set on the command line adds more), ``seeds``, ``duration``."""
+    base first), ``set`` (the axes; --set on the command line adds more), ``seeds``, ``duration``,
+    ``error_bound`` (read by ``sweep``)."""
     bad = sorted(set(spec) - set(SWEEP_FILE_KEYS))
     if bad:
         raise SweepError(f"{path}: unknown keys {bad} (a sweep file has {', '.join(SWEEP_FILE_KEYS)})")
