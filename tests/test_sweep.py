@@ -1,9 +1,11 @@
-"""elsync sweep: grid syntax, one row per variant equal to elsync sim of that variant, random delays in
-their bounds, divergence flagged alone, resume after a kill, and the same results on a Dask cluster."""
+"""elsync sweep: grid syntax, one row per variant equal to elsync sim of that variant, its outcome against the
+error bound, its gain conditions as check-gains decides them, random delays in their bounds, divergence flagged
+alone, resume after a kill, and the same results on a Dask cluster."""
 from __future__ import annotations
 
 import copy
 import csv
+import json
 import math
 import subprocess
 import sys
@@ -15,11 +17,12 @@ import yaml
 
 from elsync_rt import config
 from elsync_rt import metrics
+from elsync_rt.analysis import gaincheck
 from elsync_rt.models.signals import eval_scalar, rate_bound
 from elsync_rt.sim import engine
 from elsync_rt.sim.sweep import (
-    METRIC_COLUMNS, SweepError, apply, parse_set, parse_values, random_delays, sweep, variant_raw,
-    variants,
+    ABOVE_BOUND, CONVERGED, DEFAULT_ERROR_BOUND, DIVERGED, METRIC_COLUMNS, OUTCOME_COLUMN, SweepError, apply,
+    outcome, parse_set, parse_values, random_delays, sweep, variant_raw, variants,
 )
 
 from conftest import CONFIGS
@@ -95,7 +98,7 @@ def test_bad_key_or_values_exit_2_with_one_line(tmp_path, args, match):
 def k3_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     summary = sweep(str(CH3), ["gains.k3=20,90", "alpha=0.01,0.5"], duration=DURATION, out_dir=str(out), chunk=3,
-                    quiet=True)
+                    quiet=True, conditions=gaincheck.condition_columns)  # as elsync sweep does
     return out, summary
 
 
@@ -103,7 +106,9 @@ def test_results_have_one_row_per_variant_with_the_documented_columns(k3_sweep):
     out, summary = k3_sweep
     rows = _rows(out / "results.csv")
     assert summary.variants == len(rows) == 4
-    assert list(rows[0]) == ["gains.k3", "alpha", "seed", *METRIC_COLUMNS]
+    links = [f"{l['from']}->{l['to']}" for l in yaml.safe_load(CH3.read_text())["links"]]
+    conditions = [f"cond_{kind}[{link}]" for link in links for kind in ("d", "k3", "k5")]
+    assert list(rows[0]) == ["gains.k3", "alpha", "seed", *METRIC_COLUMNS, OUTCOME_COLUMN, *conditions]
     assert [(r["gains.k3"], r["alpha"]) for r in rows] == [("20", "0.01"), ("20", "0.5"), ("90", "0.01"),
                                                            ("90", "0.5")]
     assert (out / "sweep.json").exists() and len(list((out / "chunks").glob("*.csv"))) == 2
@@ -134,6 +139,96 @@ def test_a_diverging_variant_stops_alone_and_is_flagged(tmp_path):
     ok, bad = _rows(tmp_path / "results.csv")
     assert ok["diverged"] == "false" and math.isfinite(float(ok["rms_e_last5s"]))
     assert bad["diverged"] == "true" and 0.0 < float(bad["diverged_at"]) < 0.5
+    assert bad[OUTCOME_COLUMN] == DIVERGED and ok[OUTCOME_COLUMN] != DIVERGED
+    assert not any(k.startswith("cond_") for k in ok)  # no conditions asked for: none tabulated
+
+
+def test_outcome_tells_divergence_from_an_error_above_the_bound():
+    assert outcome({"diverged": "true", "rms_e_last5s": "0.5"}, 10.0) == DIVERGED  # the engine's flag decides
+    assert outcome({"diverged": True, "rms_e_last5s": 0.5}, 10.0) == DIVERGED
+    assert outcome({"diverged": "false", "rms_e_last5s": "2800.0"}, 10.0) == ABOVE_BOUND
+    assert outcome({"diverged": "false", "rms_e_last5s": "nan"}, 10.0) == ABOVE_BOUND
+    assert outcome({"diverged": "false", "rms_e_last5s": "10.0"}, 10.0) == CONVERGED
+    assert outcome({"diverged": False, "rms_e_last5s": 1.6}, 10.0) == CONVERGED
+
+
+def test_the_outcome_column_follows_the_error_bound_and_sweep_json_states_it(k3_sweep, tmp_path):
+    out, summary = k3_sweep
+    rows = _rows(out / "results.csv")
+    assert summary.error_bound == DEFAULT_ERROR_BOUND and summary.unit == "deg"
+    spec = json.loads((out / "sweep.json").read_text())
+    assert spec["error_bound"] == DEFAULT_ERROR_BOUND and spec["error_bound_unit"] == "deg"
+    assert [r[OUTCOME_COLUMN] for r in rows] == [outcome(r, DEFAULT_ERROR_BOUND) for r in rows]
+    # a bound between the rows' errors splits them, from the same chunks (a resume re-tabulates)
+    rms = sorted(float(r["rms_e_last5s"]) for r in rows)
+    bound = (rms[0] + rms[-1]) / 2
+    copy_dir = tmp_path / "copy"
+    (copy_dir / "chunks").mkdir(parents=True)
+    (copy_dir / "sweep.json").write_text((out / "sweep.json").read_text().replace(
+        f'"error_bound": {DEFAULT_ERROR_BOUND}', f'"error_bound": {bound!r}'))
+    for f in (out / "chunks").glob("*.csv"):
+        (copy_dir / "chunks" / f.name).write_text(f.read_text())
+    again = sweep(None, [], resume=str(copy_dir), quiet=True)
+    got = {(r["gains.k3"], r["alpha"]): r[OUTCOME_COLUMN] for r in _rows(again.results)}
+    assert again.error_bound == bound and set(got.values()) == {CONVERGED, ABOVE_BOUND}
+    assert got == {(r["gains.k3"], r["alpha"]): CONVERGED if float(r["rms_e_last5s"]) <= bound else ABOVE_BOUND
+                   for r in rows}
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--error-bound", "0"], "--error-bound"),
+    (["--error-bound", "-3"], "--error-bound"),
+    (["--error-bound", "inf"], "--error-bound"),
+])
+def test_a_bad_error_bound_exits_2(tmp_path, args, match):
+    r = _elsync("sweep", str(CH3), "--set", "gains.k3=20", "--out", str(tmp_path / "s"), "--duration", "1", *args)
+    assert r.returncode == 2 and match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = _elsync("sweep", "--resume", str(tmp_path / "s"), "--error-bound", "5")
+    assert r.returncode == 2 and "--error-bound" in r.stderr, r.stderr
+
+
+def _check_gains_statuses(config_file: Path) -> dict[str, str]:
+    """``elsync check-gains``'s verdict per per-link condition, read from its printed report."""
+    r = _elsync("check-gains", str(config_file))
+    assert r.returncode == 0, r.stderr
+    out = {}
+    for line in r.stdout.splitlines():
+        status, _, rest = line.strip().partition("  ")
+        if status in ("holds", "fails") and rest.strip().startswith("link "):
+            link, _, statement = rest.strip()[len("link "):].partition(": ")
+            kind = next(k for k, s in gaincheck.LINK_CONDITIONS.items() if statement.startswith(s))
+            out[f"cond_{kind}[{link}]"] = status
+    return out
+
+
+def test_the_condition_columns_are_what_check_gains_prints_for_that_variant(k3_sweep, tmp_path):
+    """One column per checkable condition, holds/fails as `elsync check-gains` decides it on the variant's config
+    (k3 = 90 holds on some links and not on others; k5 fails everywhere with alpha = 0.01, holds nowhere)."""
+    out, _ = k3_sweep
+    rows = _rows(out / "results.csv")
+    for row in (rows[2], rows[3]):  # k3 = 90, alpha = 0.01 and 0.5
+        raw = yaml.safe_load(CH3.read_text())
+        raw["gains"]["k3"] = [90, 90]
+        raw["alpha"] = float(row["alpha"])
+        raw["duration"] = DURATION
+        variant = tmp_path / f"alpha{row['alpha']}.yaml"
+        variant.write_text(yaml.safe_dump(raw))
+        printed = _check_gains_statuses(variant)
+        tabulated = {k: v for k, v in row.items() if k.startswith("cond_")}
+        assert tabulated == printed and len(printed) == 3 * len(raw["links"])
+        assert {v for k, v in tabulated.items() if k.startswith("cond_k3")} == {"holds", "fails"}
+        assert all(v == "fails" for k, v in tabulated.items() if k.startswith("cond_k5"))
+
+
+def test_a_sweep_file_states_its_error_bound(tmp_path):
+    sweep_file = tmp_path / "k3.yaml"
+    sweep_file.write_text(f"config: {CH3}\nset: [gains.k3=20]\nduration: 1\nerror_bound: 2.5\n")
+    summary = sweep(str(sweep_file), [], out_dir=str(tmp_path / "s"), quiet=True)
+    assert summary.error_bound == 2.5
+    assert sweep(str(sweep_file), [], out_dir=str(tmp_path / "t"), quiet=True, error_bound=7.0).error_bound == 7.0
+    sweep_file.write_text(f"config: {CH3}\nset: [gains.k3=20]\nerror_bound: big\n")
+    with pytest.raises(SweepError, match="error_bound"):
+        sweep(str(sweep_file), [], out_dir=str(tmp_path / "u"), quiet=True)
 
 
 def test_resume_runs_only_the_missing_chunks(k3_sweep, tmp_path):
@@ -153,7 +248,7 @@ def test_the_same_sweep_on_a_local_dask_cluster_gives_identical_results(k3_sweep
     """A real LocalCluster with 2 worker processes (the cluster extra): every row identical to the in-process run."""
     out, _ = k3_sweep
     summary = sweep(str(CH3), ["gains.k3=20,90", "alpha=0.01,0.5"], duration=DURATION, out_dir=str(tmp_path),
-                    chunk=3, workers=2, quiet=True)
+                    chunk=3, workers=2, quiet=True, conditions=gaincheck.condition_columns)
     assert summary.variants == 4
     assert (tmp_path / "results.csv").read_text() == (out / "results.csv").read_text()
 

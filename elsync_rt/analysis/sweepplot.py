@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import config
+from .. import config, metrics
 from ..sim.sweep import (ABOVE_BOUND, CONVERGED, DEFAULT_ERROR_BOUND, DIVERGED, OUTCOME_COLUMN, Variant, outcome,
                          read_results, variant_raw)
 from . import gaincheck
@@ -85,7 +85,7 @@ def grid_conditions(rows: list[dict], axes, base: dict, source: str, duration: f
         cell = _cell(row, keys)
         values = tuple(m[x] for m, x in zip(by_float, cell))
         seed = int(row["seed"]) if str(row.get("seed", "")) != "" else None
-        scen = config.parse(variant_raw(copy.deepcopy(base), list(axes), Variant(0, values, seed), duration), source)
+        scen = config.parse(variant_raw(base, list(axes), Variant(0, values, seed), duration), source)
         theorem = scen.spec.theorem
         conds = gaincheck.check(scen)
         unchecked = sum(c.status == "not checkable" for c in conds)
@@ -119,7 +119,7 @@ def conditions_text(grid: ConditionGrid) -> list[str]:
     if grid.theorem is None:
         return ["the law states no gain conditions"]
     if not grid.kinds:
-        return [f"{grid.theorem}: no condition the configuration decides ({grid.unchecked} need the model bounds)"]
+        return [f"{grid.theorem}: no gain condition that this configuration decides"]
     n = len(grid.holds)
     lines = [f"{grid.theorem}'s checkable conditions on every link (sufficient, not necessary; "
              f"{grid.unchecked} more need the model bounds zeta, rho, m1, m2 and are not checked):"]
@@ -127,14 +127,14 @@ def conditions_text(grid: ConditionGrid) -> list[str]:
         where = grid.everywhere(kind)
         statement = gaincheck.LINK_CONDITIONS[kind]
         if where is None:
+            label = CONDITION_LABELS[kind]
             lines.append(f"  {statement}: holds in {grid.cells_holding(kind)} of {n} cells "
-                         f"(the line; {CONDITION_LABELS[kind]}+ / "
-                         f"{CONDITION_LABELS[kind]}- per cell)")
+                         f"(the line; {label}+ / {label}- per cell)")
         else:
             less = grid.less[kind]
             op = ("<" if less else ">") if where == "holds" else (">=" if less else "<=")
-            lines.append(f"  {statement}: {where.upper()} in every cell "
-                         f"({CONDITION_LHS.get(kind, 'lhs')} = {_range(grid.lhs[kind])} {op} {_range(grid.rhs[kind])})")
+            lines.append(f"  {statement}: {where.upper()} in every cell ({CONDITION_LHS.get(kind, 'lhs')} = "
+                         f"{_range(grid.lhs[kind])} {op} {_range(grid.rhs[kind])})")
     holding = sum(grid.all_hold(c) for c in grid.holds)
     lines.append(f"all of them hold in {holding} of {n} cells (hatched)" if holding else
                  f"all of them hold in NO cell of this grid: {grid.theorem} guarantees none of these runs")
@@ -228,14 +228,23 @@ def _cell_marks(grid: ConditionGrid, cell) -> str:
 def plot_sweep(out_dir: str | Path, rows: list[dict], axes, base: dict, source: str, duration: float | None,
                error_bound: float = DEFAULT_ERROR_BOUND, unit: str | None = None) -> list[Path]:
     """``map.png`` for two numeric swept axes, ``lines.png`` for one; returns the files written."""
-    Figure, Canvas = _mpl()
-    from .. import metrics
+    drawn = sweep_figure(rows, axes, base, source, duration, error_bound, unit)
+    if drawn is None:
+        return []
+    fig, name = drawn
+    path = Path(out_dir) / name
+    fig.savefig(path, dpi=120)
+    return [path]
 
+
+def sweep_figure(rows: list[dict], axes, base: dict, source: str, duration: float | None,
+                 error_bound: float = DEFAULT_ERROR_BOUND, unit: str | None = None):
+    """(the figure, its file name: map.png for two numeric axes, lines.png for one), or None for other grids."""
+    Figure, Canvas = _mpl()
     unit = unit or metrics.unit(config.parse(copy.deepcopy(base), source).task_space)
-    out = Path(out_dir)
     numeric = [a for a in axes if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in a.values)]
     if not ((len(axes) == 1 and numeric) or (len(axes) == 2 and len(numeric) == 2)):
-        return []
+        return None
     keys = [a.key for a in axes]
     values, cells = _grid(rows, keys)
     outcomes = cell_outcomes(rows, keys, error_bound)
@@ -334,9 +343,7 @@ def plot_sweep(out_dir: str | Path, rows: list[dict], axes, base: dict, source: 
              f"curves: mean sync error and rms |e| over the last 5 s ({unit})")
     fig.suptitle(_title(base, source, duration, unit, error_bound, shown), fontsize=10, y=0.985)
     fig.text(0.01, 0.015, "\n".join(text), fontsize=7.5, family="monospace", va="bottom")
-    written = [out / name]
-    fig.savefig(written[-1], dpi=120)
-    return written
+    return fig, name
 
 
 def _minor_label(v: float, _pos) -> str:
