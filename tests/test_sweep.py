@@ -305,3 +305,21 @@ def test_the_shipped_sweep_file_is_a_k3_by_delay_grid_of_ch3_sim():
     assert all(l["delay"]["freq"] == 1.0 and l["delay"]["mean"] == 0.5 for l in base["links"])  # d_ij = amp
     validate(base, source, axes, duration)
     assert (CONFIGS.parent / "docs" / "sweeps" / "ch3_k3_delay" / "map.png").exists()
+
+
+def test_the_shipped_results_tabulate_outcomes_and_conditions_as_their_readme_states():
+    docs = CONFIGS.parent / "docs" / "sweeps" / "ch3_k3_delay"
+    rows = _rows(docs / "results.csv")
+    spec = json.loads((docs / "sweep.json").read_text())
+    assert spec["error_bound"] == 10 and spec["error_bound_unit"] == "deg"
+    conds = [k for k in rows[0] if k.startswith("cond_")]
+    assert len(conds) == 3 * 5  # d, k3, k5 on each of ch3_sim's five links
+    assert all(r[k] == "fails" for r in rows for k in conds if k.startswith("cond_k5"))
+    k3_fails = [r for r in rows if any(r[k] == "fails" for k in conds if k.startswith("cond_k3"))]
+    converged = [r for r in rows if r[OUTCOME_COLUMN] == CONVERGED]
+    readme = (docs / "README.md").read_text()
+    assert f"{len(converged)} of the {len(rows)} runs converge" in readme
+    assert f"the k3 bound in {len(rows) - len(k3_fails)} of {len(rows)}" in readme
+    assert f"{sum(r in converged for r in k3_fails)} of them also fail the k3 bound" in readme
+    assert sorted(float(r["links[*].delay.amp"]) for r in rows if r[OUTCOME_COLUMN] == DIVERGED) == \
+        pytest.approx([0.02, 0.10, 0.18])
