@@ -254,77 +254,13 @@ def sweep_figure(rows: list[dict], axes, base: dict, source: str, duration: floa
     Canvas(fig)
     bottom = 0.1 + 0.026 * len(text)  # room for the conditions' lines under the axes
     ax = fig.add_axes([0.07, bottom, 0.55, 0.86 - bottom])
-    ax.set_facecolor("0.55")  # a diverged cell has no colour: grey under its marker
+    ax.set_facecolor("white" if len(axes) == 1 else "0.55")  # a diverged cell has no colour: grey on the map
     _outcome_legend(ax, unit, error_bound, on_white=len(axes) == 1)
     if len(axes) == 1:
-        (xs,) = values
-        ax.set_facecolor("white")
-        for column, label in (("mean_sync_err", f"mean sync error ({unit})"),
-                              ("rms_e_last5s", f"rms |e| last 5 s ({unit})")):
-            ax.plot(xs, [_mean(cells[(x,)], column) for x in xs], marker="o", ms=3, label=label)
-        rms = {(x,): _mean(cells[(x,)], "rms_e_last5s") for x in xs}
-        floor = np.nanmin([v for v in rms.values() if v > 0] or [1.0])
-        points = {c: (c[0], v if np.isfinite(v) and v > 0 else floor) for c, v in rms.items()}
-        _mark_outcomes(ax, points, outcomes, on_white=True)
-        for (x,), (px, py) in points.items():
-            if marks := _cell_marks(grid, (x,)):
-                ax.annotate(marks, (px, py), xytext=(0, 8), textcoords="offset points", ha="center", fontsize=7)
-        edges = _edges(xs)
-        for i, x in enumerate(xs):
-            if grid.all_hold((x,)):
-                ax.axvspan(edges[i], edges[i + 1], facecolor="none", hatch="//", edgecolor="0.4", lw=0)
-        for kind in grid.kinds:
-            if grid.everywhere(kind) is None:
-                colour = "black" if CONDITION_COLOURS.get(kind, "grey") == "white" else CONDITION_COLOURS[kind]
-                for i in range(len(xs) - 1):
-                    if grid.holds[(xs[i],)][kind] != grid.holds[(xs[i + 1],)][kind]:
-                        ax.axvline(edges[i + 1], color=colour, lw=2)
-                ax.plot([], [], color=colour, lw=2, label=f"{CONDITION_LABELS[kind]} condition: edge of where it "
-                        "holds")
-        ax.set_xscale("log" if _geometric(xs) else "linear")
-        ax.set_yscale("log")
-        ax.yaxis.set_major_formatter(lambda v, _: f"{v:g}")
-        ax.yaxis.set_minor_formatter(_minor_label)
-        ax.set_ylabel(unit)
-        ax.grid(True, alpha=0.3)
+        _draw_lines(ax, values[0], cells, outcomes, grid, unit)
         name = "lines.png"
     else:
-        xs, ys = values
-        z = np.array([[_mean(cells[(x, y)], "mean_sync_err") for x in xs] for y in ys])
-        from matplotlib.colors import LogNorm
-        from matplotlib.ticker import FuncFormatter
-
-        finite = z[np.isfinite(z) & (z > 0)]
-        norm = LogNorm(vmin=finite.min(), vmax=finite.max()) if finite.size else None
-        ex, ey = _edges(xs), _edges(ys)
-        mesh = ax.pcolormesh(ex, ey, np.ma.masked_invalid(z), norm=norm, cmap="viridis", shading="flat")
-        cax = fig.add_axes([0.635, bottom, 0.015, 0.86 - bottom])
-        bar = fig.colorbar(mesh, cax=cax, label=f"mean sync error ({unit}; runs that did not diverge)")
-        bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        bar.ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
-        _mark_outcomes(ax, {c: c for c in outcomes}, outcomes, on_white=False)
-        for (x, y) in cells:
-            if marks := _cell_marks(grid, (x, y)):
-                ax.annotate(marks, (x, y), xytext=(0, -11), textcoords="offset points", ha="center", fontsize=7,
-                            color="white")
-        from matplotlib.patches import Rectangle
-
-        for j, y in enumerate(ys):
-            for i, x in enumerate(xs):
-                if grid.all_hold((x, y)):
-                    ax.add_patch(Rectangle((ex[i], ey[j]), ex[i + 1] - ex[i], ey[j + 1] - ey[j], fill=False,
-                                           hatch="//", edgecolor="white", lw=0))
-        for kind in grid.kinds:
-            if grid.everywhere(kind) is None:
-                _draw_boundary(ax, xs, ys, ex, ey, {c: h[kind] for c, h in grid.holds.items()},
-                               CONDITION_COLOURS.get(kind, "grey"))
-                ax.plot([], [], color=CONDITION_COLOURS.get(kind, "grey"), lw=2,
-                        label=f"{CONDITION_LABELS[kind]} condition: edge of the cells where it holds")
-        ax.set_xscale("log" if _geometric(xs) else "linear")
-        ax.set_yscale("log" if _geometric(ys) else "linear")
-        ax.set_xlim(ex[0], ex[-1])
-        ax.set_ylim(ey[0], ey[-1])
-        _cell_ticks(ax.yaxis, ys)
+        _draw_map(fig, ax, values, cells, outcomes, grid, unit, bottom)
         ax.set_ylabel(axis_label(keys[1], base))
         name = "map.png"
     from matplotlib.patches import Patch
@@ -344,6 +280,80 @@ def sweep_figure(rows: list[dict], axes, base: dict, source: str, duration: floa
     fig.suptitle(_title(base, source, duration, unit, error_bound, shown), fontsize=10, y=0.985)
     fig.text(0.01, 0.015, "\n".join(text), fontsize=7.5, family="monospace", va="bottom")
     return fig, name
+
+
+def _draw_lines(ax, xs, cells, outcomes, grid: ConditionGrid, unit: str) -> None:
+    """One swept axis: the two errors against it, each value's outcome on the rms curve."""
+    for column, label in (("mean_sync_err", f"mean sync error ({unit})"),
+                          ("rms_e_last5s", f"rms |e| last 5 s ({unit})")):
+        ax.plot(xs, [_mean(cells[(x,)], column) for x in xs], marker="o", ms=3, label=label)
+    rms = {(x,): _mean(cells[(x,)], "rms_e_last5s") for x in xs}
+    # a diverged cell has no rms to sit on: its marker goes on the lowest one
+    floor = np.nanmin([v for v in rms.values() if v > 0] or [1.0])
+    points = {c: (c[0], v if np.isfinite(v) and v > 0 else floor) for c, v in rms.items()}
+    _mark_outcomes(ax, points, outcomes, on_white=True)
+    for (x,), (px, py) in points.items():
+        if marks := _cell_marks(grid, (x,)):
+            ax.annotate(marks, (px, py), xytext=(0, 8), textcoords="offset points", ha="center", fontsize=7)
+    edges = _edges(xs)
+    for i, x in enumerate(xs):
+        if grid.all_hold((x,)):
+            ax.axvspan(edges[i], edges[i + 1], facecolor="none", hatch="//", edgecolor="0.4", lw=0)
+    for kind in grid.kinds:
+        if grid.everywhere(kind) is None:
+            colour = CONDITION_COLOURS.get(kind, "grey")
+            colour = "black" if colour == "white" else colour  # white vanishes on the white axes
+            for i in range(len(xs) - 1):
+                if grid.holds[(xs[i],)][kind] != grid.holds[(xs[i + 1],)][kind]:
+                    ax.axvline(edges[i + 1], color=colour, lw=2)
+            ax.plot([], [], color=colour, lw=2, label=f"{CONDITION_LABELS[kind]} condition: edge of where it "
+                    "holds")
+    ax.set_xscale("log" if _geometric(xs) else "linear")
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(lambda v, _: f"{v:g}")
+    ax.yaxis.set_minor_formatter(_minor_label)
+    ax.set_ylabel(unit)
+    ax.grid(True, alpha=0.3)
+
+
+def _draw_map(fig, ax, values, cells, outcomes, grid: ConditionGrid, unit: str, bottom: float) -> None:
+    """Two swept axes: the mean sync error per cell, its outcome, the conditions' boundaries and marks."""
+    xs, ys = values
+    z = np.array([[_mean(cells[(x, y)], "mean_sync_err") for x in xs] for y in ys])
+    from matplotlib.colors import LogNorm
+    from matplotlib.ticker import FuncFormatter
+
+    finite = z[np.isfinite(z) & (z > 0)]
+    norm = LogNorm(vmin=finite.min(), vmax=finite.max()) if finite.size else None
+    ex, ey = _edges(xs), _edges(ys)
+    mesh = ax.pcolormesh(ex, ey, np.ma.masked_invalid(z), norm=norm, cmap="viridis", shading="flat")
+    cax = fig.add_axes([0.635, bottom, 0.015, 0.86 - bottom])
+    bar = fig.colorbar(mesh, cax=cax, label=f"mean sync error ({unit}; runs that did not diverge)")
+    bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    bar.ax.yaxis.set_minor_formatter(FuncFormatter(_minor_label))
+    _mark_outcomes(ax, {c: c for c in outcomes}, outcomes, on_white=False)
+    for (x, y) in cells:
+        if marks := _cell_marks(grid, (x, y)):
+            ax.annotate(marks, (x, y), xytext=(0, -11), textcoords="offset points", ha="center", fontsize=7,
+                        color="white")
+    from matplotlib.patches import Rectangle
+
+    for j, y in enumerate(ys):
+        for i, x in enumerate(xs):
+            if grid.all_hold((x, y)):
+                ax.add_patch(Rectangle((ex[i], ey[j]), ex[i + 1] - ex[i], ey[j + 1] - ey[j], fill=False,
+                                       hatch="//", edgecolor="white", lw=0))
+    for kind in grid.kinds:
+        if grid.everywhere(kind) is None:
+            _draw_boundary(ax, xs, ys, ex, ey, {c: h[kind] for c, h in grid.holds.items()},
+                           CONDITION_COLOURS.get(kind, "grey"))
+            ax.plot([], [], color=CONDITION_COLOURS.get(kind, "grey"), lw=2,
+                    label=f"{CONDITION_LABELS[kind]} condition: edge of the cells where it holds")
+    ax.set_xscale("log" if _geometric(xs) else "linear")
+    ax.set_yscale("log" if _geometric(ys) else "linear")
+    ax.set_xlim(ex[0], ex[-1])
+    ax.set_ylim(ey[0], ey[-1])
+    _cell_ticks(ax.yaxis, ys)
 
 
 def _minor_label(v: float, _pos) -> str:
