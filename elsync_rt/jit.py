@@ -363,3 +363,20 @@ def cached(dispatcher) -> bool:
 
 def all_cached(dispatchers) -> bool:
     return all(cached(d) for d in dispatchers)
+
+
+def specialized(dispatcher, args, literal_positions):
+    """The compiled version of ``dispatcher`` for ``args`` with the arguments at ``literal_positions`` typed by
+    their value (``numba.literally``): its entry point, to call with the same values.
+
+    A loop that takes the law's id and the model's kind as literals is compiled for that law and model
+    alone: numba prunes the other branches of the inlined dispatch before typing them, so a first run
+    compiles one law and one model, and an edit of one law's file leaves the other laws' loops cached.
+    Called through the dispatcher instead, every call would re-enter numba's typing to find the literal
+    version (``Dispatcher._compile_for_args``); the entry point is the compiled function's own wrapper.
+    """
+    from numba import typeof
+    from numba.core import types
+
+    sig = tuple(types.literal(a) if i in literal_positions else typeof(a) for i, a in enumerate(args))
+    return dispatcher.compile(sig)

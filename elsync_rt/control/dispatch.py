@@ -1,16 +1,20 @@
-"""The compiled law dispatch: one branch per built-in law, by ``LawSpec.law_id``.
+"""The compiled law dispatch: the built-in laws by ``LawSpec.law_id``.
 
-The simulator's loop calls ``law_init`` / ``law_step`` with the law's id;
-numba compiles (and caches) one loop that serves every law here. A law
-without a branch runs on a copy of the loop (or of the controller's entry)
-compiled for it alone (``for_law``), so a branch is an optimisation (on-disk
-cache), not a requirement.
+``law_init`` / ``law_step`` (and the trajectory-sharing pair) take the law's id. In compiled code whose
+``law_id`` is a literal (the simulator's loop: ``numba.literally``, called through ``jit.specialized``)
+they are that law's kernels alone, so a loop is compiled, and cached, per law: a first run compiles the
+law it runs, and an edit of one law's file leaves the other laws' loops in the cache. With an id known
+only at run time they branch over every built-in law. A law without a branch (a plug-in) runs on a copy
+of the loop (or of the controller's entry) compiled for it alone (``for_law``), so a branch is an
+optimisation (on-disk cache), not a requirement.
 """
 from __future__ import annotations
 
 import types
 
 from numba import njit
+from numba.core import types as nbtypes
+from numba.extending import overload
 
 from . import ch3_adaptive, ch4_robust, ch5_redundant
 from .law import LawOutput, LawParams, LawState, PeerInputs
@@ -18,8 +22,9 @@ from .law import LawOutput, LawParams, LawState, PeerInputs
 from ..jit import kernel
 
 
+# One branch per built-in law, for a ``law_id`` known only at run time (and for calls from Python).
 @kernel(inline=True)
-def law_init(law_id, t, y, h, p, s):
+def _law_init_branches(law_id, t, y, h, p, s):
     if law_id == 0:
         ch3_adaptive.init(t, y, h, p, s)
     elif law_id == 1:
@@ -31,7 +36,7 @@ def law_init(law_id, t, y, h, p, s):
 
 
 @kernel(inline=True)
-def law_step(law_id, t, y, h, peers, p, s, o):
+def _law_step_branches(law_id, t, y, h, peers, p, s, o):
     if law_id == 0:
         ch3_adaptive.step(t, y, h, peers, p, s, o)
     elif law_id == 1:
@@ -46,8 +51,8 @@ def law_step(law_id, t, y, h, peers, p, s, o):
 
 
 @kernel(inline=True)
-def law_desired(law_id, t, p, s):
-    """The law's ``desired`` (``LawSpec.desired``): the trajectory's part of a tick."""
+def _law_desired_branches(law_id, t, p, s):
+    """``law_desired``'s branches."""
     if law_id == 0 or law_id == 1:
         ch3_adaptive.desired(t, p, s)
     elif law_id == 2 or law_id == 3:
@@ -57,8 +62,8 @@ def law_desired(law_id, t, p, s):
 
 
 @kernel(inline=True)
-def law_step_given_desired(law_id, t, y, h, peers, p, s, o):
-    """``law_step`` after ``law_desired`` (``LawSpec.step_given_desired``)."""
+def _law_step_given_desired_branches(law_id, t, y, h, peers, p, s, o):
+    """``law_step_given_desired``'s branches."""
     if law_id == 0:
         ch3_adaptive.step_given_desired(t, y, h, peers, p, s, o)
     elif law_id == 1:
@@ -69,6 +74,82 @@ def law_step_given_desired(law_id, t, y, h, peers, p, s, o):
         ch4_robust.step_task_given_desired(t, y, h, peers, p, s, o)
     elif law_id == 4:
         ch5_redundant.step_given_desired(t, y, h, peers, p, s, o)
+
+
+#: each built-in law's kernels by ``law_id`` (``LawSpec.law_id``, the registry's order)
+_INIT = (ch3_adaptive.init, ch3_adaptive.init_velocity_form, ch4_robust.init, ch4_robust.init, ch5_redundant.init)
+_STEP = (ch3_adaptive.step, ch3_adaptive.step_velocity_form, ch4_robust.step, ch4_robust.step_task,
+         ch5_redundant.step)
+_DESIRED = (ch3_adaptive.desired, ch3_adaptive.desired, ch4_robust.desired, ch4_robust.desired,
+            ch5_redundant.desired)
+_STEP_GIVEN_DESIRED = (ch3_adaptive.step_given_desired, ch3_adaptive.step_velocity_form_given_desired,
+                       ch4_robust.step_given_desired, ch4_robust.step_task_given_desired,
+                       ch5_redundant.step_given_desired)
+
+
+def law_init(law_id, t, y, h, p, s):
+    """The law's ``init`` (``LawSpec.init``). Compiled code with a literal ``law_id`` (``numba.literally``)
+    compiles that law's kernel alone; with any other ``law_id``, a branch per law."""
+    _law_init_branches(law_id, t, y, h, p, s)
+
+
+def law_step(law_id, t, y, h, peers, p, s, o):
+    """The law's ``step`` (``LawSpec.step``), as ``law_init``."""
+    _law_step_branches(law_id, t, y, h, peers, p, s, o)
+
+
+def law_desired(law_id, t, p, s):
+    """The law's ``desired`` (``LawSpec.desired``): the trajectory's part of a tick, as ``law_init``."""
+    _law_desired_branches(law_id, t, p, s)
+
+
+def law_step_given_desired(law_id, t, y, h, peers, p, s, o):
+    """``law_step`` after ``law_desired`` (``LawSpec.step_given_desired``), as ``law_init``."""
+    _law_step_given_desired_branches(law_id, t, y, h, peers, p, s, o)
+
+
+def _literal_law(law_id):
+    """The built-in law a literal ``law_id`` names, or None (a value known only at run time)."""
+    if isinstance(law_id, nbtypes.IntegerLiteral) and 0 <= law_id.literal_value < len(_STEP):
+        return law_id.literal_value
+    return None
+
+
+@overload(law_init, prefer_literal=True, jit_options={"_nrt": False})
+def _law_init_compiled(law_id, t, y, h, p, s):
+    lit = _literal_law(law_id)
+    fn = _INIT[lit] if lit is not None else None
+    if fn is not None:
+        return lambda law_id, t, y, h, p, s: fn(t, y, h, p, s)
+    return lambda law_id, t, y, h, p, s: _law_init_branches(law_id, t, y, h, p, s)
+
+
+@overload(law_step, prefer_literal=True, jit_options={"_nrt": False})
+def _law_step_compiled(law_id, t, y, h, peers, p, s, o):
+    lit = _literal_law(law_id)
+    fn = _STEP[lit] if lit is not None else None
+    if fn is not None:
+        return lambda law_id, t, y, h, peers, p, s, o: fn(t, y, h, peers, p, s, o)
+    return lambda law_id, t, y, h, peers, p, s, o: _law_step_branches(law_id, t, y, h, peers, p, s, o)
+
+
+@overload(law_desired, prefer_literal=True, jit_options={"_nrt": False})
+def _law_desired_compiled(law_id, t, p, s):
+    lit = _literal_law(law_id)
+    fn = _DESIRED[lit] if lit is not None else None
+    if fn is not None:
+        return lambda law_id, t, p, s: fn(t, p, s)
+    return lambda law_id, t, p, s: _law_desired_branches(law_id, t, p, s)
+
+
+@overload(law_step_given_desired, prefer_literal=True, jit_options={"_nrt": False})
+def _law_step_given_desired_compiled(law_id, t, y, h, peers, p, s, o):
+    lit = _literal_law(law_id)
+    fn = _STEP_GIVEN_DESIRED[lit] if lit is not None else None
+    if fn is not None:
+        return lambda law_id, t, y, h, peers, p, s, o: fn(t, y, h, peers, p, s, o)
+    return lambda law_id, t, y, h, peers, p, s, o: _law_step_given_desired_branches(law_id, t, y, h, peers, p, s,
+                                                                                    o)
 
 
 @njit(cache=True)
@@ -125,4 +206,23 @@ def for_law(fn, spec, **jit_options):
             step_(t, y, h, peers, p, s, o)
 
         entries = _copies[key] = (plugin_init, plugin_step)
-    return recompiled(fn, spec.name, {"law_init": entries[0], "law_step": entries[1]}, **jit_options)
+    # the plug-in's kernels in place of the dispatch; it has no trajectory share (``LawSpec.desired``) and no
+    # branches to prune (``numba.literally``)
+    return recompiled(fn, spec.name, {"law_init": entries[0], "law_step": entries[1], "law_desired": _no_desired,
+                                      "law_step_given_desired": _no_step, "literally": not_literal}, **jit_options)
+
+
+@njit(inline="always")
+def _no_desired(law_id, t, p, s):
+    pass
+
+
+@njit(inline="always")
+def _no_step(law_id, t, y, h, peers, p, s, o):
+    pass
+
+
+@njit(inline="always")
+def not_literal(x):
+    """``numba.literally`` in a plug-in law's copy: it has no branches to prune, and is compiled once."""
+    return x

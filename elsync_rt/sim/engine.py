@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import literally, njit
 
 from .. import models
 from ..config import Scenario
@@ -34,7 +34,7 @@ from ..models.signals import TERM_AMP, TERM_WIDTH, eval_scalar
 from ..models.smallmat import tmatvec_into
 from ..net.delay import GAP_SEARCH_TICKS, sample_delayed
 
-from ..jit import kernel
+from ..jit import kernel, specialized
 
 
 class Plant(NamedTuple):
@@ -385,6 +385,8 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
     """
+    literally(law_id)
+    literally(kind)
     pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v, row, slot)
     n_agents = w.q.shape[0]
     m = w.peer_e.shape[1]
@@ -495,6 +497,8 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
 
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
+    literally(law_id)
+    literally(kind)
     ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
                           plant, net, dist, params, states, outs, rec, scratch, v, row, slot)
 
@@ -504,7 +508,8 @@ def _loop_for(spec: LawSpec):
     if spec.law_id >= 0:
         return _simulate
     run = dispatch.for_law(_run_variant, spec)  # with reference counts: a plug-in law may allocate
-    return dispatch.recompiled(_simulate, spec.name, {"_run_variant": run}, nogil=True)
+    return dispatch.recompiled(_simulate, spec.name, {"_run_variant": run, "literally": dispatch.not_literal},
+                               nogil=True)
 
 
 @dataclass
@@ -701,6 +706,8 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
     args = (spec.law_id, share, measure, spec.commands_force, task, record_all, info.kind, scen0.dt, n_ticks,
             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
     # compile (or load the cache) outside the timing: a variant of 0 ticks
+    if spec.law_id >= 0:
+        loop = specialized(loop, (*args, 0, 0, 0), (0, 6))
     loop(*args[:8], 0, *args[9:], 0, 0, 0)
     order = itertools.count()
     reduced: list = [None] * n_var
