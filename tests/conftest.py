@@ -158,8 +158,13 @@ def pytest_collection_modifyitems(config, items):
                     funcs += [d.func for d in defs]
             if _starts_agents([f for f in funcs if f is not None], lambda fn: getattr(fn, "__globals__", {})):
                 item.add_marker(pytest.mark.live)
-        if item.get_closest_marker("live") is not None and "compiled_kernels" not in item.fixturenames:
-            item.fixturenames.insert(0, "compiled_kernels")  # before its module's fixtures start agents
+        if item.get_closest_marker("live") is not None:
+            if "compiled_kernels" not in item.fixturenames:
+                item.fixturenames.insert(0, "compiled_kernels")  # before its module's fixtures start agents
+            # under pytest-xdist (``--dist loadgroup``) every live test runs in one worker, one after the
+            # other: a live test's agents share the machine with at most one other worker's test, the busy
+            # machine the live tests' thresholds allow for, never with another live test's agents
+            item.add_marker(pytest.mark.xdist_group("live"))
 
 
 @pytest.hookimpl(hookwrapper=True)
