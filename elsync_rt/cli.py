@@ -108,15 +108,14 @@ def cmd_sim(args) -> int:
 def _say_if_cold_sim(scen) -> None:
     """A line before a first run's compile of the simulator's loop (numba's cache holds none for these
     sources): it takes a minute or more, once."""
-    from . import jit
     from .sim import engine
 
     if scen.spec.law_id < 0:
         print(f"compiling the simulator's loop for the plug-in law {scen.law} (each run: a plug-in law's loop "
               "is not cached)...", file=sys.stderr, flush=True)
-    elif not jit.cached(engine._simulate):
-        print("compiling the simulator's loop for this machine (first run only, a minute or two on 2 cores; "
-              "later runs load it from numba's cache)...", file=sys.stderr, flush=True)
+    elif not engine.loop_is_cached(scen):
+        print(f"compiling the simulator's loop for the law {scen.law} on the {scen.model} model (first run only, "
+              "about a minute on 2 cores; later runs load it from numba's cache)...", file=sys.stderr, flush=True)
 
 
 def _precompile(scen) -> None:

@@ -323,7 +323,7 @@ def install(root=None):
     return True
 
 
-def kernel(fn=None, *, inline: bool = False):
+def kernel(fn=None, *, inline: bool = False, nogil: bool = False):
     """``numba.njit(cache=True)`` compiled without reference counting: the allocation-free hot path.
 
     numba increfs every array of every argument on entry to a function and decrefs it on exit
@@ -342,21 +342,31 @@ def kernel(fn=None, *, inline: bool = False):
     options = dict(cache=True, _nrt=False)
     if inline:
         options["inline"] = "always"
+    if nogil:  # it releases the GIL: threads run it on every core
+        options["nogil"] = True
     if fn is None:
         return lambda f: numba.njit(**options)(f)
     return numba.njit(**options)(fn)
 
 
-def cached(dispatcher) -> bool:
+def cached(dispatcher, literals: dict | None = None) -> bool:
     """Whether numba's on-disk cache holds a current compiled version of ``dispatcher`` (a ``cache=True``
-    njit function): its index file exists and its stamp is the sources' (``install``'s locator). Cheap (one
-    small file read), for saying "compiling ..." before a first call that would compile; False if unknown."""
+    njit function): its index file exists and its stamp is the sources' (``install``'s locator); with
+    ``literals`` ({argument position: value}), a version compiled for those literal values (``specialized``).
+    Cheap (one small file read), for saying "compiling ..." before a first call that would compile; False if
+    unknown."""
     cache = getattr(dispatcher, "_cache", None)
     index = getattr(getattr(cache, "_cache_file", None), "_load_index", None)
     if index is None:
         return False
     try:
-        return bool(index())
+        overloads = index()
+        if not literals:
+            return bool(overloads)
+        from numba.core import types
+
+        want = {i: types.literal(v) for i, v in literals.items()}
+        return any(all(len(key[0]) > i and key[0][i] == t for i, t in want.items()) for key in overloads)
     except Exception:  # noqa: BLE001 - an unreadable index is a cold one
         return False
 
@@ -370,8 +380,8 @@ def specialized(dispatcher, args, literal_positions):
     their value (``numba.literally``): its entry point, to call with the same values.
 
     A loop that takes the law's id and the model's kind as literals is compiled for that law and model
-    alone: numba prunes the other branches of the inlined dispatch before typing them, so a first run
-    compiles one law and one model, and an edit of one law's file leaves the other laws' loops cached.
+    alone (``control.dispatch``; numba prunes the other branches of the models' inlined dispatch before
+    typing them), so a first run compiles one law and one model, and so does the first run after an edit.
     Called through the dispatcher instead, every call would re-enter numba's typing to find the literal
     version (``Dispatcher._compile_for_args``); the entry point is the compiled function's own wrapper.
     """

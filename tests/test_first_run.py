@@ -24,7 +24,7 @@ def test_an_empty_cache_is_cold_and_the_sim_says_it_compiles_once(tmp_path):
     r = subprocess.run([sys.executable, "-c", _COLD_PROBE, str(CONFIGS / "ch3_sim.yaml")], capture_output=True,
                        text=True, env=env, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert "compiling the simulator's loop for this machine (first run only" in r.stderr
+    assert "compiling the simulator's loop for the law adaptive on the planar2 model (first run only" in r.stderr
     assert "tick cold: True" in r.stderr
     assert not list((tmp_path / "empty").rglob("engine.*.nbc"))  # the simulator's loop was not compiled
 
@@ -35,9 +35,23 @@ def test_a_cached_simulator_is_not_announced(capsys):
     from elsync_rt.sim import engine
 
     simulated("ch3_sim")  # compiled (or loaded) and on disk
-    assert jit.cached(engine._simulate)
+    assert jit.cached(engine._simulate) and engine.loop_is_cached(config.load(CONFIGS / "ch3_sim.yaml"))
     _say_if_cold_sim(config.load(CONFIGS / "ch3_sim.yaml"))
     assert "compiling" not in capsys.readouterr().err
+
+
+def test_the_simulators_loop_is_cached_per_law_and_model():
+    """The loop is compiled by the law's id and the model's kind (``jit.specialized``): the cache check asks for
+    that version, not for any version of the loop."""
+    from elsync_rt import config, jit
+    from elsync_rt.sim import engine
+
+    simulated("ch3_sim")
+    scen = config.load(CONFIGS / "ch3_sim.yaml")
+    law, kind = scen.spec.law_id, scen.model_info.kind
+    assert jit.cached(engine._simulate, {0: law, 6: kind})
+    assert not jit.cached(engine._simulate, {0: law, 6: 99})  # no model has kind 99
+    assert not jit.cached(engine._simulate, {0: 99, 6: kind})
 
 
 def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
@@ -49,7 +63,9 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     monkeypatch.setattr(precompile, "cold", lambda touch=False: True)
     monkeypatch.setattr(precompile, "_stderr_line", lines.append)
     precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
-    assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 4 steps; first run")
-    assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 3 steps; first run")
+    assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/3", "[2/3", "[3/3"]
+    # cold on 2 cores or more: the drain and the simulated device in a second process, beside the core
+    assert ("in a second process" in lines[1]) == ((os.cpu_count() or 1) > 1)
     assert "later runs load it from the cache" in lines[-1]
     assert not cold()  # what it compiled is on disk

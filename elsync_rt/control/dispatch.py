@@ -3,7 +3,8 @@
 ``law_init`` / ``law_step`` (and the trajectory-sharing pair) take the law's id. In compiled code whose
 ``law_id`` is a literal (the simulator's loop: ``numba.literally``, called through ``jit.specialized``)
 they are that law's kernels alone, so a loop is compiled, and cached, per law: a first run compiles the
-law it runs, and an edit of one law's file leaves the other laws' loops in the cache. With an id known
+law it runs, and a run after an edit of a law recompiles the loop of the law it runs, not every law's
+(each is recompiled when it is next used). With an id known
 only at run time they branch over every built-in law. A law without a branch (a plug-in) runs on a copy
 of the loop (or of the controller's entry) compiled for it alone (``for_law``), so a branch is an
 optimisation (on-disk cache), not a requirement.

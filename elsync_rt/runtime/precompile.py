@@ -8,6 +8,8 @@ says so and shows its steps (``progress``); ``cold`` tells cheaply whether it wi
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
 import sys
 import time
 
@@ -40,18 +42,26 @@ def cold(touch: bool = False) -> bool:
     return not all_cached(key_kernels(touch))
 
 
-def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None) -> None:
+def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, parallel: bool | None = None) -> None:
     """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
     the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop; with
     ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``fastloop.compile_touch_loop``).
 
-    ``progress``: a callable taking one line, called before each step ("[2/5] the compiled drain") when the
+    On a cold cache with more than one core (``parallel`` None), the drain, the inbox and the simulated device
+    compile in a second process while this one compiles the core (they share no compiled code; the loop,
+    which calls both, then loads them from the cache): on 2 cores that takes the first compile from about
+    150 s to about 100 s.
+
+    ``progress``: a callable taking one line, called before each step ("[2/5] the compiled loop") when the
     cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
     want_touch = touch if touch is not None else any(x.device.type == "touch" for x in scen.agents)
     sim_dev = scen.agents[0].device.type == "sim"
-    n_steps = 2 + 2 * int(sim_dev) + int(bool(want_touch))
+    is_cold = cold(want_touch)
+    if parallel is None:
+        parallel = is_cold and (os.cpu_count() or 1) > 1
+    n_steps = 2 + int(sim_dev) + int(bool(want_touch))
     if progress == "auto":
-        progress = _stderr_line if cold(want_touch) else None
+        progress = _stderr_line if is_cold else None
         if progress is not None:
             progress(f"compiling the agents' 1 kHz tick for this machine ({scen.law}, {n_steps} steps; first run "
                      "only, a minute or two on 2 cores; later runs load it from numba's cache)...")
@@ -63,61 +73,100 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None) ->
         if progress is not None:
             progress(f"  [{done[0]}/{n_steps}] {what} ({time.monotonic() - t_start:.0f} s)")
 
-    step("the tick's core: peer reads, the law, log rows, samples")
-    a = scen.agents[0]
-    ctl = AgentController(scen, a.id)
-    spec = ctl.spec
-    m, n = scen.error_dim, scen.model_info.n_dof
-    q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of chapter 5)
-    links = [scen.links[l] for l in ctl.in_links]
-    joint_map = bool(spec.commands_force)
-    width = (3 if spec.has_rf else 2) * m
-    store = new_store(1, 16, width)
-    core = TickCore(ctl, links, store, [0] * len(links), sync=True, y=np.zeros(m), q_buf=q0.copy(),
-                    law_reads_q=bool(spec.task_space and spec.measures == "q"),
-                    n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map, timeout_ns=1, dt_ns=1_000_000)
-    core.y[:] = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float))[:m] if spec.measures == "x" \
-        else q0[:m]
-    codec = wire.Codec(b"", m, spec.has_rf, [a.id + 1], self_id=a.id)
-    codec.guard.bind([a.id + 1])
-    codec.bind_seq([a.id + 1])
-    core.send_samples(codec, b"", [a.id + 1])
-    ctl.init(0.0, core.q if core.law_reads_q else core.y)
-    core.started()
-    core.run(scen.dt, 1_000_000, 0, 1_000_000)
-    core.run(1.3 * scen.dt, 1_300_000, 0)  # the off-nominal period's path
+    helper = None
+    if parallel:  # the drain, the inbox and the simulated device in a second process, meanwhile
+        helper = multiprocessing.get_context("spawn").Process(target=_compile_beside_the_core, args=(scen,),
+                                                              name="elsync-precompile")
+        helper.start()
+    step("the tick's core: peer reads, the law, log rows, samples"
+         + (" (and in a second process the compiled drain, the inbox and the simulated device)" if helper else ""))
+    parts = _Parts(scen)
+    parts.compile_core()
+    if helper is not None:
+        helper.join()  # a failure there is compiled again here, where its error shows
     step("the compiled drain and the inbox")
-    drain = FastDrain(codec, b"", [a.id + 1], store, 1)
-    drain.tick(None, 0, 0)  # max 0: reads nothing
-    spare = PeerInbox(0, m, spec.has_rf, 1_000_000, 4)
-    vals = np.zeros(width)
-    vals.flags.writeable = False  # as a decoded sample's (a view of its datagram)
-    spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, m), 0)
-    spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, m), 0)
-    spare.sample(0, 0.0, np.zeros(width))
-    if sim_dev:  # the simulated device's read / write kernels
+    drain = parts.compile_drain()
+    if sim_dev:  # the simulated device's read / write kernels, and the agents' loop in compiled code
         from .devicefactory import build_device
 
-        dev = build_device(scen, a)
+        step("the compiled 1 kHz loop, and the simulated device")
+        dev = build_device(scen, parts.agent)
         kernels = dev.loop_kernels(running=False) if hasattr(dev, "loop_kernels") else None
-        step("the compiled 1 kHz loop")
-        if kernels is not None:  # the agents' loop in compiled code (runtime.fastloop)
-            compile_loop(core, drain, kernels[2], dev.n, m)
-        step("the simulated device")
-        dev.start()
-        dev.read(np.zeros(dev.n))
-        dev.write(np.zeros(dev.n))
-        dev.set_state(q0)  # the barrier's placing of the plant
-        dev.set_disturbance(np.zeros(n))
-        dev.set_disturbance(None)
-        dev.stop()
+        if kernels is not None:  # runtime.fastloop
+            compile_loop(parts.core, drain, kernels[2], dev.n, parts.m)
+        _exercise_sim_device(dev, scen, parts.q0)
     if want_touch:
         from devices.touch import TouchDevice
 
         step("the Touch's compiled loop")
-        compile_touch_loop(core, drain, TouchDevice(), m)  # the Touch's loop (not started: nothing is opened)
+        compile_touch_loop(parts.core, drain, TouchDevice(), parts.m)  # the Touch's loop (not started: nothing opened)
     if progress is not None:
         progress(f"  done in {time.monotonic() - t_start:.0f} s; later runs load it from the cache")
+
+
+class _Parts:
+    """An agent's tick parts for ``scen``'s first agent, built as ``Agent`` builds them (no socket)."""
+
+    def __init__(self, scen: Scenario):
+        a = self.agent = scen.agents[0]
+        self.scen = scen
+        ctl = self.ctl = AgentController(scen, a.id)
+        spec = self.spec = ctl.spec
+        self.m = m = scen.error_dim
+        n = scen.model_info.n_dof
+        self.q0 = q0 = np.asarray(a.q0, dtype=float)  # not a singular pose (q = 0 is one for the arms of ch. 5)
+        links = [scen.links[l] for l in ctl.in_links]
+        joint_map = bool(spec.commands_force)
+        self.width = (3 if spec.has_rf else 2) * m
+        self.store = new_store(1, 16, self.width)
+        core = self.core = TickCore(ctl, links, self.store, [0] * len(links), sync=True, y=np.zeros(m),
+                                    q_buf=q0.copy(), law_reads_q=bool(spec.task_space and spec.measures == "q"),
+                                    n_cmd=n if joint_map else ctl.command.shape[0], joint_map=joint_map,
+                                    timeout_ns=1, dt_ns=1_000_000)
+        core.y[:] = models.fk(scen.model_info.kind, q0, np.asarray(a.geometry, float))[:m] if spec.measures == "x" \
+            else q0[:m]
+        codec = self.codec = wire.Codec(b"", m, spec.has_rf, [a.id + 1], self_id=a.id)
+        codec.guard.bind([a.id + 1])
+        codec.bind_seq([a.id + 1])
+        core.send_samples(codec, b"", [a.id + 1])
+
+    def compile_core(self) -> None:
+        self.ctl.init(0.0, self.core.q if self.core.law_reads_q else self.core.y)
+        self.core.started()
+        self.core.run(self.scen.dt, 1_000_000, 0, 1_000_000)
+        self.core.run(1.3 * self.scen.dt, 1_300_000, 0)  # the off-nominal period's path
+
+    def compile_drain(self) -> FastDrain:
+        drain = FastDrain(self.codec, b"", [self.agent.id + 1], self.store, 1)
+        drain.tick(None, 0, 0)  # max 0: reads nothing
+        spare = PeerInbox(0, self.m, self.spec.has_rf, 1_000_000, 4)
+        vals = np.zeros(self.width)
+        vals.flags.writeable = False  # as a decoded sample's (a view of its datagram)
+        spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, self.m), 0)
+        spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, self.m), 0)
+        spare.sample(0, 0.0, np.zeros(self.width))
+        return drain
+
+
+def _exercise_sim_device(dev, scen: Scenario, q0: np.ndarray) -> None:
+    """The simulated device's kernels, through the calls an agent makes (it ends stopped)."""
+    dev.start()
+    dev.read(np.zeros(dev.n))
+    dev.write(np.zeros(dev.n))
+    dev.set_state(q0)  # the barrier's placing of the plant
+    dev.set_disturbance(np.zeros(scen.model_info.n_dof))
+    dev.set_disturbance(None)
+    dev.stop()
+
+
+def _compile_beside_the_core(scen: Scenario) -> None:
+    """The second process of ``compile_kernels``: what shares no compiled code with the tick's core."""
+    from .devicefactory import build_device
+
+    parts = _Parts(scen)
+    parts.compile_drain()
+    if scen.agents[0].device.type == "sim":
+        _exercise_sim_device(build_device(scen, parts.agent), scen, parts.q0)
 
 
 def _stderr_line(line: str) -> None:

@@ -367,7 +367,7 @@ def _tabled(s, w, b, share):
                     w.reg_table[b] if share >= 2 else s.reg, s.vec, s.mat)
 
 
-@kernel
+@kernel(inline=True)  # into _simulate: one function for LLVM to optimize (a call had it optimize the loop twice)
 def _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
                  dist, params, states, outs, rec, scratch, v, row, slot):
     """Variant ``v`` of the batch (in the state and scratch ``row``, recorded in ``slot``) from start to end
@@ -385,8 +385,6 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     A kernel (``jit.kernel``): the views it cuts per agent-tick cost no reference counts. The records
     ``_variant`` and ``_law_records`` return are plain views, compiled without counts here too.
     """
-    literally(law_id)
-    literally(kind)
     pl, nt, ds, rc, w = _variant(plant, net, dist, rec, scratch, v, row, slot)
     n_agents = w.q.shape[0]
     m = w.peer_e.shape[1]
@@ -435,7 +433,7 @@ def _run_variant(law_id, share, measure, force_command, task, record_all, kind, 
     return n_ticks
 
 
-@njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps, plant, net,
               dist, params, states, outs, rec, scratch, ran, v, row, slot):
     """Variant ``v`` of a batch, in place on ``rec[slot]``, in the state and scratch ``row`` (set up by
@@ -498,9 +496,24 @@ def _simulate(law_id, share, measure, force_command, task, record_all, kind, dt,
     ``plant``, ``net`` and ``dist`` have a leading variant axis on every field.
     """
     literally(law_id)
+    literally(share)
     literally(kind)
     ran[v] = _run_variant(law_id, share, measure, force_command, task, record_all, kind, dt, n_ticks, substeps,
                           plant, net, dist, params, states, outs, rec, scratch, v, row, slot)
+
+
+#: the arguments of ``_simulate`` compiled by value (``jit.specialized``): the law's id, whether its agents share
+#: the trajectory's part of a tick, and the model's kind (the branches of the others go before numba types them)
+_LITERAL_ARGS = (0, 1, 6)
+
+
+def loop_is_cached(scen: Scenario, velocity_form: bool = False) -> bool:
+    """Whether numba's cache holds the simulator's loop for ``scen``'s law and model (a run loads it instead of
+    compiling it); False for a plug-in law, whose loop is compiled in each process."""
+    from ..jit import cached
+
+    spec = _spec_of(scen, velocity_form)
+    return spec.law_id >= 0 and cached(_simulate, {0: spec.law_id, 6: scen.model_info.kind})
 
 
 def _loop_for(spec: LawSpec):
@@ -707,7 +720,7 @@ def _simulate_group(scens, packed, record_all, velocity_form, threads, share_des
             scen0.substeps, plant, net, dist, params, states, outs, rec, scratch, ran)
     # compile (or load the cache) outside the timing: a variant of 0 ticks
     if spec.law_id >= 0:
-        loop = specialized(loop, (*args, 0, 0, 0), (0, 6))
+        loop = specialized(loop, (*args, 0, 0, 0), _LITERAL_ARGS)
     loop(*args[:8], 0, *args[9:], 0, 0, 0)
     order = itertools.count()
     reduced: list = [None] * n_var
