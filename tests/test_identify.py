@@ -318,8 +318,10 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
         got, geo = (ctypes.c_double * 9)(), (ctypes.c_double * 4)()
         lib.hdStandinGetModel(got, geo)
         truth = np.array(got[:])
+        # stall_timeout 0.1 s: the stand-in's servo thread is not real-time here, and on a busy test machine (the
+        # other pytest worker compiling) it can miss the 5 ms default; a dead servo still stops the run
         cfg = _touch_config(tmp_path, configs_dir, {"type": "touch", "library": str(standin), "name": "Default Device",
-                                                    "mode": "joint", "clock": "device",
+                                                    "mode": "joint", "clock": "device", "stall_timeout": 0.1,
                                                     "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
         assert cli.main(["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4",
