@@ -21,6 +21,7 @@ from elsync_rt.analysis import livesummary
 from elsync_rt.log.async_writer import AsyncLogWriter
 from elsync_rt.log.reader import read_log
 from elsync_rt.log.rows import register_row_topic, timing_layout
+from elsync_rt.log.schema import timing_topic
 from elsync_rt.runtime.fastloop import _frame
 from elsync_rt.sim.engine import simulate
 from livehelpers import BLOWUP, events, overflow_tick, scenario_file, start_agent
@@ -137,11 +138,19 @@ def test_a_non_finite_command_on_the_compiled_loop_stops_the_agent_at_its_tick(t
     out = {i: p.communicate(timeout=180) for i, p in procs.items()}
     assert procs[victim].returncode == 1, out[victim][1]
     assert "non-finite command" in out[victim][1]
-    ev = events(read_log(tmp_path / f"a{victim}.mcap"), victim)
+    log = read_log(tmp_path / f"a{victim}.mcap")
+    ev = events(log, victim)
     assert next(e for e in ev if e["kind"] == "start")["detail"]["loop"] == "compiled"
     fault = [e for e in ev if e["kind"] == "fault"]
     assert len(fault) == 1 and fault[0]["detail"]["source"] == "law"
-    assert fault[0]["t"] == pytest.approx(k_pred * scen.dt, abs=1e-9)
+    # at the predicted tick, or, if a busy machine made the loop skip it (whole periods missed are skipped),
+    # at the first tick the loop ran after it: no tick ran from the predicted one to the fault's
+    t_pred, t_fault = k_pred * scen.dt, fault[0]["t"]
+    ran = [m["t"] for m in log.topics[timing_topic(victim)].messages]
+    assert t_fault >= t_pred - 1e-9 and max(ran) < t_pred - 1e-9, (t_pred, t_fault, max(ran))
+    assert t_fault - max(ran) < 0.1  # the ticks between were skipped, not run
+    if t_fault > t_pred + 1e-9:  # skipped ticks are counted
+        assert ev[-1]["detail"]["skipped_ticks"] >= 1
     assert ev[-1]["kind"] == "stop" and "non-finite command" in ev[-1]["detail"]["reason"]
 
 
