@@ -116,6 +116,8 @@ def _literal_law(law_id):
     return None
 
 
+# Calls, not inline="always": inlined at numba's typed level, the simulator's records came out unwritten (all
+# zeros) for ch3_exp and for a plug-in law's copy; as calls, LLVM still inlines the law into the loop.
 @overload(law_init, prefer_literal=True, jit_options={"_nrt": False})
 def _law_init_compiled(law_id, t, y, h, p, s):
     lit = _literal_law(law_id)
