@@ -240,6 +240,12 @@ class Device(abc.ABC):
         """Zero the output and release the device.  Idempotent, never raises
         for device reasons, safe after errors and after a failed start."""
 
+    def loop_fault(self, code: int) -> int:
+        """Latch and name a fault a compiled loop saw in this device's kernels (its read or write returned
+        ``code``, and the loop zeroed the output); returns the status ``read`` returns from now on. A device
+        whose loop kernels are its own Python ``read``/``write`` has latched it already."""
+        return int(code)
+
     # ros2_control-style convenience: ``with dev: ...`` = start/stop
     def __enter__(self):
         self.start()

@@ -458,6 +458,10 @@ class SimDevice(Device, SimulatedPlant):
                 return None
             return self._kread, self._kwrite, self._kargs
 
+    def loop_fault(self, code: int) -> int:
+        """A kernel's nonzero result in the compiled loop (``Device.loop_fault``): latched as ``kernel_result``."""
+        return self.kernel_result(code, time.monotonic())
+
     def kernel_result(self, r: int, t_now: float) -> int:
         """The status ``read``/``write`` return for a kernel's nonzero result ``r`` at ``t_now`` (latched)."""
         with self._lock:

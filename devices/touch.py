@@ -965,6 +965,21 @@ class TouchDevice(Device, ServoDriven):
         return self._latch(code, text + (f" (internal {internal})" if internal else "")
                            or "non-finite reading from the device")
 
+    def loop_fault(self, code: int) -> int:
+        """What the compiled loop's kernels (``elsync_rt.runtime.touchkernel``) saw, latched and named as
+        :meth:`read` and :meth:`write` do: ``DEV_STALLED`` (a frozen frame count, its read), a non-finite
+        command (``HD_INVALID_VALUE``, its write), else the servo's fault code in the sample."""
+        if self._fault:
+            return self._fault
+        s = self._sample
+        if code == DEV_STALLED:
+            return self._latch(DEV_STALLED, f"the servo frame count stopped at {s.frame} for "
+                               f"{(time.monotonic_ns() - s.t_ns) / 1e6:.1f} ms")
+        if code == HD_INVALID_VALUE:
+            self._sv.elsync_servo_clear(self._servo)
+            return self._latch(HD_INVALID_VALUE, "non-finite command")
+        return self._servo_fault(int(code))
+
     def read(self, out: np.ndarray) -> int:
         """Copy the latest servo sample (rad, or m) into ``out``; return 0, ``DEV_NOT_STARTED`` or the
         latched fault code.  Also updates ``frame``, ``frame_t_ns`` and ``sched_ts``."""

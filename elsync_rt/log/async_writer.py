@@ -121,6 +121,7 @@ _FDROP = struct.Struct("<IBQQ")  # cumulative dropped messages, dropped batches
 _U32 = struct.Struct("<I")
 _FROWS = struct.Struct("<IBII")  # length, kind, n rows, width (float64 slots per row sent)
 _FROWS_HDR = _FROWS.size  # 13
+ROWS_HEADER_BYTES = _FROWS_HDR  # a K_ROWS frame's header (the compiled loop writes frames too: runtime.loop)
 _F64 = np.dtype(np.float64)
 _I64DT = np.dtype("<i8")
 _ROW1 = struct.Struct("<qq")  # one row's channel id and log time

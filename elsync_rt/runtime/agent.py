@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import devices
 import numpy as np
-from devices.base import all_finite
 
 from .. import models
 from ..config import Scenario
@@ -49,19 +48,16 @@ from ..log.rows import peer_layout, register_row_topic, state_layout, timing_lay
 from ..log.schema import CONFIG_TOPIC, event, events_topic, peer_topic, register_topic, state_topic, timing_topic
 from ..net import auth, wire
 from ..net.clock import ClockSync
-from ..net.inject import FaultInjector
+from ..net.fastinject import injector_counts
 from ..net.peers import PeerInbox, new_store, ring_ticks_for
 from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
-from .fastloop import (DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_DUE, DL_TUNE_REPORT, IO_ALIVE, IO_BYTES, IO_DEFERRED,
-                       IO_DEVP, IO_ENDED, IO_FLAGS, IO_LAST_K, IO_LAST_NOW, IO_LAST_TNS, IO_LATE, IO_MESSAGES, IO_NOW,
-                       IO_PREV_WAKE, IO_SKIP, IO_SKIPPED, IO_T0, IO_TICK, IO_TICKS, IO_TNS, IO_WAKE, IO_WRITTEN,
-                       IO_DRAIN_LEFT, N_DL, NEVER, P_WAIT, X_BETWEEN, X_CORE, X_POST, X_READ, X_TUNE, X_WAIT, X_WRITE,
-                       FastLoop)
-from .tick import ALIVE_CHANGED, G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, N_GRID, NONFINITE, TickCore
+from . import loop as L
+from .loop import AgentLoop
+from .tick import G_NEXT, TickCore, new_grid
 from .tuning import ParamWriter, TuneInbox
-from ..models.signals import eval_scalar, eval_signal
+from ..models.signals import eval_signal
 from ..models.smallmat import copy_head
 
 NS = 1_000_000_000
@@ -128,23 +124,6 @@ def _key_for(scen: Scenario) -> bytes:
     if key_file is not None and not os.path.isabs(key_file):
         key_file = os.path.join(os.path.dirname(scen.source) or ".", key_file)
     return auth.load_key(key_file, scen.network.key_env)
-
-
-@dataclass(slots=True)
-class _Tick:
-    """The tick being run (filled by the timer or by the device's servo frame)."""
-
-    k: int = 0  # grid tick: t = k dt on the timer; the frame's grid tick on the device clock
-    t: float = 0.0
-    t_ns: int = 0
-    lateness: int = 0  # ns after the deadline (timer) or after the frame's time stamp (device clock)
-    skipped: int = 0
-    wake: int = 0  # CLOCK_MONOTONIC ns of the wake-up
-    device_period: float | None = None  # s between this servo frame and the previous one
-
-
-# what the wait for the next servo frame says
-FRAME_RUN, FRAME_BEFORE_START, FRAME_STOP = 0, 1, 2
 
 
 class Agent:
@@ -219,9 +198,6 @@ class Agent:
         self.stop = _Stop()
         self.epoch = None
         self.start_local_ns = None  # t = 0 on our monotonic clock
-        inject = net.inject
-        self.injector = (FaultInjector(inject.loss, inject.duplicate, inject.reorder, inject.seed)
-                         if inject is not None else None)
         self.faulted = None
         self.pings: dict[int, int] = {}  # t1 of our outstanding pings -> peer
         self.rt_info: dict = {}
@@ -235,16 +211,6 @@ class Agent:
             self.counters.sent += 1
         else:
             self.counters.send_failed += 1
-
-    def _send_sample(self, data: bytes, addr) -> None:
-        """A sample datagram to an out-neighbour, through the fault injector when the config has one."""
-        c = self.counters
-        if self.injector is not None:  # it may hold a datagram back: its own copy
-            c.sent += self.injector.send(self.ep.send, bytes(data), addr)
-        elif self.ep.send(data, addr):
-            c.sent += 1
-        else:
-            c.send_failed += 1
 
     def _log_event(self, t: float, kind: str, detail) -> None:
         self.log.put(self.ch_events, max(0, int(t * NS)), encode(event(t, kind, detail)))
@@ -296,7 +262,7 @@ class Agent:
         included (runtime.drain), but for the datagrams it leaves to ``_take`` (control messages,
         restarts, anything unusual)."""
         fd = self.fast_drain
-        if code is None:  # else: the compiled loop's drain of this tick stopped with ``code`` (runtime.fastloop)
+        if code is None:  # else: the compiled loop's drain of this tick stopped with ``code`` (runtime.loop)
             code = fd.tick(now_exp_ns, self.drain_max, self.drain_budget_ns)
         while code != DONE:
             for data, addr, recv_ns in fd.junk_rows():  # stateless rejects: the reason is all that is left
@@ -387,27 +353,11 @@ class Agent:
             self._drain(None if self.start_local_ns is None else time.monotonic_ns() - self.start_local_ns)
 
     def _warm_up_compute(self) -> None:
-        """Call every compiled function of the tick that needs no device once, before the device starts:
-        with a cold compile cache this compiles for seconds, and a device's servo must not run meanwhile."""
-        y = np.zeros(self.m)
-        all_finite(y)
-        yy = self._law_input(y)
-        arena, inbox_state = self.core.f.copy(), self.inbox_store[3].copy()
-        self.ctl.init(0.0, yy)
+        """Compile (or load) what the run calls, before the device starts: with a cold compile cache this takes
+        seconds, and a device's servo must not run meanwhile. The loop (``runtime.loop``) runs no tick; the
+        barrier's and the between-ticks Python paths call the drain, the inbox and the encoding."""
         self.codec.encode_sample(self.id, 0, self.ctl.e, self.ctl.ef, self.ctl.rf if self.has_rf else None)
         encode({"t": 0.0, "q": self.q_buf, "e": self.ctl.e})
-        for link in self.scen.links:
-            eval_scalar(0.0, link.delay.offset[0], link.delay.terms)
-        seqs, sock = self.core.seqs.copy(), self.core.sock_fd
-        self.core.sock_fd = -1  # encode, but send nothing
-        self.core.started()
-        self.core.run(0.0, 0, 0, 0)
-        self.core.run(1.3 * self.scen.dt, int(1.3 * self.dt_ns), 0)  # the off-nominal period's path
-        if self.device_clock:  # the grid's sends (runtime.tick.tick_send_grid), on copies of their state
-            self.core.send_grid(0.0, 0, self.scen.dt, self.grid.copy(), self.grid_t.copy(), self.grid_prev.copy(),
-                                self.grid_val.copy())
-        self.core.seqs[:] = seqs
-        self.core.sock_fd = sock
         self.fast_drain.tick(None, 0, 0)  # max 0: reads nothing
         # the Python path's inbox kernels (a sample's values are a read-only view of its datagram)
         spare = PeerInbox(0, self.m, self.has_rf, self.dt_ns, 4)
@@ -416,12 +366,8 @@ class Agent:
         spare.put(wire.Sample(0, 1, 0, 0, 0, 0, vals, self.m), 0)
         spare.seen(wire.Sample(0, 1, 1, 0, 0, 0, vals, self.m), 0)
         spare.sample(0, 0.0, np.zeros(spare.width))
-        loop = FastLoop.for_agent(self, self.timing_layout)
-        if loop is not None:  # the compiled loop (runtime.fastloop), a run of no tick
-            loop.compile()
-        # the loop's first tick initializes the law again; nothing of this run stays
-        self.core.f[:] = arena
-        self.inbox_store[3][:] = inbox_state
+        self.loop = AgentLoop(self)
+        self.loop.compile()
 
     def _warm_up_device(self) -> None:
         """The device's side of the tick once after its start (its read and a zero command), so the first
@@ -475,13 +421,10 @@ class Agent:
         self.core.send_samples(self.codec, self.key, self.out_dests)  # the socket once it exists (run)
         self.dev_in = np.zeros(self.device.n)
         self.dev_out = np.zeros(self.device.n)
-        # the device clock's state, shared with the compiled loop: the grid's next tick and the previous
-        # frame (runtime.tick.G_*), that frame's t (NaN: none) and sample, the interpolation's buffer
-        self.grid = np.array([0, -1, -1], dtype=np.int64)
-        assert self.grid.shape[0] == N_GRID
-        self.grid_t = np.full(1, np.nan)
-        self.grid_prev = np.zeros((3 if self.has_rf else 2) * self.m)
-        self.grid_val = np.zeros_like(self.grid_prev)
+        # the device clock's sends: the grid's next tick, the previous frame and its sample (runtime.tick.Grid)
+        self.grid = new_grid((3 if self.has_rf else 2) * self.m)
+        self.last_tick = int(round(duration / scen.dt))
+        self.first_tick = 0
         self.end_ns = int(round(duration * NS))
         old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id), live=self.live)
@@ -512,9 +455,9 @@ class Agent:
             self.log.end_tick()
             self.ep = UdpEndpoint(self.addresses[self.id])
             self.fast_drain.ring.fd = self.ep.fileno()
-            # the core sends the tick's samples itself, unless a fault injector must see each datagram
+            # the core sends the tick's samples itself (through the config's fault injector, if any)
             self.core.send_samples(self.codec, self.key, self.out_dests, [self.addresses[d] for d in self.out_dests],
-                                   self.ep.fileno() if self.injector is None else -1)
+                                   self.ep.fileno(), inject=self.scen.network.inject)
             self._warm_up_compute()
             self.device.start()
             self._warm_up_device()
@@ -573,7 +516,7 @@ class Agent:
                  "peers": {str(j): {"received": ib.received, "lost": ib.lost, "duplicates": ib.duplicates,
                                     "out_of_order": ib.out_of_order, "late": ib.late, "restarts": ib.restarts}
                            for j, ib in self.inbox.items()},
-                 "injected": self.injector.counts() if self.injector else None,
+                 "injected": injector_counts(self.core.inject) if self.scen.network.inject is not None else None,
                  "log_dropped": self.log.dropped, "clock_offset_ns": self.clock.offset_ns if self.clock.ready
                  else 0, "clock_uncertainty_ns": self.clock.uncertainty_ns}
         if self.device_stats is not None:
@@ -605,287 +548,118 @@ class Agent:
         return self.spec.commands_force and not self.cartesian
 
     def _loop(self, first_tick: int, duration: float) -> int:
-        scen, ctl, dev, c = self.scen, self.ctl, self.device, self.counters
-        dt, dt_ns = scen.dt, self.dt_ns
-        n_in = len(self.in_links)
-        core = self.core
+        """The run's ticks: the compiled loop (``runtime.loop``) runs every tick; what it hands back (an
+        ``EV_*`` code) is Python's work between ticks, or the end."""
+        scen, c = self.scen, self.counters
+        dt = scen.dt
+        self.first_tick = first_tick
+        self.grid.state[G_NEXT] = first_tick  # the next grid tick whose sample goes to the peers (device clock)
         links = [scen.links[l] for l in self.in_links]
-        rows, row_ch, row_t, put_rows = core.rows, core.row_ch, core.row_t, self.log.put_rows
-        tau_slot = self.state_layout.slot("tau")
-        tl = self.timing_layout
-        t_t, t_period, t_late, t_compute, t_overrun = (tl.offset(x) for x in ("t", "period", "lateness", "compute",
-                                                                            "overrun"))
-        t_devp = tl.offset("device_period") if self.device_clock else -1
-        peer_e, delta, alive = core.peer_e, core.delta, core.alive
-        alive_before = [False] * n_in
-        y = core.y
-        run_core = core.run
-        out_addrs = [self.addresses[d] for d in self.out_dests]  # core.tx rows, in Codec.bind_seq's order
-        tx_views, tx_len = core.tx_views, core.tx_len
-        python_sends = core.sock_fd < 0
-        last_tick = int(round(duration / dt))
-        joint_map = self._joint_map()
-        n_cmd = scen.model_info.n_dof if joint_map else ctl.command.shape[0]
-        zeros_cmd = np.zeros(n_cmd)
-        sim_dev = self.simulated_plant
-        self._dists = [d for d in scen.disturbances if d.agent == self.id]
-        self._disturbing = False
-        end_tick = self.log.end_tick
-        ch_timing = self.ch_timing
-        send_sample = self._send_sample
-        law_in = self._law_input(y)
-        status_next = 0
-        self._overrun_window = []
+        alive_before = [False] * len(links)
+        core = self.core
         self._next_ping = 0
         self._next_reject_report = 0
-        tune_in = self.tune = self._tune_inbox(first_tick * dt, last_tick)
-        # first measurement and controller init, at the first tick we run
+        status_next = 0
+        tune_in = self.tune = self._tune_inbox(first_tick * dt, self.last_tick)
         rt_info = self.rt_info
         # under SCHED_FIFO with 1 ns timer slack the wake-up itself is accurate to ~10 us: spin little,
         # so three agents on two cores do not keep each other off the CPU; otherwise spin 200 us
         spin = 30_000 if rt_info.get("sched_fifo") else 200_000
         # phase: agents sharing a machine wake at staggered instants instead of all at once (tick k is
         # still t = k dt for the law and the delays; only the wall-clock instant of the read moves)
-        ticker = Ticker(dt_ns, self.start_local_ns + self.phase_ns, first_tick=first_tick, spin_ns=spin)
-        # whole ticks in compiled code where the agent allows it (runtime.fastloop); Python finishes a tick
-        # the compiled loop hands over, from the phase it stopped at, and does the work between ticks
-        fast = FastLoop.for_agent(self, tl)
+        ticker = Ticker(self.dt_ns, self.start_local_ns + self.phase_ns, first_tick=first_tick, spin_ns=spin)
+        loop = self.loop
+        if tune_in is not None:
+            loop.tune = tune_in.queue
+        loop.start()
+        if self.servo_driven:  # the stop event's servo periods: those of the run itself
+            self.device.servo_periods(reset=True)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
                                                    "clock_offset_ns": self.offset_used_ns,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,
-                                                   "realtime": rt_info,
-                                                   "loop": "compiled" if fast is not None else "python"})
-        prev_wake = None
-        initialized = False
-        device_clock = self.device_clock
-        end_ns = self.end_ns
-        first_ns = first_tick * dt_ns
-        tick = _Tick()
-        poll_device = self.servo_driven
-        self.grid[G_NEXT] = first_tick  # the next grid tick whose sample goes to the peers (device clock)
-        resumed = False  # the compiled loop's wait for this frame timed out (device clock)
-        stall = self.test_stall
-        status = 0
-        flags = 0
-        now_local = 0
-        t0 = 0
-        deadlines = np.full(N_DL, NEVER, dtype=np.int64)
-        phase = P_WAIT
-        for _ in iter(int, 1):
-            if fast is not None and initialized and not self.stop.reason:
-                x = self._fast_ticks(fast, ticker, last_tick, prev_wake, deadlines, tune_in, status_next)
-                if x is not None:
-                    io = fast.io
-                    prev_wake = None if io[IO_PREV_WAKE] < 0 else int(io[IO_PREV_WAKE])
-                    if io[IO_DRAIN_LEFT] != DONE:  # the datagram the compiled drain stopped at, and the rest
-                        self._drain(int(io[IO_NOW]) - self.start_local_ns, int(io[IO_DRAIN_LEFT]))
-                    if io[IO_ALIVE]:
-                        self._peer_events(self.last_t, links, alive, alive_before)
-                    if x == X_BETWEEN:
-                        if io[IO_TICKS]:
-                            self._between_ticks(int(io[IO_LAST_NOW]), tune_in)
-                        if self.status_stream is not None and int(io[IO_LAST_NOW]) >= status_next:
-                            status_next = int(io[IO_LAST_NOW]) + STATUS_PERIOD_NS
-                            self._status(self.last_t, alive, peer_e, delta)
-                        if ticker.tick >= last_tick or io[IO_ENDED] or self.stop.reason:
-                            break
-                        continue
-                    if x == X_WAIT:  # the device clock's frame, from its wait on the Python path
-                        resumed = True
-                    else:  # finish the stopped tick on the Python path, from where the compiled one stopped
-                        phase = x
-                        tick.k, tick.lateness, tick.skipped = int(io[IO_TICK]), int(io[IO_LATE]), int(io[IO_SKIP])
-                        tick.wake = int(io[IO_WAKE])
-                        if device_clock:
-                            tick.t_ns = int(io[IO_TNS])
-                            tick.t, tick.device_period = tick.t_ns / NS, int(io[IO_DEVP]) / NS
-                        else:
-                            tick.t, tick.t_ns = tick.k * dt, tick.k * dt_ns
-                        t0, now_local, flags = int(io[IO_T0]), int(io[IO_NOW]), int(io[IO_FLAGS])
-                        if x in (X_READ, X_WRITE):
-                            status = fast.device_status(x)
-            if phase == P_WAIT:
-                if device_clock:  # the device's servo frame is the tick
-                    got = self._next_frame(tick, y, first_ns, end_ns, resumed)
-                    resumed = False
-                    if got == FRAME_BEFORE_START:
-                        continue
-                    if got == FRAME_STOP:
-                        break
-                else:
-                    tick.k, tick.lateness, tick.skipped = ticker.wait()
-                    tick.wake = ticker.last_wake_ns
-                    if tick.k > last_tick or self.stop.reason:
-                        break
-                    tick.t = tick.k * dt
-                    tick.t_ns = tick.k * dt_ns
-            k, t, t_ns, lateness, skipped, wake = tick.k, tick.t, tick.t_ns, tick.lateness, tick.skipped, tick.wake
-            encode_at = -1 if device_clock else t_ns  # on the timer t_ns = k dt_ns; the device clock: _send_grid
-            self.last_t = t
-            if phase == P_WAIT:
-                t0 = time.perf_counter_ns()
-                c.ticks += 1
-                if skipped:
-                    c.skipped_ticks += skipped
-                if not initialized and sim_dev:
-                    # a simulated plant has been falling under gravity with zero torque since start():
-                    # put it where the scenario says it rests at t = 0 (the thesis: it holds still before)
-                    dev.set_state(self.me.q0)
-                if not device_clock:
-                    status = self._read(y)
-            if phase <= X_READ:
-                if status == 0 and not all_finite(y):  # a device that let a NaN through
-                    status = devices.DEV_NONFINITE_STATE
-                    self._write(zeros_cmd)
-                if status:
-                    self._device_fault(t, status)
-                    break
-                if not initialized:
-                    ctl.init(t, law_in)
-                    core.started()
-                    if self.servo_driven:  # the stop event's servo periods: those of the run itself
-                        dev.servo_periods(reset=True)
-                    initialized = True
-                now_local = time.monotonic_ns()
-            if phase < X_TUNE:
-                self._drain(now_local - self.start_local_ns)
-            if phase <= X_TUNE:
-                if tune_in is not None and k >= tune_in.due_tick:  # a tuned change due: in place, before the law
-                    tune_in.apply_due(k, t, t_ns)
-                # peer reads, law, command, log rows and (on the timer) the samples to send (runtime.tick)
-                flags = run_core(t, t_ns, now_local, encode_at)
-                if flags & ALIVE_CHANGED:
-                    self._peer_events(t, links, alive, alive_before)
+                                                   "realtime": rt_info, "loop": "compiled"})
+        st, dl = loop.state, loop.deadlines
+        st[L.TICK] = first_tick - 1
+        tune_fd = tune_in.sock.fileno() if tune_in is not None else -1
+        while not self.stop.reason:
+            dl[L.DL_PING] = self._next_ping if self.id != self.ref_id else L.NEVER
+            dl[L.DL_REPORT] = self._next_reject_report
+            dl[L.DL_STATUS] = status_next if self.status_stream is not None else L.NEVER
+            dl[L.DL_TUNE_REPORT] = tune_in.next_report if tune_in is not None else L.NEVER
+            self.log.end_tick()  # the events Python logged go first: the loop's frames start at the buffer's head
+            ev = loop.run(ticker, FAST_MAX_TICKS, tune_fd)
+            counts = loop.take_counts()
+            c.ticks += counts["ticks"]
+            c.skipped_ticks += counts["skipped"]
+            c.overruns += counts["overruns"]
+            c.drain_deferred += counts["deferred"]
+            self.log.loop_sent(counts["sent"])
+            if counts["ticks"]:
+                self.last_t = int(st[L.LAST_T_NS]) / NS if self.device_clock else int(st[L.LAST_TICK]) * dt
+            t = self.last_t if self.last_t is not None else first_tick * dt
+            now_local = int(st[L.LAST_NOW])
+            self.fast_drain.settle(c, self.ep)
             c.late = core.late_count()
-            if phase <= X_CORE:
-                out = core.out
-                if flags & NONFINITE:
-                    self._write(zeros_cmd)
-                    self.faulted = "non-finite command"
-                    self._log_event(t, "fault", {"source": "law", "command": out.tolist()})
-                    break
-                if self._dists:
-                    out = self._disturb(t, out, joint_map, sim_dev)
-                    if out is not core.out:  # the command a real device got (the state row logged core.out)
-                        rows[0, tau_slot] = out
-                status = self._write(out, k)
-            if phase <= X_WRITE:
-                if status:
-                    if python_sends:
-                        core.seqs[:] -= not device_clock  # the samples encoded for this tick are not sent
-                    self._device_fault(t, status)
-                    break
-                if stall is not None and t >= stall[0]:
-                    time.sleep(stall[1])  # the test hook: the loop stalls, the device's watchdog must zero the output
-                    stall = None
-                if device_clock:
-                    self._send_grid(t, int(k), out_addrs)
-                elif python_sends:
-                    for i, addr in enumerate(out_addrs):
-                        send_sample(tx_views[i][:tx_len[i]], addr)
-            if phase <= X_POST:
-                if poll_device:
+            if st[L.DRAIN_LEFT] != DONE:  # the datagram the compiled drain stopped at, and the rest
+                self._drain(int(st[L.NOW]) - self.start_local_ns, int(st[L.DRAIN_LEFT]))
+                st[L.DRAIN_LEFT] = DONE
+            if st[L.ALIVE_FLAG]:
+                self._peer_events(t, links, core.alive, alive_before)
+                st[L.ALIVE_FLAG] = 0
+            if tune_in is not None:
+                tune_in.settle()
+            if ev == L.EV_LOG_PARTIAL:  # the frame is in the writer's buffer, its pipe write cut short
+                self.log.loop_finish(int(st[L.LOG_BYTES]), int(st[L.LOG_MESSAGES]), int(st[L.LOG_WRITTEN]))
+            if ev in (L.EV_BETWEEN, L.EV_LOG_PARTIAL, L.EV_END, L.EV_WAIT):
+                if self.servo_driven:
                     self._device_events(t)
                 self._housekeeping(t, now_local)
                 if tune_in is not None:
-                    tune_in.poll(k, t, now_local)
-                n_rows = core.n_rows()  # the state and peer rows the core wrote; the timing row goes after them
-                period = (wake - prev_wake) / NS if prev_wake is not None else dt
-                prev_wake = wake
-                overrun = lateness >= dt_ns or skipped > 0
-                if overrun and self._watchdog_trips(k, t, zeros_cmd):
-                    put_rows(row_ch, row_t, rows, n_rows)
+                    tune_in.poll(int(round(t / dt)), t, now_local)
+                if self.status_stream is not None and now_local >= status_next:
+                    status_next = now_local + STATUS_PERIOD_NS
+                    self._status(t, core.alive, core.peer_e, core.delta)
+            if ev == L.EV_END:
+                break
+            if ev == L.EV_WAIT:  # the device clock's wait timed out: the device's own wait goes on, then decides
+                status = self._wait_on(self.device)
+                if status:
+                    if not self.stop.reason:
+                        self._device_fault(t, status)
                     break
-                timing = rows[n_rows]
-                timing[t_t] = t
-                timing[t_period] = period
-                timing[t_late] = lateness / NS
-                timing[t_overrun] = overrun
-                if t_devp >= 0:
-                    timing[t_devp] = tick.device_period
-                row_ch[n_rows] = ch_timing
-                row_t[n_rows] = t_ns
-                timing[t_compute] = (time.perf_counter_ns() - t0) / NS
-                put_rows(row_ch, row_t, rows, n_rows + 1)
-                end_tick()
-            else:  # X_END: the compiled loop's frame is in the writer's buffer, its pipe write cut short
-                self.log.loop_finish(int(fast.io[IO_BYTES]), int(fast.io[IO_MESSAGES]), int(fast.io[IO_WRITTEN]))
-                self._between_ticks(now_local, tune_in)
-            phase = P_WAIT
-            if self.status_stream is not None and now_local >= status_next:
-                status_next = now_local + STATUS_PERIOD_NS
-                self._status(t, alive, peer_e, delta)
-        if fast is not None:
-            fast.save_profile()
+            elif ev == L.EV_READ_FAULT and self.device_clock:  # the frame's read: its tick had not begun
+                self._device_fault(t, self.device.loop_fault(int(st[L.FAULT_CODE])))
+                break
+            elif ev in (L.EV_READ_FAULT, L.EV_WRITE_FAULT):
+                self._device_fault(self._tick_t(st), self.device.loop_fault(int(st[L.FAULT_CODE])))
+                break
+            elif ev == L.EV_NONFINITE_READING:
+                self._device_fault(self._tick_t(st), devices.DEV_NONFINITE_STATE)
+                break
+            elif ev == L.EV_NONFINITE_COMMAND:
+                self.faulted = "non-finite command"
+                self._log_event(self._tick_t(st), "fault", {"source": "law", "command": core.out.tolist()})
+                break
+            elif ev == L.EV_WATCHDOG:
+                self.faulted = "watchdog: repeated overruns"
+                self._log_event(t, "watchdog", {"overruns_last_second": int(st[L.WATCHDOG_KEPT])})
+                break
+        loop.save_profile()
         if self.status_stream is not None:
             self.status_stream.write("\n")
         return 1 if self.faulted else 0
 
-    def _fast_ticks(self, fast: FastLoop, ticker: Ticker, last_tick: int, prev_wake, deadlines, tune_in,
-                    status_next: int):
-        """Ticks in compiled code until Python is needed (``runtime.fastloop``); their counts into the agent's.
-        Returns the loop's ``X_*``, or None if the Python loop must run the next tick."""
-        deadlines[DL_PING] = self._next_ping if self.id != self.ref_id else NEVER
-        deadlines[DL_REPORT] = self._next_reject_report
-        deadlines[DL_STATUS] = status_next if self.status_stream is not None else NEVER
-        deadlines[DL_TUNE_REPORT] = tune_in.next_report if tune_in is not None else NEVER
-        deadlines[DL_TUNE_DUE] = tune_in.due_tick if tune_in is not None else NEVER
-        x = fast.run(ticker, last_tick, FAST_MAX_TICKS, prev_wake, deadlines,
-                     tune_in.sock.fileno() if tune_in is not None else -1)
-        if x is None:
-            return None
-        io, c = fast.io, self.counters
-        c.ticks += int(io[IO_TICKS])
-        c.skipped_ticks += int(io[IO_SKIPPED])
-        c.drain_deferred += int(io[IO_DEFERRED])
-        if io[IO_TICKS]:
-            if self.device_clock:  # t is the frame's
-                self.last_t = int(io[IO_TNS if x != X_BETWEEN else IO_LAST_TNS]) / NS
-            else:
-                self.last_t = int(io[IO_TICK if x != X_BETWEEN else IO_LAST_K]) * self.scen.dt
-        self.fast_drain.settle(c, self.ep)
-        c.late = self.core.late_count()
-        return x
+    def _tick_t(self, st) -> float:
+        """The ``t`` of the tick the compiled loop stopped in."""
+        return int(st[L.T_NS]) / NS if self.device_clock else int(st[L.TICK]) * self.scen.dt
 
-    def _between_ticks(self, now_local: int, tune_in) -> None:
-        """What the Python loop does after its tick's rows, for a tick the compiled loop ran: the clock pings, the
-        reports, the tuning socket; and the events they log go to the writer."""
-        t = self.last_t
-        if self.servo_driven:
-            self._device_events(t)
-        self._housekeeping(t, now_local)
-        if tune_in is not None:
-            tune_in.poll(int(round(t / self.scen.dt)), t, now_local)
-        self.log.end_tick()
-
-    def _next_frame(self, tick: _Tick, y: np.ndarray, first_ns: int, end_ns: int, resumed: bool = False) -> int:
-        """Device clock: wait for the servo's next frame (``resumed``: the compiled loop's first wait timed
-        out), read it into ``y`` and fill ``tick`` from its time stamp. FRAME_RUN, FRAME_BEFORE_START (a frame
-        before our start) or FRAME_STOP (end, stop, fault)."""
-        dev = self.device
-        status = dev.wait_frame(resumed)
-        tick.wake = time.monotonic_ns()
-        if status == 0:
-            status = self._read(y)
-        if status != 0:
-            if not self.stop.reason:
-                self._device_fault(self.last_t if self.last_t is not None else first_ns / NS, status)
-            return FRAME_STOP
-        t_ns = dev.frame_t_ns - self.start_local_ns
-        if t_ns < first_ns:
-            return FRAME_BEFORE_START
-        if t_ns > end_ns or self.stop.reason:
-            return FRAME_STOP
-        grid = self.grid  # the previous frame (runtime.fastloop.touch_loop_run keeps it too)
-        first = grid[G_PREV_FRAME] < 0
-        tick.lateness = tick.wake - dev.frame_t_ns
-        tick.skipped = 0 if first else dev.frame - int(grid[G_PREV_FRAME]) - 1
-        tick.device_period = self.scen.dt if first else (dev.frame_t_ns - int(grid[G_PREV_FRAME_NS])) / NS
-        grid[G_PREV_FRAME], grid[G_PREV_FRAME_NS] = dev.frame, dev.frame_t_ns
-        tick.t_ns = t_ns
-        tick.t = t_ns / NS
-        tick.k = t_ns // self.dt_ns
-        return FRAME_RUN
+    @staticmethod
+    def _wait_on(dev) -> int:
+        """The device clock's wait after the compiled one timed out: the device's own, from its second wait."""
+        try:
+            return dev.wait_frame(resumed=True)
+        except TypeError:  # a device whose wait has no second stage
+            return dev.wait_frame()
 
     def _tune_inbox(self, t: float, last_tick: int) -> TuneInbox | None:
         """The loop's tuning socket (``runtime.tuning``) if the config lists ``live.tunable`` and a live
@@ -906,28 +680,6 @@ class Agent:
             if ok != before[s]:
                 before[s] = ok
                 self._log_event(t, "peer_up" if ok else "peer_down", {"peer": link.sender})
-
-    def _disturb(self, t: float, out: np.ndarray, joint_map: bool, sim_dev: bool) -> np.ndarray:
-        """The scenario's disturbance at ``t``: the world's torque on a simulated plant (set on the device),
-        or added to a real device's command (the returned command)."""
-        d = None
-        for dist in self._dists:
-            if dist.start <= t < dist.stop:
-                d = np.zeros(self.m) if d is None else d
-                d[dist.axis] += dist.amplitude
-        kind, geo = self.scen.model_info.kind, self.me.geometry
-        if sim_dev:
-            if d is not None or self._disturbing:
-                if d is None:
-                    self.device.set_disturbance(None)
-                else:
-                    q_true = self.device.true_state()[0]
-                    self.device.set_disturbance(models.jacobian(kind, q_true, geo).T @ d
-                                                if self.scen.task_space else d)
-                self._disturbing = d is not None
-        elif d is not None:
-            out = out + (models.jacobian(kind, self.q_buf, geo).T @ d if joint_map else d)
-        return out
 
     def _housekeeping(self, t: float, now_local: int) -> None:
         """Clock pings to the reference agent, and the rate-limited reports of rejects and links."""
@@ -958,33 +710,6 @@ class Agent:
         if "b_hat" in spec.estimates:
             state["b_hat"] = ctl.b_hat
         return state
-
-    def _watchdog_trips(self, k: int, t: float, zeros_cmd: np.ndarray) -> bool:
-        """Count an overrun at tick ``k``; past ``watchdog_overruns`` in the last second: zero, log, stop."""
-        c, window = self.counters, self._overrun_window
-        c.overruns += 1
-        window.append(k)
-        while window and window[0] < k - 1000:
-            window.pop(0)
-        if len(window) <= self.watchdog_overruns:
-            return False
-        self._write(zeros_cmd)
-        self.faulted = "watchdog: repeated overruns"
-        self._log_event(t, "watchdog", {"overruns_last_second": len(window)})
-        return True
-
-    def _send_grid(self, t, last, addrs) -> None:
-        """Device clock: send a sample for every grid tick from ``self.grid[G_NEXT]`` to ``last`` (those passed
-        since the previous frame), each the value at ``tick * dt`` interpolated between the previous frame
-        (``grid_prev``, at ``grid_t``) and this one (at ``t``), so peers read the grid they expect
-        (``runtime.tick.tick_send_grid``, as the compiled loop does; here through a fault injector if any)."""
-        core = self.core
-        n_grid = core.send_grid(t, last, self.scen.dt, self.grid, self.grid_t, self.grid_prev, self.grid_val)
-        if core.sock_fd < 0:  # encoded, not sent: rows j n + i, grid tick j, destination i (``addrs``' order)
-            views, lens, n = core.grid_tx_views, core.grid_tx_len, len(addrs)
-            for j in range(n_grid):
-                for i, addr in enumerate(addrs):
-                    self._send_sample(views[j * n + i][:lens[j * n + i]], addr)
 
     def _device_events(self, t: float) -> None:
         """Log what the device's servo callback reported (stale commands, warm motors, errors)."""

@@ -21,6 +21,8 @@ the codec and the agent's counters.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -49,54 +51,119 @@ def _stateless_reject(row, n):
     return n < MIN_LEN or row[n - _TAIL] != 0xC4 or row[n - _TAIL + 1] != TAG_LEN or row[0] < 0x90 or row[0] > 0x9F
 
 
+class Ring(NamedTuple):
+    """The receive ring (``net.fastsock.RecvRing``): socket, ``recvmmsg``'s headers, the rows and their
+    lengths, each row's source address id, the kernel's drop count, a timespec scratch."""
+
+    fd: int
+    mm: np.ndarray
+    names: np.ndarray
+    control: np.ndarray
+    rows: np.ndarray
+    lens: np.ndarray
+    srcs: np.ndarray
+    overflow: np.ndarray
+    timespec: np.ndarray
+
+
+class SampleCheck(NamedTuple):
+    """What ``net.fastwire.decode_sample`` checks a sample against (``Codec.decode``'s rules)."""
+
+    addr_keys: np.ndarray
+    mac: np.ndarray
+    self_id: int
+    senders: np.ndarray
+    sender_addr: np.ndarray
+    check_addr: bool
+    dim: int
+    n_blobs: int
+    max_datagram: int
+    dt_ns: int
+    max_abs: float
+    past_ns: int
+    future_ns: int
+    has_epoch: bool
+    epoch: int
+
+
+class Guard(NamedTuple):
+    """The decoded header and values of the sample at hand, and the replay guard of the bound senders
+    (``net.fastguard``)."""
+
+    header: np.ndarray
+    values: np.ndarray
+    bound_ids: np.ndarray
+    bound: np.ndarray
+    bound_mask: np.ndarray
+    window: int
+
+
+class Drain(NamedTuple):
+    """One agent's drain as one argument: the ring, the drain's ``S_*`` state, its budget (datagrams per
+    slice, per tick, ns), the checks, the guard, the inbox store, the counts (``ST_*``, rejects by reason
+    code) and the rows of stateless rejects."""
+
+    ring: Ring
+    state: np.ndarray
+    slice_n: int
+    max_n: int
+    budget_ns: int
+    check: SampleCheck
+    guard: Guard
+    store: tuple
+    stats: np.ndarray
+    rejects: np.ndarray
+    junk: np.ndarray
+
+
 @njit(cache=True)
-def _decide(rx, lens, srcs, stamp, start, count, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs,
-            max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals,
-            bound_ids, bound, bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects, junk, state):
+def _decide(d, start, count, has_now, now_ns):
     """Rows ``start..count-1`` (see the module docstring); returns the first row left to Python, or ``count``.
     Stateless rejects go to ``junk`` (``state[S_JUNK]`` of them) for the Python path to name their reason."""
+    ring, c, g, state = d.ring, d.check, d.guard, d.state
+    in_vals, in_ticks, in_seqs, in_st = d.store
+    rx, lens, stamp = ring.rows, ring.lens, state[S_STAMP]
     for i in range(start, count):
-        code = decode_sample(mac, rx[i], lens[i], self_id, senders, sender_addr, check_addr, srcs[i], dim, n_blobs,
-                             max_datagram, dt_ns, max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns,
-                             hdr, vals)
+        code = decode_sample(c.mac, rx[i], lens[i], c.self_id, c.senders, c.sender_addr, c.check_addr,
+                             ring.srcs[i], c.dim, c.n_blobs, c.max_datagram, c.dt_ns, c.max_abs, c.past_ns,
+                             c.future_ns, c.has_epoch, c.epoch, has_now, now_ns, g.header, g.values)
         if code == FALLBACK:
             if _stateless_reject(rx[i], lens[i]):
-                junk[state[S_JUNK]] = i
+                d.junk[state[S_JUNK]] = i
                 state[S_JUNK] += 1
                 continue
             return i
         if code > 0:
-            rejects[code] += 1
-            stats[ST_REJECTED] += 1
+            d.rejects[code] += 1
+            d.stats[ST_REJECTED] += 1
             continue
+        hdr = g.header
         r = -1
-        for b in range(bound_ids.shape[0]):
-            if bound_ids[b] == hdr[0]:
+        for b in range(g.bound_ids.shape[0]):
+            if g.bound_ids[b] == hdr[0]:
                 r = b
                 break
         if r < 0:  # a sample from a sender that is not an in-neighbour: the agent's own verdict
             return i
-        g = guard_admit_bound(bound, bound_mask, r, hdr[1], hdr[2], window)
-        if g == GUARD_FALLBACK:  # not its current session (a restart, a candidate): ReplayGuard decides
+        verdict = guard_admit_bound(g.bound, g.bound_mask, r, hdr[1], hdr[2], g.window)
+        if verdict == GUARD_FALLBACK:  # not its current session (a restart, a candidate): ReplayGuard decides
             return i
-        if g != GUARD_OK:
-            rejects[g] += 1
-            stats[ST_REJECTED] += 1
+        if verdict != GUARD_OK:
+            d.rejects[verdict] += 1
+            d.stats[ST_REJECTED] += 1
             continue
-        stats[ST_ACCEPTED] += 1
-        inbox_put(in_vals[r], in_ticks[r], in_seqs[r], in_st[r], hdr[1], hdr[2], hdr[5], stamp, vals)
+        d.stats[ST_ACCEPTED] += 1
+        inbox_put(in_vals[r], in_ticks[r], in_seqs[r], in_st[r], hdr[1], hdr[2], hdr[5], stamp, g.values)
     return count
 
 
 @njit(cache=True)
-def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, state, slice_n, max_n, budget_ns,
-               addr_keys, mac, self_id, senders, sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns,
-               max_abs, past_ns, future_ns, has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound,
-               bound_mask, window, in_vals, in_ticks, in_seqs, in_st, stats, rejects, junk):
-    """One tick's drain (the module docstring): slices of at most ``slice_n`` datagrams read with
-    ``recvmmsg`` until the socket is empty, ``max_n`` are taken or ``budget_ns`` have passed
+def drain_tick(d, resume, has_now, now_ns):
+    """One tick's drain (the module docstring): slices of at most ``d.slice_n`` datagrams read with
+    ``recvmmsg`` until the socket is empty, ``d.max_n`` are taken or ``d.budget_ns`` have passed
     (``state[S_DEFERRED]`` then says so). Returns ``DONE``, or ``FALLBACK_ROW`` with the row left to Python
     in ``state[S_NEXT]``; the caller takes it and calls again with ``resume`` to go on."""
+    state, ring = d.state, d.ring
     if resume:  # Python took the row at S_NEXT (if any) and the junk rows
         state[S_NEXT] += 1
         state[S_JUNK] = 0
@@ -107,12 +174,9 @@ def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, s
         state[S_TAKEN] = 0
         state[S_WANT] = 0
         state[S_DEFERRED] = 0
-        state[S_DEADLINE] = now(timespec) + budget_ns
+        state[S_DEADLINE] = now(ring.timespec) + d.budget_ns
     while True:
-        i = _decide(rx, lens, srcs, state[S_STAMP], state[S_NEXT], state[S_BATCH], mac, self_id, senders,
-                    sender_addr, check_addr, dim, n_blobs, max_datagram, dt_ns, max_abs, past_ns, future_ns,
-                    has_epoch, epoch, has_now, now_ns, hdr, vals, bound_ids, bound, bound_mask, window, in_vals,
-                    in_ticks, in_seqs, in_st, stats, rejects, junk, state)
+        i = _decide(d, state[S_NEXT], state[S_BATCH], has_now, now_ns)
         if i < state[S_BATCH]:
             state[S_NEXT] = i
             return FALLBACK_ROW
@@ -122,20 +186,21 @@ def drain_tick(resume, fd, mm, names, control, rx, lens, srcs, ovfl, timespec, s
         if state[S_WANT] > 0:  # a slice is done
             if state[S_BATCH] < state[S_WANT]:
                 return DONE  # the socket is empty
-            if now(timespec) >= state[S_DEADLINE]:
+            if now(ring.timespec) >= state[S_DEADLINE]:
                 state[S_DEFERRED] = 1
                 return DONE
-        if state[S_TAKEN] >= max_n:
+        if state[S_TAKEN] >= d.max_n:
             state[S_DEFERRED] = 1
             return DONE
-        want = min(slice_n, max_n - state[S_TAKEN])
-        got = recv_batch(fd, mm, names, control, lens, want, addr_keys, srcs, ovfl)
-        state[S_STAMP] = now(timespec)
+        want = min(d.slice_n, d.max_n - state[S_TAKEN])
+        got = recv_batch(ring.fd, ring.mm, ring.names, ring.control, ring.lens, want, d.check.addr_keys,
+                         ring.srcs, ring.overflow)
+        state[S_STAMP] = now(ring.timespec)
         state[S_BATCH] = got
         state[S_NEXT] = 0
         state[S_WANT] = want
         state[S_TAKEN] += got
-        stats[ST_RECEIVED] += got
+        d.stats[ST_RECEIVED] += got
         if got == 0:
             return DONE
 
@@ -176,24 +241,21 @@ class FastDrain:
         self._guard = guard
 
     def tick(self, now_ns: int | None, max_n: int, budget_ns: int, resume: bool = False) -> int:
-        return drain_tick(resume, *self.args_head(max_n, budget_ns), now_ns is not None,
-                          now_ns if now_ns is not None else 0, *self.args_tail())
+        return drain_tick(self.record(max_n, budget_ns), resume, now_ns is not None,
+                          now_ns if now_ns is not None else 0)
 
-    def args_head(self, max_n: int, budget_ns: int) -> tuple:
-        """``drain_tick``'s arguments after ``resume`` and before ``has_now`` (``runtime.fastloop`` calls it too)."""
-        c, r = self.codec, self.ring
+    def record(self, max_n: int, budget_ns: int) -> Drain:
+        """The drain as one argument of ``drain_tick`` (``runtime.loop`` passes it too), with the codec's epoch
+        now."""
+        c, r, g = self.codec, self.ring, self._guard
         epoch = c.epoch
-        return (r.fd, r.mm, r.names, r.control, r.rows, r.lens, self.srcs, self.ovfl, r.timespec, self.state,
-                self.slice_len, max_n, budget_ns, self.addr_keys, self.mac, c.self_id, self.senders, self.sender_addr,
-                c.check_addr, c.dim, self.n_blobs, c.max_datagram, c.dt_ns, c.max_abs, c.past_ns, c.future_ns,
-                epoch is not None, fastwire.as_i64(epoch) if epoch is not None else 0)
-
-    def args_tail(self) -> tuple:
-        """``drain_tick``'s arguments after ``now_ns``."""
-        g = self._guard
-        vals, ticks, seqs, st = self.store
-        return (self.hdr, self.vals, g.bound_ids, g.bound, g.bound_mask, g.window, vals, ticks, seqs, st, self.stats,
-                self.rejects, self.junk)
+        check = SampleCheck(self.addr_keys, self.mac, c.self_id, self.senders, self.sender_addr, c.check_addr, c.dim,
+                            self.n_blobs, c.max_datagram, c.dt_ns, c.max_abs, c.past_ns, c.future_ns,
+                            epoch is not None, fastwire.as_i64(epoch) if epoch is not None else 0)
+        return Drain(Ring(r.fd, r.mm, r.names, r.control, r.rows, r.lens, self.srcs, self.ovfl, r.timespec),
+                     self.state, self.slice_len, max_n, budget_ns, check,
+                     Guard(self.hdr, self.vals, g.bound_ids, g.bound, g.bound_mask, g.window), tuple(self.store),
+                     self.stats, self.rejects, self.junk)
 
     def junk_rows(self):
         """The stateless rejects of the current slice: ``[(datagram bytes, (ip, port), receive time ns)]``."""

@@ -21,18 +21,18 @@ from ..net import wire
 from ..net.peers import PeerInbox, new_store
 from .controller import AgentController
 from .drain import FastDrain
-from .fastloop import compile_loop, compile_touch_loop
-from .tick import TickCore
+from .loop import AgentLoop
+from .tick import TickCore, new_grid
 
 
 def key_kernels(touch: bool = False) -> list:
     """The compiled functions whose cached presence says the tick's kernels are on disk (the outermost ones:
     loading them loads what they call)."""
     from .drain import drain_tick
-    from .fastloop import loop_run, touch_loop_run
+    from .loop import loop_run
     from .tick import tick_run
 
-    return [tick_run, drain_tick, loop_run] + ([touch_loop_run] if touch else [])
+    return [tick_run, drain_tick, loop_run]
 
 
 def cold(touch: bool = False) -> bool:
@@ -45,7 +45,7 @@ def cold(touch: bool = False) -> bool:
 def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, parallel: bool | None = None) -> None:
     """The tick's kernels for ``scen``'s law and model: the compiled core (peer reads, law, rows, samples),
     the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop; with
-    ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``fastloop.compile_touch_loop``).
+    ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``loop.loop_run`` for its record).
 
     On a cold cache with more than one core (``parallel`` None), the drain, the inbox and the simulated device
     compile in a second process while this one compiles the core (they share no compiled code; the loop,
@@ -91,15 +91,17 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
 
         step("the compiled 1 kHz loop, and the simulated device")
         dev = build_device(scen, parts.agent)
-        kernels = dev.loop_kernels(running=False) if hasattr(dev, "loop_kernels") else None
-        if kernels is not None:  # runtime.fastloop
-            compile_loop(parts.core, drain, kernels[2], dev.n, parts.m)
+        parts.compile_loop(drain, dev)
         _exercise_sim_device(dev, scen, parts.q0)
     if want_touch:
         from devices.touch import TouchDevice
 
+        from .loop import touch_symbols
+
         step("the Touch's compiled loop")
-        compile_touch_loop(parts.core, drain, TouchDevice(), parts.m)  # the Touch's loop (not started: nothing opened)
+        dev = TouchDevice()  # not started: nothing opened
+        if touch_symbols(dev):
+            parts.compile_loop(drain, dev)
     if progress is not None:
         progress(f"  done in {time.monotonic() - t_start:.0f} s; later runs load it from the cache")
 
@@ -135,6 +137,33 @@ class _Parts:
         self.core.started()
         self.core.run(self.scen.dt, 1_000_000, 0, 1_000_000)
         self.core.run(1.3 * self.scen.dt, 1_300_000, 0)  # the off-nominal period's path
+
+    def compile_loop(self, drain: FastDrain, dev) -> None:
+        """The compiled loop for ``dev`` (not started) with these parts: a call of no tick
+        (``AgentLoop.compile``), on the records an agent's run passes."""
+        from types import SimpleNamespace
+
+        from devices import ServoDriven
+
+        from ..log.rows import state_layout, timing_layout
+
+        a, spec, core, m = self.agent, self.spec, self.core, self.m
+        n_tau = core.out.shape[0]
+        clock = a.device.clock == "device" and isinstance(dev, ServoDriven)
+        lay = state_layout(core.q.shape[0], m, n_tau, rf=spec.has_rf, n_x=m if spec.task_space else 0,
+                           n_force=self.ctl.force.shape[0] if spec.task_space else 0,
+                           n_theta=self.ctl.theta_hat.shape[0] if "theta_hat" in spec.estimates else 0,
+                           n_b=self.ctl.b_hat.shape[0] if "b_hat" in spec.estimates else 0)
+        cap = 1 << 20
+        log = SimpleNamespace(loop_buffer=lambda: (-1, np.zeros(cap, dtype=np.uint8), cap))
+        agent = SimpleNamespace(core=core, fast_drain=drain, drain_max=0, drain_budget_ns=0,
+                                timing_layout=timing_layout(device_period=clock), test_stall=None,
+                                watchdog_overruns=self.scen.network.watchdog_overruns, device=dev, m=m,
+                                dev_in=np.zeros(dev.n), dev_out=np.zeros(dev.n), me=a, scen=self.scen, id=a.id,
+                                state_layout=lay, log=log, spec=spec, ch_timing=0, last_tick=-1, dt_ns=1_000_000,
+                                start_local_ns=0, first_tick=0, end_ns=0, device_clock=clock,
+                                grid=new_grid(self.width))
+        AgentLoop(agent).compile()
 
     def compile_drain(self) -> FastDrain:
         drain = FastDrain(self.codec, b"", [self.agent.id + 1], self.store, 1)

@@ -25,6 +25,7 @@ package only), and the tests check that both agree.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -149,3 +150,57 @@ def sim_advance(t_now, buf, c, kind, n_th, n_geo, p):
     """Only advance to ``t_now`` (``set_state``, ``set_disturbance``)."""
     th, geo, vecs, mats = _plant(c[_NQ], n_th, n_geo, p)
     return _advance(t_now, buf, c, kind, th, vecs, mats)
+
+
+class SimRecord(NamedTuple):
+    """A simulated device for the compiled loop: its buffer and counters (``devices.sim``'s ``buf`` and ``c``)
+    and the plant's arguments (``SimKernels.plant``)."""
+
+    buf: np.ndarray
+    counts: np.ndarray
+    kind: int
+    n_th: int
+    n_geo: int
+    plant: np.ndarray
+
+
+@kernel
+def sim_record_read(dev, now_ns, out):
+    """``sim_read`` at ``now_ns`` (CLOCK_MONOTONIC, the device's default clock): 0 or a ``KERNEL_*`` code."""
+    return sim_read(now_ns / 1e9, out, dev.buf, dev.counts, dev.kind, dev.n_th, dev.n_geo, dev.plant)
+
+
+@kernel
+def sim_record_write(dev, cmd, tick, now_ns):
+    """``sim_write`` at ``now_ns``: 0 or a ``KERNEL_*`` code."""
+    return sim_write(now_ns / 1e9, cmd, dev.buf, dev.counts, dev.kind, dev.n_th, dev.n_geo, dev.plant)
+
+
+@kernel
+def sim_record_halt(dev, code):
+    """Zero the held command (``SimDevice._latch``; Python latches the fault)."""
+    nq, n = dev.counts[_NQ], dev.counts[_N]
+    for i in range(n):
+        dev.buf[5 * nq + i] = 0.0
+
+
+@kernel
+def sim_record_place(dev, now_ns, q):
+    """``SimDevice.set_state(q)``: advance to now, then the plant at rest at ``q``."""
+    sim_advance(now_ns / 1e9, dev.buf, dev.counts, dev.kind, dev.n_th, dev.n_geo, dev.plant)
+    nq = dev.counts[_NQ]
+    for i in range(nq):
+        dev.buf[i] = q[i]
+        dev.buf[nq + i] = 0.0
+
+
+@kernel
+def sim_record_push(dev, now_ns, tau_ext):
+    """``SimDevice.set_disturbance(tau_ext)``: advance to now under the old torque, then hold ``tau_ext``
+    (joint torques) as the world's; True (the device took it: nothing is added to the command)."""
+    sim_advance(now_ns / 1e9, dev.buf, dev.counts, dev.kind, dev.n_th, dev.n_geo, dev.plant)
+    nq = dev.counts[_NQ]
+    for i in range(nq):
+        dev.buf[3 * nq + i] = tau_ext[i]
+    return True
+

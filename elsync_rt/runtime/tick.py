@@ -32,13 +32,16 @@ import numpy as np
 from numba import njit
 
 from .. import models
-from ..control.dispatch import for_law, law_step, recompiled
+from typing import NamedTuple
+
+from ..control.dispatch import for_law, law_init, law_step, recompiled
 from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
 from ..models.signals import eval_scalar
 from ..models.smallmat import lerp_into, tmatvec_into
-from ..net.fastsock import send_rows, sockaddr
+from ..net.fastinject import Injector, new_injector, no_injector, send_injected
+from ..net.fastsock import sockaddr
 from ..net.fastwire import as_i64, encode_sample_into, mac_state
 from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
 
@@ -65,42 +68,120 @@ PEER_FIELDS = ("t", "e", "ef", "delay_requested", "delay_realized", "late", "in_
 NONFINITE, ALIVE_CHANGED = 1, 2
 
 
-@njit(cache=True, inline="always")
-def _v1(f, lay, b):
-    o = lay[b, 0]
-    return f[o:o + lay[b, 1]]
+class Arena(NamedTuple):
+    """Every float array of the tick in one buffer: ``values``, cut into blocks by ``layout`` (offset, shape)."""
+
+    values: np.ndarray
+    layout: np.ndarray
+
+
+class Inboxes(NamedTuple):
+    """The in-links' inbox rows (``row`` per in-link) of the inbox store (``net.peers.new_store``)."""
+
+    row: np.ndarray
+    vals: np.ndarray
+    ticks: np.ndarray
+    state: np.ndarray
+
+
+class LogRows(NamedTuple):
+    """The tick's log rows (``log.rows`` layouts), their channel ids and log times; ``fields``: the ``R_*``
+    offsets of each field in a row (-1: not logged) and the channel ids."""
+
+    rows: np.ndarray
+    channel: np.ndarray
+    log_time: np.ndarray
+    fields: np.ndarray
+
+
+class Sender(NamedTuple):
+    """The tick's samples for the out-neighbours: encoding (tag state, datagram rows and lengths, seqs,
+    destinations, ids, session, epoch, blobs per sample), the socket (-1: encode only), the destinations'
+    ``sockaddr`` rows, the counts (sent, failed, then the last send's result per destination), and the fault
+    injector (``net.fastinject``)."""
+
+    mac: np.ndarray
+    tx: np.ndarray
+    tx_len: np.ndarray
+    seqs: np.ndarray
+    dests: np.ndarray
+    self_id: int
+    session: int
+    epoch: int
+    n_blobs: int
+    sock_fd: int
+    addrs: np.ndarray
+    stats: np.ndarray
+    inject: Injector
+
+
+class LawSetup(NamedTuple):
+    """What the tick does around the law: its id, the model, whether it reads q (a task-space law on joint
+    angles) and logs the measured x, whether it commands a force, mapped through ``J(q)'`` (``joint_map``);
+    the peer timeout and the period (ns)."""
+
+    law_id: int
+    kind: int
+    law_reads_q: bool
+    measures_x: bool
+    command_force: bool
+    joint_map: bool
+    timeout_ns: int
+    dt_ns: int
+
+
+class Core(NamedTuple):
+    """One agent's tick, as one argument of the compiled calls."""
+
+    arena: Arena
+    inboxes: Inboxes
+    log: LogRows
+    sender: Sender
+    law: LawSetup
 
 
 @njit(cache=True, inline="always")
-def _v2(f, lay, b):
+def vector(arena, b):
+    """Block ``b`` of the arena, rank 1."""
+    o = arena.layout[b, 0]
+    return arena.values[o:o + arena.layout[b, 1]]
+
+
+@njit(cache=True, inline="always")
+def matrix(arena, b):
+    """Block ``b`` of the arena, rank 2."""
+    lay = arena.layout
     o = lay[b, 0]
     d0, d1 = lay[b, 1], lay[b, 2]
-    return f[o:o + d0 * d1].reshape((d0, d1))
+    return arena.values[o:o + d0 * d1].reshape((d0, d1))
 
 
 @njit(cache=True, inline="always")
-def _v3(f, lay, b):
+def cube(arena, b):
+    """Block ``b`` of the arena, rank 3."""
+    lay = arena.layout
     o = lay[b, 0]
     d0, d1, d2 = lay[b, 1], lay[b, 2], lay[b, 3]
-    return f[o:o + d0 * d1 * d2].reshape((d0, d1, d2))
+    return arena.values[o:o + d0 * d1 * d2].reshape((d0, d1, d2))
 
 
 @njit(cache=True)
-def _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
+def _read_peers(arena, inboxes, t, t_ns, now_local, timeout_ns, dt_ns):
     """Step 1 (see the module docstring); returns whether a link's liveness changed."""
-    sc = _v1(f, lay, SCALARS)
+    sc = vector(arena, SCALARS)
     dt = sc[S_DT]
     dt_s = dt_ns / 1e9
     sync = sc[S_SYNC]
-    m = _v2(f, lay, PEER_E).shape[1]
-    peer_e, peer_ef, delta = _v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA)
-    off, terms = _v1(f, lay, DELAY_OFFSET), _v3(f, lay, DELAY_TERMS)
-    req_, real_, late_, used_, alive_ = (_v1(f, lay, REQ), _v1(f, lay, REALIZED), _v1(f, lay, LATE),
-                                         _v1(f, lay, USED), _v1(f, lay, ALIVE))
-    buf = _v1(f, lay, PEER_BUF)
+    peer_e, peer_ef, delta = matrix(arena, PEER_E), matrix(arena, PEER_EF), vector(arena, DELTA)
+    m = peer_e.shape[1]
+    off, terms = vector(arena, DELAY_OFFSET), cube(arena, DELAY_TERMS)
+    req_, real_, late_, used_, alive_ = (vector(arena, REQ), vector(arena, REALIZED), vector(arena, LATE),
+                                         vector(arena, USED), vector(arena, ALIVE))
+    buf = vector(arena, PEER_BUF)
+    vals, ticks, st = inboxes.vals, inboxes.ticks, inboxes.state
     changed = False
-    for s in range(link_row.shape[0]):
-        r = link_row[s]
+    for s in range(inboxes.row.shape[0]):
+        r = inboxes.row[s]
         last = st[r, LAST_RECV_NS]
         ok = last != NEVER and now_local - last <= timeout_ns
         okf = 1.0 if ok else 0.0
@@ -129,35 +210,65 @@ def _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_n
     return changed
 
 
+@njit(cache=True, inline="always")
+def _law_records(arena, kind):
+    """The law's records over the arena's blocks."""
+    sc = vector(arena, SCALARS)
+    peers = PeerInputs(matrix(arena, PEER_E), matrix(arena, PEER_EF), vector(arena, DELTA), matrix(arena, K3),
+                       matrix(arena, K4))
+    p = LawParams(kind, vector(arena, GEOMETRY), vector(arena, DES_OFFSET), matrix(arena, DES_TERMS),
+                  matrix(arena, GAINS), vector(arena, GAMMA_THETA), sc[S_ALPHA], matrix(arena, SUBTASK),
+                  vector(arena, THETA_HAT0), vector(arena, B_HAT0), cube(arena, PHI), matrix(arena, GAM))
+    s = LawState(matrix(arena, XF), vector(arena, E0), vector(arena, YE0), vector(arena, ACC_TH),
+                 vector(arena, ACC_S), matrix(arena, DES), cube(arena, REG), matrix(arena, VEC), cube(arena, MAT))
+    o = LawOutput(vector(arena, E), vector(arena, EF), vector(arena, RF), vector(arena, X), vector(arena, THETA_HAT),
+                  vector(arena, B_HAT), vector(arena, FORCE), vector(arena, TAU))
+    return peers, p, s, o
+
+
+@njit(cache=True, inline="always")
+def _law_input(arena, law):
+    return vector(arena, Q) if law.law_reads_q else vector(arena, Y)
+
+
 @njit(cache=True)
-def _law(f, lay, law_id, kind, law_reads_q, t):
+def _law(arena, law, t):
     """Step 2: the law over the measured interval (``AgentController.step``)."""
-    sc = _v1(f, lay, SCALARS)
+    sc = vector(arena, SCALARS)
     dt = sc[S_DT]
-    xf, gains = _v2(f, lay, XF), _v2(f, lay, GAINS)
-    xf_prev, e_prev = _v2(f, lay, XF_PREV), _v1(f, lay, E_PREV)
+    xf, gains = matrix(arena, XF), matrix(arena, GAINS)
+    xf_prev, e_prev = matrix(arena, XF_PREV), vector(arena, E_PREV)
     if sc[S_HAS_T_PREV] != 0.0:
         h = t - sc[S_T_PREV]
         if abs(h - dt) > 1e-9:  # off the nominal period (more than rounding): the measured one
             dt = h
-            phi_h, gam_h = _v3(f, lay, PHI_H), _v2(f, lay, GAM_H)
-            filter_matrices_into(gains[K1], gains[K2], _v1(f, lay, KF), sc[S_C], sc[S_ALPHA], h, phi_h, gam_h)
+            phi_h, gam_h = cube(arena, PHI_H), matrix(arena, GAM_H)
+            filter_matrices_into(gains[K1], gains[K2], vector(arena, KF), sc[S_C], sc[S_ALPHA], h, phi_h, gam_h)
             xf[:, :] = xf_prev
             filter_advance(e_prev, phi_h, gam_h, xf)
     xf_prev[:, :] = xf
     sc[S_T_PREV] = t
     sc[S_HAS_T_PREV] = 1.0
-    peers = PeerInputs(_v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA), _v2(f, lay, K3),
-                       _v2(f, lay, K4))
-    p = LawParams(kind, _v1(f, lay, GEOMETRY), _v1(f, lay, DES_OFFSET), _v2(f, lay, DES_TERMS), gains,
-                  _v1(f, lay, GAMMA_THETA), sc[S_ALPHA], _v2(f, lay, SUBTASK), _v1(f, lay, THETA_HAT0),
-                  _v1(f, lay, B_HAT0), _v3(f, lay, PHI), _v2(f, lay, GAM))
-    s = LawState(xf, _v1(f, lay, E0), _v1(f, lay, YE0), _v1(f, lay, ACC_TH), _v1(f, lay, ACC_S),
-                 _v2(f, lay, DES), _v3(f, lay, REG), _v2(f, lay, VEC), _v3(f, lay, MAT))
-    o = LawOutput(_v1(f, lay, E), _v1(f, lay, EF), _v1(f, lay, RF), _v1(f, lay, X), _v1(f, lay, THETA_HAT),
-                  _v1(f, lay, B_HAT), _v1(f, lay, FORCE), _v1(f, lay, TAU))
-    law_step(law_id, t, _v1(f, lay, Q) if law_reads_q else _v1(f, lay, Y), dt, peers, p, s, o)
+    peers, p, s, o = _law_records(arena, law.kind)
+    law_step(law.law_id, t, _law_input(arena, law), dt, peers, p, s, o)
     e_prev[:] = o.e
+
+
+@njit(cache=True)
+def _law_init(arena, law, t):
+    """The law's first tick (``AgentController.init``): p(0), e(0), the accumulators; ef(0) = 0."""
+    sc = vector(arena, SCALARS)
+    peers, p, s, o = _law_records(arena, law.kind)
+    law_init(law.law_id, t, _law_input(arena, law), sc[S_DT], p, s)
+    o.e[:] = s.e0
+    o.ef[:] = 0.0
+    sc[S_HAS_T_PREV] = 0.0
+
+
+@njit(cache=True)
+def tick_init(core, t):
+    """Before the first tick's ``tick_run``: the law's init at ``t`` on the measurement in the arena."""
+    _law_init(core.arena, core.law, t)
 
 
 @njit(cache=True, inline="always")
@@ -168,25 +279,26 @@ def _put(row, at, v):
 
 
 @njit(cache=True)
-def _rows(f, lay, rows, row_ch, row_t, ri, measures_x, t, t_ns):
+def _rows(arena, log, measures_x, t, t_ns):
     """Step 4: the log's state row and each used in-link's peer row (``log.rows`` layouts at the offsets
-    ``ri``), from row 0 on; their count into ``SCALARS[S_ROWS]``."""
+    ``log.fields``), from row 0 on; their count into ``SCALARS[S_ROWS]``."""
+    ri, rows = log.fields, log.rows
     r = rows[0]
     r[ri[R_T]] = t
-    _put(r, ri[R_Q], _v1(f, lay, Q))
-    _put(r, ri[R_E], _v1(f, lay, E))
-    _put(r, ri[R_EF], _v1(f, lay, EF))
-    _put(r, ri[R_TAU], _v1(f, lay, OUT))
-    _put(r, ri[R_RF], _v1(f, lay, RF))
-    _put(r, ri[R_X], _v1(f, lay, Y) if measures_x else _v1(f, lay, X))
-    _put(r, ri[R_FORCE], _v1(f, lay, FORCE))
-    _put(r, ri[R_THETA], _v1(f, lay, THETA_HAT))
-    _put(r, ri[R_B], _v1(f, lay, B_HAT))
-    row_ch[0] = ri[R_CH_STATE]
-    row_t[0] = t_ns
+    _put(r, ri[R_Q], vector(arena, Q))
+    _put(r, ri[R_E], vector(arena, E))
+    _put(r, ri[R_EF], vector(arena, EF))
+    _put(r, ri[R_TAU], vector(arena, OUT))
+    _put(r, ri[R_RF], vector(arena, RF))
+    _put(r, ri[R_X], vector(arena, Y) if measures_x else vector(arena, X))
+    _put(r, ri[R_FORCE], vector(arena, FORCE))
+    _put(r, ri[R_THETA], vector(arena, THETA_HAT))
+    _put(r, ri[R_B], vector(arena, B_HAT))
+    log.channel[0] = ri[R_CH_STATE]
+    log.log_time[0] = t_ns
     n = 1
-    pe, pef, delta = _v2(f, lay, PEER_E), _v2(f, lay, PEER_EF), _v1(f, lay, DELTA)
-    req, real, late, used = _v1(f, lay, REQ), _v1(f, lay, REALIZED), _v1(f, lay, LATE), _v1(f, lay, USED)
+    pe, pef, delta = matrix(arena, PEER_E), matrix(arena, PEER_EF), vector(arena, DELTA)
+    req, real, late, used = vector(arena, REQ), vector(arena, REALIZED), vector(arena, LATE), vector(arena, USED)
     for s in range(used.shape[0]):
         if used[s] == 0.0:
             continue
@@ -198,44 +310,44 @@ def _rows(f, lay, rows, row_ch, row_t, ri, measures_x, t, t_ns):
         r[ri[RP_REAL]] = real[s]
         r[ri[RP_LATE]] = late[s]
         r[ri[RP_SYNC]] = 1.0 if delta[s] != 0.0 else 0.0
-        row_ch[n] = ri[R_CH_PEER + s]
-        row_t[n] = t_ns
+        log.channel[n] = ri[R_CH_PEER + s]
+        log.log_time[n] = t_ns
         n += 1
-    _v1(f, lay, SCALARS)[S_ROWS] = n
+    vector(arena, SCALARS)[S_ROWS] = n
 
 
 @njit(cache=True, inline="always")
-def _samples(f, lay, n_blobs):
+def _samples(arena, n_blobs):
     """The tick's sample ``[e, ef(, rf)]`` (E, EF, RF are consecutive blocks) and its dimension."""
-    o = lay[E, 0]
-    m = lay[E, 1]
-    return f[o:o + n_blobs * m], m
+    o = arena.layout[E, 0]
+    m = arena.layout[E, 1]
+    return arena.values[o:o + n_blobs * m], m
 
 
 @njit(cache=True)
-def _encode(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs):
+def _encode(vals, m, sender, tx, tx_len, t_ns):
     """Step 5: the sample ``vals`` (``[e, ef(, rf)]``) for each out-neighbour into ``tx`` (``tx_len``: its
     bytes), each with the next seq of its destination (``Codec.bind_seq``'s array)."""
-    for i in range(dests.shape[0]):
-        tx_len[i] = encode_sample_into(mac, tx[i], self_id, dests[i], session, seqs[i], epoch, t_ns, vals, m,
-                                       n_blobs)
-        seqs[i] += 1
+    s = sender
+    for i in range(s.dests.shape[0]):
+        tx_len[i] = encode_sample_into(s.mac, tx[i], s.self_id, s.dests[i], s.session, s.seqs[i], s.epoch, t_ns,
+                                       vals, m, s.n_blobs)
+        s.seqs[i] += 1
 
 
 @njit(cache=True)
-def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, mac, tx, tx_len, seqs, dests, self_id,
-             session, epoch, n_blobs, sock_fd, tx_addrs, send_stats, law_id, kind, law_reads_q, measures_x,
-             command_force, joint_map, t, t_ns, now_local, timeout_ns, dt_ns, encode_at_ns):
+def tick_run(core, t, t_ns, now_local, encode_at_ns):
     """One tick's compiled core (the module docstring); returns ``NONFINITE | ALIVE_CHANGED`` flags."""
+    arena, law = core.arena, core.law
     flags = 0
-    if _read_peers(f, lay, link_row, vals, ticks, st, t, t_ns, now_local, timeout_ns, dt_ns):
+    if _read_peers(arena, core.inboxes, t, t_ns, now_local, law.timeout_ns, law.dt_ns):
         flags |= ALIVE_CHANGED
-    _law(f, lay, law_id, kind, law_reads_q, t)
-    out = _v1(f, lay, OUT)
-    cmd = _v1(f, lay, FORCE) if command_force else _v1(f, lay, TAU)
-    if joint_map:
-        jac = _v2(f, lay, JAC)
-        models.jacobian_into(kind, _v1(f, lay, Q), _v1(f, lay, GEOMETRY), jac)
+    _law(arena, law, t)
+    out = vector(arena, OUT)
+    cmd = vector(arena, FORCE) if law.command_force else vector(arena, TAU)
+    if law.joint_map:
+        jac = matrix(arena, JAC)
+        models.jacobian_into(law.kind, vector(arena, Q), vector(arena, GEOMETRY), jac)
         tmatvec_into(jac, cmd, out)
     else:
         for j in range(out.shape[0]):
@@ -243,74 +355,80 @@ def tick_run(f, lay, link_row, vals, ticks, st, rows, row_ch, row_t, rowinfo, ma
     for j in range(out.shape[0]):
         if not np.isfinite(out[j]):
             flags |= NONFINITE
-    if rows.shape[0] > 0:
-        _rows(f, lay, rows, row_ch, row_t, rowinfo, measures_x, t, t_ns)
+    if core.log.rows.shape[0] > 0:
+        _rows(arena, core.log, law.measures_x, t, t_ns)
     if encode_at_ns >= 0 and not flags & NONFINITE:
-        tick_send(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
-                  send_stats, encode_at_ns)
+        tick_send(core, encode_at_ns)
     return flags
 
 
 @njit(cache=True)
-def tick_send(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
-              encode_at_ns):
-    """Steps 5 and 6: the tick's samples encoded, and sent if there is a socket (else the caller sends them,
-    e.g. through a fault injector). ``tick_run``'s arguments ``f .. lay`` and ``mac .. send_stats``."""
-    vals, m = _samples(f, lay, n_blobs)
-    _send_vals(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
-               encode_at_ns)
+def tick_send(core, encode_at_ns):
+    """Steps 5 and 6: the tick's samples encoded at ``encode_at_ns``, and sent if there is a socket."""
+    vals, m = _samples(core.arena, core.sender.n_blobs)
+    _send_vals(vals, m, core.sender, encode_at_ns)
 
 
 @njit(cache=True)
-def _send_vals(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs, send_stats,
-               t_ns):
-    _encode(vals, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, t_ns, n_blobs)
-    if sock_fd >= 0:
-        n = dests.shape[0]
-        sent = send_rows(sock_fd, tx, tx_len, tx_addrs, n, send_stats[2:])
-        send_stats[0] += sent
-        send_stats[1] += n - sent
+def _send_vals(vals, m, sender, t_ns):
+    _encode(vals, m, sender, sender.tx, sender.tx_len, t_ns)
+    if sender.sock_fd >= 0:
+        n = sender.dests.shape[0]
+        counts = sender.inject.counts
+        held_back = counts[0] + counts[2]  # dropped and reordered on purpose: not failures
+        sent = send_injected(sender.sock_fd, sender.tx, sender.tx_len, sender.addrs, n, sender.stats[2:],
+                             sender.inject)
+        sender.stats[0] += sent
+        sender.stats[1] += n - sender.stats[2:2 + n].sum() - (counts[0] + counts[2] - held_back)
 
 
-#: ``grid`` slots of the device clock's sends (``tick_send_grid``, ``Agent._send_grid``): the next grid tick to
-#: send, then the previous servo frame's count and CLOCK_MONOTONIC time (ns; -1: none yet)
+#: ``Grid.state`` slots of the device clock's sends (``tick_send_grid``): the next grid tick to send, then
+#: the previous servo frame's count and CLOCK_MONOTONIC time (ns; -1: none yet)
 G_NEXT, G_PREV_FRAME, G_PREV_FRAME_NS, N_GRID = range(4)
 MAX_CATCHUP_TICKS = 64  # grid ticks sent at most after a long gap between device frames (receivers bridge the rest)
 
 
+class Grid(NamedTuple):
+    """The device clock's sends: ``state`` (``G_*``), the previous frame's t (``t_prev[0]``, NaN: none) and
+    sample (``prev``), the interpolated sample (``val``)."""
+
+    state: np.ndarray
+    t_prev: np.ndarray
+    prev: np.ndarray
+    val: np.ndarray
+
+
+def new_grid(width: int) -> Grid:
+    return Grid(np.array([0, -1, -1], dtype=np.int64), np.full(1, np.nan), np.zeros(width), np.zeros(width))
+
+
 @njit(cache=True)
-def tick_send_grid(f, lay, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
-                   send_stats, t, k, dt, dt_ns, grid, grid_t, prev, val, max_catchup):
-    """Device clock (``Agent._send_grid``): the sample of every grid tick from ``grid[G_NEXT]`` to ``k`` (the
-    last ``max_catchup`` of them), each the value at ``tick * dt`` interpolated between the previous frame's
-    (``prev``, at ``grid_t[0]``; NaN: none, hold this one) and this tick's, encoded and sent as ``tick_send``
-    does; then this tick's becomes the previous. Returns how many grid ticks. Without a socket (``sock_fd``
-    < 0: a fault injector sends them) grid tick ``j``'s datagrams go to rows ``j n .. j n + n - 1`` of ``tx``
-    (``n`` destinations; ``max_catchup n`` rows), for the caller to send in that order."""
-    now, m = _samples(f, lay, n_blobs)
-    n = dests.shape[0]
+def tick_send_grid(core, grid, t, k, dt):
+    """Device clock: the sample of every grid tick from ``grid.state[G_NEXT]`` to ``k`` (the last
+    ``MAX_CATCHUP_TICKS`` of them), each the value at ``tick * dt`` interpolated between the previous frame's
+    (``grid.prev`` at ``grid.t_prev[0]``; NaN: none, hold this one) and this tick's, encoded and sent as
+    ``tick_send`` does; then this tick's becomes the previous. Returns how many grid ticks."""
+    sender = core.sender
+    now, m = _samples(core.arena, sender.n_blobs)
+    prev, val, gs = grid.prev, grid.val, grid.state
+    dt_ns = core.law.dt_ns
     j = 0
-    prev_t = grid_t[0]
+    prev_t = grid.t_prev[0]
     if not prev_t == prev_t:  # the first frame: hold its value back to the first grid tick
         for i in range(now.shape[0]):
             prev[i] = now[i]
         prev_t = t
     span = t - prev_t
-    for g in range(max(grid[G_NEXT], k - max_catchup + 1), k + 1):
+    for g in range(max(gs[G_NEXT], k - MAX_CATCHUP_TICKS + 1), k + 1):
         frac = (g * dt - prev_t) / span if span > 0 else 1.0
         frac = min(max(frac, 0.0), 1.0)
         lerp_into(prev, now, frac, val)
-        if sock_fd >= 0:
-            _send_vals(val, m, mac, tx, tx_len, seqs, dests, self_id, session, epoch, n_blobs, sock_fd, tx_addrs,
-                       send_stats, g * dt_ns)
-        else:
-            _encode(val, m, mac, tx[j * n:j * n + n], tx_len[j * n:j * n + n], seqs, dests, self_id, session, epoch,
-                    g * dt_ns, n_blobs)
+        _send_vals(val, m, sender, g * dt_ns)
         j += 1
     for i in range(now.shape[0]):
         prev[i] = now[i]
-    grid[G_NEXT] = k + 1
-    grid_t[0] = t
+    gs[G_NEXT] = k + 1
+    grid.t_prev[0] = t
     return j
 
 
@@ -408,10 +526,13 @@ class TickCore:
         self.sock_fd = -1
         self.tx_addrs = np.zeros((0, 16), dtype=np.uint8)
         self.send_stats = np.zeros(2, dtype=np.int64)
-        self._run = tick_run
-        if spec.law_id < 0:  # a plug-in law: the same core compiled for its kernels (this process only)
-            law = for_law(_law, spec)
-            self._run = recompiled(tick_run, spec.name, {"_law": law})
+        self.inject = no_injector(0, 1)
+        # the compiled entries: a plug-in law's own copies of the tick (compiled in this process, not cached);
+        # the agent's compiled loop calls them too (runtime.loop)
+        self.tick_run, self.tick_init = tick_run, tick_init
+        if spec.law_id < 0:
+            self.tick_run = recompiled(tick_run, spec.name, {"_law": for_law(_law, spec)})
+            self.tick_init = recompiled(tick_init, spec.name, {"_law_init": for_law(_law_init, spec)})
 
     def started(self) -> None:
         """After the controller's init: the first run uses the nominal period (``AgentController.init``
@@ -438,23 +559,19 @@ class TickCore:
         self.row_t = np.zeros(n_in + 2, dtype=np.int64)
         self.rowinfo = ri
 
-    def send_samples(self, codec, key: bytes, dests, addresses=None, sock_fd: int = -1) -> None:
+    def send_samples(self, codec, key: bytes, dests, addresses=None, sock_fd: int = -1, inject=None) -> None:
         """Have ``run`` (given ``encode_at_ns``) encode the tick's sample for each of ``dests`` into
         ``self.tx[i, :self.tx_len[i]]`` with ``codec``'s ids, session, epoch and seqs (``Codec.bind_seq`` of
         exactly ``dests``): the bytes ``codec.encode_sample`` gives. With a socket ``sock_fd`` (>= 0) and the
-        ``(ip, port)`` of each destination, it sends them too: ``send_stats`` counts sent, failed, then
-        the last tick's result per destination (1 sent)."""
+        ``(ip, port)`` of each destination, it sends them too, through ``inject`` (a ``config.FaultInjection``
+        or None: ``net.fastinject``): ``send_stats`` counts sent, failed, then the last tick's result per
+        destination (1 sent)."""
         if list(codec._seq_slot) != [int(d) for d in dests]:
             raise ValueError("the codec's seqs must be bound to the destinations, in order")
         self.codec = codec
         self.mac = mac_state(key)
         self.tx = np.zeros((len(dests), codec.sample_size()), dtype=np.uint8)
         self.tx_len = np.zeros(len(dests), dtype=np.int64)
-        self.tx_views = [memoryview(row) for row in self.tx]
-        # the device clock's grid ticks when a fault injector sends (send_grid)
-        self.grid_tx = np.zeros((MAX_CATCHUP_TICKS * len(dests), codec.sample_size()), dtype=np.uint8)
-        self.grid_tx_len = np.zeros(MAX_CATCHUP_TICKS * len(dests), dtype=np.int64)
-        self.grid_tx_views = [memoryview(row) for row in self.grid_tx]
         self.seqs = codec._seq_arr
         self.dests = np.array(dests, dtype=np.int64)
         self.n_blobs = 3 if codec.has_rf else 2
@@ -462,34 +579,33 @@ class TickCore:
         self.tx_addrs = np.array([sockaddr(*a) for a in addresses], dtype=np.uint8).reshape(len(dests), 16) \
             if addresses is not None else np.zeros((len(dests), 16), dtype=np.uint8)
         self.send_stats = np.zeros(2 + len(dests), dtype=np.int64)
-
-    def send_grid(self, t: float, k: int, dt: float, grid, grid_t, prev, val) -> int:
-        """Device clock: the samples of the grid ticks passed up to ``k`` (``tick_send_grid``), through this
-        core's encoding and socket (``send_samples``); without a socket into ``grid_tx`` (rows ``j n + i``:
-        grid tick ``j``, destination ``i``; ``grid_tx_len`` their bytes) for the caller to send. Returns how
-        many grid ticks."""
-        a = self.args()
-        tx, tx_len = (a[11], a[12]) if self.sock_fd >= 0 else (self.grid_tx, self.grid_tx_len)
-        return tick_send_grid(a[0], a[1], a[10], tx, tx_len, *a[13:22], t, k, dt, self.dt_ns, grid, grid_t, prev, val,
-                              MAX_CATCHUP_TICKS)
+        row_bytes = codec.sample_size()
+        self.inject = no_injector(len(dests), row_bytes) if inject is None else \
+            new_injector(inject.loss, inject.duplicate, inject.reorder, inject.seed, len(dests), row_bytes)
 
     def n_rows(self) -> int:
         return int(self.scalars[S_ROWS])
 
+    def init(self, t: float) -> None:
+        """The law's first tick at ``t`` on the measurement in ``self.y`` (or ``self.q``), compiled."""
+        self.tick_init(self.record(), t)
+
     def run(self, t: float, t_ns: int, now_local_ns: int, encode_at_ns: int = -1) -> int:
         """One tick (the module docstring); with ``encode_at_ns >= 0`` (the sender time ``tick * dt_ns``) also
         step 5, the samples for the out-neighbours (``send_samples``)."""
-        return self._run(*self.args(), t, t_ns, now_local_ns, self.timeout_ns, self.dt_ns, encode_at_ns)
+        return self.tick_run(self.record(), t, t_ns, now_local_ns, encode_at_ns)
 
-    def args(self) -> tuple:
-        """``tick_run``'s arguments before ``t`` (``runtime.fastloop`` calls it too)."""
+    def record(self) -> Core:
+        """The tick as one argument of the compiled calls (``tick_run``; ``runtime.loop``)."""
         vals, ticks, _seqs, st = self.store
         c = self.codec
         session, epoch, self_id = (as_i64(c.session), as_i64(c.epoch or 0), c.self_id) if c is not None else (0, 0, 0)
-        return (self.f, self.lay, self.link_row, vals, ticks, st, self.rows, self.row_ch, self.row_t, self.rowinfo,
-                self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch, self.n_blobs,
-                self.sock_fd, self.tx_addrs, self.send_stats, self.law_id, self.kind, self.law_reads_q,
-                self.measures_x, self.command_force, self.joint_map)
+        return Core(Arena(self.f, self.lay), Inboxes(self.link_row, vals, ticks, st),
+                    LogRows(self.rows, self.row_ch, self.row_t, self.rowinfo),
+                    Sender(self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch,
+                           self.n_blobs, self.sock_fd, self.tx_addrs, self.send_stats, self.inject),
+                    LawSetup(self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
+                             self.joint_map, self.timeout_ns, self.dt_ns))
 
     def late_count(self) -> int:
         return int(self.scalars[S_LATE_COUNT])

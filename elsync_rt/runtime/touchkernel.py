@@ -23,7 +23,11 @@ from __future__ import annotations
 
 import math
 
+from typing import NamedTuple
+
 import llvmlite.binding as llvm
+import numpy as np
+from devices.base import DEV_STALLED, HD_INVALID_VALUE
 from numba import njit, types
 
 from .simkernel import clamp_into
@@ -34,9 +38,8 @@ _servo_read = types.ExternalFunction("elsync_servo_read", types.intc(types.intp,
 _servo_write = types.ExternalFunction("elsync_servo_write", types.void(types.intp, types.intp, types.int64))
 _servo_wait = types.ExternalFunction("elsync_servo_wait", types.uint64(types.intp, types.uint64, types.int64))
 _servo_events_pending = types.ExternalFunction("elsync_servo_events_pending", types.intc(types.intp))
+_servo_latch = types.ExternalFunction("elsync_servo_latch", types.void(types.intp, types.uintc))
 
-#: the kernels' results: done, or the Python path must run this step
-T_OK, T_PYTHON = 0, 1
 #: ``TouchDevice.loop_state()`` slots (int64): the last frame read, its CLOCK_MONOTONIC time (ns), when a
 #: frozen frame count was first seen (0: not suspected), commands clamped, commands the sustained limit scaled
 LS_FRAME, LS_FRAME_T_NS, LS_STALL_SUSPECT_NS, LS_CLAMPED, LS_SUSTAINED, N_LS = range(6)
@@ -61,35 +64,82 @@ def load_servo_symbols(path: str) -> bool:
     return True
 
 
+class TouchRecord(NamedTuple):
+    """A running Touch for the compiled loop (``TouchDevice.loop_state``): the native ``Servo*``, the sample
+    buffer (float64 words, and the same bytes as int64), the ``LS_*`` loop state, the sustained limit's mean
+    |F|^2, the clamped command (SI) and the one sent (device units), the write's ``WR_*`` constants, the
+    stall timeout (ns) and the mode."""
+
+    servo: int
+    sample: np.ndarray
+    sample_words: np.ndarray
+    state: np.ndarray
+    mean_square: np.ndarray
+    cmd: np.ndarray
+    raw_out: np.ndarray
+    constants: np.ndarray
+    stall_timeout_ns: int
+    cartesian: bool
+
+
+#: a frozen frame count is a stall when it is still frozen this long after it was first seen (``TouchDevice.read``)
+STALL_CONFIRM_NS = 1_000_000
+
+
 @njit(cache=True)
-def touch_read(now_ns, out, servo, sample_f, sample_i, ls, cartesian, stall_timeout_ns):
-    """``TouchDevice.read``'s common case: the newest sample's angles (rad) or position (m) into ``out``; the
-    loop state updated. ``T_PYTHON`` (nothing changed) on a latched fault, and on a frame count frozen for
-    longer than the stall timeout (the Python path decides between a pause and a stall)."""
-    _servo_read(servo, sample_f.ctypes.data)
-    if sample_i[W_FAULT] & 0xFFFFFFFF:
-        return T_PYTHON
-    frame = sample_i[W_FRAME]
+def touch_read(dev, now_ns, out):
+    """``TouchDevice.read``: the newest sample's angles (rad) or position (m) into ``out``, the loop state
+    updated; 0, the servo's fault code (its sample carries one: the caller halts, Python names it), or
+    ``DEV_STALLED`` when the frame count stayed frozen past the stall timeout and again a period later."""
+    s, ls = dev.sample_words, dev.state
+    _servo_read(dev.servo, dev.sample.ctypes.data)
+    fault = s[W_FAULT] & 0xFFFFFFFF
+    if fault:
+        return fault
+    frame = s[W_FRAME]
     if frame == ls[LS_FRAME]:
-        if now_ns - sample_i[W_T_NS] > stall_timeout_ns:
-            return T_PYTHON
+        if now_ns - s[W_T_NS] > dev.stall_timeout_ns:
+            if ls[LS_STALL_SUSPECT_NS] == 0:
+                ls[LS_STALL_SUSPECT_NS] = now_ns
+            elif now_ns - ls[LS_STALL_SUSPECT_NS] > STALL_CONFIRM_NS:
+                return DEV_STALLED
     else:
         ls[LS_STALL_SUSPECT_NS] = 0
     ls[LS_FRAME] = frame
-    ls[LS_FRAME_T_NS] = sample_i[W_T_NS]
-    at = W_POS if cartesian else W_Q
+    ls[LS_FRAME_T_NS] = s[W_T_NS]
+    at = W_POS if dev.cartesian else W_Q
     for i in range(out.shape[0]):
-        out[i] = sample_f[at + i]
-    return T_OK
+        out[i] = dev.sample[at + i]
+    return 0
 
 
 @njit(cache=True)
-def touch_wait(servo, ls, timeout_ns):
-    """``TouchDevice.wait_frame``'s first wait: until the servo publishes a frame newer than the last read
-    (``T_OK``), or a fault or ``timeout_ns`` (``T_PYTHON``: ``wait_frame(resumed=True)`` goes on from there).
-    Holds the GIL: nothing else in an agent's process needs it during a tick."""
-    last = ls[LS_FRAME]
-    return T_OK if _servo_wait(servo, last, timeout_ns) > last else T_PYTHON
+def touch_wait(dev):
+    """``TouchDevice.wait_frame``'s first wait: 0 once the servo publishes a frame newer than the last read,
+    1 on a fault or after the stall timeout (``wait_frame(resumed=True)`` goes on from there, in Python, between
+    ticks). Holds the GIL: nothing else in an agent's process needs it during a tick."""
+    last = dev.state[LS_FRAME]
+    return 0 if _servo_wait(dev.servo, last, dev.stall_timeout_ns) > last else 1
+
+
+@njit(cache=True)
+def touch_frame(dev):
+    """The last read's frame count and its CLOCK_MONOTONIC time (ns)."""
+    return dev.state[LS_FRAME], dev.state[LS_FRAME_T_NS]
+
+
+@njit(cache=True)
+def touch_halt(dev, code):
+    """Zero output from the next servo frame on, latched with ``code`` (``TouchDevice._latch`` names it)."""
+    for i in range(3):
+        dev.cmd[i] = 0.0
+    _servo_latch(dev.servo, code)
+
+
+@njit(cache=True)
+def touch_events(dev):
+    """Whether the servo callback has reported something (``TouchDevice.poll_events`` takes it)."""
+    return _servo_events_pending(dev.servo) != 0
 
 
 @njit(cache=True)
@@ -133,17 +183,18 @@ def joint_tip_force(q0, q1, q2, tau, l1, l2, damp2):
 
 
 @njit(cache=True)
-def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample_f):
-    """``TouchDevice.write``'s common case: ``cmd`` (N m, or N) clamped to the limits, then (Cartesian) the
-    force norm, and the sustained limit on the tip force (Cartesian: the command; joint: its equivalent tip
-    force at the joint angles of the sample in ``sample_f``, the words the last read filled), into
-    ``cmd_si``, in device units into ``raw_out`` and stored for the next servo frame, stamped with ``tick``.
-    ``T_PYTHON`` (nothing stored) for a non-finite command."""
+def touch_write(dev, cmd, tick, now_ns):
+    """``TouchDevice.write``: ``cmd`` (N m, or N) clamped to the limits, then (Cartesian) the force norm, and
+    the sustained limit on the tip force (Cartesian: the command; joint: its equivalent tip force at the joint
+    angles of the sample the last read left), into ``cmd``, in device units into ``raw_out`` and stored for
+    the next servo frame, stamped with ``tick``. ``HD_INVALID_VALUE`` (nothing stored) for a non-finite
+    command."""
+    wr, cmd_si, raw_out, ls, ms = dev.constants, dev.cmd, dev.raw_out, dev.state, dev.mean_square
     r = clamp_into(cmd, wr[WR_LIMITS:WR_LIMITS + 3], cmd_si)
     if r < 0:
-        return T_PYTHON
+        return HD_INVALID_VALUE
     alpha = wr[WR_ALPHA]
-    if cartesian:
+    if dev.cartesian:
         nrm = math.sqrt(cmd_si[0] * cmd_si[0] + cmd_si[1] * cmd_si[1] + cmd_si[2] * cmd_si[2])
         if nrm > wr[WR_MAX_NORM]:
             s = wr[WR_MAX_NORM] / nrm
@@ -156,8 +207,8 @@ def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample
             f2 += cmd_si[i] * cmd_si[i]
     else:
         # devices.touch.limit_sustained_joint: the same on J(q)^-T tau (damped)
-        f0, f1, fz = joint_tip_force(sample_f[W_Q], sample_f[W_Q + 1], sample_f[W_Q + 2], cmd_si, wr[WR_L1],
-                                     wr[WR_L2], wr[WR_DAMP2])
+        q = dev.sample
+        f0, f1, fz = joint_tip_force(q[W_Q], q[W_Q + 1], q[W_Q + 2], cmd_si, wr[WR_L1], wr[WR_L2], wr[WR_DAMP2])
         f2 = f0 * f0 + f1 * f1 + fz * fz
     room = (wr[WR_CONT2] - (1.0 - alpha) * ms[0]) / alpha
     if f2 > room:
@@ -169,12 +220,6 @@ def touch_write(cmd, tick, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample
     ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
     for i in range(3):
         raw_out[i] = cmd_si[i] * wr[WR_SCALE]
-    _servo_write(servo, raw_out.ctypes.data, tick)
+    _servo_write(dev.servo, raw_out.ctypes.data, tick)
     ls[LS_CLAMPED] += r
-    return T_OK
-
-
-@njit(cache=True)
-def touch_events_pending(servo):
-    """Whether the servo callback has reported something (``TouchDevice.poll_events`` takes it)."""
-    return _servo_events_pending(servo) != 0
+    return 0

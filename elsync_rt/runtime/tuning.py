@@ -4,12 +4,14 @@
 numbers ``config.Tunable.targets`` names for this agent); the live loop and ``elsync replay --rerun``
 both write through it, so a re-run applies a logged change exactly as the loop did.
 
-``TuneInbox`` is the loop's end of the tuning socket (``live.tune``). Per tick the loop calls
+``TuneInbox`` is the loop's end of the tuning socket (``live.tune``). Between ticks the agent calls
 
-    if k >= inbox.due_tick: inbox.apply_due(k, t, t_ns)    before the law's step
-    inbox.poll(k, t, now_local)                            after the tick's command is written
+    inbox.poll(k, t, now_local)     take requests: each one scheduled into ``queue`` or refused
+    inbox.settle()                  log the changes the compiled loop applied since the last call
 
-``poll`` costs one ``poll(2)`` with zero timeout when nothing is there; otherwise it reads at most
+and the compiled loop (``runtime.loop.apply_tuned``) writes each queued change into the tick's arena at
+its tick, before the law's step, keeping the old values for ``settle`` to log. ``poll`` costs one
+``poll(2)`` with zero timeout when nothing is there; otherwise it reads at most
 ``READS_PER_TICK`` datagrams. A request is checked again here (the sender, the key, the bounds, the tick)
 and scheduled, or refused: too late (its tick has run), after the run's end, too many pending. Refusals
 are logged as ``param_refused`` events (at most ``REFUSALS_LOGGED_PER_S`` a second, the rest counted);
@@ -28,8 +30,11 @@ import os
 import select
 import socket
 
+import numpy as np
+
 from ..config import Scenario
 from ..live import tune
+from .loop import TQ_APPLIED, TQ_QUEUED, apply_tuned, empty_tune_queue
 
 MAX_PENDING = 16
 REFUSALS_LOGGED_PER_S = 10
@@ -50,6 +55,19 @@ class ParamWriter:
                 cells.append((arrays[tg.array], index))
             self.cells[tk.key] = cells
 
+    def offsets(self, key: str, values: np.ndarray) -> list[int]:
+        """Where each number of ``key`` is in ``values`` (the tick's arena, which every cell is a view of)."""
+        base = values.ctypes.data
+        out = []
+        for arr, index in self.cells[key]:
+            idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+            at = arr.ctypes.data + int(np.dot(idx, arr.strides[:idx.shape[0]]))
+            off, rem = divmod(at - base, values.itemsize)
+            if rem or not 0 <= off < values.shape[0]:
+                raise ValueError(f"{key}: its numbers are not in the tick's arena")
+            out.append(off)
+        return out
+
     def write(self, key: str, value: float):
         """Write ``value`` into every number of ``key``; returns the old value (a list if they differed)."""
         olds = []
@@ -66,7 +84,7 @@ class TuneInbox:
     NEVER = 1 << 62
 
     def __init__(self, listen: str, agent_id: int, scen: Scenario, writer: ParamWriter, log_event, *,
-                 t0_local_ns: int, dt_ns: int, last_tick: int) -> None:
+                 arena: np.ndarray, t0_local_ns: int, dt_ns: int, last_tick: int) -> None:
         self.agent = int(agent_id)
         self.tunable = {tk.key: tk for tk in scen.tunable}
         self.writer = writer
@@ -82,6 +100,10 @@ class TuneInbox:
         self.buf = bytearray(tune.MAX_DATAGRAM + 1)
         self.pending: list[tuple[int, int, dict]] = []  # (tick, arrival, request), in apply order
         self.due_tick = self.NEVER
+        # the pending changes as the compiled loop applies them (runtime.loop.TuneQueue)
+        self.arena = arena
+        self.cells = {key: writer.offsets(key, arena) for key in writer.cells}
+        self.queue = empty_tune_queue(MAX_PENDING, max([len(c) for c in self.cells.values()] + [1]))
         self.next_report = 0
         self.arrivals = 0
         self.counts = {"applied": 0, "refused": 0, "malformed": 0, "foreign": 0}
@@ -104,18 +126,44 @@ class TuneInbox:
             self.next_report = now_local + tune.HELLO_PERIOD_NS
             self._report(t, k)
 
-    def apply_due(self, k: int, t: float, t_ns: int) -> None:
-        """Apply every pending change whose tick has come, in order, before this tick's law step."""
-        while self.pending and self.pending[0][0] <= k:
-            planned, _, req = self.pending.pop(0)
+    def apply_due(self, k: int, t_ns: int) -> None:
+        """What the compiled loop does at tick ``k`` (``runtime.loop.apply_tuned``), then ``settle``."""
+        apply_tuned(self.queue, self.arena, k, t_ns)
+        self.settle()
+
+    def settle(self) -> None:
+        """The changes the compiled loop applied since the last call: logged as ``param_set`` at the tick each
+        took effect, answered, and out of the queue."""
+        q = self.queue
+        n = int(q.counts[TQ_APPLIED])
+        if not n:
+            return
+        done, self.pending = self.pending[:n], self.pending[n:]
+        for i, (planned, _, req) in enumerate(done):
             key, value = req["key"], req["value"]
-            old = self.writer.write(key, value)
+            olds = [float(v) for v in q.old[i, :q.n_cells[i]]]
+            distinct = sorted(set(olds))
+            old = distinct[0] if len(distinct) == 1 else (olds or None)
+            k, t_ns = int(q.applied_tick[i]), int(q.applied_t_ns[i])
             self.counts["applied"] += 1
-            self.log_event(t, "param_set", {"key": key, "value": value, "old": old, "tick": k, "t_ns": t_ns,
-                                            "planned_tick": planned, "request": req["id"],
-                                            "source": req["source"]})
+            self.log_event(t_ns / 1e9, "param_set", {"key": key, "value": value, "old": old, "tick": k,
+                                                     "t_ns": t_ns, "planned_tick": planned, "request": req["id"],
+                                                     "source": req["source"]})
             self._reply({"op": "applied", "id": req["id"], "agent": self.agent, "key": key, "value": value,
                          "tick": k, "planned_tick": planned, "old": old})
+        self._sync_queue()
+
+    def _sync_queue(self) -> None:
+        """The compiled loop's queue: the pending changes, in apply order (between ticks only)."""
+        q = self.queue
+        for i, (tick, _, req) in enumerate(self.pending):
+            cells = self.cells[req["key"]]
+            q.due[i] = tick
+            q.n_cells[i] = len(cells)
+            q.cells[i, :len(cells)] = cells
+            q.value[i] = req["value"]
+        q.counts[TQ_APPLIED] = 0
+        q.counts[TQ_QUEUED] = len(self.pending)
         self.due_tick = self.pending[0][0] if self.pending else self.NEVER
 
     # ------------------------------------------------------------ requests
@@ -151,14 +199,14 @@ class TuneInbox:
         self.arrivals += 1
         self.pending.append((tick, self.arrivals, req))
         self.pending.sort(key=lambda p: (p[0], p[1]))
-        self.due_tick = self.pending[0][0]
+        self._sync_queue()
 
     def _cancel(self, t: float, msg: dict) -> None:
         """The server withdraws a pending change (another agent could not take it): drop it, say so."""
         for p in self.pending:
             if p[2]["id"] == msg.get("id"):
                 self.pending.remove(p)
-                self.due_tick = self.pending[0][0] if self.pending else self.NEVER
+                self._sync_queue()
                 reason = msg.get("reason")
                 return self._refuse(t, p[2], f"cancelled by the live server: {reason if isinstance(reason, str) else '?'}")
         self._count("malformed")  # nothing pending by that id (applied already, or never taken)
@@ -201,6 +249,7 @@ class TuneInbox:
             self._refusals_logged = 0
             self._refuse(t, req, f"the run stopped before its tick {planned}")
         self.pending.clear()
+        self._sync_queue()
         left = {w: n for w, n in self._unlogged.items() if n}
         if left:
             self.log_event(t, "param_refused", {"reason": "not logged one by one", "counts": left})

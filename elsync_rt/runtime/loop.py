@@ -1,0 +1,689 @@
+"""The agent's 1 kHz loop: whole ticks in compiled code, from the wait to the log frame.
+
+``loop_run`` runs ticks until Python is needed, and every tick it begins it finishes:
+
+1. the wait: on the timer as ``rt.Ticker.wait`` does (``clock_nanosleep`` to the deadline less the spin,
+   then spin; whole periods missed are skipped and counted), or on the device's clock (``device.clock:
+   device``): its next servo frame is the tick, ``t`` the frame's time stamp on the common clock;
+2. the device read (``runtime.devicekernels``), its mapping to the law's input (``fk`` for a task-space
+   law on joint angles), the finite check; on the first tick a simulated plant is placed at ``q0`` and the
+   law initialized;
+3. the drain of the socket (``drain.drain_tick``);
+4. a tuned change whose tick has come, written into the arena (``TuneQueue``, filled by
+   ``tuning.TuneInbox`` between ticks);
+5. the core (``tick.tick_run``): peer reads, law, command, log rows; on the timer the samples encoded and
+   sent (through the seeded fault injector, ``net.fastinject``, if the config has one);
+6. a disturbance window's push: the world's torque on a simulated plant, or added to a real device's
+   command (``J(q)' d`` for a task-space law on joint angles);
+7. the device write; the device clock's samples for every grid tick passed (``tick.tick_send_grid``);
+8. the watchdog: an overrun (late by a period, or ticks skipped) is counted, and more than
+   ``network.watchdog_overruns`` in 1000 ticks zero the output and stop the run;
+9. the timing row, and the tick's rows as one ``K_ROWS`` frame written into the log writer's pipe.
+
+What goes wrong inside a tick ends it in compiled code, the output zeroed: a device fault (read or write:
+the device's code, which Python then names, ``loop_fault``), a non-finite reading or command, the
+watchdog. ``loop_run`` returns an event code (``EV_*``) with the counts in ``state``; Python's work runs
+between ticks, after the return: clock pings, reports, the status line, the tuning socket, the datagrams
+the compiled drain leaves to the Python path (control messages; the tick goes on with the samples taken
+so far), link up/down events, the device's events, naming a fault and deciding to stop. It returns when
+that work is due, when a link's liveness changed, when a tuned change took effect, after
+``clock.max_ticks`` ticks (so a signal's stop is seen within them), and at the run's end.
+"""
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import numpy as np
+from devices.base import DEV_NONFINITE_STATE
+from numba import njit
+
+from .. import models
+from ..log.async_writer import K_ROWS, ROWS_HEADER_BYTES
+from ..models.smallmat import copy_head, tmatvec_into
+from ..net.fastsock import now_ns, readable, sleep_until_ns, write_nowait
+from .devicekernels import (device_events, device_frame, device_halt, device_place, device_push, device_read,
+                            device_wait, device_write)
+from .drain import DONE, S_DEFERRED, drain_tick
+from .tick import ALIVE_CHANGED, G_PREV_FRAME, G_PREV_FRAME_NS, GEOMETRY, NONFINITE, OUT, Q, S_ROWS, SCALARS, Y, \
+    tick_init, tick_run, tick_send_grid, vector
+
+#: what ``loop_run`` returns
+(EV_BETWEEN,            # Python's work between ticks is due, or ``max_ticks`` ran
+ EV_END,                # the run's last tick ran (a frame past the end, on the device clock)
+ EV_WAIT,               # the device clock's wait timed out; no tick begun (``wait_frame(resumed=True)``)
+ EV_READ_FAULT,         # the device read failed: ``state[FAULT_CODE]``, output zeroed
+ EV_NONFINITE_READING,  # the reading was not finite: output zeroed
+ EV_NONFINITE_COMMAND,  # the law's command was not finite: output zeroed, no rows for the tick
+ EV_WRITE_FAULT,        # the device write failed: ``state[FAULT_CODE]``, output zeroed
+ EV_WATCHDOG,           # too many overruns: output zeroed, the tick's rows logged
+ EV_LOG_PARTIAL,        # the pipe took part of the tick's frame (``LOG_*``: ``AsyncLogWriter.loop_finish``)
+ ) = range(9)
+#: ``Loop.state`` slots. The tick at hand: its grid tick, the previous tick's wake (-1: none), its wake,
+#: lateness, ticks skipped before it, start of its compute, ``now_local`` at its drain, ``t_ns``, the device's
+#: period (ns). Counts since the call: ticks, skipped, overruns, drains cut by their budget, log messages
+#: written. The last whole tick: grid tick, ``now_local``, ``t_ns``. Flags: a link's liveness changed, the
+#: drain code left to Python (``drain.DONE``: none), a disturbance acts, the device clock's end came, the law
+#: is initialized, the test stall was done. A fault's code and time; the frame ``EV_LOG_PARTIAL`` left
+#: (bytes, messages, written); ticks profiled; the watchdog's overruns kept and the next slot of its ring.
+(TICK, PREV_WAKE, WAKE, LATE, SKIP, T0, NOW, T_NS, DEVICE_PERIOD_NS,
+ TICKS, SKIPPED, OVERRUNS, DEFERRED, SENT,
+ LAST_TICK, LAST_NOW, LAST_T_NS,
+ ALIVE_FLAG, DRAIN_LEFT, DISTURBING, ENDED, INITIALIZED, STALL_DONE,
+ FAULT_CODE, FAULT_AT_NS, LOG_BYTES, LOG_MESSAGES, LOG_WRITTEN, PROFILED, WATCHDOG_KEPT, WATCHDOG_NEXT,
+ N_STATE) = range(32)
+#: ``Loop.deadlines`` (monotonic ns, or ``NEVER``): clock ping, reject/link report, status line, tuning report
+DL_PING, DL_REPORT, DL_STATUS, DL_TUNE_REPORT, N_DL = range(5)
+NEVER = 1 << 62
+#: the watchdog's window (ticks)
+WATCHDOG_WINDOW = 1000
+#: ``Loop.marks`` / ``Loop.profile`` columns (``ELSYNC_LOOP_PROFILE``): a whole tick's end of each step, ns
+#: after its compute began
+PROF_STEPS = ("read", "drain", "core", "send", "write", "rows", "log write")
+PROFILE_TICKS = 600_000
+#: ``Loop.timing``: offsets in the timing row of t, period, lateness, compute, overrun, device_period (-1: none)
+TIMING_FIELDS = ("t", "period", "lateness", "compute", "overrun", "device_period")
+
+
+class Clock(NamedTuple):
+    """When ticks happen: the timer's start (tick 0's deadline, ns) and period, the spin before a deadline,
+    the run's last tick, the period in s and ns, ``t = 0`` on this machine's clock, the first tick's and the
+    end's ``t_ns``, whether the device's frames are the ticks, the most ticks per call."""
+
+    start_ns: int
+    period_ns: int
+    spin_ns: int
+    last_tick: int
+    dt: float
+    dt_ns: int
+    start_local_ns: int
+    first_ns: int
+    end_ns: int
+    device_clock: bool
+    max_ticks: int
+
+
+class Loop(NamedTuple):
+    """The loop's own state (``state``: the slots above; ``deadlines``: ``DL_*``), scratch, the clock, the
+    tuning socket (-1: none), the timing row's offsets (``TIMING_FIELDS``) and channel, the profile, the
+    watchdog (a ring of the last overrun ticks, its limit), the test stall (``ELSYNC_TEST_STALL``: at
+    ``t_ns``, for ns; -1: none), and ``q0``, where a simulated plant starts."""
+
+    state: np.ndarray
+    deadlines: np.ndarray
+    timespec: np.ndarray
+    peek: np.ndarray
+    clock: Clock
+    tune_fd: int
+    timing: np.ndarray
+    timing_channel: int
+    marks: np.ndarray
+    profile: np.ndarray
+    watchdog: np.ndarray
+    stall: np.ndarray
+    q0: np.ndarray
+
+
+class DeviceIo(NamedTuple):
+    """The device's buffers (``device.n`` each: what it read, what it is sent), the law's geometry and the
+    forward kinematics' scratch (a task-space law on joint angles)."""
+
+    reading: np.ndarray
+    command: np.ndarray
+    geometry: np.ndarray
+    fk: np.ndarray
+
+
+class Disturbance(NamedTuple):
+    """The agent's disturbance windows (s, the law's error axis, amplitude), the push's scratch (in the
+    error space, ``J``, in joint space) and the state row's offset of ``tau``."""
+
+    start: np.ndarray
+    stop: np.ndarray
+    axis: np.ndarray
+    amplitude: np.ndarray
+    push: np.ndarray
+    jac: np.ndarray
+    torque: np.ndarray
+    tau_at: int
+    task_space: bool
+
+
+class TuneQueue(NamedTuple):
+    """Tuned changes waiting for their tick, in apply order (``tuning.TuneInbox`` writes them between
+    ticks): ``due`` tick, the arena cells each writes (``n_cells`` of ``cells``) and the ``value``; what the
+    loop did: the ``old`` values, the tick and ``t_ns`` it applied each at; ``counts``: queued, applied."""
+
+    due: np.ndarray
+    n_cells: np.ndarray
+    cells: np.ndarray
+    value: np.ndarray
+    old: np.ndarray
+    applied_tick: np.ndarray
+    applied_t_ns: np.ndarray
+    counts: np.ndarray
+
+
+#: ``TuneQueue.counts`` slots
+TQ_QUEUED, TQ_APPLIED = 0, 1
+
+
+class LogPipe(NamedTuple):
+    """The log writer's pipe and batch buffer (``AsyncLogWriter.loop_buffer``), and the core's rows, their
+    channel ids and log times as bytes."""
+
+    fd: int
+    buf: np.ndarray
+    capacity: int
+    rows_bytes: np.ndarray
+    channel_bytes: np.ndarray
+    time_bytes: np.ndarray
+
+
+@njit(cache=True, inline="always")
+def _finite(x):
+    for v in x:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _u32(buf, at, v):
+    buf[at] = v & 0xFF
+    buf[at + 1] = (v >> 8) & 0xFF
+    buf[at + 2] = (v >> 16) & 0xFF
+    buf[at + 3] = (v >> 24) & 0xFF
+
+
+@njit(cache=True)
+def frame_into(buf, rows_bytes, channel_bytes, time_bytes, k, width):
+    """Rows ``0..k-1`` as one ``K_ROWS`` frame at the buffer's start (``AsyncLogWriter.put_rows`` with the
+    block's full width); returns its bytes."""
+    end = ROWS_HEADER_BYTES + 16 * k + 8 * k * width
+    _u32(buf, 0, end - 4)
+    buf[4] = K_ROWS
+    _u32(buf, 5, k)
+    _u32(buf, 9, width)
+    p = ROWS_HEADER_BYTES
+    for i in range(8 * k):
+        buf[p + i] = channel_bytes[i]
+    p += 8 * k
+    for i in range(8 * k):
+        buf[p + i] = time_bytes[i]
+    p += 8 * k
+    for i in range(8 * k * width):
+        buf[p + i] = rows_bytes[i]
+    return end
+
+
+def frame_bytes(n_rows: int, width: int) -> int:
+    """The size of ``frame_into``'s frame."""
+    return ROWS_HEADER_BYTES + 16 * n_rows + 8 * n_rows * width
+
+
+@njit(cache=True)
+def _wait_timer(loop):
+    """Step 1 on the timer (``rt.Ticker.wait``): the tick, its wake, lateness and skipped ticks into the
+    state; -1 past the last tick (before the wait, or after it skipped there)."""
+    st, c, ts = loop.state, loop.clock, loop.timespec
+    nxt = st[TICK] + 1
+    if nxt > c.last_tick:
+        return -1
+    now = now_ns(ts)
+    skipped = 0
+    due = c.start_ns + nxt * c.period_ns
+    if now - due >= c.period_ns:  # missed whole ticks: go to the current one
+        current = (now - c.start_ns) // c.period_ns
+        skipped = current - nxt
+        nxt = current
+        due = c.start_ns + nxt * c.period_ns
+    else:
+        if due - now - c.spin_ns > 0:
+            sleep_until_ns(ts, due - c.spin_ns)
+        while now_ns(ts) < due:
+            pass
+    wake = now_ns(ts)
+    st[TICK] = nxt
+    st[WAKE] = wake
+    st[LATE] = wake - due
+    st[SKIP] = skipped
+    st[T_NS] = nxt * c.dt_ns
+    st[DEVICE_PERIOD_NS] = -1
+    return nxt if nxt <= c.last_tick else -1
+
+
+#: ``_wait_frame``'s results besides a tick: a frame before the run's first tick (wait again)
+FRAME_EARLY = -1
+
+
+@njit(cache=True)
+def _wait_frame(loop, device, io, grid):
+    """Step 1 and the read on the device clock: the next servo frame read into ``io.reading``; 0 (a tick, its
+    state filled: the grid tick is ``t_ns // dt_ns``), ``FRAME_EARLY``, ``EV_WAIT``, ``EV_END`` or
+    ``EV_READ_FAULT``."""
+    st, c = loop.state, loop.clock
+    if device_wait(device) != 0:
+        return EV_WAIT
+    wake = now_ns(loop.timespec)
+    code = device_read(device, wake, io.reading)
+    if code != 0:
+        st[FAULT_CODE] = code
+        st[FAULT_AT_NS] = wake
+        return EV_READ_FAULT
+    frame, frame_ns = device_frame(device)
+    t_ns = frame_ns - c.start_local_ns
+    if t_ns < c.first_ns:
+        return FRAME_EARLY
+    if t_ns > c.end_ns:
+        st[ENDED] = 1
+        return EV_END
+    gs = grid.state
+    if gs[G_PREV_FRAME] < 0:  # the first frame has the nominal period
+        skipped, period_ns = 0, c.dt_ns
+    else:
+        skipped, period_ns = frame - gs[G_PREV_FRAME] - 1, frame_ns - gs[G_PREV_FRAME_NS]
+    gs[G_PREV_FRAME] = frame
+    gs[G_PREV_FRAME_NS] = frame_ns
+    st[TICK] = t_ns // c.dt_ns
+    st[WAKE] = wake
+    st[LATE] = wake - frame_ns
+    st[SKIP] = skipped
+    st[T_NS] = t_ns
+    st[DEVICE_PERIOD_NS] = period_ns
+    return 0
+
+
+@njit(cache=True)
+def _measure(core, io):
+    """Step 2's mapping: the reading into the core's ``q``, and the law's input ``y`` (the reading, or its
+    forward kinematics for a task-space law on joint angles); whether ``y`` is finite."""
+    q, y = vector(core.arena, Q), vector(core.arena, Y)
+    copy_head(io.reading, q)
+    if core.law.joint_map:
+        models.fk_into(core.law.kind, q, io.geometry, io.fk)
+        copy_head(io.fk, y)
+    else:
+        copy_head(io.reading, y)
+    return _finite(y)
+
+
+@njit(cache=True)
+def _halt(loop, device, io, code):
+    """A device fault ends the tick: output zero, latched; ``code`` kept for Python to name."""
+    io.command[:] = 0.0
+    device_halt(device, code)
+    loop.state[FAULT_CODE] = code
+
+
+@njit(cache=True)
+def _zero_output(loop, device, io):
+    """A fault of the law or the loop ends the tick: a zero command written (the stop writes it again)."""
+    io.command[:] = 0.0
+    device_write(device, io.command, loop.state[TICK] if loop.clock.device_clock else 0, now_ns(loop.timespec))
+
+
+@njit(cache=True)
+def apply_tuned(tune, values, k, t_ns):
+    """Step 4: every queued change due at tick ``k``, in order: its cells of the arena ``values`` written,
+    the old values, the tick and ``t_ns`` kept; returns how many took effect."""
+    counts = tune.counts
+    applied = 0
+    while counts[TQ_APPLIED] < counts[TQ_QUEUED] and tune.due[counts[TQ_APPLIED]] <= k:
+        i = counts[TQ_APPLIED]
+        for c in range(tune.n_cells[i]):
+            at = tune.cells[i, c]
+            tune.old[i, c] = values[at]
+            values[at] = tune.value[i]
+        tune.applied_tick[i] = k
+        tune.applied_t_ns[i] = t_ns
+        counts[TQ_APPLIED] += 1
+        applied += 1
+    return applied
+
+
+@njit(cache=True)
+def _disturb(dist, t, core, device, io, now):
+    """Step 6: the windows holding ``t`` summed per axis of the law's error space (``Agent``'s disturbance):
+    a simulated plant takes it as the world's torque (``J(q)' d`` for a task-space law, at the measured
+    angles), held until a tick outside every window clears it; a real device gets it added to its command
+    (through ``J(q)'`` for a force on a joint-torque device), and the state row's ``tau`` says so."""
+    d = dist.push
+    d[:] = 0.0
+    on = 0
+    for w in range(dist.start.shape[0]):
+        if dist.start[w] <= t < dist.stop[w]:
+            d[dist.axis[w]] += dist.amplitude[w]
+            on = 1
+    tau = dist.torque
+    if dist.task_space:
+        models.jacobian_into(core.law.kind, vector(core.arena, Q), vector(core.arena, GEOMETRY), dist.jac)
+        tmatvec_into(dist.jac, d, tau)
+    else:
+        tau[:] = d
+    if device_push(device, now, tau) or not on:
+        return on
+    src = tau if core.law.joint_map or not dist.task_space else d
+    out = vector(core.arena, OUT)
+    row = core.log.rows[0]
+    for j in range(min(io.command.shape[0], src.shape[0])):
+        io.command[j] += src[j]
+    for j in range(out.shape[0]):
+        if dist.tau_at >= 0:
+            row[dist.tau_at + j] = io.command[j]
+    return on
+
+
+@njit(cache=True, inline="always")
+def _in_window(dist, t):
+    for w in range(dist.start.shape[0]):
+        if dist.start[w] <= t < dist.stop[w]:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _watchdog(loop, k):
+    """Step 8 for an overrun at tick ``k``: counted, kept in the ring; True when more than the limit fell in
+    the last ``WATCHDOG_WINDOW`` ticks."""
+    st, ring = loop.state, loop.watchdog
+    st[OVERRUNS] += 1
+    size = ring.shape[0]  # the limit + 1
+    ring[st[WATCHDOG_NEXT]] = k
+    st[WATCHDOG_NEXT] = (st[WATCHDOG_NEXT] + 1) % size
+    if st[WATCHDOG_KEPT] < size:
+        st[WATCHDOG_KEPT] += 1
+    # more than the limit within the window: the oldest of the last limit + 1 is in it
+    return st[WATCHDOG_KEPT] == size and ring[st[WATCHDOG_NEXT]] >= k - WATCHDOG_WINDOW
+
+
+@njit(cache=True)
+def _finish(loop, core, log, t, overrun):
+    """Step 9: the timing row, the tick's rows as one frame into the log's pipe, the profile. -1, or
+    ``EV_LOG_PARTIAL``."""
+    st, timing, marks, ts = loop.state, loop.timing, loop.marks, loop.timespec
+    rows = core.log.rows
+    width = rows.shape[1]
+    n = int(vector(core.arena, SCALARS)[S_ROWS])
+    row = rows[n]
+    row[timing[0]] = t
+    row[timing[1]] = (st[WAKE] - st[PREV_WAKE]) / 1e9 if st[PREV_WAKE] >= 0 else loop.clock.dt
+    row[timing[2]] = st[LATE] / 1e9
+    row[timing[4]] = 1.0 if overrun else 0.0
+    if timing[5] >= 0:
+        row[timing[5]] = st[DEVICE_PERIOD_NS] / 1e9
+    core.log.channel[n] = loop.timing_channel
+    core.log.log_time[n] = st[T_NS]
+    st[PREV_WAKE] = st[WAKE]
+    marks[5] = now_ns(ts)
+    row[timing[3]] = (marks[5] - st[T0]) / 1e9
+    n += 1
+    nbytes = frame_into(log.buf, log.rows_bytes, log.channel_bytes, log.time_bytes, n, width)
+    written = write_nowait(log.fd, log.buf, nbytes)
+    prof = loop.profile
+    if prof.shape[0] > 0:
+        pr = prof[st[PROFILED] % prof.shape[0]]
+        marks[6] = now_ns(ts)
+        for i in range(len(PROF_STEPS)):
+            pr[i] = marks[i] - st[T0]
+        st[PROFILED] += 1
+    st[LAST_TICK] = st[TICK]
+    st[LAST_NOW] = st[NOW]
+    st[LAST_T_NS] = st[T_NS]
+    if written != nbytes:
+        st[LOG_BYTES], st[LOG_MESSAGES], st[LOG_WRITTEN] = nbytes, n, written
+        return EV_LOG_PARTIAL
+    st[SENT] += n
+    return -1
+
+
+@njit(cache=True)
+def _python_due(loop):
+    """Whether Python's work between ticks is due (the module docstring)."""
+    st, dl = loop.state, loop.deadlines
+    now_local = st[LAST_NOW]
+    return st[ALIVE_FLAG] != 0 or st[DRAIN_LEFT] != DONE or now_local >= dl[DL_PING] or \
+        now_local >= dl[DL_REPORT] or now_local >= dl[DL_STATUS] or now_local >= dl[DL_TUNE_REPORT] or \
+        (loop.tune_fd >= 0 and readable(loop.tune_fd, loop.peek))
+
+
+@njit(cache=True)
+def loop_run(loop, core, drain, device, io, dist, tune, grid, log):
+    """Ticks until Python is needed (the module docstring); returns ``EV_*``, the counts in ``loop.state``."""
+    st, c, ts, marks = loop.state, loop.clock, loop.timespec, loop.marks
+    values = core.arena.values
+    out = vector(core.arena, OUT)
+    for _ in range(c.max_ticks):
+        # 1-2. the wait and the device read
+        if c.device_clock:
+            r = _wait_frame(loop, device, io, grid)
+            if r == FRAME_EARLY:
+                continue
+            if r == EV_READ_FAULT:
+                _halt(loop, device, io, st[FAULT_CODE])
+                return r
+            if r != 0:
+                return r
+            st[T0] = st[WAKE]
+        else:
+            if _wait_timer(loop) < 0:
+                return EV_END
+            st[T0] = now_ns(ts)
+            if st[INITIALIZED] == 0:  # a simulated plant has been falling since its start: at rest at q0
+                device_place(device, st[T0], loop.q0)
+            code = device_read(device, st[T0], io.reading)
+            if code != 0:
+                st[FAULT_AT_NS] = st[T0]
+                _halt(loop, device, io, code)
+                return EV_READ_FAULT
+        k, t_ns = st[TICK], st[T_NS]
+        t = t_ns / 1e9 if c.device_clock else k * c.dt
+        st[TICKS] += 1
+        st[SKIPPED] += st[SKIP]
+        marks[0] = now_ns(ts)
+        if not _measure(core, io):
+            _halt(loop, device, io, DEV_NONFINITE_STATE)
+            return EV_NONFINITE_READING
+        if st[INITIALIZED] == 0:
+            tick_init(core, t)
+            st[INITIALIZED] = 1
+        # 3. the drain
+        now_local = now_ns(ts)
+        st[NOW] = now_local
+        code = drain_tick(drain, False, True, now_local - c.start_local_ns)
+        if code != DONE:  # Python takes that datagram and goes on with the drain after the tick
+            st[DRAIN_LEFT] = code
+        elif drain.state[S_DEFERRED]:
+            st[DEFERRED] += 1
+        marks[1] = now_ns(ts)
+        # 4-5. a tuned change due; the core, and on the timer its samples
+        tuned = apply_tuned(tune, values, k, t_ns)
+        flags = tick_run(core, t, t_ns, now_local, -1 if c.device_clock else t_ns)
+        marks[2] = now_ns(ts)
+        if flags & ALIVE_CHANGED:
+            st[ALIVE_FLAG] = 1
+        if flags & NONFINITE:
+            _zero_output(loop, device, io)
+            return EV_NONFINITE_COMMAND
+        # 6-7. the disturbance, the device write
+        copy_head(out, io.command)
+        if dist.start.shape[0] > 0 and (st[DISTURBING] or _in_window(dist, t)):
+            st[DISTURBING] = _disturb(dist, t, core, device, io, marks[2])
+        marks[3] = now_ns(ts)
+        code = device_write(device, io.command, k if c.device_clock else 0, marks[3])
+        if code != 0:
+            st[FAULT_AT_NS] = marks[3]
+            _halt(loop, device, io, code)
+            return EV_WRITE_FAULT
+        if loop.stall[0] >= 0 and st[STALL_DONE] == 0 and t_ns >= loop.stall[0]:
+            st[STALL_DONE] = 1  # the test hook: the loop stalls, the device's watchdog must zero the output
+            sleep_until_ns(ts, now_ns(ts) + loop.stall[1])
+        if c.device_clock:
+            tick_send_grid(core, grid, t, k, c.dt)
+        marks[4] = now_ns(ts)
+        # 8-9. the watchdog, the timing row and the log frame
+        overrun = st[LATE] >= c.dt_ns or st[SKIP] > 0
+        if overrun and _watchdog(loop, k):
+            _zero_output(loop, device, io)
+            _finish(loop, core, log, t, overrun)
+            return EV_WATCHDOG
+        if _finish(loop, core, log, t, overrun) == EV_LOG_PARTIAL:
+            return EV_LOG_PARTIAL
+        if tuned or _python_due(loop) or device_events(device):
+            return EV_BETWEEN
+    return EV_BETWEEN
+
+
+class AgentLoop:
+    """One agent's compiled loop: its records, built from the agent's parts once, and ``loop_run`` (or, for a
+    plug-in law, its copy compiled for that law in this process: ``TickCore.tick_run``)."""
+
+    def __init__(self, agent, tune_queue: TuneQueue | None = None):
+        self.agent = a = agent
+        core = a.core
+        self.core_record = core.record()
+        self.drain_record = a.fast_drain.record(a.drain_max, a.drain_budget_ns)
+        self.state = np.zeros(N_STATE, dtype=np.int64)
+        self.state[PREV_WAKE] = -1
+        self.state[DRAIN_LEFT] = DONE
+        self.deadlines = np.full(N_DL, NEVER, dtype=np.int64)
+        tl = a.timing_layout
+        self.timing = np.array([tl.offset(x) if x in tl.names else -1 for x in TIMING_FIELDS], dtype=np.int64)
+        # ELSYNC_LOOP_PROFILE=DIR: each whole tick's step times, saved to DIR/agent-<id>.npy (save_profile)
+        self.profile_dir = os.environ.get("ELSYNC_LOOP_PROFILE")
+        self.profile = np.zeros((PROFILE_TICKS if self.profile_dir else 0, len(PROF_STEPS)), dtype=np.int64)
+        stall = a.test_stall
+        self.stall = np.array([-1, 0] if stall is None else [int(stall[0] * 1e9), int(stall[1] * 1e9)],
+                              dtype=np.int64)
+        self.watchdog = np.zeros(a.watchdog_overruns + 1, dtype=np.int64)
+        self.marks = np.zeros(len(PROF_STEPS), dtype=np.int64)
+        self.timespec = np.zeros(2, dtype=np.int64)
+        self.peek = np.zeros(1, dtype=np.uint8)
+        m = a.m
+        self.io = DeviceIo(a.dev_in, a.dev_out, np.asarray(a.me.geometry, dtype=np.float64), np.zeros(m))
+        dists = [d for d in a.scen.disturbances if d.agent == a.id]
+        self.dist = Disturbance(np.array([d.start for d in dists], dtype=np.float64),
+                                np.array([d.stop for d in dists], dtype=np.float64),
+                                np.array([d.axis for d in dists], dtype=np.int64),
+                                np.array([d.amplitude for d in dists], dtype=np.float64), np.zeros(m),
+                                np.zeros((m, a.scen.model_info.n_dof)), np.zeros(a.scen.model_info.n_dof),
+                                a.state_layout.offset("tau"), bool(a.scen.task_space))
+        self.tune = tune_queue if tune_queue is not None else empty_tune_queue()
+        self.q0 = np.asarray(a.me.q0, dtype=np.float64)
+        lb = a.log.loop_buffer()
+        if lb is None:
+            raise RuntimeError("the log writer has no loop buffer")
+        width = core.rows.shape[1]
+        need = frame_bytes(core.rows.shape[0], width)
+        if need > lb[2]:
+            raise RuntimeError(f"a tick's log frame ({need} bytes) is larger than the log writer's batch ({lb[2]})")
+        self.log_fd = lb[0]
+        self.log = LogPipe(lb[0], lb[1], lb[2], core.rows.reshape(-1).view(np.uint8), core.row_ch.view(np.uint8),
+                           core.row_t.view(np.uint8))
+        self.entry = loop_run
+        if core.tick_run is not tick_run:  # a plug-in law: the loop compiled for it (this process only)
+            from ..control.dispatch import recompiled
+
+            self.entry = recompiled(loop_run, a.spec.name, {"tick_run": core.tick_run, "tick_init": core.tick_init})
+        self.device = device_record(a.device, running=False)
+
+    def clock(self, ticker, max_ticks: int) -> Clock:
+        a = self.agent
+        return Clock(ticker.start_ns, ticker.period_ns, ticker.spin_ns, a.last_tick, a.scen.dt, a.dt_ns,
+                     int(a.start_local_ns or 0), a.first_tick * a.dt_ns, a.end_ns, bool(a.device_clock), int(max_ticks))
+
+    def run(self, ticker, max_ticks: int, tune_fd: int) -> int:
+        """Ticks until Python is needed (``loop_run``); returns ``EV_*``, the counts in ``self.state``. The log
+        writer's batch must be empty (``end_tick``); while it holds bytes of an earlier write (a full pipe) or a
+        drop not yet reported, the loop's first frame goes through ``loop_finish`` after it (no pipe: -1)."""
+        ready = self.agent.log.loop_buffer() is not None
+        if (self.log.fd >= 0) != ready:
+            self.log = self.log._replace(fd=self.log_fd if ready else -1)
+        rec = Loop(self.state, self.deadlines, self.timespec, self.peek, self.clock(ticker, max_ticks), int(tune_fd),
+                   self.timing, int(self.agent.ch_timing), self.marks, self.profile, self.watchdog, self.stall,
+                   self.q0)
+        return self.entry(rec, self.core_record, self.drain_record, self.device, self.io, self.dist, self.tune,
+                          self.agent.grid, self.log)
+
+    def start(self) -> None:
+        """The running device's record (after its start)."""
+        dev = device_record(self.agent.device, running=True)
+        if dev is None:
+            raise RuntimeError("the device is not running")
+        self.device = dev
+        self.drain_record = self.agent.fast_drain.record(self.agent.drain_max, self.agent.drain_budget_ns)
+        self.core_record = self.agent.core.record()
+
+    def compile(self) -> None:
+        """Compile (or load) the loop for these records: a call of no tick, before the device starts."""
+        from types import SimpleNamespace
+
+        no_ticker = SimpleNamespace(start_ns=0, period_ns=1, spin_ns=0)
+        self.run(no_ticker, 0, -1)
+
+    def take_counts(self) -> dict:
+        """The counts since the last call, zeroed."""
+        st = self.state
+        got = {"ticks": int(st[TICKS]), "skipped": int(st[SKIPPED]), "overruns": int(st[OVERRUNS]),
+               "deferred": int(st[DEFERRED]), "sent": int(st[SENT])}
+        st[TICKS] = st[SKIPPED] = st[OVERRUNS] = st[DEFERRED] = st[SENT] = 0
+        return got
+
+    def save_profile(self) -> None:
+        """The kept step times (ns after each tick's compute began, columns ``PROF_STEPS``), if asked for."""
+        if self.profile_dir:
+            n = min(int(self.state[PROFILED]), self.profile.shape[0])
+            os.makedirs(self.profile_dir, exist_ok=True)
+            np.save(os.path.join(self.profile_dir, f"agent-{self.agent.id}.npy"), self.profile[:n])
+
+
+def empty_tune_queue(max_pending: int = 16, max_cells: int = 1) -> TuneQueue:
+    return TuneQueue(np.zeros(max_pending, dtype=np.int64), np.zeros(max_pending, dtype=np.int64),
+                     np.zeros((max_pending, max_cells), dtype=np.int64), np.zeros(max_pending),
+                     np.zeros((max_pending, max_cells)), np.zeros(max_pending, dtype=np.int64),
+                     np.zeros(max_pending, dtype=np.int64), np.zeros(2, dtype=np.int64))
+
+
+def device_record(dev, running: bool = True):
+    """The record the loop's device kernels take for ``dev`` (``runtime.devicekernels``): the simulated
+    device's and the Touch's own kernels where they apply, a registered device type's, else the device's
+    Python methods through object mode. None if ``running`` and the device is not running."""
+    import devices
+    from devices.sim import SimDevice
+    from devices.touch import TouchDevice
+
+    from .devicekernels import python_record, register
+    from .simkernel import SimRecord, sim_read, sim_write
+    from .touchkernel import TouchRecord
+
+    shipped = dev.loop_kernels(running=False) if type(dev) is SimDevice else None
+    if shipped is not None and shipped[0] is sim_read and shipped[1] is sim_write:
+        k = dev.loop_kernels(running=running)
+        return None if k is None else SimRecord(*k[2])
+    if type(dev) is TouchDevice and touch_symbols(dev):
+        ls = dev.loop_state(running=running)
+        if ls is None:
+            return None
+        servo, sample, state, ms, cmd, raw_out, wr, _ = ls
+        return TouchRecord(int(servo), sample, sample.view(np.int64), state, ms, cmd, raw_out, wr,
+                           int(dev.stall_timeout_ns), dev.mode == "cartesian")
+    else:
+        for dtype in devices.registry.types():
+            lk = getattr(dtype, "loop_kernels", None)
+            if lk is not None and isinstance(dev, dtype.device_class):
+                register(lk.record, lk)
+                return dev.loop_record()
+    return python_record(dev)
+
+
+def touch_symbols(dev) -> bool:
+    """Whether the Touch's servo library (built now if need be) is the one the kernels' symbols resolve to."""
+    from devices.base import DeviceError
+    from devices.touch import load_servo_library
+
+    from .touchkernel import load_servo_symbols
+
+    try:
+        return load_servo_symbols(load_servo_library(dev.servo_library)._name)
+    except DeviceError:  # no compiler for hd_servo.c: the device's start says so
+        return False
