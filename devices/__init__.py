@@ -50,7 +50,7 @@ from .base import (  # noqa: F401
     error_name,
 )
 from . import registry  # noqa: F401
-from .registry import DeviceSetup, DeviceType, PlantModel, Setting, VendorLimits  # noqa: F401
+from .registry import DeviceSetup, DeviceType, LoopKernels, PlantModel, Setting, VendorLimits  # noqa: F401
 from .hdbuild import BuildError, build_standin  # noqa: F401
 # the built-in device types register themselves on import, in this order (config messages list them so)
 from .sim import SIM, TOUCH_JOINT_QUANTUM_RAD, SimDevice  # noqa: F401

@@ -16,7 +16,9 @@ that defines the device:
   ``force_limit`` to;
 - ``build``, which makes the device from a :class:`DeviceSetup`: what the runtime resolved from
   the validated config (the settings, mode, command limits, ``q0`` and, on demand, the scenario's
-  model of the plant as plain functions).
+  model of the plant as plain functions);
+- optionally ``loop_kernels`` (:class:`LoopKernels`): compiled read and write kernels for the
+  runtime's compiled loop; without them the loop calls the device's Python methods.
 
 ``sim`` registers in :mod:`devices.sim`, ``touch`` in :mod:`devices.touch`. To add a device, write
 its module in this folder (a ``Device`` subclass and one ``register`` call) and import it in
@@ -33,7 +35,8 @@ import numpy as np
 
 from .base import Device, ServoDriven, SimulatedPlant
 
-__all__ = ["DEFAULT_TYPE", "COMMON_KEYS", "Setting", "VendorLimits", "PlantModel", "DeviceSetup", "DeviceType",
+__all__ = ["DEFAULT_TYPE", "COMMON_KEYS", "Setting", "VendorLimits", "PlantModel", "DeviceSetup", "LoopKernels",
+           "DeviceType",
            "register", "unregister", "names", "types", "get", "section_keys"]
 
 #: ``device.type`` when a config names none
@@ -105,6 +108,36 @@ class DeviceSetup:
 
 
 @dataclass(frozen=True)
+class LoopKernels:
+    """A device type's side of the runtime's compiled 1 kHz loop: numba-compiled functions (``@njit``) over
+    one record, a ``typing.NamedTuple`` of the device's arrays and numbers (class ``record``), which the
+    device's ``loop_record()`` returns (after ``start``; its types must not change between calls).
+    ``now_ns`` is CLOCK_MONOTONIC in ns; a code is 0, or a device code the device's ``loop_fault`` names::
+
+        read(rec, now_ns, out) -> code          the measurement into out (rad, or m)
+        write(rec, cmd, tick, now_ns) -> code   the command (N m, or N), clamped; tick: the grid tick
+        halt(rec, code)                         output zero from now on (the loop saw a fault)
+        wait(rec) -> 0 | 1                      ServoDriven: 0 once a frame newer than the last read is there
+        frame(rec) -> (count, t_ns)             ServoDriven: the last read's frame
+        place(rec, now_ns, q)                   SimulatedPlant: at rest at q (the first tick)
+        push(rec, now_ns, tau) -> bool          SimulatedPlant: the world's torque from now on (True)
+        events(rec) -> bool                     whether the device has events for Python to log
+
+    The optional ones default to doing nothing. Without ``loop_kernels`` the loop calls the device's own
+    Python methods, one call per step (see docs/extending.md for the cost)."""
+
+    record: type
+    read: Callable
+    write: Callable
+    halt: Callable
+    wait: Callable | None = None
+    frame: Callable | None = None
+    place: Callable | None = None
+    push: Callable | None = None
+    events: Callable | None = None
+
+
+@dataclass(frozen=True)
 class DeviceType:
     """One kind of device the runtime can build (see the module docstring)."""
 
@@ -114,6 +147,7 @@ class DeviceType:
     build: Callable[[DeviceSetup], Device]
     settings: Mapping[str, Setting] = field(default_factory=dict)
     vendor_limits: VendorLimits | None = None
+    loop_kernels: LoopKernels | None = None
 
     def __post_init__(self):
         if not (isinstance(self.name, str) and self.name.isidentifier()):

@@ -446,7 +446,7 @@ class SimDevice(Device, SimulatedPlant):
 
     def loop_kernels(self, running: bool = True):
         """``(read, write, args)`` for a caller that runs the loop in compiled code and calls the kernels
-        itself (``elsync_rt.runtime.fastloop``): ``read(t_now, out, *args)`` and ``write(t_now, cmd,
+        itself (``elsync_rt.runtime.loop``): ``read(t_now, out, *args)`` and ``write(t_now, cmd,
         *args)``, with ``t_now = time.monotonic()``'s clock in s, and every nonzero result handed to
         :meth:`kernel_result`. None unless that is exactly what ``read``/``write`` do here: kernels
         given, joint mode (Cartesian mode computes ``J' F`` in numpy first), the default clock, and (with

@@ -1177,12 +1177,13 @@ def test_sustained_force_is_limited_to_the_continuous_force():
 
 # ============================================================== the compiled loop's kernels (runtime.touchkernel)
 def _kernels_on(d):
-    """The started Touch's loop state, with the kernels' symbols bound to its servo library."""
+    """The started Touch's record for the compiled loop, with the kernels' symbols bound to its servo library."""
     from elsync_rt.runtime import touchkernel as tk
+    from elsync_rt.runtime.loop import device_record
 
-    state = d.loop_state()
-    assert state is not None and tk.load_servo_symbols(state[7])
-    return tk, state
+    rec = device_record(d)
+    assert isinstance(rec, tk.TouchRecord) and rec.servo
+    return tk, rec
 
 
 def test_the_kernels_share_the_touchs_layouts():
@@ -1201,17 +1202,17 @@ def test_the_kernels_share_the_touchs_layouts():
 def test_the_compiled_wait_and_read_give_the_frame_read_gives(standin, mode):
     d = standin.touch(mode=mode)
     d.start()
-    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
-    words = sample.view(np.int64)
+    tk, rec = _kernels_on(d)
+    words = rec.sample_words
     got, again = np.zeros(3), np.zeros(3)
     same = 0
     for _ in range(30):
         before = d.frame
-        assert tk.touch_wait(servo, ls, 50_000_000) == tk.T_OK
-        assert tk.touch_read(time.monotonic_ns(), got, servo, sample, words, ls, mode == "cartesian",
-                             d.stall_timeout_ns) == tk.T_OK
+        assert tk.touch_wait(rec) == 0
+        assert tk.touch_read(rec, time.monotonic_ns(), got) == 0
         frame, frame_ns = d.frame, d.frame_t_ns  # the device's own state moved with the kernel's read
         assert frame > before and frame == words[tk.W_FRAME] and frame_ns == words[tk.W_T_NS]
+        assert tk.touch_frame(rec) == (frame, frame_ns)
         assert d.read(again) == 0  # the Python path, right after: the same frame unless the servo ticked
         if d.frame == frame:
             same += 1
@@ -1219,39 +1220,40 @@ def test_the_compiled_wait_and_read_give_the_frame_read_gives(standin, mode):
     assert same >= 10
     if mode == "cartesian":  # m (from the HD API's mm): the forward kinematics of the same frame's joint angles
         assert np.abs(got).max() < 0.3
-        np.testing.assert_allclose(got, touch_fk(sample[tk.W_Q:tk.W_Q + 3]), atol=1e-9)
+        np.testing.assert_allclose(got, touch_fk(rec.sample[tk.W_Q:tk.W_Q + 3]), atol=1e-9)
 
 
-def test_the_compiled_read_hands_a_frozen_servo_to_the_python_path(standin):
+def test_the_compiled_read_confirms_a_frozen_servo_a_period_later(standin):
+    """``touch_read`` decides a stall as ``TouchDevice.read`` does: a frame count frozen past the stall timeout
+    is suspected, and a stall if still frozen a period later; ``loop_fault`` then latches and names it."""
     d = standin.touch(mode="joint", stall_timeout_s=0.005)
     d.start()
-    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
-    words, out = sample.view(np.int64), np.zeros(3)
-    assert tk.touch_wait(servo, ls, 50_000_000) == tk.T_OK
+    tk, rec = _kernels_on(d)
+    out = np.zeros(3)
+    assert tk.touch_wait(rec) == 0
     d._hd.hdStopScheduler()                              # the servo loop stops ticking
     time.sleep(0.002)
-    tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False, d.stall_timeout_ns)  # the last frame
-    assert tk.touch_wait(servo, ls, 10_000_000) == tk.T_PYTHON  # no frame within the timeout
+    assert tk.touch_read(rec, time.monotonic_ns(), out) == 0  # the last frame
+    assert tk.touch_wait(rec) == 1                       # no frame within the stall timeout
     time.sleep(0.006)
-    state = ls.copy()
-    assert tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False, d.stall_timeout_ns) == tk.T_PYTHON
-    assert (ls == state).all()                           # nothing changed: the Python path decides
-    assert d.read(out) == 0                              # suspected, confirmed a period later
+    assert tk.touch_read(rec, time.monotonic_ns(), out) == 0   # suspected
+    assert rec.state[tk.LS_STALL_SUSPECT_NS] > 0
     time.sleep(0.0015)
-    assert d.read(out) == DEV_STALLED
-    assert d.loop_state() is None                        # latched: no compiled loop runs it any more
+    assert tk.touch_read(rec, time.monotonic_ns(), out) == DEV_STALLED  # confirmed a period later
+    assert d.loop_fault(DEV_STALLED) == DEV_STALLED and d.last_error[1] == "DEV_STALLED"
+    assert "frame count stopped" in d.last_error[2]
+    assert d.read(out) == DEV_STALLED and d.loop_state() is None  # latched: no compiled loop runs it any more
 
 
-def test_the_compiled_read_hands_a_latched_fault_to_the_python_path(standin):
+def test_the_compiled_read_returns_a_latched_fault_for_python_to_name(standin):
     d = standin.touch(mode="joint")
     d.start()
-    tk, (servo, sample, ls, *_rest) = _kernels_on(d)
-    words, out = sample.view(np.int64), np.zeros(3)
+    tk, rec = _kernels_on(d)
+    out = np.zeros(3)
     standin.inject(HD_COMM_ERROR, after_ticks=2)         # a scheduler-class error: the servo latches it
-    assert wait_until(lambda: tk.touch_read(time.monotonic_ns(), out, servo, sample, words, ls, False,
-                                            d.stall_timeout_ns) == tk.T_PYTHON, timeout=1.0)
-    assert d.read(out) == HD_COMM_ERROR                  # named and latched by the Python path
-    assert d.last_error[1] == "HD_COMM_ERROR"
+    assert wait_until(lambda: tk.touch_read(rec, time.monotonic_ns(), out) == HD_COMM_ERROR, timeout=1.0)
+    assert d.loop_fault(HD_COMM_ERROR) == HD_COMM_ERROR  # named and latched by the device
+    assert d.last_error[1] == "HD_COMM_ERROR" and d.read(out) == HD_COMM_ERROR
 
 
 @pytest.mark.parametrize("mode", ["joint", "cartesian"])
@@ -1265,7 +1267,8 @@ def test_the_compiled_write_stores_what_write_stores(standin, mode):
     standin.set_joints(touch3.CENTER_POSTURE)
     d = standin.touch(mode=mode, force_error_ramp_s=0.0)
     d.start()
-    tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
+    tk, rec = _kernels_on(d)
+    raw_out = rec.raw_out
     rng = np.random.default_rng(7)
     scale = d.limits * 1.5
     cmds = rng.normal(size=(400, 3)) * scale
@@ -1286,36 +1289,37 @@ def test_the_compiled_write_stores_what_write_stores(standin, mode):
         return seen
 
     python = through(d.write)
-    compiled = through(lambda c, k: tk.touch_write(c, k, servo, wr, cmd_si, raw_out, ls, ms, cartesian, sample))
+    assert rec.cartesian == cartesian
+    compiled = through(lambda c, k: tk.touch_write(rec, c, k, 0))
     assert compiled == python
     assert python[-1][2] > 50 and python[-1][3] > 10  # the limits acted: the clamp, and the sustained limit
     if mode == "joint":  # what the stand-in's motors hold: the command, in N m (written again: it goes stale)
         last = np.ascontiguousarray(cmds[-1])
-        assert wait_until(lambda: (tk.touch_write(last, 0, servo, wr, cmd_si, raw_out, ls, ms, False, sample),
+        assert wait_until(lambda: (tk.touch_write(rec, last, 0, 0),
                                    np.allclose(standin.output(), d.command))[1])
 
 
-def test_the_compiled_write_hands_a_non_finite_command_to_the_python_path(standin):
+def test_the_compiled_write_refuses_a_non_finite_command(standin):
     d = standin.touch(mode="joint")
     d.start()
-    tk, (servo, sample, ls, ms, cmd_si, raw_out, wr, _path) = _kernels_on(d)
-    assert tk.touch_write(np.array([0.01, 0.0, 0.0]), 1, servo, wr, cmd_si, raw_out, ls, ms, False,
-                          sample) == tk.T_OK
-    stored, state = raw_out.copy(), ls.copy()
+    tk, rec = _kernels_on(d)
+    assert tk.touch_write(rec, np.array([0.01, 0.0, 0.0]), 1, 0) == 0
+    stored, state = rec.raw_out.copy(), rec.state.copy()
     bad = np.array([0.0, np.inf, 0.0])
-    assert tk.touch_write(bad, 2, servo, wr, cmd_si, raw_out, ls, ms, False, sample) == tk.T_PYTHON
-    assert (raw_out == stored).all() and (ls == state).all()
+    assert tk.touch_write(rec, bad, 2, 0) == HD_INVALID_VALUE
+    assert (rec.raw_out == stored).all() and (rec.state == state).all()  # nothing stored
+    assert d.loop_fault(HD_INVALID_VALUE) == HD_INVALID_VALUE and d.last_error[2] == "non-finite command"
     assert d.write(bad, 2) == HD_INVALID_VALUE
 
 
 def test_the_servo_callbacks_events_are_seen_pending(standin):
     d = standin.touch(mode="joint", command_timeout_s=0.002)
     d.start()
-    tk, (servo, *_rest) = _kernels_on(d)
+    tk, rec = _kernels_on(d)
     d.poll_events()
-    assert not tk.touch_events_pending(servo) and not d.events_pending()
+    assert not tk.touch_events(rec) and not d.events_pending()
     d.write(np.array([0.01, 0.0, 0.0]))                  # once, then no more: the command goes stale
-    assert wait_until(lambda: tk.touch_events_pending(servo), timeout=1.0)
+    assert wait_until(lambda: tk.touch_events(rec), timeout=1.0)
     assert d.events_pending()
     assert [e["kind"] for e in d.poll_events()][0] == "command_stale_begin"
-    assert not tk.touch_events_pending(servo)
+    assert not tk.touch_events(rec)

@@ -1,14 +1,13 @@
-"""The agent's loop in compiled code (runtime.fastloop) against the Python loop and the simulator.
+"""The agent's compiled loop (runtime.loop) against the simulator.
 
-Real agent processes on loopback, as in test_live. The compiled loop runs whole ticks and hands a tick to
-Python where Python is needed; here the disturbance's start and end (the ``X_CORE`` hand-over), the clock's
-pings and pongs (a drain left to Python after the tick) and the reports between ticks all happen in a
-short run, and the closed loop must still follow the simulator as the Python loop's does.
+Real agent processes on loopback, as in test_live. The compiled loop runs every tick and returns to Python
+between ticks; here a disturbance's start and end, the clock's pings and pongs (a drain left to Python after
+the tick) and the reports between ticks all happen in a short run, and the closed loop must still follow
+the simulator.
 """
 from __future__ import annotations
 
 import dataclasses
-import os
 import subprocess
 import sys
 
@@ -22,7 +21,7 @@ from elsync_rt.log.async_writer import AsyncLogWriter
 from elsync_rt.log.reader import read_log
 from elsync_rt.log.rows import register_row_topic, timing_layout
 from elsync_rt.log.schema import timing_topic
-from elsync_rt.runtime.fastloop import _frame
+from elsync_rt.runtime.loop import frame_into
 from elsync_rt.sim.engine import simulate
 from livehelpers import BLOWUP, events, overflow_tick, scenario_file, start_agent
 
@@ -31,39 +30,29 @@ DURATION = 4.0
 DISTURBANCE = [{"agent": 2, "axis": 2, "start": 1.0, "stop": 2.5, "amplitude": 0.1}]
 
 
-def _launch(tmp, name: str, python_loop: bool):
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("loop")
     cfg = scenario_file(tmp, disturbances=DISTURBANCE)
-    out = tmp / name
-    env = dict(os.environ)
-    env.pop("ELSYNC_PYTHON_LOOP", None)
-    if python_loop:
-        env["ELSYNC_PYTHON_LOOP"] = "1"
+    out = tmp / "run"
     r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "launch", str(cfg), "--duration", str(DURATION),
-                        "--out", str(out), "--no-realtime"], capture_output=True, text=True, timeout=240, env=env)
+                        "--out", str(out), "--no-realtime"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     return cfg, sorted(out.glob("*.mcap"))
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("fastloop")
-    return {loop: _launch(tmp, loop, loop == "python") for loop in ("compiled", "python")}
-
-
-@pytest.mark.parametrize("loop", ["compiled", "python"])
-def test_the_start_event_names_the_loop(runs, loop):
-    _, logs = runs[loop]
+def test_the_start_event_names_the_loop(run):
+    _, logs = run
     assert len(logs) == 3
     for path in logs:
         lg = read_log(path)
         aid = int(path.stem.rsplit("agent", 1)[1])
         start = [m for m in events(lg, aid) if m["kind"] == "start"]
-        assert start and start[0]["detail"]["loop"] == loop
+        assert start and start[0]["detail"]["loop"] == "compiled"
 
 
-@pytest.mark.parametrize("loop", ["compiled", "python"])
-def test_both_loops_follow_the_simulator_through_a_disturbance(runs, loop):
-    cfg, logs = runs[loop]
+def test_the_loop_follows_the_simulator_through_a_disturbance(run):
+    cfg, logs = run
     scen = config.load(cfg).with_overrides(duration=DURATION)
     sim = simulate(scen)
     for path in logs:
@@ -84,22 +73,27 @@ def test_both_loops_follow_the_simulator_through_a_disturbance(runs, loop):
             assert diff[on].max() < push / 3
 
 
-def test_both_loops_log_the_same_topics_and_counts(runs):
-    counts = {}
-    for loop in ("compiled", "python"):
-        _, logs = runs[loop]
-        for path in logs:
-            lg = read_log(path)
-            counts.setdefault(path.name, {})[loop] = {t: len(td.messages) for t, td in lg.topics.items()
-                                                      if not t.endswith("/events")}
-    for name, c in counts.items():
-        assert set(c["compiled"]) == set(c["python"]), name
-        for topic, n in c["compiled"].items():
-            assert abs(n - c["python"][topic]) <= 0.05 * DURATION * 1000, (name, topic, n, c["python"][topic])
+def test_every_tick_has_its_state_timing_and_peer_rows(run):
+    """Each tick the loop ran wrote its state row, its timing row and a row per in-link in use, in one frame:
+    the topics hold the same ticks."""
+    _, logs = run
+    for path in logs:
+        lg = read_log(path)
+        aid = int(path.stem.rsplit("agent", 1)[1])
+        state = [m["t"] for m in lg.topics[f"/agent/{aid}/state"].messages]
+        timing = [m["t"] for m in lg.topics[timing_topic(aid)].messages]
+        assert state == timing and len(state) >= 0.95 * DURATION * 1000
+        stop = events(lg, aid)[-1]["detail"]
+        assert stop["ticks"] == len(state) and stop["log_dropped"] == 0
+        peers = [t for t in lg.topics if t.startswith(f"/agent/{aid}/peer/")]
+        assert peers
+        for topic in peers:  # a peer's row once its history reaches back to t - T: every tick from then on
+            t_peer = [m["t"] for m in lg.topics[topic].messages]
+            assert t_peer == [t for t in state if t >= t_peer[0]]
 
 
 def test_the_compiled_frame_is_the_bytes_put_rows_queues(tmp_path):
-    """``_frame`` writes the ``K_ROWS`` frame ``AsyncLogWriter.put_rows`` queues for the same block."""
+    """``frame_into`` writes the ``K_ROWS`` frame ``AsyncLogWriter.put_rows`` queues for the same block."""
     w = AsyncLogWriter(str(tmp_path / "x.mcap"))
     try:
         layout = timing_layout()
@@ -113,7 +107,7 @@ def test_the_compiled_frame_is_the_bytes_put_rows_queues(tmp_path):
             assert w.put_rows(row_ch, row_t, rows, k) == k
             queued = bytes(w._buf[:w._pos])
             buf = np.zeros(len(queued) + 64, dtype=np.uint8)
-            n = _frame(buf, rows.reshape(-1).view(np.uint8), row_ch.view(np.uint8), row_t.view(np.uint8), k,
+            n = frame_into(buf, rows.reshape(-1).view(np.uint8), row_ch.view(np.uint8), row_t.view(np.uint8), k,
                        layout.width)
             assert bytes(buf[:n]) == queued
     finally:
@@ -154,32 +148,28 @@ def test_a_non_finite_command_on_the_compiled_loop_stops_the_agent_at_its_tick(t
     assert ev[-1]["kind"] == "stop" and "non-finite command" in ev[-1]["detail"]["reason"]
 
 
-@pytest.mark.parametrize("kind,joint_map", [(0, False), (3, True)])
-def test_the_compiled_push_is_the_one_agent_disturb_adds(kind, joint_map):
-    """``_push_into`` (a disturbance window's push on a real device's command, in the Touch's compiled loop)
-    against ``Agent._disturb``'s formula: overlapping windows summed per axis, only those holding ``t``, through
-    ``J(q)'`` for a task-space law on joint angles (kind 3: the 3-joint Touch, 3 task axes)."""
+@pytest.mark.parametrize("kind,task_space", [(0, False), (3, True)])
+def test_the_disturbance_is_the_windows_summed_through_the_jacobian(kind, task_space):
+    """``disturbance_at`` (the loop's disturbance, on a simulated plant or a real device's command): overlapping
+    windows summed per axis, only those holding ``t``, in joint space through ``J(q)'`` for a task-space law
+    (kind 3: the 3-joint Touch, 3 task axes)."""
     from elsync_rt import models
-    from elsync_rt.runtime.fastloop import _push_into
-
-    start = np.array([1.0, 1.5, 3.0])
-    stop = np.array([2.0, 2.5, 4.0])
-    axis = np.array([0, 0, 1], dtype=np.int64)
-    amp = np.array([0.05, -0.02, 0.3])
-    m = 3 if joint_map else 2
-    q = np.array([0.3, -0.2, 0.4])
     from elsync_rt.models import touch3
+    from elsync_rt.runtime.loop import Disturbance, disturbance_at
+
+    m = 3 if task_space else 2
+    n = 3 if task_space else m
+    q = np.array([0.3, -0.2, 0.4])[:n]
     geo = np.array(touch3.DEFAULT_GEOMETRY)
-    for t, want_d in [(0.5, [0.0, 0.0]), (1.2, [0.05, 0.0]), (1.7, [0.03, 0.0]), (2.0, [-0.02, 0.0]),
-                      (3.5, [0.0, 0.3])]:
+    dist = Disturbance(np.array([1.0, 1.5, 3.0]), np.array([2.0, 2.5, 4.0]), np.array([0, 0, 1], dtype=np.int64),
+                       np.array([0.05, -0.02, 0.3]), np.zeros(m), np.zeros((m, n)), np.zeros(n), 0, task_space)
+    for t, want_d, on in [(0.5, [0.0, 0.0], False), (1.2, [0.05, 0.0], True), (1.7, [0.03, 0.0], True),
+                          (2.0, [-0.02, 0.0], True), (3.5, [0.0, 0.3], True), (4.0, [0.0, 0.0], False)]:
         d_want = np.zeros(m)
         d_want[:2] = want_d
-        n = 3 if joint_map else m
-        cmd = np.linspace(0.1, 0.2, n)
-        before = cmd.copy()
-        _push_into(t, start, stop, axis, amp, np.zeros(m), joint_map, kind, q, geo, np.zeros((m, n)), np.zeros(n),
-                   cmd)
-        push = models.jacobian(kind, q, geo).T @ d_want if joint_map else d_want
-        np.testing.assert_allclose(cmd - before, push, rtol=0, atol=1e-15)
-        if joint_map and t == 3.5:
-            assert np.abs(push).max() > 0.01  # the Jacobian mapped a push: not a vacuous comparison
+        assert disturbance_at(dist, t, kind, q, geo) == on
+        np.testing.assert_allclose(dist.push, d_want, rtol=0, atol=1e-15)
+        torque = models.jacobian(kind, q, geo).T @ d_want if task_space else d_want
+        np.testing.assert_allclose(dist.torque, torque, rtol=0, atol=1e-15)
+        if task_space and t == 3.5:
+            assert np.abs(torque).max() > 0.01  # the Jacobian mapped a push: not a vacuous comparison

@@ -15,13 +15,11 @@ from livehelpers import agent_cmd, events, scenario_file
 
 
 
-@pytest.mark.parametrize("name,mode,clock,loop", [("ch3_exp", "joint", "device", "compiled"),
-                                                  ("ch4_exp", "cartesian", "device", "compiled"),
-                                                  ("ch3_exp", "joint", "timer", "compiled"),
-                                                  ("ch3_exp", "joint", "device", "python")])
-def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, loop):
-    """Agent 1 on the stand-in Touch through the HD API, its loop compiled (runtime.fastloop.touch_loop_run) or
-    the Python one (``ELSYNC_PYTHON_LOOP=1``), on the device's clock or the timer."""
+@pytest.mark.parametrize("name,mode,clock", [("ch3_exp", "joint", "device"), ("ch4_exp", "cartesian", "device"),
+                                             ("ch3_exp", "joint", "timer")])
+def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
+    """Agent 1 on the stand-in Touch through the HD API, its compiled loop calling the servo library
+    (runtime.touchkernel), on the device's clock or the timer."""
     dur = 6.0
     device = {"type": "touch", "library": str(standin), "name": "Default Device", "mode": mode, "clock": clock,
               "stall_timeout": 0.1}  # shared CI machines: a starved (non-real-time) stand-in thread is not a stall
@@ -32,9 +30,7 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, lo
         device["force_limit"] = [3.3, 1.2, 3.3]
     cfg = scenario_file(tmp_path, name, device=device)
     # each stand-in writes what it was commanded, frame by frame (HD_STANDIN_TRACE), to check the limits
-    env = {k: v for k, v in os.environ.items() if k != "ELSYNC_PYTHON_LOOP"}
-    if loop == "python":
-        env["ELSYNC_PYTHON_LOOP"] = "1"
+    env = dict(os.environ)
     procs = {i: subprocess.Popen(agent_cmd(cfg, i, tmp_path / f"a{i}.mcap", dur), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True,
                                  env={**env, "HD_STANDIN_TRACE": str(tmp_path / f"trace{i}.csv")})
@@ -46,7 +42,7 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock, lo
         log = read_log(tmp_path / f"a{i}.mcap")
         kinds = [e["kind"] for e in events(log, i)]
         assert "fault" not in kinds and kinds[-1] == "stop"
-        assert next(e for e in events(log, i) if e["kind"] == "start")["detail"]["loop"] == loop
+        assert next(e for e in events(log, i) if e["kind"] == "start")["detail"]["loop"] == "compiled"
         lg = livesummary.load_agent_log(str(tmp_path / f"a{i}.mcap"))
         assert len(lg.tick) > 0.9 * dur * 1000
         err = np.linalg.norm(lg.e, axis=1)
@@ -103,21 +99,17 @@ def run_with_touch_agent1(tmp_path, standin, duration, network=None, disturbance
         assert p.returncode == 0, f"agent {i}: {err}"
 
 
-@pytest.mark.parametrize("loop", ["compiled", "python"])
-def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin, loop):
+def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin):
     """A push of 50 mN m on agent 1's waist (a stand-in Touch, device clock) from 2.0 to 2.6 s: the command the
-    device got (its trace) and the logged tau step by the push at the window's edges, on the compiled loop
-    (``fastloop._push_into``) and the Python one (``Agent._disturb``)."""
+    device got (its trace) and the logged tau step by the push at the window's edges (``loop._disturb``)."""
     amp, start, stop = 0.05, 2.0, 2.6
     trace = tmp_path / "trace.csv"
     env = {"HD_STANDIN_TRACE": str(trace)}
-    if loop == "python":
-        env["ELSYNC_PYTHON_LOOP"] = "1"
     # config axes count from 1: the waist
     run_with_touch_agent1(tmp_path, standin, 3.5, disturbances=[{"agent": 1, "axis": 1, "start": start,
                                                                "stop": stop, "amplitude": amp}], **env)
     log = read_log(tmp_path / "a1.mcap")
-    assert next(e for e in events(log, 1) if e["kind"] == "start")["detail"]["loop"] == loop
+    assert next(e for e in events(log, 1) if e["kind"] == "start")["detail"]["loop"] == "compiled"
     state = log.topics["/agent/1/state"]
     t = np.array([m["t"] for m in state.messages])
     tau = np.array([m["tau"] for m in state.messages])
@@ -187,21 +179,18 @@ def test_a_stalled_loop_is_zeroed_by_the_device_side_watchdog(tmp_path, standin)
     assert live[0] and live[:50].mean() >= 0.9 and len(np.unique(after[:, 1])) > 20, np.flatnonzero(~live[:50])
 
 
-@pytest.mark.parametrize("sender", ["compiled", "injector"])
-def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_path, standin, sender):
+def test_a_jittering_servo_rate_drives_the_loop_and_the_delays_stay_exact(tmp_path, standin):
     """The real scheduler's rate varies (700-1000 Hz here): agent 1's law runs once per servo frame at the
     frame's own time (device_period follows the device), it still tracks, and its out-neighbour still reads
-    it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames): from
-    the compiled loop, or from the Python loop through a fault injector that passes everything."""
+    it at exactly t - T (agent 1 sends a sample for every 1 ms grid tick, interpolated between frames)."""
     import subprocess
     import sys
 
     dur = 5.0
-    network = {"inject": {"loss": 0.0}} if sender == "injector" else None
-    run_with_touch_agent1(tmp_path, standin, dur, network, HD_STANDIN_RATE="700-1000:7")
+    run_with_touch_agent1(tmp_path, standin, dur, None, HD_STANDIN_RATE="700-1000:7")
     log1 = read_log(tmp_path / "a1.mcap")
     start = next(e for e in events(log1, 1) if e["kind"] == "start")
-    assert start["detail"]["loop"] == ("compiled" if sender == "compiled" else "python")
+    assert start["detail"]["loop"] == "compiled"
     period = np.array([m["device_period"] for m in log1.topics["/agent/1/timing"].messages])
     assert 1.05e-3 < np.median(period) < 1.43e-3            # the device's rate, not an assumed 1 ms
     lg = livesummary.load_agent_log(str(tmp_path / "a1.mcap"))

@@ -25,7 +25,7 @@ from elsync_rt import config  # noqa: E402
 from elsync_rt.analysis import rerun  # noqa: E402
 from elsync_rt.live import tune  # noqa: E402
 from elsync_rt.log.reader import read_log  # noqa: E402
-from elsync_rt.runtime.controller import AgentController  # noqa: E402
+from elsync_rt.runtime.precompile import _Parts  # noqa: E402
 from elsync_rt.runtime.tuning import ParamWriter, TuneInbox  # noqa: E402
 
 DURATION = 6.0
@@ -212,14 +212,15 @@ def _inbox(tmp_path):
     data["gains"]["k3"] = 0.3
     data["live"] = {"tunable": TUNABLE}
     scen = config.parse(data, "t.yaml")
-    ctl = AgentController(scen, 1)
+    core = _Parts(scen).core  # the controller's arrays in a tick's arena, as an agent has them
+    ctl = core.ctl
     listen = f"elsync-test-{uuid.uuid4().hex[:8]}"
     server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     server.bind(tune.server_address(listen))
     server.settimeout(5)
     logged = []
     inbox = TuneInbox(listen, 1, scen, ParamWriter(ctl, scen, 1), lambda t, kind, d: logged.append((t, kind, d)),
-                      t0_local_ns=0, dt_ns=1_000_000, last_tick=1000)
+                      arena=core.f, t0_local_ns=0, dt_ns=1_000_000, last_tick=1000)
     return inbox, ctl, server, listen, logged
 
 
@@ -268,7 +269,9 @@ def test_the_agent_applies_at_the_tick_refuses_late_and_survives_garbage(tmp_pat
         inbox.poll(9, 0.009, 2)
         assert [p[0] for p in inbox.pending] == [10]
         assert reasons_of(logged)[-1] == "cancelled by the live server: test"
-        inbox.apply_due(10, 0.01, 10_000_000)
+        inbox.apply_due(9, 9_000_000)  # the compiled loop's step, a tick early: nothing yet
+        assert np.array_equal(ctl.k3, k3_before) and inbox.due_tick == 10
+        inbox.apply_due(10, 10_000_000)
         assert np.all(ctl.k3 == 0.8) and inbox.due_tick == TuneInbox.NEVER
         (t, kind, d), = [x for x in logged if x[1] == "param_set"]
         assert (t, d["key"], d["value"], d["old"], d["tick"], d["t_ns"]) == (0.01, "gains.k3", 0.8, 0.3, 10, 10_000_000)

@@ -88,8 +88,7 @@ def test_core_equals_the_python_tick(name):
     q = q0.copy()
     yin = measure(q)
     ref.init(0.0, yin.copy())
-    core.ctl.init(0.0, yin)
-    core.started()
+    core.init(0.0)  # the law's init as the loop runs it (compiled, on the arena's measurement)
     t = 0.0
     now = 10**12
     compared = {"used": 0, "late": 0, "off_period": 0, "restart": 0}

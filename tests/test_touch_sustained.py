@@ -133,6 +133,7 @@ def test_a_constant_shoulder_torque_is_held_at_the_continuous_force():
     try:
         _, sample, ls, ms_k, cmd_si, raw_out, wr, path = d.loop_state(running=False)
         assert tk.load_servo_symbols(sv._name)
+        rec = tk.TouchRecord(int(servo), sample, sample.view(np.int64), ls, ms_k, cmd_si, raw_out, wr, 1, False)
         sample[tk.W_Q:tk.W_Q + 3] = CENTER                             # the sample the last read would leave
         n = 3000
         ms = np.zeros(1)
@@ -144,7 +145,7 @@ def test_a_constant_shoulder_torque_is_held_at_the_continuous_force():
             tau_py[k] = tau
             F_py[k] = exact_tip_force(CENTER, tau)
             assert ms[0] <= CONT * CONT * (1 + 1e-12)
-            assert tk.touch_write(SHOULDER, k, servo, wr, cmd_si, raw_out, ls, ms_k, False, sample) == tk.T_OK
+            assert tk.touch_write(rec, SHOULDER, k, 0) == 0
             assert cmd_si.tobytes() == tau.tobytes() and ms_k[0] == ms[0]
             assert raw_out.tobytes() == (tau * 1000.0).tobytes()      # mN m, as sent
     finally:

@@ -552,7 +552,7 @@ class AsyncLogWriter:
     # ------------------------------------------------- a loop in compiled code
     def loop_buffer(self):
         """``(pipe fd, batch buffer as uint8, capacity)`` for a loop in compiled code that writes each tick's
-        ``K_ROWS`` frame into the buffer from offset 0 and the pipe itself (``runtime.fastloop``), or None
+        ``K_ROWS`` frame into the buffer from offset 0 and the pipe itself (``runtime.loop``), or None
         while anything is left for ``end_tick``: a batch begun, a partial write, a drop not yet reported,
         the writer process gone. Its successful batches are counted with ``loop_sent``, any other with
         ``loop_finish``."""

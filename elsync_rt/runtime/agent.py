@@ -650,8 +650,9 @@ class Agent:
         return 1 if self.faulted else 0
 
     def _tick_t(self, st) -> float:
-        """The ``t`` of the tick the compiled loop stopped in."""
-        return int(st[L.T_NS]) / NS if self.device_clock else int(st[L.TICK]) * self.scen.dt
+        """The ``t`` of the tick the compiled loop stopped in (the run's last, for the stop event)."""
+        self.last_t = int(st[L.T_NS]) / NS if self.device_clock else int(st[L.TICK]) * self.scen.dt
+        return self.last_t
 
     @staticmethod
     def _wait_on(dev) -> int:

@@ -107,8 +107,8 @@ def _py_push(slot, tau):
     import devices
 
     d = _py(slot)
-    if isinstance(d, devices.SimulatedPlant):
-        d.set_disturbance(tau.copy())
+    if isinstance(d, devices.SimulatedPlant):  # a zero push clears it (the window ended)
+        d.set_disturbance(tau.copy() if tau.any() else None)
         return True
     return False
 

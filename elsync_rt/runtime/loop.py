@@ -343,33 +343,39 @@ def apply_tuned(tune, values, k, t_ns):
 
 
 @njit(cache=True)
-def _disturb(dist, t, core, device, io, now):
-    """Step 6: the windows holding ``t`` summed per axis of the law's error space (``Agent``'s disturbance):
-    a simulated plant takes it as the world's torque (``J(q)' d`` for a task-space law, at the measured
-    angles), held until a tick outside every window clears it; a real device gets it added to its command
-    (through ``J(q)'`` for a force on a joint-torque device), and the state row's ``tau`` says so."""
+def disturbance_at(dist, t, kind, q, geometry):
+    """The windows holding ``t`` summed per axis of the law's error space into ``dist.push``, and as joint
+    torques into ``dist.torque`` (``J(q)' d`` for a task-space law); whether a window holds ``t``."""
     d = dist.push
     d[:] = 0.0
-    on = 0
+    on = False
     for w in range(dist.start.shape[0]):
         if dist.start[w] <= t < dist.stop[w]:
             d[dist.axis[w]] += dist.amplitude[w]
-            on = 1
-    tau = dist.torque
+            on = True
     if dist.task_space:
-        models.jacobian_into(core.law.kind, vector(core.arena, Q), vector(core.arena, GEOMETRY), dist.jac)
-        tmatvec_into(dist.jac, d, tau)
+        models.jacobian_into(kind, q, geometry, dist.jac)
+        tmatvec_into(dist.jac, d, dist.torque)
     else:
-        tau[:] = d
-    if device_push(device, now, tau) or not on:
+        dist.torque[:] = d
+    return on
+
+
+@njit(cache=True)
+def _disturb(dist, t, core, device, io, now):
+    """Step 6 (``disturbance_at``): a simulated plant takes the torque as the world's (at the measured
+    angles), held until a tick outside every window clears it; a real device gets the push added to its
+    command (through ``J(q)'`` for a force on a joint-torque device, as is for a Cartesian one), and the
+    state row's ``tau`` says so. Whether a window holds ``t``."""
+    on = disturbance_at(dist, t, core.law.kind, vector(core.arena, Q), vector(core.arena, GEOMETRY))
+    if device_push(device, now, dist.torque) or not on:
         return on
-    src = tau if core.law.joint_map or not dist.task_space else d
-    out = vector(core.arena, OUT)
+    src = dist.torque if core.law.joint_map or not dist.task_space else dist.push
     row = core.log.rows[0]
     for j in range(min(io.command.shape[0], src.shape[0])):
         io.command[j] += src[j]
-    for j in range(out.shape[0]):
-        if dist.tau_at >= 0:
+    if dist.tau_at >= 0:
+        for j in range(vector(core.arena, OUT).shape[0]):
             row[dist.tau_at + j] = io.command[j]
     return on
 

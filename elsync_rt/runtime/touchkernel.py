@@ -2,15 +2,16 @@
 
 ``devices.touch.TouchDevice`` trades data with the HD servo callback through the lock-free block of
 ``hd_servo.c``; its ``read``/``wait_frame``/``write`` are Python around one ctypes call each. The compiled
-loop (``runtime.fastloop.touch_loop_run``) calls the same C functions itself, by symbol name
-(``numba.types.ExternalFunction``, as ``net.fastsock`` calls libc), on the device's own buffers: the sample
-the servo publishes, and its loop state (``TouchDevice.loop_state``: frame, frame time, stall suspicion,
-clamp counts), so either path can run any tick.
+loop (``runtime.loop``, through ``runtime.devicekernels``) calls the same C functions itself, by symbol name
+(``numba.types.ExternalFunction``, as ``net.fastsock`` calls libc), on the device's own buffers
+(``TouchRecord``, from ``TouchDevice.loop_state``): the sample the servo publishes, and the loop state (frame,
+frame time, stall suspicion, clamp counts).
 
-The kernels do the common case only and change nothing when they hand a case back: a latched fault, a frame
-count that has not moved for longer than the stall timeout, a wait that timed out, a non-finite command.
-The caller then runs that tick's device step on the Python path (``TouchDevice.read`` / ``wait_frame`` /
-``write``), which latches the fault, names it, and counts it, as before.
+The kernels decide what the Python methods decide: a fault the servo latched (its code, from the sample), a
+frame count frozen past the stall timeout and again a period later (``DEV_STALLED``), a non-finite command
+(``HD_INVALID_VALUE``, nothing stored). The loop then zeroes the output (``touch_halt``) and Python names the
+fault between ticks (``TouchDevice.loop_fault``). A wait that times out goes on in Python, between ticks
+(``TouchDevice.wait_frame(resumed=True)``), which decides between a pause of the machine and a stall.
 
 The clamp is ``runtime.simkernel.clamp_into`` (``devices.base._clamp``'s rule); the force limits (Cartesian:
 the norm, then ``devices.touch.limit_sustained``; joint: ``devices.touch.limit_sustained_joint`` on the
