@@ -13,13 +13,16 @@ import re
 import time
 from pathlib import Path
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 import yaml
+from numba import njit
 
 import devices
 from devices import registry
-from devices.base import Device, ServoDriven, SimulatedPlant
+from devices.base import HD_INVALID_VALUE, Device, ServoDriven, SimulatedPlant
 from elsync_rt import config
 from elsync_rt.log.reader import read_log
 from elsync_rt.runtime.agent import Agent
@@ -93,14 +96,100 @@ class ToyArm(ToyMotor, SimulatedPlant):
         return self.q.copy(), self.qd.copy()
 
 
+class ToyRecord(NamedTuple):
+    """``CompiledToyMotor``'s arrays for its compiled kernels: ``state`` = q, qd, tau (n each), then t (ns, as a
+    float) and the count of compiled reads and writes."""
+
+    state: np.ndarray
+    limits: np.ndarray
+    damping: float
+
+
+@njit
+def _toy_advance(rec, now_ns):
+    n = rec.limits.shape[0]
+    s = rec.state
+    h = (now_ns - s[3 * n]) / 1e9
+    s[3 * n] = now_ns
+    for i in range(n):
+        s[n + i] += h * (s[2 * n + i] - rec.damping * s[n + i])
+        s[i] += h * s[n + i]
+
+
+@njit
+def toy_read(rec, now_ns, out):
+    _toy_advance(rec, now_ns)
+    n = rec.limits.shape[0]
+    for i in range(n):
+        out[i] = rec.state[i]
+    rec.state[3 * n + 1] += 1
+    return 0
+
+
+@njit
+def toy_write(rec, cmd, tick, now_ns):
+    _toy_advance(rec, now_ns)
+    n = rec.limits.shape[0]
+    for i in range(n):
+        if not np.isfinite(cmd[i]):
+            return HD_INVALID_VALUE
+        rec.state[2 * n + i] = min(max(cmd[i], -rec.limits[i]), rec.limits[i])
+    rec.state[3 * n + 2] += 1
+    return 0
+
+
+@njit
+def toy_halt(rec, code):
+    n = rec.limits.shape[0]
+    for i in range(n):
+        rec.state[2 * n + i] = 0.0
+
+
+class CompiledToyMotor(Device):
+    """``ToyMotor``'s plant with compiled kernels for the loop (``registry.LoopKernels``); its Python
+    ``read``/``write`` (the start barrier's, the stop's) call the same kernels."""
+
+    mode = "joint"
+
+    def __init__(self, q0, limits, damping: float):
+        self.n = len(q0)
+        self.limits = np.asarray(limits, dtype=np.float64)
+        self.damping = damping
+        self.last_error = None
+        self.clamped = 0
+        self.state = np.zeros(3 * self.n + 3)
+        self.state[:self.n] = q0
+        self.record = ToyRecord(self.state, self.limits, float(damping))
+        self.python_calls = 0
+
+    def start(self) -> None:
+        self.state[3 * self.n] = time.monotonic_ns()
+
+    def read(self, out: np.ndarray) -> int:
+        self.python_calls += 1
+        return toy_read(self.record, time.monotonic_ns(), out)
+
+    def write(self, cmd: np.ndarray) -> int:
+        self.python_calls += 1
+        return toy_write(self.record, cmd, 0, time.monotonic_ns())
+
+    def stop(self) -> None:
+        toy_halt(self.record, 0)
+
+    def loop_record(self) -> ToyRecord:
+        return self.record
+
+
 def _toy_type(cls) -> registry.DeviceType:
     return registry.DeviceType(
         "toy", "toy arm", cls,
         lambda setup: cls(setup.q0, setup.limits, setup.settings.get("damping", 1.0)),
-        settings={"damping": registry.Setting("number", minimum=0.0, maximum=100.0)})
+        settings={"damping": registry.Setting("number", minimum=0.0, maximum=100.0)},
+        loop_kernels=registry.LoopKernels(ToyRecord, toy_read, toy_write, toy_halt)
+        if cls is CompiledToyMotor else None)
 
 
-@pytest.fixture(params=[ToyArm, ToyMotor], ids=["simulated", "plain"])
+@pytest.fixture(params=[ToyArm, ToyMotor, CompiledToyMotor], ids=["simulated", "plain", "compiled"])
 def toy(request):
     dtype = registry.register(_toy_type(request.param))
     yield dtype
@@ -131,9 +220,16 @@ def test_a_device_registered_from_a_test_runs_a_live_agent(tmp_path, toy):
     assert len(states) > 100
     stop = [e for e in events(log, 1) if e["kind"] == "stop"]
     assert stop and stop[-1]["detail"]["reason"] == "end of run"
-    # what the device was told (after the warm-up's zero command) is the logged torque, tick by tick
-    sent = np.array(dev.commands[1:1 + len(states)])
-    assert np.array_equal(sent, np.array([s["tau"] for s in states]))
+    if toy.loop_kernels is not None:
+        # the loop ran the type's own compiled kernels: a read and a write per tick, none through Python
+        n = dev.n
+        assert int(dev.state[3 * n + 1]) >= len(states) and int(dev.state[3 * n + 2]) >= len(states)
+        assert dev.python_calls < 0.2 * len(states)  # the barrier's and the warm-up's only
+        assert np.array_equal(dev.state[2 * n:3 * n], np.zeros(n))  # the stop's zero output
+    else:
+        # what the device was told (after the warm-up's zero command) is the logged torque, tick by tick
+        sent = np.array(dev.commands[1:1 + len(states)])
+        assert np.array_equal(sent, np.array([s["tau"] for s in states]))
     q0 = scen.agents[0].q0
     t = np.array([s["t"] for s in states])
     tau0 = np.array([s["tau"][0] for s in states])

@@ -1,6 +1,7 @@
 """The compiled fault injector (``net.fastinject``) over real UDP sockets on 127.0.0.1.
 
-The reference for the rule is ``net.inject.FaultInjector`` itself, driven by a Python port of the compiled
+The reference for the rule is ``FaultInjector`` below (the agents' Python injector before the loop was
+compiled, kept here as the rule's statement), driven by a Python port of the compiled
 generator (xorshift64* seeded by splitmix64): for the same seed both must make the same decisions in the same
 order of draws, so each destination must receive exactly the datagrams ``FaultInjector.send`` would send.
 """
@@ -15,7 +16,41 @@ import pytest
 from elsync_rt.net import fastinject
 from elsync_rt.net.fastinject import injector_counts, new_injector, no_injector, send_injected
 from elsync_rt.net.fastsock import send_rows, sockaddr
-from elsync_rt.net.inject import FaultInjector
+
+
+class FaultInjector:
+    """The rule, in Python: loss, then a hold-back per destination (reordering: sent right after the next
+    one to the same destination), then a duplicate, with one ``random()`` draw per decision."""
+
+    def __init__(self, loss: float = 0.0, duplicate: float = 0.0, reorder: float = 0.0, seed: int = 0):
+        import random
+
+        self.loss, self.duplicate, self.reorder = float(loss), float(duplicate), float(reorder)
+        self.rng = random.Random(seed)
+        self.held: dict = {}
+        self.dropped = self.duplicated = self.reordered = 0
+    def send(self, send, data: bytes, addr) -> int:
+        """Pass ``data`` to ``send(data, addr) -> bool`` with faults; returns how many datagrams went out."""
+        r = self.rng.random
+        if r() < self.loss:
+            self.dropped += 1
+            return 0
+        if addr not in self.held and r() < self.reorder:
+            self.held[addr] = data
+            self.reordered += 1
+            return 0
+        n = int(send(data, addr))
+        if r() < self.duplicate:
+            self.duplicated += 1
+            n += int(send(data, addr))
+        late = self.held.pop(addr, None)
+        if late is not None:
+            n += int(send(late, addr))
+        return n
+
+    def counts(self) -> dict:
+        return {"dropped": self.dropped, "duplicated": self.duplicated, "reordered": self.reordered}
+
 
 M64 = (1 << 64) - 1
 ROW_BYTES = 32

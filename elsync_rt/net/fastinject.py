@@ -1,5 +1,6 @@
-"""Network faults on purpose, from compiled code: ``net.inject.FaultInjector``'s loss, duplication and
-reordering applied to the rows that ``fastsock.send_rows`` sends.
+"""Network faults on purpose (``network.inject``), from compiled code: loss, duplication and reordering
+applied to the rows that ``fastsock.send_rows`` sends (the rule, in Python, is ``FaultInjector`` in
+tests/test_fastinject.py, which checks the kernel against it).
 
 ``send_injected(fd, tx, tx_len, addrs, n, results, inj)`` replaces ``send_rows`` in compiled send code when the
 config has ``network.inject``, so samples with faults no longer need a Python call per datagram. Row ``i``

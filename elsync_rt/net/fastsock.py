@@ -31,6 +31,7 @@ _sendto = types.ExternalFunction("sendto", types.intp(types.intc, types.intp, ty
 _clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.intp))
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.intc(types.intc, types.intc, types.intp,
                                                                         types.intp))
+_sendmmsg = types.ExternalFunction("sendmmsg", types.intc(types.intc, types.intp, types.uintc, types.intc))
 _write = types.ExternalFunction("write", types.intp(types.intc, types.intp, types.uintp))
 _recv = types.ExternalFunction("recv", types.intp(types.intc, types.intp, types.uintp, types.intc))
 
@@ -100,6 +101,38 @@ class RecvRing:
         """The source ``(ip, port)`` of row ``i`` (the Python path's form)."""
         b = self.names[i]
         return socket.inet_ntoa(b[4:8].tobytes()), (int(b[2]) << 8) | int(b[3])
+
+
+class SendVector:
+    """The ``mmsghdr`` vector of ``send_batch``: row ``i`` of ``tx`` to ``addrs[i]`` (``sockaddr`` rows), one
+    ``sendmmsg`` for all of them (``mm``, uint64 words; ``iov``: each row's address and length)."""
+
+    def __init__(self, tx: np.ndarray, addrs: np.ndarray):
+        n = tx.shape[0]
+        self.iov = np.zeros((n, 2), dtype=np.uint64)
+        self.mm = np.zeros((n, _MM_WORDS), dtype=np.uint64)
+        for i in range(n):
+            self.iov[i] = (tx[i].ctypes.data, tx.shape[1])
+            h = _Mmsghdr.from_buffer(self.mm[i])
+            h.hdr.name = addrs[i].ctypes.data
+            h.hdr.namelen = _SOCKADDR_IN
+            h.hdr.iov = self.iov[i].ctypes.data
+            h.hdr.iovlen = 1
+
+
+@njit(cache=True)
+def send_batch(fd, mm, iov, tx_len, n, results):
+    """``send_rows`` with one ``sendmmsg`` (``SendVector``'s ``mm`` and ``iov`` over the same rows and
+    addresses): rows ``0..n-1``, ``tx_len[i]`` bytes each, without waiting; ``results[i]``: 1 sent, 0 not (the
+    call stops at the first row the socket refuses). Returns how many were sent."""
+    for i in range(n):
+        iov[i, 1] = tx_len[i]
+    got = _sendmmsg(fd, mm.ctypes.data, n, MSG_DONTWAIT)
+    if got < 0:
+        got = 0
+    for i in range(n):
+        results[i] = 1 if i < got else 0
+    return got
 
 
 def address_key(ip: str, port: int) -> int:
