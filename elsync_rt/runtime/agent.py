@@ -669,7 +669,7 @@ class Agent:
             return None
         try:
             return TuneInbox(self.live, self.id, self.scen, ParamWriter(self.ctl, self.scen, self.id), self._log_event,
-                             t0_local_ns=self.start_local_ns, dt_ns=self.dt_ns, last_tick=last_tick)
+                             arena=self.core.f, t0_local_ns=self.start_local_ns, dt_ns=self.dt_ns, last_tick=last_tick)
         except OSError as exc:
             self._log_event(t, "info", {"text": f"live tuning unavailable: {exc.strerror or exc}"})
             return None

@@ -124,7 +124,7 @@ class Loop(NamedTuple):
     q0: np.ndarray
 
 
-class DeviceIo(NamedTuple):
+class DeviceBuffers(NamedTuple):
     """The device's buffers (``device.n`` each: what it read, what it is sent), the law's geometry and the
     forward kinematics' scratch (a task-space law on joint angles)."""
 
@@ -226,31 +226,31 @@ def frame_bytes(n_rows: int, width: int) -> int:
 def _wait_timer(loop):
     """Step 1 on the timer (``rt.Ticker.wait``): the tick, its wake, lateness and skipped ticks into the
     state; -1 past the last tick (before the wait, or after it skipped there)."""
-    st, c, ts = loop.state, loop.clock, loop.timespec
-    nxt = st[TICK] + 1
-    if nxt > c.last_tick:
+    state, clock, timespec = loop.state, loop.clock, loop.timespec
+    nxt = state[TICK] + 1
+    if nxt > clock.last_tick:
         return -1
-    now = now_ns(ts)
+    now = now_ns(timespec)
     skipped = 0
-    due = c.start_ns + nxt * c.period_ns
-    if now - due >= c.period_ns:  # missed whole ticks: go to the current one
-        current = (now - c.start_ns) // c.period_ns
+    due = clock.start_ns + nxt * clock.period_ns
+    if now - due >= clock.period_ns:  # missed whole ticks: go to the current one
+        current = (now - clock.start_ns) // clock.period_ns
         skipped = current - nxt
         nxt = current
-        due = c.start_ns + nxt * c.period_ns
+        due = clock.start_ns + nxt * clock.period_ns
     else:
-        if due - now - c.spin_ns > 0:
-            sleep_until_ns(ts, due - c.spin_ns)
-        while now_ns(ts) < due:
+        if due - now - clock.spin_ns > 0:
+            sleep_until_ns(timespec, due - clock.spin_ns)
+        while now_ns(timespec) < due:
             pass
-    wake = now_ns(ts)
-    st[TICK] = nxt
-    st[WAKE] = wake
-    st[LATE] = wake - due
-    st[SKIP] = skipped
-    st[T_NS] = nxt * c.dt_ns
-    st[DEVICE_PERIOD_NS] = -1
-    return nxt if nxt <= c.last_tick else -1
+    wake = now_ns(timespec)
+    state[TICK] = nxt
+    state[WAKE] = wake
+    state[LATE] = wake - due
+    state[SKIP] = skipped
+    state[T_NS] = nxt * clock.dt_ns
+    state[DEVICE_PERIOD_NS] = -1
+    return nxt if nxt <= clock.last_tick else -1
 
 
 #: ``_wait_frame``'s results besides a tick: a frame before the run's first tick (wait again)
@@ -258,69 +258,69 @@ FRAME_EARLY = -1
 
 
 @njit(cache=True)
-def _wait_frame(loop, device, io, grid):
-    """Step 1 and the read on the device clock: the next servo frame read into ``io.reading``; 0 (a tick, its
+def _wait_frame(loop, device, buffers, grid):
+    """Step 1 and the read on the device clock: the next servo frame read into ``buffers.reading``; 0 (a tick, its
     state filled: the grid tick is ``t_ns // dt_ns``), ``FRAME_EARLY``, ``EV_WAIT``, ``EV_END`` or
     ``EV_READ_FAULT``."""
-    st, c = loop.state, loop.clock
+    state, clock = loop.state, loop.clock
     if device_wait(device) != 0:
         return EV_WAIT
     wake = now_ns(loop.timespec)
-    code = device_read(device, wake, io.reading)
+    code = device_read(device, wake, buffers.reading)
     if code != 0:
-        st[FAULT_CODE] = code
-        st[FAULT_AT_NS] = wake
+        state[FAULT_CODE] = code
+        state[FAULT_AT_NS] = wake
         return EV_READ_FAULT
     frame, frame_ns = device_frame(device)
-    t_ns = frame_ns - c.start_local_ns
-    if t_ns < c.first_ns:
+    t_ns = frame_ns - clock.start_local_ns
+    if t_ns < clock.first_ns:
         return FRAME_EARLY
-    if t_ns > c.end_ns:
-        st[ENDED] = 1
+    if t_ns > clock.end_ns:
+        state[ENDED] = 1
         return EV_END
     gs = grid.state
     if gs[G_PREV_FRAME] < 0:  # the first frame has the nominal period
-        skipped, period_ns = 0, c.dt_ns
+        skipped, period_ns = 0, clock.dt_ns
     else:
         skipped, period_ns = frame - gs[G_PREV_FRAME] - 1, frame_ns - gs[G_PREV_FRAME_NS]
     gs[G_PREV_FRAME] = frame
     gs[G_PREV_FRAME_NS] = frame_ns
-    st[TICK] = t_ns // c.dt_ns
-    st[WAKE] = wake
-    st[LATE] = wake - frame_ns
-    st[SKIP] = skipped
-    st[T_NS] = t_ns
-    st[DEVICE_PERIOD_NS] = period_ns
+    state[TICK] = t_ns // clock.dt_ns
+    state[WAKE] = wake
+    state[LATE] = wake - frame_ns
+    state[SKIP] = skipped
+    state[T_NS] = t_ns
+    state[DEVICE_PERIOD_NS] = period_ns
     return 0
 
 
 @njit(cache=True)
-def _measure(core, io):
+def _measure(core, buffers):
     """Step 2's mapping: the reading into the core's ``q``, and the law's input ``y`` (the reading, or its
     forward kinematics for a task-space law on joint angles); whether ``y`` is finite."""
     q, y = vector(core.arena, Q), vector(core.arena, Y)
-    copy_head(io.reading, q)
+    copy_head(buffers.reading, q)
     if core.law.joint_map:
-        models.fk_into(core.law.kind, q, io.geometry, io.fk)
-        copy_head(io.fk, y)
+        models.fk_into(core.law.kind, q, buffers.geometry, buffers.fk)
+        copy_head(buffers.fk, y)
     else:
-        copy_head(io.reading, y)
+        copy_head(buffers.reading, y)
     return _finite(y)
 
 
 @njit(cache=True)
-def _halt(loop, device, io, code):
+def _halt(loop, device, buffers, code):
     """A device fault ends the tick: output zero, latched; ``code`` kept for Python to name."""
-    io.command[:] = 0.0
+    buffers.command[:] = 0.0
     device_halt(device, code)
     loop.state[FAULT_CODE] = code
 
 
 @njit(cache=True)
-def _zero_output(loop, device, io):
+def _zero_output(loop, device, buffers):
     """A fault of the law or the loop ends the tick: a zero command written (the stop writes it again)."""
-    io.command[:] = 0.0
-    device_write(device, io.command, loop.state[TICK] if loop.clock.device_clock else 0, now_ns(loop.timespec))
+    buffers.command[:] = 0.0
+    device_write(device, buffers.command, loop.state[TICK] if loop.clock.device_clock else 0, now_ns(loop.timespec))
 
 
 @njit(cache=True)
@@ -362,7 +362,7 @@ def disturbance_at(dist, t, kind, q, geometry):
 
 
 @njit(cache=True)
-def _disturb(dist, t, core, device, io, now):
+def _disturb(dist, t, core, device, buffers, now):
     """Step 6 (``disturbance_at``): a simulated plant takes the torque as the world's (at the measured
     angles), held until a tick outside every window clears it; a real device gets the push added to its
     command (through ``J(q)'`` for a force on a joint-torque device, as is for a Cartesian one), and the
@@ -372,11 +372,11 @@ def _disturb(dist, t, core, device, io, now):
         return on
     src = dist.torque if core.law.joint_map or not dist.task_space else dist.push
     row = core.log.rows[0]
-    for j in range(min(io.command.shape[0], src.shape[0])):
-        io.command[j] += src[j]
+    for j in range(min(buffers.command.shape[0], src.shape[0])):
+        buffers.command[j] += src[j]
     if dist.tau_at >= 0:
         for j in range(vector(core.arena, OUT).shape[0]):
-            row[dist.tau_at + j] = io.command[j]
+            row[dist.tau_at + j] = buffers.command[j]
     return on
 
 
@@ -392,145 +392,148 @@ def _in_window(dist, t):
 def _watchdog(loop, k):
     """Step 8 for an overrun at tick ``k``: counted, kept in the ring; True when more than the limit fell in
     the last ``WATCHDOG_WINDOW`` ticks."""
-    st, ring = loop.state, loop.watchdog
-    st[OVERRUNS] += 1
+    state, ring = loop.state, loop.watchdog
+    state[OVERRUNS] += 1
     size = ring.shape[0]  # the limit + 1
-    ring[st[WATCHDOG_NEXT]] = k
-    st[WATCHDOG_NEXT] = (st[WATCHDOG_NEXT] + 1) % size
-    if st[WATCHDOG_KEPT] < size:
-        st[WATCHDOG_KEPT] += 1
+    ring[state[WATCHDOG_NEXT]] = k
+    state[WATCHDOG_NEXT] = (state[WATCHDOG_NEXT] + 1) % size
+    if state[WATCHDOG_KEPT] < size:
+        state[WATCHDOG_KEPT] += 1
     # more than the limit within the window: the oldest of the last limit + 1 is in it
-    return st[WATCHDOG_KEPT] == size and ring[st[WATCHDOG_NEXT]] >= k - WATCHDOG_WINDOW
+    return state[WATCHDOG_KEPT] == size and ring[state[WATCHDOG_NEXT]] >= k - WATCHDOG_WINDOW
 
 
 @njit(cache=True)
 def _finish(loop, core, log, t, overrun):
     """Step 9: the timing row, the tick's rows as one frame into the log's pipe, the profile. -1, or
     ``EV_LOG_PARTIAL``."""
-    st, timing, marks, ts = loop.state, loop.timing, loop.marks, loop.timespec
+    state, timing, marks, timespec = loop.state, loop.timing, loop.marks, loop.timespec
     rows = core.log.rows
     width = rows.shape[1]
     n = int(vector(core.arena, SCALARS)[S_ROWS])
     row = rows[n]
     row[timing[0]] = t
-    row[timing[1]] = (st[WAKE] - st[PREV_WAKE]) / 1e9 if st[PREV_WAKE] >= 0 else loop.clock.dt
-    row[timing[2]] = st[LATE] / 1e9
+    row[timing[1]] = (state[WAKE] - state[PREV_WAKE]) / 1e9 if state[PREV_WAKE] >= 0 else loop.clock.dt
+    row[timing[2]] = state[LATE] / 1e9
     row[timing[4]] = 1.0 if overrun else 0.0
     if timing[5] >= 0:
-        row[timing[5]] = st[DEVICE_PERIOD_NS] / 1e9
+        row[timing[5]] = state[DEVICE_PERIOD_NS] / 1e9
     core.log.channel[n] = loop.timing_channel
-    core.log.log_time[n] = st[T_NS]
-    st[PREV_WAKE] = st[WAKE]
-    marks[5] = now_ns(ts)
-    row[timing[3]] = (marks[5] - st[T0]) / 1e9
+    core.log.log_time[n] = state[T_NS]
+    state[PREV_WAKE] = state[WAKE]
+    marks[5] = now_ns(timespec)
+    row[timing[3]] = (marks[5] - state[T0]) / 1e9
     n += 1
     nbytes = frame_into(log.buf, log.rows_bytes, log.channel_bytes, log.time_bytes, n, width)
     written = write_nowait(log.fd, log.buf, nbytes)
     prof = loop.profile
     if prof.shape[0] > 0:
-        pr = prof[st[PROFILED] % prof.shape[0]]
-        marks[6] = now_ns(ts)
+        pr = prof[state[PROFILED] % prof.shape[0]]
+        marks[6] = now_ns(timespec)
         for i in range(len(PROF_STEPS)):
-            pr[i] = marks[i] - st[T0]
-        st[PROFILED] += 1
-    st[LAST_TICK] = st[TICK]
-    st[LAST_NOW] = st[NOW]
-    st[LAST_T_NS] = st[T_NS]
+            pr[i] = marks[i] - state[T0]
+        state[PROFILED] += 1
+    state[LAST_TICK] = state[TICK]
+    state[LAST_NOW] = state[NOW]
+    state[LAST_T_NS] = state[T_NS]
     if written != nbytes:
-        st[LOG_BYTES], st[LOG_MESSAGES], st[LOG_WRITTEN] = nbytes, n, written
+        state[LOG_BYTES], state[LOG_MESSAGES], state[LOG_WRITTEN] = nbytes, n, written
         return EV_LOG_PARTIAL
-    st[SENT] += n
+    state[SENT] += n
     return -1
 
 
 @njit(cache=True)
 def _python_due(loop):
     """Whether Python's work between ticks is due (the module docstring)."""
-    st, dl = loop.state, loop.deadlines
-    now_local = st[LAST_NOW]
-    return st[ALIVE_FLAG] != 0 or st[DRAIN_LEFT] != DONE or now_local >= dl[DL_PING] or \
-        now_local >= dl[DL_REPORT] or now_local >= dl[DL_STATUS] or now_local >= dl[DL_TUNE_REPORT] or \
+    state, deadlines = loop.state, loop.deadlines
+    now_local = state[LAST_NOW]
+    due = False
+    for d in range(N_DL):
+        if now_local >= deadlines[d]:
+            due = True
+    return due or state[ALIVE_FLAG] != 0 or state[DRAIN_LEFT] != DONE or \
         (loop.tune_fd >= 0 and readable(loop.tune_fd, loop.peek))
 
 
 @njit(cache=True)
-def loop_run(loop, core, drain, device, io, dist, tune, grid, log):
+def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
     """Ticks until Python is needed (the module docstring); returns ``EV_*``, the counts in ``loop.state``."""
-    st, c, ts, marks = loop.state, loop.clock, loop.timespec, loop.marks
+    state, clock, timespec, marks = loop.state, loop.clock, loop.timespec, loop.marks
     values = core.arena.values
     out = vector(core.arena, OUT)
-    for _ in range(c.max_ticks):
+    for _ in range(clock.max_ticks):
         # 1-2. the wait and the device read
-        if c.device_clock:
-            r = _wait_frame(loop, device, io, grid)
+        if clock.device_clock:
+            r = _wait_frame(loop, device, buffers, grid)
             if r == FRAME_EARLY:
                 continue
             if r == EV_READ_FAULT:
-                _halt(loop, device, io, st[FAULT_CODE])
+                _halt(loop, device, buffers, state[FAULT_CODE])
                 return r
             if r != 0:
                 return r
-            st[T0] = st[WAKE]
+            state[T0] = state[WAKE]
         else:
             if _wait_timer(loop) < 0:
                 return EV_END
-            st[T0] = now_ns(ts)
-            if st[INITIALIZED] == 0:  # a simulated plant has been falling since its start: at rest at q0
-                device_place(device, st[T0], loop.q0)
-            code = device_read(device, st[T0], io.reading)
+            state[T0] = now_ns(timespec)
+            if state[INITIALIZED] == 0:  # a simulated plant has been falling since its start: at rest at q0
+                device_place(device, state[T0], loop.q0)
+            code = device_read(device, state[T0], buffers.reading)
             if code != 0:
-                st[FAULT_AT_NS] = st[T0]
-                _halt(loop, device, io, code)
+                state[FAULT_AT_NS] = state[T0]
+                _halt(loop, device, buffers, code)
                 return EV_READ_FAULT
-        k, t_ns = st[TICK], st[T_NS]
-        t = t_ns / 1e9 if c.device_clock else k * c.dt
-        st[TICKS] += 1
-        st[SKIPPED] += st[SKIP]
-        marks[0] = now_ns(ts)
-        if not _measure(core, io):
-            _halt(loop, device, io, DEV_NONFINITE_STATE)
+        k, t_ns = state[TICK], state[T_NS]
+        t = t_ns / 1e9 if clock.device_clock else k * clock.dt
+        state[TICKS] += 1
+        state[SKIPPED] += state[SKIP]
+        marks[0] = now_ns(timespec)
+        if not _measure(core, buffers):
+            _halt(loop, device, buffers, DEV_NONFINITE_STATE)
             return EV_NONFINITE_READING
-        if st[INITIALIZED] == 0:
+        if state[INITIALIZED] == 0:
             tick_init(core, t)
-            st[INITIALIZED] = 1
+            state[INITIALIZED] = 1
         # 3. the drain
-        now_local = now_ns(ts)
-        st[NOW] = now_local
-        code = drain_tick(drain, False, True, now_local - c.start_local_ns)
+        now_local = now_ns(timespec)
+        state[NOW] = now_local
+        code = drain_tick(drain, False, True, now_local - clock.start_local_ns)
         if code != DONE:  # Python takes that datagram and goes on with the drain after the tick
-            st[DRAIN_LEFT] = code
+            state[DRAIN_LEFT] = code
         elif drain.state[S_DEFERRED]:
-            st[DEFERRED] += 1
-        marks[1] = now_ns(ts)
+            state[DEFERRED] += 1
+        marks[1] = now_ns(timespec)
         # 4-5. a tuned change due; the core, and on the timer its samples
         tuned = apply_tuned(tune, values, k, t_ns)
-        flags = tick_run(core, t, t_ns, now_local, -1 if c.device_clock else t_ns)
-        marks[2] = now_ns(ts)
+        flags = tick_run(core, t, t_ns, now_local, -1 if clock.device_clock else t_ns)
+        marks[2] = now_ns(timespec)
         if flags & ALIVE_CHANGED:
-            st[ALIVE_FLAG] = 1
+            state[ALIVE_FLAG] = 1
         if flags & NONFINITE:
-            _zero_output(loop, device, io)
+            _zero_output(loop, device, buffers)
             return EV_NONFINITE_COMMAND
         # 6-7. the disturbance, the device write
-        copy_head(out, io.command)
-        if dist.start.shape[0] > 0 and (st[DISTURBING] or _in_window(dist, t)):
-            st[DISTURBING] = _disturb(dist, t, core, device, io, marks[2])
-        marks[3] = now_ns(ts)
-        code = device_write(device, io.command, k if c.device_clock else 0, marks[3])
+        copy_head(out, buffers.command)
+        if dist.start.shape[0] > 0 and (state[DISTURBING] or _in_window(dist, t)):
+            state[DISTURBING] = _disturb(dist, t, core, device, buffers, marks[2])
+        marks[3] = now_ns(timespec)
+        code = device_write(device, buffers.command, k if clock.device_clock else 0, marks[3])
         if code != 0:
-            st[FAULT_AT_NS] = marks[3]
-            _halt(loop, device, io, code)
+            state[FAULT_AT_NS] = marks[3]
+            _halt(loop, device, buffers, code)
             return EV_WRITE_FAULT
-        if loop.stall[0] >= 0 and st[STALL_DONE] == 0 and t_ns >= loop.stall[0]:
-            st[STALL_DONE] = 1  # the test hook: the loop stalls, the device's watchdog must zero the output
-            sleep_until_ns(ts, now_ns(ts) + loop.stall[1])
-        if c.device_clock:
-            tick_send_grid(core, grid, t, k, c.dt)
-        marks[4] = now_ns(ts)
+        if loop.stall[0] >= 0 and state[STALL_DONE] == 0 and t_ns >= loop.stall[0]:
+            state[STALL_DONE] = 1  # the test hook: the loop stalls, the device's watchdog must zero the output
+            sleep_until_ns(timespec, now_ns(timespec) + loop.stall[1])
+        if clock.device_clock:
+            tick_send_grid(core, grid, t, k, clock.dt)
+        marks[4] = now_ns(timespec)
         # 8-9. the watchdog, the timing row and the log frame
-        overrun = st[LATE] >= c.dt_ns or st[SKIP] > 0
+        overrun = state[LATE] >= clock.dt_ns or state[SKIP] > 0
         if overrun and _watchdog(loop, k):
-            _zero_output(loop, device, io)
+            _zero_output(loop, device, buffers)
             _finish(loop, core, log, t, overrun)
             return EV_WATCHDOG
         if _finish(loop, core, log, t, overrun) == EV_LOG_PARTIAL:
@@ -566,7 +569,7 @@ class AgentLoop:
         self.timespec = np.zeros(2, dtype=np.int64)
         self.peek = np.zeros(1, dtype=np.uint8)
         m = a.m
-        self.io = DeviceIo(a.dev_in, a.dev_out, np.asarray(a.me.geometry, dtype=np.float64), np.zeros(m))
+        self.buffers = DeviceBuffers(a.dev_in, a.dev_out, np.asarray(a.me.geometry, dtype=np.float64), np.zeros(m))
         dists = [d for d in a.scen.disturbances if d.agent == a.id]
         self.dist = Disturbance(np.array([d.start for d in dists], dtype=np.float64),
                                 np.array([d.stop for d in dists], dtype=np.float64),
@@ -608,7 +611,7 @@ class AgentLoop:
         rec = Loop(self.state, self.deadlines, self.timespec, self.peek, self.clock(ticker, max_ticks), int(tune_fd),
                    self.timing, int(self.agent.ch_timing), self.marks, self.profile, self.watchdog, self.stall,
                    self.q0)
-        return self.entry(rec, self.core_record, self.drain_record, self.device, self.io, self.dist, self.tune,
+        return self.entry(rec, self.core_record, self.drain_record, self.device, self.buffers, self.dist, self.tune,
                           self.agent.grid, self.log)
 
     def start(self) -> None:
@@ -629,10 +632,10 @@ class AgentLoop:
 
     def take_counts(self) -> dict:
         """The counts since the last call, zeroed."""
-        st = self.state
-        got = {"ticks": int(st[TICKS]), "skipped": int(st[SKIPPED]), "overruns": int(st[OVERRUNS]),
-               "deferred": int(st[DEFERRED]), "sent": int(st[SENT])}
-        st[TICKS] = st[SKIPPED] = st[OVERRUNS] = st[DEFERRED] = st[SENT] = 0
+        state = self.state
+        got = {"ticks": int(state[TICKS]), "skipped": int(state[SKIPPED]), "overruns": int(state[OVERRUNS]),
+               "deferred": int(state[DEFERRED]), "sent": int(state[SENT])}
+        state[TICKS] = state[SKIPPED] = state[OVERRUNS] = state[DEFERRED] = state[SENT] = 0
         return got
 
     def save_profile(self) -> None:

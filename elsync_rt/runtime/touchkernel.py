@@ -47,7 +47,7 @@ LS_FRAME, LS_FRAME_T_NS, LS_STALL_SUSPECT_NS, LS_CLAMPED, LS_SUSTAINED, N_LS = r
 #: ``Sample`` (hd_servo.c) in 8-byte words: frame (u64), t_ns (i64), sched_ts, q[3], gimbal[3], pos[3], then
 #: fault_code (u32) and fault_internal (i32) in the last word
 W_FRAME, W_T_NS, W_SCHED_TS, W_Q, W_GIMBAL, W_POS, W_FAULT, N_SAMPLE_WORDS = 0, 1, 2, 3, 6, 9, 12, 13
-#: ``wr`` (the write's constants, float64): limits (3), the output scale (SI -> device units), the Cartesian
+#: ``TouchRecord.constants`` (the write's, float64): limits (3), the output scale (SI -> device units), the Cartesian
 #: force norm limit, the sustained limit's weight per call and its bound on the mean |F|^2, the link lengths
 #: l1, l2 (m) and lambda^2 (m^2) of joint mode's equivalent tip force
 WR_LIMITS, WR_SCALE, WR_MAX_NORM, WR_ALPHA, WR_CONT2, WR_L1, WR_L2, WR_DAMP2, N_WR = 0, 3, 4, 5, 6, 7, 8, 9, 10
@@ -92,22 +92,22 @@ def touch_read(dev, now_ns, out):
     """``TouchDevice.read``: the newest sample's angles (rad) or position (m) into ``out``, the loop state
     updated; 0, the servo's fault code (its sample carries one: the caller halts, Python names it), or
     ``DEV_STALLED`` when the frame count stayed frozen past the stall timeout and again a period later."""
-    s, ls = dev.sample_words, dev.state
+    s, loop_state = dev.sample_words, dev.state
     _servo_read(dev.servo, dev.sample.ctypes.data)
     fault = s[W_FAULT] & 0xFFFFFFFF
     if fault:
         return fault
     frame = s[W_FRAME]
-    if frame == ls[LS_FRAME]:
+    if frame == loop_state[LS_FRAME]:
         if now_ns - s[W_T_NS] > dev.stall_timeout_ns:
-            if ls[LS_STALL_SUSPECT_NS] == 0:
-                ls[LS_STALL_SUSPECT_NS] = now_ns
-            elif now_ns - ls[LS_STALL_SUSPECT_NS] > STALL_CONFIRM_NS:
+            if loop_state[LS_STALL_SUSPECT_NS] == 0:
+                loop_state[LS_STALL_SUSPECT_NS] = now_ns
+            elif now_ns - loop_state[LS_STALL_SUSPECT_NS] > STALL_CONFIRM_NS:
                 return DEV_STALLED
     else:
-        ls[LS_STALL_SUSPECT_NS] = 0
-    ls[LS_FRAME] = frame
-    ls[LS_FRAME_T_NS] = s[W_T_NS]
+        loop_state[LS_STALL_SUSPECT_NS] = 0
+    loop_state[LS_FRAME] = frame
+    loop_state[LS_FRAME_T_NS] = s[W_T_NS]
     at = W_POS if dev.cartesian else W_Q
     for i in range(out.shape[0]):
         out[i] = dev.sample[at + i]
@@ -190,15 +190,16 @@ def touch_write(dev, cmd, tick, now_ns):
     angles of the sample the last read left), into ``cmd``, in device units into ``raw_out`` and stored for
     the next servo frame, stamped with ``tick``. ``HD_INVALID_VALUE`` (nothing stored) for a non-finite
     command."""
-    wr, cmd_si, raw_out, ls, ms = dev.constants, dev.cmd, dev.raw_out, dev.state, dev.mean_square
-    r = clamp_into(cmd, wr[WR_LIMITS:WR_LIMITS + 3], cmd_si)
+    constants, cmd_si, raw_out = dev.constants, dev.cmd, dev.raw_out
+    loop_state, mean_square = dev.state, dev.mean_square
+    r = clamp_into(cmd, constants[WR_LIMITS:WR_LIMITS + 3], cmd_si)
     if r < 0:
         return HD_INVALID_VALUE
-    alpha = wr[WR_ALPHA]
+    alpha = constants[WR_ALPHA]
     if dev.cartesian:
         nrm = math.sqrt(cmd_si[0] * cmd_si[0] + cmd_si[1] * cmd_si[1] + cmd_si[2] * cmd_si[2])
-        if nrm > wr[WR_MAX_NORM]:
-            s = wr[WR_MAX_NORM] / nrm
+        if nrm > constants[WR_MAX_NORM]:
+            s = constants[WR_MAX_NORM] / nrm
             for i in range(3):
                 cmd_si[i] *= s
             r = 1
@@ -209,18 +210,19 @@ def touch_write(dev, cmd, tick, now_ns):
     else:
         # devices.touch.limit_sustained_joint: the same on J(q)^-T tau (damped)
         q = dev.sample
-        f0, f1, fz = joint_tip_force(q[W_Q], q[W_Q + 1], q[W_Q + 2], cmd_si, wr[WR_L1], wr[WR_L2], wr[WR_DAMP2])
+        f0, f1, fz = joint_tip_force(q[W_Q], q[W_Q + 1], q[W_Q + 2], cmd_si, constants[WR_L1], constants[WR_L2],
+                                     constants[WR_DAMP2])
         f2 = f0 * f0 + f1 * f1 + fz * fz
-    room = (wr[WR_CONT2] - (1.0 - alpha) * ms[0]) / alpha
+    room = (constants[WR_CONT2] - (1.0 - alpha) * mean_square[0]) / alpha
     if f2 > room:
         s = math.sqrt(room / f2) if room > 0.0 else 0.0
         for i in range(3):
             cmd_si[i] *= s
         f2 = f2 * s * s
-        ls[LS_SUSTAINED] += 1
-    ms[0] = (1.0 - alpha) * ms[0] + alpha * f2
+        loop_state[LS_SUSTAINED] += 1
+    mean_square[0] = (1.0 - alpha) * mean_square[0] + alpha * f2
     for i in range(3):
-        raw_out[i] = cmd_si[i] * wr[WR_SCALE]
+        raw_out[i] = cmd_si[i] * constants[WR_SCALE]
     _servo_write(dev.servo, raw_out.ctypes.data, tick)
-    ls[LS_CLAMPED] += r
+    loop_state[LS_CLAMPED] += r
     return 0
