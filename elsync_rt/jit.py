@@ -319,8 +319,31 @@ def install(root=None):
             return None
 
     impl._locator_classes.insert(0, PackageTreeLocator)
+    _guard_stale_indexes(caching)
     _installed = True
     return True
+
+
+def _guard_stale_indexes(caching) -> None:
+    """An index written by another version of the code may name, in its signatures, a record class (a
+    NamedTuple the compiled loop takes) that is gone or renamed: numba unpickles it before it checks the
+    stamp, and raises. Such an index is a stale one: read it as empty, so the kernel compiles and the
+    index is written anew."""
+    import pickle
+
+    index_cls = getattr(caching, "IndexDataCacheFile", None)
+    if index_cls is None or getattr(index_cls, "_elsync_stale_guard", False):
+        return  # pragma: no cover
+    load = index_cls._load_index
+
+    def _load_index(self):
+        try:
+            return load(self)
+        except (AttributeError, ImportError, pickle.UnpicklingError, EOFError, TypeError, ValueError):
+            return {}
+
+    index_cls._load_index = _load_index
+    index_cls._elsync_stale_guard = True
 
 
 def kernel(fn=None, *, inline: bool = False, nogil: bool = False):

@@ -69,3 +69,33 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     assert ("in a second process" in lines[1]) == ((os.cpu_count() or 1) > 1)
     assert "later runs load it from the cache" in lines[-1]
     assert not cold()  # what it compiled is on disk
+
+
+_RECORD_MODULE = '''
+from typing import NamedTuple
+import numpy as np
+from numba import njit
+
+class {name}(NamedTuple):
+    values: np.ndarray
+
+@njit(cache=True)
+def total(rec):
+    return rec.values.sum()
+'''
+
+
+def test_a_cache_index_naming_a_gone_record_class_is_read_as_stale(tmp_path):
+    """numba's index pickles the signatures, record classes by name: after a record class is renamed, the old
+    index cannot be unpickled. ``elsync_rt.jit`` reads it as stale (the kernel compiles again) instead of
+    letting the load raise."""
+    mod = tmp_path / "recmod.py"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
+    call = ("import elsync_rt.jit as j; j.install(); import numpy as np, recmod; "
+            "print(recmod.total(recmod.{name}(np.ones(3))))")
+    for name in ("Record", "Renamed"):
+        mod.write_text(_RECORD_MODULE.format(name=name))
+        r = subprocess.run([sys.executable, "-c", call.format(name=name)], capture_output=True, text=True, env=env,
+                           timeout=120)
+        assert r.returncode == 0 and r.stdout.strip() == "3.0", r.stderr[-2000:]
+    assert list((tmp_path / "cache").rglob("recmod.total-*.nbi"))
