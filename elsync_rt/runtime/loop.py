@@ -2,8 +2,8 @@
 
 ``loop_run`` runs ticks until Python is needed, and every tick it begins it finishes:
 
-1. the wait: on the timer as ``rt.Ticker.wait`` does (``clock_nanosleep`` to the deadline less the spin,
-   then spin; whole periods missed are skipped and counted), or on the device's clock (``device.clock:
+1. the wait: on the timer (``wait_timer``: ``clock_nanosleep`` to the deadline less the spin, then spin;
+   whole periods missed are skipped and counted), or on the device's clock (``device.clock:
    device``): its next servo frame is the tick, ``t`` the frame's time stamp on the common clock;
 2. the device read (``runtime.devicekernels``), its mapping to the law's input (``fk`` for a task-space
    law on joint angles), the finite check; on the first tick a simulated plant is placed at ``q0`` and the
@@ -223,10 +223,10 @@ def frame_bytes(n_rows: int, width: int) -> int:
 
 
 @njit(cache=True)
-def _wait_timer(loop):
-    """Step 1 on the timer (``rt.Ticker.wait``): the tick, its wake, lateness and skipped ticks into the
-    state; -1 past the last tick (before the wait, or after it skipped there)."""
-    state, clock, timespec = loop.state, loop.clock, loop.timespec
+def wait_timer(state, timespec, clock):
+    """Step 1 on the timer (``rt.Ticker.wait`` calls it too): sleep to the next tick's deadline less the
+    spin, then spin; whole periods missed are skipped. The tick, its wake, lateness and skipped ticks into
+    ``state``; -1 past the last tick (before the wait, or after it skipped there)."""
     nxt = state[TICK] + 1
     if nxt > clock.last_tick:
         return -1
@@ -475,7 +475,7 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
                 return r
             state[T0] = state[WAKE]
         else:
-            if _wait_timer(loop) < 0:
+            if wait_timer(state, timespec, clock) < 0:
                 return EV_END
             state[T0] = now_ns(timespec)
             if state[INITIALIZED] == 0:  # a simulated plant has been falling since its start: at rest at q0

@@ -2,10 +2,11 @@
 
 ``Ticker`` keeps ``deadline = start + k * period`` (never ``now + period``, so
 errors do not accumulate), sleeps until ``spin`` before the deadline and spins
-the rest (``time.sleep`` alone wakes ~100 us late, see notes/realtime.md). If a
-stall made it miss whole ticks (these VMs stall for 5-100 ms now and then), it
-skips ahead to the current tick instead of running a burst of catch-up ticks,
-and reports how many it skipped: overruns are counted, never absorbed.
+the rest (``time.sleep`` alone wakes ~100 us late). If a stall made it miss
+whole ticks (these VMs stall for 5-100 ms now and then), it skips ahead to the
+current tick instead of running a burst of catch-up ticks, and reports how many
+it skipped: overruns are counted, never absorbed. The wait is the compiled
+loop's (``runtime.loop.wait_timer``).
 
 ``enter_realtime`` asks for what helps (SCHED_FIFO, CPU affinity, mlockall,
 1 ns timer slack, idle states that wake at once, the garbage collector frozen
@@ -19,7 +20,8 @@ import ctypes.util
 import gc
 import os
 import struct
-import time
+
+import numpy as np
 
 NS = 1_000_000_000
 _PR_SET_TIMERSLACK = 29
@@ -30,48 +32,45 @@ _latency_fd: int | None = None  # held open: the request lasts while the file is
 
 
 class Ticker:
-    def __init__(self, period_ns: int, start_ns: int, *, spin_ns: int = 200_000, first_tick: int = 0,
-                 clock=time.monotonic_ns, sleep=time.sleep):
+    """Ticks on absolute deadlines ``start + k * period``, waited for by the compiled loop's own wait
+    (``runtime.loop.wait_timer``), one call per tick, for a loop in Python (``ident.excite``)."""
+
+    def __init__(self, period_ns: int, start_ns: int, *, spin_ns: int = 200_000, first_tick: int = 0):
+        from .loop import N_STATE, TICK
+
         if period_ns <= 0:
             raise ValueError("period must be positive")
         self.period_ns = int(period_ns)
         self.start_ns = int(start_ns)
         self.spin_ns = int(spin_ns)
-        self.clock = clock
-        self.sleep = sleep
-        self.tick = first_tick - 1
+        self._state = np.zeros(N_STATE, dtype=np.int64)
+        self._state[TICK] = first_tick - 1
+        self._timespec = np.zeros(2, dtype=np.int64)
         self.skipped = 0  # ticks never run because of a stall
         self.overruns = 0  # ticks that started more than one period late
         self.last_wake_ns = 0
+
+    @property
+    def tick(self) -> int:
+        from .loop import TICK
+
+        return int(self._state[TICK])
 
     def deadline(self, tick: int) -> int:
         return self.start_ns + tick * self.period_ns
 
     def wait(self) -> tuple[int, int, int]:
         """Block until the next tick is due; returns (tick, lateness_ns, skipped_now)."""
-        nxt = self.tick + 1
-        now = self.clock()
-        skipped = 0
-        due = self.deadline(nxt)
-        if now - due >= self.period_ns:  # missed whole ticks: go to the current one
-            current = (now - self.start_ns) // self.period_ns
-            skipped = int(current - nxt)
-            nxt = int(current)
-            due = self.deadline(nxt)
-            self.skipped += skipped
-        else:
-            remaining = due - now - self.spin_ns
-            if remaining > 0:
-                self.sleep(remaining / NS)
-            while self.clock() < due:
-                pass
-        wake = self.clock()
-        lateness = wake - due
+        from .loop import LATE, SKIP, WAKE, Clock, wait_timer
+
+        wait_timer(self._state, self._timespec, Clock(self.start_ns, self.period_ns, self.spin_ns, 1 << 62,
+                                                      self.period_ns / NS, self.period_ns, 0, 0, 0, False, 0))
+        lateness, skipped = int(self._state[LATE]), int(self._state[SKIP])
+        self.skipped += skipped
         if lateness >= self.period_ns or skipped:
             self.overruns += 1
-        self.tick = nxt
-        self.last_wake_ns = wake
-        return nxt, lateness, skipped
+        self.last_wake_ns = int(self._state[WAKE])
+        return self.tick, lateness, skipped
 
 
 def enter_realtime(*, priority: int = 20, cpu: int | None = None, fifo: bool = True) -> dict:
