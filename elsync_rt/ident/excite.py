@@ -117,6 +117,7 @@ class TickerClock:
     def __init__(self, dt: float = 1e-3):
         from ..runtime.rt import Ticker
 
+        Ticker.prepare()  # the compiled wait loaded before the first tick's deadline is set
         self.dt = dt
         self._make = Ticker
         self.ticker = None

@@ -54,6 +54,7 @@ from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
 from . import loop as L
+from .devicekernels import exercise
 from .loop import AgentLoop
 from .tick import G_NEXT, TickCore, new_grid
 from .tuning import ParamWriter, TuneInbox
@@ -370,10 +371,16 @@ class Agent:
         self.loop.compile()
 
     def _warm_up_device(self) -> None:
-        """The device's side of the tick once after its start (its read and a zero command), so the first
-        ticks do not load kernels (hundreds of ms) and skip ahead."""
+        """The device's side of the tick once after its start (the barrier's read; the loop's kernels, a zero
+        command among them: ``devicekernels.exercise``), so the first ticks do not load them (tens to
+        hundreds of ms) and skip ahead."""
         self._read(np.zeros(self.m))
-        self._write(np.zeros(self.ctl.command.shape[0]))  # a zero command: loads the device's kernels
+        rec = L.device_record(self.device)
+        if rec is not None:
+            exercise(rec, time.monotonic_ns(), np.zeros(self.device.n), np.zeros(self.device.n),
+                     np.asarray(self.me.q0, dtype=np.float64))
+        else:  # the device is not running: its read and write say so, in the loop's start
+            self._write(np.zeros(self.ctl.command.shape[0]))
         if self.servo_driven:  # no command until the loop runs (nothing stale before)
             self.device.clear_command()
         if self.simulated_plant:
@@ -571,13 +578,17 @@ class Agent:
         loop = self.loop
         if tune_in is not None:
             loop.tune = tune_in.queue
-        loop.start()
+        running = loop.start()
         if self.servo_driven:  # the stop event's servo periods: those of the run itself
             self.device.servo_periods(reset=True)
         self._log_event(first_tick * dt, "start", {"first_tick": first_tick, "epoch": self.epoch,
                                                    "clock_offset_ns": self.offset_used_ns,
                                                    "clock_uncertainty_ns": self.clock.uncertainty_ns,
                                                    "realtime": rt_info, "loop": "compiled"})
+        if not running:  # the device faulted before the first tick (at the start barrier): its read says why
+            self.last_t = first_tick * dt
+            self._device_fault(self.last_t, self._read(np.zeros(self.m)) or devices.DEV_NOT_STARTED)
+            return 1
         st, dl = loop.state, loop.deadlines
         st[L.TICK] = first_tick - 1
         tune_fd = tune_in.sock.fileno() if tune_in is not None else -1

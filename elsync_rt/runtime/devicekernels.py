@@ -319,3 +319,19 @@ def _device_events(dev):
     fn = _of(dev, "events")
     if fn is not None:
         return lambda dev: fn(dev)
+
+
+@njit(cache=True)
+def exercise(dev, now_ns, out, cmd, q):
+    """Each kernel the loop calls on a running device but ``wait`` and ``halt``, once, before the run: a
+    read, a zero command, the plant placed at ``q`` and the world's torque cleared, the events asked for.
+    The first call of a plain-Python device's object-mode kernels costs tens of ms (numba prepares the
+    object-mode call then), which must not fall on the first ticks."""
+    device_read(dev, now_ns, out)
+    cmd[:] = 0.0
+    device_write(dev, cmd, 0, now_ns)
+    device_place(dev, now_ns, q)
+    push = q.copy()
+    push[:] = 0.0
+    device_push(dev, now_ns, push)
+    device_events(dev)

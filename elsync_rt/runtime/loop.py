@@ -614,14 +614,16 @@ class AgentLoop:
         return self.entry(rec, self.core_record, self.drain_record, self.device, self.buffers, self.dist, self.tune,
                           self.agent.grid, self.log)
 
-    def start(self) -> None:
-        """The running device's record (after its start)."""
+    def start(self) -> bool:
+        """The running device's record (after its start); False if the device is not running (a fault
+        latched before the first tick)."""
         dev = device_record(self.agent.device, running=True)
         if dev is None:
-            raise RuntimeError("the device is not running")
+            return False
         self.device = dev
         self.drain_record = self.agent.fast_drain.record(self.agent.drain_max, self.agent.drain_budget_ns)
         self.core_record = self.agent.core.record()
+        return True
 
     def compile(self) -> None:
         """Compile (or load) the loop for these records: a call of no tick, before the device starts."""

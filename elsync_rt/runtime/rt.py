@@ -38,6 +38,7 @@ class Ticker:
     def __init__(self, period_ns: int, start_ns: int, *, spin_ns: int = 200_000, first_tick: int = 0):
         from .loop import N_STATE, TICK
 
+        Ticker.prepare()
         if period_ns <= 0:
             raise ValueError("period must be positive")
         self.period_ns = int(period_ns)
@@ -49,6 +50,14 @@ class Ticker:
         self.skipped = 0  # ticks never run because of a stall
         self.overruns = 0  # ticks that started more than one period late
         self.last_wake_ns = 0
+
+    @staticmethod
+    def prepare() -> None:
+        """Load (or compile) the wait now, not at the first tick: a call past the last tick, which returns."""
+        from .loop import N_STATE, Clock, wait_timer
+
+        wait_timer(np.zeros(N_STATE, dtype=np.int64), np.zeros(2, dtype=np.int64),
+                   Clock(0, 1, 0, -1, 1e-9, 1, 0, 0, 0, False, 0))
 
     @property
     def tick(self) -> int:
