@@ -506,7 +506,9 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
             state[DEFERRED] += 1
         marks[1] = now_ns(timespec)
         # 4-5. a tuned change due; the core, and on the timer its samples
-        tuned = apply_tuned(tune, values, k, t_ns)
+        tuned = 0
+        if tune.counts[TQ_APPLIED] < tune.counts[TQ_QUEUED]:
+            tuned = apply_tuned(tune, values, k, t_ns)
         flags = tick_run(core, t, t_ns, now_local, -1 if clock.device_clock else t_ns)
         marks[2] = now_ns(timespec)
         if flags & ALIVE_CHANGED:

@@ -41,7 +41,7 @@ from ..control.law import LawOutput, LawParams, LawState, PeerInputs
 from ..models.signals import eval_scalar
 from ..models.smallmat import lerp_into, tmatvec_into
 from ..net.fastinject import Injector, new_injector, no_injector, send_injected
-from ..net.fastsock import sockaddr
+from ..net.fastsock import send_rows, sockaddr
 from ..net.fastwire import as_i64, encode_sample_into, mac_state
 from ..net.peers import LAST_RECV_NS, NEVER, inbox_sample
 
@@ -97,8 +97,8 @@ class LogRows(NamedTuple):
 class Sender(NamedTuple):
     """The tick's samples for the out-neighbours: encoding (tag state, datagram rows and lengths, seqs,
     destinations, ids, session, epoch, blobs per sample), the socket (-1: encode only), the destinations'
-    ``sockaddr`` rows, the counts (sent, failed, then the last send's result per destination), and the fault
-    injector (``net.fastinject``)."""
+    ``sockaddr`` rows, the counts (sent, failed, then the last send's result per destination), and whether
+    the fault injector (``net.fastinject``) acts."""
 
     mac: np.ndarray
     tx: np.ndarray
@@ -112,6 +112,7 @@ class Sender(NamedTuple):
     sock_fd: int
     addrs: np.ndarray
     stats: np.ndarray
+    injecting: bool
     inject: Injector
 
 
@@ -372,7 +373,12 @@ def tick_send(core, encode_at_ns):
 @njit(cache=True)
 def _send_vals(vals, m, sender, t_ns):
     _encode(vals, m, sender, sender.tx, sender.tx_len, t_ns)
-    if sender.sock_fd >= 0:
+    if sender.sock_fd >= 0 and not sender.injecting:
+        n = sender.dests.shape[0]
+        sent = send_rows(sender.sock_fd, sender.tx, sender.tx_len, sender.addrs, n, sender.stats[2:])
+        sender.stats[0] += sent
+        sender.stats[1] += n - sent
+    elif sender.sock_fd >= 0:
         n = sender.dests.shape[0]
         counts = sender.inject.counts
         held_back = counts[0] + counts[2]  # dropped and reordered on purpose: not failures
@@ -526,6 +532,7 @@ class TickCore:
         self.sock_fd = -1
         self.tx_addrs = np.zeros((0, 16), dtype=np.uint8)
         self.send_stats = np.zeros(2, dtype=np.int64)
+        self.injecting = False
         self.inject = no_injector(0, 1)
         # the compiled entries: a plug-in law's own copies of the tick (compiled in this process, not cached);
         # the agent's compiled loop calls them too (runtime.loop)
@@ -580,6 +587,7 @@ class TickCore:
             if addresses is not None else np.zeros((len(dests), 16), dtype=np.uint8)
         self.send_stats = np.zeros(2 + len(dests), dtype=np.int64)
         row_bytes = codec.sample_size()
+        self.injecting = inject is not None
         self.inject = no_injector(len(dests), row_bytes) if inject is None else \
             new_injector(inject.loss, inject.duplicate, inject.reorder, inject.seed, len(dests), row_bytes)
 
@@ -603,7 +611,7 @@ class TickCore:
         return Core(Arena(self.f, self.lay), Inboxes(self.link_row, vals, ticks, st),
                     LogRows(self.rows, self.row_ch, self.row_t, self.rowinfo),
                     Sender(self.mac, self.tx, self.tx_len, self.seqs, self.dests, self_id, session, epoch,
-                           self.n_blobs, self.sock_fd, self.tx_addrs, self.send_stats, self.inject),
+                           self.n_blobs, self.sock_fd, self.tx_addrs, self.send_stats, self.injecting, self.inject),
                     LawSetup(self.law_id, self.kind, self.law_reads_q, self.measures_x, self.command_force,
                              self.joint_map, self.timeout_ns, self.dt_ns))
 
