@@ -54,7 +54,7 @@ from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
 from . import loop as L
-from .devicekernels import exercise
+from .devicekernels import exercise, for_record
 from .loop import AgentLoop
 from .tick import G_NEXT, TickCore, new_grid
 from .tuning import ParamWriter, TuneInbox
@@ -377,8 +377,8 @@ class Agent:
         self._read(np.zeros(self.m))
         rec = L.device_record(self.device)
         if rec is not None:
-            exercise(rec, time.monotonic_ns(), np.zeros(self.device.n), np.zeros(self.device.n),
-                     np.asarray(self.me.q0, dtype=np.float64))
+            for_record(exercise, rec)(rec, time.monotonic_ns(), np.zeros(self.device.n), np.zeros(self.device.n),
+                                      np.asarray(self.me.q0, dtype=np.float64))
         else:  # the device is not running: its read and write say so, in the loop's start
             self._write(np.zeros(self.ctl.command.shape[0]))
         if self.servo_driven:  # no command until the loop runs (nothing stale before)

@@ -321,6 +321,19 @@ def _device_events(dev):
         return lambda dev: fn(dev)
 
 
+def for_record(fn, record):
+    """``fn`` (a cached compiled function taking a device record) for ``record``: itself, or, for a record
+    class defined outside ``elsync_rt`` and ``devices`` (a test's, a script's), a copy compiled in this
+    process and not cached. numba's cache index names the classes of its signatures by module: one that
+    other processes cannot import would make them read the whole index as stale."""
+    from ..control.dispatch import recompiled
+
+    cls = type(record)
+    if cls.__module__.split(".")[0] in ("elsync_rt", "devices"):
+        return fn
+    return recompiled(fn, f"{cls.__module__}_{cls.__qualname__}".replace(".", "_"), {})
+
+
 @njit(cache=True)
 def exercise(dev, now_ns, out, cmd, q):
     """Each kernel the loop calls on a running device but ``wait`` and ``halt``, once, before the run: a

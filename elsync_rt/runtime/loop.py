@@ -597,6 +597,10 @@ class AgentLoop:
 
             self.entry = recompiled(loop_run, a.spec.name, {"tick_run": core.tick_run, "tick_init": core.tick_init})
         self.device = device_record(a.device, running=False)
+        if self.entry is loop_run:
+            from .devicekernels import for_record
+
+            self.entry = for_record(loop_run, self.device)
 
     def clock(self, ticker, max_ticks: int) -> Clock:
         a = self.agent
