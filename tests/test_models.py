@@ -121,7 +121,7 @@ def test_touch_defaults():
     assert g1 == pytest.approx(0.075 * 9.81 * 0.135)
     assert g2 == pytest.approx(0.05 * 9.81 * 0.135 / 2)
     assert (f1, f2, f3) == (2e-3, 2e-3, 2e-3)
-    # orders of magnitude promised by notes/openhaptics.md
+    # the orders of magnitude the assumed masses and lengths give
     assert all(1e-4 < a < 1e-2 for a in (a1, a2, a3, a4))
     assert 0.03 < g1 < 0.3
     assert touch2.DEFAULT_PARAMS == (a2, a1, a2, g1)

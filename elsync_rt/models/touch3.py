@@ -85,7 +85,7 @@ symbols (analytic ``mass_partials``); with ``m2 = dM11/dq2``,
 
 Defaults (assumptions, documented here and in ``ASSUMED_PHYSICAL``):
 l1 = l2 = 0.135 m (published link lengths), m1 = m2 = 0.05 kg (within the
-0.035-0.1 kg rough link masses of notes/openhaptics.md), I0 = 1.0e-3 kg m^2
+0.035-0.1 kg range assumed for the Touch's links), I0 = 1.0e-3 kg m^2
 (turret and motors about the yaw axis), g = 9.81 m/s^2, fd1 = fd2 = fd3 =
 2e-3 N m s. They give a1 = 1.0e-3, a2 = 1.215e-3, a3 = 9.11e-4,
 a4 = 3.04e-4 kg m^2 (inertias of order 1e-3 kg m^2) and g1 = 0.0993,
