@@ -425,7 +425,9 @@ class SimDevice(Device, SimulatedPlant):
         """Place the plant at ``(q, qd)`` now (``qd`` default zero)."""
         with self._lock:
             if self._started and not self._fault:
-                self._advance_now()
+                # the clock moves to now, the time since the last call is not integrated: its motion is replaced
+                # here, and a plant let go meanwhile (a long pause under gravity) could only fault on it
+                self._f[_F_T] = max(self._clock(), float(self._f[_F_T]))   # never backwards, as _advance
             np.copyto(self._q, np.asarray(q, dtype=np.float64).reshape(self.n_q))
             if qd is None:
                 self._qd.fill(0.0)

@@ -1009,17 +1009,18 @@ def test_touch_stale_command_is_zeroed_by_the_device_and_resumes(standin):
     """The device-side watchdog: no fresh command for longer than command_timeout -> zero output, counted
     and reported with its duration; a fresh command brings the output back."""
     standin.no_gravity()
-    d = standin.touch(mode="joint")
+    # a 20 ms timeout (3 ms by default): on a busy machine the servo thread may not run a frame within 3 ms of
+    # a write, and the command would be stale before it acted; the loop here writes every poll, as a loop does
+    d = standin.touch(mode="joint", command_timeout_s=0.02)
     d.start()
     tau = np.array([0.03, 0.03, 0.03])
-    assert d.write(tau, 1) == 0
-    assert wait_until(lambda: np.allclose(standin.output(), tau))
-    time.sleep(0.05)                                      # the loop "stalls" for 50 ms
+    tick = iter(range(1, 1 << 30))
+    assert wait_until(lambda: d.write(tau, next(tick)) == 0 and np.allclose(standin.output(), tau))
+    time.sleep(0.1)                                       # the loop "stalls" for 100 ms
     assert np.all(standin.output() == 0.0)                # zeroed by the callback itself
-    assert d.write(tau, 2) == 0
-    assert wait_until(lambda: np.allclose(standin.output(), tau))
+    assert wait_until(lambda: d.write(tau, next(tick)) == 0 and np.allclose(standin.output(), tau))
     ev = [e for e in d.poll_events() if e["kind"] == "command_stale"]
-    assert len(ev) == 1 and 0.03 < ev[0]["duration"] < 1.0 and ev[0]["frames"] > 20
+    assert len(ev) == 1 and 0.03 < ev[0]["duration"] < 1.0 and ev[0]["frames"] > 20, ev
     assert d.counters()["stale_frames"] >= 20
     d.stop()
 

@@ -267,3 +267,37 @@ def test_jacobian_exception_latches_as_before():
         assert fast.read(out) == ref.read(out)
         _same(fast, ref)
     assert fast.last_error[0] == DEV_PLANT_EXCEPTION and "jacobian broke" in fast.last_error[2]
+
+
+@pytest.mark.parametrize("model", ["touch3", "planar2"])
+def test_placing_the_plant_does_not_integrate_the_pause_before(model):
+    """``set_state`` after a long pause (the arm let go under gravity while a caller got ready): the clock
+    moves to now and nothing of the pause is integrated -- its motion is replaced, and integrating it could
+    only fault (a plant that falls into a singular posture). Both paths, and the compiled loop's placing."""
+    from elsync_rt.runtime.simkernel import SimRecord, sim_record_place
+
+    fast, ref, cf, cr = _pair(model, "joint", TOUCH_JOINT_QUANTUM_RAD)
+    fast.start(); ref.start()
+    steps0 = fast.substeps
+    cf.t += 0.7; cr.t = cf.t                          # 0.7 s with no call
+    q = np.asarray(fast.true_state()[0]) + 0.1
+    fast.set_state(q); ref.set_state(q)
+    assert fast.substeps == ref.substeps == steps0    # nothing integrated
+    assert fast.t == ref.t == cf.t and fast.time_dropped == 0.0
+    np.testing.assert_array_equal(fast.true_state()[0], q)
+    np.testing.assert_array_equal(fast.true_state()[1], np.zeros(fast.n_q))
+    _same(fast, ref)
+    cf.t += 1e-3; cr.t = cf.t                         # then one ordinary step from rest at q
+    oa, ob = np.zeros(fast.n), np.zeros(ref.n)
+    assert fast.read(oa) == ref.read(ob) == 0 and fast.substeps == steps0 + 1
+    _same(fast, ref)
+    # the loop's kernel on the fast device's own buffers: the same placing
+    cf.t += 0.7
+    t_ns = int(round(cf.t * 1e9))
+    steps = fast.substeps
+    sim_record_place(SimRecord(*fast._kargs), t_ns, q - 0.05)
+    assert fast.substeps == steps and fast.t == t_ns / 1e9
+    np.testing.assert_array_equal(fast.true_state()[0], q - 0.05)
+    np.testing.assert_array_equal(fast.true_state()[1], np.zeros(fast.n_q))
+    sim_record_place(SimRecord(*fast._kargs), t_ns - 1000, q)          # an earlier clock: time never goes back
+    assert fast.t == t_ns / 1e9

@@ -517,6 +517,8 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
                           "periods": periods, "ramp": ramp}
     cfg["duration"] = duration + 2 * ramp
     warm_up(model, nominal, dsg)   # compile before the device runs: no pause with the arm let go
+    # the clock too (the compiled wait loads in ~0.5 s): a device is let go from its start to the first tick
+    clock = FrameClock(device) if servo and agent.device.clock == "device" else TickerClock()
     log = ExciteLog(out, agent_id, cfg)
     device.start()
     q_buf = np.zeros(int(getattr(device, "n", info.n_dof)))
@@ -543,10 +545,6 @@ def run_from_config(config_path: str, agent_id: int, *, duration: float = 60.0, 
         return 2, out, None
     plan = Plan(dsg, q_start, periods, ramp)
     log.event(0.0, "info", {"duration": plan.duration, "q_start": q_start.tolist()})
-    if servo and agent.device.clock == "device":
-        clock = FrameClock(device)
-    else:
-        clock = TickerClock()
     say(f"excite: agent {agent_id} on its {type(device).__name__}, {plan.duration:g} s "
         f"({ramp:g} s ramps, {periods} periods); Ctrl-C stops with zero output; log {out}")
     try:

@@ -186,9 +186,11 @@ def sim_record_halt(dev, code):
 
 @kernel
 def sim_record_place(dev, now_ns, q):
-    """``SimDevice.set_state(q)``: advance to now, then the plant at rest at ``q``."""
-    sim_advance(now_ns / 1e9, dev.buf, dev.counts, dev.kind, dev.n_th, dev.n_geo, dev.plant)
-    nq = dev.counts[_NQ]
+    """``SimDevice.set_state(q)``: the plant at rest at ``q`` now (the time since the last call not integrated)."""
+    nq, n = dev.counts[_NQ], dev.counts[_N]
+    t_now = now_ns / 1e9
+    if t_now > dev.buf[5 * nq + 2 * n + _T]:    # never backwards, as _advance
+        dev.buf[5 * nq + 2 * n + _T] = t_now
     for i in range(nq):
         dev.buf[i] = q[i]
         dev.buf[nq + i] = 0.0
