@@ -128,3 +128,24 @@ def wait_started(paths, timeout_s: float = 90.0) -> None:
             if not started:
                 left.append(path)
         pending = left
+
+
+#: the share of a run's ticks that a busy machine still runs: with a core kept busy by another process, three
+#: agents without real-time priority and the other test worker, an agent ran 3595 of 4001 ticks (90 %; the
+#: rest skipped and counted); an agent that stops ticking, or ticks slowly, runs far fewer
+MIN_TICK_SHARE = 0.75
+
+
+def assert_ticked(log, agent_id: int, duration: float, dt: float = 1e-3, max_pause_s: float = 0.5) -> None:
+    """Every tick of a run accounted for: the ticks the stop event says ran plus those it says were skipped
+    are the run's ticks (0 to duration / dt), each tick that ran logged its state row, no pause between two
+    logged ticks is longer than ``max_pause_s``, and at least ``MIN_TICK_SHARE`` of the ticks ran."""
+    import numpy as np
+
+    n_run = int(round(duration / dt)) + 1
+    stop = [e for e in events(log, agent_id) if e["kind"] == "stop"][-1]["detail"]
+    t = np.array([m["t"] for m in log.topics[f"/agent/{agent_id}/state"].messages])
+    assert stop["ticks"] + stop["skipped_ticks"] == n_run, (agent_id, stop["ticks"], stop["skipped_ticks"], n_run)
+    assert stop["ticks"] == len(t), (agent_id, stop["ticks"], len(t))
+    assert len(t) >= MIN_TICK_SHARE * n_run, (agent_id, len(t), n_run)
+    assert np.diff(t).max() < max_pause_s, (agent_id, float(np.diff(t).max()))

@@ -23,7 +23,7 @@ from elsync_rt.log.rows import register_row_topic, timing_layout
 from elsync_rt.log.schema import timing_topic
 from elsync_rt.runtime.loop import frame_into
 from elsync_rt.sim.engine import simulate
-from livehelpers import BLOWUP, events, overflow_tick, scenario_file, start_agent
+from livehelpers import BLOWUP, MIN_TICK_SHARE, assert_ticked, events, overflow_tick, scenario_file, start_agent
 
 DURATION = 4.0
 # agent 2 pushed on its second joint (axes count from 1) from 1 s to 2.5 s, as ch3_exp is at 15-17 s, past this run
@@ -59,8 +59,8 @@ def test_the_loop_follows_the_simulator_through_a_disturbance(run):
         lg = livesummary.load_agent_log(str(path))
         i = scen.agent_index(lg.id)
         ticks = lg.tick[(lg.tick >= 0) & (lg.tick < len(sim.t))]
-        # every tick logged but those a loaded machine skips (a few in a hundred with a core kept busy)
-        assert len(ticks) >= 0.95 * DURATION / scen.dt
+        # every tick logged but those a loaded machine skips (up to a tenth with a core kept busy)
+        assert len(ticks) >= MIN_TICK_SHARE * DURATION / scen.dt
         rows = np.searchsorted(lg.tick, ticks)
         diff = np.degrees(np.abs(lg.q[rows] - sim.q[i, ticks]))
         # test_live's bound for a loaded 2-core machine (its comment has the figures)
@@ -82,9 +82,9 @@ def test_every_tick_has_its_state_timing_and_peer_rows(run):
         aid = int(path.stem.rsplit("agent", 1)[1])
         state = [m["t"] for m in lg.topics[f"/agent/{aid}/state"].messages]
         timing = [m["t"] for m in lg.topics[timing_topic(aid)].messages]
-        assert state == timing and len(state) >= 0.95 * DURATION * 1000
-        stop = events(lg, aid)[-1]["detail"]
-        assert stop["ticks"] == len(state) and stop["log_dropped"] == 0
+        assert state == timing
+        assert_ticked(lg, aid, DURATION)
+        assert events(lg, aid)[-1]["detail"]["log_dropped"] == 0
         peers = [t for t in lg.topics if t.startswith(f"/agent/{aid}/peer/")]
         assert peers
         for topic in peers:  # a peer's row once its history reaches back to t - T: every tick from then on

@@ -13,7 +13,7 @@ from elsync_rt import config
 from elsync_rt.analysis import livesummary
 from elsync_rt.log.reader import read_log
 from elsync_rt.sim.engine import simulate
-from livehelpers import events, scenario_file, start_agent, wait_started
+from livehelpers import assert_ticked, events, scenario_file, start_agent, wait_started
 
 DURATION = 12.0
 
@@ -123,8 +123,7 @@ def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
     assert gap.any() and not in_sync[gap].any()  # dropped while silent
     assert in_sync[t > t.max() - 2.0].all()  # back in at the end
     # the survivors never stopped ticking
-    state = log2.topics["/agent/2/state"]
-    assert len(state.log_time_ns) > 0.95 * dur * 1000
+    assert_ticked(log2, 2, dur)
     # the restarted agent joined the running experiment at a later tick
     log3 = read_log(tmp_path / "a3-again.mcap")
     start = next(e for e in events(log3, 3) if e["kind"] == "start")

@@ -10,7 +10,7 @@ import pytest
 
 from elsync_rt.analysis import livesummary
 from elsync_rt.log.reader import read_log
-from livehelpers import agent_cmd, events, scenario_file
+from livehelpers import MIN_TICK_SHARE, agent_cmd, events, scenario_file
 
 
 
@@ -44,7 +44,7 @@ def test_agents_drive_the_standin_touch(tmp_path, standin, name, mode, clock):
         assert "fault" not in kinds and kinds[-1] == "stop"
         assert next(e for e in events(log, i) if e["kind"] == "start")["detail"]["loop"] == "compiled"
         lg = livesummary.load_agent_log(str(tmp_path / f"a{i}.mcap"))
-        assert len(lg.tick) > 0.9 * dur * 1000
+        assert len(lg.tick) > MIN_TICK_SHARE * dur * 1000
         err = np.linalg.norm(lg.e, axis=1)
         assert np.all(np.isfinite(err))
         # the law drives the simulated Touch toward the trajectory
@@ -127,12 +127,14 @@ def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin):
     rows = list(csv.DictReader(trace.open()))
     tt = np.array([float(r["t_s"]) for r in rows])
     req = np.array([float(r["req_tau1_mNm"]) for r in rows]) * 1e-3
-    end = int(np.nonzero(req)[0][-1]) + 1  # the frames the agent commanded (not the zero output after its stop)
-    tt, req = tt[:end], req[:end]
+    commanded = np.nonzero(req)[0]
+    first, end = int(commanded[0]), int(commanded[-1]) + 1  # the frames the agent commanded: from its t = 0 (no
+    tt, req = tt[:end], req[:end]                           # command before) to its stop (zero output after)
     dreq = np.diff(req)
-    # past the start, between frames the loop commanded: a frame the device zeroed for a stale command (a busy
+    # 1 s past the run's start (the device's frames begin earlier, at its start, by a time a busy machine
+    # lengthens), between frames the loop commanded: a frame the device zeroed for a stale command (a busy
     # machine can hold a non-real-time loop for over the 3 ms command_timeout) is a step of the whole command
-    late = (tt[1:] > tt[0] + 1.0) & (req[:-1] != 0.0) & (req[1:] != 0.0)
+    late = (tt[1:] > tt[first] + 1.0) & (req[:-1] != 0.0) & (req[1:] != 0.0)
     assert np.abs(dreq[late]).max() == pytest.approx(amp, abs=0.1 * amp)
     assert np.sum(np.abs(dreq[late]) > 0.5 * amp) == 2  # one step up, one down
 
