@@ -102,8 +102,9 @@ def test_every_check_runs_in_order_and_passes(plain, standin):
 
 
 def test_servo_period_line(plain, plain_report):
-    lines = [l for l in plain.stdout.splitlines() if "servo period" in l]
-    assert len(lines) == 1 and rows(lines[0]) and "servo rate" in lines[0]
+    # the check's row (a WARN on a loaded machine adds a remedy line that speaks of servo periods too)
+    lines = [l for l in plain.stdout.splitlines() if l.strip().startswith("servo rate")]
+    assert len(lines) == 1 and rows(lines[0]) and "servo period" in lines[0]
     p50, p99, mx = (float(v) for v in SERVO.search(lines[0]).groups())
     assert re.search(r"servo period .* p99 [\d.]+ ms", lines[0])
     assert 0.9 < p50 < 1.1 and p50 <= p99 <= mx + 0.005          # ms, the stand-in ticks at 1 kHz
