@@ -110,10 +110,10 @@ def _say_if_cold_sim(scen) -> None:
     sources): it takes a minute or more, once."""
     from .sim import engine
 
-    if scen.spec.law_id < 0:
-        print(f"compiling the simulator's loop for the plug-in law {scen.law} (each run: a plug-in law's loop "
-              "is not cached)...", file=sys.stderr, flush=True)
-    elif not engine.loop_is_cached(scen):
+    if scen.spec.law_id < 0 and not engine.loop_is_cached(scen):
+        print(f"compiling the simulator's loop for the plug-in law {scen.law} (after each edit of its file only, "
+              "about 20 s on 2 cores; later runs load it from numba's cache)...", file=sys.stderr, flush=True)
+    elif scen.spec.law_id >= 0 and not engine.loop_is_cached(scen):
         print(f"compiling the simulator's loop for the law {scen.law} on the {scen.model} model (first run only, "
               "about a minute on 2 cores; later runs load it from numba's cache)...", file=sys.stderr, flush=True)
 
@@ -208,7 +208,7 @@ def cmd_agent(args) -> int:
     live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen, [args.id])
     from .runtime.precompile import cold
 
-    if cold(scen.agents[scen.agent_index(args.id)].device.type == "touch"):
+    if cold(scen.agents[scen.agent_index(args.id)].device.type == "touch", scen.spec):
         print(f"elsync agent {args.id}: compiling the 1 kHz tick for this machine before the device starts "
               "(first run only, a minute or two on 2 cores; later runs load it from numba's cache)...",
               file=sys.stderr, flush=True)

@@ -281,3 +281,38 @@ def test_every_mapped_equation_names_a_function_whose_docs_cite_it():
             covered.add(number)
     missing = [n for n in REQUIRED_EQUATIONS if n not in covered]
     assert not missing, f"equations without a function: {missing}"
+
+
+def test_a_plugin_laws_cache_key_follows_its_code_not_its_place(tmp_path):
+    """``dispatch.plugin_digest``, the key of a plug-in law's cached copies of the loops: the same code in
+    another directory is the same key; an edit of the law's file, or of a helper beside it whose compiled
+    function it calls, is a new one; the package's own files are not part of it."""
+    import importlib.util
+
+    from elsync_rt.control.dispatch import plugin_digest
+    from elsync_rt.control.law import JOINT, TORQUE, LawSpec
+
+    helper = "from numba import njit\n\n\n@njit\ndef gain(x):\n    return 2.0 * x\n"
+    law = ("from numba import njit\n\nfrom {helper} import gain\n\n\n@njit\ndef init(t, y, h, p, s):\n    pass\n\n\n"
+           "@njit\ndef step(t, y, h, peers, p, s, o):\n    o.tau[0] = gain(y[0]){extra}\n")
+
+    def spec_from(where: Path, name: str, extra: str = "", helper_text: str = helper):
+        where.mkdir(exist_ok=True)
+        (where / f"{name}_helper.py").write_text(helper_text)
+        (where / f"{name}.py").write_text(law.format(helper=f"{name}_helper", extra=extra))
+        sys.path.insert(0, str(where))
+        try:
+            for mod in (f"{name}_helper", name):
+                sys.modules.pop(mod, None)
+            module = importlib.import_module(name)
+        finally:
+            sys.path.remove(str(where))
+        return LawSpec(name="digest_probe", chapter="test", summary="probe", space=JOINT, measures="q",
+                       command=TORQUE, gains=(), has_rf=False, init=module.init, step=module.step)
+
+    a = plugin_digest(spec_from(tmp_path / "a", "probe"))
+    assert len(a) == 16
+    assert plugin_digest(spec_from(tmp_path / "b", "probe")) == a        # the same files elsewhere
+    edited = plugin_digest(spec_from(tmp_path / "c", "probe", extra=" + 1.0"))
+    helper_edited = plugin_digest(spec_from(tmp_path / "d", "probe", helper_text=helper.replace("2.0", "3.0")))
+    assert len({a, edited, helper_edited}) == 3

@@ -11,6 +11,9 @@ optimisation (on-disk cache), not a requirement.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import re
 import types
 
 from numba import njit
@@ -175,19 +178,86 @@ def law_step_flat(law_id, t, y, h, peer_e, peer_ef, delta, k3, k4,
 _copies: dict = {}
 
 
-def recompiled(fn, suffix: str, replace: dict, **jit_options):
+def recompiled(fn, suffix: str, replace: dict, *, cache_key: str | None = None, **jit_options):
     """A copy of the compiled function ``fn`` whose global names in ``replace`` refer to other objects
-    (the same code with other globals; compiled in this process, not cached)."""
-    key = (fn, suffix, tuple(sorted((k, id(v)) for k, v in replace.items())), tuple(sorted(jit_options.items())))
+    (the same code with other globals). Compiled in this process, not cached, unless ``cache_key`` names
+    the replacements' code (``plugin_digest``): then numba's on-disk cache keeps it under a name of its own,
+    ``<fn>__<suffix>_<cache_key>``, next to ``fn``'s (and ``fn``'s file and what it calls stamp it, as
+    ``fn``), so other processes and later runs load it."""
+    key = (fn, suffix, cache_key, tuple(sorted((k, id(v)) for k, v in replace.items())),
+           tuple(sorted(jit_options.items())))
     copy = _copies.get(key)
     if copy is None:
         py = fn.py_func
         g = dict(py.__globals__, **replace)
-        copy = njit(**jit_options)(types.FunctionType(py.__code__, g, f"{py.__name__}_{suffix}", py.__defaults__,
-                                                      py.__closure__))
+        name = f"{py.__name__}_{suffix}"
+        f = types.FunctionType(py.__code__, g, name, py.__defaults__, py.__closure__)
+        if cache_key is not None:
+            f.__qualname__ = re.sub(r"\W", "_", f"{py.__qualname__}__{suffix}_{cache_key}")
+            jit_options = dict(jit_options, cache=True)
+        copy = njit(**jit_options)(f)
         _copies[key] = (copy, tuple(replace.values()))  # keeps the replacements alive for their ids
         return copy
     return copy[0]
+
+
+_PACKAGE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: the files the package's stamps cover (``jit``): elsync_rt and devices
+_PACKAGE_DIRS = (_PACKAGE + os.sep, os.path.join(os.path.dirname(_PACKAGE), "devices") + os.sep)
+_digests: dict = {}
+
+
+def plugin_copy(fn, spec, replace: dict, **jit_options):
+    """``recompiled`` for a plug-in law ``spec``, cached under its code's digest."""
+    return recompiled(fn, spec.name, replace, cache_key=plugin_digest(spec), **jit_options)
+
+
+def plugin_digest(spec) -> str:
+    """A digest of a plug-in law's code, the key of its cached copies (``recompiled``): its name and the
+    source files that define its kernels and the compiled functions they call, followed through their
+    globals and through the modules they use from their own directories; the package's own files are left
+    to the package's stamps (``jit``). An edit to any of those files gives new copies (compiled once).
+    Once per process and law (sources do not change under a running process in a way its code follows)."""
+    key = (spec.name, spec.init, spec.step)
+    if key in _digests:
+        return _digests[key]
+    seen, files, todo = set(), set(), [spec.init, spec.step]
+    while todo:
+        obj = todo.pop()
+        if isinstance(obj, types.ModuleType):
+            path = getattr(obj, "__file__", None)
+            if path is None or id(obj) in seen:
+                continue
+            seen.add(id(obj))
+            path = os.path.abspath(path)
+            if not path.startswith(_PACKAGE_DIRS) and any(path.startswith(d + os.sep) for d in _plugin_dirs(files)):
+                files.add(path)
+                todo.extend(vars(obj).values())
+            continue
+        py = getattr(obj, "py_func", None)
+        if py is None or id(py) in seen:
+            continue
+        seen.add(id(py))
+        path = os.path.abspath(py.__code__.co_filename)
+        if path.startswith(_PACKAGE_DIRS) or not os.path.isfile(path):
+            continue
+        files.add(path)
+        todo.extend(py.__globals__.values())
+        todo.extend(c.cell_contents for c in (py.__closure__ or ()))
+    h = hashlib.sha256(spec.name.encode())
+    for text in sorted(_read(path) for path in files):   # by content: the same law moved is the same code
+        h.update(text + b"\0")
+    digest = _digests[key] = h.hexdigest()[:16]
+    return digest
+
+
+def _read(path: str) -> bytes:
+    with open(path, "rb") as fh:
+        return fh.read()
+
+
+def _plugin_dirs(files) -> set:
+    return {os.path.dirname(p) for p in files}
 
 
 def for_law(fn, spec, **jit_options):
@@ -212,7 +282,8 @@ def for_law(fn, spec, **jit_options):
     # the plug-in's kernels in place of the dispatch; it has no trajectory share (``LawSpec.desired``) and no
     # branches to prune (``numba.literally``)
     return recompiled(fn, spec.name, {"law_init": entries[0], "law_step": entries[1], "law_desired": _no_desired,
-                                      "law_step_given_desired": _no_step, "literally": not_literal}, **jit_options)
+                                      "law_step_given_desired": _no_step, "literally": not_literal},
+                      cache_key=plugin_digest(spec), **jit_options)
 
 
 @njit(inline="always")

@@ -211,7 +211,8 @@ class LawSpec:
     adapted), ``"best_guess"`` (``params_hat`` or ``params_hat_scale``,
     constant) or ``None``. ``law_id`` is its branch in the compiled dispatch
     (``control.dispatch``); a law without one (``-1``) still runs everywhere,
-    on a simulator loop compiled for it in each process (not cached).
+    on copies of the loops compiled for it (cached under a digest of its code,
+    ``dispatch.plugin_digest``).
 
     ``desired(t, p, s)`` (optional, with ``step_given_desired``) is the part of
     ``step`` that depends on ``t`` and the desired trajectory only (it reads

@@ -547,7 +547,7 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
 
 class AgentLoop:
     """One agent's compiled loop: its records, built from the agent's parts once, and ``loop_run`` (or, for a
-    plug-in law, its copy compiled for that law in this process: ``TickCore.tick_run``)."""
+    plug-in law, its copy compiled for that law: ``loop_entry``)."""
 
     def __init__(self, agent, tune_queue: TuneQueue | None = None):
         self.agent = a = agent
@@ -591,11 +591,7 @@ class AgentLoop:
         self.log_fd = lb[0]
         self.log = LogPipe(lb[0], lb[1], lb[2], core.rows.reshape(-1).view(np.uint8), core.row_ch.view(np.uint8),
                            core.row_t.view(np.uint8))
-        self.entry = loop_run
-        if core.tick_run is not tick_run:  # a plug-in law: the loop compiled for it (this process only)
-            from ..control.dispatch import recompiled
-
-            self.entry = recompiled(loop_run, a.spec.name, {"tick_run": core.tick_run, "tick_init": core.tick_init})
+        self.entry = loop_entry(a.spec)  # a plug-in law: the loop compiled for it (cached under its digest)
         self.device = device_record(a.device, running=False)
         if self.entry is loop_run:
             from .devicekernels import for_record
@@ -704,3 +700,15 @@ def touch_symbols(dev) -> bool:
         return load_servo_symbols(load_servo_library(dev.servo_library)._name)
     except DeviceError:  # no compiler for hd_servo.c: the device's start says so
         return False
+
+
+def loop_entry(spec):
+    """``loop_run`` for the law ``spec``: itself, or a plug-in law's copy calling its copies of the tick
+    (``tick.tick_entries``), cached under its code's digest."""
+    if spec.law_id >= 0:
+        return loop_run
+    from ..control.dispatch import plugin_copy
+    from .tick import tick_entries
+
+    run, init = tick_entries(spec)
+    return plugin_copy(loop_run, spec, {"tick_run": run, "tick_init": init})

@@ -25,21 +25,24 @@ from .loop import AgentLoop
 from .tick import TickCore, new_grid
 
 
-def key_kernels(touch: bool = False) -> list:
+def key_kernels(touch: bool = False, spec=None) -> list:
     """The compiled functions whose cached presence says the tick's kernels are on disk (the outermost ones:
-    loading them loads what they call)."""
+    loading them loads what they call); with ``spec``, a plug-in law's copies of them."""
     from .drain import drain_tick
-    from .loop import loop_run
-    from .tick import tick_run
+    from .loop import loop_entry, loop_run
+    from .tick import tick_entries, tick_run
 
-    return [tick_run, drain_tick, loop_run]
+    if spec is None:
+        return [tick_run, drain_tick, loop_run]
+    return [tick_entries(spec)[0], drain_tick, loop_entry(spec)]
 
 
-def cold(touch: bool = False) -> bool:
-    """Whether ``compile_kernels`` will compile (numba's cache holds no current tick): one index read each."""
+def cold(touch: bool = False, spec=None) -> bool:
+    """Whether ``compile_kernels`` will compile (numba's cache holds no current tick, or none for the law
+    ``spec``): one index read each."""
     from ..jit import all_cached
 
-    return not all_cached(key_kernels(touch))
+    return not all_cached(key_kernels(touch, spec))
 
 
 def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, parallel: bool | None = None) -> None:
@@ -56,7 +59,7 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
     cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
     want_touch = touch if touch is not None else any(x.device.type == "touch" for x in scen.agents)
     sim_dev = scen.agents[0].device.type == "sim"
-    is_cold = cold(want_touch)
+    is_cold = cold(want_touch, scen.spec)
     if parallel is None:
         parallel = is_cold and (os.cpu_count() or 1) > 1
     n_steps = 2 + int(sim_dev) + int(bool(want_touch))

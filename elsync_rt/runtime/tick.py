@@ -34,7 +34,7 @@ from numba import njit
 from .. import models
 from typing import NamedTuple
 
-from ..control.dispatch import for_law, law_init, law_step, recompiled
+from ..control.dispatch import for_law, law_init, law_step, plugin_copy
 from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
@@ -534,12 +534,9 @@ class TickCore:
         self.send_stats = np.zeros(2, dtype=np.int64)
         self.injecting = False
         self.inject = no_injector(0, 1)
-        # the compiled entries: a plug-in law's own copies of the tick (compiled in this process, not cached);
-        # the agent's compiled loop calls them too (runtime.loop)
-        self.tick_run, self.tick_init = tick_run, tick_init
-        if spec.law_id < 0:
-            self.tick_run = recompiled(tick_run, spec.name, {"_law": for_law(_law, spec)})
-            self.tick_init = recompiled(tick_init, spec.name, {"_law_init": for_law(_law_init, spec)})
+        # the compiled entries: a plug-in law's own copies of the tick (cached under its code's digest); the
+        # agent's compiled loop calls them too (runtime.loop)
+        self.tick_run, self.tick_init = tick_entries(spec)
 
     def started(self) -> None:
         """After the controller's init: the first run uses the nominal period (``AgentController.init``
@@ -617,3 +614,12 @@ class TickCore:
 
     def late_count(self) -> int:
         return int(self.scalars[S_LATE_COUNT])
+
+
+def tick_entries(spec) -> tuple:
+    """``(tick_run, tick_init)`` for the law ``spec``: these, or a plug-in law's own copies of them (cached
+    under its code's digest, ``dispatch.plugin_copy``)."""
+    if spec.law_id >= 0:
+        return tick_run, tick_init
+    return (plugin_copy(tick_run, spec, {"_law": for_law(_law, spec)}),
+            plugin_copy(tick_init, spec, {"_law_init": for_law(_law_init, spec)}))

@@ -509,11 +509,13 @@ _LITERAL_ARGS = (0, 1, 6)
 
 def loop_is_cached(scen: Scenario, velocity_form: bool = False) -> bool:
     """Whether numba's cache holds the simulator's loop for ``scen``'s law and model (a run loads it instead of
-    compiling it); False for a plug-in law, whose loop is compiled in each process."""
+    compiling it); for a plug-in law, its copy of the loop (cached under its code's digest)."""
     from ..jit import cached
 
     spec = _spec_of(scen, velocity_form)
-    return spec.law_id >= 0 and cached(_simulate, {0: spec.law_id, 6: scen.model_info.kind})
+    if spec.law_id < 0:
+        return cached(_loop_for(spec))
+    return cached(_simulate, {0: spec.law_id, 6: scen.model_info.kind})
 
 
 def _loop_for(spec: LawSpec):
@@ -521,8 +523,8 @@ def _loop_for(spec: LawSpec):
     if spec.law_id >= 0:
         return _simulate
     run = dispatch.for_law(_run_variant, spec)  # with reference counts: a plug-in law may allocate
-    return dispatch.recompiled(_simulate, spec.name, {"_run_variant": run, "literally": dispatch.not_literal},
-                               nogil=True)
+    return dispatch.plugin_copy(_simulate, spec, {"_run_variant": run, "literally": dispatch.not_literal},
+                                nogil=True)
 
 
 @dataclass
