@@ -587,7 +587,7 @@ def _get_be(data, p, nbytes):
     return v
 
 
-@kernel(inline=True)  # ~20-40 ns per valid decode measured (10 call sites)
+@kernel  # not inlined: at its 10 call sites decode_sample compiled in 16.6 s, not 3.2, for 35 ns less per decode
 def _read(data, p, end):
     """One element at data[p:end] -> (next p, type, value, aux).
 
