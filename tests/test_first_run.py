@@ -60,7 +60,7 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     from elsync_rt.runtime import precompile
 
     lines, cold = [], precompile.cold
-    monkeypatch.setattr(precompile, "cold", lambda touch=False: True)
+    monkeypatch.setattr(precompile, "cold", lambda touch=False, spec=None: True)
     monkeypatch.setattr(precompile, "_stderr_line", lines.append)
     precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
     assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 3 steps; first run")
