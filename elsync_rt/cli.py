@@ -110,10 +110,12 @@ def _say_if_cold_sim(scen) -> None:
     sources): it takes a minute or more, once."""
     from .sim import engine
 
-    if scen.spec.law_id < 0 and not engine.loop_is_cached(scen):
+    if engine.loop_is_cached(scen):
+        return
+    if scen.spec.law_id < 0:
         print(f"compiling the simulator's loop for the plug-in law {scen.law} (after each edit of its file only, "
               "about 20 s on 2 cores; later runs load it from numba's cache)...", file=sys.stderr, flush=True)
-    elif scen.spec.law_id >= 0 and not engine.loop_is_cached(scen):
+    else:
         print(f"compiling the simulator's loop for the law {scen.law} on the {scen.model} model (first run only, "
               "about a minute on 2 cores; later runs load it from numba's cache)...", file=sys.stderr, flush=True)
 

@@ -43,6 +43,8 @@ import tokenize
 
 _ROOT = os.path.dirname(os.path.abspath(__file__))
 _PACKAGES = (_ROOT, os.path.join(os.path.dirname(_ROOT), "devices"))
+#: the package roots with a trailing separator: ``path.startswith(PACKAGE_PREFIXES)`` is a file the stamps cover
+PACKAGE_PREFIXES = tuple(p + os.sep for p in _PACKAGES)
 _installed = False
 
 _files: dict = {}   # path -> (mtime_ns, size, facts)

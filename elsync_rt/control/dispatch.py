@@ -23,7 +23,7 @@ from numba.extending import overload
 from . import ch3_adaptive, ch4_robust, ch5_redundant
 from .law import LawOutput, LawParams, LawState, PeerInputs
 
-from ..jit import kernel
+from ..jit import PACKAGE_PREFIXES, kernel
 
 
 # One branch per built-in law, for a ``law_id`` known only at run time (and for calls from Python).
@@ -201,9 +201,6 @@ def recompiled(fn, suffix: str, replace: dict, *, cache_key: str | None = None, 
     return copy[0]
 
 
-_PACKAGE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-#: the files the package's stamps cover (``jit``): elsync_rt and devices
-_PACKAGE_DIRS = (_PACKAGE + os.sep, os.path.join(os.path.dirname(_PACKAGE), "devices") + os.sep)
 _digests: dict = {}
 
 
@@ -230,7 +227,7 @@ def plugin_digest(spec) -> str:
                 continue
             seen.add(id(obj))
             path = os.path.abspath(path)
-            if not path.startswith(_PACKAGE_DIRS) and any(path.startswith(d + os.sep) for d in _plugin_dirs(files)):
+            if not path.startswith(PACKAGE_PREFIXES) and any(path.startswith(d + os.sep) for d in _plugin_dirs(files)):
                 files.add(path)
                 todo.extend(vars(obj).values())
             continue
@@ -239,7 +236,7 @@ def plugin_digest(spec) -> str:
             continue
         seen.add(id(py))
         path = os.path.abspath(py.__code__.co_filename)
-        if path.startswith(_PACKAGE_DIRS) or not os.path.isfile(path):
+        if path.startswith(PACKAGE_PREFIXES) or not os.path.isfile(path):
             continue
         files.add(path)
         todo.extend(py.__globals__.values())
