@@ -640,14 +640,16 @@ def test_touch_joint_start_and_read_plausible(standin):
 def test_touch_joint_torque_moves_joints_the_right_way(standin):
     standin.no_gravity()
     standin.set_joints([0.0, 0.8, 0.2])
-    d = standin.touch(mode="joint")
+    # a 20 ms command timeout and a write every poll, as a loop writes: on a busy machine the servo thread may
+    # not run a frame within the default 3 ms of one write
+    d = standin.touch(mode="joint", command_timeout_s=0.02)
     d.start()
     q0 = np.zeros(3)
     assert d.read(q0) == 0
     tau = np.array([0.03, -0.03, 0.03])
     assert d.write(tau) == 0
     # the stand-in receives mN m and applies exactly the commanded N m
-    assert wait_until(lambda: np.allclose(standin.output(), tau, atol=1e-9))
+    assert wait_until(lambda: d.write(tau) == 0 and np.allclose(standin.output(), tau, atol=1e-9))
     _, torque_mNm, _ = standin.last_frame()
     np.testing.assert_allclose(torque_mNm, tau * JOINT_TORQUE_HD_PER_NM)
     t_end = time.monotonic() + 0.06

@@ -229,12 +229,14 @@ def wait_timer(state, timespec, clock):
     ``state``; -1 past the last tick (before the wait, or after it skipped there)."""
     nxt = state[TICK] + 1
     if nxt > clock.last_tick:
+        state[SKIP] = 0
         return -1
     now = now_ns(timespec)
     skipped = 0
     due = clock.start_ns + nxt * clock.period_ns
     if now - due >= clock.period_ns:  # missed whole ticks: go to the current one
-        current = (now - clock.start_ns) // clock.period_ns
+        # (past the end: the run's remaining ticks are the skipped ones, counted by the caller at its end)
+        current = min((now - clock.start_ns) // clock.period_ns, clock.last_tick + 1)
         skipped = current - nxt
         nxt = current
         due = clock.start_ns + nxt * clock.period_ns
@@ -476,6 +478,7 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
             state[T0] = state[WAKE]
         else:
             if wait_timer(state, timespec, clock) < 0:
+                state[SKIPPED] += state[SKIP]
                 return EV_END
             state[T0] = now_ns(timespec)
             if state[INITIALIZED] == 0:  # a simulated plant has been falling since its start: at rest at q0
