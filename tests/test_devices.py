@@ -895,11 +895,11 @@ def test_touch_injected_errors_latch_and_zero_output(standin, mode, code, name):
     """A scheduler-class error latches at once; a device fault that does not clear (the stand-in repeats an
     injected one every frame) latches after device_fault_clear_s."""
     standin.no_gravity()
-    d = standin.touch(mode=mode)
+    # a 20 ms command timeout and a write every poll: a busy machine's servo thread may miss the default 3 ms
+    d = standin.touch(mode=mode, command_timeout_s=0.02)
     d.start()
     cmd = np.array([0.05, 0.05, 0.05]) if mode == "joint" else np.array([0.5, 0.5, 0.5])
-    assert d.write(cmd) == 0
-    assert wait_until(lambda: np.any(np.abs(standin.output()) > 1e-3))
+    assert wait_until(lambda: d.write(cmd) == 0 and np.any(np.abs(standin.output()) > 1e-3))
     standin.inject(code, after_ticks=5)
     out = np.zeros(3)
     assert wait_until(lambda: d.read(out) != 0, timeout=5.0)
