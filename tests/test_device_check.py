@@ -18,6 +18,8 @@ SERVO = re.compile(r"servo period p50 ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+)
 FAST = ("--seconds", "1", "--readout", "0.5")
 #: the rows that look at the machine, not the device (their verdict depends on where the tests run)
 MACHINE_ROWS = ("environment", "device node")
+#: the servo verdict's reasons that measure the machine (its scheduling), not the device's rate
+MACHINE_SERVO_REASONS = {"stall", "irregular", "gap"}
 REPORT_ROW_KEYS = {"name", "verdict", "message", "hints"}
 MACHINE_KEYS = {"os", "kernel", "python", "elsync_rt", "user", "groups", "GTDD_HOME", "device_nodes", "euid",
                 "sudo_user"}
@@ -257,11 +259,16 @@ def test_a_touch_at_700_to_900_hz_passes(standin, tmp_path):
     assert 700 <= lo <= hz <= hi <= 900, line
     assert "follows the device clock" in line and "a slower servo is fine" in line
     servo = json.loads(report.read_text())["servo"]
-    assert servo["verdict"] == "ok" and servo["reasons"] == [], servo      # the rate itself is no reason to warn
+    # the rate itself is no reason to warn: only the machine's gaps may be (a loaded test machine can hold
+    # the stand-in's servo thread past the 5 ms stall timeout; the verdict is the criterion's on them)
+    assert set(servo["reasons"]) <= MACHINE_SERVO_REASONS, servo
+    p = {"p50": servo["p50_s"], "p99": servo["p99_s"], "max": servo["max_s"]}
+    assert devicecheck.servo_assess(p, 0.005, servo["window_rates_hz"]) == (servo["verdict"], servo["reasons"])
     assert 700 <= servo["rate_range_hz"][0] <= servo["rate_range_hz"][1] <= 900
-    # the row is ok; WARN only for HD codes the stand-in's arm raised while settling
-    assert rows(line)["servo rate"] == "ok" or (rows(line)["servo rate"] == "WARN" and "HD codes while idle" in line)
-    assert r.returncode == 0, r.stdout
+    # the row is the verdict; WARN on top of ok only for HD codes the stand-in's arm raised while settling
+    row = rows(line)["servo rate"]
+    assert row == servo["verdict"] or (row == "WARN" and servo["verdict"] == "ok" and "HD codes while idle" in line)
+    assert_exit_matches_rows(r, rows(r.stdout))
 
 
 def test_a_fault_while_servoing_stops_the_check(standin):
