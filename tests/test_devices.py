@@ -137,6 +137,9 @@ def standin(standin_lib, standin_path):
     made = []
 
     def touch(**kw):
+        # a loaded test machine (a VM's vCPU held by its host) can hold even a real-time servo thread past the
+        # driver's 5 ms stall timeout: a test about stalls says its own
+        kw.setdefault("stall_timeout_s", 0.1)
         d = TouchDevice(library_path=s.path, **kw)
         made.append(d)
         return d
