@@ -25,6 +25,23 @@ _HELPER_DIRS = (str(TESTS), str(ROOT / "tools"))  # where the helpers a test cal
 SCENARIOS = ("ch3_sim", "ch3_exp", "ch4_sim", "ch4_exp", "ch5_sim")
 
 
+def pytest_configure(config):
+    _byte_compile_the_tree()
+
+
+def _byte_compile_the_tree() -> None:
+    """Write the bytecode of the project's Python files once, before the tests start processes.
+
+    The suite starts hundreds of Python processes (agents, their log writers, CLI runs). Where the environment
+    sets PYTHONDONTWRITEBYTECODE (CI containers do), none of them writes the bytecode of the files it imports,
+    so each compiles them again (~0.3 s of CPU for an agent). Python still reads bytecode it finds, and checks
+    it against each source file's timestamp, so an edited file is compiled afresh."""
+    import compileall
+
+    for d in ("elsync_rt", "devices", "tools"):
+        compileall.compile_dir(str(ROOT / d), quiet=2)
+
+
 @functools.lru_cache(maxsize=None)
 def simulated(name: str, sync: bool = True, duration: float | None = None):
     """A simulated run of a shipped scenario (cached across tests: the runs are deterministic)."""

@@ -303,6 +303,25 @@ def _touch_config(tmp_path, configs_dir, device):
     return path
 
 
+#: a stale-command episode at least this long means the machine held the excite loop (it runs in the test
+#: process, not in real time); a loop that runs writes every servo frame (1 ms)
+HELD_S = 0.010
+
+
+def _held_before_a_guard_stop(log) -> bool:
+    """Whether ``elsync excite`` stopped on a motion guard (speed, tracking error) within 0.5 s after the
+    device zeroed its output for a stale command of ``HELD_S`` or more: the arm moved unpowered while the
+    loop was held, and the guard caught the motion that followed. Any other stop is the test's failure."""
+    from elsync_rt.log.reader import read_log
+
+    ev = list(read_log(log).topics["/agent/1/events"].messages)
+    stop = next((e for e in ev if e["kind"] == "stop"), None)
+    if stop is None or not str(stop["detail"].get("reason", "")).startswith(("speed:", "tracking error:")):
+        return False
+    held = [e["t"] for e in ev if e["kind"] == "command_stale" and (e["detail"].get("duration") or 0) >= HELD_S]
+    return any(0.0 <= stop["t"] - t <= 0.5 for t in held)
+
+
 def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, capsys):
     """Through the HD API end to end, in this process: the C stand-in's plant set to parameters that are not
     the defaults (hdStandinSetModel), ``elsync excite`` on it (the device's servo frames drive the loop),
@@ -324,8 +343,13 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
                                                     "mode": "joint", "clock": "device", "stall_timeout": 0.1,
                                                     "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
-        assert cli.main(["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4",
-                         "--out", str(log)]) == 0
+        argv = ["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4", "--out", str(log)]
+        code = cli.main(argv)
+        if code != 0 and _held_before_a_guard_stop(log):  # a busy machine, not a broken excite: once more
+            lib.hdStandinReset()
+            assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
+            code = cli.main(argv)
+        assert code == 0, capsys.readouterr().out
         out = capsys.readouterr().out
         assert "condition number" in out and "predicted peak torque" in out and "excite: done" in out
         model_file = tmp_path / "standin.yaml"
