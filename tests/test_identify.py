@@ -22,7 +22,7 @@ SCALES = {"touch3": (1.25, 0.8, 1.15, 0.9, 1.1, 0.85, 1.3, 0.7, 1.2), "planar2":
 #: readings, and Gaussian noise on the torque that acts (what the log calls the applied torque is the nominal
 #: command): about 1 % of the Touch's per-joint limits, 1 % of the planar arm's torques
 NOISE = {"touch3": (1e-4, 2e-3), "planar2": (1e-4, 0.2)}
-PERIODS = 8          # of 5 s: 40 s of excitation
+PERIODS = 4          # of 5 s: 20 s of excitation (the noisy fits err below 1 %, their bounds are 5 and 15 %)
 TORQUE_DELAY = 0.5e-3   # a simulated device: the command acts from its write until the next tick
 
 
@@ -343,7 +343,7 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
                                                     "mode": "joint", "clock": "device", "stall_timeout": 0.1,
                                                     "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
-        argv = ["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4", "--out", str(log)]
+        argv = ["excite", str(cfg), "--id", "1", "--duration", "10", "--periods", "2", "--out", str(log)]
         code = cli.main(argv)
         if code != 0 and _held_before_a_guard_stop(log):  # a busy machine, not a broken excite: once more
             lib.hdStandinReset()
