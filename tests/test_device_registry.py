@@ -24,9 +24,11 @@ import devices
 from devices import registry
 from devices.base import HD_INVALID_VALUE, Device, ServoDriven, SimulatedPlant
 from elsync_rt import config
+from elsync_rt.jit import cached
 from elsync_rt.log.reader import read_log
 from elsync_rt.runtime.agent import Agent
 from elsync_rt.runtime.devicefactory import build_device
+from elsync_rt.runtime.loop import loop_run
 
 from conftest import CONFIGS
 from livehelpers import events, free_ports
@@ -226,6 +228,8 @@ def test_a_device_registered_from_a_test_runs_a_live_agent(tmp_path, toy):
         assert int(dev.state[3 * n + 1]) >= len(states) and int(dev.state[3 * n + 2]) >= len(states)
         assert dev.python_calls < 0.2 * len(states)  # the barrier's and the warm-up's only
         assert np.array_equal(dev.state[2 * n:3 * n], np.zeros(n))  # the stop's zero output
+        # on the loop's own copy for this record class (a test's), kept in numba's cache for the next run
+        assert agent.loop.entry is not loop_run and cached(agent.loop.entry)
     else:
         # what the device was told (after the warm-up's zero command) is the logged torque, tick by tick
         sent = np.array(dev.commands[1:1 + len(states)])

@@ -210,15 +210,21 @@ def plugin_copy(fn, spec, replace: dict, **jit_options):
 
 
 def plugin_digest(spec) -> str:
-    """A digest of a plug-in law's code, the key of its cached copies (``recompiled``): its name and the
-    source files that define its kernels and the compiled functions they call, followed through their
-    globals and through the modules they use from their own directories; the package's own files are left
-    to the package's stamps (``jit``). An edit to any of those files gives new copies (compiled once).
-    Once per process and law (sources do not change under a running process in a way its code follows)."""
-    key = (spec.name, spec.init, spec.step)
+    """A digest of a plug-in law's code, the key of its cached copies (``recompiled``): ``code_digest`` of its
+    name and its kernels."""
+    return code_digest(spec.name, (spec.init, spec.step))
+
+
+def code_digest(name: str, roots) -> str:
+    """A digest of the code outside the package that the compiled functions ``roots`` run, under ``name``:
+    the source files that define them and the compiled functions they call, followed through their globals
+    and through the modules they use from their own directories; the package's own files are left to the
+    package's stamps (``jit``). An edit to any of those files gives a new digest (new copies, compiled once).
+    Once per process and key (sources do not change under a running process in a way its code follows)."""
+    key = (name, *roots)
     if key in _digests:
         return _digests[key]
-    seen, files, todo = set(), set(), [spec.init, spec.step]
+    seen, files, todo = set(), set(), list(roots)
     while todo:
         obj = todo.pop()
         if isinstance(obj, types.ModuleType):
@@ -241,8 +247,8 @@ def plugin_digest(spec) -> str:
         files.add(path)
         todo.extend(py.__globals__.values())
         todo.extend(c.cell_contents for c in (py.__closure__ or ()))
-    h = hashlib.sha256(spec.name.encode())
-    for text in sorted(_read(path) for path in files):   # by content: the same law moved is the same code
+    h = hashlib.sha256(name.encode())
+    for text in sorted(_read(path) for path in files):   # by content: the same code moved is the same code
         h.update(text + b"\0")
     digest = _digests[key] = h.hexdigest()[:16]
     return digest

@@ -323,15 +323,18 @@ def _device_events(dev):
 
 def for_record(fn, record):
     """``fn`` (a cached compiled function taking a device record) for ``record``: itself, or, for a record
-    class defined outside ``elsync_rt`` and ``devices`` (a test's, a script's), a copy compiled in this
-    process and not cached. numba's cache index names the classes of its signatures by module: one that
-    other processes cannot import would make them read the whole index as stale."""
-    from ..control.dispatch import recompiled
+    class defined outside ``elsync_rt`` and ``devices`` (a test's, a script's), a copy of its own, cached
+    under the digest of the code its kernels run (``dispatch.code_digest``). numba's cache index names the
+    classes of its signatures by module, and one that another process cannot import makes it read the
+    whole index as stale: in ``fn``'s own index such a class would cost every other process its cache; in
+    the copy's, only processes that have the class ask for it."""
+    from ..control.dispatch import code_digest, recompiled
 
     cls = type(record)
     if cls.__module__.split(".")[0] in ("elsync_rt", "devices"):
         return fn
-    return recompiled(fn, f"{cls.__module__}_{cls.__qualname__}".replace(".", "_"), {})
+    name = f"{cls.__module__}_{cls.__qualname__}".replace(".", "_")
+    return recompiled(fn, name, {}, cache_key=code_digest(name, tuple(_kernels.get(cls, ()))))
 
 
 @njit(cache=True)
