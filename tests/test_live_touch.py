@@ -118,9 +118,11 @@ def test_a_disturbance_window_pushes_the_touchs_command(tmp_path, standin):
     k_on, k_off = int(np.argmax(inside)), int(np.argmax(t >= stop))
     assert t[k_on - 1] < start and t[k_off - 1] < stop
     # the law's own command changes by far less per frame after 1 s: the steps are the push
-    # (over one frame: after a frame a busy machine made the loop skip, the law's step spans two)
+    # (over one frame: after a frame a busy machine made the loop skip, the law's step spans two; a fifth of
+    # the push: on a loaded machine a servo frame that came late moved the stand-in's arm further, and the
+    # law's command by up to 6 mN m in one frame)
     calm = (t[1:] > 1.0) & (np.abs(t[1:] - start) > 0.01) & (np.abs(t[1:] - stop) > 0.01) & (np.diff(t) < 1.5e-3)
-    assert np.abs(dtau[calm]).max() < 0.1 * amp
+    assert np.abs(dtau[calm]).max() < 0.2 * amp
     assert dtau[k_on - 1] == pytest.approx(amp, abs=0.1 * amp)
     assert dtau[k_off - 1] == pytest.approx(-amp, abs=0.1 * amp)
     # the device got it: its per-frame trace steps by the push (mN m) at the same edges

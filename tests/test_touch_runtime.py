@@ -115,6 +115,7 @@ def test_the_output_ramps_back_after_a_force_error(standin, monkeypatch, tmp_pat
     d = standin.touch(mode="joint", force_error_ramp_s=ramp_s)
     d.start()
     cmd = np.array([0.004, 0.0, 0.0])                         # small: the waist barely moves in 0.6 s
+    assert d.write(cmd) == 0     # a process's first write loads the compiled write (~0.4 s): before the error
     standin.inject(0x202, after_ticks=300)                   # HD_EXCEEDED_MAX_FORCE_IMPULSE
     end = time.monotonic() + 0.6
     while time.monotonic() < end:
@@ -140,8 +141,13 @@ def test_the_output_ramps_back_after_a_force_error(standin, monkeypatch, tmp_pat
     after = slice(k0 + 1, k0 + 200)
     ta, ra = t[after] - t[k0], req[after]
     live = ra > 0.0                                          # (a stale frame on a busy machine is zero)
-    expect = np.minimum(ta / ramp_s, 1.0) * cmd[0]
-    np.testing.assert_allclose(ra[live], expect[live], atol=0.06 * cmd[0])
-    assert ra[live][0] < 0.1 * cmd[0]                        # it starts near zero ...
-    assert np.all(ra[live & (ta > ramp_s + 0.002)] == pytest.approx(cmd[0]))   # ... and is whole after the ramp
+    # the ramp starts at the servo callback's clock in the zeroed frame, which a loaded machine can run a few
+    # ms after the frame's time in the trace: its start, from the ramp's own points, within 10 ms after the frame
+    rising = live & (ra < 0.95 * cmd[0])
+    lag = float(np.median(ta[rising] - ra[rising] / cmd[0] * ramp_s))
+    assert -0.001 < lag < 0.010, lag
+    expect = np.clip((ta - lag) / ramp_s, 0.0, 1.0) * cmd[0]
+    np.testing.assert_allclose(ra[live], expect[live], atol=0.06 * cmd[0])   # linear, over ramp_s
+    assert ra[live][0] < 0.15 * cmd[0]                       # it starts near zero ...
+    assert np.all(ra[live & (ta > lag + ramp_s + 0.002)] == pytest.approx(cmd[0]))  # ... and is whole after
     assert 20 <= ramp_frames <= 60                           # (stale frames within the ramp are not counted)
