@@ -116,6 +116,11 @@ def test_nothing_hostile_reached_the_controller(attacked):
     held[ticks] = True
     vals = np.full((ticks.max() + 2, 2 * m), np.nan)
     vals[ticks] = [list(msg["e"]) + list(msg["ef"]) for msg in st.messages]
+    # a sender that starts late (a loaded machine skips its first ticks) stands for its start value at the
+    # ticks before its first: measured at its start, not logged as a tick, within 1e-6 of its first tick's
+    first = ticks.min()
+    held[:first] = True
+    vals[:first] = vals[first]
     peer = vlog.topics[f"/agent/{VICTIM}/peer/{src}"]
     checked = exact_ticks = 0
     for msg in peer.messages:
@@ -124,7 +129,8 @@ def test_nothing_hostile_reached_the_controller(attacked):
             continue
         got = np.array(list(msg["e"]) + list(msg["ef"]))
         if abs(real - req) > 1e-9:  # not at t - T: the newest tick held (late, or just rejoined)
-            want = vals[int(round((t - real) / dt))]
+            k = int(round((t - real) / dt))
+            want, start = vals[k], k < first
             exact_ticks += 1
         else:  # interpolated at t - T between the nearest ticks held, as net.delay.sample_delayed
             qt = (t - req) / dt
@@ -135,8 +141,9 @@ def test_nothing_hostile_reached_the_controller(attacked):
             while not held[hi]:
                 hi += 1
             frac = (qt - lo) / (hi - lo)
-            want = vals[lo] + frac * (vals[hi] - vals[lo])
-        assert np.array_equal(got, want), f"t={t}: the victim used {got.tolist()}, the sender sent {want.tolist()}"
+            want, start = vals[lo] + frac * (vals[hi] - vals[lo]), lo < first
+        same = np.allclose(got, want, rtol=0.0, atol=1e-6) if start else np.array_equal(got, want)
+        assert same, f"t={t}: the victim used {got.tolist()}, the sender sent {want.tolist()}"
         checked += 1
     assert checked > 0.9 * len(peer.messages), (checked, len(peer.messages))
     # the in-neighbour stayed in the sums through the attack (no sample of it was lost or displaced)

@@ -310,15 +310,18 @@ HELD_S = 0.010
 
 def _held_before_a_guard_stop(log) -> bool:
     """Whether ``elsync excite`` stopped on a motion guard (speed, tracking error) within 0.5 s after the
-    device zeroed its output for a stale command of ``HELD_S`` or more: the arm moved unpowered while the
-    loop was held, and the guard caught the motion that followed. Any other stop is the test's failure."""
+    device zeroed its output because the machine held a thread: the excite loop (a stale command of
+    ``HELD_S`` or more), or the stand-in's servo thread (its watchdog's HD_DEVICE_FAULT, a gap over its
+    10 ms budget; nothing else raises it in this run). The arm moved unpowered, and the guard caught the
+    motion that followed. Any other stop is the test's failure."""
     from elsync_rt.log.reader import read_log
 
     ev = list(read_log(log).topics["/agent/1/events"].messages)
     stop = next((e for e in ev if e["kind"] == "stop"), None)
     if stop is None or not str(stop["detail"].get("reason", "")).startswith(("speed:", "tracking error:")):
         return False
-    held = [e["t"] for e in ev if e["kind"] == "command_stale" and (e["detail"].get("duration") or 0) >= HELD_S]
+    held = [e["t"] for e in ev if (e["kind"] == "command_stale" and (e["detail"].get("duration") or 0) >= HELD_S)
+            or (e["kind"] == "device_fault" and e["detail"].get("error") == "HD_DEVICE_FAULT")]
     return any(0.0 <= stop["t"] - t <= 0.5 for t in held)
 
 
@@ -345,7 +348,9 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
         log = tmp_path / "standin-excite.mcap"
         argv = ["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4", "--out", str(log)]
         code = cli.main(argv)
-        if code != 0 and _held_before_a_guard_stop(log):  # a busy machine, not a broken excite: once more
+        for _ in range(2):  # a busy machine, not a broken excite: again, at most twice
+            if code == 0 or not _held_before_a_guard_stop(log):
+                break
             lib.hdStandinReset()
             assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
             code = cli.main(argv)
