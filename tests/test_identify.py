@@ -341,10 +341,13 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
         lib.hdStandinGetModel(got, geo)
         truth = np.array(got[:])
         # stall_timeout 0.1 s: the stand-in's servo thread is not real-time here, and on a busy test machine (the
-        # other pytest worker compiling) it can miss the 5 ms default; a dead servo still stops the run
+        # other pytest worker compiling) it can miss the 5 ms default; a dead servo still stops the run.
+        # command_timeout 20 ms: excite is a Python loop in this process, which a busy machine holds for a few
+        # ms dozens of times a run; at the 3 ms default each hold zeroes the output, and identify leaves 0.6 s
+        # around each such episode out of the fit (62 of them left too little: condition number 2.4e3)
         cfg = _touch_config(tmp_path, configs_dir, {"type": "touch", "library": str(standin), "name": "Default Device",
                                                     "mode": "joint", "clock": "device", "stall_timeout": 0.1,
-                                                    "torque_limit": [0.2, 0.35, 0.2]})
+                                                    "command_timeout": 0.02, "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
         argv = ["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4", "--out", str(log)]
         code = cli.main(argv)
