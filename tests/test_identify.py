@@ -333,9 +333,13 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
 
     lib = ctypes.CDLL(str(standin))
     lib.hdStandinSetModel.restype = ctypes.c_int
-    assert lib.hdStandinReset() == 1
     th = np.array(models.MODELS["touch3"].default_params) * np.array(STANDIN_SCALES)
-    assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
+
+    def fresh_standin():  # the stand-in as a new process finds it, with the plant's parameters set to th
+        assert lib.hdStandinReset() == 1
+        assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
+
+    fresh_standin()
     try:
         got, geo = (ctypes.c_double * 9)(), (ctypes.c_double * 4)()
         lib.hdStandinGetModel(got, geo)
@@ -354,8 +358,7 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
         for _ in range(2):  # a busy machine, not a broken excite: again, at most twice
             if code == 0 or not _held_before_a_guard_stop(log):
                 break
-            lib.hdStandinReset()
-            assert lib.hdStandinSetModel((ctypes.c_double * 9)(*th), None) == 1
+            fresh_standin()
             code = cli.main(argv)
         assert code == 0, capsys.readouterr().out
         out = capsys.readouterr().out
