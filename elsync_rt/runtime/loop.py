@@ -502,7 +502,9 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
         # 3. the drain
         now_local = now_ns(timespec)
         state[NOW] = now_local
-        code = drain_tick(drain, False, True, now_local - clock.start_local_ns)
+        # np.bool_: a constant argument would be typed by its value (numba's literal types), compiling a second
+        # drain beside the one Python's calls use, and loaded from the cache (FastDrain.tick)
+        code = drain_tick(drain, np.bool_(False), np.bool_(True), now_local - clock.start_local_ns)
         if code != DONE:  # Python takes that datagram and goes on with the drain after the tick
             state[DRAIN_LEFT] = code
         elif drain.state[S_DEFERRED]:

@@ -50,10 +50,10 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
     the compiled drain, the inbox kernels, the simulated device's read and write, and the compiled loop; with
     ``touch`` (None: if an agent has a Touch) the Touch's compiled loop too (``loop.loop_run`` for its record).
 
-    On a cold cache with more than one core (``parallel`` None), the drain, the inbox and the simulated device
-    compile in a second process while this one compiles the core (they share no compiled code; the loop,
-    which calls both, then loads them from the cache): on 2 cores that takes the first compile from about
-    150 s to about 100 s.
+    On a cold cache with more than one core (``parallel`` None), the law's step (``tick._law``, which
+    branches over every built-in law: about a quarter of the work) compiles in a second process while this one
+    compiles the drain, the inbox, the simulated device and the tick's other parts; the core and then the loop,
+    which call all of them, load them from the cache. On 2 cores ... (measured below)
 
     ``progress``: a callable taking one line, called before each step ("[2/5] the compiled loop") when the
     cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
@@ -62,7 +62,7 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
     is_cold = cold(want_touch, scen.spec)
     if parallel is None:
         parallel = is_cold and (os.cpu_count() or 1) > 1
-    n_steps = 2 + int(sim_dev) + int(bool(want_touch))
+    n_steps = 3 + int(sim_dev) + int(bool(want_touch))
     if progress == "auto":
         progress = _stderr_line if is_cold else None
         if progress is not None:
@@ -77,25 +77,24 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
             progress(f"  [{done[0]}/{n_steps}] {what} ({time.monotonic() - t_start:.0f} s)")
 
     helper = None
-    if parallel:  # the drain, the inbox and the simulated device in a second process, meanwhile
-        helper = multiprocessing.get_context("spawn").Process(target=_compile_beside_the_core, args=(scen,),
+    if parallel:  # the law in a second process, meanwhile
+        helper = multiprocessing.get_context("spawn").Process(target=_compile_the_law, args=(scen,),
                                                               name="elsync-precompile")
         helper.start()
-    step("the tick's core: peer reads, the law, log rows, samples"
-         + (" (and in a second process the compiled drain, the inbox and the simulated device)" if helper else ""))
     parts = _Parts(scen)
-    parts.compile_core()
+    step("the compiled drain and the inbox" + (" (and in a second process the law)" if helper else ""))
+    drain = parts.compile_drain()
+    if sim_dev:
+        step("the simulated device")
+        dev = _sim_device(scen, parts)
+    step("the tick's parts around the law: its init, peer reads, log rows, samples")
+    parts.compile_core_parts()
     if helper is not None:
         helper.join()  # a failure there is compiled again here, where its error shows
-    step("the compiled drain and the inbox")
-    drain = parts.compile_drain()
-    if sim_dev:  # the simulated device's read / write kernels, and the agents' loop in compiled code
-        from .devicefactory import build_device
-
-        step("the compiled 1 kHz loop, and the simulated device")
-        dev = build_device(scen, parts.agent)
+    step("the tick's core" + (", and the compiled 1 kHz loop" if sim_dev else ""))
+    parts.compile_core()
+    if sim_dev:  # the agents' loop in compiled code
         parts.compile_loop(drain, dev)
-        _exercise_sim_device(dev, scen, parts.q0)
     if want_touch:
         from devices.touch import TouchDevice
 
@@ -134,6 +133,20 @@ class _Parts:
         codec.guard.bind([a.id + 1])
         codec.bind_seq([a.id + 1])
         core.send_samples(codec, b"", [a.id + 1])
+
+    def compile_core_parts(self) -> None:
+        """What the tick calls besides the law's step, one call each on the records the tick passes them."""
+        from .tick import _read_peers, _rows, tick_send
+
+        self.ctl.init(0.0, self.core.q if self.core.law_reads_q else self.core.y)
+        self.core.init(0.0)
+        rec = self.core.record()
+        law = rec.law
+        _read_peers(rec.arena, rec.inboxes, self.scen.dt, 1_000_000, 0, law.timeout_ns, law.dt_ns)
+        # rows to write into (the parts have none): every field's offset -1 (not written), their types the log's
+        log = rec.log._replace(rows=np.zeros((2, 8)), fields=np.full(rec.log.fields.shape[0], -1, np.int64))
+        _rows(rec.arena, log, law.measures_x, self.scen.dt, 1_000_000)
+        tick_send(rec, 1_000_000)
 
     def compile_core(self) -> None:
         self.ctl.init(0.0, self.core.q if self.core.law_reads_q else self.core.y)
@@ -180,25 +193,31 @@ class _Parts:
         return drain
 
 
-def _exercise_sim_device(dev, scen: Scenario, q0: np.ndarray) -> None:
-    """The simulated device's kernels, through the calls an agent makes (it ends stopped)."""
+def _sim_device(scen: Scenario, parts: _Parts):
+    """The simulated device of ``parts``'s agent (not started), its kernels compiled through the calls an agent
+    makes (it ends stopped)."""
+    from .devicefactory import build_device
+
+    dev = build_device(scen, parts.agent)
     dev.start()
     dev.read(np.zeros(dev.n))
     dev.write(np.zeros(dev.n))
-    dev.set_state(q0)  # the barrier's placing of the plant
+    dev.set_state(parts.q0)  # the barrier's placing of the plant
     dev.set_disturbance(np.zeros(scen.model_info.n_dof))
     dev.set_disturbance(None)
     dev.stop()
+    return dev
 
 
-def _compile_beside_the_core(scen: Scenario) -> None:
-    """The second process of ``compile_kernels``: what shares no compiled code with the tick's core."""
-    from .devicefactory import build_device
+def _compile_the_law(scen: Scenario) -> None:
+    """The second process of ``compile_kernels``: the tick's law step, on the records the tick passes it (it
+    shares no compiled code with the drain, the inbox, the device or the tick's other parts)."""
+    from .tick import _law
 
     parts = _Parts(scen)
-    parts.compile_drain()
-    if scen.agents[0].device.type == "sim":
-        _exercise_sim_device(build_device(scen, parts.agent), scen, parts.q0)
+    parts.ctl.init(0.0, parts.core.q if parts.core.law_reads_q else parts.core.y)
+    rec = parts.core.record()
+    _law(rec.arena, rec.law, scen.dt)
 
 
 def _stderr_line(line: str) -> None:
