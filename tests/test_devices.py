@@ -4,6 +4,7 @@ clock, TouchDevice through ctypes against the C stand-in HD library."""
 from __future__ import annotations
 
 import ctypes
+import gc
 import math
 import time
 import tracemalloc
@@ -523,6 +524,9 @@ def _allocations(fn, n=3000):
     ~1 kB each; the constant few hundred bytes are numpy scalars."""
     for _ in range(20):
         fn()
+    # no collection while measuring: a full one empties the interpreter's free lists (refilled by the calls) and
+    # finalizes earlier tests' garbage, hundreds of bytes counted as if the calls had allocated them
+    gc.disable()
     tracemalloc.start()
     try:
         filt = [tracemalloc.DomainFilter(True, np.lib.tracemalloc_domain)]
@@ -535,6 +539,7 @@ def _allocations(fn, n=3000):
         after = tracemalloc.take_snapshot().filter_traces(filt)
     finally:
         tracemalloc.stop()
+        gc.enable()
     grown = sum(s.size_diff for s in after.compare_to(before, "filename"))
     return grown, peak - base
 

@@ -63,9 +63,9 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     monkeypatch.setattr(precompile, "cold", lambda touch=False, spec=None: True)
     monkeypatch.setattr(precompile, "_stderr_line", lines.append)
     precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
-    assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 3 steps; first run")
-    assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/3", "[2/3", "[3/3"]
-    # cold on 2 cores or more: the drain and the simulated device in a second process, beside the core
+    assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 4 steps; first run")
+    assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    # cold on 2 cores or more: the law's step in a second process, beside the drain and the tick's other parts
     assert ("in a second process" in lines[1]) == ((os.cpu_count() or 1) > 1)
     assert "later runs load it from the cache" in lines[-1]
     assert not cold()  # what it compiled is on disk

@@ -219,19 +219,29 @@ def test_bad_kernels_argument():
 
 
 def _peak_alloc(fn, n=2000):
+    """(bytes allocated and kept over n more calls after n, transient peak bytes over the 2n calls), of all
+    Python allocations. Without the garbage collector: a full collection empties the interpreter's free lists
+    (refilled by the calls) and finalizes earlier tests' garbage, both counted as if the calls had allocated;
+    what the first calls allocate once (a cache entry) is in the first n and cancels in the difference."""
+    import gc
     import tracemalloc
     for _ in range(20):
         fn()
+    gc.disable()
     tracemalloc.start()
     try:
         tracemalloc.reset_peak()
         base, _ = tracemalloc.get_traced_memory()
         for _ in range(n):
             fn()
+        mid, _ = tracemalloc.get_traced_memory()
+        for _ in range(n):
+            fn()
         cur, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    return cur - base, peak - base
+        gc.enable()
+    return cur - mid, peak - base
 
 
 def test_fast_read_write_do_not_allocate():

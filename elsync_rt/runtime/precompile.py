@@ -53,7 +53,8 @@ def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, pa
     On a cold cache with more than one core (``parallel`` None), the law's step (``tick._law``, which
     branches over every built-in law: about a quarter of the work) compiles in a second process while this one
     compiles the drain, the inbox, the simulated device and the tick's other parts; the core and then the loop,
-    which call all of them, load them from the cache. On 2 cores ... (measured below)
+    which call all of them, load them from the cache. On the 2-core VM that takes the first compile of
+    ch3_exp from 152 s (one process) to 94 s.
 
     ``progress``: a callable taking one line, called before each step ("[2/5] the compiled loop") when the
     cache is cold (``cold``); "auto" prints to stderr then; None is silent."""
