@@ -232,3 +232,18 @@ def _refused_agent_processes(request):
     refused = request.node.stash.get(_REFUSED, None)
     if refused:
         pytest.fail(f"started agent processes without the live mark: {refused!r}", pytrace=False)
+
+
+@pytest.fixture(autouse=True)
+def _sigint_handler_kept():
+    """Code run in the test process that installs a SIGINT handler puts the caller's back, whatever happens: a
+    test that leaves another fails (and the handler is put back for the tests after it, one of which checks
+    Ctrl-C with Python's own handler)."""
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not before:
+        signal.signal(signal.SIGINT, before)
+        pytest.fail(f"the test left SIGINT's handler {after!r} in place of {before!r}", pytrace=False)

@@ -517,31 +517,36 @@ def test_sim_validates_arguments():
     assert ei.value.name == "DEV_PLANT_EXCEPTION"
 
 
-def _allocations(fn, n=3000):
+def _allocations(fn, n=3000, repeats=3):
     """(numpy array bytes still allocated after n calls, transient peak bytes
-    of all Python allocations during them).  Arrays made and freed per call
-    (a temporary, a 0-d reduction result) show up in the peak, ~150 B to
-    ~1 kB each; the constant few hundred bytes are numpy scalars."""
+    of all Python allocations during them), the least of ``repeats`` windows.
+    Arrays made and freed per call (a temporary, a 0-d reduction result) show
+    up in the peak of every window, ~150 B to ~1 kB each; the constant few
+    hundred bytes are numpy scalars.  The peak counts every thread's
+    allocations: a message to a pytest-xdist worker (its channel's thread,
+    ~1.3 kB) lands in one window now and then, not in all of them."""
     for _ in range(20):
         fn()
-    # no collection while measuring: a full one empties the interpreter's free lists (refilled by the calls) and
+    got = []
+    # no collection in a window: a full one empties the interpreter's free lists (refilled by the calls) and
     # finalizes earlier tests' garbage, hundreds of bytes counted as if the calls had allocated them
     gc.disable()
     tracemalloc.start()
     try:
         filt = [tracemalloc.DomainFilter(True, np.lib.tracemalloc_domain)]
-        before = tracemalloc.take_snapshot().filter_traces(filt)
-        tracemalloc.reset_peak()
-        base, _ = tracemalloc.get_traced_memory()
-        for _ in range(n):
-            fn()
-        _, peak = tracemalloc.get_traced_memory()
-        after = tracemalloc.take_snapshot().filter_traces(filt)
+        for _ in range(repeats):
+            before = tracemalloc.take_snapshot().filter_traces(filt)
+            tracemalloc.reset_peak()
+            base, _ = tracemalloc.get_traced_memory()
+            for _ in range(n):
+                fn()
+            _, peak = tracemalloc.get_traced_memory()
+            after = tracemalloc.take_snapshot().filter_traces(filt)
+            got.append((sum(s.size_diff for s in after.compare_to(before, "filename")), peak - base))
     finally:
         tracemalloc.stop()
         gc.enable()
-    grown = sum(s.size_diff for s in after.compare_to(before, "filename"))
-    return grown, peak - base
+    return min(g for g, _ in got), min(p for _, p in got)
 
 
 def test_sim_write_does_not_allocate():

@@ -218,30 +218,35 @@ def test_bad_kernels_argument():
         SimDevice(lambda q, qd, tau: 0 * q, [0.0], limits=1.0, kernels=(1, 2, 3, ()))
 
 
-def _peak_alloc(fn, n=2000):
+def _peak_alloc(fn, n=2000, repeats=3):
     """(bytes allocated and kept over n more calls after n, transient peak bytes over the 2n calls), of all
-    Python allocations. Without the garbage collector: a full collection empties the interpreter's free lists
-    (refilled by the calls) and finalizes earlier tests' garbage, both counted as if the calls had allocated;
-    what the first calls allocate once (a cache entry) is in the first n and cancels in the difference."""
+    Python allocations, the least of ``repeats`` measurements. Without the garbage collector: a full collection
+    empties the interpreter's free lists (refilled by the calls) and finalizes earlier tests' garbage, both
+    counted as if the calls had allocated; what the first calls allocate once (a cache entry) is in the first
+    n and cancels in the difference. The counts are every thread's: a message to a pytest-xdist worker (its
+    channel's thread) lands in one measurement now and then, not in all of them."""
     import gc
     import tracemalloc
     for _ in range(20):
         fn()
+    got = []
     gc.disable()
     tracemalloc.start()
     try:
-        tracemalloc.reset_peak()
-        base, _ = tracemalloc.get_traced_memory()
-        for _ in range(n):
-            fn()
-        mid, _ = tracemalloc.get_traced_memory()
-        for _ in range(n):
-            fn()
-        cur, peak = tracemalloc.get_traced_memory()
+        for _ in range(repeats):
+            tracemalloc.reset_peak()
+            base, _ = tracemalloc.get_traced_memory()
+            for _ in range(n):
+                fn()
+            mid, _ = tracemalloc.get_traced_memory()
+            for _ in range(n):
+                fn()
+            cur, peak = tracemalloc.get_traced_memory()
+            got.append((cur - mid, peak - base))
     finally:
         tracemalloc.stop()
         gc.enable()
-    return cur - mid, peak - base
+    return min(g for g, _ in got), min(p for _, p in got)
 
 
 def test_fast_read_write_do_not_allocate():

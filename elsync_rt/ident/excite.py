@@ -228,20 +228,20 @@ def run(device, plan: Plan, clock, *, gains: Gains | None = None, theta_nominal=
     interrupted = []
     servo_events = frame_clock and hasattr(device, "events_pending")
     events_seen = []
-    old = signal.getsignal(signal.SIGINT)
-
-    def on_sigint(signum, frame):  # noqa: ARG001
-        interrupted.append(signum)
-
-    try:
-        signal.signal(signal.SIGINT, on_sigint)
-    except ValueError:       # not the main thread
-        old = None
     warm_up(model, th, d)
     # the ramps may be faster than the trajectory: |s'| <= 1.875 / ramp times the distance to cover
     q_tr, qd_tr, _ = d.traj.eval(np.linspace(0.0, d.traj.period, 400))
     planned = np.abs(qd_tr).max(axis=0) + 1.875 / plan.ramp * np.abs(q_tr - plan.q_start).max(axis=0)
     speed_max = speed_factor * np.maximum(bd.qd_max, planned)
+    old = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):  # noqa: ARG001
+        interrupted.append(signum)
+
+    try:  # installed last before the block whose end puts the caller's handler back
+        signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:       # not the main thread
+        old = None
     try:
         if not started:
             device.start()

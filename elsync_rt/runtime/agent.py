@@ -433,9 +433,11 @@ class Agent:
         self.last_tick = int(round(duration / scen.dt))
         self.first_tick = 0
         self.end_ns = int(round(duration * NS))
-        old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         self.log = AsyncLogWriter(self.out_path, events_topic=events_topic(self.id), live=self.live)
         self.ep = None
+        # installed last before the block whose end puts the caller's handlers back (a writer that fails to
+        # start leaves them as they were)
+        old = {s: signal.signal(s, self.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.ch_config = register_topic(self.log, CONFIG_TOPIC)
             # the tick's messages go to the writer process as rows of numbers (log.rows): it writes the JSON

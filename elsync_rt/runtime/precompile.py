@@ -213,12 +213,13 @@ def _sim_device(scen: Scenario, parts: _Parts):
 def _compile_the_law(scen: Scenario) -> None:
     """The second process of ``compile_kernels``: the tick's law step, on the records the tick passes it (it
     shares no compiled code with the drain, the inbox, the device or the tick's other parts)."""
+    from ..control.dispatch import for_law
     from .tick import _law
 
     parts = _Parts(scen)
     parts.ctl.init(0.0, parts.core.q if parts.core.law_reads_q else parts.core.y)
     rec = parts.core.record()
-    _law(rec.arena, rec.law, scen.dt)
+    for_law(_law, parts.spec)(rec.arena, rec.law, scen.dt)  # a plug-in law's copy of it (cached), as the tick's
 
 
 def _stderr_line(line: str) -> None:

@@ -153,4 +153,5 @@ def leave_realtime() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError, PermissionError):
         pass
+    gc.unfreeze()  # what enter_realtime set aside is collected again, as before it
     gc.enable()
