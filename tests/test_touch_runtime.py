@@ -4,16 +4,17 @@ signals during it, one Touch per process, and the ramp back after a force error.
 from __future__ import annotations
 
 import csv
-import signal
+import os
+import subprocess
+import sys
 import time
 from ctypes import c_double
 
 import numpy as np
 import pytest
 
-from conftest import wait_until
+from conftest import ROOT, wait_until
 from devices.base import DEV_SCHEDULER_BUSY, HD_FRAME_ERROR, HD_INVALID_OPERATION, DeviceError
-from devices.touch import _signals_held
 from test_devices import Standin, standin, standin_lib, standin_path  # noqa: F401 -- fixtures
 
 HD_CURRENT_FORCE = 0x2700
@@ -79,16 +80,30 @@ def test_the_teardown_is_the_vendors_order(standin):
     assert len(calls) == 5
 
 
+_HELD_SIGNAL_PROGRAM = """
+import signal
+from devices.touch import _signals_held
+done = []
+try:
+    with _signals_held():
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+        done.append(True)
+    print("not raised")
+except KeyboardInterrupt:
+    print("raised", done == [True], signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+"""
+
+
 def test_a_signal_during_the_teardown_waits_for_its_end():
-    """A second Ctrl-C while the device is being torn down is held, then delivered once it is done."""
-    done = []
-    with pytest.raises(KeyboardInterrupt):
-        with _signals_held():
-            signal.raise_signal(signal.SIGINT)
-            signal.raise_signal(signal.SIGINT)
-            done.append(True)
-    assert done == [True]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    """A second Ctrl-C while the device is being torn down is held, then delivered once it is done.
+
+    In a process of its own: what a signal does depends on the process's state (its handlers, which thread
+    runs), and a test worker's is whatever the tests before it left."""
+    r = subprocess.run([sys.executable, "-c", _HELD_SIGNAL_PROGRAM], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["raised", "True", "True"], r.stdout + r.stderr
 
 
 def test_a_second_touch_in_one_process_is_refused(standin):
