@@ -137,15 +137,19 @@ class _Parts:
 
     def compile_core_parts(self) -> None:
         """What the tick calls besides the law's step, one call each on the records the tick passes them."""
-        from .tick import _read_peers, _rows, tick_send
+        from .tick import R_CH_PEER, _read_peers, _rows, tick_send
 
         self.ctl.init(0.0, self.core.q if self.core.law_reads_q else self.core.y)
         self.core.init(0.0)
         rec = self.core.record()
         law = rec.law
         _read_peers(rec.arena, rec.inboxes, self.scen.dt, 1_000_000, 0, law.timeout_ns, law.dt_ns)
-        # rows to write into (the parts have none): every field's offset -1 (not written), their types the log's
-        log = rec.log._replace(rows=np.zeros((2, 8)), fields=np.full(rec.log.fields.shape[0], -1, np.int64))
+        # rows to write into, as log_rows makes them (the parts have none; compiled code does not check bounds):
+        # a row per in-link and two more, every field's offset -1 (not written), the log's types
+        n_rows = rec.inboxes.row.shape[0] + 2
+        log = rec.log._replace(rows=np.zeros((n_rows, 8)), channel=np.zeros(n_rows, np.int64),
+                               log_time=np.zeros(n_rows, np.int64),
+                               fields=np.full(R_CH_PEER + n_rows - 2, -1, np.int64))
         _rows(rec.arena, log, law.measures_x, self.scen.dt, 1_000_000)
         tick_send(rec, 1_000_000)
 
