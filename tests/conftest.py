@@ -182,7 +182,7 @@ def pytest_collection_modifyitems(config, items):
             # other: a live test's agents share the machine with at most one other worker's test, the busy
             # machine the live tests' thresholds allow for, never with another live test's agents
             item.add_marker(pytest.mark.xdist_group("live"))
-        elif _shares_a_module_fixture(item):
+        elif item.get_closest_marker("xdist_group") is None and _shares_a_module_fixture(item):
             # a module-scoped fixture is built once per worker: the module's tests in one worker build it once
             # (the identification runs, the device-check stand-in runs, the plotted simulations)
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))

@@ -325,6 +325,10 @@ def _held_before_a_guard_stop(log) -> bool:
     return any(0.0 <= stop["t"] - t <= 0.5 for t in held)
 
 
+# a real-time loop in this process (excite, driving the stand-in's servo frames) runs in the live tests' worker,
+# one test at a time: never beside live agents, whose real-time threads a loaded machine runs before it (with a
+# core kept busy besides, three runs in a row were held until the arm swung past the speed guard)
+@pytest.mark.xdist_group("live")
 def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, capsys):
     """Through the HD API end to end, in this process: the C stand-in's plant set to parameters that are not
     the defaults (hdStandinSetModel), ``elsync excite`` on it (the device's servo frames drive the loop),
