@@ -517,19 +517,20 @@ def test_sim_validates_arguments():
     assert ei.value.name == "DEV_PLANT_EXCEPTION"
 
 
-def _allocations(fn, n=3000, repeats=3):
-    """(numpy array bytes still allocated after n calls, transient peak bytes
-    of all Python allocations during them), the least of ``repeats`` windows.
-    Arrays made and freed per call (a temporary, a 0-d reduction result) show
-    up in the peak of every window, ~150 B to ~1 kB each; the constant few
-    hundred bytes are numpy scalars.  The peak counts every thread's
-    allocations: a message to a pytest-xdist worker (its channel's thread,
-    ~1.3 kB) lands in one window now and then, not in all of them."""
+def allocations(fn, n=2000, repeats=3):
+    """What 2n calls of ``fn`` allocate, the least of ``repeats`` windows: (numpy array bytes still allocated
+    after them, bytes of all Python allocations kept over the last n, transient peak bytes of all Python
+    allocations). What the first calls allocate once (a cache entry) is in the first n and not in the second.
+    Arrays made and freed per call (a temporary, a 0-d reduction result) show up in the peak of every window,
+    ~150 B to ~1 kB each; the constant few hundred bytes are numpy scalars.
+
+    No collection in a window: a full one empties the interpreter's free lists (refilled by the calls) and
+    finalizes earlier tests' garbage, hundreds of bytes counted as if the calls had allocated them. The counts
+    are every thread's: a message to a pytest-xdist worker (its channel's thread, ~1.3 kB) lands in one window
+    now and then, not in all of them."""
     for _ in range(20):
         fn()
     got = []
-    # no collection in a window: a full one empties the interpreter's free lists (refilled by the calls) and
-    # finalizes earlier tests' garbage, hundreds of bytes counted as if the calls had allocated them
     gc.disable()
     tracemalloc.start()
     try:
@@ -540,13 +541,16 @@ def _allocations(fn, n=3000, repeats=3):
             base, _ = tracemalloc.get_traced_memory()
             for _ in range(n):
                 fn()
-            _, peak = tracemalloc.get_traced_memory()
+            mid, _ = tracemalloc.get_traced_memory()
+            for _ in range(n):
+                fn()
+            cur, peak = tracemalloc.get_traced_memory()
             after = tracemalloc.take_snapshot().filter_traces(filt)
-            got.append((sum(s.size_diff for s in after.compare_to(before, "filename")), peak - base))
+            got.append((sum(s.size_diff for s in after.compare_to(before, "filename")), cur - mid, peak - base))
     finally:
         tracemalloc.stop()
         gc.enable()
-    return min(g for g, _ in got), min(p for _, p in got)
+    return tuple(min(w[i] for w in got) for i in range(3))
 
 
 def test_sim_write_does_not_allocate():
@@ -554,7 +558,7 @@ def test_sim_write_does_not_allocate():
     d = make_sim(clk)
     d.start()
     cmd = np.array([0.1, 0.7])
-    grown, peak = _allocations(lambda: d.write(cmd))   # same instant: no integration
+    grown, _, peak = allocations(lambda: d.write(cmd))   # same instant: no integration
     assert grown == 0
     assert peak < 600, peak
 
@@ -575,7 +579,7 @@ def test_sim_read_allocates_only_in_the_plant():
     def tick():
         clk.t += DT
         d.read(out)
-    grown, peak = _allocations(tick)
+    grown, _, peak = allocations(tick)
     assert grown == 0
     assert peak < 600, peak
 
@@ -1129,7 +1133,7 @@ def test_touch_read_write_do_not_allocate(mode):
     def step():
         d.read(out)
         d.write(cmd)
-    grown, peak = _allocations(step)
+    grown, _, peak = allocations(step)
     d._running = False
     d._sv.elsync_servo_destroy(d._servo)
     d._servo = None

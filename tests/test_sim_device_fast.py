@@ -20,6 +20,7 @@ from devices.base import DEV_NONFINITE_STATE, DEV_NOT_STARTED, DEV_PLANT_EXCEPTI
 from devices.sim import TOUCH_JOINT_QUANTUM_RAD, SimKernels
 from elsync_rt import config
 from elsync_rt.runtime.devicefactory import build_device, plant_model
+from test_devices import allocations
 
 CONFIGS = {"planar2": "configs/ch3_sim.yaml", "touch2": "configs/ch3_exp.yaml",
            "planar3": "configs/ch5_sim.yaml", "touch3": "configs/ch4_exp.yaml"}
@@ -218,37 +219,6 @@ def test_bad_kernels_argument():
         SimDevice(lambda q, qd, tau: 0 * q, [0.0], limits=1.0, kernels=(1, 2, 3, ()))
 
 
-def _peak_alloc(fn, n=2000, repeats=3):
-    """(bytes allocated and kept over n more calls after n, transient peak bytes over the 2n calls), of all
-    Python allocations, the least of ``repeats`` measurements. Without the garbage collector: a full collection
-    empties the interpreter's free lists (refilled by the calls) and finalizes earlier tests' garbage, both
-    counted as if the calls had allocated; what the first calls allocate once (a cache entry) is in the first
-    n and cancels in the difference. The counts are every thread's: a message to a pytest-xdist worker (its
-    channel's thread) lands in one measurement now and then, not in all of them."""
-    import gc
-    import tracemalloc
-    for _ in range(20):
-        fn()
-    got = []
-    gc.disable()
-    tracemalloc.start()
-    try:
-        for _ in range(repeats):
-            tracemalloc.reset_peak()
-            base, _ = tracemalloc.get_traced_memory()
-            for _ in range(n):
-                fn()
-            mid, _ = tracemalloc.get_traced_memory()
-            for _ in range(n):
-                fn()
-            cur, peak = tracemalloc.get_traced_memory()
-            got.append((cur - mid, peak - base))
-    finally:
-        tracemalloc.stop()
-        gc.enable()
-    return min(g for g, _ in got), min(p for _, p in got)
-
-
 def test_fast_read_write_do_not_allocate():
     fast, _, cf, _ = _pair("touch2", "joint", TOUCH_JOINT_QUANTUM_RAD)
     fast.start()
@@ -258,7 +228,7 @@ def test_fast_read_write_do_not_allocate():
         cf.t += 1e-3
         fast.read(out)
         fast.write(cmd)
-    grown, peak = _peak_alloc(tick)
+    _, grown, peak = allocations(tick)
     assert grown <= 64 and peak < 600, (grown, peak)   # the fake clock's own float stays
 
 
