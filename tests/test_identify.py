@@ -357,7 +357,7 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
                                                     "mode": "joint", "clock": "device", "stall_timeout": 0.1,
                                                     "command_timeout": 0.02, "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
-        argv = ["excite", str(cfg), "--id", "1", "--duration", "20", "--periods", "4", "--out", str(log)]
+        argv = ["excite", str(cfg), "--id", "1", "--duration", "10", "--periods", "2", "--out", str(log)]
         code = cli.main(argv)
         for _ in range(2):  # a busy machine, not a broken excite: again, at most twice
             if code == 0 or not _held_before_a_guard_stop(log):

@@ -25,6 +25,7 @@ from elsync_rt.sim.sweep import (
     outcome, parse_set, parse_values, random_delays, sweep, variant_raw, variants,
 )
 
+from clirun import run_cli
 from conftest import CONFIGS
 
 CH3 = CONFIGS / "ch3_sim.yaml"
@@ -86,7 +87,7 @@ def test_bad_set_syntax_is_one_clear_error(arg, match):
     ([], "at least one --set"),
 ])
 def test_bad_key_or_values_exit_2_with_one_line(tmp_path, args, match):
-    r = _elsync("sweep", str(CH3), "--out", str(tmp_path / "s"), "--duration", "1", *args)
+    r = run_cli("sweep", CH3, "--out", tmp_path / "s", "--duration", "1", *args)
     assert r.returncode == 2, r.stdout + r.stderr
     assert match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
@@ -181,9 +182,9 @@ def test_the_outcome_column_follows_the_error_bound_and_sweep_json_states_it(k3_
     (["--error-bound", "inf"], "--error-bound"),
 ])
 def test_a_bad_error_bound_exits_2(tmp_path, args, match):
-    r = _elsync("sweep", str(CH3), "--set", "gains.k3=20", "--out", str(tmp_path / "s"), "--duration", "1", *args)
+    r = run_cli("sweep", CH3, "--set", "gains.k3=20", "--out", tmp_path / "s", "--duration", "1", *args)
     assert r.returncode == 2 and match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = _elsync("sweep", "--resume", str(tmp_path / "s"), "--error-bound", "5")
+    r = run_cli("sweep", "--resume", tmp_path / "s", "--error-bound", "5")
     assert r.returncode == 2 and "--error-bound" in r.stderr, r.stderr
 
 

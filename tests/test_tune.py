@@ -16,6 +16,7 @@ import yaml
 from elsync_rt import config
 from elsync_rt.tune.study import TuneError, evaluate, parse_bound, tune
 
+from clirun import run_cli
 from conftest import CONFIGS, ROOT
 
 pytest.importorskip("optuna")
@@ -61,7 +62,7 @@ def test_bound_syntax():
     ([], "at least one --set"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, match):
-    r = _elsync("tune", str(CH3), *args, "--out", str(tmp_path / "t"), "--duration", str(DURATION))
+    r = run_cli("tune", CH3, *args, "--out", tmp_path / "t", "--duration", DURATION)
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and match in lines[0], r.stderr

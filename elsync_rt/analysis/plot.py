@@ -335,6 +335,24 @@ class _Line:
     marker: str | None = None
 
 
+#: the figures' margins (inches): room for the y label and tick labels on the left, the suptitle and the axes'
+#: titles on top, the x label and tick labels below; between columns with their own y labels, room for them
+MARGIN_LEFT_IN, MARGIN_RIGHT_IN, MARGIN_TOP_IN, MARGIN_BOTTOM_IN = 0.85, 0.2, 0.75, 0.55
+GAP_ROWS_IN, GAP_COLUMNS_IN, GAP_COLUMNS_LABELLED_IN = 0.3, 0.3, 0.9
+
+
+def _fixed_margins(fig, width_in: float, height_in: float, nr: int, nc: int, own_ylabels: bool) -> None:
+    """Place the grid of axes with margins fixed in inches. Matplotlib's constrained layout measures every
+    tick label of every axes at each draw: it doubled the time to write a figure (``elsync reproduce``
+    writes 32), for margins these labels (a few digits at 8 pt) always fit in."""
+    gap_w = GAP_COLUMNS_LABELLED_IN if own_ylabels else GAP_COLUMNS_IN
+    axes_w = (width_in - MARGIN_LEFT_IN - MARGIN_RIGHT_IN - (nc - 1) * gap_w) / nc
+    axes_h = (height_in - MARGIN_TOP_IN - MARGIN_BOTTOM_IN - (nr - 1) * GAP_ROWS_IN) / nr
+    fig.subplots_adjust(left=MARGIN_LEFT_IN / width_in, right=1 - MARGIN_RIGHT_IN / width_in,
+                        bottom=MARGIN_BOTTOM_IN / height_in, top=1 - MARGIN_TOP_IN / height_in,
+                        wspace=gap_w / axes_w, hspace=GAP_ROWS_IN / axes_h)
+
+
 def _figure(runs: list[RunData], rows: list[str], lines_of, title: str, path: Path, *,
             xlabel: str = "time [s]", shade: bool = True, height: float = 2.1, equal: bool = False,
             sharey: bool = True) -> Path:
@@ -344,9 +362,11 @@ def _figure(runs: list[RunData], rows: list[str], lines_of, title: str, path: Pa
     """
     Figure, Canvas = _mpl()
     nr, nc = len(rows), len(runs)
-    fig = Figure(figsize=(5.6 * nc + 0.6, height * nr + 1.0), dpi=100, layout="constrained")
+    width_in, height_in = 5.6 * nc + 0.6, height * nr + 1.0
+    fig = Figure(figsize=(width_in, height_in), dpi=100)
     Canvas(fig)
     axes = fig.subplots(nr, nc, squeeze=False, sharex=not equal, sharey="row" if sharey and nc > 1 else False)
+    _fixed_margins(fig, width_in, height_in, nr, nc, own_ylabels=nc > 1 and not (sharey and nc > 1))
     for c, run in enumerate(runs):
         for r, ylabel in enumerate(rows):
             ax = axes[r][c]

@@ -128,20 +128,22 @@ class Fourier:
     def harmonics(self) -> int:
         return self.a.shape[1]
 
+    def __post_init__(self):
+        # the coefficient matrices of q, q', q'' on [sin, cos] of the harmonics, (2L, n) each: eval is three
+        # products (excite evaluates it every tick, in a Python loop at 1 kHz)
+        wl = 2.0 * math.pi / self.period * np.arange(1, self.harmonics + 1)   # (L,) rad/s
+        object.__setattr__(self, "_wl", wl)
+        object.__setattr__(self, "_coef", tuple(np.ascontiguousarray(m) for m in (
+            np.vstack([(self.a / wl).T, -(self.b / wl).T]),
+            np.vstack([self.b.T, self.a.T]),
+            np.vstack([-(self.a * wl).T, (self.b * wl).T]))))
+
     def eval(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """q, q', q'' at times ``t`` (scalar or (T,)): each (T, n) (or (n,) for a scalar)."""
-        t = np.asarray(t, dtype=float)
-        scalar = t.ndim == 0
-        t = np.atleast_1d(t)
-        w = 2.0 * math.pi / self.period
-        wl = w * np.arange(1, self.harmonics + 1)               # (L,)
-        s, c = np.sin(np.outer(t, wl)), np.cos(np.outer(t, wl))  # (T, L)
-        q = self.offset + s @ (self.a / wl).T - c @ (self.b / wl).T
-        qd = c @ self.a.T + s @ self.b.T
-        qdd = -s @ (self.a * wl).T + c @ (self.b * wl).T
-        if scalar:
-            return q[0], qd[0], qdd[0]
-        return q, qd, qdd
+        phase = np.multiply.outer(np.asarray(t, dtype=float), self._wl)    # (L,) or (T, L)
+        sc = np.concatenate([np.sin(phase), np.cos(phase)], axis=-1)      # (2L,) or (T, 2L)
+        cq, cqd, cqdd = self._coef
+        return self.offset + sc @ cq, sc @ cqd, sc @ cqdd
 
     def to_dict(self) -> dict:
         return {"period": self.period, "offset": self.offset.tolist(), "a": self.a.tolist(), "b": self.b.tolist()}
