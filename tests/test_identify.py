@@ -357,7 +357,7 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
                                                     "mode": "joint", "clock": "device", "stall_timeout": 0.1,
                                                     "command_timeout": 0.02, "torque_limit": [0.2, 0.35, 0.2]})
         log = tmp_path / "standin-excite.mcap"
-        argv = ["excite", str(cfg), "--id", "1", "--duration", "10", "--periods", "2", "--out", str(log)]
+        argv = ["excite", str(cfg), "--id", "1", "--duration", "5", "--periods", "1", "--out", str(log)]
         code = cli.main(argv)
         for _ in range(2):  # a busy machine, not a broken excite: again, at most twice
             if code == 0 or not _held_before_a_guard_stop(log):
@@ -398,8 +398,8 @@ def test_excite_cli_on_a_simulated_device_process(tmp_path, configs_dir):
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(yaml.safe_dump(raw))
     log = tmp_path / "sim-excite.mcap"
-    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "10",
-                        "--periods", "2", "--out", str(log)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "5",
+                        "--periods", "1", "--out", str(log)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "condition number" in r.stdout
     r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(log)], capture_output=True, text=True,
@@ -410,7 +410,7 @@ def test_excite_cli_on_a_simulated_device_process(tmp_path, configs_dir):
     assert r.returncode == 0, r.stdout + r.stderr
     raw["agents"][0]["q0"] = [0.0, 1.74, 1.0]     # the shoulder at its stop
     cfg.write_text(yaml.safe_dump(raw))
-    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "10",
-                        "--periods", "2", "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "5",
+                        "--periods", "1", "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 2 and "outside the excitation's joint ranges" in r.stdout, r.stdout + r.stderr

@@ -7,8 +7,6 @@ import copy
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,11 +33,6 @@ DURATION = 6.0  # the metrics' last-5-s window fits; a variant is ~30 k agent-ti
 def _rows(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def _elsync(*args):
-    return subprocess.run([sys.executable, "-m", "elsync_rt.cli", *args], capture_output=True, text=True,
-                          timeout=600)
 
 
 # --------------------------------------------------------------------------
@@ -190,7 +183,7 @@ def test_a_bad_error_bound_exits_2(tmp_path, args, match):
 
 def _check_gains_statuses(config_file: Path) -> dict[str, str]:
     """``elsync check-gains``'s verdict per per-link condition, read from its printed report."""
-    r = _elsync("check-gains", str(config_file))
+    r = run_cli("check-gains", config_file)
     assert r.returncode == 0, r.stderr
     out = {}
     for line in r.stdout.splitlines():
@@ -239,7 +232,7 @@ def test_resume_runs_only_the_missing_chunks(k3_sweep, tmp_path):
     (copy_dir / "sweep.json").write_text((out / "sweep.json").read_text())
     first = sorted((out / "chunks").glob("*.csv"))[0]
     (copy_dir / "chunks" / first.name).write_text(first.read_text())  # a sweep killed after its first chunk
-    r = _elsync("sweep", "--resume", str(copy_dir))
+    r = run_cli("sweep", "--resume", copy_dir)
     assert r.returncode == 0, r.stderr
     assert "(1 run now)" in r.stdout and "chunk 2/2" in r.stdout and "chunk 1/2" not in r.stdout
     assert (copy_dir / "results.csv").read_text() == (out / "results.csv").read_text()

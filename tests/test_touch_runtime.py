@@ -83,6 +83,9 @@ def test_the_teardown_is_the_vendors_order(standin):
 _HELD_SIGNAL_PROGRAM = """
 import signal
 from devices.touch import _signals_held
+# Python's own handler, as a process started from a terminal has it: one started in the background by a shell
+# without job control inherits SIGINT ignored, and a held signal put back as ignored is never raised
+signal.signal(signal.SIGINT, signal.default_int_handler)
 done = []
 try:
     with _signals_held():

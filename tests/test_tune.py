@@ -4,7 +4,6 @@ identified model file, Dask, and a short run of the thesis demonstration (tools/
 from __future__ import annotations
 
 import csv
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -24,11 +23,6 @@ pytest.importorskip("optuna")
 CH3 = CONFIGS / "ch3_exp.yaml"
 DURATION = 6.0  # the last-5-s window fits; a variant is ~18 k agent-ticks
 K1K4 = ["gains.k1=3:30:log", "gains.k4=0.01:0.1:log"]
-
-
-def _elsync(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "elsync_rt.cli", *args], capture_output=True, text=True,
-                          timeout=600, cwd=cwd)
 
 
 def _rows(path: Path) -> list[dict]:
@@ -108,8 +102,8 @@ def test_a_trial_reads_the_limits_from_the_commands_before_any_clamp():
 
 def test_a_study_writes_best_yaml_trials_csv_and_the_figure_and_resumes(tmp_path):
     out = tmp_path / "t"
-    r = _elsync("tune", str(CH3), *sum((["--set", s] for s in K1K4), []), "--trials", "6", "--seeds", "2",
-                "--duration", str(DURATION), "--seed", "1", "--holdout", "2", "--out", str(out),
+    r = run_cli("tune", CH3, *sum((["--set", s] for s in K1K4), []), "--trials", "6", "--seeds", "2",
+                "--duration", DURATION, "--seed", "1", "--holdout", "2", "--out", out,
                 "--start", "gains.k1=10", "--start", "gains.k4=0.03")
     assert r.returncode == 0, r.stderr
     assert "trial 6/6: best rms_e_last5s" in r.stdout and "left" in r.stdout
@@ -130,16 +124,16 @@ def test_a_study_writes_best_yaml_trials_csv_and_the_figure_and_resumes(tmp_path
     config.load(out / "best.yaml")  # a valid scenario
     assert (out / "tune.png").stat().st_size > 10_000
     # a second run without --resume refuses the directory; with it, the study is completed to --trials
-    again = _elsync("tune", str(CH3), *sum((["--set", s] for s in K1K4), []), "--duration", str(DURATION),
-                    "--seeds", "2", "--out", str(out))
+    again = run_cli("tune", CH3, *sum((["--set", s] for s in K1K4), []), "--duration", DURATION,
+                    "--seeds", "2", "--out", out)
     assert again.returncode == 2 and "--resume" in again.stderr
-    more = _elsync("tune", str(CH3), *sum((["--set", s] for s in K1K4), []), "--trials", "8", "--seeds", "2",
-                   "--duration", str(DURATION), "--holdout", "0", "--out", str(out), "--resume")
+    more = run_cli("tune", CH3, *sum((["--set", s] for s in K1K4), []), "--trials", "8", "--seeds", "2",
+                   "--duration", DURATION, "--holdout", "0", "--out", out, "--resume")
     assert more.returncode == 0, more.stderr
     assert "8 trials in the study (2 run now" in more.stdout
     assert [r["trial"] for r in _rows(out / "trials.csv")] == [str(i) for i in range(8)]
-    changed = _elsync("tune", str(CH3), "--set", "gains.k1=3:40:log", "--set", K1K4[1], "--trials", "8",
-                      "--seeds", "2", "--duration", str(DURATION), "--out", str(out), "--resume")
+    changed = run_cli("tune", CH3, "--set", "gains.k1=3:40:log", "--set", K1K4[1], "--trials", "8",
+                      "--seeds", "2", "--duration", DURATION, "--out", out, "--resume")
     assert changed.returncode == 2 and "bounds differ" in changed.stderr
 
 
