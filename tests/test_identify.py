@@ -54,8 +54,8 @@ def excite(dsg, th, *, noisy, periods=PERIODS, seed=1, log=None):
 def runs(designs):
     out = {}
     for model, dsg in designs.items():
-        for noisy in (False, True):
-            out[model, noisy] = excite(dsg, true_params(model), noisy=noisy)
+        for noisy in (False, True):  # without noise one period determines the parameters
+            out[model, noisy] = excite(dsg, true_params(model), noisy=noisy, periods=PERIODS if noisy else 1)
     return out
 
 
