@@ -11,6 +11,7 @@ from types import SimpleNamespace
 import pytest
 
 from elsync_rt.runtime import devicecheck
+from clirun import run_cli
 from livehelpers import scenario_file
 
 ROW = re.compile(r"^  (\S.{%d}) (ok|WARN|FAILED)\s" % (devicecheck.NAME_W - 1))
@@ -169,11 +170,11 @@ def test_torque_test_from_a_config(tmp_path, standin):
 
 def test_a_missing_library_is_one_line_and_exit_2(tmp_path):
     path = tmp_path / "nowhere" / "libHD.so"
-    r = elsync("device", "check", "--library", str(path))
+    r = run_cli("device", "check", "--library", path)
     assert r.returncode == 2 and r.stdout == ""
     assert len(r.stderr.strip().splitlines()) == 1 and str(path) in r.stderr
     assert_no_traceback(r)
-    r = elsync("device", "check", "--library", "libHD-not-installed.so")
+    r = run_cli("device", "check", "--library", "libHD-not-installed.so")
     assert r.returncode == 2 and r.stdout == ""
     assert len(r.stderr.strip().splitlines()) == 1
     assert "libHD-not-installed.so" in r.stderr and "LD_LIBRARY_PATH" in r.stderr
@@ -188,7 +189,7 @@ def test_a_missing_touch_driver_library_is_named(tmp_path):
     subprocess.run(["gcc", "-shared", "-fPIC", "-o", str(tmp_path / "libHD.so"), str(tmp_path / "hd.c"),
                     f"-L{tmp_path}", "-lPhantomIOLib42"], check=True)
     (tmp_path / "libPhantomIOLib42.so").unlink()
-    r = elsync("device", "check", "--library", str(tmp_path / "libHD.so"))
+    r = run_cli("device", "check", "--library", tmp_path / "libHD.so")
     assert_no_traceback(r)
     assert r.returncode == 2 and rows(r.stdout) == {"library loads": "FAILED"}
     assert "needs libPhantomIOLib42.so" in r.stdout
@@ -196,7 +197,7 @@ def test_a_missing_touch_driver_library_is_named(tmp_path):
 
 
 def test_not_an_hd_library():
-    r = elsync("device", "check", "--library", "libm.so.6")
+    r = run_cli("device", "check", "--library", "libm.so.6")
     assert r.returncode == 2 and rows(r.stdout) == {"library loads": "FAILED"}
     assert "not an HD library" in r.stdout and "hdInitDevice" in r.stdout
     assert_no_traceback(r)
@@ -295,7 +296,7 @@ def test_config_usage_errors(tmp_path, standin, capsys):
 
 
 def test_help():
-    r = elsync("device", "check", "--help")
+    r = run_cli("device", "check", "--help")
     assert r.returncode == 0 and "usage: elsync device check" in r.stdout
     for opt in ("--library", "--config", "--id", "--name", "--seconds", "--readout", "--torque-test", "--report"):
         assert opt in r.stdout
@@ -534,7 +535,7 @@ def test_the_report_is_written_when_a_check_fails(standin, tmp_path):
 
 def test_a_bad_report_path_is_exit_2_before_the_device(standin, tmp_path):
     for path, text in ((tmp_path / "no" / "r.json", "does not exist"), (tmp_path, "is a directory")):
-        r = elsync("device", "check", "--library", str(standin), *FAST, "--report", str(path))
+        r = run_cli("device", "check", "--library", standin, *FAST, "--report", path)
         assert r.returncode == 2 and r.stdout == "", r.stdout          # no table: nothing was loaded or started
         assert len(r.stderr.strip().splitlines()) == 1 and "--report" in r.stderr and text in r.stderr, r.stderr
         assert_no_traceback(r)
