@@ -110,12 +110,11 @@ def _elsync(env, *args, timeout=600):
                           timeout=timeout)
 
 
-def test_a_law_registered_from_a_test_runs_in_sim_live_and_rerun(tmp_path, toy_env):
+def test_a_law_registered_from_a_test_runs_in_the_simulator(tmp_path, toy_env):
+    """``elsync sim``: the simulator's loop compiled for a law without a dispatch branch."""
     cfg = _toy_config(tmp_path, 6.0)
     scen = config.load(cfg)
     assert scen.spec.name == "toy_pd" and not scen.spec.has_rf
-
-    # elsync sim: the simulator's loop compiled for a law without a dispatch branch
     r = _elsync(toy_env, "sim", str(cfg), "--out", str(tmp_path / "sim.mcap"))
     assert r.returncode == 0, r.stderr
     sim = read_log(tmp_path / "sim.mcap")
@@ -125,7 +124,11 @@ def test_a_law_registered_from_a_test_runs_in_sim_live_and_rerun(tmp_path, toy_e
     tail = [np.linalg.norm(m["e"]) for m in state if m["t"] >= 4.0]
     assert e0 > 0.05 and max(tail) < 0.5 * e0  # PD closes the loop: the error falls from its start
 
-    # live: three agent processes on loopback, then a bit-for-bit re-run of every agent's log
+
+def test_a_law_registered_from_a_test_runs_live_and_rerun(tmp_path, toy_env):
+    """Three agent processes on loopback (the tick compiled for the law), then a bit-for-bit re-run of every
+    agent's log."""
+    cfg = _toy_config(tmp_path, 6.0)
     live = tmp_path / "live"
     r = _elsync(toy_env, "launch", str(cfg), "--duration", "4", "--out", str(live), "--no-realtime")
     assert r.returncode == 0, r.stdout + r.stderr

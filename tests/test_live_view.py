@@ -110,6 +110,9 @@ def test_client_receives_the_logs_messages_at_the_loop_rate(live_run):
     reader = live_run["reader"]
     dt_ns = int(round(config.load(live_run["cfg"]).dt * 1e9))
     for topic, agent in (("/agent/1/state", 1), ("/agent/2/peer/1", 2)):
+        # what the client saw, if nothing came on the topic: its subscriptions, the server's status messages
+        assert topic in reader.messages, (sorted(reader.messages), reader.subs, reader.json_ops[-8:],
+                                          live_run["stdout"][-600:], live_run["stderr"][-600:])
         got = reader.messages[topic]
         td = _log_of(live_run, agent)[topic]
         logged = dict(zip(td.log_time_ns.tolist(), td.raw))

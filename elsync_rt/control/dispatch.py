@@ -26,8 +26,11 @@ from .law import LawOutput, LawParams, LawState, PeerInputs
 from ..jit import PACKAGE_PREFIXES, kernel
 
 
-# One branch per built-in law, for a ``law_id`` known only at run time (and for calls from Python).
-@kernel(inline=True)
+# One branch per built-in law, for a ``law_id`` known only at run time (and for calls from Python). Cached
+# functions of their own, called, not inlined: every caller (the live tick, the controller's entry from Python,
+# a replay's re-run) loads the same compiled branches from the cache, where inlined each caller compiled all
+# five laws again (about 20 s apiece on a cold cache); a call passing the records costs well under a microsecond.
+@kernel
 def _law_init_branches(law_id, t, y, h, p, s):
     if law_id == 0:
         ch3_adaptive.init(t, y, h, p, s)
@@ -39,7 +42,7 @@ def _law_init_branches(law_id, t, y, h, p, s):
         ch5_redundant.init(t, y, h, p, s)
 
 
-@kernel(inline=True)
+@kernel
 def _law_step_branches(law_id, t, y, h, peers, p, s, o):
     if law_id == 0:
         ch3_adaptive.step(t, y, h, peers, p, s, o)
@@ -54,7 +57,7 @@ def _law_step_branches(law_id, t, y, h, peers, p, s, o):
 
 
 
-@kernel(inline=True)
+@kernel
 def _law_desired_branches(law_id, t, p, s):
     """``law_desired``'s branches."""
     if law_id == 0 or law_id == 1:
@@ -65,7 +68,7 @@ def _law_desired_branches(law_id, t, p, s):
         ch5_redundant.desired(t, p, s)
 
 
-@kernel(inline=True)
+@kernel
 def _law_step_given_desired_branches(law_id, t, y, h, peers, p, s, o):
     """``law_step_given_desired``'s branches."""
     if law_id == 0:
