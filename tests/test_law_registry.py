@@ -170,7 +170,9 @@ def test_nothing_outside_the_law_files_spells_a_law_name():
 @pytest.mark.parametrize("spec", registry.BUILTIN + tuple(s.velocity_form for s in registry.BUILTIN
                                                             if s.velocity_form), ids=lambda s: s.name)
 def test_the_compiled_dispatch_runs_each_builtin_law_as_its_own_kernels(spec):
-    """``dispatch.law_step(law_id, ...)`` computes exactly what the spec's own kernels compute."""
+    """``dispatch.law_step(law_id, ...)`` computes exactly what the spec's own kernels compute; and so do its
+    ``desired`` then ``step_given_desired`` (the simulator's path when agents share the trajectory; its
+    tables are tested on two scenarios in test_simulator), state and output, bit for bit."""
     name = {"adaptive (velocity form)": "adaptive"}.get(spec.name, spec.name)
     scen = config.load(CONFIGS / ({"adaptive": "ch3_sim", "robust": "ch4_sim", "robust_task": "ch4_exp",
                                    "redundant": "ch5_sim"}[name] + ".yaml"))
@@ -194,8 +196,16 @@ def test_the_compiled_dispatch_runs_each_builtin_law_as_its_own_kernels(spec):
             for k in range(3):
                 spec.step(k * scen.dt, y, scen.dt, peers, params, s, o)
         results.append(np.concatenate([np.ravel(a) for a in (*s, *o)]))
+    assert spec.desired is not None and spec.shared_desired > 0  # every shipped law splits its step
+    s, o = new_state(m, p, n), new_output(m, n, p)
+    spec.init(0.0, y, scen.dt, params, s)
+    for k in range(3):
+        spec.desired(k * scen.dt, params, s)
+        spec.step_given_desired(k * scen.dt, y, scen.dt, peers, params, s, o)
+    results.append(np.concatenate([np.ravel(a) for a in (*s, *o)]))
     assert np.any(results[0] != 0.0)
     np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_array_equal(results[0], results[2])
 
 
 def test_builtin_law_ids_are_distinct_and_dispatched():

@@ -190,8 +190,9 @@ def test_a_sweep_batch_records_only_what_the_metrics_need():
     assert run_metrics(lean) == run_metrics(full)
 
 
-@pytest.mark.parametrize("name, velocity_form", [("ch3_sim", False), ("ch3_sim", True), ("ch4_exp", False),
-                                                 ("ch5_sim", False)])
+# the two levels of sharing: ch. 3's q_d and Y_d (2), ch. 5's x_d (1); that each law's desired then
+# step_given_desired is its step, bit for bit, test_law_registry checks law by law on the kernels
+@pytest.mark.parametrize("name, velocity_form", [("ch3_sim", False), ("ch5_sim", False)])
 def test_the_trajectory_once_per_tick_gives_the_bits_of_once_per_agent(name, velocity_form):
     """The engine evaluates the desired trajectory (and ch. 3's Y_d) once per tick for all agents of a variant
     (``LawSpec.desired``): every recorded array equals a run that evaluates it in every agent's own step."""
