@@ -342,9 +342,9 @@ GAP_ROWS_IN, GAP_COLUMNS_IN, GAP_COLUMNS_LABELLED_IN = 0.3, 0.3, 0.9
 
 
 def _fixed_margins(fig, width_in: float, height_in: float, nr: int, nc: int, own_ylabels: bool) -> None:
-    """Place the grid of axes with margins fixed in inches. Matplotlib's constrained layout measures every
-    tick label of every axes at each draw: it doubled the time to write a figure (``elsync reproduce``
-    writes 32), for margins these labels (a few digits at 8 pt) always fit in."""
+    """Place the grid of axes with margins fixed in inches, wide enough for these figures' labels (a few
+    digits at 8 pt). Matplotlib's constrained layout measures every tick label of every axes at each draw,
+    which doubled the time to write a figure (``elsync reproduce`` writes 32)."""
     gap_w = GAP_COLUMNS_LABELLED_IN if own_ylabels else GAP_COLUMNS_IN
     axes_w = (width_in - MARGIN_LEFT_IN - MARGIN_RIGHT_IN - (nc - 1) * gap_w) / nc
     axes_h = (height_in - MARGIN_TOP_IN - MARGIN_BOTTOM_IN - (nr - 1) * GAP_ROWS_IN) / nr
