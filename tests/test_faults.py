@@ -73,6 +73,20 @@ def run_group(tmp_path, standin, victim: int, inject: str | None, victim_over: d
     return cfg, out, logs, rep
 
 
+def run_group_into_the_run(tmp_path, standin, victim: int, inject: str):
+    """``run_group`` with a fault injected ``INJECT_TICK`` servo ticks after the device's start; again (at most
+    twice) when the victim had not run 0.2 s yet when it came: the agents' start (each loading its compiled loop,
+    then the peers' handshake) took longer than that, as on a loaded machine, which is not the agent's fault."""
+    for attempt in range(3):
+        where = tmp_path / f"attempt{attempt}"
+        where.mkdir()
+        res = run_group(where, standin, victim, inject)
+        t_state = res[2][victim].topics[f"/agent/{victim}/state"].field("t")[1]
+        if len(t_state) and t_state.max() > 0.2:
+            break
+    return res
+
+
 def check_victim_stopped(victim, out, logs, source):
     """Exit 1, one fault event then the stop event, nothing logged after, the log closed."""
     code, err = out[victim]
@@ -157,7 +171,7 @@ DEVICE_CASES = [
 
 @pytest.mark.parametrize("victim,inject,what,code,name", DEVICE_CASES)
 def test_device_fault_zeroes_output_stops_and_peers_drop_it(tmp_path, standin, victim, inject, what, code, name):
-    _, out, logs, rep = run_group(tmp_path, standin, victim, inject)
+    _, out, logs, rep = run_group_into_the_run(tmp_path, standin, victim, inject)
     fault, stop, err = check_victim_stopped(victim, out, logs, "device")
     assert fault["detail"]["code"] == code
     assert fault["detail"]["error"][:2] == [code, name]
