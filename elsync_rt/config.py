@@ -385,6 +385,8 @@ def load(path: str | Path) -> Scenario:
         text = Path(path).read_text()
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read file ({exc.strerror})") from None
+    except ValueError:  # the OS takes no path with a null byte in it
+        raise ConfigError(repr(path), "", "cannot read file (a null byte in the path)") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -86,6 +86,8 @@ def read(path) -> dict:
         doc = yaml.safe_load(Path(path).read_text())
     except OSError as exc:
         raise ModelFileError(f"cannot read model file {path} ({exc.strerror})") from None
+    except ValueError:  # the OS takes no path with a null byte in it
+        raise ModelFileError(f"cannot read model file {str(path)!r} (a null byte in the path)") from None
     except yaml.YAMLError:
         raise ModelFileError(f"model file {path}: not YAML") from None
     if not isinstance(doc, dict) or "model" not in doc or "params" not in doc:

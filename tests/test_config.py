@@ -71,6 +71,8 @@ CASES = [
     (("disturbances", 0, "stop"), 20.0, "disturbances[0].stop", "stop > start"),
     (("agents",), [], "agents", "non-empty list"),
     (("gains", "k3"), KeyError, "gains.k3", "missing"),
+    # a path the OS refuses outright (Python raises ValueError, not OSError)
+    (("agents", 0, "params"), "touch\x00.yaml", "agents[0] (id 1).params", "null byte"),
 ]
 
 
@@ -103,6 +105,8 @@ def test_empty_or_non_mapping_top_level(tmp_path, capsys, text, words):
 def test_missing_file(capsys):
     code, _, err = run_cli(["sim", "/nonexistent/x.yaml"], capsys)
     assert code == 2 and "/nonexistent/x.yaml" in err and "cannot read" in err
+    code, _, err = run_cli(["sim", "x\x00.yaml"], capsys)
+    assert code == 2 and "null byte" in err and len(err.strip().splitlines()) == 1
 
 
 def test_thesis_528_trajectory_is_out_of_reach(tmp_path, capsys):

@@ -246,11 +246,16 @@ def _listener(name: str) -> socket.socket:
 
 def _write_log(path, live, n_ticks=800, per_tick=4):
     """A 1 kHz-like writer: ``per_tick`` 2 kB messages per ~1 ms (the pipe keeps up; a stalled live
-    socket, ~2 MB, fills after ~250 ticks)."""
+    socket, ~2 MB, fills after ~250 ticks).
+
+    The writer process runs at the loop's priority here, not its default nice 10: on a busy machine a niced
+    writer gets ~10 % of a core against one spinning process, falls behind, and the agent drops whole
+    batches at the full pipe (counted as ``log_dropped``; a loss of the log's own, not of the live view,
+    which these tests are about)."""
     from elsync_rt.log.async_writer import AsyncLogWriter
     from elsync_rt.log.schema import register_topic
 
-    log = AsyncLogWriter(path, events_topic="/agent/1/events", live=live)
+    log = AsyncLogWriter(path, events_topic="/agent/1/events", live=live, nice=0)
     ch = register_topic(log, "/agent/1/timing")
     register_topic(log, "/agent/1/events")
     payload = json.dumps({"t": 0.0, "period": 0.001, "lateness": 0.0, "compute": 1e-5, "overrun": False,
@@ -270,8 +275,8 @@ def test_writer_with_a_live_server_that_never_reads_loses_nothing_in_the_file(tm
     n = _write_log(tmp_path / "a.mcap", name)
     lst.close()
     lg = read_log(str(tmp_path / "a.mcap"))
-    assert len(lg["/agent/1/timing"]) == n and not lg.truncated
     evs = lg["/agent/1/events"].messages
+    assert len(lg["/agent/1/timing"]) == n and not lg.truncated, [e for e in evs if e["kind"] != "live"]
     live = next(e["detail"] for e in evs if e["kind"] == "live_dropped")
     assert live["dropped"] > 0 and live["dropped_packets"] > 0
     ups = [e for e in evs if e["kind"] == "live"]  # "connected": forwarded too

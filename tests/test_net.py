@@ -88,6 +88,8 @@ def test_load_key(tmp_path):
         load_key(key_file=f)
     with pytest.raises(KeyConfigError, match="cannot read"):
         load_key(key_file=tmp_path / "missing")
+    with pytest.raises(KeyConfigError, match="null byte"):
+        load_key(key_file="key\x00")
     with pytest.raises(KeyConfigError, match="not set"):
         load_key(key_env="NOPE_ELSYNC", environ={})
     with pytest.raises(KeyConfigError) as exc:

@@ -107,6 +107,9 @@ def load_key(key_file: str | os.PathLike | None = None, key_env: str | None = No
             key = Path(key_file).read_bytes().strip()
         except OSError as exc:
             raise KeyConfigError(f"network.key_file: cannot read {str(key_file)!r}: {exc.strerror}") from None
+        except ValueError:  # the OS takes no path with a null byte in it
+            raise KeyConfigError(f"network.key_file: cannot read {str(key_file)!r}: a null byte in the path") \
+                from None
         source = f"network.key_file {str(key_file)!r}"
     elif key_env is not None:
         if key_env not in environ:
