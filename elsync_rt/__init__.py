@@ -12,4 +12,4 @@ Packages by role (calls go one way, top to bottom):
 """
 from . import jit as _jit
 
-_jit.install()  # numba's cache must know the whole tree before any cached njit decorator runs
+_jit.install_when_numba_loads()  # numba's cache must know the whole tree before any cached njit decorator runs

@@ -28,8 +28,10 @@ is read from the sources (``ast``), once per process. Cache files still live
 where numba puts them (``__pycache__``, or ``NUMBA_CACHE_DIR`` when set).
 Functions outside the two packages are untouched. ``install()`` must run
 before the ``@njit(cache=True)`` decorators it should cover execute;
-``elsync_rt/__init__.py`` calls it, so importing any module of the package
-installs it first. This is the one place that handles numba's cache.
+``elsync_rt/__init__.py`` has it run as soon as numba is imported
+(``install_when_numba_loads``), so importing any module of the package
+arranges it first, and a process that never imports numba does not pay for
+it. This is the one place that handles numba's cache.
 
 This uses numba internals (``numba.core.caching``); if they are missing
 (another numba version), ``install()`` does nothing and returns False.
@@ -37,8 +39,10 @@ This uses numba internals (``numba.core.caching``); if they are missing
 
 import ast
 import hashlib
+import importlib.util
 import io
 import os
+import sys
 import tokenize
 
 _ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -324,6 +328,38 @@ def install(root=None):
     _guard_stale_indexes(caching)
     _installed = True
     return True
+
+
+def install_when_numba_loads() -> None:
+    """``install`` now if numba is imported, else right after its import: a process that compiles nothing (the
+    log writer's, ``elsync replay``, a command refused for its arguments) does not import numba (~0.4 s of
+    CPU on the 2-core VM). numba's decorators come with numba, so none runs before the locator is in."""
+    if "numba" in sys.modules:
+        install()
+    elif not any(isinstance(f, _AfterNumbaImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _AfterNumbaImport())
+
+
+class _AfterNumbaImport:
+    """A ``sys.meta_path`` finder for the top-level ``numba`` only: it finds numba as the other finders do and
+    has its loader call ``install`` once numba's ``__init__`` has run; then it takes itself off the path."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name != "numba":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec  # pragma: no cover - numba as installed is a package of source files
+        run_init = loader.exec_module
+
+        def exec_module(module):
+            run_init(module)
+            install()
+
+        loader.exec_module = exec_module  # this spec's own loader instance (a finder makes one per spec)
+        return spec
 
 
 def _guard_stale_indexes(caching) -> None:

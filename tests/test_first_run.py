@@ -99,3 +99,24 @@ def test_a_cache_index_naming_a_gone_record_class_is_read_as_stale(tmp_path):
                            timeout=120)
         assert r.returncode == 0 and r.stdout.strip() == "3.0", r.stderr[-2000:]
     assert list((tmp_path / "cache").rglob("recmod.total-*.nbi"))
+
+
+_IMPORT_PROBE = """
+import sys
+import elsync_rt.cli, elsync_rt.log.async_writer, elsync_rt.log.liveforward, elsync_rt.log.writer
+print("numba imported:", "numba" in sys.modules)
+from elsync_rt.models import planar2
+from numba.core import caching
+impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl
+print("locator:", impl._locator_classes[0].__name__)
+print("planar2.mass:", type(planar2.mass._cache._impl.locator).__name__)
+"""
+
+
+def test_numba_is_imported_only_by_what_compiles_and_then_the_tree_locator_is_first():
+    """The CLI's entry and the log writer process's modules do not import numba (a writer process starts without
+    it); the first compiled module imports it, and its cached kernels get the tree's cache locator."""
+    r = subprocess.run([sys.executable, "-c", _IMPORT_PROBE], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["numba imported: False", "locator: PackageTreeLocator",
+                                     "planar2.mass: PackageTreeLocator"], r.stdout

@@ -23,8 +23,8 @@ This package adds
 Numba caveat: ``cache=True`` on its own invalidates a cached function only
 when *its own* source file changes, so the dispatchers here (and control
 laws elsewhere) would keep stale copies of an edited model.
-``elsync_rt.jit.install()``, run on import of the ``elsync_rt`` package,
-makes every cached function in the tree depend on the numba-using sources
+``elsync_rt.jit.install()``, run once numba is imported (the ``elsync_rt``
+package arranges it), makes every cached function in the tree depend on the numba-using sources
 it may call (see that module).
 """
 
