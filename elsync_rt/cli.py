@@ -122,10 +122,10 @@ def _say_if_cold_sim(scen) -> None:
 
 def _precompile(scen) -> None:
     """The agents' kernels compiled (or loaded) before the agents start, with progress lines on a cold cache."""
-    from .runtime.precompile import compile_kernels
+    from .runtime.precompile import compile_if_cold
 
     if all(a.device.type == "sim" for a in scen.agents):  # else launch refuses (LaunchError)
-        compile_kernels(scen, progress="auto")
+        compile_if_cold(scen, progress="auto")
 
 
 def cmd_sweep(args) -> int:

@@ -545,30 +545,41 @@ def test_kernels_load_from_the_cache_in_a_fresh_process():
     assert hits == 1 and misses == 0
 
 
-def test_changed_wire_constants_flush_the_cache(tmp_path):
-    """numba does not see an edit of wire.REASONS: the import compares the compiled-in codes and recompiles.
+def test_an_edit_of_the_wire_constants_recompiles_the_kernels(tmp_path):
+    """The reason codes are compiled into the kernels, and they come from wire.py, which holds no compiled code:
+    after an edit of wire.REASONS, a process gets the edited codes, not the cached kernels' (the package's
+    cache locator stamps fastwire's kernels with wire's module-level assignments).
 
-    Simulated in a private cache: one process compiles, the next changes REASONS before the import."""
+    On a copy of the package, in a private cache: one process compiles, the next runs after the edit."""
+    import shutil
+
+    pkg = tmp_path / "pkg" / "elsync_copy"  # another name: the editable install would shadow elsync_rt
+    shutil.copytree(ROOT / "elsync_rt", pkg, ignore=shutil.ignore_patterns("__pycache__"))
     prog = (
-        "import sys, numpy as np\n"
-        "from elsync_rt.net import wire\n"
-        "if sys.argv[1] == 'changed':\n"
-        "    wire.REASONS = tuple(reversed(wire.REASONS))\n"
-        "from elsync_rt.net import fastwire as fw\n"
+        "import numpy as np\n"
+        "from elsync_copy.net import wire, fastwire as fw\n"
         f"tx = wire.Codec({KEY!r}, 2, False, {{2: ('127.0.0.1', 9002)}}, self_id=1, epoch={EPOCH})\n"
         f"rx = wire.Codec({KEY!r}, 2, False, {{1: ('127.0.0.1', 9001)}}, self_id=2, epoch={EPOCH})\n"
         "d = tx.encode_sample(2, 5, np.ones(2), np.ones(2))\n"
         f"code = fw.FastSampleCodec(rx, {KEY!r}).verdict(d[:-1] + bytes([d[-1] ^ 1]), ('127.0.0.1', 9001))\n"
-        "print(int(fw.CACHE_FLUSHED_AT_IMPORT), code, 1 + wire.REASONS.index('bad tag'))\n"
+        "print(code, 1 + wire.REASONS.index('bad tag'))\n"
     )
-    env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path))
-    out = []
-    for mode in ("plain", "changed"):
-        r = subprocess.run([sys.executable, "-c", prog, mode], capture_output=True, text=True, env=env, timeout=900)
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "pkg"), NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+
+    def run():
+        r = subprocess.run([sys.executable, "-c", prog], capture_output=True, text=True, env=env, timeout=900)
         assert r.returncode == 0, r.stderr
-        out.append(list(map(int, r.stdout.split())))
-    (f0, c0, w0), (f1, c1, w1) = out
-    assert (f0, c0) == (0, w0) and w1 != w0 and (f1, c1) == (1, w1)
+        return tuple(map(int, r.stdout.split()))
+
+    code0, want0 = run()
+    assert code0 == want0
+    src = pkg / "net" / "wire.py"
+    line = 'REASONS = tuple(v for k, v in vars(Reason).items() if not k.startswith("_"))\n'
+    assert src.read_text().count(line) == 1
+    src.write_text(src.read_text().replace(line, line.replace("tuple(v for", "tuple(reversed([v for")
+                                           .replace('("_"))', '("_")]))')))
+    code1, want1 = run()
+    assert want1 != want0 and code1 == want1
 
 
 def test_reason_codes():
@@ -577,4 +588,3 @@ def test_reason_codes():
     assert fw.as_u64(fw.as_i64(U64)) == U64 and fw.as_i64(2**63) == -2**63 and fw.as_i64(5) == 5
     with pytest.raises(ValueError):
         fw.as_i64(-1)
-    assert not fw._ensure_fresh_cache()  # the compiled-in constants are the current ones

@@ -108,11 +108,10 @@ n_blobs * dim) allocated once. A kernel that calls these and lives outside
 the ``elsync_rt`` tree (e.g. tools/) must not be ``cache=True``: the
 package's cache locator (``jit.py``) would not notice edits of this file.
 
-Reason codes and layout constants are compiled into the kernels. numba's
-cache does not notice an edit to ``wire.py`` or ``auth.py`` (they contain no
-numba, see ``jit.py``), so at import the constants compiled into the cached
-kernels are compared with the current ones and, if they differ, this
-module's caches are flushed and recompiled.
+Reason codes and layout constants are compiled into the kernels. An edit
+of them in ``wire.py`` or ``auth.py`` (which hold no compiled code) still
+reaches the cache: the package's cache locator stamps this file's kernels
+with the module-level assignments of the modules it imports (``jit.py``).
 """
 from __future__ import annotations
 
@@ -862,36 +861,3 @@ def _hashable(x) -> bool:
         return True
     except TypeError:
         return False
-
-
-# ============================================================================= constants compiled into the cache
-
-@njit(cache=True)
-def _compiled_constants():
-    return (_EMPTY, _OVERSIZED, _BAD_STRUCTURE, _BAD_TYPE, _OUT_OF_RANGE, _WRONG_VERSION, _UNKNOWN_KIND,
-            _BAD_TAG, _OWN_ID, _UNKNOWN_SENDER, _WRONG_DEST, _ADDR_MISMATCH, _WRONG_DIM, _NON_FINITE, _ABSURD,
-            _OFF_GRID, _NO_EPOCH, _WRONG_EPOCH, _TIME_WINDOW, _TAG_LEN, _MIN_LEN, _VERSION, _SAMPLE,
-            _HEADER_FIELDS)
-
-
-def _current_constants():
-    return (_EMPTY, _OVERSIZED, _BAD_STRUCTURE, _BAD_TYPE, _OUT_OF_RANGE, _WRONG_VERSION, _UNKNOWN_KIND,
-            _BAD_TAG, _OWN_ID, _UNKNOWN_SENDER, _WRONG_DEST, _ADDR_MISMATCH, _WRONG_DIM, _NON_FINITE, _ABSURD,
-            _OFF_GRID, _NO_EPOCH, _WRONG_EPOCH, _TIME_WINDOW, _TAG_LEN, _MIN_LEN, _VERSION, _SAMPLE,
-            _HEADER_FIELDS)
-
-
-def _ensure_fresh_cache() -> bool:
-    """Flush this module's numba caches if they were compiled against other wire constants; True if flushed."""
-    if tuple(_compiled_constants()) == _current_constants():
-        return False
-    for obj in list(globals().values()):
-        if isinstance(obj, numba.core.registry.CPUDispatcher):
-            cache = getattr(obj, "_cache", None)
-            if cache is not None and hasattr(cache, "flush"):
-                cache.flush()
-    _compiled_constants.recompile()
-    return True
-
-
-CACHE_FLUSHED_AT_IMPORT = _ensure_fresh_cache()  # True: the cached kernels had other constants (recompiled)

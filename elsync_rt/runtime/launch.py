@@ -44,9 +44,9 @@ def launch(config_path: str, scen: Scenario, out_dir: Path, *, realtime: bool = 
 
     env = dict(os.environ, **(extra_env or {}))
     # the agents load the tick's kernels from the cache instead of each compiling them on a cold one
-    from .precompile import compile_kernels
+    from .precompile import compile_if_cold
 
-    compile_kernels(scen)
+    compile_if_cold(scen)
     for n, a in enumerate(scen.agents):
         path = agent_log_path(out_dir, scen, a.id, scen.sync)
         cmd = [sys.executable, "-m", "elsync_rt.cli", "agent", "--config", str(config_path), "--id", str(a.id),

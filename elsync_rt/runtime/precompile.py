@@ -1,7 +1,7 @@
 """Compile (or load from the on-disk cache) everything an agent's tick calls, in this process.
 
 An agent compiles its kernels before its device starts (``Agent._warm_up_compute``); on a cold cache that
-takes about a minute. ``elsync launch`` calls ``compile_kernels`` once before it starts the agents, so
+takes about a minute. ``elsync launch`` calls ``compile_if_cold`` once before it starts the agents, so
 they load the kernels from the cache instead of each compiling the same code side by side on the
 machine's cores (the tests' session fixture does the same for every shipped scenario). On a cold cache it
 says so and shows its steps (``progress``); ``cold`` tells cheaply whether it will compile.
@@ -43,6 +43,16 @@ def cold(touch: bool = False, spec=None) -> bool:
     from ..jit import all_cached
 
     return not all_cached(key_kernels(touch, spec))
+
+
+def compile_if_cold(scen: Scenario, progress=None) -> bool:
+    """``compile_kernels`` for ``scen``'s agents on simulated devices when the cache is cold (``cold``); on a
+    warm one nothing, for each agent loads its kernels itself (loading them here as well cost this process
+    numba's start-up and the loads, ~1.3 s before the agents started). True if it compiled."""
+    if not cold(False, scen.spec):
+        return False
+    compile_kernels(scen, touch=False, progress=progress)
+    return True
 
 
 def compile_kernels(scen: Scenario, touch: bool | None = None, progress=None, parallel: bool | None = None) -> None:
