@@ -58,16 +58,11 @@ def compiled_kernels():
     compiling the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
     from the device's start). Every ``live`` test uses it (``pytest_collection_modifyitems``); the fast tier
     does not."""
-    import multiprocessing
-
     _compile_scenario("ch3_sim", False)  # the tick (its law's step in a second process) and the simulated loop
-    # the Touch's compiled loop for each of the two records test_live_touch runs on a Touch, side by side: each
-    # process loads the tick from the cache and compiles its own loop (about 18 s apiece on the 2-core VM)
-    other = multiprocessing.get_context("spawn").Process(target=_compile_scenario, args=("ch4_exp", True))
-    other.start()
+    # the Touch's compiled loop: one record type for both Touch scenarios (ch3_exp's joints, ch4_exp's task
+    # space), so compiled once (about 18 s on the 2-core VM); the other scenarios then load everything
     _compile_scenario("ch3_exp", True)
-    other.join()
-    for name in SCENARIOS:  # what is left (a failure in the other process compiles again here, where it shows)
+    for name in SCENARIOS:
         _compile_scenario(name, name in ("ch3_exp", "ch4_exp"))
 
 

@@ -16,17 +16,19 @@ from elsync_rt.sim.engine import simulate
 from livehelpers import assert_ticked, events, scenario_file, start_agent, wait_started
 
 DURATION = 12.0
+SPREAD_TICKS = 10_000  # the early spread of sync on against off: the first 10 s (the sync-off run's length)
 
 
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
-    """ch3_exp launched as three processes, sync on and off (each 12 s)."""
+    """ch3_exp launched as three processes, sync on (12 s) and off (10 s: only its early spread is compared)."""
     tmp = tmp_path_factory.mktemp("launch")
     cfg = scenario_file(tmp)
     runs = {}
     for sync in (True, False):
         out = tmp / ("on" if sync else "off")
-        cmd = [sys.executable, "-m", "elsync_rt.cli", "launch", str(cfg), "--duration", str(DURATION),
+        cmd = [sys.executable, "-m", "elsync_rt.cli", "launch", str(cfg),
+               "--duration", str(DURATION if sync else SPREAD_TICKS * 1e-3),
                "--out", str(out), "--no-realtime"] + ([] if sync else ["--no-sync"])
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
         runs[sync] = (r, sorted(out.glob("*.mcap")), cfg)
@@ -74,7 +76,7 @@ def test_sync_shrinks_the_early_spread_live(launched):
         common = ls[0].tick
         for lg in ls[1:]:
             common = np.intersect1d(common, lg.tick)
-        common = common[common <= 10000]
+        common = common[common <= SPREAD_TICKS]
         q = np.array([lg.q[np.searchsorted(lg.tick, common)] for lg in ls])
         return float(np.mean(q.max(axis=0) - q.min(axis=0)))
 

@@ -75,7 +75,9 @@ def test_rerun_reports_the_first_mismatching_tick(sim_log, tmp_path, capsys):
 def test_killed_writer_is_recovered(tmp_path, capsys):
     """SIGKILL a live agent *and* its writer process: every complete chunk is read, at most ~1 s is lost."""
     cfg = scenario_file(tmp_path)
-    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 12.0) for i in (1, 2, 3)}
+    # 8 s: the kill comes once the victim's log holds 3 s of run (4-5 s into it on a busy machine), and the
+    # survivors must still run when agent 3 sees agent 1 fall silent
+    procs = {i: start_agent(cfg, i, tmp_path / f"a{i}.mcap", 8.0) for i in (1, 2, 3)}
     # kill once the victim's log holds 3 s of run (a fixed sleep is too short when a busy machine starts slowly)
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
