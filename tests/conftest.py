@@ -242,6 +242,28 @@ def _refused_agent_processes(request):
         pytest.fail(f"started agent processes without the live mark: {refused!r}", pytrace=False)
 
 
+#: the CPU priority (nice) of a pytest-xdist worker once it runs a test that starts no agent process
+BATCH_NICE = 5
+_niced = []
+
+
+@pytest.fixture(autouse=True)
+def _batch_priority(request):
+    """Under pytest-xdist, a worker running the tests that start no agent process lowers its CPU priority (and
+    so that of the processes its tests start) to nice ``BATCH_NICE``, once: the live tests' worker, its session
+    fixture's compile and its agents, whose start-up is CPU work against the clock, then get the larger share of
+    the two cores, and the batch work takes what they leave. With every test beside a live one at the same
+    priority, a 3-agent start took 2.5 times as long in the suite as alone. Priorities only order the sharing:
+    on a quiet machine the batch worker still gets a whole core when the live tests leave one."""
+    if not _niced and os.environ.get("PYTEST_XDIST_WORKER") and request.node.get_closest_marker("live") is None:
+        _niced.append(True)
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0), BATCH_NICE))
+        except OSError:  # pragma: no cover - not permitted here: the tests run as they are
+            pass
+    yield
+
+
 @pytest.fixture(autouse=True)
 def _sigint_handler_kept():
     """Code run in the test process that installs a SIGINT handler puts the caller's back, whatever happens: a
