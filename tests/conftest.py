@@ -173,7 +173,35 @@ def _starts_agents(funcs, module_globals_of) -> bool:
 
 
 
+#: tests that run first: they compile what the live tests need but do not compile themselves, the simulator's loop
+#: for ch3_exp (the live runs compare their agents with ``simulate``). Run early by the other worker, that compile
+#: stays off the live tests' path, the longer one; run where they would come, the live tests got there first
+COMPILE_FIRST = ("tests/test_bit_identity.py::test_scenario_is_bit_identical_to_the_recorded_digest[ch3_exp]",)
+
+
 def pytest_collection_modifyitems(config, items):
+    _mark_tiers_and_groups(items)
+    _order_the_work(items)
+
+
+def _order_the_work(items) -> None:
+    """The order pytest-xdist hands out the work in (``--no-loadscope-reorder`` in pyproject.toml's addopts:
+    it keeps this order): ``COMPILE_FIRST``, then each group's tests together, the largest group first (the
+    live tests, then the modules that share a fixture; what xdist's own reordering would do), then the tests
+    of no group, in collection order. One process (``-n 0``) runs them in this order too."""
+    def group(item):
+        mark = item.get_closest_marker("xdist_group")
+        return (mark.args[0] if mark.args else mark.kwargs.get("name")) if mark is not None else None
+
+    sizes: dict = {}
+    for item in items:
+        sizes[group(item)] = sizes.get(group(item), 0) + 1
+    rank = {it.nodeid: k for k, it in enumerate(items)}
+    items.sort(key=lambda it: (it.nodeid not in COMPILE_FIRST, group(it) is None,
+                               -sizes[group(it)] if group(it) is not None else 0, rank[it.nodeid]))
+
+
+def _mark_tiers_and_groups(items) -> None:
     for item in items:
         if item.get_closest_marker("live") is None:
             fi = getattr(item, "_fixtureinfo", None)

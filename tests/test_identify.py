@@ -386,10 +386,12 @@ def test_standin_touch_excite_then_identify(tmp_path, configs_dir, standin, caps
 @pytest.mark.live
 def test_excite_cli_on_a_simulated_device_process(tmp_path, configs_dir):
     """``elsync excite`` as a process on a simulated Touch (real time, a short run): exit 0, a log that
-    ``elsync replay`` and ``elsync identify`` read; SIGINT-free. Then a start posture outside the ranges:
-    one line, exit 2, no motion."""
+    ``elsync replay`` and ``elsync identify`` read (in this process); SIGINT-free. Then a start posture outside
+    the ranges: one line, exit 2, no motion."""
     import subprocess
     import sys
+
+    from clirun import run_cli
 
     raw = yaml.safe_load((configs_dir / "ch4_exp.yaml").read_text())
     raw["device"] = {"type": "sim", "mode": "joint", "torque_limit": [0.2, 0.35, 0.2]}
@@ -402,15 +404,11 @@ def test_excite_cli_on_a_simulated_device_process(tmp_path, configs_dir):
                         "--periods", "1", "--out", str(log)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "condition number" in r.stdout
-    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "replay", str(log)], capture_output=True, text=True,
-                       timeout=300)
+    r = run_cli("replay", log)
     assert r.returncode == 0, r.stdout + r.stderr
-    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "identify", str(log), "--max-cond", "1000"],
-                       capture_output=True, text=True, timeout=300)
+    r = run_cli("identify", log, "--max-cond", "1000")
     assert r.returncode == 0, r.stdout + r.stderr
     raw["agents"][0]["q0"] = [0.0, 1.74, 1.0]     # the shoulder at its stop
     cfg.write_text(yaml.safe_dump(raw))
-    r = subprocess.run([sys.executable, "-m", "elsync_rt.cli", "excite", str(cfg), "--id", "1", "--duration", "5",
-                        "--periods", "1", "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True,
-                       timeout=300)
+    r = run_cli("excite", cfg, "--id", "1", "--duration", "5", "--periods", "1", "--out", tmp_path / "x.mcap")
     assert r.returncode == 2 and "outside the excitation's joint ranges" in r.stdout, r.stdout + r.stderr
