@@ -189,16 +189,18 @@ def _order_the_work(items) -> None:
     it keeps this order): ``COMPILE_FIRST``, then each group's tests together, the largest group first (the
     live tests, then the modules that share a fixture; what xdist's own reordering would do), then the tests
     of no group, in collection order. One process (``-n 0``) runs them in this order too."""
-    def group(item):
-        mark = item.get_closest_marker("xdist_group")
-        return (mark.args[0] if mark.args else mark.kwargs.get("name")) if mark is not None else None
-
     sizes: dict = {}
     for item in items:
-        sizes[group(item)] = sizes.get(group(item), 0) + 1
+        sizes[_group(item)] = sizes.get(_group(item), 0) + 1
     rank = {it.nodeid: k for k, it in enumerate(items)}
-    items.sort(key=lambda it: (it.nodeid not in COMPILE_FIRST, group(it) is None,
-                               -sizes[group(it)] if group(it) is not None else 0, rank[it.nodeid]))
+    items.sort(key=lambda it: (it.nodeid not in COMPILE_FIRST, _group(it) is None,
+                               -sizes[_group(it)] if _group(it) is not None else 0, rank[it.nodeid]))
+
+
+def _group(item):
+    """The pytest-xdist group of ``item`` (its ``xdist_group`` mark's name), or None."""
+    mark = item.get_closest_marker("xdist_group")
+    return (mark.args[0] if mark.args else mark.kwargs.get("name")) if mark is not None else None
 
 
 def _mark_tiers_and_groups(items) -> None:
@@ -277,13 +279,15 @@ _niced = []
 
 @pytest.fixture(autouse=True)
 def _batch_priority(request):
-    """Under pytest-xdist, a worker running the tests that start no agent process lowers its CPU priority (and
-    so that of the processes its tests start) to nice ``BATCH_NICE``, once: the live tests' worker, its session
+    """Under pytest-xdist, a worker running the tests that start no agent process (and that are not run in the
+    live tests' worker, as test_identify's stand-in excite is) lowers its CPU priority (and so that of the
+    processes its tests start) to nice ``BATCH_NICE``, once: the live tests' worker, its session
     fixture's compile and its agents, whose start-up is CPU work against the clock, then get the larger share of
     the two cores, and the batch work takes what they leave. With every test beside a live one at the same
     priority, a 3-agent start took 2.5 times as long in the suite as alone. Priorities only order the sharing:
     on a quiet machine the batch worker still gets a whole core when the live tests leave one."""
-    if not _niced and os.environ.get("PYTEST_XDIST_WORKER") and request.node.get_closest_marker("live") is None:
+    if not _niced and os.environ.get("PYTEST_XDIST_WORKER") and request.node.get_closest_marker("live") is None \
+            and _group(request.node) != "live":  # a test run in the live tests' worker (test_identify's stand-in)
         _niced.append(True)
         try:
             os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0), BATCH_NICE))
