@@ -26,6 +26,7 @@ from . import models
 from .control import registry
 from .control.law import LawSpec
 from .models.signals import TERM_WIDTH, lower_bound, rate_bound
+from .paths import read_text
 
 
 class ConfigError(ValueError):
@@ -382,11 +383,9 @@ def load(path: str | Path) -> Scenario:
     """Read and validate a scenario file. Raises ConfigError (one line) on any problem."""
     path = str(path)
     try:
-        text = Path(path).read_text()
+        text = read_text(path)
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read file ({exc.strerror})") from None
-    except ValueError:  # the OS takes no path with a null byte in it
-        raise ConfigError(repr(path), "", "cannot read file (a null byte in the path)") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 
 from . import models
+from .paths import read_text
 
 __all__ = ["ModelFileError", "project_version", "write", "read", "params_vector"]
 
@@ -83,11 +84,9 @@ def write(path, fit, logs: list[dict], holdout: float = 0.0) -> dict:
 def read(path) -> dict:
     """The document of a model file, checked: ``model`` a known model, ``params`` every one of its names."""
     try:
-        doc = yaml.safe_load(Path(path).read_text())
+        doc = yaml.safe_load(read_text(path))
     except OSError as exc:
         raise ModelFileError(f"cannot read model file {path} ({exc.strerror})") from None
-    except ValueError:  # the OS takes no path with a null byte in it
-        raise ModelFileError(f"cannot read model file {str(path)!r} (a null byte in the path)") from None
     except yaml.YAMLError:
         raise ModelFileError(f"model file {path}: not YAML") from None
     if not isinstance(doc, dict) or "model" not in doc or "params" not in doc:

@@ -109,6 +109,13 @@ def test_missing_file(capsys):
     assert code == 2 and "null byte" in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_file_that_is_not_utf8_text_is_a_config_error(tmp_path, capsys):
+    p = tmp_path / "binary.yaml"
+    p.write_bytes(b"\xff\xfe law: adaptive\n")
+    code, _, err = run_cli(["sim", str(p)], capsys)
+    assert code == 2 and str(p) in err and "not UTF-8 text" in err and len(err.strip().splitlines()) == 1
+
+
 def test_thesis_528_trajectory_is_out_of_reach(tmp_path, capsys):
     data = copy.deepcopy(CH5)
     data["desired"] = [{"offset": 0.6, "terms": [{"amp": 0.1, "freq": 1.0, "wave": "cos"}]},

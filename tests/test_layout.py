@@ -5,10 +5,10 @@ level or inside a function), at two levels: modules, and units (a subpackage of 
 ``sim``, a top-level module such as ``config``, and ``devices`` as a whole). Neither level has a cycle,
 and each unit imports only the units below it (``ALLOWED``), so that from the bottom up:
 
-    jit, paths, metrics, log, models, net, devices   import nothing of the package (models, net: jit)
+    jit, paths, metrics, log, models, net, devices   import nothing of the package (models, net: jit; net: paths)
     control     models
-    modelfile   a device's identified model file (models)
-    config      control, models, devices, modelfile
+    modelfile   a device's identified model file (models, paths)
+    config      control, models, devices, modelfile, paths
     sim         the offline simulator and its sweep, over config, control, models, net, log, metrics
     live        the live view, over config and log
     runtime     the live agent, over config, control, models, net, log, live, devices (never sim)
@@ -38,11 +38,11 @@ ALLOWED: dict[str, set[str]] = {
     "metrics": set(),
     "log": set(),
     "models": {"jit"},
-    "net": {"jit"},
+    "net": {"jit", "paths"},  # paths: the reading of a key file
     "devices": set(),
     "control": {"models", "jit"},
-    "modelfile": {"models"},
-    "config": {"control", "models", "devices", "modelfile"},
+    "modelfile": {"models", "paths"},
+    "config": {"control", "models", "devices", "modelfile", "paths"},
     "sim": {"config", "control", "models", "net", "log", "metrics", "jit"},
     "live": {"config", "log"},
     "runtime": {"config", "control", "models", "net", "log", "live", "devices", "jit"},

@@ -21,8 +21,9 @@ import hashlib
 import hmac as _hmac
 import ipaddress
 import os
-from pathlib import Path
 from typing import Iterable, Mapping
+
+from ..paths import read_bytes
 
 TAG_LEN = 16  # bytes of HMAC-SHA256 kept on the wire (128 bits); compiled into numba kernels (net.fastwire)
 MIN_KEY_LEN = 16  # a configured key shorter than this is refused
@@ -104,12 +105,9 @@ def load_key(key_file: str | os.PathLike | None = None, key_env: str | None = No
         raise KeyConfigError("give network.key_file or network.key_env, not both")
     if key_file is not None:
         try:
-            key = Path(key_file).read_bytes().strip()
+            key = read_bytes(key_file).strip()
         except OSError as exc:
             raise KeyConfigError(f"network.key_file: cannot read {str(key_file)!r}: {exc.strerror}") from None
-        except ValueError:  # the OS takes no path with a null byte in it
-            raise KeyConfigError(f"network.key_file: cannot read {str(key_file)!r}: a null byte in the path") \
-                from None
         source = f"network.key_file {str(key_file)!r}"
     elif key_env is not None:
         if key_env not in environ:
