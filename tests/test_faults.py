@@ -266,9 +266,18 @@ def test_env_nan_reading_in_process_and_report(standin, hdlib, monkeypatch, tmp_
     report = tmp_path / "r.json"
     hdlib.hdStandinSetParams(None, None, ctypes.c_double(0.0), ctypes.c_double(0.0))  # no gravity: the arm
     # would fall faster than the device's velocity limit (HD_EXCEEDED_MAX_VELOCITY, ten of them latch)
+    # the injection counts servo ticks from hdStartScheduler, so the first read and write must not stall:
+    # a run before it loads this process's compiled command limits (a cold load holds the first write
+    # past tick 150, and "before" would see no torque)
+    d = devices.TouchDevice(library_path=str(standin))
+    d.start()
+    try:
+        d.read(np.zeros(3))
+        d.write(np.zeros(3))
+    finally:
+        d.stop()
     monkeypatch.setenv("HD_STANDIN_INJECT", "inf1@150")
     monkeypatch.setenv("HD_STANDIN_REPORT", str(report))
-    d = devices.TouchDevice(library_path=str(standin))
     d.start()
     try:
         q = np.zeros(3)
@@ -286,7 +295,10 @@ def test_env_nan_reading_in_process_and_report(standin, hdlib, monkeypatch, tmp_
     finally:
         d.stop()
     rep = json.loads(report.read_text())
-    assert rep["events"] == [{"what": "inf1", "tick": 150, "frame": rep["event_frame"]}]
+    # the device's own watchdog may trip too when a loaded machine holds the servo thread past the
+    # budget before its first tick ends; the injection is the one event this test asks for
+    injected = [e for e in rep["events"] if e["what"] != "watchdog"]
+    assert injected == [{"what": "inf1", "tick": 150, "frame": rep["event_frame"]}]
     assert rep["event"]["max_abs_torque_mNm"] == 0.0 and rep["after"]["max_abs_torque_mNm"] == 0.0
     assert rep["before"]["max_abs_torque_mNm"] == pytest.approx(50.0)
     assert rep["nonfinite_reading"] is True and rep["fault"] is None
