@@ -802,6 +802,7 @@ class TouchDevice(Device, ServoDriven):
             # it; two devices would need one callback framing both (unverified without two units)
             raise DeviceError(DEV_SCHEDULER_BUSY, f"another Touch ({other.device_name or 'HD_DEFAULT_DEVICE'!s}) "
                               "already runs in this process: one Touch per process, run one agent per device")
+        self._load_command_kernels()
         self._sv = load_servo_library(self.servo_library)
         hd = load_hd_library(self.library_path)
         self._hd = hd
@@ -894,6 +895,16 @@ class TouchDevice(Device, ServoDriven):
         self.frame_t_ns = int(self._sample.t_ns)
         self._running = True
         _LIVE.add(self)
+
+    def _load_command_kernels(self) -> None:
+        """Load (or compile) the compiled clamp and sustained limit of :meth:`write` on scratch buffers of its
+        types, before the device is opened: a first write that loads them (about 0.2 s from numba's cache,
+        seconds on a cold one) would leave the arm without torque, falling, while the caller's loop waits."""
+        cmd, out, ms = np.zeros(3), np.zeros(3), np.zeros(1)
+        self._clamp.apply(cmd, np.ones(3), out)
+        limit_sustained(out, ms, 1.0 / self.scheduler_rate_hz, 1.0)
+        limit_sustained_joint(out, np.zeros_like(self._q_view), ms, 1.0 / self.scheduler_rate_hz, 1.0,
+                              self._tip_l1, self._tip_l2, self._tip_damp2)
 
     def stop(self) -> None:
         """Zero the output, then tear down in the vendor's order (every OpenHaptics example: hdStopScheduler,

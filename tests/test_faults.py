@@ -266,18 +266,11 @@ def test_env_nan_reading_in_process_and_report(standin, hdlib, monkeypatch, tmp_
     report = tmp_path / "r.json"
     hdlib.hdStandinSetParams(None, None, ctypes.c_double(0.0), ctypes.c_double(0.0))  # no gravity: the arm
     # would fall faster than the device's velocity limit (HD_EXCEEDED_MAX_VELOCITY, ten of them latch)
-    # the injection counts servo ticks from hdStartScheduler, so the first read and write must not stall:
-    # a run before it loads this process's compiled command limits (a cold load holds the first write
-    # past tick 150, and "before" would see no torque)
-    d = devices.TouchDevice(library_path=str(standin))
-    d.start()
-    try:
-        d.read(np.zeros(3))
-        d.write(np.zeros(3))
-    finally:
-        d.stop()
     monkeypatch.setenv("HD_STANDIN_INJECT", "inf1@150")
     monkeypatch.setenv("HD_STANDIN_REPORT", str(report))
+    # the injection counts servo ticks from hdStartScheduler: the torque goes out before tick 150 only
+    # because the first write does not stall (start() loads its compiled limits before the device opens)
+    d = devices.TouchDevice(library_path=str(standin))
     d.start()
     try:
         q = np.zeros(3)
