@@ -210,9 +210,9 @@ def cmd_agent(args) -> int:
     live = _start_live(args, f"elsync agent {args.id} ({scen.name})", scen, [args.id])
     from .runtime.precompile import cold
 
-    if cold(scen.agents[scen.agent_index(args.id)].device.type == "touch", scen.spec):
+    if cold(scen.spec):
         print(f"elsync agent {args.id}: compiling the 1 kHz tick for this machine before the device starts "
-              "(first run only, a minute or two on 2 cores; later runs load it from numba's cache)...",
+              "(first run only, up to a minute on 2 cores; later runs load it from numba's cache)...",
               file=sys.stderr, flush=True)
     try:
         return run_agent(scen, args.id, str(out), realtime=not args.no_realtime, cpu=args.cpu,

@@ -53,17 +53,15 @@ def simulated(name: str, sync: bool = True, duration: float | None = None):
 
 @pytest.fixture(scope="session")
 def compiled_kernels():
-    """Compile (or load) the live controller's kernels for every shipped law once, in this process, before
+    """Compile (or load) the live tick and loops of the laws the live tests run, once, in this process, before
     the first live test: agent processes then load them from numba's on-disk cache instead of three of them
     compiling the same code side by side for tens of seconds on a fresh clone (a test timed its device's faults
     from the device's start). Every ``live`` test uses it (``pytest_collection_modifyitems``); the fast tier
-    does not."""
-    _compile_scenario("ch3_sim", False)  # the tick (its law's step in a second process) and the simulated loop
-    # the Touch's compiled loop: one record type for both Touch scenarios (ch3_exp's joints, ch4_exp's task
-    # space), so compiled once (about 18 s on the 2-core VM); the other scenarios then load everything
-    _compile_scenario("ch3_exp", True)
-    for name in SCENARIOS:
-        _compile_scenario(name, name in ("ch3_exp", "ch4_exp"))
+    does not. The tick and the loop are compiled per law: the live tests run the adaptive law (ch3_exp) and the
+    task-space robust one (ch4_exp), each on simulated devices and on the Touch (a plug-in law's launch
+    compiles its own once; a live test of another shipped law would have its agents compile theirs)."""
+    _compile_scenario("ch3_exp", True)  # the tick (its law's step in a second process) and both loops
+    _compile_scenario("ch4_exp", True)  # the same for its law: the parts that are not the law's are loaded
 
 
 def _compile_scenario(name: str, touch: bool) -> None:

@@ -28,7 +28,7 @@ from elsync_rt.jit import cached
 from elsync_rt.log.reader import read_log
 from elsync_rt.runtime.agent import Agent
 from elsync_rt.runtime.devicefactory import build_device
-from elsync_rt.runtime.loop import loop_run
+from elsync_rt.runtime.loop import loop_entry
 
 from conftest import CONFIGS
 from livehelpers import events, free_ports
@@ -229,7 +229,7 @@ def test_a_device_registered_from_a_test_runs_a_live_agent(tmp_path, toy):
         assert dev.python_calls < 0.2 * len(states)  # the barrier's and the warm-up's only
         assert np.array_equal(dev.state[2 * n:3 * n], np.zeros(n))  # the stop's zero output
         # on the loop's own copy for this record class (a test's), kept in numba's cache for the next run
-        assert agent.loop.entry is not loop_run and cached(agent.loop.entry)
+        assert agent.loop.entry is not loop_entry(scen.spec) and cached(agent.loop.entry)
     else:
         # what the device was told (after the warm-up's zero command) is the logged torque, tick by tick
         sent = np.array(dev.commands[1:1 + len(states)])

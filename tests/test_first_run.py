@@ -13,7 +13,7 @@ from elsync_rt import config
 from elsync_rt.cli import _say_if_cold_sim
 from elsync_rt.runtime.precompile import cold
 _say_if_cold_sim(config.load(sys.argv[1]))
-print("tick cold:", cold(), file=sys.stderr)
+print("tick cold:", cold(config.load(sys.argv[1]).spec), file=sys.stderr)
 """
 
 
@@ -60,15 +60,17 @@ def test_precompile_shows_its_steps_on_a_cold_cache(monkeypatch):
     from elsync_rt.runtime import precompile
 
     lines, cold = [], precompile.cold
-    monkeypatch.setattr(precompile, "cold", lambda touch=False, spec=None: True)
+    monkeypatch.setattr(precompile, "cold", lambda spec: True)
     monkeypatch.setattr(precompile, "_stderr_line", lines.append)
-    precompile.compile_kernels(config.load(CONFIGS / "ch3_sim.yaml"), progress="auto")
+    scen = config.load(CONFIGS / "ch3_sim.yaml")
+    precompile.compile_kernels(scen, progress="auto")
     assert lines[0].startswith("compiling the agents' 1 kHz tick for this machine (adaptive, 4 steps; first run")
     assert [ln.split("]")[0].strip() for ln in lines[1:-1]] == ["[1/4", "[2/4", "[3/4", "[4/4"]
-    # cold on 2 cores or more: the law's step in a second process, beside the drain and the tick's other parts
-    assert ("in a second process" in lines[1]) == ((os.cpu_count() or 1) > 1)
+    # cold on 2 cores or more: the law's step and the samples' encoding in a second process, beside the drain,
+    # the tick's other parts and the loop's
+    assert ("in a second process the law and the samples' encoding" in lines[1]) == ((os.cpu_count() or 1) > 1)
     assert "later runs load it from the cache" in lines[-1]
-    assert not cold()  # what it compiled is on disk
+    assert not cold(scen.spec)  # what it compiled is on disk
 
 
 _RECORD_MODULE = '''

@@ -11,7 +11,7 @@ and each unit imports only the units below it (``ALLOWED``), so that from the bo
     config      control, models, devices, modelfile, paths
     sim         the offline simulator and its sweep, over config, control, models, net, log, metrics
     live        the live view, over config and log
-    runtime     the live agent, over config, control, models, net, log, live, devices (never sim)
+    runtime     the live agent, over config, control, models, net, log, live, devices, metrics (never sim)
     analysis    figures, replays, reproduction, over all of the above but live
     ident       excitation and identification of a device's model, over runtime and sim
     tune        gain tuning over the simulator, and analysis's gain check
@@ -45,7 +45,7 @@ ALLOWED: dict[str, set[str]] = {
     "config": {"control", "models", "devices", "modelfile", "paths"},
     "sim": {"config", "control", "models", "net", "log", "metrics", "jit"},
     "live": {"config", "log"},
-    "runtime": {"config", "control", "models", "net", "log", "live", "devices", "jit"},
+    "runtime": {"config", "control", "models", "net", "log", "live", "devices", "jit", "metrics"},
     "analysis": {"config", "control", "models", "log", "metrics", "sim", "runtime", "paths"},
     "bench": {"config", "net", "runtime", "sim", "paths"},
     "ident": {"config", "devices", "log", "models", "modelfile", "runtime", "sim", "jit"},

@@ -126,10 +126,11 @@ def test_killed_agent_is_dropped_and_a_restarted_one_rejoins(tmp_path):
     assert in_sync[t > t.max() - 2.0].all()  # back in at the end
     # the survivors never stopped ticking
     assert_ticked(log2, 2, dur)
-    # the restarted agent joined the running experiment at a later tick
+    # the restarted agent joined the running experiment on its grid, at a tick after its first self was
+    # found dead (it was started 1.5 s after the kill), not at tick 0; how much later is its start-up's time
     log3 = read_log(tmp_path / "a3-again.mcap")
     start = next(e for e in events(log3, 3) if e["kind"] == "start")
-    assert start["detail"]["first_tick"] > 5000
+    assert start["detail"]["first_tick"] > t_down / 1e-3, (start["detail"]["first_tick"], t_down)
     # the SIGKILLed agent's log is readable (its writer process finished or left complete chunks)
     dead = read_log(tmp_path / "a3.mcap")
     assert len(dead.topics["/agent/3/state"].log_time_ns) > 1000

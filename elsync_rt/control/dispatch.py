@@ -5,9 +5,10 @@
 they are that law's kernels alone, so a loop is compiled, and cached, per law: a first run compiles the
 law it runs, and a run after an edit of a law recompiles the loop of the law it runs, not every law's
 (each is recompiled when it is next used). With an id known
-only at run time they branch over every built-in law. A law without a branch (a plug-in) runs on a copy
-of the loop (or of the controller's entry) compiled for it alone (``for_law``), so a branch is an
-optimisation (on-disk cache), not a requirement.
+only at run time they branch over every built-in law (the controller's entry from Python). A law without
+a branch (a plug-in) runs on a copy of the loop (or of the controller's entry) compiled for it alone
+(``for_law``), so a branch is an optimisation (on-disk cache), not a requirement; the live tick runs on
+such a copy for every law (``law_copy``).
 """
 from __future__ import annotations
 
@@ -207,8 +208,9 @@ def recompiled(fn, suffix: str, replace: dict, *, cache_key: str | None = None, 
 _digests: dict = {}
 
 
-def plugin_copy(fn, spec, replace: dict, **jit_options):
-    """``recompiled`` for a plug-in law ``spec``, cached under its code's digest."""
+def copy_for(fn, spec, replace: dict, **jit_options):
+    """``recompiled`` for the law ``spec``, cached under its code's digest (``plugin_digest``; a built-in
+    law's files are the package's, so its digest is of its name and the package's stamps cover its code)."""
     return recompiled(fn, spec.name, replace, cache_key=plugin_digest(spec), **jit_options)
 
 
@@ -268,28 +270,47 @@ def _plugin_dirs(files) -> set:
 
 def for_law(fn, spec, **jit_options):
     """``fn`` (a compiled function that calls ``law_init``/``law_step``) for ``spec``: ``fn`` itself for a law
-    with a branch here, else a copy of ``fn`` whose ``law_init``/``law_step`` call that law's kernels."""
+    with a branch here (the branch, or a literal ``law_id``, picks its kernels), else ``law_copy``."""
     if spec.law_id >= 0:
         return fn
-    key = (spec.name, spec.init, spec.step)
+    return law_copy(fn, spec, **jit_options)
+
+
+def law_copy(fn, spec, **jit_options):
+    """A copy of ``fn`` whose ``law_init``/``law_step`` (and ``law_desired``/``law_step_given_desired``)
+    call ``spec``'s kernels alone, cached under its digest (``copy_for``): the live tick's, for any law,
+    so a first run compiles the law it runs and no other (built-in laws too: the branch over all five
+    made the live tick and loop about a third larger to compile, ``runtime.precompile``)."""
+    key = (spec.name, spec.init, spec.step, spec.desired, spec.step_given_desired)
     entries = _copies.get(key)
     if entries is None:
         init_, step_ = spec.init, spec.step
 
         @njit
-        def plugin_init(law_id, t, y, h, p, s):
+        def law_init_of(law_id, t, y, h, p, s):
             init_(t, y, h, p, s)
 
         @njit
-        def plugin_step(law_id, t, y, h, peers, p, s, o):
+        def law_step_of(law_id, t, y, h, peers, p, s, o):
             step_(t, y, h, peers, p, s, o)
 
-        entries = _copies[key] = (plugin_init, plugin_step)
-    # the plug-in's kernels in place of the dispatch; it has no trajectory share (``LawSpec.desired``) and no
-    # branches to prune (``numba.literally``)
-    return recompiled(fn, spec.name, {"law_init": entries[0], "law_step": entries[1], "law_desired": _no_desired,
-                                      "law_step_given_desired": _no_step, "literally": not_literal},
-                      cache_key=plugin_digest(spec), **jit_options)
+        entries = (law_init_of, law_step_of, _no_desired, _no_step)  # no trajectory share (``LawSpec.desired``)
+        if spec.desired is not None:
+            desired_, given_ = spec.desired, spec.step_given_desired
+
+            @njit
+            def law_desired_of(law_id, t, p, s):
+                desired_(t, p, s)
+
+            @njit
+            def law_step_given_desired_of(law_id, t, y, h, peers, p, s, o):
+                given_(t, y, h, peers, p, s, o)
+
+            entries = (law_init_of, law_step_of, law_desired_of, law_step_given_desired_of)
+        _copies[key] = entries
+    # one law: no branches to prune (``numba.literally``)
+    return copy_for(fn, spec, {"law_init": entries[0], "law_step": entries[1], "law_desired": entries[2],
+                               "law_step_given_desired": entries[3], "literally": not_literal}, **jit_options)
 
 
 @njit(inline="always")

@@ -54,7 +54,6 @@ from ..net.transport import UdpEndpoint, resolve
 from .rt import Ticker, enter_realtime, leave_realtime
 from .drain import DONE, FALLBACK_ROW, FastDrain
 from . import loop as L
-from .devicekernels import exercise, for_record
 from .loop import AgentLoop
 from .tick import G_NEXT, TickCore, new_grid
 from .tuning import ParamWriter, TuneInbox
@@ -375,11 +374,7 @@ class Agent:
         command among them: ``devicekernels.exercise``), so the first ticks do not load them (tens to
         hundreds of ms) and skip ahead."""
         self._read(np.zeros(self.m))
-        rec = L.device_record(self.device)
-        if rec is not None:
-            for_record(exercise, rec)(rec, time.monotonic_ns(), np.zeros(self.device.n), np.zeros(self.device.n),
-                                      np.asarray(self.me.q0, dtype=np.float64))
-        else:  # the device is not running: its read and write say so, in the loop's start
+        if not L.exercise_device(self.device, self.me.q0):  # not running: its read and write say so, in the loop's start
             self._write(np.zeros(self.ctl.command.shape[0]))
         if self.servo_driven:  # no command until the loop runs (nothing stale before)
             self.device.clear_command()

@@ -32,6 +32,8 @@ that work is due, when a link's liveness changed, when a tuned change took effec
 from __future__ import annotations
 
 import os
+import time
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import numpy as np
@@ -43,7 +45,7 @@ from ..log.async_writer import K_ROWS, ROWS_HEADER_BYTES
 from ..models.smallmat import copy_head, tmatvec_into
 from ..net.fastsock import now_ns, readable, sleep_until_ns, write_nowait
 from .devicekernels import (device_events, device_frame, device_halt, device_place, device_push, device_read,
-                            device_wait, device_write)
+                            device_wait, device_write, exercise, for_record)
 from .drain import DONE, S_DEFERRED, drain_tick
 from .tick import ALIVE_CHANGED, G_PREV_FRAME, G_PREV_FRAME_NS, GEOMETRY, NONFINITE, OUT, Q, S_ROWS, SCALARS, Y, \
     tick_init, tick_run, tick_send_grid, vector
@@ -494,7 +496,7 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
         state[SKIPPED] += state[SKIP]
         marks[0] = now_ns(timespec)
         if not _measure(core, buffers):
-            _halt(loop, device, buffers, DEV_NONFINITE_STATE)
+            _halt(loop, device, buffers, np.int64(DEV_NONFINITE_STATE))  # not a constant: typed by value
             return EV_NONFINITE_READING
         if state[INITIALIZED] == 0:
             tick_init(core, t)
@@ -550,9 +552,12 @@ def loop_run(loop, core, drain, device, buffers, dist, tune, grid, log):
     return EV_BETWEEN
 
 
+_NO_TICKER = SimpleNamespace(start_ns=0, period_ns=1, spin_ns=0)  # a clock for a call of no tick
+
+
 class AgentLoop:
-    """One agent's compiled loop: its records, built from the agent's parts once, and ``loop_run`` (or, for a
-    plug-in law, its copy compiled for that law: ``loop_entry``)."""
+    """One agent's compiled loop: its records, built from the agent's parts once, and ``loop_run``'s copy
+    compiled for the agent's law (``loop_entry``)."""
 
     def __init__(self, agent, tune_queue: TuneQueue | None = None):
         self.agent = a = agent
@@ -596,12 +601,10 @@ class AgentLoop:
         self.log_fd = lb[0]
         self.log = LogPipe(lb[0], lb[1], lb[2], core.rows.reshape(-1).view(np.uint8), core.row_ch.view(np.uint8),
                            core.row_t.view(np.uint8))
-        self.entry = loop_entry(a.spec)  # a plug-in law: the loop compiled for it (cached under its digest)
         self.device = device_record(a.device, running=False)
-        if self.entry is loop_run:
-            from .devicekernels import for_record
-
-            self.entry = for_record(loop_run, self.device)
+        # the loop compiled for the law (cached under its digest), and for the device's record if that is not
+        # the package's
+        self.entry = for_record(loop_entry(a.spec), self.device)
 
     def clock(self, ticker, max_ticks: int) -> Clock:
         a = self.agent
@@ -615,11 +618,13 @@ class AgentLoop:
         ready = self.agent.log.loop_buffer() is not None
         if (self.log.fd >= 0) != ready:
             self.log = self.log._replace(fd=self.log_fd if ready else -1)
-        rec = Loop(self.state, self.deadlines, self.timespec, self.peek, self.clock(ticker, max_ticks), int(tune_fd),
-                   self.timing, int(self.agent.ch_timing), self.marks, self.profile, self.watchdog, self.stall,
-                   self.q0)
-        return self.entry(rec, self.core_record, self.drain_record, self.device, self.buffers, self.dist, self.tune,
-                          self.agent.grid, self.log)
+        return self.entry(self._record(ticker, max_ticks, tune_fd), self.core_record, self.drain_record, self.device,
+                          self.buffers, self.dist, self.tune, self.agent.grid, self.log)
+
+    def _record(self, ticker, max_ticks: int, tune_fd: int) -> Loop:
+        return Loop(self.state, self.deadlines, self.timespec, self.peek, self.clock(ticker, max_ticks), int(tune_fd),
+                    self.timing, int(self.agent.ch_timing), self.marks, self.profile, self.watchdog, self.stall,
+                    self.q0)
 
     def start(self) -> bool:
         """The running device's record (after its start); False if the device is not running (a fault
@@ -634,10 +639,26 @@ class AgentLoop:
 
     def compile(self) -> None:
         """Compile (or load) the loop for these records: a call of no tick, before the device starts."""
-        from types import SimpleNamespace
+        self.run(_NO_TICKER, 0, -1)
 
-        no_ticker = SimpleNamespace(start_ns=0, period_ns=1, spin_ns=0)
-        self.run(no_ticker, 0, -1)
+    def compile_callees(self) -> None:
+        """Compile (or load) the functions ``loop_run`` calls besides the tick, the drain and the device clock's
+        sends, by their signatures on these records, running none of them (the device's kernels they call
+        compile with them): ``runtime.precompile`` does it while a second process compiles the law, and the
+        loop's own compile then loads them (more than half of its time on a cold cache). An argument typed
+        otherwise in the loop costs a compile there, nothing else."""
+        from numba import typeof
+        from numba.core import types
+
+        rec, core, dev, buf = self._record(_NO_TICKER, 0, -1), self.core_record, self.device, self.buffers
+        i64, f64 = types.int64, types.float64
+        calls = ((wait_timer, (rec.state, rec.timespec, rec.clock)), (_wait_frame, (rec, dev, buf, self.agent.grid)),
+                 (_measure, (core, buf)), (_halt, (rec, dev, buf, i64)), (_zero_output, (rec, dev, buf)),
+                 (apply_tuned, (self.tune, core.arena.values, i64, i64)),
+                 (_disturb, (self.dist, f64, core, dev, buf, i64)), (_watchdog, (rec, i64)),
+                 (_finish, (rec, core, self.log, f64, types.boolean)), (_python_due, (rec,)))
+        for fn, args in calls:
+            fn.compile(tuple(a if isinstance(a, types.Type) else typeof(a) for a in args))
 
     def take_counts(self) -> dict:
         """The counts since the last call, zeroed."""
@@ -694,6 +715,18 @@ def device_record(dev, running: bool = True):
     return python_record(dev)
 
 
+def exercise_device(dev, q0) -> bool:
+    """The loop's device kernels once on the running ``dev`` (``devicekernels.exercise``: a read, a zero
+    command, the plant placed at ``q0``, the world's torque cleared, the events), so its first ticks do not
+    load them (tens to hundreds of ms) and skip ahead; False if it has no running record."""
+    rec = device_record(dev)
+    if rec is None:
+        return False
+    for_record(exercise, rec)(rec, time.monotonic_ns(), np.zeros(dev.n), np.zeros(dev.n),
+                              np.asarray(q0, dtype=np.float64))
+    return True
+
+
 def touch_symbols(dev) -> bool:
     """Whether the Touch's servo library (built now if need be) is the one the kernels' symbols resolve to."""
     from devices.base import DeviceError
@@ -708,12 +741,10 @@ def touch_symbols(dev) -> bool:
 
 
 def loop_entry(spec):
-    """``loop_run`` for the law ``spec``: itself, or a plug-in law's copy calling its copies of the tick
-    (``tick.tick_entries``), cached under its code's digest."""
-    if spec.law_id >= 0:
-        return loop_run
-    from ..control.dispatch import plugin_copy
+    """``loop_run`` for the law ``spec``: its copy calling the law's copies of the tick
+    (``tick.tick_entries``), cached under the law's digest."""
+    from ..control.dispatch import copy_for
     from .tick import tick_entries
 
     run, init = tick_entries(spec)
-    return plugin_copy(loop_run, spec, {"tick_run": run, "tick_init": init})
+    return copy_for(loop_run, spec, {"tick_run": run, "tick_init": init})

@@ -34,7 +34,7 @@ from numba import njit
 from .. import models
 from typing import NamedTuple
 
-from ..control.dispatch import for_law, law_init, law_step, plugin_copy
+from ..control.dispatch import copy_for, law_copy, law_init, law_step
 from ..control.filters import filter_advance, filter_matrices_into
 from ..control.gains import K1, K2
 from ..control.law import LawOutput, LawParams, LawState, PeerInputs
@@ -534,8 +534,8 @@ class TickCore:
         self.send_stats = np.zeros(2, dtype=np.int64)
         self.injecting = False
         self.inject = no_injector(0, 1)
-        # the compiled entries: a plug-in law's own copies of the tick (cached under its code's digest); the
-        # agent's compiled loop calls them too (runtime.loop)
+        # the compiled entries: the tick's copies for the law (cached under its digest); the agent's compiled
+        # loop calls them too (runtime.loop)
         self.tick_run, self.tick_init = tick_entries(spec)
 
     def started(self) -> None:
@@ -617,9 +617,7 @@ class TickCore:
 
 
 def tick_entries(spec) -> tuple:
-    """``(tick_run, tick_init)`` for the law ``spec``: these, or a plug-in law's own copies of them (cached
-    under its code's digest, ``dispatch.plugin_copy``)."""
-    if spec.law_id >= 0:
-        return tick_run, tick_init
-    return (plugin_copy(tick_run, spec, {"_law": for_law(_law, spec)}),
-            plugin_copy(tick_init, spec, {"_law_init": for_law(_law_init, spec)}))
+    """``(tick_run, tick_init)`` for the law ``spec``: their copies that call its kernels alone (``_law`` and
+    ``_law_init`` through ``dispatch.law_copy``), cached under its digest (``dispatch.copy_for``)."""
+    return (copy_for(tick_run, spec, {"_law": law_copy(_law, spec)}),
+            copy_for(tick_init, spec, {"_law_init": law_copy(_law_init, spec)}))

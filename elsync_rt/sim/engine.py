@@ -523,7 +523,7 @@ def _loop_for(spec: LawSpec):
     if spec.law_id >= 0:
         return _simulate
     run = dispatch.for_law(_run_variant, spec)  # with reference counts: a plug-in law may allocate
-    return dispatch.plugin_copy(_simulate, spec, {"_run_variant": run, "literally": dispatch.not_literal},
+    return dispatch.copy_for(_simulate, spec, {"_run_variant": run, "literally": dispatch.not_literal},
                                 nogil=True)
 
 
