@@ -374,7 +374,8 @@ class Agent:
         command among them: ``devicekernels.exercise``), so the first ticks do not load them (tens to
         hundreds of ms) and skip ahead."""
         self._read(np.zeros(self.m))
-        if not L.exercise_device(self.device, self.me.q0):  # not running: its read and write say so, in the loop's start
+        # a device that is not running: its read and write say so, in the loop's start
+        if not L.exercise_device(self.device, self.me.q0):
             self._write(np.zeros(self.ctl.command.shape[0]))
         if self.servo_driven:  # no command until the loop runs (nothing stale before)
             self.device.clear_command()
